@@ -1,0 +1,29 @@
+"""Typed errors raised by perception. Each names what was wrong with the input."""
+
+
+class PerceptionError(Exception):
+    """Base class: anything perception refuses or fails to do."""
+
+
+class InvalidLogError(PerceptionError, ValueError):
+    """The file is not a readable MCAP log (empty, random bytes, text, corrupt header)."""
+
+
+class DecompressionBombError(InvalidLogError):
+    """A chunk declares an uncompressed size or ratio beyond the configured caps."""
+
+
+class NoPointCloudTopicError(InvalidLogError):
+    """The log holds no point-cloud topic; the message lists the topics found."""
+
+
+class AmbiguousTopicError(PerceptionError, ValueError):
+    """Several point-cloud topics and none chosen; the message lists the candidates."""
+
+
+class InvalidPointCloudError(PerceptionError, ValueError):
+    """A point-cloud message is inconsistent (data length, missing x/y/z, point_step too small...)."""
+
+
+class ConversionError(PerceptionError, ValueError):
+    """A dataset folder cannot be converted (no frames, unreadable files, mismatched labels)."""

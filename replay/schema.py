@@ -1,0 +1,144 @@
+"""SQLAlchemy 2.0 models: drive logs, samples, model versions and jobs. Alembic migrations mirror this file.
+
+The same tables serve SQLite (embedded) and PostgreSQL (scale-out). Times are UTC. Every column a query filters
+or orders on in a hot path has an index.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    func,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON, dt.datetime: DateTime(timezone=True)}
+
+
+class LogRow(Base):
+    """One ingested (or queued) drive log, identified by the sha256 of its bytes."""
+
+    __tablename__ = "logs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    original_name: Mapped[str] = mapped_column(String(512))  # metadata only, never a path
+    path: Mapped[str | None] = mapped_column(Text)  # server-side location of the stored log
+    size_bytes: Mapped[int] = mapped_column(BigInteger)
+    status: Mapped[str] = mapped_column(String(16), index=True)  # queued|ingesting|ok|partial|failed
+    split: Mapped[str] = mapped_column(String(8), index=True)  # train|val, fixed per log
+    world: Mapped[str | None] = mapped_column(String(32))  # simulator world style, when known
+    frames: Mapped[int] = mapped_column(Integer, default=0)
+    frames_skipped: Mapped[int] = mapped_column(Integer, default=0)
+    samples: Mapped[int] = mapped_column(Integer, default=0)
+    path_length_m: Mapped[float] = mapped_column(Float, default=0.0)
+    progress: Mapped[float] = mapped_column(Float, default=0.0)  # 0..1 during ingestion
+    error: Mapped[str | None] = mapped_column(Text)
+    info: Mapped[dict[str, Any]] = mapped_column(default=dict)  # ingestion summary
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+    sample_rows: Mapped[list[SampleRow]] = relationship(back_populates="log")
+
+
+class SampleRow(Base):
+    """One BEV sample; its arrays live in the blob store under ``blob_key`` (and ``x_star_key``)."""
+
+    __tablename__ = "samples"
+    __table_args__ = (
+        UniqueConstraint("content_hash", name="uq_samples_content_hash"),
+        Index("ix_samples_split_seq", "split", "seq"),
+        Index("ix_samples_log_frame", "log_id", "frame_index"),
+        Index("ix_samples_pseudo_gt_version", "pseudo_gt_version"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    log_id: Mapped[int] = mapped_column(ForeignKey("logs.id", ondelete="CASCADE"), index=True)
+    seq: Mapped[int] = mapped_column(BigInteger)  # global insertion order (for FIFO, recency, reservoir)
+    content_hash: Mapped[str] = mapped_column(String(64))
+    frame_index: Mapped[int] = mapped_column(Integer)
+    timestamp_ns: Mapped[int] = mapped_column(BigInteger)
+    pose_x: Mapped[float] = mapped_column(Float)
+    pose_y: Mapped[float] = mapped_column(Float)
+    pose_yaw: Mapped[float] = mapped_column(Float)
+    split: Mapped[str] = mapped_column(String(8))
+    grid_size: Mapped[int] = mapped_column(Integer)
+    observed_past: Mapped[float] = mapped_column(Float)
+    observed_full: Mapped[float] = mapped_column(Float)
+    blob_key: Mapped[str] = mapped_column(String(64))
+    blob_bytes: Mapped[int] = mapped_column(Integer)
+    x_star_key: Mapped[str | None] = mapped_column(String(64))
+    x_star_bytes: Mapped[int] = mapped_column(Integer, default=0)
+    pseudo_gt_version: Mapped[str | None] = mapped_column(String(64))
+    priority: Mapped[float] = mapped_column(Float, default=1.0)
+    times_sampled: Mapped[int] = mapped_column(Integer, default=0)
+    last_loss: Mapped[float | None] = mapped_column(Float)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    log: Mapped[LogRow] = relationship(back_populates="sample_rows")
+
+
+class BufferStateRow(Base):
+    """Durable sampler state (insert/sample counters, reservoir count) as key/value rows."""
+
+    __tablename__ = "buffer_state"
+
+    key: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[int] = mapped_column(BigInteger, default=0)
+
+
+class ModelRow(Base):
+    """A model version: a checkpoint folder plus its evaluation, and its place in the promotion history."""
+
+    __tablename__ = "models"
+    __table_args__ = (UniqueConstraint("kind", "version", name="uq_models_kind_version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32), index=True)  # world-model | pseudo-gt
+    version: Mapped[str] = mapped_column(String(64))
+    parent: Mapped[str | None] = mapped_column(String(64))
+    preset: Mapped[str] = mapped_column(String(32))
+    path: Mapped[str] = mapped_column(Text)
+    status: Mapped[str] = mapped_column(String(16), index=True)  # candidate | promoted | rejected | retired
+    metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    promoted_at: Mapped[dt.datetime | None] = mapped_column()
+
+
+class JobRow(Base):
+    """A unit of background work, claimed by a worker under a lease renewed by heartbeats."""
+
+    __tablename__ = "jobs"
+    __table_args__ = (Index("ix_jobs_claim", "status", "kind", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32))  # ingest | pseudo-gt | fine-tune | evaluate
+    status: Mapped[str] = mapped_column(String(16))  # queued | running | done | failed
+    payload: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    progress: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    result: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    worker: Mapped[str | None] = mapped_column(String(128))
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    lease_until: Mapped[dt.datetime | None] = mapped_column()
+    heartbeat_at: Mapped[dt.datetime | None] = mapped_column()
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow, server_default=func.now())
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)

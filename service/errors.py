@@ -1,0 +1,25 @@
+"""Typed errors raised by the service layer (jobs, registry, uploads)."""
+
+
+class ServiceError(Exception):
+    """Base class for service-level failures."""
+
+
+class NotFoundError(ServiceError, LookupError):
+    """A log, job or model version that does not exist."""
+
+
+class UploadError(ServiceError, ValueError):
+    """An upload that is refused (not MCAP, truncated...)."""
+
+
+class UploadTooLargeError(UploadError):
+    """An upload above the configured size cap."""
+
+
+class NoModelError(ServiceError, RuntimeError):
+    """No model has been promoted yet."""
+
+
+class ConflictError(ServiceError, ValueError):
+    """A state transition that is not allowed (promoting a rejected model that failed to load...)."""

@@ -1,0 +1,185 @@
+"""Settings for every pwm process: ``PWM_*`` environment variables over an optional YAML file over defaults.
+
+Nested sections use ``__`` in environment variables, e.g. ``PWM_PERCEPTION__VOXEL_SIZE=0.5``. The YAML file is
+named by ``PWM_CONFIG`` (or ``--config`` on the CLI). Library packages never read settings themselves: the
+service builds their objects from these values, so tests can construct them directly.
+"""
+
+from __future__ import annotations
+
+import os
+from contextvars import ContextVar
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, Field, field_validator
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
+
+# SemanticKITTI ids (https://www.semantic-kitti.org/dataset.html). Road-like surfaces a car may drive on.
+DEFAULT_ROAD_LABELS: list[int] = [40, 44, 60]
+# Vehicles, parked or moving: not-road, and the "dynamic" channel.
+DEFAULT_DYNAMIC_LABELS: list[int] = [10, 13, 18, 20, 252, 253, 254, 255, 256, 257, 258, 259]
+# People and riders are dropped: they say nothing about the static road.
+DEFAULT_DROPPED_LABELS: list[int] = [0, 1, 11, 15, 30, 31, 32]
+
+
+class PerceptionSettings(BaseModel):
+    """How drive logs become BEV world states."""
+
+    grid_size: Literal[64, 128, 256] = Field(128, description="BEV cells per side")
+    extent_m: float = Field(80.0, gt=0, description="side of the BEV square in metres")
+    past_m: float = Field(80.0, gt=0, description="path length of past frames in a sample (m)")
+    future_m: float = Field(80.0, gt=0, description="path length of future frames in a sample (m)")
+    memory_m: float = Field(200.0, gt=0, description="path length kept in the accumulation memory (m)")
+    stride_m: float = Field(1.0, gt=0, description="minimum path between consecutive samples (m)")
+    min_observed_fraction: float = Field(0.01, ge=0, le=1, description="samples below this are dropped")
+    max_range_m: float = Field(100.0, gt=0, description="KISS-ICP maximum range (m)")
+    min_range_m: float = Field(2.0, ge=0, description="KISS-ICP minimum range (m); removes the ego car")
+    voxel_size_m: float | None = Field(None, gt=0, description="KISS-ICP voxel size; None = max_range / 100")
+    deskew: bool = Field(False, description="KISS-ICP motion compensation (needs per-point timestamps)")
+    poses: Literal["kiss-icp", "log"] = Field("kiss-icp", description="where the ego poses come from")
+    max_chunk_bytes: int = Field(512 * 2**20, gt=0, description="refuse MCAP chunks inflating beyond this")
+    max_compression_ratio: float = Field(1000.0, gt=1, description="refuse chunks with a larger ratio")
+    road_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_ROAD_LABELS))
+    dynamic_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_DYNAMIC_LABELS))
+    dropped_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_DROPPED_LABELS))
+
+
+class ReplaySettings(BaseModel):
+    """Capacity and sampling of the replay buffer."""
+
+    capacity_samples: int | None = Field(None, gt=0, description="evict beyond this many samples")
+    capacity_bytes: int | None = Field(None, gt=0, description="evict beyond this many blob bytes")
+    eviction: Literal["fifo", "reservoir"] = "reservoir"
+    val_fraction: float = Field(0.2, ge=0, lt=1, description="fraction of logs held out for validation")
+    seed: int = 0
+
+
+class WorldModelSettings(BaseModel):
+    """World-model training defaults."""
+
+    preset: str = Field("bev64-cpu", description="architecture preset")
+    batch_size: int = Field(8, gt=0)
+    steps: int = Field(300, gt=0, description="optimiser steps per training run")
+    lr: float = Field(3e-4, gt=0)
+    seed: int = 0
+    device: str = Field("auto", description="'auto' picks CUDA when present, else CPU")
+    num_threads: int | None = Field(None, gt=0, description="torch CPU threads; None = torch default")
+
+
+class ApiSettings(BaseModel):
+    """The HTTP front door."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    api_key: str | None = Field(None, description="when set, mutating calls need it")
+    max_samples_per_request: int = Field(64, gt=0)
+    max_upload_bytes: int = Field(2 * 2**30, gt=0, description="413 above this")
+    max_batch_size: int = Field(64, gt=0, description="samples merged into one forward pass")
+    max_batch_wait_ms: float = Field(5.0, ge=0, description="how long a request waits for others to merge")
+    model_poll_s: float = Field(2.0, gt=0, description="how often the server looks for a promoted model")
+
+
+class SchedulerSettings(BaseModel):
+    """Continual-learning policy."""
+
+    min_new_samples: int = Field(64, gt=0, description="fine-tune once this many new samples arrived")
+    max_wait_minutes: float = Field(30.0, gt=0, description="or this long passed with any new data")
+    new_fraction: float = Field(0.5, ge=0, le=1, description="share of new samples in a replay batch")
+    strategy: str = Field("uniform", description="replay sampling strategy for old samples")
+    steps_per_round: int = Field(200, gt=0)
+    promotion_margin: float = Field(0.01, ge=0, description="allowed IoU drop before a candidate is rejected")
+    lease_s: float = Field(60.0, gt=0, description="job lease; a silent worker loses its job after this")
+    heartbeat_s: float = Field(10.0, gt=0)
+    poll_s: float = Field(2.0, gt=0)
+
+
+# The config file named on the command line; outranks PWM_CONFIG, ranks below environment variables.
+_config_file: ContextVar[Path | None] = ContextVar("pwm_config_file", default=None)
+
+
+class YamlConfigSource(PydanticBaseSettingsSource):
+    """Reads the optional YAML config file named by ``PWM_CONFIG``."""
+
+    def __init__(self, settings_cls: type[BaseSettings], path: Path | None) -> None:
+        super().__init__(settings_cls)
+        self._data: dict[str, Any] = {}
+        if path is not None:
+            loaded = yaml.safe_load(path.read_text()) or {}
+            if not isinstance(loaded, dict):
+                raise ValueError(f"config file {path} must hold a mapping, got {type(loaded).__name__}")
+            self._data = loaded
+
+    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:
+        return self._data.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return dict(self._data)
+
+
+class Settings(BaseSettings):
+    """All of pwm's settings. Build with :func:`load_settings`, never at import time."""
+
+    model_config = SettingsConfigDict(env_prefix="PWM_", env_nested_delimiter="__", extra="forbid")
+
+    data_dir: Path = Field(Path("./var"), description="database file, blobs, uploads and checkpoints")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default SQLite in data_dir")
+    log_level: str = "INFO"
+    perception: PerceptionSettings = Field(default_factory=PerceptionSettings)
+    replay: ReplaySettings = Field(default_factory=ReplaySettings)
+    worldmodel: WorldModelSettings = Field(default_factory=WorldModelSettings)
+    api: ApiSettings = Field(default_factory=ApiSettings)
+    scheduler: SchedulerSettings = Field(default_factory=SchedulerSettings)
+
+    @field_validator("log_level")
+    @classmethod
+    def _known_level(cls, value: str) -> str:
+        upper = value.upper()
+        if upper not in {"DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"}:
+            raise ValueError(f"unknown log level {value!r}")
+        return upper
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'pwm.db').resolve()}"
+
+    @property
+    def blob_dir(self) -> Path:
+        return self.data_dir / "blobs"
+
+    @property
+    def upload_dir(self) -> Path:
+        return self.data_dir / "uploads"
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.data_dir / "checkpoints"
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        config = _config_file.get() or (Path(os.environ["PWM_CONFIG"]) if os.environ.get("PWM_CONFIG") else None)
+        yaml_source = YamlConfigSource(settings_cls, config)
+        return (init_settings, env_settings, yaml_source)
+
+
+def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:
+    """Build settings from the environment, the optional YAML file and explicit overrides (highest)."""
+    token = _config_file.set(config_file)
+    try:
+        return Settings(**overrides)
+    finally:
+        _config_file.reset(token)

@@ -1,0 +1,63 @@
+"""Shared fixtures: a private data folder, and database URLs for a real SQLite file and a real PostgreSQL.
+
+PostgreSQL tests never skip: the server on 127.0.0.1:5432 is part of this project's test environment (CI
+included). Each test that asks for it gets a database of its own, created and dropped around it.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine, text
+
+PG_ADMIN_URL = os.environ.get("PWM_TEST_PG_ADMIN_URL", "postgresql+psycopg://root@127.0.0.1:5432/postgres")
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+KITTI_DIR = Path(os.environ.get("PWM_TEST_KITTI_DIR", str(SHARED_DATA / "kitti-hdl64-22")))
+
+
+@pytest.fixture
+def data_dir(tmp_path: Path) -> Path:
+    path = tmp_path / "var"
+    path.mkdir()
+    return path
+
+
+@pytest.fixture
+def sqlite_url(data_dir: Path) -> str:
+    return f"sqlite:///{data_dir / 'pwm.db'}"
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    """A fresh PostgreSQL database for one test, dropped afterwards."""
+    name = f"pwm_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    url = PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
+    try:
+        yield url
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def db_url(request: pytest.FixtureRequest) -> str:
+    """Runs the test once on a SQLite file and once on PostgreSQL."""
+    if request.param == "sqlite":
+        return str(request.getfixturevalue("sqlite_url"))
+    return str(request.getfixturevalue("pg_url"))
+
+
+@pytest.fixture
+def kitti_dir() -> Path:
+    """The real HDL-64 scans in ../shared/data; tests using it skip cleanly when it is absent."""
+    if not KITTI_DIR.is_dir() or not any(KITTI_DIR.iterdir()):
+        pytest.skip(f"real lidar data not present at {KITTI_DIR}")
+    return KITTI_DIR

@@ -1,0 +1,1 @@
+"""Networks, losses, training loops, sampling, metrics and checkpoints. Never touches the database or HTTP."""
