@@ -27,3 +27,19 @@ class BlobError(ReplayError, OSError):
 
 class CapacityError(ReplayError, ValueError):
     """A capacity setting that cannot be honoured."""
+
+
+class UnknownLogError(ReplayError, LookupError):
+    """A log id that the buffer does not know."""
+
+
+class UnknownSampleError(ReplayError, LookupError):
+    """A sample id that is not (or no longer) in the buffer."""
+
+
+class InvalidFieldError(ReplayError, ValueError):
+    """An update naming a field that cannot be set, or a value it cannot take."""
+
+
+class MigrationError(ReplayError, RuntimeError):
+    """The database schema could not be brought to the current revision."""

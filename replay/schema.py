@@ -13,6 +13,7 @@ from sqlalchemy import (
     JSON,
     BigInteger,
     DateTime,
+    Double,
     Float,
     ForeignKey,
     Index,
@@ -60,49 +61,77 @@ class LogRow(Base):
 
 
 class SampleRow(Base):
-    """One BEV sample; its arrays live in the blob store under ``blob_key`` (and ``x_star_key``)."""
+    """One BEV sample; its arrays live in the blob store under ``blob_key`` (and ``x_star_key``).
+
+    ``slot`` numbers the samples of a split densely (0..n-1) and ``log_slot`` those of a log, so a sampler draws a
+    uniform random integer and looks the row up by index: O(log n) per draw however large the buffer grows.
+    Eviction fills the hole with the split's (and log's) last row to keep both dense.
+    """
 
     __tablename__ = "samples"
     __table_args__ = (
         UniqueConstraint("content_hash", name="uq_samples_content_hash"),
+        UniqueConstraint("split", "slot", name="uq_samples_split_slot"),
+        UniqueConstraint("log_id", "log_slot", name="uq_samples_log_slot"),
+        Index("ix_samples_seq", "seq", unique=True),
         Index("ix_samples_split_seq", "split", "seq"),
-        Index("ix_samples_log_frame", "log_id", "frame_index"),
+        Index("ix_samples_split_priority", "split", "priority"),
         Index("ix_samples_pseudo_gt_version", "pseudo_gt_version"),
+        Index("ix_samples_x_star_key", "x_star_key"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    log_id: Mapped[int] = mapped_column(ForeignKey("logs.id", ondelete="CASCADE"), index=True)
+    log_id: Mapped[int] = mapped_column(ForeignKey("logs.id", ondelete="CASCADE"))
     seq: Mapped[int] = mapped_column(BigInteger)  # global insertion order (for FIFO, recency, reservoir)
+    slot: Mapped[int] = mapped_column(BigInteger)  # dense rank within the split
+    log_slot: Mapped[int] = mapped_column(BigInteger)  # dense rank within the log
     content_hash: Mapped[str] = mapped_column(String(64))
     frame_index: Mapped[int] = mapped_column(Integer)
     timestamp_ns: Mapped[int] = mapped_column(BigInteger)
-    pose_x: Mapped[float] = mapped_column(Float)
-    pose_y: Mapped[float] = mapped_column(Float)
-    pose_yaw: Mapped[float] = mapped_column(Float)
+    pose_x: Mapped[float] = mapped_column(Double)
+    pose_y: Mapped[float] = mapped_column(Double)
+    pose_yaw: Mapped[float] = mapped_column(Double)
     split: Mapped[str] = mapped_column(String(8))
     grid_size: Mapped[int] = mapped_column(Integer)
     observed_past: Mapped[float] = mapped_column(Float)
     observed_full: Mapped[float] = mapped_column(Float)
+    labels_source: Mapped[str] = mapped_column(String(16), default="")
+    odometry: Mapped[str] = mapped_column(String(16), default="")
+    extras: Mapped[dict[str, Any]] = mapped_column(default=dict)
     blob_key: Mapped[str] = mapped_column(String(64))
     blob_bytes: Mapped[int] = mapped_column(Integer)
     x_star_key: Mapped[str | None] = mapped_column(String(64))
     x_star_bytes: Mapped[int] = mapped_column(Integer, default=0)
     pseudo_gt_version: Mapped[str | None] = mapped_column(String(64))
-    priority: Mapped[float] = mapped_column(Float, default=1.0)
+    priority: Mapped[float] = mapped_column(Double, default=1.0)
     times_sampled: Mapped[int] = mapped_column(Integer, default=0)
-    last_loss: Mapped[float | None] = mapped_column(Float)
+    last_loss: Mapped[float | None] = mapped_column(Double)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     log: Mapped[LogRow] = relationship(back_populates="sample_rows")
 
 
 class BufferStateRow(Base):
-    """Durable sampler state (insert/sample counters, reservoir count) as key/value rows."""
+    """Durable sampler state (insert/sample counters, reservoir count, byte total) as key/value rows."""
 
     __tablename__ = "buffer_state"
 
     key: Mapped[str] = mapped_column(String(64), primary_key=True)
     value: Mapped[int] = mapped_column(BigInteger, default=0)
+
+
+class PriorityNodeRow(Base):
+    """One node of a split's Fenwick (binary indexed) tree over sample priorities, keyed by 1-based position.
+
+    Node ``i`` holds the sum of the priorities at slots ``i - lowbit(i) .. i - 1``; a prioritized draw walks
+    O(log n) nodes, so sampling cost does not grow with the buffer. Rebuilt from ``samples.priority`` by vacuum.
+    """
+
+    __tablename__ = "priority_tree"
+
+    split: Mapped[str] = mapped_column(String(8), primary_key=True)
+    node: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False)
+    total: Mapped[float] = mapped_column(Double)
 
 
 class ModelRow(Base):

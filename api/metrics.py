@@ -1,0 +1,120 @@
+"""Prometheus metrics of one app, in a registry of its own (two apps in one process never collide).
+
+Request latency is labelled by route template (``/v1/logs/{log_id}``), never by raw path, so label cardinality
+stays bounded. Sampling reports every forward pass; buffer and training figures are read at scrape time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+METRICS_MEDIA_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+_LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+_BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+@dataclass(frozen=True)
+class StateSnapshot:
+    """Figures read from the database when metrics are scraped."""
+
+    replay_samples: int | None = None
+    replay_logs: int | None = None
+    replay_bytes: int | None = None
+    training_jobs: dict[str, int] = field(default_factory=dict)  # status -> count of fine-tune jobs
+    training_round: int | None = None
+    training_step: int | None = None
+
+
+class ApiMetrics:
+    """The app's collectors; ``RequestTimer`` times every request into ``request_seconds``."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.request_seconds = Histogram(
+            "pwm_http_request_duration_seconds",
+            "HTTP request latency by route template",
+            ["method", "route", "status"],
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.samples_served = Counter("pwm_samples_served", "sampled worlds returned", registry=r)
+        self.sample_requests = Counter(
+            "pwm_sample_requests", "sampling requests answered by response format", ["format"], registry=r
+        )
+        self.batch_samples = Histogram(
+            "pwm_sample_batch_samples", "samples per merged forward pass", buckets=_BATCH_BUCKETS, registry=r
+        )
+        self.batch_requests = Histogram(
+            "pwm_sample_batch_requests", "requests merged into one forward pass", buckets=_BATCH_BUCKETS, registry=r
+        )
+        self.batch_seconds = Histogram(
+            "pwm_sample_batch_duration_seconds", "forward pass time", buckets=_LATENCY_BUCKETS, registry=r
+        )
+        self.model_info = Info("pwm_model", "served world-model version", registry=r)
+        self.model_swaps = Counter("pwm_model_swaps", "models loaded and swapped in", registry=r)
+        self.replay_samples = Gauge("pwm_replay_samples", "samples in the replay buffer", registry=r)
+        self.replay_logs = Gauge("pwm_replay_logs", "drive logs known to the buffer", registry=r)
+        self.replay_bytes = Gauge("pwm_replay_blob_bytes", "bytes of sample blobs", registry=r)
+        self.training_jobs = Gauge("pwm_training_jobs", "fine-tune jobs by status", ["status"], registry=r)
+        self.training_round = Gauge("pwm_training_round", "continual-learning round of the newest job", registry=r)
+        self.training_step = Gauge("pwm_training_step", "optimiser step of the running fine-tune", registry=r)
+        self.model_info.info({"version": "none"})
+
+    def observe_batch(self, samples: int, requests: int, seconds: float) -> None:
+        self.batch_samples.observe(samples)
+        self.batch_requests.observe(requests)
+        self.batch_seconds.observe(seconds)
+
+    def observe_swap(self, version: str, preset: str) -> None:
+        self.model_info.info({"version": version, "preset": preset})
+        self.model_swaps.inc()
+
+    def apply(self, snapshot: StateSnapshot) -> None:
+        for gauge, value in (
+            (self.replay_samples, snapshot.replay_samples),
+            (self.replay_logs, snapshot.replay_logs),
+            (self.replay_bytes, snapshot.replay_bytes),
+            (self.training_round, snapshot.training_round),
+            (self.training_step, snapshot.training_step),
+        ):
+            if value is not None:
+                gauge.set(value)
+        for status in ("queued", "running", "done", "failed"):
+            self.training_jobs.labels(status=status).set(snapshot.training_jobs.get(status, 0))
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class RequestTimer:
+    """Pure ASGI middleware timing every request (no body buffering, so streamed uploads stay streamed)."""
+
+    def __init__(self, app: ASGIApp, metrics: ApiMetrics) -> None:
+        self.app = app
+        self.histogram = metrics.request_seconds
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = {"code": 500}
+
+        async def send_wrapper(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            # The router left the matched route in the scope: label by its template, not the raw path.
+            route = scope.get("route")
+            template = getattr(route, "path", None) or "unmatched"
+            elapsed = time.perf_counter() - started
+            self.histogram.labels(scope.get("method", "?"), template, str(status["code"])).observe(elapsed)

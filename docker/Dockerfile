@@ -1,0 +1,41 @@
+# pwm, CPU image: the API (`pwm serve`) and the worker (`pwm worker`) run from this one image.
+# Build from the repository root:  docker build -f docker/Dockerfile -t pwm:cpu .
+FROM python:3.11-slim-bookworm AS base
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PWM_DATA_DIR=/var/lib/pwm
+
+# libgomp for torch's OpenMP; curl for the HEALTHCHECK; nothing else.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libgomp1 curl \
+ && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /opt/pwm
+
+# torch first, the CPU build from PyTorch's CPU index: an unpinned torch from PyPI is a multi-GB CUDA build.
+RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+
+# Dependencies before the source, so code changes do not reinstall them.
+COPY pyproject.toml README.md ./
+COPY service ./service
+COPY worldmodel ./worldmodel
+COPY replay ./replay
+COPY api ./api
+COPY perception ./perception
+COPY sim ./sim
+RUN pip install .
+
+# An unprivileged user owns only the data folder.
+RUN useradd --system --uid 10001 --home-dir /var/lib/pwm --create-home pwm
+USER pwm
+VOLUME ["/var/lib/pwm"]
+EXPOSE 8000
+
+HEALTHCHECK --interval=15s --timeout=3s --start-period=30s --retries=3 \
+  CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
+
+# The API by default; the compose file runs `pwm worker` from the same image.
+CMD ["pwm", "serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -1,0 +1,428 @@
+"""Streaming point-cloud frames out of an MCAP drive log: ``open_log(path) -> LogReader``, iterable of ``Frame``.
+
+Reads ``sensor_msgs/msg/PointCloud2`` (ROS 2, CDR) and ``foxglove.PointCloud`` (protobuf). The file is scanned
+first (``perception.logscan``: bombs refused, truncation found, topics known), then read linearly one chunk at a
+time, so memory is bounded by one chunk plus a few frames whatever the log's length. A truncated log yields what
+is readable and reports ``status == "partial"`` with the reason; so does a log with corrupt chunks, which are
+skipped. Ground-truth poses come from an odometry topic when the log has one, interpolated to each cloud's time.
+
+Example::
+
+    with open_log("drive.mcap") as reader:
+        for frame in reader:
+            print(frame.index, frame.points.shape)
+        print(reader.status, reader.error)
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO, Literal
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Schema
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+from numpy.typing import NDArray
+
+from perception.decompress import CorruptChunkError
+from perception.errors import (
+    AmbiguousTopicError,
+    InvalidLogError,
+    InvalidPointCloudError,
+    NoPointCloudTopicError,
+)
+from perception.logscan import (
+    MAGIC,
+    RECORD_PREFIX,
+    LogLayout,
+    iter_chunk_records,
+    iter_records,
+    parse_meta_record,
+    read_chunk_header,
+    read_chunk_payload,
+    scan_log,
+)
+from perception.pointfields import DecodedCloud, decode_foxglove_pointcloud, decode_pointcloud2
+from perception.rosmsg import quaternion_to_rotation, rotation_to_quaternion
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_CHUNK_BYTES = 512 * 2**20
+DEFAULT_MAX_RATIO = 1000.0
+
+# (schema name, message encoding) pairs read as point clouds and as poses.
+POINTCLOUD_SCHEMAS: dict[tuple[str, str], Literal["ros2", "foxglove"]] = {
+    ("sensor_msgs/msg/PointCloud2", "cdr"): "ros2",
+    ("sensor_msgs/PointCloud2", "cdr"): "ros2",
+    ("foxglove.PointCloud", "protobuf"): "foxglove",
+}
+POSE_SCHEMAS = {
+    ("nav_msgs/msg/Odometry", "cdr"),
+    ("nav_msgs/Odometry", "cdr"),
+    ("foxglove.PoseInFrame", "protobuf"),
+}
+_MESSAGE_FIXED = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+# A cloud waits at most this many messages for the odometry message after it (logs interleave the two).
+_MAX_PENDING_FRAMES = 16
+# Poses further than this from a cloud's time are not used for it.
+_MAX_POSE_GAP_NS = 250_000_000
+
+
+@dataclass
+class Frame:
+    """One lidar sweep. ``points`` in the sensor frame (metres); ``gt_pose`` the sensor pose (4x4) from the log's
+    odometry topic when present; ``point_times`` per-point time offsets when the cloud carries them."""
+
+    index: int
+    timestamp_ns: int
+    points: NDArray[np.float64]
+    intensity: NDArray[np.float32] | None
+    labels: NDArray[np.int64] | None
+    gt_pose: NDArray[np.float64] | None
+    point_times: NDArray[np.float64] | None = None
+
+
+class LogReader:
+    """An open MCAP log positioned on one point-cloud topic. Iterate it once for its frames.
+
+    After iteration, ``status`` is ``"ok"`` or ``"partial"`` and ``error`` says why it is partial.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        stream: BinaryIO,
+        layout: LogLayout,
+        topic: str,
+        cloud_format: Literal["ros2", "foxglove"],
+        odometry_topic: str | None,
+        max_chunk_bytes: int,
+        max_ratio: float,
+        max_points: int,
+    ) -> None:
+        self.path = path
+        self.topic = topic
+        self.cloud_format = cloud_format
+        self.odometry_topic = odometry_topic
+        self.topics = layout.topics()
+        self._stream = stream
+        self._layout = layout
+        self._max_chunk_bytes = max_chunk_bytes
+        self._max_ratio = max_ratio
+        self._max_points = max_points
+        self._problems: list[str] = []
+        if layout.truncated and layout.truncation:
+            self._problems.append(layout.truncation)
+        self._problems.extend(layout.corrupt_chunks)
+        self._iterated = False
+
+    # -- what the caller sees ---------------------------------------------------------------------------------
+    @property
+    def expected_frames(self) -> int | None:
+        """Point-cloud messages on the topic according to the summary, if the log has a complete one."""
+        counts = self._layout.message_counts
+        if counts is None:
+            return None
+        ids = [c.id for c in self._layout.channels.values() if c.topic == self.topic]
+        return sum(counts.get(i, 0) for i in ids)
+
+    @property
+    def status(self) -> Literal["ok", "partial"]:
+        return "partial" if self._problems else "ok"
+
+    @property
+    def error(self) -> str | None:
+        return "; ".join(dict.fromkeys(self._problems)) if self._problems else None
+
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._stream.close()
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self._iterated:
+            raise RuntimeError("a LogReader can be iterated once")
+        self._iterated = True
+        poses = _PoseTrack()
+        pending: deque[tuple[int, DecodedCloud]] = deque()
+        index = 0
+        for topic, log_time, decoded in self._decoded_messages():
+            if topic == self.odometry_topic:
+                pose = decoded_pose(decoded)
+                if pose is not None:
+                    poses.add(log_time if (stamp := _stamp_ns(decoded)) is None else stamp, pose)
+            else:
+                pending.append((log_time if (stamp := _stamp_ns(decoded)) is None else stamp, decoded))
+            # A cloud is released once a pose at or after its time arrived (or it waited long enough).
+            while pending and (
+                self.odometry_topic is None or poses.latest_ns >= pending[0][0] or len(pending) > _MAX_PENDING_FRAMES
+            ):
+                yield self._frame(index, *pending.popleft(), poses)
+                index += 1
+        while pending:
+            yield self._frame(index, *pending.popleft(), poses)
+            index += 1
+
+    # -- internals ----------------------------------------------------------------------------------------------
+    def _frame(self, index: int, timestamp_ns: int, cloud: Any, poses: _PoseTrack) -> Frame:
+        decoded: DecodedCloud = cloud
+        return Frame(
+            index=index,
+            timestamp_ns=int(timestamp_ns),
+            points=decoded.points,
+            intensity=decoded.intensity,
+            labels=decoded.labels,
+            gt_pose=poses.at(timestamp_ns) if self.odometry_topic else None,
+            point_times=decoded.times,
+        )
+
+    def _decoded_messages(self) -> Iterator[tuple[str, int, Any]]:
+        """(topic, log time, decoded message) for the cloud topic (already unpacked to numpy) and the pose topic."""
+        wanted = {self.topic} | ({self.odometry_topic} if self.odometry_topic else set())
+        schemas: dict[int, Schema] = dict(self._layout.schemas)
+        channels: dict[int, Channel] = dict(self._layout.channels)
+        decoders: dict[int, Callable[[Any], Any] | None] = {}
+        factories = (Ros2DecoderFactory(), ProtobufDecoderFactory())
+
+        def decode(channel_id: int, payload: memoryview, log_time: int) -> tuple[str, int, Any] | None:
+            channel = channels.get(channel_id)
+            if channel is None or channel.topic not in wanted:
+                return None
+            if channel_id not in decoders:
+                decoders[channel_id] = self._decoder_for(channel, schemas, factories)
+            decoder = decoders[channel_id]
+            if decoder is None:
+                return None
+            try:
+                message = decoder(bytes(payload))
+            except Exception as exc:  # decoders raise anything (struct.error, IndexError...) on bad bytes
+                raise InvalidPointCloudError(f"message on {channel.topic} cannot be decoded: {exc}") from exc
+            if channel.topic == self.topic:
+                if self.cloud_format == "ros2":
+                    return channel.topic, log_time, _with_stamp(decode_pointcloud2(message, self._max_points), message)
+                return channel.topic, log_time, _with_stamp(decode_foxglove_pointcloud(message, self._max_points),
+                                                            message)
+            return channel.topic, log_time, message
+
+        stream = self._stream
+        for opcode, offset, length in iter_records(stream, len(MAGIC), self._layout.readable_end):
+            if opcode == Opcode.CHUNK:
+                try:
+                    chunk = read_chunk_header(stream, offset, length)
+                    data = read_chunk_payload(stream, chunk)
+                    records = list(iter_chunk_records(data, offset))
+                except CorruptChunkError as exc:
+                    log.warning("%s: skipping %s", self.path.name, exc)
+                    self._problems.append(str(exc))
+                    continue
+                view = memoryview(data)
+                for inner_opcode, start, end in records:
+                    if inner_opcode == Opcode.MESSAGE:
+                        item = _message(view, start, end, decode)
+                        if item is not None:
+                            yield item
+                    elif inner_opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                        _register(parse_meta_record(inner_opcode, bytes(view[start:end])), schemas, channels)
+            elif opcode == Opcode.MESSAGE:
+                stream.seek(offset + RECORD_PREFIX)
+                view = memoryview(stream.read(length))
+                item = _message(view, 0, length, decode)
+                if item is not None:
+                    yield item
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                stream.seek(offset + RECORD_PREFIX)
+                _register(parse_meta_record(opcode, stream.read(length)), schemas, channels)
+            elif opcode == Opcode.DATA_END:
+                return
+
+    def _decoder_for(
+        self, channel: Channel, schemas: dict[int, Schema], factories: tuple[Any, ...]
+    ) -> Callable[[Any], Any] | None:
+        schema = schemas.get(channel.schema_id)
+        for factory in factories:
+            try:
+                decoder = factory.decoder_for(channel.message_encoding, schema)
+            except (McapError, ValueError, TypeError, KeyError, IndexError) as exc:
+                raise InvalidLogError(f"schema of topic {channel.topic} cannot be parsed: {exc}") from exc
+            if decoder is not None:
+                return decoder  # type: ignore[no-any-return]
+        if channel.topic == self.topic:
+            raise InvalidLogError(f"no decoder for topic {channel.topic} ({channel.message_encoding})")
+        return None
+
+
+def open_log(
+    path: str | Path,
+    topic: str | None = None,
+    max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+    max_ratio: float = DEFAULT_MAX_RATIO,
+    odometry_topic: str | None = None,
+    max_points: int = 10_000_000,
+) -> LogReader:
+    """Open an MCAP log on its point-cloud topic (picked automatically when there is exactly one).
+
+    Raises ``InvalidLogError`` (not an MCAP / corrupt), ``DecompressionBombError``, ``NoPointCloudTopicError`` (the
+    message lists the topics found), ``AmbiguousTopicError`` (several candidates, none chosen; lists them), and
+    ``FileNotFoundError`` / ``IsADirectoryError`` for a bad path.
+    """
+    path = Path(path)
+    stream = path.open("rb")
+    try:
+        layout = scan_log(stream, max_chunk_bytes, max_ratio)
+        cloud_topics = _topics_of_kind(layout, set(POINTCLOUD_SCHEMAS))
+        chosen = _choose_topic(layout, cloud_topics, topic)
+        cloud_format = POINTCLOUD_SCHEMAS[cloud_topics[chosen]]
+        pose_topic = odometry_topic
+        if pose_topic is None:
+            candidates = sorted(_topics_of_kind(layout, POSE_SCHEMAS))
+            pose_topic = candidates[0] if candidates else None
+            if len(candidates) > 1:
+                log.info("%s: several pose topics %s; using %s", path.name, candidates, pose_topic)
+        elif pose_topic not in _topics_of_kind(layout, POSE_SCHEMAS):
+            raise InvalidLogError(f"odometry topic {pose_topic!r} is not a pose topic of this log")
+        return LogReader(
+            path, stream, layout, chosen, cloud_format, pose_topic, max_chunk_bytes, max_ratio, max_points
+        )
+    except BaseException:
+        stream.close()
+        raise
+
+
+def _topics_of_kind(layout: LogLayout, kinds: set[tuple[str, str]]) -> dict[str, tuple[str, str]]:
+    out: dict[str, tuple[str, str]] = {}
+    for channel in layout.channels.values():
+        schema = layout.schemas.get(channel.schema_id)
+        key = (schema.name if schema else "", channel.message_encoding)
+        if key in kinds:
+            out[channel.topic] = key
+    return out
+
+
+def _choose_topic(layout: LogLayout, cloud_topics: dict[str, tuple[str, str]], topic: str | None) -> str:
+    found = layout.topics()
+    listing = ", ".join(f"{t} ({s or 'no schema'})" for t, s in sorted(found.items())) or "none"
+    if topic is not None:
+        if topic not in cloud_topics:
+            raise NoPointCloudTopicError(f"topic {topic!r} is not a point-cloud topic of this log; topics: {listing}")
+        return topic
+    if not cloud_topics:
+        extra = f" ({layout.truncation})" if layout.truncated else ""
+        raise NoPointCloudTopicError(f"log holds no point-cloud topic{extra}; topics found: {listing}")
+    if len(cloud_topics) > 1:
+        raise AmbiguousTopicError(
+            f"log has several point-cloud topics, choose one with --topic: {', '.join(sorted(cloud_topics))}"
+        )
+    return next(iter(cloud_topics))
+
+
+def _register(record: Any, schemas: dict[int, Schema], channels: dict[int, Channel]) -> None:
+    if isinstance(record, Schema):
+        schemas[record.id] = record
+    elif isinstance(record, Channel):
+        channels[record.id] = record
+
+
+def _message(
+    view: memoryview, start: int, end: int, decode: Callable[[int, memoryview, int], tuple[str, int, Any] | None]
+) -> tuple[str, int, Any] | None:
+    if end - start < _MESSAGE_FIXED.size:
+        raise InvalidLogError("message record shorter than its fixed fields")
+    channel_id, _sequence, log_time, _publish = _MESSAGE_FIXED.unpack_from(view, start)
+    return decode(channel_id, view[start + _MESSAGE_FIXED.size : end], log_time)
+
+
+# -- time stamps and poses ----------------------------------------------------------------------------------------
+
+
+def _with_stamp(cloud: DecodedCloud, message: Any) -> DecodedCloud:
+    cloud.stamp_ns = _stamp_ns(message)
+    return cloud
+
+
+def _stamp_ns(message: Any) -> int | None:
+    """Header time of a ROS message or a Foxglove timestamp, None when unset (then the log time is used)."""
+    if isinstance(message, DecodedCloud):
+        return message.stamp_ns
+    try:
+        if hasattr(message, "header"):
+            ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
+        elif hasattr(message, "timestamp"):
+            ns = int(message.timestamp.seconds) * 1_000_000_000 + int(message.timestamp.nanos)
+        else:
+            return None
+    except (AttributeError, TypeError, ValueError):
+        return None
+    return ns if ns > 0 else None
+
+
+def decoded_pose(message: Any) -> NDArray[np.float64] | None:
+    """4x4 pose from a decoded nav_msgs/Odometry or foxglove.PoseInFrame; None when unusable (NaN, zero quat)."""
+    try:
+        pose = message.pose.pose if hasattr(message.pose, "pose") else message.pose
+        p, q = pose.position, pose.orientation
+        rotation = quaternion_to_rotation(float(q.x), float(q.y), float(q.z), float(q.w))
+        translation = np.array([float(p.x), float(p.y), float(p.z)])
+    except (AttributeError, TypeError, ValueError):
+        return None
+    if not np.all(np.isfinite(translation)):
+        return None
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    out[:3, 3] = translation
+    return out
+
+
+class _PoseTrack:
+    """Recent poses by time; interpolated (linear translation, normalised-lerp rotation) at a cloud's time."""
+
+    def __init__(self) -> None:
+        self._times: deque[int] = deque()
+        self._poses: deque[NDArray[np.float64]] = deque()
+        self.latest_ns = -1
+
+    def add(self, t_ns: int, pose: NDArray[np.float64]) -> None:
+        if self._times and t_ns <= self._times[-1]:
+            return  # out of order or duplicate: the interpolation needs increasing times
+        self._times.append(t_ns)
+        self._poses.append(pose)
+        self.latest_ns = t_ns
+        while len(self._times) > 4 * _MAX_PENDING_FRAMES:
+            self._times.popleft()
+            self._poses.popleft()
+
+    def at(self, t_ns: int) -> NDArray[np.float64] | None:
+        if not self._times:
+            return None
+        times = np.fromiter(self._times, dtype=np.int64, count=len(self._times))
+        i = int(np.searchsorted(times, t_ns))
+        if i < len(times) and times[i] == t_ns:
+            return self._poses[i].copy()
+        if i == 0 or i == len(times):
+            nearest = 0 if i == 0 else len(times) - 1
+            return self._poses[nearest].copy() if abs(int(times[nearest]) - t_ns) <= _MAX_POSE_GAP_NS else None
+        t0, t1 = int(times[i - 1]), int(times[i])
+        if min(t_ns - t0, t1 - t_ns) > _MAX_POSE_GAP_NS:
+            return None
+        w = (t_ns - t0) / (t1 - t0)
+        a, b = self._poses[i - 1], self._poses[i]
+        qa, qb = np.array(rotation_to_quaternion(a[:3, :3])), np.array(rotation_to_quaternion(b[:3, :3]))
+        if float(qa @ qb) < 0:
+            qb = -qb
+        q = (1 - w) * qa + w * qb
+        out = np.eye(4)
+        out[:3, :3] = quaternion_to_rotation(*q)
+        out[:3, 3] = (1 - w) * a[:3, 3] + w * b[:3, 3]
+        return out

@@ -1,0 +1,58 @@
+"""``pwm pseudo-gt regenerate``: write x_star for the replay buffer with the current stage-1 model."""
+
+from __future__ import annotations
+
+import argparse
+
+from service.cli.output import Subparsers, emit, progress_bar
+from service.settings import Settings
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "pseudo-gt",
+        help="pseudo ground truth (stage 1): regenerate x_star in the replay buffer",
+        description="Pseudo ground truth x_star fills what even past + future never observed. Train stage 1 "
+        "with `pwm train --stage pseudo-gt`; then regenerate x_star for the buffer with this command.",
+    )
+    actions = parser.add_subparsers(dest="action", metavar="ACTION")
+    actions.required = True
+    regen = actions.add_parser(
+        "regenerate",
+        help="write x_star for stale (default) or all buffer entries",
+        description="Fill x_full of every selected buffer entry with the promoted stage-1 model and store the "
+        "result as x_star tagged with that model's version. --stale (default) selects entries without x_star "
+        "or with an older version, so running it twice writes nothing the second time; --all rewrites every "
+        "entry. Entries whose blob is missing or corrupt are reported and skipped.",
+    )
+    which = regen.add_mutually_exclusive_group()
+    which.add_argument("--stale", dest="mode", action="store_const", const="stale", help="only stale entries")
+    which.add_argument("--all", dest="mode", action="store_const", const="all", help="every entry")
+    regen.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    regen.set_defaults(handler=run, mode="stale")
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    from service.pseudo_gt import regenerate  # lazy: keeps torch out of unrelated commands' start-up
+
+    bar = progress_bar(None, "x_star", unit="sample")
+
+    def on_progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        report = regenerate(settings, args.mode, on_progress=on_progress)
+    finally:
+        bar.close()
+    line = (
+        f"x_star {report.mode}: {report.processed}/{report.candidates} written, {len(report.skipped)} skipped, "
+        f"version {report.version}, {report.samples_per_s:.1f} samples/s"
+    )
+    for item in report.skipped[:10]:
+        line += f"\n  skipped sample {item.id}: {item.reason}"
+    if len(report.skipped) > 10:
+        line += f"\n  ... and {len(report.skipped) - 10} more"
+    emit(report, args.json, line)
+    return 0

@@ -1,0 +1,237 @@
+"""The model registry over the ``models`` table: versions with their checkpoints and metrics, and promotion.
+
+At most one version per kind is ``promoted`` (the one servers load). Promoting another retires the previous one
+and records ``promoted_at``; rows are never deleted, so the history stays and a rollback is a promotion of an
+older version. The first version registered for a kind is promoted at once, so a server is ready after a single
+training run. Promotions are serialised (an advisory lock on PostgreSQL, the write lock on SQLite), so two
+concurrent promotions can never leave two versions promoted.
+"""
+
+from __future__ import annotations
+
+import builtins
+import datetime as dt
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+from sqlalchemy import Engine, select, text, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from replay.db import transaction
+from replay.schema import ModelRow
+from service.errors import ConflictError, NotFoundError
+
+log = logging.getLogger(__name__)
+
+ModelKind = Literal["world-model", "pseudo-gt"]
+ModelStatus = Literal["candidate", "promoted", "rejected", "retired"]
+MODEL_KINDS: tuple[str, ...] = get_args(ModelKind)
+MODEL_STATUSES: tuple[str, ...] = get_args(ModelStatus)
+WORLD_MODEL = "world-model"
+
+
+def _aware(value: dt.datetime | None) -> dt.datetime | None:
+    # SQLite returns naive timestamps; pwm writes UTC only.
+    if value is None or value.tzinfo is not None:
+        return value
+    return value.replace(tzinfo=dt.UTC)
+
+
+@dataclass(frozen=True)
+class ModelVersion:
+    """A snapshot of one registered model version."""
+
+    id: int
+    kind: str
+    version: str
+    parent: str | None
+    preset: str
+    path: str
+    status: str
+    metrics: dict[str, Any] = field(default_factory=dict)
+    created_at: dt.datetime | None = None
+    promoted_at: dt.datetime | None = None
+
+    @classmethod
+    def from_row(cls, row: ModelRow) -> ModelVersion:
+        return cls(
+            id=row.id,
+            kind=row.kind,
+            version=row.version,
+            parent=row.parent,
+            preset=row.preset,
+            path=row.path,
+            status=row.status,
+            metrics=dict(row.metrics or {}),
+            created_at=_aware(row.created_at),
+            promoted_at=_aware(row.promoted_at),
+        )
+
+
+class ModelRegistry:
+    """Registered model versions and which one is promoted, per kind.
+
+    >>> registry = ModelRegistry(factory)                                   # doctest: +SKIP
+    >>> registry.register("world-model", "wm-1", "/ckpt/wm-1", "tiny")     # first one: promoted  # doctest: +SKIP
+    >>> registry.register("world-model", "wm-2", "/ckpt/wm-2", "tiny", parent="wm-1")  # doctest: +SKIP
+    >>> registry.promote("wm-2").status                                     # doctest: +SKIP
+    'promoted'
+    """
+
+    def __init__(self, factory: sessionmaker[Session]) -> None:
+        self._factory = factory
+        bind = factory.kw.get("bind")
+        self._postgres = isinstance(bind, Engine) and bind.dialect.name == "postgresql"
+
+    def register(
+        self,
+        kind: str,
+        version: str,
+        path: str | Path,
+        preset: str,
+        metrics: dict[str, Any] | None = None,
+        parent: str | None = None,
+    ) -> ModelVersion:
+        """Record a new version as a candidate; promote it when no version of ``kind`` is promoted yet.
+
+        Raises ``ConflictError`` when the version is already registered for that kind."""
+        _check_kind(kind)
+        if not version or len(version) > 64:
+            raise ValueError(f"a model version must be 1 to 64 characters, got {version!r}")
+        try:
+            with transaction(self._factory) as session:
+                self._serialise(session, kind)
+                if self._row(session, kind, version) is not None:
+                    raise ConflictError(f"{kind} version {version} is already registered")
+                first = self._promoted(session, kind) is None
+                now = dt.datetime.now(dt.UTC)
+                row = ModelRow(
+                    kind=kind,
+                    version=version,
+                    parent=parent,
+                    preset=preset,
+                    path=str(path),
+                    status="promoted" if first else "candidate",
+                    metrics=dict(metrics or {}),
+                    created_at=now,
+                    promoted_at=now if first else None,
+                )
+                session.add(row)
+                session.flush()
+                registered = ModelVersion.from_row(row)
+        except IntegrityError as exc:  # a concurrent registration of the same version won
+            raise ConflictError(f"{kind} version {version} is already registered") from exc
+        log.info("registered %s %s (%s)%s", kind, version, preset, ", promoted as the first" if first else "")
+        return registered
+
+    def promote(self, version: str, kind: str = WORLD_MODEL) -> ModelVersion:
+        """Make ``version`` the served one; the previously promoted version becomes ``retired``.
+
+        Promoting an older (retired) version is a rollback. A rejected version is refused with
+        ``ConflictError``; promoting the version already promoted changes nothing."""
+        _check_kind(kind)
+        with transaction(self._factory) as session:
+            self._serialise(session, kind)
+            row = self._row(session, kind, version)
+            if row is None:
+                raise NotFoundError(f"{kind} version {version} is not registered")
+            if row.status == "promoted":
+                return ModelVersion.from_row(row)
+            if row.status == "rejected":
+                raise ConflictError(f"{kind} version {version} was rejected and cannot be promoted")
+            now = dt.datetime.now(dt.UTC)
+            previous_row = self._promoted(session, kind)
+            previous = previous_row.version if previous_row is not None else "none"
+            session.execute(
+                update(ModelRow)
+                .where(ModelRow.kind == kind, ModelRow.status == "promoted")
+                .values(status="retired")
+                .execution_options(synchronize_session=False)
+            )
+            session.execute(
+                update(ModelRow)
+                .where(ModelRow.id == row.id)
+                .values(status="promoted", promoted_at=now)
+                .execution_options(synchronize_session=False)
+            )
+            session.expire_all()
+            promoted = self._row(session, kind, version)
+            assert promoted is not None
+            result = ModelVersion.from_row(promoted)
+        log.info("promoted %s %s (was %s)", kind, version, previous)
+        return result
+
+    def reject(self, version: str, kind: str = WORLD_MODEL, reason: str | None = None) -> ModelVersion:
+        """Mark a candidate as rejected (it failed evaluation); ``reason`` goes into its metrics."""
+        _check_kind(kind)
+        with transaction(self._factory) as session:
+            self._serialise(session, kind)
+            row = self._row(session, kind, version)
+            if row is None:
+                raise NotFoundError(f"{kind} version {version} is not registered")
+            if row.status == "promoted":
+                raise ConflictError(f"{kind} version {version} is promoted; promote another one first")
+            row.status = "rejected"
+            if reason:
+                row.metrics = {**(row.metrics or {}), "rejected_reason": reason}
+            session.flush()
+            return ModelVersion.from_row(row)
+
+    def update_metrics(self, version: str, metrics: dict[str, Any], kind: str = WORLD_MODEL) -> ModelVersion:
+        """Merge ``metrics`` (an evaluation's figures) into a version's metrics."""
+        _check_kind(kind)
+        with transaction(self._factory) as session:
+            row = self._row(session, kind, version)
+            if row is None:
+                raise NotFoundError(f"{kind} version {version} is not registered")
+            row.metrics = {**(row.metrics or {}), **metrics}
+            session.flush()
+            return ModelVersion.from_row(row)
+
+    def current(self, kind: str = WORLD_MODEL) -> ModelVersion | None:
+        """The promoted version of ``kind``, or None when nothing has been promoted yet."""
+        _check_kind(kind)
+        with self._factory() as session:
+            row = self._promoted(session, kind)
+            return ModelVersion.from_row(row) if row is not None else None
+
+    def get(self, version: str, kind: str = WORLD_MODEL) -> ModelVersion:
+        _check_kind(kind)
+        with self._factory() as session:
+            row = self._row(session, kind, version)
+            if row is None:
+                raise NotFoundError(f"{kind} version {version} is not registered")
+            return ModelVersion.from_row(row)
+
+    def list(self, kind: str | None = None) -> builtins.list[ModelVersion]:
+        """Every version (of ``kind``, when given), newest registration first."""
+        query = select(ModelRow).order_by(ModelRow.id.desc())
+        if kind is not None:
+            _check_kind(kind)
+            query = query.where(ModelRow.kind == kind)
+        with self._factory() as session:
+            return [ModelVersion.from_row(row) for row in session.scalars(query)]
+
+    def _row(self, session: Session, kind: str, version: str) -> ModelRow | None:
+        return session.scalars(select(ModelRow).where(ModelRow.kind == kind, ModelRow.version == version)).first()
+
+    def _promoted(self, session: Session, kind: str) -> ModelRow | None:
+        return session.scalars(
+            select(ModelRow).where(ModelRow.kind == kind, ModelRow.status == "promoted").order_by(ModelRow.id.desc())
+        ).first()
+
+    def _serialise(self, session: Session, kind: str) -> None:
+        """One promotion decision at a time per kind, across processes."""
+        if self._postgres:
+            session.execute(text("SELECT pg_advisory_xact_lock(hashtext(:key))"), {"key": f"models:{kind}"})
+        else:
+            # A write that changes nothing still takes SQLite's write lock for the rest of the transaction.
+            session.execute(update(ModelRow).where(ModelRow.id == -1).values(status="retired"))
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; known: {', '.join(MODEL_KINDS)}")

@@ -1,0 +1,472 @@
+"""Serving sampled worlds: the current model reference, request batching and hot swap.
+
+``SamplingService`` owns the model the server answers with. Requests wait in a queue; a batcher merges the ones
+that arrive within ``max_wait_s`` of the oldest (up to ``max_batch_samples`` samples) into one forward pass, run
+off the event loop on a single sampler thread (as TorchServe's ``batchSize``/``maxBatchDelay`` and Ray Serve's
+``@serve.batch`` do). Requests that queued while a pass was running go at once in the next pass.
+
+Hot swap: a watcher polls the registry; when another version is promoted it is loaded on a separate loader
+thread, smoke-tested (one sample of an empty state: right shape, finite, in range) and only then swapped in by
+replacing one reference. A pass takes the reference when it starts, so requests in flight finish on the old
+model; a failed load or smoke test keeps the old model and is reported in ``status()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import secrets
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
+from service.errors import NoModelError
+from service.registry import WORLD_MODEL, ModelRegistry, ModelVersion
+from worldmodel.errors import InvalidRequestError, InvalidStateError
+
+log = logging.getLogger(__name__)
+
+
+class ServableModel(Protocol):
+    """What serving needs of ``worldmodel.model.WorldModel``."""
+
+    @property
+    def grid_size(self) -> int: ...
+
+    def sample(
+        self,
+        state: NDArray[np.float32],
+        n: int,
+        temperature: float = 1.0,
+        seed: int | None = None,
+        keep_observed: bool = False,
+    ) -> NDArray[np.float32]: ...
+
+
+ModelLoader = Callable[[ModelVersion], ServableModel]
+
+
+def load_world_model(version: ModelVersion) -> ServableModel:
+    """Load a registered world-model checkpoint folder (the default loader)."""
+    from worldmodel.model import WorldModel  # torch and the networks load only when a model is needed
+
+    model: ServableModel = WorldModel.load(version.path, device="auto")
+    return model
+
+
+@dataclass(frozen=True)
+class SampleRequest:
+    """One request: a (6, H, W) probability-space state and how to sample it. ``seed`` is always set."""
+
+    state: NDArray[np.float32]
+    n: int
+    temperature: float = 1.0
+    seed: int = 0
+    keep_observed: bool = False
+
+
+@dataclass(frozen=True)
+class SampleResult:
+    """Samples (n, 2, H, W) float32 (road probability, intensity) and where they came from."""
+
+    samples: NDArray[np.float32]
+    model_version: str
+    seed: int
+    batch_samples: int  # samples in the forward pass this request travelled in
+    batch_requests: int
+    queue_ms: float
+    compute_ms: float
+
+
+@dataclass
+class LoadedModel:
+    """The served model and its registry entry; replaced whole on a swap, never mutated."""
+
+    model: ServableModel
+    version: ModelVersion
+    loaded_at: float
+
+
+@dataclass(frozen=True)
+class ServingStatus:
+    """What the service holds now, and the last swap that failed (the old model kept serving)."""
+
+    version: str | None
+    preset: str | None
+    grid_size: int | None
+    loaded_at: float | None
+    swaps: int
+    last_error: str | None
+    failed_versions: dict[str, str] = field(default_factory=dict)
+
+
+class BatchObserver(Protocol):
+    """Receives one call per forward pass (the API's metrics use it)."""
+
+    def __call__(self, samples: int, requests: int, seconds: float) -> None: ...
+
+
+@dataclass
+class _Pending:
+    request: SampleRequest
+    future: asyncio.Future[SampleResult]
+    enqueued: float
+
+
+def partial_state(
+    road: NDArray[np.floating],
+    intensity: NDArray[np.floating] | None = None,
+    observed: NDArray[np.floating] | None = None,
+) -> NDArray[np.float32]:
+    """Build a (6, H, W) state from the wire channels (each (H, W)).
+
+    Road lies in [0, 1]; NaN marks an unseen cell (observed 0). When ``observed`` is not given, a cell counts as
+    observed where road is not NaN and not exactly 0.5. Unseen cells get road 0.5 and intensity 0 whatever was
+    sent. Intensity defaults to 0. Raises ``InvalidStateError`` naming the problem."""
+    road = np.asarray(road)
+    if road.ndim != 2 or road.shape[0] != road.shape[1]:
+        raise InvalidStateError(f"road must be a square (H, W) array, got shape {road.shape}")
+    shape = road.shape
+    road = road.astype(np.float32)
+    unseen_nan = np.isnan(road)
+    if np.isinf(road).any():
+        raise InvalidStateError("road holds infinite values")
+    finite = road[~unseen_nan]
+    if finite.size and (finite.min() < 0 or finite.max() > 1):
+        raise InvalidStateError(f"road must lie in [0, 1]; got [{finite.min():.3g}, {finite.max():.3g}]")
+    if observed is None:
+        seen = ~unseen_nan & (road != UNSEEN_ROAD)
+    else:
+        obs = _channel(observed, "observed", shape)
+        seen = (obs >= 0.5) & ~unseen_nan
+    state = np.zeros((N_CHANNELS, *shape), dtype=np.float32)
+    state[Channel.ROAD] = np.where(seen, road, UNSEEN_ROAD)
+    if intensity is not None:
+        state[Channel.INTENSITY] = np.where(seen, _channel(intensity, "intensity", shape), 0.0)
+    state[Channel.OBSERVED] = seen
+    return state
+
+
+def stacked_state(stack: NDArray[np.floating]) -> NDArray[np.float32]:
+    """A (C, H, W) array: C = 1 (road), 2 (road, intensity), 3 (road, intensity, observed) or 6 (the perception
+    layout, whose first three channels are the same) → a (6, H, W) state by :func:`partial_state`."""
+    stack = np.asarray(stack)
+    if stack.ndim != 3 or stack.shape[0] not in (1, 2, 3, N_CHANNELS):
+        raise InvalidStateError(f"a stacked state must be (C, H, W) with C in 1, 2, 3 or 6; got {stack.shape}")
+    road = stack[Channel.ROAD]
+    intensity = stack[Channel.INTENSITY] if stack.shape[0] > 1 else None
+    observed = stack[Channel.OBSERVED] if stack.shape[0] > 2 else None
+    return partial_state(road, intensity, observed)
+
+
+def _channel(values: NDArray[np.floating], name: str, shape: tuple[int, ...]) -> NDArray[np.float32]:
+    arr = np.asarray(values)
+    if arr.shape != shape:
+        raise InvalidStateError(f"{name} has shape {arr.shape}; road has {shape}")
+    out = arr.astype(np.float32)
+    if not np.isfinite(out).all():
+        raise InvalidStateError(f"{name} holds NaN or infinite values")
+    if out.size and (out.min() < 0 or out.max() > 1):
+        raise InvalidStateError(f"{name} must lie in [0, 1]; got [{out.min():.3g}, {out.max():.3g}]")
+    return out
+
+
+class SamplingService:
+    """The served model, request batching and hot swap. Create, ``await start()``, ``await sample(...)``."""
+
+    def __init__(
+        self,
+        registry: ModelRegistry | None,
+        loader: ModelLoader = load_world_model,
+        *,
+        max_samples: int = 64,
+        max_batch_samples: int = 64,
+        max_wait_s: float = 0.005,
+        poll_s: float = 2.0,
+        batching: bool = True,
+        num_threads: int | None = None,
+        retry_failed_s: float = 60.0,
+        on_batch: BatchObserver | None = None,
+        on_swap: Callable[[ModelVersion], None] | None = None,
+    ) -> None:
+        if max_samples < 1 or max_batch_samples < 1:
+            raise ValueError("max_samples and max_batch_samples must be at least 1")
+        self._registry = registry
+        self._loader = loader
+        self.max_samples = max_samples
+        self.max_batch_samples = max_batch_samples
+        self.max_wait_s = max(0.0, max_wait_s)
+        self.poll_s = poll_s
+        self.batching = batching
+        self._retry_failed_s = retry_failed_s
+        self._on_batch = on_batch
+        self._on_swap = on_swap
+        self._num_threads = num_threads
+        self._loaded: LoadedModel | None = None
+        self._swaps = 0
+        self._last_error: str | None = None
+        self._failed: dict[str, tuple[str, float]] = {}  # version -> (error, when)
+        self._pending: deque[_Pending] = deque()
+        self._wakeup: asyncio.Event | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._background: set[asyncio.Task[bool]] = set()
+        self._sampler: ThreadPoolExecutor | None = None
+        self._loader_pool: ThreadPoolExecutor | None = None
+        self._refresh_lock: asyncio.Lock | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------------------------
+
+    async def start(self, watch: bool = True) -> None:
+        """Start the sampler thread and batcher; load the promoted model now; then watch for promotions."""
+        self._wakeup = asyncio.Event()
+        self._refresh_lock = asyncio.Lock()
+        self._sampler = ThreadPoolExecutor(1, "pwm-sampler", initializer=self._init_sampler_thread)
+        self._loader_pool = ThreadPoolExecutor(1, "pwm-model-loader")
+        self._tasks.append(asyncio.create_task(self._batch_loop(), name="pwm-batcher"))
+        if self._registry is not None:
+            try:
+                await self.refresh()
+            except Exception as exc:  # an unreachable DB at start must not keep the server from starting
+                self._last_error = f"could not read the registry: {exc}"
+                log.warning("%s", self._last_error)
+            if watch:
+                self._tasks.append(asyncio.create_task(self._watch(), name="pwm-model-watch"))
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks.clear()
+        while self._pending:
+            pending = self._pending.popleft()
+            if not pending.future.done():
+                pending.future.set_exception(NoModelError("the server is shutting down"))
+        for pool in (self._sampler, self._loader_pool):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+        self._sampler = self._loader_pool = None
+
+    def _init_sampler_thread(self) -> None:
+        if self._num_threads:
+            import torch
+
+            torch.set_num_threads(self._num_threads)
+
+    # -- what is served -------------------------------------------------------------------------------------
+
+    @property
+    def ready(self) -> bool:
+        return self._loaded is not None
+
+    @property
+    def model_version(self) -> str | None:
+        return self._loaded.version.version if self._loaded is not None else None
+
+    @property
+    def grid_size(self) -> int | None:
+        return int(self._loaded.model.grid_size) if self._loaded is not None else None
+
+    def status(self) -> ServingStatus:
+        loaded = self._loaded
+        return ServingStatus(
+            version=loaded.version.version if loaded else None,
+            preset=loaded.version.preset if loaded else None,
+            grid_size=int(loaded.model.grid_size) if loaded else None,
+            loaded_at=loaded.loaded_at if loaded else None,
+            swaps=self._swaps,
+            last_error=self._last_error,
+            failed_versions={v: err for v, (err, _) in self._failed.items()},
+        )
+
+    def install(self, model: ServableModel, version: ModelVersion) -> None:
+        """Serve ``model`` from now on (one reference assignment; passes already running keep the old one)."""
+        self._loaded = LoadedModel(model=model, version=version, loaded_at=time.time())
+        self._swaps += 1
+        if self._on_swap is not None:
+            self._on_swap(version)
+
+    async def refresh(self) -> bool:
+        """Look at the registry once; load, smoke-test and swap in a newly promoted version. True when swapped."""
+        if self._registry is None or self._refresh_lock is None:
+            return False
+        async with self._refresh_lock:
+            wanted = await asyncio.to_thread(self._registry.current, WORLD_MODEL)
+            if wanted is None:
+                return False
+            loaded = self._loaded
+            if loaded is not None and loaded.version.version == wanted.version:
+                return False
+            failed = self._failed.get(wanted.version)
+            if failed is not None and time.monotonic() - failed[1] < self._retry_failed_s:
+                return False
+            loop = asyncio.get_running_loop()
+            try:
+                model = await loop.run_in_executor(self._loader_pool, self._load_and_check, wanted)
+            except Exception as exc:
+                self._last_error = f"version {wanted.version} failed to load: {exc}"
+                self._failed[wanted.version] = (str(exc), time.monotonic())
+                log.error("kept %s: %s", self.model_version or "no model", self._last_error)
+                return False
+            previous = self.model_version
+            self.install(model, wanted)
+            self._failed.pop(wanted.version, None)
+            self._last_error = None
+            log.info("now serving %s %s (was %s)", WORLD_MODEL, wanted.version, previous or "none")
+            return True
+
+    def _load_and_check(self, version: ModelVersion) -> ServableModel:
+        model = self._loader(version)
+        size = int(model.grid_size)
+        empty = partial_state(np.full((size, size), UNSEEN_ROAD, dtype=np.float32))
+        out = np.asarray(model.sample(empty, 1, temperature=1.0, seed=0))
+        if out.shape != (1, 2, size, size):
+            raise ValueError(f"smoke test: sample shape {out.shape}, expected (1, 2, {size}, {size})")
+        if not np.isfinite(out).all() or out.min() < 0 or out.max() > 1:
+            raise ValueError("smoke test: samples are not finite values in [0, 1]")
+        return model
+
+    def refresh_soon(self) -> None:
+        """Look at the registry now rather than at the next poll (after a promotion through this server)."""
+        if self._refresh_lock is None:
+            return
+        task = asyncio.get_running_loop().create_task(self.refresh(), name="pwm-model-refresh")
+        self._background.add(task)
+        task.add_done_callback(self._background.discard)
+
+    async def _watch(self) -> None:
+        while True:
+            await asyncio.sleep(self.poll_s)
+            try:
+                await self.refresh()
+            except Exception as exc:  # the DB may be away for a while; keep serving and keep looking
+                log.warning("model watch: %s", exc)
+
+    # -- sampling -------------------------------------------------------------------------------------------
+
+    def check(self, n: int, temperature: float) -> None:
+        """Refuse arguments out of range before a request is queued."""
+        if not 1 <= n <= self.max_samples:
+            raise InvalidRequestError(f"n must be between 1 and {self.max_samples}, got {n}")
+        if not (np.isfinite(temperature) and temperature > 0):
+            raise InvalidRequestError(f"temperature must be a positive number, got {temperature}")
+
+    async def sample(
+        self,
+        state: NDArray[np.float32],
+        n: int,
+        temperature: float = 1.0,
+        seed: int | None = None,
+        keep_observed: bool = False,
+    ) -> SampleResult:
+        """Queue one request and wait for its samples. ``seed`` None draws a fresh one (reported back)."""
+        self.check(n, temperature)
+        loaded = self._loaded
+        if loaded is None:
+            raise NoModelError("no world model is loaded yet: train one (pwm train) or promote a version")
+        size = int(loaded.model.grid_size)
+        if state.shape != (N_CHANNELS, size, size):
+            raise InvalidStateError(f"state is {state.shape[1:]} cells; the served model's grid is {size}x{size}")
+        if self._wakeup is None:
+            raise NoModelError("the sampling service is not started")
+        request = SampleRequest(
+            state=state,
+            n=n,
+            temperature=float(temperature),
+            seed=int(seed) if seed is not None else secrets.randbits(31),
+            keep_observed=bool(keep_observed),
+        )
+        future: asyncio.Future[SampleResult] = asyncio.get_running_loop().create_future()
+        self._pending.append(_Pending(request, future, time.perf_counter()))
+        self._wakeup.set()
+        return await future
+
+    async def _batch_loop(self) -> None:
+        assert self._wakeup is not None
+        loop = asyncio.get_running_loop()
+        while True:
+            while not self._pending:
+                self._wakeup.clear()
+                await self._wakeup.wait()
+            # The deadline counts from the oldest request's arrival: requests that queued during the last
+            # pass have waited already and go now.
+            deadline = self._pending[0].enqueued + self.max_wait_s
+            while self.batching and self._queued_samples() < self.max_batch_samples:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                self._wakeup.clear()
+                try:
+                    await asyncio.wait_for(self._wakeup.wait(), remaining)
+                except TimeoutError:
+                    break
+            batch = self._take_batch()
+            batch = [p for p in batch if not p.future.done()]  # a client that went away cancelled its future
+            if not batch:
+                continue
+            loaded = self._loaded  # taken once: this pass runs on this model even if a swap happens meanwhile
+            if loaded is None:
+                for p in batch:
+                    p.future.set_exception(NoModelError("no world model is loaded"))
+                continue
+            started = time.perf_counter()
+            try:
+                outputs = await loop.run_in_executor(
+                    self._sampler, _forward, loaded.model, [p.request for p in batch]
+                )
+            except Exception as exc:
+                for p in batch:
+                    if not p.future.done():
+                        p.future.set_exception(exc)
+                continue
+            seconds = time.perf_counter() - started
+            total = sum(p.request.n for p in batch)
+            if self._on_batch is not None:
+                self._on_batch(total, len(batch), seconds)
+            for p, samples in zip(batch, outputs, strict=True):
+                if not p.future.done():
+                    p.future.set_result(
+                        SampleResult(
+                            samples=samples,
+                            model_version=loaded.version.version,
+                            seed=p.request.seed,
+                            batch_samples=total,
+                            batch_requests=len(batch),
+                            queue_ms=(started - p.enqueued) * 1000.0,
+                            compute_ms=seconds * 1000.0,
+                        )
+                    )
+
+    def _queued_samples(self) -> int:
+        return sum(p.request.n for p in self._pending)
+
+    def _take_batch(self) -> list[_Pending]:
+        batch = [self._pending.popleft()]
+        total = batch[0].request.n
+        if not self.batching:
+            return batch
+        while self._pending and total + self._pending[0].request.n <= self.max_batch_samples:
+            nxt = self._pending.popleft()
+            batch.append(nxt)
+            total += nxt.request.n
+        return batch
+
+
+def _forward(model: ServableModel, requests: Sequence[SampleRequest]) -> list[NDArray[np.float32]]:
+    """One pass for several requests: the model's merged sampler when it has one, else one call each."""
+    sample_many: Any = getattr(model, "sample_many", None)
+    if sample_many is not None and len(requests) > 1:
+        return list(sample_many(requests))
+    return [
+        np.asarray(model.sample(r.state, r.n, temperature=r.temperature, seed=r.seed, keep_observed=r.keep_observed))
+        for r in requests
+    ]

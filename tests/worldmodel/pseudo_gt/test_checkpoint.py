@@ -1,0 +1,128 @@
+"""Stage-1 training end to end at a tiny size: checkpoints (safetensors + JSON), versions, resume, fill."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from perception.grid import Channel
+from worldmodel.errors import CheckpointError, InvalidStateError
+from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Config, Stage1Trainer, load_checkpoint, train_stage1
+from worldmodel.pseudo_gt.checkpoint import latest_checkpoint, save_checkpoint, stage1_version
+from worldmodel.pseudo_gt.config import StructureConfig, TextureConfig, TrainConfig
+
+from .toy_worlds import ToySource, toy_pairs
+
+TINY = Stage1Config(
+    structure=StructureConfig(grid_size=16, base_width=8, max_width=16, code_dim=32, z_dim=8, n_modes=4),
+    texture=TextureConfig(grid_size=16, gen_width=8, gen_depth=2, disc_width=8, disc_depth=2, max_width=16),
+    train=TrainConfig(structure_steps=3, texture_steps=2, structure_batch=4, texture_batch=4),
+)
+
+
+@pytest.fixture
+def source() -> ToySource:
+    x_past, x_full, _ = toy_pairs(8, 16, seed=0)
+    return ToySource(x_past, x_full)
+
+
+def test_training_writes_a_versioned_folder_of_safetensors_and_json_only(tmp_path: Path, source: ToySource) -> None:
+    result = train_stage1(source, TINY, tmp_path)
+    assert result.path == tmp_path / result.version
+    assert latest_checkpoint(tmp_path) == result.path
+    assert sorted(p.name for p in result.path.iterdir()) == [
+        "config.json",
+        "discriminator.safetensors",
+        "optimizer.safetensors",
+        "state.json",
+        "structure.safetensors",
+        "texture.safetensors",
+    ]
+    assert not list(tmp_path.glob(".tmp-*"))
+    state = json.loads((result.path / "state.json").read_text())
+    assert state["version"] == result.version and state["steps"] == {"structure": 3, "texture": 2}
+    assert result.structure_steps == 3 and result.texture_steps == 2 and result.parent is None
+
+
+def test_a_loaded_checkpoint_fills_exactly_like_the_trained_weights(tmp_path: Path, source: ToySource) -> None:
+    result = train_stage1(source, TINY, tmp_path)
+    loaded = PseudoGroundTruth.load(result.path)
+    assert loaded.version == result.version and loaded.grid_size == 16
+    _, x_full, _ = toy_pairs(3, 16, seed=5)
+    first = loaded.fill(x_full)
+    assert first.shape == x_full.shape and first.dtype == np.float32
+    assert np.array_equal(first, PseudoGroundTruth.load(result.path).fill(x_full))  # deterministic
+    assert np.allclose(loaded.fill(x_full[1]), first[1], atol=1e-5)  # batching changes only float rounding
+    assert np.all(first[:, Channel.OBSERVED] == 1)
+    with pytest.raises(InvalidStateError):
+        loaded.fill(np.full((6, 16, 16), np.nan, np.float32))
+    with pytest.raises(InvalidStateError):
+        loaded.fill(np.zeros((6, 32, 32), np.float32))
+
+
+def test_the_version_is_a_stable_hash_of_the_weights(tmp_path: Path) -> None:
+    a, b = Stage1Trainer(TINY), Stage1Trainer(TINY)  # same seed: identical weights
+    assert stage1_version(TINY, a.structure.state_dict(), a.generator.state_dict()) == stage1_version(
+        TINY, b.structure.state_dict(), b.generator.state_dict()
+    )
+    version, path = save_checkpoint(tmp_path, a.checkpoint())
+    again, path_again = save_checkpoint(tmp_path, b.checkpoint())
+    assert (again, path_again) == (version, path)
+    with torch.no_grad():
+        next(b.generator.parameters()).add_(1e-3)
+    changed, _ = save_checkpoint(tmp_path, b.checkpoint())
+    assert changed != version
+    assert latest_checkpoint(tmp_path) == tmp_path / changed
+
+
+def test_resume_continues_the_latest_checkpoint_and_records_its_parent(tmp_path: Path, source: ToySource) -> None:
+    first = train_stage1(source, TINY, tmp_path)
+    second = train_stage1(source, TINY, tmp_path, resume=True, structure_steps=2, texture_steps=1)
+    assert second.parent == first.version and second.version != first.version
+    state = load_checkpoint(second.path).state
+    assert state["parent"] == first.version
+    assert state["steps"] == {"structure": 5, "texture": 3}
+    restored = Stage1Trainer(TINY)
+    restored.restore(load_checkpoint(second.path, training_state=True))
+    step_count = restored.opt_structure.state_dict()["state"][0]["step"]
+    assert float(step_count) == 5.0
+
+
+def test_torn_tampered_or_missing_checkpoints_raise_checkpoint_error(tmp_path: Path, source: ToySource) -> None:
+    result = train_stage1(source, TINY, tmp_path)
+    structure = result.path / "structure.safetensors"
+    original = structure.read_bytes()
+
+    structure.write_bytes(original[: len(original) // 2])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        PseudoGroundTruth.load(result.path)
+
+    tampered = bytearray(original)
+    tampered[-4:] = bytes(4 * [0x7F])  # still a valid file, different weights
+    structure.write_bytes(bytes(tampered))
+    with pytest.raises(CheckpointError, match="hash"):
+        PseudoGroundTruth.load(result.path)
+
+    structure.unlink()
+    with pytest.raises(CheckpointError, match="missing"):
+        PseudoGroundTruth.load(result.path)
+    with pytest.raises(CheckpointError, match="no stage-1 checkpoint"):
+        PseudoGroundTruth.load(tmp_path / "nope")
+    (tmp_path / "LATEST").write_text("gone\n")
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        latest_checkpoint(tmp_path)
+
+
+def test_resuming_with_another_architecture_is_refused(tmp_path: Path, source: ToySource) -> None:
+    train_stage1(source, TINY, tmp_path)
+    wider = Stage1Config(
+        structure=StructureConfig(grid_size=16, base_width=4, max_width=16, code_dim=32, z_dim=8, n_modes=4),
+        texture=TINY.texture,
+        train=TINY.train,
+    )
+    with pytest.raises(CheckpointError, match="architecture"):
+        train_stage1(source, wider, tmp_path, resume=True)

@@ -1,0 +1,154 @@
+"""The top-down decoder: latent blocks from 1×1 up to the grid, each with a prior p(z_k | z_>k), the oracle
+posterior q_θ(z_k | z_>k, x_target) and the posterior-matching head q_ψ(z_k | z_>k, x_past).
+
+Training draws z from q_θ and scores KL(q_θ ‖ p) and KL(q_θ ‖ q_ψ) per block; sampling draws z from q_ψ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from worldmodel.blocks import Block, conv, match_width, residual_scale
+from worldmodel.gaussian import draw, gaussian_kl
+from worldmodel.layer_strings import DecoderLayer
+from worldmodel.presets import ModelConfig
+
+
+@dataclass
+class BlockKL:
+    """Per-sample KL sums of one decoder block, in nats: (B,) tensors."""
+
+    prior: torch.Tensor
+    match: torch.Tensor
+
+
+class DecoderBlock(nn.Module):
+    """One latent layer at ``layer.resolution``."""
+
+    def __init__(self, config: ModelConfig, layer: DecoderLayer, n_blocks: int) -> None:
+        super().__init__()
+        self.resolution = layer.resolution
+        self.mixin = layer.mixin
+        self.zdim = config.zdim
+        width = config.width_map[layer.resolution]
+        self.width = width
+        mid = int(width * config.bottleneck)
+        use_3x3 = layer.resolution > 2
+        scale = residual_scale(n_blocks)
+        self.oracle = Block(2 * width, mid, 2 * self.zdim, residual=False, use_3x3=use_3x3)
+        self.partial = Block(2 * width, mid, 2 * self.zdim, residual=False, use_3x3=use_3x3)
+        # The prior starts at N(0, 1) and adds nothing to the state (zero last layer), as in VDVAE.
+        self.prior = Block(width, mid, 2 * self.zdim + width, residual=False, use_3x3=use_3x3, zero_last=True)
+        self.z_proj = conv(self.zdim, width, 1, scale=scale)
+        self.resnet = Block(width, mid, width, residual=True, use_3x3=use_3x3, out_scale=scale)
+
+    def _inputs(self, states: dict[int, torch.Tensor], batch: int, like: torch.Tensor) -> torch.Tensor:
+        x = states.get(self.resolution)
+        if x is None:
+            x = like.new_zeros(batch, self.width, self.resolution, self.resolution)
+        elif x.shape[0] != batch:
+            x = x.expand(batch, -1, -1, -1)
+        if self.mixin is not None:
+            low = match_width(states[self.mixin], self.width)
+            x = x + F.interpolate(low, scale_factor=self.resolution // self.mixin, mode="nearest")
+        return x
+
+    def _prior(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        feats = self.prior(x)
+        z = self.zdim
+        return feats[:, :z], feats[:, z : 2 * z], feats[:, 2 * z :]
+
+    def forward_train(
+        self,
+        states: dict[int, torch.Tensor],
+        acts_oracle: torch.Tensor,
+        acts_partial: torch.Tensor,
+        eps: torch.Tensor,
+        detach_oracle: bool,
+    ) -> BlockKL:
+        """Advance ``states`` with z ~ q_θ; returns this block's per-sample KL terms."""
+        batch = acts_oracle.shape[0]
+        x = self._inputs(states, batch, acts_oracle)
+        q_mu, q_logsigma = self.oracle(torch.cat([x, acts_oracle], dim=1)).chunk(2, dim=1)
+        m_mu, m_logsigma = self.partial(torch.cat([x, acts_partial], dim=1)).chunk(2, dim=1)
+        p_mu, p_logsigma, x_prior = self._prior(x)
+        kl_prior = gaussian_kl(q_mu, q_logsigma, p_mu, p_logsigma).sum(dim=(1, 2, 3))
+        if detach_oracle:
+            kl_match = gaussian_kl(q_mu.detach(), q_logsigma.detach(), m_mu, m_logsigma)
+        else:
+            kl_match = gaussian_kl(q_mu, q_logsigma, m_mu, m_logsigma)
+        z = draw(q_mu, q_logsigma, eps)
+        x = self.resnet(x + x_prior + self.z_proj(z))
+        states[self.resolution] = x
+        return BlockKL(prior=kl_prior, match=kl_match.sum(dim=(1, 2, 3)))
+
+    def forward_sample(
+        self,
+        states: dict[int, torch.Tensor],
+        acts_partial: torch.Tensor,
+        eps: torch.Tensor,
+        temperature: torch.Tensor,
+    ) -> None:
+        """Advance ``states`` with z ~ q_ψ(z | z_>k, x_past), its spread scaled by ``temperature`` (B, 1, 1, 1)."""
+        batch = acts_partial.shape[0]
+        x = self._inputs(states, batch, acts_partial)
+        m_mu, m_logsigma = self.partial(torch.cat([x, acts_partial], dim=1)).chunk(2, dim=1)
+        _, _, x_prior = self._prior(x)
+        z = draw(m_mu, m_logsigma, eps, temperature)
+        states[self.resolution] = self.resnet(x + x_prior + self.z_proj(z))
+
+
+class Decoder(nn.Module):
+    """The stack of :class:`DecoderBlock` with learned start states, ending in the grid-resolution features."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        layers = config.decoder_layers
+        widths = config.width_map
+        self.grid_size = config.grid_size
+        self.zdim = config.zdim
+        self.blocks = nn.ModuleList(DecoderBlock(config, layer, len(layers)) for layer in layers)
+        resolutions = sorted({layer.resolution for layer in layers})
+        self.bias = nn.ParameterDict(
+            {str(r): nn.Parameter(torch.zeros(1, widths[r], r, r)) for r in resolutions if r <= config.no_bias_above}
+        )
+        self.out_width = widths[config.grid_size]
+
+    def latent_shapes(self) -> list[tuple[int, int, int]]:
+        """Shape (zdim, res, res) of each block's latent, in decoding order."""
+        return [(self.zdim, b.resolution, b.resolution) for b in self.blocks]  # type: ignore[misc]
+
+    def _start(self) -> dict[int, torch.Tensor]:
+        return {int(r): p for r, p in self.bias.items()}
+
+    def forward_train(
+        self,
+        acts_oracle: dict[int, torch.Tensor],
+        acts_partial: dict[int, torch.Tensor],
+        eps: list[torch.Tensor],
+        detach_oracle: bool = False,
+    ) -> tuple[torch.Tensor, list[BlockKL]]:
+        states = self._start()
+        kls = []
+        for block, e in zip(self.blocks, eps, strict=True):
+            res = block.resolution
+            kls.append(block.forward_train(states, acts_oracle[res], acts_partial[res], e, detach_oracle))
+        return states[self.grid_size], kls
+
+    def forward_sample(
+        self,
+        acts_partial: dict[int, torch.Tensor],
+        index: torch.Tensor,
+        eps: list[torch.Tensor],
+        temperature: torch.Tensor,
+    ) -> torch.Tensor:
+        """Decode one sample per entry of ``index`` (which row of ``acts_partial`` it is conditioned on)."""
+        acts = {res: a.index_select(0, index) for res, a in acts_partial.items()}
+        states = self._start()
+        for block, e in zip(self.blocks, eps, strict=True):
+            block.forward_sample(states, acts[block.resolution], e, temperature)
+        return states[self.grid_size]

@@ -1,0 +1,145 @@
+"""Architecture presets of the world model and the validated :class:`ModelConfig` they are made of.
+
+``bev256-paper`` is the paper-era configuration (widths 64 up to 32², 256 at 16² and 8², 512 at 4² and 1²;
+about 32 M parameters) for GPUs; ``bev128`` the same family at 128²; ``bev64-cpu`` is sized to train usefully on
+two CPU cores in half an hour; ``tiny`` builds and trains in seconds, for tests.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from worldmodel.errors import UnknownPresetError
+from worldmodel.layer_strings import (
+    DecoderLayer,
+    EncoderLayer,
+    encoder_resolutions,
+    parse_decoder,
+    parse_encoder,
+    parse_widths,
+)
+
+Likelihood = Literal["bernoulli-logistic", "dmol"]
+
+
+class ModelConfig(BaseModel):
+    """Everything needed to rebuild the network; stored as ``config.json`` next to the weights."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str
+    grid_size: int = Field(gt=0)
+    encoder: str = Field(description="encoder layer string, e.g. '64x2,64d2,32x2,...,4d4,1x2'")
+    decoder: str = Field(description="decoder layer string, e.g. '1x1,4m1,4x2,8m4,...'")
+    widths: str = Field(description="resolution:width for every resolution, e.g. '64:32,32:64,...'")
+    zdim: int = Field(16, gt=0)
+    bottleneck: float = Field(0.25, gt=0, le=1)
+    likelihood: Likelihood = "bernoulli-logistic"
+    n_mixtures: int = Field(10, gt=0, description="logistic mixture components (likelihood 'dmol')")
+    no_bias_above: int = Field(64, gt=0, description="learned decoder start state only up to this resolution")
+    max_samples: int = Field(64, gt=0, description="most samples one sample() call may ask for")
+    sample_chunk: int = Field(32, gt=0, description="samples decoded per forward pass")
+    grad_clip: float = Field(200.0, gt=0, description="recommended gradient clip for training")
+    skip_threshold: float = Field(400.0, gt=0, description="recommended skip-update gradient norm")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ModelConfig:
+        enc = parse_encoder(self.encoder)
+        dec = parse_decoder(self.decoder)
+        widths = parse_widths(self.widths)
+        if enc[0].resolution != self.grid_size:
+            raise ValueError(f"encoder starts at {enc[0].resolution}, grid is {self.grid_size}")
+        if dec[-1].resolution != self.grid_size:
+            raise ValueError(f"decoder ends at {dec[-1].resolution}, grid is {self.grid_size}")
+        produced = encoder_resolutions(enc)
+        missing = sorted({layer.resolution for layer in dec} - produced)
+        if missing:
+            raise ValueError(f"decoder resolutions {missing} have no encoder activation")
+        unwidthed = sorted((produced | {layer.resolution for layer in dec}) - set(widths))
+        if unwidthed:
+            raise ValueError(f"widths string lacks resolutions {unwidthed}")
+        for res in produced:
+            if int(widths[res] * self.bottleneck) < 1:
+                raise ValueError(f"width {widths[res]} at {res} leaves no bottleneck channel")
+        return self
+
+    @property
+    def encoder_layers(self) -> list[EncoderLayer]:
+        return parse_encoder(self.encoder)
+
+    @property
+    def decoder_layers(self) -> list[DecoderLayer]:
+        return parse_decoder(self.decoder)
+
+    @property
+    def width_map(self) -> dict[int, int]:
+        return parse_widths(self.widths)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    # The authors' bev256 family with the paper-era custom widths (PAPER_NOTES §4); meant for a GPU.
+    "bev256-paper": ModelConfig(
+        name="bev256-paper",
+        grid_size=256,
+        encoder="256x3,256d2,128x8,128d2,64x12,64d2,32x17,32d2,16x7,16d2,8x5,8d2,4x5,4d4,1x4",
+        decoder="1x2,4m1,4x3,8m4,8x4,16m8,16x9,32m16,32x21,64m32,64x13,128m64,128x7,256m128",
+        widths="256:64,128:64,64:64,32:64,16:256,8:256,4:512,1:512",
+        zdim=16,
+        no_bias_above=256,  # the authors' bev256 setting; the 128² and 256² start states are 5 M of the 32 M
+        max_samples=64,
+        sample_chunk=8,
+        grad_clip=130.0,
+        skip_threshold=180.0,
+    ),
+    # The authors' bev128 strings and widths.
+    "bev128": ModelConfig(
+        name="bev128",
+        grid_size=128,
+        encoder="128x5,128d2,64x11,64d2,32x20,32d2,16x9,16d2,8x8,8d2,4x7,4d4,1x5",
+        decoder="1x2,4m1,4x3,8m4,8x7,16m8,16x15,32m16,32x31,64m32,64x12,128m64,128x6",
+        widths="128:64,64:64,32:64,16:256,8:256,4:512,1:512",
+        zdim=16,
+        no_bias_above=128,
+        max_samples=64,
+        sample_chunk=16,
+        grad_clip=175.0,
+        skip_threshold=280.0,
+    ),
+    # Shallow and narrow enough for two CPU cores: about 1.6 M parameters, 30 min of training is a few
+    # thousand steps at batch 8. The widest layers sit at the coarse resolutions, where they are cheap.
+    "bev64-cpu": ModelConfig(
+        name="bev64-cpu",
+        grid_size=64,
+        encoder="64x2,64d2,32x2,32d2,16x2,16d2,8x2,8d2,4x2,4d4,1x2",
+        decoder="1x1,4m1,4x2,8m4,8x2,16m8,16x2,32m16,32x2,64m32,64x1",
+        widths="64:32,32:64,16:96,8:128,4:128,1:128",
+        zdim=16,
+        no_bias_above=64,
+        max_samples=64,
+        sample_chunk=32,
+        grad_clip=200.0,
+        skip_threshold=400.0,
+    ),
+    # For tests: builds in milliseconds, a training step in tens of milliseconds.
+    "tiny": ModelConfig(
+        name="tiny",
+        grid_size=64,
+        encoder="64x1,64d4,16x1,16d4,4x1,4d4,1x1",
+        decoder="1x1,4m1,4x1,16m4,16x1,64m16",
+        widths="64:8,16:16,4:16,1:16",
+        zdim=4,
+        no_bias_above=16,
+        max_samples=16,
+        sample_chunk=8,
+    ),
+}
+
+
+def get_preset(name: str) -> ModelConfig:
+    """The preset called ``name``; :class:`UnknownPresetError` lists the known ones otherwise."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise UnknownPresetError(f"unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}") from None

@@ -1,0 +1,294 @@
+"""Stage-1 training: the structure model first (WTA prior), then the texture GAN on the frozen structure.
+
+Data come from any ``Stage1Source`` (the service adapts the replay buffer); training never touches a database.
+Per structure step both half-states of a sample are inputs predicting its full state: ``x_past`` and the part
+the future added (see ``targets.future_half_state``). A step whose loss is not finite is skipped, not applied.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+from worldmodel.errors import CheckpointError, WorldModelError
+from worldmodel.pseudo_gt.checkpoint import Stage1Checkpoint, latest_checkpoint, load_checkpoint, save_checkpoint
+from worldmodel.pseudo_gt.compose import completed_structure
+from worldmodel.pseudo_gt.config import Stage1Config
+from worldmodel.pseudo_gt.facade import PseudoGroundTruth, resolve_device
+from worldmodel.pseudo_gt.structure import StructureModel
+from worldmodel.pseudo_gt.targets import check_states, future_half_state, random_dihedral
+from worldmodel.pseudo_gt.texture import (
+    CellDiscriminator,
+    TextureGenerator,
+    TextureInputs,
+    discriminator_loss,
+    generator_loss,
+)
+
+log = logging.getLogger(__name__)
+
+ProgressFn = Callable[[str, int, int, dict[str, float]], None]  # (phase, step, total, losses)
+
+
+@dataclass
+class Stage1Batch:
+    """Training pairs in probability space, ``(B, 6, H, W)`` float32 each."""
+
+    x_past: NDArray[np.float32]
+    x_full: NDArray[np.float32]
+
+
+class Stage1Source(Protocol):
+    """Anything that hands out training pairs (the replay buffer, through the service; a list in tests)."""
+
+    def next_batch(self, batch_size: int) -> Stage1Batch: ...
+
+
+@dataclass
+class Stage1Result:
+    """What one training run produced."""
+
+    version: str
+    path: Path
+    parent: str | None
+    structure_steps: int
+    texture_steps: int
+    skipped_steps: int
+    structure_loss: float | None  # mean reconstruction loss over the last 10 % of the run's steps
+    texture_mse: float | None
+    seconds: float
+    losses: dict[str, list[float]] = field(default_factory=dict)
+
+
+def _tail_mean(values: list[float]) -> float | None:
+    if not values:
+        return None
+    tail = values[-max(1, len(values) // 10) :]
+    return float(np.mean(tail))
+
+
+class Stage1Trainer:
+    """Owns the three networks and their optimisers; checkpoints and resumes them."""
+
+    def __init__(self, config: Stage1Config, device: str = "cpu") -> None:
+        self.config = config
+        self.device = resolve_device(device)
+        train = config.train
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(train.seed)
+            self.structure = StructureModel(config.structure).to(self.device)
+            self.generator = TextureGenerator(config.texture).to(self.device)
+            self.discriminator = CellDiscriminator(config.texture).to(self.device)
+        self.opt_structure = torch.optim.Adam(
+            self.structure.parameters(), lr=train.structure_lr, weight_decay=train.structure_weight_decay
+        )
+        self.opt_generator = torch.optim.Adam(
+            self.generator.parameters(), lr=train.texture_lr, betas=train.texture_betas
+        )
+        self.opt_discriminator = torch.optim.Adam(
+            self.discriminator.parameters(), lr=train.texture_lr, betas=train.texture_betas
+        )
+        self.rng = torch.Generator().manual_seed(train.seed)
+        self.steps = {"structure": 0, "texture": 0}
+        self.skipped = 0
+        self.parent: str | None = None
+
+    # -- checkpoints -------------------------------------------------------------------------------------
+    def checkpoint(self, extra_state: dict[str, Any] | None = None) -> Stage1Checkpoint:
+        return Stage1Checkpoint(
+            config=self.config,
+            structure=self.structure.state_dict(),
+            texture=self.generator.state_dict(),
+            discriminator=self.discriminator.state_dict(),
+            optimizers={
+                "structure": self.opt_structure.state_dict(),
+                "generator": self.opt_generator.state_dict(),
+                "discriminator": self.opt_discriminator.state_dict(),
+            },
+            state={"steps": dict(self.steps), "parent": self.parent, "skipped": self.skipped, **(extra_state or {})},
+        )
+
+    def restore(self, ckpt: Stage1Checkpoint) -> None:
+        """Continue from a checkpoint read with ``training_state=True``; its version becomes the parent."""
+        if ckpt.config.structure != self.config.structure or ckpt.config.texture != self.config.texture:
+            raise CheckpointError("cannot resume: the checkpoint's architecture differs from the requested one")
+        try:
+            self.structure.load_state_dict(ckpt.structure)
+            self.generator.load_state_dict(ckpt.texture)
+            if ckpt.discriminator:
+                self.discriminator.load_state_dict(ckpt.discriminator)
+            for name, opt in (
+                ("structure", self.opt_structure),
+                ("generator", self.opt_generator),
+                ("discriminator", self.opt_discriminator),
+            ):
+                if name in ckpt.optimizers:
+                    opt.load_state_dict(ckpt.optimizers[name])
+        except (RuntimeError, KeyError, ValueError) as exc:
+            raise CheckpointError(f"cannot resume from checkpoint: {exc}") from exc
+        steps = ckpt.state.get("steps", {})
+        self.steps = {"structure": int(steps.get("structure", 0)), "texture": int(steps.get("texture", 0))}
+        self.parent = ckpt.state.get("version")
+        # A resumed run must not replay the first run's augmentation and noise sequence.
+        self.rng.manual_seed(self.config.train.seed + 1_000_003 * (self.steps["structure"] + self.steps["texture"]))
+
+    def pseudo_ground_truth(self) -> PseudoGroundTruth:
+        """The current weights as a serving facade (copies, so training can go on)."""
+        ckpt = self.checkpoint()
+        return PseudoGroundTruth.from_checkpoint(ckpt, device=str(self.device))
+
+    # -- steps -------------------------------------------------------------------------------------------
+    def _tensors(self, batch: Stage1Batch) -> tuple[Tensor, Tensor]:
+        size = self.config.structure.grid_size
+        x_past = torch.as_tensor(np.ascontiguousarray(batch.x_past, dtype=np.float32), device=self.device)
+        x_full = torch.as_tensor(np.ascontiguousarray(batch.x_full, dtype=np.float32), device=self.device)
+        check_states(x_past, size, "x_past")
+        check_states(x_full, size, "x_full")
+        if self.config.train.augment:
+            x_past, x_full = random_dihedral([x_past, x_full], self.rng)
+        return x_past, x_full
+
+    def structure_step(self, batch: Stage1Batch) -> dict[str, float]:
+        self.structure.train()
+        x_past, x_full = self._tensors(batch)
+        x_in = torch.cat([x_past, future_half_state(x_past, x_full)])
+        losses = self.structure.losses(x_in, x_full, generator=self.rng)
+        if not torch.isfinite(losses.total):
+            self.skipped += 1
+            log.warning("structure step %d skipped: loss %s", self.steps["structure"], float(losses.total))
+            return {"total": float("nan")}
+        self.opt_structure.zero_grad(set_to_none=True)
+        losses.total.backward()
+        self.opt_structure.step()
+        self.steps["structure"] += 1
+        return {
+            "total": losses.total.item(),
+            "reconstruction": losses.reconstruction.item(),
+            "kl": losses.kl.item(),
+        }
+
+    def _holes(self, t: TextureInputs) -> tuple[TextureInputs, Tensor]:
+        """Hide random rectangles of observed road from the generator (context-encoder training)."""
+        b, h, w = t.road.shape
+        mask = torch.zeros((b, h, w), device=t.road.device)
+        for i in range(b):
+            hh = int(torch.randint(h // 8, h // 3 + 1, (1,), generator=self.rng))
+            ww = int(torch.randint(w // 8, w // 3 + 1, (1,), generator=self.rng))
+            r = int(torch.randint(0, h - hh + 1, (1,), generator=self.rng))
+            c = int(torch.randint(0, w - ww + 1, (1,), generator=self.rng))
+            mask[i, r : r + hh, c : c + ww] = 1.0
+        hidden = t.m_real * mask
+        keep = 1.0 - hidden
+        return TextureInputs(t.road, t.intensity * keep, t.m_real * keep, t.m_fake + hidden), hidden
+
+    def texture_step(self, batch: Stage1Batch) -> dict[str, float]:
+        cfg = self.config.texture
+        self.structure.eval()
+        self.generator.train()
+        self.discriminator.train()
+        _, x_full = self._tensors(batch)
+        with torch.no_grad():
+            prob = self.structure.predict(x_full)
+        full = completed_structure(x_full, prob)
+        inputs, hidden = self._holes(full) if cfg.hole_weight > 0 else (full, None)
+
+        generated = self.generator(inputs)
+        composed = TextureGenerator.compose(inputs, generated)
+        d_loss = discriminator_loss(self.discriminator, inputs, composed)
+        self.opt_discriminator.zero_grad(set_to_none=True)
+        if torch.isfinite(d_loss):
+            d_loss.backward()
+            self.opt_discriminator.step()
+
+        g = generator_loss(
+            self.discriminator, inputs, generated, cfg.adv_weight, full.intensity, hidden, cfg.hole_weight
+        )
+        if not (torch.isfinite(g.total) and torch.isfinite(d_loss)):
+            self.skipped += 1
+            log.warning("texture step %d skipped: non-finite loss", self.steps["texture"])
+            return {"generator": float("nan")}
+        self.opt_generator.zero_grad(set_to_none=True)
+        g.total.backward()
+        self.opt_generator.step()
+        self.steps["texture"] += 1
+        return {
+            "generator": g.total.item(),
+            "mse": g.mse.item(),
+            "adversarial": g.adversarial.item(),
+            "hole": g.hole.item(),
+            "discriminator": d_loss.item(),
+        }
+
+
+def train_stage1(
+    source: Stage1Source,
+    config: Stage1Config,
+    out_root: Path,
+    resume: bool = False,
+    structure_steps: int | None = None,
+    texture_steps: int | None = None,
+    device: str = "cpu",
+    on_progress: ProgressFn | None = None,
+) -> Stage1Result:
+    """Train structure then texture and write a checkpoint under ``out_root/<version>`` (marked LATEST).
+
+    With ``resume`` the newest checkpoint under ``out_root`` (if any) is continued; the new version records it
+    as its parent. Step counts default to the config's.
+    """
+    start = time.perf_counter()
+    trainer = Stage1Trainer(config, device=device)
+    if resume:
+        previous = latest_checkpoint(out_root)
+        if previous is not None:
+            trainer.restore(load_checkpoint(previous, training_state=True))
+            log.info("resuming stage 1 from %s", previous.name)
+    n_structure = config.train.structure_steps if structure_steps is None else structure_steps
+    n_texture = config.train.texture_steps if texture_steps is None else texture_steps
+    if n_structure < 0 or n_texture < 0:
+        raise WorldModelError("step counts must be >= 0")
+    history: dict[str, list[float]] = {"structure": [], "texture_mse": [], "adversarial": [], "discriminator": []}
+
+    for step in range(n_structure):
+        losses = trainer.structure_step(source.next_batch(config.train.structure_batch))
+        if "reconstruction" in losses:
+            history["structure"].append(losses["reconstruction"])
+        if on_progress is not None:
+            on_progress("structure", step + 1, n_structure, losses)
+    for step in range(n_texture):
+        losses = trainer.texture_step(source.next_batch(config.train.texture_batch))
+        if "mse" in losses:
+            history["texture_mse"].append(losses["mse"])
+            history["adversarial"].append(losses["adversarial"])
+            history["discriminator"].append(losses["discriminator"])
+        if on_progress is not None:
+            on_progress("texture", step + 1, n_texture, losses)
+
+    seconds = time.perf_counter() - start
+    summary = {
+        "structure_loss": _tail_mean(history["structure"]),
+        "texture_mse": _tail_mean(history["texture_mse"]),
+        "seconds": seconds,
+    }
+    version, path = save_checkpoint(out_root, trainer.checkpoint(summary))
+    log.info("stage 1 trained in %.1f s: version %s", seconds, version)
+    return Stage1Result(
+        version=version,
+        path=path,
+        parent=trainer.parent,
+        structure_steps=n_structure,
+        texture_steps=n_texture,
+        skipped_steps=trainer.skipped,
+        structure_loss=summary["structure_loss"],
+        texture_mse=summary["texture_mse"],
+        seconds=seconds,
+        losses=history,
+    )
