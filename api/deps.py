@@ -30,10 +30,22 @@ class Services:
     factory: sessionmaker[Session]
     registry: ModelRegistry
     jobs: JobQueue
-    buffer: Any  # replay.buffer.ReplayBuffer
-    intake: LogIntake
+    buffer: Any | None  # replay.buffer.ReplayBuffer; None when it could not be opened (reason below)
+    intake: LogIntake | None
     sampling: SamplingService
     metrics: ApiMetrics
+    buffer_error: str | None = None
+
+    def replay(self) -> Any:
+        """The replay buffer, or a 503 problem naming why there is none."""
+        if self.buffer is None:
+            raise ApiProblem(503, "buffer-unavailable", "Replay buffer unavailable", self.buffer_error or "no buffer")
+        return self.buffer
+
+    def uploads(self) -> LogIntake:
+        if self.intake is None:
+            raise ApiProblem(503, "buffer-unavailable", "Replay buffer unavailable", self.buffer_error or "no buffer")
+        return self.intake
 
 
 def get_services(request: Request) -> Services:

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.jobs import JobQueue
 
 METRICS_MEDIA_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -27,6 +30,26 @@ class StateSnapshot:
     training_jobs: dict[str, int] = field(default_factory=dict)  # status -> count of fine-tune jobs
     training_round: int | None = None
     training_step: int | None = None
+
+
+def read_snapshot(jobs: JobQueue, buffer: Any | None) -> StateSnapshot:
+    """Buffer size and fine-tune state as the database holds them now (blocking: call off the event loop)."""
+    counts = jobs.counts().get("fine-tune", {})
+    newest = jobs.recent(kind="fine-tune", limit=1)
+    progress = newest[0].progress if newest else {}
+    stats = buffer.stats() if buffer is not None else None
+    return StateSnapshot(
+        replay_samples=getattr(stats, "samples", None),
+        replay_logs=getattr(stats, "logs", None),
+        replay_bytes=getattr(stats, "bytes", None),
+        training_jobs=counts,
+        training_round=_int_or_none(progress.get("round")),
+        training_step=_int_or_none(progress.get("step")),
+    )
+
+
+def _int_or_none(value: Any) -> int | None:
+    return int(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
 
 
 class ApiMetrics:

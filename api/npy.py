@@ -53,9 +53,7 @@ def decode_npy(data: bytes, max_elements: int, max_ndim: int = 3, what: str = "a
         raise _invalid(f"{what} has {count} elements; at most {max_elements} are accepted")
     offset = stream.tell()
     if len(data) - offset != count * dtype.itemsize:
-        raise _invalid(
-            f"{what}: header promises {count * dtype.itemsize} data bytes, body holds {len(data) - offset}"
-        )
+        raise _invalid(f"{what}: header promises {count * dtype.itemsize} data bytes, body holds {len(data) - offset}")
     flat = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
     return flat.reshape(shape, order="F" if fortran else "C")
 

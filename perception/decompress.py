@@ -80,3 +80,49 @@ def _checked(out: bytearray, filled: int, declared_size: int, where: str) -> byt
         raise CorruptChunkError(f"{where}: payload inflates to {filled} bytes, declared {declared_size}")
     del out[declared_size:]
     return bytes(out)
+
+
+def lzf_decompress(payload: bytes | memoryview, declared_size: int, where: str = "payload") -> bytes:
+    """Inflate an LZF block (the compression of PCD ``binary_compressed``) to exactly ``declared_size`` bytes.
+
+    The output never grows past ``declared_size`` (the caller bounds that first), so a lying header cannot
+    exhaust memory; a back reference before the start or past the end raises ``CorruptChunkError``.
+    """
+    src = bytes(payload)
+    out = bytearray(declared_size)
+    i = o = 0
+    n = len(src)
+    try:
+        while i < n:
+            ctrl = src[i]
+            i += 1
+            if ctrl < 32:  # a literal run of ctrl + 1 bytes
+                run = ctrl + 1
+                if i + run > n or o + run > declared_size:
+                    raise CorruptChunkError(f"{where}: LZF literal runs past the end")
+                out[o : o + run] = src[i : i + run]
+                i += run
+                o += run
+                continue
+            length = ctrl >> 5
+            if length == 7:
+                length += src[i]
+                i += 1
+            ref = o - ((ctrl & 0x1F) << 8) - src[i] - 1
+            i += 1
+            length += 2
+            if ref < 0 or o + length > declared_size:
+                raise CorruptChunkError(f"{where}: LZF back reference outside the output")
+            if ref + length <= o:  # no overlap: one slice copy
+                out[o : o + length] = out[ref : ref + length]
+                o += length
+            else:  # an overlapping reference repeats the bytes just written, one at a time
+                for _ in range(length):
+                    out[o] = out[ref]
+                    o += 1
+                    ref += 1
+    except IndexError as exc:
+        raise CorruptChunkError(f"{where}: LZF stream ends inside a back reference") from exc
+    if o != declared_size:
+        raise CorruptChunkError(f"{where}: LZF inflates to {o} bytes, declared {declared_size}")
+    return bytes(out)

@@ -135,8 +135,10 @@ def decode_packed(
     dtype = np.dtype(
         {
             "names": [f.name for f in wanted],
-            "formats": [f.dtype.newbyteorder(order) if f.count == 1 else (f.dtype.newbyteorder(order), (f.count,))
-                        for f in wanted],
+            "formats": [
+                f.dtype.newbyteorder(order) if f.count == 1 else (f.dtype.newbyteorder(order), (f.count,))
+                for f in wanted
+            ],
             "offsets": [f.offset for f in wanted],
             "itemsize": point_step,
         }
@@ -225,6 +227,24 @@ def _apply_foxglove_pose(pose: Any, points: NDArray[np.float64]) -> NDArray[np.f
         return points
     out: NDArray[np.float64] = points @ rotation.T + t
     return out
+
+
+def drop_bad_points(cloud: DecodedCloud, max_abs_coordinate_m: float) -> tuple[DecodedCloud, int]:
+    """The cloud without points whose x/y/z is NaN, infinite or beyond ``max_abs_coordinate_m``, and how many
+    were dropped (drivers mark missing returns with NaN; corrupt files produce 1e38)."""
+    with np.errstate(invalid="ignore"):
+        keep = np.all(np.abs(cloud.points) <= max_abs_coordinate_m, axis=1)  # False for NaN too
+    dropped = int(keep.size - np.count_nonzero(keep))
+    if not dropped:
+        return cloud, 0
+    kept = DecodedCloud(
+        points=cloud.points[keep],
+        intensity=None if cloud.intensity is None else cloud.intensity[keep],
+        labels=None if cloud.labels is None else cloud.labels[keep],
+        times=None if cloud.times is None else cloud.times[keep],
+        stamp_ns=cloud.stamp_ns,
+    )
+    return kept, dropped
 
 
 def _first(names: dict[str, FieldSpec], candidates: Sequence[str]) -> str | None:

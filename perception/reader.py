@@ -50,7 +50,12 @@ from perception.logscan import (
     read_chunk_payload,
     scan_log,
 )
-from perception.pointfields import DecodedCloud, decode_foxglove_pointcloud, decode_pointcloud2
+from perception.pointfields import (
+    DecodedCloud,
+    decode_foxglove_pointcloud,
+    decode_pointcloud2,
+    drop_bad_points,
+)
 from perception.rosmsg import quaternion_to_rotation, rotation_to_quaternion
 
 log = logging.getLogger(__name__)
@@ -67,6 +72,8 @@ POINTCLOUD_SCHEMAS: dict[tuple[str, str], Literal["ros2", "foxglove"]] = {
 POSE_SCHEMAS = {
     ("nav_msgs/msg/Odometry", "cdr"),
     ("nav_msgs/Odometry", "cdr"),
+    ("geometry_msgs/msg/PoseStamped", "cdr"),
+    ("geometry_msgs/PoseStamped", "cdr"),
     ("foxglove.PoseInFrame", "protobuf"),
 }
 _MESSAGE_FIXED = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -75,12 +82,15 @@ _MESSAGE_FIXED = struct.Struct("<HIQQ")  # channel id, sequence, log time, publi
 _MAX_PENDING_FRAMES = 16
 # Poses further than this from a cloud's time are not used for it.
 _MAX_POSE_GAP_NS = 250_000_000
+# No lidar sees further than this; a coordinate beyond it is a corrupt value (1e30, a float read as int...).
+DEFAULT_MAX_ABS_COORDINATE_M = 10_000.0
 
 
 @dataclass
 class Frame:
     """One lidar sweep. ``points`` in the sensor frame (metres); ``gt_pose`` the sensor pose (4x4) from the log's
-    odometry topic when present; ``point_times`` per-point time offsets when the cloud carries them."""
+    odometry topic when present; ``point_times`` per-point time offsets when the cloud carries them;
+    ``dropped_points`` how many points of the message were dropped for NaN, inf or absurd coordinates."""
 
     index: int
     timestamp_ns: int
@@ -89,6 +99,7 @@ class Frame:
     labels: NDArray[np.int64] | None
     gt_pose: NDArray[np.float64] | None
     point_times: NDArray[np.float64] | None = None
+    dropped_points: int = 0
 
 
 class LogReader:
@@ -108,6 +119,8 @@ class LogReader:
         max_chunk_bytes: int,
         max_ratio: float,
         max_points: int,
+        max_abs_coordinate_m: float = DEFAULT_MAX_ABS_COORDINATE_M,
+        skip_invalid_frames: bool = False,
     ) -> None:
         self.path = path
         self.topic = topic
@@ -119,6 +132,13 @@ class LogReader:
         self._max_chunk_bytes = max_chunk_bytes
         self._max_ratio = max_ratio
         self._max_points = max_points
+        self._max_abs_coordinate_m = max_abs_coordinate_m
+        self._skip_invalid_frames = skip_invalid_frames
+        self.frames_read = 0
+        self.dropped_points = 0
+        # Cloud messages refused (only with skip_invalid_frames): reason -> count; the last message of each.
+        self.frames_skipped: dict[str, int] = {}
+        self.skip_details: dict[str, str] = {}
         self._problems: list[str] = []
         if layout.truncated and layout.truncation:
             self._problems.append(layout.truncation)
@@ -134,6 +154,11 @@ class LogReader:
             return None
         ids = [c.id for c in self._layout.channels.values() if c.topic == self.topic]
         return sum(counts.get(i, 0) for i in ids)
+
+    @property
+    def truncated(self) -> bool:
+        """The file ends before its footer: frames come up to the damage, then iteration stops cleanly."""
+        return self._layout.truncated
 
     @property
     def status(self) -> Literal["ok", "partial"]:
@@ -178,7 +203,11 @@ class LogReader:
 
     # -- internals ----------------------------------------------------------------------------------------------
     def _frame(self, index: int, timestamp_ns: int, cloud: Any, poses: _PoseTrack) -> Frame:
-        decoded: DecodedCloud = cloud
+        decoded, dropped = drop_bad_points(cloud, self._max_abs_coordinate_m)
+        if dropped:
+            log.debug("%s: frame %d: dropped %d non-finite or absurd points", self.path.name, index, dropped)
+        self.frames_read += 1
+        self.dropped_points += dropped
         return Frame(
             index=index,
             timestamp_ns=int(timestamp_ns),
@@ -187,6 +216,7 @@ class LogReader:
             labels=decoded.labels,
             gt_pose=poses.at(timestamp_ns) if self.odometry_topic else None,
             point_times=decoded.times,
+            dropped_points=dropped,
         )
 
     def _decoded_messages(self) -> Iterator[tuple[str, int, Any]]:
@@ -209,13 +239,22 @@ class LogReader:
             try:
                 message = decoder(bytes(payload))
             except Exception as exc:  # decoders raise anything (struct.error, IndexError...) on bad bytes
-                raise InvalidPointCloudError(f"message on {channel.topic} cannot be decoded: {exc}") from exc
-            if channel.topic == self.topic:
-                if self.cloud_format == "ros2":
-                    return channel.topic, log_time, _with_stamp(decode_pointcloud2(message, self._max_points), message)
-                return channel.topic, log_time, _with_stamp(decode_foxglove_pointcloud(message, self._max_points),
-                                                            message)
-            return channel.topic, log_time, message
+                error = InvalidPointCloudError(f"message on {channel.topic} cannot be decoded: {exc}")
+                if channel.topic != self.topic or not self._skip_invalid_frames:
+                    raise error from exc
+                self._skip("undecodable_message", str(error))
+                return None
+            if channel.topic != self.topic:
+                return channel.topic, log_time, message
+            decode_cloud = decode_pointcloud2 if self.cloud_format == "ros2" else decode_foxglove_pointcloud
+            try:
+                cloud = decode_cloud(message, self._max_points)
+            except InvalidPointCloudError as exc:
+                if not self._skip_invalid_frames:
+                    raise
+                self._skip("invalid_point_cloud", str(exc))
+                return None
+            return channel.topic, log_time, _with_stamp(cloud, message)
 
         stream = self._stream
         for opcode, offset, length in iter_records(stream, len(MAGIC), self._layout.readable_end):
@@ -248,6 +287,11 @@ class LogReader:
             elif opcode == Opcode.DATA_END:
                 return
 
+    def _skip(self, reason: str, detail: str) -> None:
+        log.warning("%s: skipping a message on %s: %s", self.path.name, self.topic, detail)
+        self.frames_skipped[reason] = self.frames_skipped.get(reason, 0) + 1
+        self.skip_details[reason] = detail
+
     def _decoder_for(
         self, channel: Channel, schemas: dict[int, Schema], factories: tuple[Any, ...]
     ) -> Callable[[Any], Any] | None:
@@ -271,12 +315,16 @@ def open_log(
     max_ratio: float = DEFAULT_MAX_RATIO,
     odometry_topic: str | None = None,
     max_points: int = 10_000_000,
+    max_abs_coordinate_m: float = DEFAULT_MAX_ABS_COORDINATE_M,
+    skip_invalid_frames: bool = False,
 ) -> LogReader:
     """Open an MCAP log on its point-cloud topic (picked automatically when there is exactly one).
 
     Raises ``InvalidLogError`` (not an MCAP / corrupt), ``DecompressionBombError``, ``NoPointCloudTopicError`` (the
     message lists the topics found), ``AmbiguousTopicError`` (several candidates, none chosen; lists them), and
-    ``FileNotFoundError`` / ``IsADirectoryError`` for a bad path.
+    ``FileNotFoundError`` / ``IsADirectoryError`` for a bad path. While iterating: ``InvalidPointCloudError`` for
+    an inconsistent cloud message, unless ``skip_invalid_frames`` (then it is counted in ``frames_skipped``);
+    points with NaN/inf/absurd coordinates (beyond ``max_abs_coordinate_m``) are dropped and counted.
     """
     path = Path(path)
     stream = path.open("rb")
@@ -294,7 +342,17 @@ def open_log(
         elif pose_topic not in _topics_of_kind(layout, POSE_SCHEMAS):
             raise InvalidLogError(f"odometry topic {pose_topic!r} is not a pose topic of this log")
         return LogReader(
-            path, stream, layout, chosen, cloud_format, pose_topic, max_chunk_bytes, max_ratio, max_points
+            path,
+            stream,
+            layout,
+            chosen,
+            cloud_format,
+            pose_topic,
+            max_chunk_bytes,
+            max_ratio,
+            max_points,
+            max_abs_coordinate_m,
+            skip_invalid_frames,
         )
     except BaseException:
         stream.close()

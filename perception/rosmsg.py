@@ -93,9 +93,7 @@ def stamp(timestamp_ns: int) -> dict[str, int]:
     return {"sec": int(timestamp_ns // 1_000_000_000), "nanosec": int(timestamp_ns % 1_000_000_000)}
 
 
-def pointcloud2_message(
-    columns: dict[str, NDArray[Any]], timestamp_ns: int, frame_id: str = "lidar"
-) -> dict[str, Any]:
+def pointcloud2_message(columns: dict[str, NDArray[Any]], timestamp_ns: int, frame_id: str = "lidar") -> dict[str, Any]:
     """A PointCloud2 dict (one row, packed little-endian) from equally long 1-D numpy columns, in order."""
     names = list(columns)
     if not names:

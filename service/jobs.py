@@ -10,6 +10,7 @@ the claims, and a job that keeps losing its worker is failed after ``max_attempt
 
 from __future__ import annotations
 
+import builtins
 import datetime as dt
 import logging
 from collections.abc import Sequence
@@ -105,13 +106,22 @@ class JobQueue:
         payload: dict[str, Any] | None = None,
         unique_on: str | None = None,
         unique_among: Sequence[str] = ("queued", "running", "done"),
+        dedup_key: str | None = None,
     ) -> Job:
         """Queue a job. With ``unique_on`` naming a payload key, an existing job of the same kind, in one of the
         ``unique_among`` states, with the same value of that key is returned instead of a new one (uploads use
-        it so the same log never gets two ingestion jobs; a manual training trigger so triggers do not pile up).
+        it so the same log never gets two ingestion jobs).
+
+        ``dedup_key`` is the short form for work without a natural key: it is stored in the payload and a
+        queued or running job of the same kind with the same key is returned instead of a new one.
         """
         _check_kind(kind)
         payload = dict(payload or {})
+        if dedup_key is not None:
+            if unique_on is not None:
+                raise ValueError("give unique_on or dedup_key, not both")
+            payload["dedup_key"] = dedup_key
+            unique_on, unique_among = "dedup_key", ("queued", "running")
         with transaction(self._factory) as session:
             if unique_on is not None:
                 if unique_on not in payload:
@@ -125,6 +135,24 @@ class JobQueue:
             session.flush()
             log.info("queued %s job %d", kind, row.id)
             return Job.from_row(row)
+
+    def enqueue_unless_pending(self, kind: str, payload: dict[str, Any] | None = None) -> tuple[Job, bool]:
+        """Queue a job of ``kind`` unless one is already waiting (queued); returns (job, created).
+
+        A running job does not count: work asked for while a round runs gets its own, later round."""
+        _check_kind(kind)
+        with transaction(self._factory) as session:
+            self._serialise_writers(session, f"jobs:{kind}:pending")
+            waiting = session.scalars(
+                select(JobRow).where(JobRow.kind == kind, JobRow.status == "queued").order_by(JobRow.id).limit(1)
+            ).first()
+            if waiting is not None:
+                return Job.from_row(waiting), False
+            row = JobRow(kind=kind, status="queued", payload=dict(payload or {}), progress={}, result={}, attempts=0)
+            session.add(row)
+            session.flush()
+            log.info("queued %s job %d", kind, row.id)
+            return Job.from_row(row), True
 
     # -- workers --------------------------------------------------------------------------------------------
 
@@ -204,7 +232,7 @@ class JobQueue:
 
     def recent(
         self, kind: str | None = None, status: str | None = None, limit: int = 100, newest_first: bool = True
-    ) -> list[Job]:
+    ) -> builtins.list[Job]:
         """Jobs, newest first by default, optionally of one kind and status."""
         query = select(JobRow)
         if kind is not None:
@@ -214,6 +242,10 @@ class JobQueue:
         query = query.order_by(JobRow.id.desc() if newest_first else JobRow.id.asc()).limit(max(0, limit))
         with self._factory() as session:
             return [Job.from_row(row) for row in session.scalars(query)]
+
+    def list(self, kind: str | None = None, status: str | None = None, limit: int = 100) -> builtins.list[Job]:
+        """Jobs newest first (the same as :meth:`recent`)."""
+        return self.recent(kind=kind, status=status, limit=limit)
 
     def find(self, kind: str, key: str, value: Any) -> Job | None:
         """The newest job of ``kind`` whose payload holds ``key == value``."""
@@ -254,7 +286,7 @@ class JobQueue:
             "updated_at": now,
         }
 
-    def _claim_skip_locked(self, worker: str, kinds: list[str], lease_s: float) -> Job | None:
+    def _claim_skip_locked(self, worker: str, kinds: builtins.list[str], lease_s: float) -> Job | None:
         with transaction(self._factory) as session:
             now = _utcnow()
             row = session.scalars(
@@ -272,7 +304,7 @@ class JobQueue:
         log.info("%s claimed %s job %d (attempt %d)", worker, claimed.kind, claimed.id, claimed.attempts)
         return claimed
 
-    def _claim_conditional(self, worker: str, kinds: list[str], lease_s: float) -> Job | None:
+    def _claim_conditional(self, worker: str, kinds: builtins.list[str], lease_s: float) -> Job | None:
         # A few rounds: a lost race means another worker took that row, so look again.
         for _ in range(16):
             with transaction(self._factory) as session:
@@ -295,7 +327,7 @@ class JobQueue:
                         return claimed
         return None
 
-    def _fail_exhausted(self, kinds: list[str]) -> None:
+    def _fail_exhausted(self, kinds: builtins.list[str]) -> None:
         """Jobs whose lease expired after the last allowed attempt are failed, not handed out again."""
         now = _utcnow()
         with transaction(self._factory) as session:
@@ -346,9 +378,7 @@ class JobQueue:
             raise NotFoundError(f"job {job_id} does not exist")
         return Job.from_row(row)
 
-    def _find_live(
-        self, session: Session, kind: str, key: str, value: Any, statuses: Sequence[str]
-    ) -> JobRow | None:
+    def _find_live(self, session: Session, kind: str, key: str, value: Any, statuses: Sequence[str]) -> JobRow | None:
         return session.scalars(
             select(JobRow)
             .where(JobRow.kind == kind, JobRow.status.in_(list(statuses)), _payload_equals(key, value))

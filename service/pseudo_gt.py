@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -20,7 +21,7 @@ from pydantic import BaseModel
 
 from replay.db import make_engine, session_factory
 from replay.errors import BlobError, ReplayError
-from service.errors import ConflictError, NoModelError
+from service.errors import ConflictError, NoModelError, NotFoundError
 from service.registry import ModelRegistry
 from service.settings import Settings
 from worldmodel.errors import WorldModelError
@@ -89,8 +90,14 @@ def open_buffer(settings: Settings) -> ReplayBuffer:
     )
 
 
-def open_registry(settings: Settings) -> ModelRegistry:
-    return ModelRegistry(session_factory(make_engine(settings.resolved_database_url)))
+@contextmanager
+def open_registry(settings: Settings) -> Iterator[ModelRegistry]:
+    """The model registry of the settings' database, its engine disposed afterwards."""
+    engine = make_engine(settings.resolved_database_url)
+    try:
+        yield ModelRegistry(session_factory(engine))
+    finally:
+        engine.dispose()
 
 
 def _configure_threads(settings: Settings) -> None:
@@ -98,65 +105,159 @@ def _configure_threads(settings: Settings) -> None:
         torch.set_num_threads(settings.worldmodel.num_threads)
 
 
-def train_stage1(settings: Settings, steps: int | None, resume: bool) -> dict[str, Any]:
-    """Train stage 1 on the buffer's training split; register and promote the new version.
+# What ``on_progress`` receives: one JSON-able dict, ready for ``JobQueue.heartbeat(progress=...)``.
+ProgressFn = Callable[[dict[str, Any]], None]
+PROGRESS_EVERY_S = 1.0  # a job heartbeat per optimiser step would hammer the database
+
+
+class _Throttled:
+    """Passes progress on at most once per ``PROGRESS_EVERY_S``, and always at the end of a phase."""
+
+    def __init__(self, sink: ProgressFn | None) -> None:
+        self.sink = sink
+        self.last = float("-inf")
+
+    def __call__(self, update: dict[str, Any], final: bool) -> None:
+        now = time.monotonic()
+        if self.sink is not None and (final or now - self.last >= PROGRESS_EVERY_S):
+            self.last = now
+            self.sink(update)
+
+
+@contextmanager
+def _buffer_for(settings: Settings, buffer: ReplayBuffer | None) -> Iterator[ReplayBuffer]:
+    """The caller's buffer as is, or one opened from the settings and closed afterwards."""
+    if buffer is not None:
+        yield buffer
+        return
+    opened = open_buffer(settings)
+    try:
+        yield opened
+    finally:
+        close = getattr(opened, "close", None)
+        if callable(close):
+            close()
+
+
+def resolve_checkpoint(settings: Settings, ref: str | Path) -> Path:
+    """A stage-1 checkpoint folder from a folder path, a registered version or a version under the root."""
+    path = Path(ref)
+    if path.is_dir():
+        return path
+    name = str(ref)
+    try:
+        with open_registry(settings) as registry:
+            return Path(registry.get(name, kind=KIND).path)
+    except NotFoundError:
+        pass
+    folder = stage1_root(settings) / name
+    if folder.is_dir():
+        return folder
+    raise NotFoundError(f"no pseudo-gt model {name!r}: neither a checkpoint folder nor a known version")
+
+
+def train_stage1(
+    settings: Settings,
+    *,
+    steps: int | None = None,
+    resume: bool = False,
+    init_from: str | Path | None = None,
+    buffer: ReplayBuffer | None = None,
+    on_progress: ProgressFn | None = None,
+) -> dict[str, Any]:
+    """Train stage 1 on the buffer's (x_past, x_full) training pairs; register and promote the new version.
 
     ``steps`` is the number of optimiser steps for each of the two models (structure, then texture); None takes
-    the stage-1 defaults. ``resume`` continues the newest stage-1 checkpoint. Returns a JSON-able summary.
+    ``settings.pseudo_gt``'s. ``resume`` continues the newest stage-1 checkpoint (optimiser state included);
+    otherwise ``init_from`` (a registered version or a checkpoint folder) seeds the weights. ``buffer`` defaults
+    to the settings' buffer. ``on_progress`` gets ``{"stage", "phase", "step", "steps", "losses"}`` dicts.
+    Returns a JSON-able summary with at least ``version``, ``path`` and ``losses``.
     """
     _configure_threads(settings)
-    buffer = open_buffer(settings)
-    source = BufferPairSource(buffer, seed=settings.worldmodel.seed)
-    # The grid comes from the data, not the settings: the buffer may hold samples of an earlier grid setting.
-    grid_size = int(source.next_batch(1).x_full.shape[-1])
-    config = Stage1Config.for_grid(grid_size, seed=settings.worldmodel.seed)
-    root = stage1_root(settings)
-    result = train_stage1_models(
-        source,
-        config,
-        root,
-        resume=resume,
-        structure_steps=steps,
-        texture_steps=steps,
-        device=settings.worldmodel.device,
-    )
-    metrics = {
-        "structure_loss": result.structure_loss,
+    progress = _Throttled(on_progress)
+
+    def report(phase: str, step: int, total: int, losses: dict[str, float]) -> None:
+        update = {"stage": KIND, "phase": phase, "step": step, "steps": total, "losses": _finite(losses)}
+        progress(update, final=step == total)
+
+    with _buffer_for(settings, buffer) as source_buffer:  # opening it first also migrates the database
+        init_path = resolve_checkpoint(settings, init_from) if init_from is not None else None
+        source = BufferPairSource(source_buffer, seed=settings.worldmodel.seed)
+        # The grid comes from the data, not the settings: the buffer may hold samples of an earlier grid setting.
+        grid_size = int(source.next_batch(1).x_full.shape[-1])
+        pg = settings.pseudo_gt
+        config = Stage1Config.for_grid(
+            grid_size,
+            seed=settings.worldmodel.seed,
+            structure_steps=pg.structure_steps if steps is None else steps,
+            texture_steps=pg.texture_steps if steps is None else steps,
+            structure_batch=pg.structure_batch,
+            texture_batch=pg.texture_batch,
+        )
+        result = train_stage1_models(
+            source,
+            config,
+            stage1_root(settings),
+            resume=resume,
+            init_from=init_path,
+            device=settings.worldmodel.device,
+            on_progress=report,
+        )
+    losses = {
+        "structure": result.structure_loss,
         "texture_mse": result.texture_mse,
+        "adversarial": _tail(result.losses.get("adversarial", [])),
+        "discriminator": _tail(result.losses.get("discriminator", [])),
+    }
+    metrics = {
+        **{f"{k}_loss": v for k, v in losses.items()},
         "structure_steps": result.structure_steps,
         "texture_steps": result.texture_steps,
         "seconds": round(result.seconds, 3),
     }
-    registry = open_registry(settings)
-    try:
-        registry.register(KIND, result.version, result.path, f"stage1-{grid_size}", metrics, parent=result.parent)
-    except ConflictError:
-        log.info("stage-1 version %s was already registered (identical weights)", result.version)
-    registry.promote(result.version, kind=KIND)
+    with open_registry(settings) as registry:
+        preset = f"stage1-{grid_size}"
+        try:
+            registry.register(KIND, result.version, result.path, preset, metrics, parent=result.parent)
+        except ConflictError:
+            log.info("stage-1 version %s was already registered (identical weights)", result.version)
+        # A newer stage 1 has seen more data; no evaluation gate applies to it, so it is promoted at once.
+        registry.promote(result.version, kind=KIND)
     return {
-        "stage": "pseudo-gt",
+        "stage": KIND,
         "version": result.version,
         "parent": result.parent,
         "path": str(result.path),
         "grid_size": grid_size,
         "skipped_steps": result.skipped_steps,
+        "losses": losses,
         **metrics,
     }
 
 
-def current_pseudo_gt(settings: Settings, device: str | None = None) -> PseudoGroundTruth:
-    """The promoted stage-1 model (falling back to the newest checkpoint); ``NoModelError`` when none exists."""
+def _finite(losses: dict[str, float]) -> dict[str, float | None]:
+    return {k: (float(v) if np.isfinite(v) else None) for k, v in losses.items()}
+
+
+def _tail(values: list[float]) -> float | None:
+    if not values:
+        return None
+    return float(np.mean(values[-max(1, len(values) // 10) :]))
+
+
+def current_pseudo_gt(settings: Settings, version: str | None = None, device: str | None = None) -> PseudoGroundTruth:
+    """The named (or else the promoted, or else the newest) stage-1 model; ``NoModelError`` when none exists."""
     device = device or settings.worldmodel.device
-    promoted = open_registry(settings).current(KIND)
+    if version is not None:
+        return PseudoGroundTruth.load(resolve_checkpoint(settings, version), device=device)
+    with open_registry(settings) as registry:
+        promoted = registry.current(KIND)
     if promoted is not None:
         return PseudoGroundTruth.load(Path(promoted.path), device=device)
     folder = latest_checkpoint(stage1_root(settings))
     if folder is None:
         raise NoModelError("no pseudo-ground-truth model yet: run `pwm train --stage pseudo-gt` first")
     return PseudoGroundTruth.load(folder, device=device)
-
-
-ProgressFn = Callable[[int, int], None]  # (done, total)
 
 
 def regenerate_buffer(
@@ -175,14 +276,15 @@ def regenerate_buffer(
     if mode not in ("stale", "all"):
         raise ValueError(f"unknown regeneration mode {mode!r}; use 'stale' or 'all'")
     start = time.perf_counter()
+    progress = _Throttled(on_progress)
     ids = list(buffer.stale_ids(model.version)) if mode == "stale" else list(buffer.ids())
     skipped: list[SkippedSample] = []
     processed = 0
     for offset in range(0, len(ids), batch_size):
         chunk = ids[offset : offset + batch_size]
         processed += _regenerate_chunk(buffer, model, chunk, skipped)
-        if on_progress is not None:
-            on_progress(min(offset + batch_size, len(ids)), len(ids))
+        done = min(offset + batch_size, len(ids))
+        progress({"stage": KIND, "phase": "regenerate", "done": done, "total": len(ids)}, final=done == len(ids))
     seconds = time.perf_counter() - start
     for item in skipped:
         log.warning("x_star not regenerated for sample %d: %s", item.id, item.reason)
@@ -240,10 +342,21 @@ def _reason(exc: BaseException) -> str:
 
 
 def regenerate(
-    settings: Settings, mode: RegenerationMode = "stale", on_progress: ProgressFn | None = None
-) -> RegenerationReport:
-    """Regenerate x_star in the settings' buffer with the current stage-1 model."""
+    settings: Settings,
+    *,
+    mode: RegenerationMode = "stale",
+    version: str | None = None,
+    buffer: ReplayBuffer | None = None,
+    on_progress: ProgressFn | None = None,
+) -> dict[str, Any]:
+    """Regenerate x_star in the buffer with stage-1 ``version`` (default: the promoted one); a JSON-able report.
+
+    Entries with a missing or corrupt blob are listed under ``skipped`` and stay stale; they are not fatal.
+    """
     _configure_threads(settings)
-    buffer = open_buffer(settings)
-    model = current_pseudo_gt(settings)
-    return regenerate_buffer(buffer, model, mode, on_progress=on_progress)
+    with _buffer_for(settings, buffer) as target:  # opening it first also migrates the database
+        model = current_pseudo_gt(settings, version)
+        report = regenerate_buffer(
+            target, model, mode, batch_size=settings.pseudo_gt.regenerate_batch, on_progress=on_progress
+        )
+    return report.model_dump(mode="json")

@@ -222,6 +222,17 @@ class SamplingService:
         self._loader_pool: ThreadPoolExecutor | None = None
         self._refresh_lock: asyncio.Lock | None = None
 
+    def observe(
+        self, on_batch: BatchObserver | None = None, on_swap: Callable[[ModelVersion], None] | None = None
+    ) -> None:
+        """Attach observers (the API's metrics) to a service built elsewhere."""
+        if on_batch is not None:
+            self._on_batch = on_batch
+        if on_swap is not None:
+            self._on_swap = on_swap
+            if self._loaded is not None:
+                on_swap(self._loaded.version)
+
     # -- lifecycle ------------------------------------------------------------------------------------------
 
     async def start(self, watch: bool = True) -> None:
@@ -373,6 +384,9 @@ class SamplingService:
         loaded = self._loaded
         if loaded is None:
             raise NoModelError("no world model is loaded yet: train one (pwm train) or promote a version")
+        model_cap = getattr(loaded.model, "max_samples", None)
+        if model_cap is not None and n > int(model_cap):
+            raise InvalidRequestError(f"n must be at most {model_cap} for the served model {self.model_version}")
         size = int(loaded.model.grid_size)
         if state.shape != (N_CHANNELS, size, size):
             raise InvalidStateError(f"state is {state.shape[1:]} cells; the served model's grid is {size}x{size}")
@@ -420,9 +434,7 @@ class SamplingService:
                 continue
             started = time.perf_counter()
             try:
-                outputs = await loop.run_in_executor(
-                    self._sampler, _forward, loaded.model, [p.request for p in batch]
-                )
+                outputs = await loop.run_in_executor(self._sampler, _forward, loaded.model, [p.request for p in batch])
             except Exception as exc:
                 for p in batch:
                     if not p.future.done():
@@ -465,7 +477,14 @@ def _forward(model: ServableModel, requests: Sequence[SampleRequest]) -> list[ND
     """One pass for several requests: the model's merged sampler when it has one, else one call each."""
     sample_many: Any = getattr(model, "sample_many", None)
     if sample_many is not None and len(requests) > 1:
-        return list(sample_many(requests))
+        outputs = sample_many(
+            [r.state for r in requests],
+            [r.n for r in requests],
+            temperatures=[r.temperature for r in requests],
+            seeds=[r.seed for r in requests],
+            keep_observed=[r.keep_observed for r in requests],
+        )
+        return [np.asarray(o) for o in outputs]
     return [
         np.asarray(model.sample(r.state, r.n, temperature=r.temperature, seed=r.seed, keep_observed=r.keep_observed))
         for r in requests

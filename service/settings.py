@@ -72,6 +72,16 @@ class WorldModelSettings(BaseModel):
     num_threads: int | None = Field(None, gt=0, description="torch CPU threads; None = torch default")
 
 
+class PseudoGtSettings(BaseModel):
+    """Stage-1 (pseudo ground truth) training and regeneration."""
+
+    structure_steps: int = Field(400, ge=0, description="structure-model optimiser steps per training run")
+    texture_steps: int = Field(300, ge=0, description="texture-GAN optimiser steps per training run")
+    structure_batch: int = Field(32, gt=0)
+    texture_batch: int = Field(16, gt=0)
+    regenerate_batch: int = Field(16, gt=0, description="x_full states filled per forward pass")
+
+
 class ApiSettings(BaseModel):
     """The HTTP front door."""
 
@@ -95,8 +105,16 @@ class SchedulerSettings(BaseModel):
     steps_per_round: int = Field(200, gt=0)
     promotion_margin: float = Field(0.01, ge=0, description="allowed IoU drop before a candidate is rejected")
     lease_s: float = Field(60.0, gt=0, description="job lease; a silent worker loses its job after this")
-    heartbeat_s: float = Field(10.0, gt=0)
-    poll_s: float = Field(2.0, gt=0)
+    heartbeat_s: float = Field(10.0, gt=0, description="how often a worker renews its lease and reports progress")
+    poll_s: float = Field(2.0, gt=0, description="how often an idle worker looks for jobs and runs the policy")
+    stage1_steps_per_round: int = Field(100, gt=0, description="stage-1 (pseudo-GT) fine-tune steps per round")
+    checkpoint_every: int = Field(50, gt=0, description="training steps between resumable checkpoints")
+    eval_samples: int = Field(8, gt=0, le=64, description="N sampled worlds per validation state")
+    eval_max_states: int = Field(64, gt=0, description="validation states scored per evaluation (fixed, by id)")
+    bootstrap_logs: int = Field(3, ge=0, description="simulated logs `pwm run` creates on an empty buffer")
+    bootstrap_duration_s: float = Field(40.0, gt=0, description="length of each bootstrap log in seconds")
+    bootstrap_steps: int = Field(400, gt=0, description="HVAE steps of the first round (no parent model)")
+    enabled: bool = Field(True, description="run the continual-learning policy in workers")
 
 
 # The config file named on the command line; outranks PWM_CONFIG, ranks below environment variables.
@@ -133,6 +151,7 @@ class Settings(BaseSettings):
     perception: PerceptionSettings = Field(default_factory=PerceptionSettings)
     replay: ReplaySettings = Field(default_factory=ReplaySettings)
     worldmodel: WorldModelSettings = Field(default_factory=WorldModelSettings)
+    pseudo_gt: PseudoGtSettings = Field(default_factory=PseudoGtSettings)
     api: ApiSettings = Field(default_factory=ApiSettings)
     scheduler: SchedulerSettings = Field(default_factory=SchedulerSettings)
 

@@ -130,7 +130,8 @@ PRESETS: dict[str, ModelConfig] = {
         decoder="1x1,4m1,4x1,16m4,16x1,64m16",
         widths="64:8,16:16,4:16,1:16",
         zdim=4,
-        no_bias_above=16,
+        # A learned 64² start state lets this weak a model still memorise one sample (the overfit test).
+        no_bias_above=64,
         max_samples=16,
         sample_chunk=8,
     ),

@@ -141,6 +141,9 @@ def _to_tensors(
     for name, arr in (("x_past", x_past), ("x_target", x_target)):
         if arr.ndim != 4 or arr.shape[0] != expected or arr.shape[2:] != (grid, grid) or arr.shape[1] < 2:
             raise InvalidRequestError(f"batch {name} has shape {arr.shape}; expected ({expected}, C, {grid}, {grid})")
+        if not np.isfinite(arr).all():
+            # One NaN input would poison the weights (and, under DDP, every rank's): refuse the batch instead.
+            raise InvalidRequestError(f"batch {name} holds NaN or infinite values")
     if x_past.shape[1] < 3:
         raise InvalidRequestError("batch x_past needs road, intensity and observed channels")
     if len(batch.ids) != expected:

@@ -141,6 +141,23 @@ class Stage1Trainer:
         # A resumed run must not replay the first run's augmentation and noise sequence.
         self.rng.manual_seed(self.config.train.seed + 1_000_003 * (self.steps["structure"] + self.steps["texture"]))
 
+    def initialise_from(self, ckpt: Stage1Checkpoint) -> None:
+        """Start a new run from another checkpoint's weights (fine-tuning): fresh optimisers and step counts.
+
+        Unlike :meth:`restore`, the optimiser moments are not carried over: the data and the schedule of the
+        new run differ, and stale Adam moments would steer its first steps. The source becomes the parent.
+        """
+        if ckpt.config.structure != self.config.structure or ckpt.config.texture != self.config.texture:
+            raise CheckpointError("cannot initialise: the checkpoint's architecture differs from the requested one")
+        try:
+            self.structure.load_state_dict(ckpt.structure)
+            self.generator.load_state_dict(ckpt.texture)
+            if ckpt.discriminator:
+                self.discriminator.load_state_dict(ckpt.discriminator)
+        except (RuntimeError, KeyError, ValueError) as exc:
+            raise CheckpointError(f"cannot initialise from checkpoint: {exc}") from exc
+        self.parent = ckpt.state.get("version")
+
     def pseudo_ground_truth(self) -> PseudoGroundTruth:
         """The current weights as a serving facade (copies, so training can go on)."""
         ckpt = self.checkpoint()
@@ -234,6 +251,7 @@ def train_stage1(
     config: Stage1Config,
     out_root: Path,
     resume: bool = False,
+    init_from: Path | None = None,
     structure_steps: int | None = None,
     texture_steps: int | None = None,
     device: str = "cpu",
@@ -241,16 +259,19 @@ def train_stage1(
 ) -> Stage1Result:
     """Train structure then texture and write a checkpoint under ``out_root/<version>`` (marked LATEST).
 
-    With ``resume`` the newest checkpoint under ``out_root`` (if any) is continued; the new version records it
-    as its parent. Step counts default to the config's.
+    With ``resume`` the newest checkpoint under ``out_root`` (if any) is continued, optimiser state included.
+    Otherwise ``init_from`` (a checkpoint folder) seeds the weights of a fresh run. Either way the new version
+    records the checkpoint it started from as its parent. Step counts default to the config's.
     """
     start = time.perf_counter()
     trainer = Stage1Trainer(config, device=device)
-    if resume:
-        previous = latest_checkpoint(out_root)
-        if previous is not None:
-            trainer.restore(load_checkpoint(previous, training_state=True))
-            log.info("resuming stage 1 from %s", previous.name)
+    previous = latest_checkpoint(out_root) if resume else None
+    if previous is not None:
+        trainer.restore(load_checkpoint(previous, training_state=True))
+        log.info("resuming stage 1 from %s", previous.name)
+    elif init_from is not None:
+        trainer.initialise_from(load_checkpoint(Path(init_from), training_state=True))
+        log.info("stage 1 initialised from %s", Path(init_from).name)
     n_structure = config.train.structure_steps if structure_steps is None else structure_steps
     n_texture = config.train.texture_steps if texture_steps is None else texture_steps
     if n_structure < 0 or n_texture < 0:

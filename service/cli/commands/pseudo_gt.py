@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from service.cli.output import Subparsers, emit, progress_bar
 from service.settings import Settings
@@ -28,6 +29,13 @@ def register(sub: Subparsers) -> None:
     which = regen.add_mutually_exclusive_group()
     which.add_argument("--stale", dest="mode", action="store_const", const="stale", help="only stale entries")
     which.add_argument("--all", dest="mode", action="store_const", const="all", help="every entry")
+    regen.add_argument(
+        "--model-version",
+        dest="model_version",
+        metavar="VERSION",
+        default=None,
+        help="stage-1 version (or checkpoint folder) to use instead of the promoted one",
+    )
     regen.add_argument("--json", action="store_true", help="print the report as one JSON object")
     regen.set_defaults(handler=run, mode="stale")
 
@@ -37,22 +45,23 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
     bar = progress_bar(None, "x_star", unit="sample")
 
-    def on_progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.n = done
+    def on_progress(update: dict[str, Any]) -> None:
+        bar.total = update["total"]
+        bar.n = update["done"]
         bar.refresh()
 
     try:
-        report = regenerate(settings, args.mode, on_progress=on_progress)
+        report = regenerate(settings, mode=args.mode, version=args.model_version, on_progress=on_progress)
     finally:
         bar.close()
+    skipped = report["skipped"]
     line = (
-        f"x_star {report.mode}: {report.processed}/{report.candidates} written, {len(report.skipped)} skipped, "
-        f"version {report.version}, {report.samples_per_s:.1f} samples/s"
+        f"x_star {report['mode']}: {report['processed']}/{report['candidates']} written, {len(skipped)} skipped, "
+        f"version {report['version']}, {report['samples_per_s']:.1f} samples/s"
     )
-    for item in report.skipped[:10]:
-        line += f"\n  skipped sample {item.id}: {item.reason}"
-    if len(report.skipped) > 10:
-        line += f"\n  ... and {len(report.skipped) - 10} more"
+    for item in skipped[:10]:
+        line += f"\n  skipped sample {item['id']}: {item['reason']}"
+    if len(skipped) > 10:
+        line += f"\n  ... and {len(skipped) - 10} more"
     emit(report, args.json, line)
     return 0

@@ -126,3 +126,18 @@ def test_resuming_with_another_architecture_is_refused(tmp_path: Path, source: T
     )
     with pytest.raises(CheckpointError, match="architecture"):
         train_stage1(source, wider, tmp_path, resume=True)
+
+
+def test_init_from_starts_a_fresh_run_from_another_checkpoints_weights(tmp_path: Path, source: ToySource) -> None:
+    first = train_stage1(source, TINY, tmp_path / "a")
+    seeded = Stage1Trainer(TINY)
+    seeded.initialise_from(load_checkpoint(first.path, training_state=True))
+    stored = load_checkpoint(first.path).structure
+    assert all(torch.equal(value, stored[name]) for name, value in seeded.structure.state_dict().items())
+    assert seeded.opt_structure.state_dict()["state"] == {}  # fresh optimiser moments
+
+    second = train_stage1(source, TINY, tmp_path / "b", init_from=first.path, structure_steps=1, texture_steps=1)
+    assert second.parent == first.version and second.version != first.version
+    assert load_checkpoint(second.path).state["steps"] == {"structure": 1, "texture": 1}
+    with pytest.raises(CheckpointError, match="no stage-1 checkpoint"):
+        train_stage1(source, TINY, tmp_path / "c", init_from=tmp_path / "missing")

@@ -1,0 +1,106 @@
+"""Drive-log uploads and their ingestion status. The body streams straight into the upload store."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Query, Request
+from fastapi.responses import JSONResponse
+from python_multipart.multipart import parse_options_header
+
+from api.deps import ApiKeyDep, ServicesDep
+from api.multipart import MultipartFile, RawBody
+from api.problems import ApiProblem, problem_responses
+from api.schemas import LogList, LogOut, UploadAccepted
+
+router = APIRouter(tags=["logs"])
+
+_RAW_TYPES = ("application/octet-stream", "application/x-mcap", "application/mcap", "")
+
+
+@router.post(
+    "/v1/logs",
+    status_code=202,
+    summary="Upload an MCAP drive log for ingestion",
+    description=(
+        "The raw body (`application/octet-stream` or `application/x-mcap`; name in `Content-Disposition` or "
+        "`X-Filename`) or a `multipart/form-data` part named `file`. Streamed to disk under a size cap (413 "
+        "above it), checked to be a complete MCAP within the decompression limits (415 for other content "
+        "types, 422 for bad content), stored under its sha256 and queued for ingestion. The same bytes twice "
+        "give the same log id and job id."
+    ),
+    response_model=UploadAccepted,
+    responses=problem_responses(401, 413, 415, 422, 503),
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+                "multipart/form-data": {
+                    "schema": {
+                        "type": "object",
+                        "properties": {"file": {"type": "string", "format": "binary"}},
+                        "required": ["file"],
+                    }
+                },
+            },
+        }
+    },
+    dependencies=[ApiKeyDep],
+)
+async def upload_log(request: Request, services: ServicesDep) -> JSONResponse:
+    intake = services.uploads()
+    limit = services.settings.api.max_upload_bytes
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit + 2**20:
+        raise ApiProblem(413, "upload-too-large", "Upload too large", f"upload exceeds the {limit}-byte limit")
+    media, params = parse_options_header(request.headers.get("content-type", ""))
+    media_type = media.decode("latin-1").lower()
+    if media_type == "multipart/form-data":
+        boundary = params.get(b"boundary")
+        if not boundary:
+            raise ApiProblem(422, "invalid-upload", "Invalid upload", "multipart body without a boundary")
+        part = MultipartFile(request, boundary, limit)
+        receipt = await intake.accept(part, lambda: part.filename)
+    elif media_type in _RAW_TYPES:
+        raw = RawBody(request, limit)
+        receipt = await intake.accept(raw, raw.filename)
+    else:
+        raise ApiProblem(
+            415,
+            "unsupported-media-type",
+            "Unsupported media type",
+            f"upload an MCAP log as application/octet-stream, application/x-mcap or multipart/form-data, "
+            f"not {media_type!r}",
+        )
+    body = UploadAccepted(
+        log_id=receipt.log_id,
+        job_id=receipt.job_id,
+        sha256=receipt.sha256,
+        size_bytes=receipt.size_bytes,
+        duplicate=receipt.duplicate,
+        status_url=f"/v1/logs/{receipt.log_id}",
+    )
+    return JSONResponse(body.model_dump(), status_code=202, headers={"Location": body.status_url})
+
+
+@router.get("/v1/logs", summary="Drive logs and their ingestion status", response_model=LogList)
+def list_logs(
+    services: ServicesDep,
+    limit: Annotated[int, Query(ge=1, le=1000, description="logs per page")] = 100,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1, description="logs to skip")] = 0,
+) -> LogList:
+    intake = services.uploads()
+    items = [LogOut(**dataclasses.asdict(s)) for s in intake.list(limit=limit, offset=offset)]
+    return LogList(items=items, total=intake.count())
+
+
+@router.get(
+    "/v1/logs/{log_id}",
+    summary="One drive log: status, progress, frames, samples, error",
+    response_model=LogOut,
+    responses=problem_responses(404),
+)
+def get_log(services: ServicesDep, log_id: Annotated[int, Path(ge=1, le=2**31 - 1, description="log id")]) -> LogOut:
+    return LogOut(**dataclasses.asdict(services.uploads().get(log_id)))

@@ -1,0 +1,82 @@
+"""Continual-learning state from the database (fine-tune and evaluate jobs, the registry) and a manual trigger."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+
+from api.deps import ApiKeyDep, ServicesDep
+from api.problems import problem_responses
+from api.schemas import TrainingJob, TrainingState, TrainingTriggered
+from service.jobs import Job
+from service.registry import WORLD_MODEL
+
+router = APIRouter(tags=["training"])
+
+_HISTORY = 10
+
+
+def _number(value: Any, cast: type[int] | type[float]) -> Any:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    number = cast(value)
+    return number if number >= 0 else None
+
+
+def _job_out(job: Job, last_evaluation: dict[str, Any] | None) -> TrainingJob:
+    progress, payload = job.progress, job.payload
+    losses = progress.get("losses")
+    return TrainingJob(
+        job_id=job.id,
+        status=job.status,
+        reason=str(payload["reason"]) if payload.get("reason") is not None else None,
+        round=_number(progress.get("round", payload.get("round")), int),
+        step=_number(progress.get("step"), int),
+        steps=_number(progress.get("steps", payload.get("steps")), int),
+        losses={str(k): float(v) for k, v in losses.items() if isinstance(v, int | float)}
+        if isinstance(losses, dict)
+        else {},
+        eta_s=_number(progress.get("eta_s"), float),
+        last_evaluation=last_evaluation,
+        error=job.error,
+        worker=job.worker,
+        created_at=job.created_at,
+        updated_at=job.updated_at,
+        result=job.result,
+    )
+
+
+@router.get("/v1/training", summary="Continual-learning state and recent rounds", response_model=TrainingState)
+def training_state(services: ServicesDep) -> TrainingState:
+    jobs = services.jobs
+    history = jobs.recent(kind="fine-tune", limit=_HISTORY)
+    evaluations = jobs.recent(kind="evaluate", status="done", limit=1)
+    last_evaluation = evaluations[0].result if evaluations else None
+    running = jobs.recent(kind="fine-tune", status="running", limit=1)
+    queued = jobs.recent(kind="fine-tune", status="queued", limit=1000, newest_first=False)
+    active = running[0] if running else (queued[0] if queued else None)
+    current = services.registry.current(WORLD_MODEL)
+    return TrainingState(
+        state="running" if running else ("queued" if queued else "idle"),
+        current_model=current.version if current is not None else None,
+        active=_job_out(active, last_evaluation) if active is not None else None,
+        history=[_job_out(job, last_evaluation) for job in history],
+        queued=len(queued),
+    )
+
+
+@router.post(
+    "/v1/training/trigger",
+    status_code=202,
+    summary="Queue a fine-tune round now (at most one waits at a time)",
+    response_model=TrainingTriggered,
+    responses={200: {"description": "a round was already waiting: that one"}, **problem_responses(401)},
+    dependencies=[ApiKeyDep],
+)
+async def trigger_training(services: ServicesDep) -> JSONResponse:
+    job, created = await asyncio.to_thread(services.jobs.enqueue_unless_pending, "fine-tune", {"reason": "manual"})
+    body = TrainingTriggered(job_id=job.id, status=job.status)
+    return JSONResponse(body.model_dump(), status_code=202 if created else 200)

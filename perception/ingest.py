@@ -1,0 +1,328 @@
+"""A drive log into BEV samples: read, clean, label, localise, accumulate by path distance, crop per sample.
+
+``ingest_log(path, config)`` returns an ``IngestRun``: an iterator of ``BevSample`` whose ``report``
+(``IngestReport``) fills in as it runs and is final once the iterator is exhausted. Steps per frame:
+
+1. drop non-finite and absurd coordinates (counted), skip frames with too few points;
+2. ego pose from the ``PoseSource`` (KISS-ICP or the log); a failure skips the frame and resets the odometry;
+3. per-point classes from the labels (``LabelMap``) or, without labels, the geometric road classifier;
+4. the frame's counts rasterised once in the world frame (``accumulate.frame_counts``);
+5. a frame becomes a sample candidate once ``past_m`` of path lies behind it and ``stride_m`` since the previous
+   candidate; it is emitted when the path has gone ``future_m`` beyond it: the sliding window sums are synced to
+   its past and full windows, cropped into its ego frame, composed into states, the ego path painted as road.
+
+Memory holds only the frames of the windows still needed (about past + future metres of path), whatever the
+log's length.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, Field
+
+from perception.accumulate import FrameCounts, WindowSum, frame_counts, world_cell_m
+from perception.bev import BevParams, compose_state, paint_path
+from perception.errors import PerceptionError
+from perception.grid import Channel, GridSpec
+from perception.ground import GroundRules, classify_geometric
+from perception.labels import LabelMap
+from perception.odometry import OdometryFailure, OdometryName, make_odometry, pose_xy_yaw
+from perception.reader import DEFAULT_MAX_CHUNK_BYTES, DEFAULT_MAX_RATIO, Frame, LogReader, open_log
+from perception.sample import BevSample, SampleMeta
+
+log = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[int, int | None], None]  # (frames read, frames expected or None)
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """Everything ingestion needs; the service builds it from ``Settings.perception`` (``from_settings``)."""
+
+    grid: GridSpec = field(default_factory=lambda: GridSpec(128, 80.0))
+    past_m: float = 80.0
+    future_m: float = 80.0
+    memory_m: float = 200.0  # the past window never reaches further back than this
+    stride_m: float = 1.0
+    min_observed_fraction: float = 0.01
+    odometry: OdometryName = "kiss-icp"
+    max_range_m: float = 100.0
+    min_range_m: float = 2.0  # also removes ego-vehicle returns from the BEV
+    voxel_size_m: float | None = None
+    deskew: bool = False
+    icp_threads: int = 0  # 0 = KISS-ICP's automatic choice
+    label_map: LabelMap = field(default_factory=LabelMap)
+    ground_rules: GroundRules = field(default_factory=GroundRules)
+    bev: BevParams = field(default_factory=BevParams)
+    topic: str | None = None
+    max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
+    max_ratio: float = DEFAULT_MAX_RATIO
+    min_points: int = 50  # frames with fewer usable points are skipped
+    max_abs_coord_m: float = 1000.0  # sensor-frame coordinates beyond this are absurd
+    skip_sample_frames: frozenset[int] = frozenset()  # present frames already stored: not rasterised again
+    log_name: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (self.past_m > 0 and self.future_m > 0 and self.memory_m > 0 and self.stride_m > 0):
+            raise ValueError("past_m, future_m, memory_m and stride_m must be positive")
+
+    def with_skips(self, frames: frozenset[int]) -> IngestConfig:
+        return replace(self, skip_sample_frames=frames)
+
+
+class IngestReport(BaseModel):
+    """What an ingestion did. ``status`` is ``partial`` when the log was truncated or broke off mid-way."""
+
+    log_name: str
+    topic: str | None = None
+    frames_read: int = 0
+    frames_used: int = 0
+    frames_skipped: dict[str, int] = Field(default_factory=dict)
+    points_dropped: dict[str, int] = Field(default_factory=dict)
+    samples: int = 0
+    samples_existing: int = 0  # candidates skipped because their frame was already stored
+    samples_dropped_sparse: int = 0  # under min_observed_fraction observed in x_past
+    path_length_m: float = 0.0
+    gt_path_length_m: float | None = None
+    odometry: OdometryName = "kiss-icp"
+    odometry_resets: int = 0
+    labels: Literal["labels", "geometric"] = "geometric"
+    seconds: float = 0.0
+    frames_per_s: float = 0.0
+    status: Literal["ok", "partial"] = "ok"
+    error: str | None = None
+
+    def skip(self, reason: str, n: int = 1) -> None:
+        self.frames_skipped[reason] = self.frames_skipped.get(reason, 0) + n
+
+    def drop_points(self, reason: str, n: int) -> None:
+        if n:
+            self.points_dropped[reason] = self.points_dropped.get(reason, 0) + n
+
+
+@dataclass
+class _Kept:
+    """One localised frame kept while some window may still need it."""
+
+    index: int
+    timestamp_ns: int
+    pose: NDArray[np.float64]
+    s: float  # path distance from the first frame (m)
+    counts: FrameCounts
+
+
+def ingest_log(path: str | Path, config: IngestConfig = IngestConfig(), on_progress: ProgressCallback | None = None
+               ) -> IngestRun:
+    """Open ``path`` (raising the reader's typed errors at once) and return the sample iterator."""
+    return IngestRun(Path(path), config, on_progress)
+
+
+class IngestRun(Iterator[BevSample]):
+    """Iterator of samples of one log; ``report`` is final once exhausted. Use as a context manager or
+    exhaust it so the file is closed."""
+
+    def __init__(self, path: Path, config: IngestConfig, on_progress: ProgressCallback | None) -> None:
+        self.config = config
+        self._on_progress = on_progress
+        self._reader: LogReader = open_log(path, config.topic, config.max_chunk_bytes, config.max_ratio)
+        self.report = IngestReport(log_name=config.log_name or path.name, topic=self._reader.topic,
+                                   odometry=config.odometry)
+        self._samples = self._run()
+
+    def __iter__(self) -> IngestRun:
+        return self
+
+    def __next__(self) -> BevSample:
+        return next(self._samples)
+
+    def __enter__(self) -> IngestRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._samples.close()
+        self._reader.close()
+
+    @property
+    def expected_frames(self) -> int | None:
+        return self._reader.expected_frames
+
+    # -- the pipeline -------------------------------------------------------------------------------------------
+    def _run(self) -> Iterator[BevSample]:
+        cfg, report = self.config, self.report
+        odometry = make_odometry(cfg.odometry, cfg.max_range_m, cfg.min_range_m, cfg.voxel_size_m, cfg.deskew,
+                                 cfg.icp_threads)
+        cell_m = world_cell_m(cfg.grid)
+        kept: dict[int, _Kept] = {}
+        order: deque[int] = deque()  # kept keys, oldest first
+        candidates: deque[int] = deque()
+        past_win, full_win = WindowSum(cell_m), WindowSum(cell_m)
+        past_span = min(cfg.past_m, cfg.memory_m)
+        s_total, last_candidate_s = 0.0, -np.inf
+        last_pose: NDArray[np.float64] | None = None
+        gt_length, last_gt, gt_complete = 0.0, None, True
+        seq = 0
+        started = time.perf_counter()
+        expected = self._reader.expected_frames
+
+        def emit(p: int) -> BevSample | None:
+            return self._sample(p, kept, order, past_win, full_win, past_span)
+
+        try:
+            for frame in self._reader:
+                report.frames_read += 1
+                if self._on_progress is not None:
+                    self._on_progress(report.frames_read, expected)
+                if frame.gt_pose is not None:
+                    if last_gt is not None:
+                        gt_length += float(np.hypot(*(frame.gt_pose[:2, 3] - last_gt[:2, 3])))
+                    last_gt = frame.gt_pose
+                else:
+                    gt_complete = False
+                cleaned = self._clean(frame)
+                if len(cleaned.points) < cfg.min_points:
+                    report.skip("too_few_points")
+                    continue
+                try:
+                    pose = odometry.pose(cleaned)
+                except OdometryFailure as exc:
+                    log.warning("%s: %s", report.log_name, exc)
+                    report.skip("odometry_failed" if cfg.odometry == "kiss-icp" else "no_pose")
+                    odometry.reset()
+                    continue
+                classes, ground = self._classify(cleaned)
+                world = cleaned.points @ pose[:3, :3].T + pose[:3, 3]
+                counts = frame_counts(world, classes, ground, cleaned.intensity, cell_m)
+                if last_pose is not None:
+                    s_total += float(np.hypot(*(pose[:2, 3] - last_pose[:2, 3])))
+                last_pose = pose
+                kept[seq] = _Kept(frame.index, frame.timestamp_ns, pose, s_total, counts)
+                order.append(seq)
+                report.frames_used += 1
+                # Candidates whose future is complete (this frame lies beyond it) are emitted now.
+                while candidates and s_total > kept[candidates[0]].s + cfg.future_m:
+                    sample = emit(candidates.popleft())
+                    if sample is not None:
+                        yield sample
+                if s_total >= past_span and s_total - last_candidate_s >= cfg.stride_m:
+                    candidates.append(seq)
+                    last_candidate_s = s_total
+                self._forget(kept, order, candidates, seq, past_span, past_win, full_win)
+                seq += 1
+        except PerceptionError as exc:
+            # A log that breaks off mid-way keeps what was read; one that yields nothing is an error.
+            if report.frames_read == 0:
+                raise
+            log.warning("%s: stopped at frame %d: %s", report.log_name, report.frames_read, exc)
+            report.status, report.error = "partial", str(exc)
+        finally:
+            self._reader.close()
+        while candidates and s_total >= kept[candidates[0]].s + cfg.future_m:
+            sample = emit(candidates.popleft())
+            if sample is not None:
+                yield sample
+        report.odometry_resets = odometry.resets
+        report.path_length_m = s_total
+        report.gt_path_length_m = gt_length if gt_complete and last_gt is not None else None
+        if self._reader.status == "partial" and report.status == "ok":
+            report.status, report.error = "partial", self._reader.error
+        report.seconds = time.perf_counter() - started
+        report.frames_per_s = report.frames_read / report.seconds if report.seconds > 0 else 0.0
+
+    def _clean(self, frame: Frame) -> Frame:
+        points = frame.points
+        finite = np.all(np.isfinite(points), axis=1)
+        sane = finite & np.all(np.abs(np.where(finite[:, None], points, 0.0)) <= self.config.max_abs_coord_m, axis=1)
+        rng = np.linalg.norm(np.where(sane[:, None], points, 0.0), axis=1)
+        keep = sane & (rng >= self.config.min_range_m) & (rng <= self.config.max_range_m)
+        self.report.drop_points("non_finite", int(np.count_nonzero(~finite)))
+        self.report.drop_points("absurd", int(np.count_nonzero(finite & ~sane)))
+        if keep.all():
+            return frame
+        intensity = frame.intensity[keep] if frame.intensity is not None else None
+        if intensity is not None and not np.all(np.isfinite(intensity)):
+            intensity = np.nan_to_num(intensity, nan=0.0, posinf=0.0, neginf=0.0)
+        return replace(
+            frame,
+            points=points[keep],
+            intensity=intensity,
+            labels=frame.labels[keep] if frame.labels is not None else None,
+            point_times=frame.point_times[keep] if frame.point_times is not None else None,
+        )
+
+    def _classify(self, frame: Frame) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+        if frame.labels is not None:
+            self.report.labels = "labels"
+            return self.config.label_map.classify(frame.labels)
+        return classify_geometric(frame.points, frame.intensity, self.config.ground_rules)
+
+    def _forget(
+        self, kept: dict[int, _Kept], order: deque[int], candidates: deque[int], newest: int, past_span: float,
+        past_win: WindowSum, full_win: WindowSum,
+    ) -> None:
+        """Drop frames no pending or future sample can reach (before the oldest candidate's past window)."""
+        anchor = kept[candidates[0]].s if candidates else kept[newest].s
+        while order and kept[order[0]].s < anchor - past_span:
+            key = order.popleft()
+            for window in (past_win, full_win):
+                if key in window.members:
+                    window.add(key, kept[key].counts, -1.0)
+            del kept[key]
+
+    def _sample(
+        self, p: int, kept: dict[int, _Kept], order: deque[int], past_win: WindowSum, full_win: WindowSum,
+        past_span: float,
+    ) -> BevSample | None:
+        cfg, report = self.config, self.report
+        present = kept[p]
+        if present.index in cfg.skip_sample_frames:
+            report.samples_existing += 1
+            return None
+        lo, hi = present.s - past_span, present.s + cfg.future_m
+        full_keys = [q for q in order if lo <= kept[q].s <= hi]
+        past_keys = [q for q in full_keys if q <= p]
+        past_win.sync(past_keys, {q: kept[q].counts for q in past_keys + list(past_win.members)})
+        full_win.sync(full_keys, {q: kept[q].counts for q in full_keys + list(full_win.members)})
+        xyyaw = pose_xy_yaw(present.pose)
+        ego_z = float(present.pose[2, 3])
+        x_past = compose_state(past_win.crop(xyyaw, ego_z, cfg.grid), cfg.bev)
+        if float(np.mean(x_past[Channel.OBSERVED] > 0.5)) < cfg.min_observed_fraction:
+            report.samples_dropped_sparse += 1
+            return None
+        x_full = compose_state(full_win.crop(xyyaw, ego_z, cfg.grid), cfg.bev)
+        trajectory = _ego_trajectory([kept[q].pose for q in full_keys], present.pose)
+        n_past = len(past_keys)
+        paint_path(x_past, trajectory[:n_past, :2].astype(np.float64), cfg.grid, cfg.bev.path_width_cells)
+        paint_path(x_full, trajectory[:, :2].astype(np.float64), cfg.grid, cfg.bev.path_width_cells)
+        report.samples += 1
+        meta = SampleMeta(
+            log_name=report.log_name,
+            frame_index=present.index,
+            timestamp_ns=present.timestamp_ns,
+            pose_xy_yaw=xyyaw,
+            labels_source=report.labels,
+            odometry=cfg.odometry,
+        )
+        extras = {"past_frames": float(n_past), "full_frames": float(len(full_keys)), "path_s_m": present.s}
+        return BevSample(x_past=x_past, x_full=x_full, trajectory=trajectory, meta=meta, extras=extras)
+
+
+def _ego_trajectory(poses: list[NDArray[np.float64]], present: NDArray[np.float64]) -> NDArray[np.float32]:
+    """(T, 3) x, y, yaw of ``poses`` in the ego frame of ``present``."""
+    inverse = np.linalg.inv(present)
+    out = np.zeros((len(poses), 3), dtype=np.float32)
+    for i, pose in enumerate(poses):
+        rel = inverse @ pose
+        out[i] = (rel[0, 3], rel[1, 3], np.arctan2(rel[1, 0], rel[0, 0]))
+    return out

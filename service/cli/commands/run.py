@@ -1,0 +1,40 @@
+"""``pwm run``: the embedded default — API, worker and continual learning in one process tree."""
+
+from __future__ import annotations
+
+import argparse
+
+from service.cli.output import Subparsers
+from service.settings import Settings
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port lies in 0..65535, got {value}")
+    return value
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "run",
+        help="run the whole service on the embedded defaults (SQLite and ./var)",
+        description=(
+            "Serves the API and runs a worker child process. On an empty buffer it first simulates a few drive "
+            "logs (settings scheduler.bootstrap_logs / bootstrap_duration_s) and queues them for ingestion; the "
+            "worker ingests them, trains stage 1 and the world model, and promotes the first model, which the "
+            "server picks up without a restart. Afterwards every uploaded log feeds the same loop."
+        ),
+    )
+    parser.add_argument("--host", default=None, help="bind address (default: settings api.host, 127.0.0.1)")
+    parser.add_argument("--port", type=_port, default=None, help="TCP port (default: settings api.port, 8000)")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    from service.embedded import run_embedded
+
+    return run_embedded(settings, host=args.host, port=args.port)

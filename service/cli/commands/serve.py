@@ -1,0 +1,59 @@
+"""``pwm serve``: the REST API under uvicorn (one worker: the sampler batches requests inside the process)."""
+
+from __future__ import annotations
+
+import argparse
+
+from service.cli.output import Subparsers
+from service.settings import Settings
+
+
+def _port(text: str) -> int:
+    port = int(text) if text.isdigit() else -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0 to 65535, got {text!r}")
+    return port
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "serve",
+        help="serve the REST API (sampling, uploads, statistics, health)",
+        description=(
+            "Run the FastAPI app under uvicorn. It loads the promoted world model, swaps in newly promoted "
+            "versions, and answers POST /v1/sample; /docs shows the API. Training and ingestion run in "
+            "`pwm worker`."
+        ),
+    )
+    parser.add_argument("--host", help="interface to bind (PWM_API__HOST, default 127.0.0.1)")
+    parser.add_argument("--port", type=_port, help="TCP port (PWM_API__PORT, default 8000; 0 picks a free one)")
+    parser.add_argument("--api-key", help="require this key on mutating calls (PWM_API__API_KEY)")
+    parser.add_argument("--access-log", action="store_true", help="log every request")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    import uvicorn
+
+    from api.app import create_app
+
+    updates: dict[str, object] = {}
+    if args.host is not None:
+        updates["host"] = args.host
+    if args.port is not None:
+        updates["port"] = args.port
+    if args.api_key is not None:
+        updates["api_key"] = args.api_key
+    if updates:
+        settings = settings.model_copy(update={"api": settings.api.model_copy(update=updates)})
+    app = create_app(settings)
+    uvicorn.run(
+        app,
+        host=settings.api.host,
+        port=settings.api.port,
+        log_level=settings.log_level.lower(),
+        access_log=args.access_log,
+        # Uvicorn's own loggers go through pwm's logging setup.
+        log_config=None,
+    )
+    return 0

@@ -1,0 +1,59 @@
+"""``pwm worker``: claim and run background jobs (ingest, pseudo-GT, fine-tune, evaluate) from the shared queue."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from service.cli.output import Subparsers, emit
+from service.jobs import JOB_KINDS
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+def _kinds(text: str) -> list[str]:
+    kinds = [k.strip() for k in text.split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in JOB_KINDS]
+    if unknown or not kinds:
+        raise argparse.ArgumentTypeError(
+            f"unknown job kind(s) {', '.join(unknown) or '(none)'}; known: {', '.join(JOB_KINDS)}"
+        )
+    return kinds
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "worker",
+        help="run background jobs from the queue and the continual-learning policy",
+        description=(
+            "Claims jobs from the database queue under a lease renewed by heartbeats, so several workers can share "
+            "one PostgreSQL queue and a killed worker's job is taken over and resumed. Between jobs it runs the "
+            "continual-learning policy (settings section 'scheduler'). Stops cleanly on SIGINT/SIGTERM."
+        ),
+    )
+    parser.add_argument("--name", help="worker name shown in the jobs table (default host:pid)")
+    parser.add_argument(
+        "--kinds",
+        type=_kinds,
+        default=list(JOB_KINDS),
+        help=f"comma-separated job kinds to take (default all: {','.join(JOB_KINDS)})",
+    )
+    parser.add_argument("--no-policy", action="store_true", help="only run queued jobs; never start training rounds")
+    parser.add_argument("--until-idle", action="store_true", help="exit once the queue is empty (batch use, tests)")
+    parser.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs")
+    parser.add_argument("--json", action="store_true", help="print a JSON summary on exit")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    from service.embedded import build_worker, stop_on_signals
+
+    worker, runtime = build_worker(settings, name=args.name, kinds=args.kinds, policy=not args.no_policy)
+    stop = stop_on_signals()
+    try:
+        done = worker.run(stop=stop, max_jobs=args.max_jobs, until_idle=args.until_idle)
+    finally:
+        runtime.close()
+    emit({"worker": worker.name, "jobs": done}, args.json, f"worker {worker.name} ran {done} job(s)")
+    return 0

@@ -1,0 +1,163 @@
+"""``pwm run``: the whole service in one process tree on the embedded defaults.
+
+The parent process serves the API under uvicorn; one child process runs the worker (ingestion, pseudo ground
+truth, fine-tuning, evaluation and the continual-learning policy), so training never competes with request
+handling for the GIL. On an empty buffer the parent first simulates a few drive logs and queues them exactly as
+uploads are queued; the worker ingests them, the policy starts the first round, and the first trained model is
+promoted and picked up by the server's registry poll. From then on uploaded logs feed the same loop.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import multiprocessing as mp
+import shutil
+import signal
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from service.runtime import Runtime, open_runtime
+from service.settings import Settings
+from service.worker import Worker
+
+log = logging.getLogger(__name__)
+
+BOOTSTRAP_STYLES = ("suburban", "grid", "rural")
+MAX_EXTRA_BOOTSTRAP_LOGS = 6  # how many more logs to simulate while no validation log has appeared
+
+
+def build_worker(
+    settings: Settings, name: str | None = None, kinds: Sequence[str] | None = None, policy: bool = True
+) -> tuple[Worker, Runtime]:
+    """A worker with every job handler and (optionally) the continual-learning policy, over a fresh runtime."""
+    from service.handlers import build_handlers
+    from service.scheduler import ContinualPolicy
+
+    runtime = open_runtime(settings)
+    tick = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler).tick if policy else None
+    worker = Worker(settings, runtime.queue, build_handlers(runtime), name=name, kinds=kinds, policy=tick)
+    return worker, runtime
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so long loops stop between jobs instead of dying mid-write."""
+    stop = threading.Event()
+
+    def _handler(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping after the current step", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+    return stop
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def queue_local_log(runtime: Runtime, path: Path, original_name: str | None = None) -> tuple[int, int, str]:
+    """Store a log from this machine like an upload (``uploads/<sha256>.mcap``), register it, queue its
+    ingestion. Returns (log id, job id, split). Idempotent: the same bytes give the same log and job."""
+    settings = runtime.settings
+    sha = _sha256(path)
+    settings.upload_dir.mkdir(parents=True, exist_ok=True)
+    stored = settings.upload_dir / f"{sha}.mcap"
+    if not stored.exists():
+        partial = stored.with_suffix(".incoming")
+        shutil.copyfile(path, partial)
+        partial.replace(stored)
+    record = runtime.buffer.register_log(sha, original_name or path.name, stored.stat().st_size, path=str(stored))
+    job = runtime.queue.enqueue(
+        "ingest", {"log_id": int(record.id), "path": str(stored), "sha256": sha}, unique_on="log_id"
+    )
+    return int(record.id), job.id, str(record.split)
+
+
+def bootstrap_logs(runtime: Runtime) -> list[int]:
+    """On a buffer without logs, simulate drive logs until there are ``bootstrap_logs`` of them and at least one
+    lands in the validation split (splits are assigned per log by hash, so that is a matter of luck), and queue
+    them for ingestion. Returns the new log ids (empty when the buffer already had logs)."""
+    from sim.log import SimConfig, simulate_log
+
+    settings, sched = runtime.settings, runtime.settings.scheduler
+    if sched.bootstrap_logs == 0 or runtime.buffer.stats().logs > 0:
+        return []
+    sim_dir = settings.data_dir / "sim"
+    sim_dir.mkdir(parents=True, exist_ok=True)
+    ids: list[int] = []
+    splits: list[str] = []
+    seed = 0
+    while len(ids) < sched.bootstrap_logs or (
+        "val" not in splits and len(ids) < sched.bootstrap_logs + MAX_EXTRA_BOOTSTRAP_LOGS
+    ):
+        style = BOOTSTRAP_STYLES[seed % len(BOOTSTRAP_STYLES)]
+        path = sim_dir / f"bootstrap-{style}-{seed}.mcap"
+        if not path.exists():
+            log.info("bootstrap: simulating a %.0f s %s drive (seed %d)", sched.bootstrap_duration_s, style, seed)
+            summary = simulate_log(path, SimConfig(seed=seed, world=style, duration_s=sched.bootstrap_duration_s))
+            log.info("bootstrap: %s", summary)
+        log_id, job_id, split = queue_local_log(runtime, path)
+        log.info("bootstrap: log %d (%s split) queued as ingest job %d", log_id, split, job_id)
+        ids.append(log_id)
+        splits.append(split)
+        seed += 1
+    if "val" not in splits:
+        log.warning("bootstrap: no simulated log fell into the validation split; rounds promote unevaluated")
+    return ids
+
+
+def _worker_process(settings_data: dict[str, Any]) -> None:
+    """Entry point of the worker child (spawned: a fresh interpreter, no inherited locks or threads)."""
+    from service.logging_setup import configure_logging
+
+    settings = Settings(**settings_data)
+    configure_logging(settings.log_level)
+    worker, runtime = build_worker(settings, name="embedded-worker")
+    stop = stop_on_signals()
+    try:
+        worker.run(stop=stop)
+    finally:
+        runtime.close()
+
+
+def run_embedded(settings: Settings, host: str | None = None, port: int | None = None) -> int:
+    """Bootstrap if the buffer is empty, start the worker child, serve the API until interrupted."""
+    import uvicorn
+
+    from api.app import create_app
+
+    settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
+    runtime = open_runtime(settings)  # migrates the database before any child touches it
+    try:
+        new = bootstrap_logs(runtime)
+        if new:
+            log.info("bootstrap: %d simulated logs queued; the first model trains once they are ingested", len(new))
+    finally:
+        runtime.close()
+
+    ctx = mp.get_context("spawn")
+    child = ctx.Process(target=_worker_process, args=(settings.model_dump(mode="json"),), name="pwm-worker")
+    child.start()
+    log.info("worker process %d started", child.pid)
+    host = host or settings.api.host
+    port = port if port is not None else settings.api.port
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="info"))
+    log.info("serving on http://%s:%d (docs at /docs); Ctrl-C stops", host, port)
+    try:
+        server.run()
+    finally:
+        if child.is_alive():
+            child.terminate()  # SIGTERM: the worker stops between steps; an interrupted job resumes next start
+            child.join(timeout=30)
+            if child.is_alive():
+                child.kill()
+                child.join()
+    return 0

@@ -1,0 +1,248 @@
+"""What each job kind does. A handler gets a :class:`service.worker.JobContext`, does its work resumably, reports
+progress (which also checks that the worker still holds the job) and returns the job's JSON result.
+
+Resumability is what makes a SIGKILL harmless: ingestion skips the frames a log already has in the buffer, training
+resumes from the newest checkpoint in the job's own run folder (keyed by the job id, which a re-claim keeps), and a
+model version is registered only after its checkpoint folder is complete, so no half-written version is ever visible.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.continual import ReplayMixSource, gate_metrics, promotion_gate, validation_ids
+from service.errors import ConflictError, NotFoundError
+from service.registry import WORLD_MODEL
+from service.runtime import Runtime
+from service.scheduler import new_sample_ids, newest_seq
+from service.worker import Handler, JobContext
+from worldmodel.metrics import EvalTable, Table3Accumulator
+
+log = logging.getLogger(__name__)
+
+EVAL_CHUNK = 16  # validation states loaded from the buffer at a time
+
+
+def _eta(step: int, steps: int, steps_per_s: float) -> float | None:
+    return round((steps - step) / steps_per_s, 1) if steps_per_s > 0 else None
+
+
+def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
+    """Ingest one stored log into the buffer (payload: ``log_id``, ``path``, optional ``topic``)."""
+    from service.ingestion import ingest_into_buffer
+
+    payload = ctx.job.payload
+    path = Path(str(payload["path"]))
+    if not path.is_file():
+        raise NotFoundError(f"log file {path} of job {ctx.job.id} is missing")
+    started = time.monotonic()
+
+    def on_progress(progress: Any) -> None:
+        values = progress.model_dump() if hasattr(progress, "model_dump") else dict(progress)
+        ctx.report(stage="ingest", elapsed_s=round(time.monotonic() - started, 1), **values)
+
+    report = ingest_into_buffer(path, rt.buffer, rt.settings, topic=payload.get("topic"), on_progress=on_progress)
+    return report.model_dump(mode="json")
+
+
+def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
+    """Round step 1: fine-tune stage 1 on the buffer, regenerate stale x_star, then queue the HVAE fine-tune."""
+    from service.pseudo_gt import regenerate, train_stage1
+
+    payload = ctx.job.payload
+    sched = rt.settings.scheduler
+    ctx.report(stage="pseudo-gt: training stage 1", round=payload.get("round"))
+
+    def on_train(progress: Any) -> None:
+        values = progress if isinstance(progress, dict) else getattr(progress, "__dict__", {})
+        ctx.report(stage="pseudo-gt: training stage 1", round=payload.get("round"), **_jsonable(values))
+
+    trained = train_stage1(
+        rt.settings, steps=sched.stage1_steps_per_round, resume=True, buffer=rt.buffer, on_progress=on_train
+    )
+
+    def on_regen(progress: Any) -> None:
+        values = progress if isinstance(progress, dict) else getattr(progress, "__dict__", {})
+        ctx.report(stage="pseudo-gt: regenerating x_star", round=payload.get("round"), **_jsonable(values))
+
+    regenerated = regenerate(rt.settings, mode="stale", buffer=rt.buffer, on_progress=on_regen)
+    follow = rt.queue.enqueue("fine-tune", _round_payload(payload), unique_on="round")
+    return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
+
+
+def _round_payload(payload: dict[str, Any]) -> dict[str, Any]:
+    return {k: payload[k] for k in ("round", "since_seq", "until_seq", "reason") if k in payload}
+
+
+def _jsonable(values: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in values.items() if isinstance(v, str | int | float | bool) or v is None}
+
+
+def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
+    """Round step 2: fine-tune the HVAE from the promoted checkpoint on the replay mix; register the candidate."""
+    from perception.augment import augment
+    from worldmodel.train import TrainConfig, train_world_model
+
+    settings, sched, wm = rt.settings, rt.settings.scheduler, rt.settings.worldmodel
+    payload = ctx.job.payload
+    round_no = int(payload.get("round", 0))
+    since = int(payload.get("since_seq", 0))
+    until = int(payload.get("until_seq") or newest_seq(rt.factory))
+    parent = rt.registry.current(WORLD_MODEL)
+    steps = sched.steps_per_round if parent is not None else sched.bootstrap_steps
+    new_ids = new_sample_ids(rt.factory, since, until)
+    source = ReplayMixSource(
+        rt.buffer,
+        new_ids,
+        new_fraction=sched.new_fraction,
+        strategy=sched.strategy,
+        seed=wm.seed + ctx.job.id,
+        augment=augment,
+    )
+    config = TrainConfig(
+        preset=parent.preset if parent is not None else wm.preset,
+        steps=steps,
+        batch_size=wm.batch_size,
+        lr=wm.lr,
+        warmup_steps=min(100, max(1, steps // 10)),
+        seed=wm.seed + round_no,
+        device=wm.device,
+        num_threads=wm.num_threads,
+        checkpoint_every=sched.checkpoint_every,
+    )
+    run_dir = settings.checkpoint_dir / WORLD_MODEL / f"round-{round_no:04d}-job-{ctx.job.id}"
+    ctx.report(stage="fine-tune", round=round_no, step=0, steps=steps, new_samples=len(new_ids))
+
+    def on_progress(p: Any) -> None:
+        ctx.report(
+            stage="fine-tune",
+            round=round_no,
+            step=p.step,
+            steps=p.steps,
+            loss=round(p.loss, 5),
+            nll=round(p.nll, 5),
+            kl_prior=round(p.kl_prior, 5),
+            kl_match=round(p.kl_match, 5),
+            steps_per_s=round(p.steps_per_s, 3),
+            eta_s=_eta(p.step, p.steps, p.steps_per_s),
+        )
+
+    result = train_world_model(
+        source,
+        config,
+        run_dir,
+        resume=True,  # a re-claimed job continues from its own last checkpoint
+        init_from=Path(parent.path) if parent is not None else None,
+        on_progress=on_progress,
+    )
+    if result.version is None or result.checkpoint is None:
+        raise RuntimeError(f"training in {run_dir} produced no checkpoint")
+    train_summary = {
+        "steps": result.step,
+        "final_loss": result.final_loss,
+        "skipped_updates": result.skipped_updates,
+        "steps_per_s": round(result.steps_per_s, 3),
+        "new_samples": len(new_ids),
+        "new_fraction": sched.new_fraction,
+        "round": round_no,
+    }
+    try:
+        rt.registry.register(
+            WORLD_MODEL,
+            result.version,
+            result.checkpoint,
+            config.preset,
+            {"train": train_summary},
+            parent=parent.version if parent is not None else None,
+        )
+    except ConflictError:
+        log.info("version %s was registered by an earlier attempt of job %d", result.version, ctx.job.id)
+    follow = rt.queue.enqueue("evaluate", {**_round_payload(payload), "version": result.version}, unique_on="version")
+    return {"version": result.version, "parent": train_summary, "next_job": follow.id, "path": str(result.checkpoint)}
+
+
+def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
+    """Round step 3: score candidate and current model on the fixed validation states; promote or reject."""
+    from worldmodel.model import WorldModel
+
+    settings, sched = rt.settings, rt.settings.scheduler
+    version = str(ctx.job.payload["version"])
+    candidate = rt.registry.get(version, WORLD_MODEL)
+    current = rt.registry.current(WORLD_MODEL)
+    val = validation_ids(rt.buffer.ids(split="val"), sched.eval_max_states)
+    n = sched.eval_samples
+    ctx.report(stage="evaluate", version=version, states=len(val))
+    if not val:
+        # No validation log yet: nothing to compare on. Keep the candidate promotable rather than block learning
+        # forever, and say so in its metrics.
+        decision_promote, reason = True, "no validation states yet; promoted unevaluated"
+        cand_gate: dict[str, Any] = {}
+        cur_gate: dict[str, Any] | None = None
+        cand_table: dict[str, Any] = {}
+    else:
+        device = settings.worldmodel.device
+        cand_model = WorldModel.load(candidate.path, device=device)
+        cand_eval = _evaluate_ids(ctx, rt, cand_model, val, n, "candidate")
+        cand_gate = gate_metrics(cand_eval, n)
+        cand_table = cand_eval.as_dict()
+        cur_gate = None
+        if current is not None and current.version != version:
+            cur_model = WorldModel.load(current.path, device=device)
+            cur_gate = gate_metrics(_evaluate_ids(ctx, rt, cur_model, val, n, "current"), n)
+        decision = promotion_gate(cand_gate, cur_gate, sched.promotion_margin * 100.0)
+        decision_promote, reason = decision.promote, decision.reason
+    evaluation = {
+        "states": len(val),
+        "n_samples": n,
+        "gate": cand_gate,
+        "current": {"version": current.version if current else None, "gate": cur_gate},
+        "table": cand_table,
+        "decision": "promote" if decision_promote else "reject",
+        "reason": reason,
+        "round": ctx.job.payload.get("round"),
+    }
+    rt.registry.update_metrics(version, {**candidate.metrics, "eval": evaluation}, WORLD_MODEL)
+    if current is not None and current.version == version:
+        outcome = "already current"
+    elif decision_promote:
+        rt.registry.promote(version, WORLD_MODEL)
+        outcome = "promoted"
+    else:
+        rt.registry.reject(version, WORLD_MODEL, reason=reason)
+        outcome = "rejected"
+    log.info("round %s: %s %s (%s)", ctx.job.payload.get("round"), version, outcome, reason)
+    return {"version": version, "outcome": outcome, "reason": reason, "gate": cand_gate, "current_gate": cur_gate}
+
+
+def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: int, which: str) -> EvalTable:
+    """Table 3 over the validation states, loaded from the buffer a chunk at a time; seeded per state, so the
+    candidate and the current model are scored on identical noise."""
+    acc = Table3Accumulator(tuple(m for m in (1, 2, 4, 8, 16, 32, 64) if m <= n))
+    for start in range(0, len(ids), EVAL_CHUNK):
+        batch = rt.buffer.get(ids[start : start + EVAL_CHUNK])
+        for i in range(len(batch.ids)):
+            past = np.asarray(batch.x_past[i], np.float32)
+            samples = model.sample(past, n, seed=start + i)
+            acc.add(np.asarray(samples), past, np.asarray(batch.x_full[i]))
+        ctx.report(stage="evaluate", which=which, done=min(start + EVAL_CHUNK, len(ids)), states=len(ids))
+    return acc.table()
+
+
+def build_handlers(rt: Runtime) -> dict[str, Handler]:
+    """The handler of every job kind, bound to one runtime."""
+
+    def bind(fn: Callable[[JobContext, Runtime], dict[str, Any]]) -> Handler:
+        return lambda ctx: fn(ctx, rt)
+
+    return {
+        "ingest": bind(handle_ingest),
+        "pseudo-gt": bind(handle_pseudo_gt),
+        "fine-tune": bind(handle_fine_tune),
+        "evaluate": bind(handle_evaluate),
+    }

@@ -1,0 +1,191 @@
+"""The background worker: claims jobs from the shared queue and runs them under a renewed lease.
+
+Several workers may share one database (PostgreSQL claims with ``FOR UPDATE SKIP LOCKED``; SQLite with a
+conditional update, see :mod:`service.jobs`). While a job runs, a heartbeat thread renews its lease and publishes
+the handler's latest progress; when the heartbeat learns that the lease was lost (the worker stalled past it and
+another worker took the job over) the handler is told to stop at its next progress report, so two workers never
+keep writing results for the same job. A worker killed outright simply stops heartbeating: its lease expires and
+the next claim resumes the job from what it committed (ingestion skips stored frames, training resumes from its
+last checkpoint).
+
+Between jobs the worker runs the continual-learning policy (:mod:`service.scheduler`), which enqueues the next
+training round when enough new data arrived.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from perception.errors import PerceptionError
+from replay.errors import ReplayError
+from service.errors import ConflictError, ServiceError
+from service.jobs import JOB_KINDS, Job, JobQueue
+from service.settings import Settings
+from worldmodel.errors import WorldModelError
+
+log = logging.getLogger(__name__)
+
+# Errors that say "this input is bad", not "this attempt was unlucky": retrying cannot help.
+PERMANENT_ERRORS: tuple[type[BaseException], ...] = (PerceptionError, WorldModelError, ReplayError, ServiceError)
+
+
+class LeaseLostError(ServiceError):
+    """The worker no longer holds the job's lease: another worker took it over, so this one must stop."""
+
+
+def default_worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass
+class JobContext:
+    """What a handler gets: the job, the settings, and a way to report progress (which also checks the lease)."""
+
+    job: Job
+    settings: Settings
+    queue: JobQueue
+    worker: str
+    _progress: dict[str, Any] = field(default_factory=dict)
+    _lost: threading.Event = field(default_factory=threading.Event)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def report(self, **progress: Any) -> None:
+        """Record progress (published by the next heartbeat); raises :class:`LeaseLostError` once the lease is gone."""
+        with self._lock:
+            self._progress.update(progress)
+        self.check()
+
+    def check(self) -> None:
+        if self._lost.is_set():
+            raise LeaseLostError(f"job {self.job.id} was taken over by another worker")
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return dict(self._progress)
+
+    @property
+    def lost(self) -> bool:
+        return self._lost.is_set()
+
+
+Handler = Callable[[JobContext], dict[str, Any]]
+
+
+class _Heartbeat(threading.Thread):
+    """Renews the lease every ``interval`` seconds and publishes progress until stopped."""
+
+    def __init__(self, ctx: JobContext, interval_s: float, lease_s: float) -> None:
+        super().__init__(name=f"heartbeat-{ctx.job.id}", daemon=True)
+        self._ctx = ctx
+        self._interval = interval_s
+        self._lease = lease_s
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop_event.wait(self._interval):
+            self.beat()
+
+    def beat(self) -> None:
+        progress = self._ctx.snapshot()
+        if progress:  # the CLI's view of long jobs: one line per heartbeat
+            shown = ", ".join(f"{k}={v}" for k, v in progress.items() if isinstance(v, str | int | float))
+            log.info("%s job %d: %s", self._ctx.job.kind, self._ctx.job.id, shown)
+        try:
+            self._ctx.queue.heartbeat(self._ctx.job.id, self._ctx.worker, progress, lease_s=self._lease)
+        except ConflictError:
+            log.warning("lost the lease on job %d; stopping it", self._ctx.job.id)
+            self._ctx._lost.set()
+            self._stop_event.set()
+        except Exception:  # a database hiccup: keep trying, the lease has slack for a missed beat
+            log.exception("heartbeat for job %d failed", self._ctx.job.id)
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+
+class Worker:
+    """Claims and runs jobs of the given kinds; between jobs runs the continual-learning policy."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        queue: JobQueue,
+        handlers: Mapping[str, Handler],
+        name: str | None = None,
+        kinds: Sequence[str] | None = None,
+        policy: Callable[[], object] | None = None,
+    ) -> None:
+        self.settings = settings
+        self.queue = queue
+        self.name = name or default_worker_name()
+        self.kinds = [k for k in (kinds or JOB_KINDS) if k in handlers]
+        self._handlers = dict(handlers)
+        self._policy = policy
+
+    def run_once(self) -> Job | None:
+        """Claim one job and run it to the end. Returns the finished (or failed) job, or None when idle."""
+        sched = self.settings.scheduler
+        job = self.queue.claim(self.name, self.kinds, lease_s=sched.lease_s)
+        if job is None:
+            return None
+        log.info("worker %s took %s job %d (attempt %d)", self.name, job.kind, job.id, job.attempts)
+        ctx = JobContext(job=job, settings=self.settings, queue=self.queue, worker=self.name)
+        beat = _Heartbeat(ctx, interval_s=sched.heartbeat_s, lease_s=sched.lease_s)
+        beat.start()
+        try:
+            result = self._handlers[job.kind](ctx)
+        except LeaseLostError:
+            log.warning("job %d abandoned: its lease passed to another worker", job.id)
+            return self.queue.get(job.id)
+        except PERMANENT_ERRORS as exc:
+            beat.stop()
+            return self._settle(ctx, error=f"{type(exc).__name__}: {exc}", retry=False)
+        except Exception as exc:
+            log.exception("job %d crashed", job.id)
+            beat.stop()
+            return self._settle(ctx, error=f"{type(exc).__name__}: {exc}", retry=True)
+        finally:
+            beat.stop()
+        try:
+            return self.queue.finish(job.id, self.name, result)
+        except ConflictError:
+            log.warning("job %d finished after its lease was lost; the other worker's result stands", job.id)
+            return self.queue.get(job.id)
+
+    def _settle(self, ctx: JobContext, error: str, retry: bool) -> Job:
+        try:
+            return self.queue.fail(ctx.job.id, self.name, error, retry=retry)
+        except ConflictError:
+            return self.queue.get(ctx.job.id)
+
+    def run(self, stop: threading.Event | None = None, max_jobs: int | None = None, until_idle: bool = False) -> int:
+        """Work until ``stop`` is set (or ``max_jobs`` ran, or the queue is idle with ``until_idle``).
+
+        Returns the number of jobs run."""
+        stop = stop or threading.Event()
+        done = 0
+        log.info("worker %s serving job kinds %s", self.name, ", ".join(self.kinds))
+        while not stop.is_set():
+            if self._policy is not None:
+                try:
+                    self._policy()
+                except Exception:  # the policy must never take the worker down
+                    log.exception("continual-learning policy failed")
+            started = time.monotonic()
+            job = self.run_once()
+            if job is not None:
+                done += 1
+                if max_jobs is not None and done >= max_jobs:
+                    break
+                continue
+            if until_idle:
+                break
+            stop.wait(max(0.0, self.settings.scheduler.poll_s - (time.monotonic() - started)))
+        return done

@@ -1,0 +1,284 @@
+"""A spinning multi-beam lidar, ray cast against a world's primitives and ground heightfield, fully vectorised.
+
+Rays are laid out as ``beams x columns`` (elevation x azimuth). Boxes and cylinders are upright extrusions, so a
+ray's horizontal projection decides where it enters and leaves their footprint once per (object, column) pair;
+every beam of that column then only needs a 1-D interval test against the object's height span. Objects are
+culled by range and by the azimuth sector they cover, so the work grows with what the sensor actually sees, not
+with the size of the world. Ellipsoids (tree crowns) get an exact 3-D quadratic per (object, column, beam).
+The ground is a heightfield: each downward ray hits it where a short fixed-point iteration on the height settles.
+
+The whole scan is taken from one pose (no rolling shutter), so scans need no deskewing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.errors import InvalidSimConfigError
+from sim.scene import Boxes, Cylinders, Ellipsoids, Scene
+from sim.surface import Surface
+
+F = NDArray[np.float64]
+
+# Vertical fields of view of the common spinning lidars (degrees): VLP-16, HDL-32E, HDL-64E.
+DEFAULT_FOV_DEG: dict[int, tuple[float, float]] = {16: (15.0, -15.0), 32: (10.67, -30.67), 64: (2.0, -24.8)}
+GROUND_ITERATIONS = 4
+
+
+@dataclass(frozen=True)
+class LidarModel:
+    """Geometry and error model of the sensor."""
+
+    beams: int = 32
+    fov_up_deg: float | None = None  # None: the usual sensor with that many beams (DEFAULT_FOV_DEG)
+    fov_down_deg: float | None = None
+    columns: int = 1800  # azimuth steps per revolution (0.2 degrees)
+    max_range_m: float = 100.0
+    min_range_m: float = 1.5  # the ego car's own body is closer than this
+    range_noise_m: float = 0.02
+    dropout: float = 0.02  # base share of rays returning nothing; far, dark targets drop more
+    intensity_noise: float = 0.03
+
+    def __post_init__(self) -> None:
+        if not 4 <= self.beams <= 128:
+            raise InvalidSimConfigError(f"beams must be 4..128, got {self.beams}")
+        if not 90 <= self.columns <= 8192:
+            raise InvalidSimConfigError(f"azimuth columns must be 90..8192, got {self.columns}")
+        if not 5.0 <= self.max_range_m <= 300.0:
+            raise InvalidSimConfigError(f"max range must be 5..300 m, got {self.max_range_m}")
+        up, down = self.fov_deg
+        if not -60.0 <= down < up <= 60.0:
+            raise InvalidSimConfigError(f"vertical field of view must satisfy -60 <= down < up <= 60, got {down}..{up}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise InvalidSimConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def fov_deg(self) -> tuple[float, float]:
+        default = DEFAULT_FOV_DEG.get(self.beams, (10.0, -30.0))
+        up = default[0] if self.fov_up_deg is None else self.fov_up_deg
+        down = default[1] if self.fov_down_deg is None else self.fov_down_deg
+        return up, down
+
+    @property
+    def elevations(self) -> F:
+        up, down = self.fov_deg
+        return np.deg2rad(np.linspace(up, down, self.beams))
+
+    @property
+    def azimuths(self) -> F:
+        return np.arange(self.columns) * (2 * np.pi / self.columns)
+
+
+@dataclass
+class Scan:
+    """One revolution: points in the sensor frame (x forward, y left, z up) with intensity and label."""
+
+    xyz: NDArray[np.float32]
+    intensity: NDArray[np.float32]
+    label: NDArray[np.uint32]
+
+
+@dataclass
+class _Hits:
+    """Best hit per ray so far (flat ray index = beam * columns + column)."""
+
+    t: F  # horizontal distance to the hit; inf where nothing
+    label: NDArray[np.int64]
+    intensity: F
+
+    def offer(self, ray: NDArray[np.intp], t: F, label: NDArray[np.int64], intensity: F) -> None:
+        np.minimum.at(self.t, ray, t)
+        won = self.t[ray] == t
+        self.label[ray[won]] = label[won]
+        self.intensity[ray[won]] = intensity[won]
+
+
+def _sector_pairs(
+    dx: F, dy: F, bound: F, yaw: float, columns: int, max_range: float
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """(object, column) pairs whose azimuth sector, seen from the sensor, may contain the object."""
+    dist = np.hypot(dx, dy)
+    near = np.flatnonzero(dist - bound < max_range)
+    if not len(near):
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    dist, bnd = dist[near], bound[near]
+    step = 2 * np.pi / columns
+    phi = np.mod(np.arctan2(dy[near], dx[near]) - yaw, 2 * np.pi)
+    half = np.where(dist > bnd, np.arcsin(np.minimum(bnd / np.maximum(dist, 1e-9), 1.0)), np.pi)
+    lo = np.floor((phi - half) / step).astype(np.intp)
+    count = np.minimum(np.ceil((phi + half) / step).astype(np.intp) - lo + 1, columns)
+    obj = np.repeat(near, count)
+    starts = np.repeat(np.cumsum(count) - count, count)
+    col = np.mod(np.repeat(lo, count) + (np.arange(len(obj)) - starts), columns)
+    return obj.astype(np.intp), col.astype(np.intp)
+
+
+def _z_interval_hit(
+    t_in: F, t_out: F, z0: F, z1: F, zs: float, tan_e: F, min_t: float
+) -> tuple[NDArray[np.intp], NDArray[np.intp], F]:
+    """For each (pair, beam): first horizontal distance inside both [t_in, t_out] and the height span.
+
+    Returns (pair index, beam index, t) of the rays that hit.
+    """
+    te = tan_e[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (z0[:, None] - zs) / te
+        b = (z1[:, None] - zs) / te
+    flat = te == 0
+    inside_flat = (z0[:, None] <= zs) & (zs <= z1[:, None])
+    lo = np.where(flat, np.where(inside_flat, -np.inf, np.inf), np.minimum(a, b))
+    hi = np.where(flat, np.where(inside_flat, np.inf, -np.inf), np.maximum(a, b))
+    start = np.maximum(np.maximum(lo, t_in[:, None]), min_t)
+    stop = np.minimum(hi, t_out[:, None])
+    pair, beam = np.nonzero(start <= stop)
+    return pair, beam, start[pair, beam]
+
+
+def _box_footprint(boxes: Boxes, obj: NDArray[np.intp], ox: float, oy: float, theta: F) -> tuple[F, F]:
+    """Horizontal entry and exit distance of each ray through its box footprint (slab method); empty: in > out."""
+    c, s = np.cos(boxes.yaw[obj]), np.sin(boxes.yaw[obj])
+    rx, ry = ox - boxes.cx[obj], oy - boxes.cy[obj]
+    dx, dy = np.cos(theta), np.sin(theta)
+    lx, ly = c * rx + s * ry, -s * rx + c * ry  # sensor in box axes
+    ux, uy = c * dx + s * dy, -s * dx + c * dy  # ray direction in box axes
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ax0, ax1 = (-boxes.hx[obj] - lx) / ux, (boxes.hx[obj] - lx) / ux
+        ay0, ay1 = (-boxes.hy[obj] - ly) / uy, (boxes.hy[obj] - ly) / uy
+    # A ray parallel to a slab is inside it for all t or for none.
+    inx = np.abs(lx) <= boxes.hx[obj]
+    iny = np.abs(ly) <= boxes.hy[obj]
+    ax_lo = np.where(ux == 0, np.where(inx, -np.inf, np.inf), np.minimum(ax0, ax1))
+    ax_hi = np.where(ux == 0, np.where(inx, np.inf, -np.inf), np.maximum(ax0, ax1))
+    ay_lo = np.where(uy == 0, np.where(iny, -np.inf, np.inf), np.minimum(ay0, ay1))
+    ay_hi = np.where(uy == 0, np.where(iny, np.inf, -np.inf), np.maximum(ay0, ay1))
+    return np.maximum(ax_lo, ay_lo), np.minimum(ax_hi, ay_hi)
+
+
+def _cylinder_footprint(cyl: Cylinders, obj: NDArray[np.intp], ox: float, oy: float, theta: F) -> tuple[F, F]:
+    rx, ry = ox - cyl.cx[obj], oy - cyl.cy[obj]
+    dx, dy = np.cos(theta), np.sin(theta)
+    b = rx * dx + ry * dy
+    c = rx * rx + ry * ry - cyl.r[obj] ** 2
+    disc = b * b - c
+    root = np.sqrt(np.maximum(disc, 0.0))
+    t_in = np.where(disc >= 0, -b - root, np.inf)
+    t_out = np.where(disc >= 0, -b + root, -np.inf)
+    return t_in, t_out
+
+
+class LidarCaster:
+    """Casts scans of one world; dynamic boxes (moving cars) are passed per scan."""
+
+    def __init__(self, model: LidarModel, surface: Surface, scene: Scene) -> None:
+        self.model = model
+        self.surface = surface
+        self.scene = scene
+        self._tan_e = np.tan(model.elevations)
+        self._az = model.azimuths
+        self._cos_e = np.cos(model.elevations)
+
+    def _cast_extruded(
+        self, hits: _Hits, prims: Boxes | Cylinders, sensor: tuple[float, float, float], yaw: float
+    ) -> None:
+        if not len(prims.cx):
+            return
+        ox, oy, oz = sensor
+        obj, col = _sector_pairs(prims.cx - ox, prims.cy - oy, prims.bound, yaw, self.model.columns, self.model.max_range_m)
+        if not len(obj):
+            return
+        theta = yaw + self._az[col]
+        if isinstance(prims, Boxes):
+            t_in, t_out = _box_footprint(prims, obj, ox, oy, theta)
+        else:
+            t_in, t_out = _cylinder_footprint(prims, obj, ox, oy, theta)
+        keep = (t_out >= np.maximum(t_in, 0.0)) & (t_in < self.model.max_range_m)
+        obj, col, t_in, t_out = obj[keep], col[keep], t_in[keep], t_out[keep]
+        pair, beam, t = _z_interval_hit(
+            t_in, t_out, prims.z0[obj], prims.z1[obj], oz, self._tan_e, self.model.min_range_m * 0.9
+        )
+        o = obj[pair]
+        hits.offer(beam * self.model.columns + col[pair], t, prims.label[o], prims.intensity[o])
+
+    def _cast_ellipsoids(self, hits: _Hits, ell: Ellipsoids, sensor: tuple[float, float, float], yaw: float) -> None:
+        if not len(ell.cx):
+            return
+        ox, oy, oz = sensor
+        obj, col = _sector_pairs(ell.cx - ox, ell.cy - oy, ell.bound, yaw, self.model.columns, self.model.max_range_m)
+        if not len(obj):
+            return
+        theta = yaw + self._az[col]
+        rx, ry, rz = ox - ell.cx[obj], oy - ell.cy[obj], oz - ell.cz[obj]
+        dx, dy = np.cos(theta), np.sin(theta)
+        k2 = (ell.r[obj] / ell.h[obj]) ** 2
+        te = self._tan_e[None, :]
+        a = 1.0 + k2[:, None] * te * te
+        b = 2.0 * ((rx * dx + ry * dy)[:, None] + (k2 * rz)[:, None] * te)
+        c = (rx * rx + ry * ry + k2 * rz * rz - ell.r[obj] ** 2)[:, None]
+        disc = b * b - 4 * a * c
+        pair, beam = np.nonzero(disc >= 0)
+        root = np.sqrt(disc[pair, beam])
+        t = (-b[pair, beam] - root) / (2 * a[pair, beam])
+        ok = t >= self.model.min_range_m * 0.9
+        pair, beam, t = pair[ok], beam[ok], t[ok]
+        o = obj[pair]
+        hits.offer(beam * self.model.columns + col[pair], t, ell.label[o], ell.intensity[o])
+
+    def _cast_ground(self, hits: _Hits, sensor: tuple[float, float, float], yaw: float) -> None:
+        down = np.flatnonzero(self._tan_e < -1e-4)
+        if not len(down):
+            return
+        ox, oy, oz = sensor
+        cols = self.model.columns
+        beam = np.repeat(down, cols)
+        col = np.tile(np.arange(cols), len(down))
+        slope = -self._tan_e[beam]
+        dx, dy = np.cos(yaw + self._az[col]), np.sin(yaw + self._az[col])
+        h = np.full(len(beam), float(self.surface.height_at(np.array([ox]), np.array([oy]))[0]))
+        t = (oz - h) / slope
+        for _ in range(GROUND_ITERATIONS):
+            h = self.surface.height_at(ox + t * dx, oy + t * dy).astype(np.float64)
+            t = np.maximum((oz - h) / slope, 0.0)
+        ray = beam * cols + col
+        ok = (t < hits.t[ray]) & (t < self.model.max_range_m) & (t >= self.model.min_range_m * 0.9)
+        ray, t, dx, dy = ray[ok], t[ok], dx[ok], dy[ok]
+        rows, cc = self.surface.cell_index(ox + t * dx, oy + t * dy)
+        hits.t[ray] = t
+        hits.label[ray] = self.surface.labels[rows, cc]
+        hits.intensity[ray] = self.surface.intensity[rows, cc]
+
+    def scan(
+        self,
+        sensor: tuple[float, float, float],
+        yaw: float,
+        rng: np.random.Generator,
+        dynamic: Boxes | None = None,
+    ) -> Scan:
+        """One revolution from ``sensor`` (world x, y, z) heading ``yaw``; points come back in the sensor frame."""
+        m = self.model
+        n_rays = m.beams * m.columns
+        hits = _Hits(np.full(n_rays, np.inf), np.zeros(n_rays, dtype=np.int64), np.zeros(n_rays))
+        self._cast_extruded(hits, self.scene.boxes, sensor, yaw)
+        if dynamic is not None:
+            self._cast_extruded(hits, dynamic, sensor, yaw)
+        self._cast_extruded(hits, self.scene.cylinders, sensor, yaw)
+        self._cast_ellipsoids(hits, self.scene.ellipsoids, sensor, yaw)
+        self._cast_ground(hits, sensor, yaw)
+
+        ray = np.flatnonzero(np.isfinite(hits.t))
+        beam, col = np.divmod(ray, m.columns)
+        slant = hits.t[ray] / self._cos_e[beam]
+        slant = slant + m.range_noise_m * rng.standard_normal(len(ray))
+        refl = hits.intensity[ray]
+        # Far and dark targets return too little light more often: dropout grows with range, falls with brightness.
+        p_drop = m.dropout + 0.3 * (slant / m.max_range_m) ** 2 * (1.0 - refl)
+        keep = (rng.random(len(ray)) >= p_drop) & (slant <= m.max_range_m) & (slant >= m.min_range_m)
+        beam, col, slant, refl = beam[keep], col[keep], slant[keep], refl[keep]
+        label = hits.label[ray[keep]]
+        el, az = m.elevations[beam], self._az[col]
+        horiz = slant * np.cos(el)
+        xyz = np.stack([horiz * np.cos(az), horiz * np.sin(az), slant * np.sin(el)], axis=1).astype(np.float32)
+        intensity = refl * (1.0 - 0.25 * slant / m.max_range_m) + m.intensity_noise * rng.standard_normal(len(refl))
+        return Scan(xyz, np.clip(intensity, 0.0, 1.0).astype(np.float32), label.astype(np.uint32))

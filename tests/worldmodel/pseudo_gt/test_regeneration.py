@@ -1,0 +1,182 @@
+"""Stage 1 through the service: training from a real replay buffer, registration, and versioned regeneration
+of x_star (idempotent, stale tracking, bad blobs skipped) on a real SQLite file and a real PostgreSQL."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from perception.sample import BevSample, SampleMeta
+from service.settings import Settings, load_settings
+from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Config, train_stage1
+from worldmodel.pseudo_gt.config import StructureConfig, TextureConfig, TrainConfig
+
+from .toy_worlds import ToySource, toy_pairs
+
+buffer_module = pytest.importorskip("replay.buffer", reason="replay.buffer is not there yet")
+ReplayBuffer = buffer_module.ReplayBuffer
+
+GRID = 64  # the smallest grid the buffer accepts
+SMALL = Stage1Config(
+    structure=StructureConfig(grid_size=GRID, base_width=4, max_width=16, code_dim=32, z_dim=8, n_modes=4),
+    texture=TextureConfig(grid_size=GRID, gen_width=4, gen_depth=2, disc_width=4, disc_depth=2, max_width=16),
+    train=TrainConfig(structure_steps=2, texture_steps=2, structure_batch=4, texture_batch=4),
+)
+N_SAMPLES = 6
+
+
+@pytest.fixture(scope="module")
+def stage1_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small stage-1 checkpoint trained on toy worlds, shared by the regeneration tests."""
+    x_past, x_full, _ = toy_pairs(8, GRID, seed=1)
+    root = tmp_path_factory.mktemp("stage1")
+    return train_stage1(ToySource(x_past, x_full), SMALL, root).path
+
+
+def _samples(n: int, seed: int) -> list[BevSample]:
+    x_past, x_full, _ = toy_pairs(n, GRID, seed=seed)
+    return [
+        BevSample(
+            x_past=x_past[i],
+            x_full=x_full[i],
+            trajectory=np.zeros((4, 3), np.float32),
+            meta=SampleMeta("toy", i, 1_000 * i, (float(i), 0.0, 0.0), "labels", "log"),
+        )
+        for i in range(n)
+    ]
+
+
+def _settings(data_dir: Path, url: str, **overrides: Any) -> Settings:
+    return load_settings(
+        None, data_dir=data_dir, database_url=url, replay={"val_fraction": 0.0}, worldmodel={"device": "cpu"}, **overrides
+    )
+
+
+def _filled_buffer(settings: Settings) -> tuple[Any, list[int]]:
+    buffer = ReplayBuffer(settings.resolved_database_url, settings.blob_dir, val_fraction=0.0, seed=0)
+    log = buffer.register_log("ab" * 32, "toy.mcap", 123)
+    ids = buffer.add(log.id, _samples(N_SAMPLES, seed=2))
+    return buffer, list(ids)
+
+
+def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_nothing(
+    data_dir: Path, db_url: str, stage1_folder: Path
+) -> None:
+    from service.pseudo_gt import regenerate
+
+    settings = _settings(data_dir, db_url)
+    buffer, ids = _filled_buffer(settings)
+    try:
+        model = PseudoGroundTruth.load(stage1_folder)
+        assert sorted(buffer.stale_ids(model.version)) == sorted(ids)
+        updates: list[dict[str, Any]] = []
+
+        first = regenerate(settings, version=str(stage1_folder), buffer=buffer, on_progress=updates.append)
+        assert first["version"] == model.version
+        assert (first["candidates"], first["processed"], first["skipped"]) == (N_SAMPLES, N_SAMPLES, [])
+        assert updates[-1] == {"stage": "pseudo-gt", "phase": "regenerate", "done": N_SAMPLES, "total": N_SAMPLES}
+        assert list(buffer.stale_ids(model.version)) == []
+
+        batch = buffer.get(ids)
+        expected = model.fill(np.asarray(batch.x_full, np.float32))
+        np.testing.assert_allclose(np.asarray(batch.x_target), expected, atol=1e-6)  # x_target is now x_star
+
+        second = regenerate(settings, version=str(stage1_folder), buffer=buffer)
+        assert (second["candidates"], second["processed"]) == (0, 0)
+
+        again = regenerate(settings, mode="all", version=str(stage1_folder), buffer=buffer)
+        assert (again["candidates"], again["processed"]) == (N_SAMPLES, N_SAMPLES)
+        np.testing.assert_array_equal(np.asarray(buffer.get(ids).x_target), np.asarray(batch.x_target))
+        assert sorted(buffer.stale_ids("another-version")) == sorted(ids)
+    finally:
+        _close(buffer)
+
+
+def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
+    data_dir: Path, sqlite_url: str, stage1_folder: Path
+) -> None:
+    from replay.blobs import BlobStore
+    from replay.db import make_engine, session_factory
+    from replay.schema import SampleRow
+    from service.pseudo_gt import regenerate
+
+    settings = _settings(data_dir, sqlite_url)
+    buffer, ids = _filled_buffer(settings)
+    try:
+        engine = make_engine(sqlite_url)
+        with session_factory(engine)() as session:
+            keys = dict(session.execute(select(SampleRow.id, SampleRow.blob_key).where(SampleRow.id.in_(ids))).all())
+        engine.dispose()
+        store = BlobStore(settings.blob_dir)
+        missing, corrupt = ids[1], ids[3]
+        store.path(keys[missing]).unlink()
+        path = store.path(keys[corrupt])
+        path.write_bytes(path.read_bytes()[:40] + b"\x00garbage")
+
+        report = regenerate(settings, version=str(stage1_folder), buffer=buffer)
+        assert report["processed"] == N_SAMPLES - 2
+        assert sorted(item["id"] for item in report["skipped"]) == sorted([missing, corrupt])
+        assert all(item["reason"] for item in report["skipped"])
+        version = PseudoGroundTruth.load(stage1_folder).version
+        assert sorted(buffer.stale_ids(version)) == sorted([missing, corrupt])  # retried next time
+    finally:
+        _close(buffer)
+
+
+def test_service_training_registers_promotes_and_fine_tunes_from_a_version(data_dir: Path, sqlite_url: str) -> None:
+    from service.pseudo_gt import open_registry, regenerate
+    from service.pseudo_gt import train_stage1 as service_train
+
+    settings = _settings(data_dir, sqlite_url, pseudo_gt={"structure_batch": 2, "texture_batch": 2})
+    buffer, ids = _filled_buffer(settings)
+    try:
+        updates: list[dict[str, Any]] = []
+        first = service_train(settings, steps=1, buffer=buffer, on_progress=updates.append)
+        assert Path(first["path"]).is_dir() and first["parent"] is None
+        assert set(first["losses"]) >= {"structure", "texture_mse"}
+        assert np.isfinite(first["losses"]["structure"])
+        assert {u["phase"] for u in updates} == {"structure", "texture"}
+        assert updates[-1]["step"] == updates[-1]["steps"] == 1
+
+        second = service_train(settings, steps=1, init_from=first["version"], buffer=buffer)
+        assert second["parent"] == first["version"] and second["version"] != first["version"]
+        with open_registry(settings) as registry:
+            promoted = registry.current("pseudo-gt")
+            assert promoted is not None and promoted.version == second["version"]
+            assert {m.version for m in registry.list("pseudo-gt")} == {first["version"], second["version"]}
+
+        report = regenerate(settings, buffer=buffer)  # the promoted version by default
+        assert report["version"] == second["version"] and report["processed"] == len(ids)
+    finally:
+        _close(buffer)
+
+
+def test_cli_regenerate_prints_one_json_report(
+    data_dir: Path, sqlite_url: str, stage1_folder: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from service.cli import main
+
+    settings = _settings(data_dir, sqlite_url)
+    buffer, ids = _filled_buffer(settings)
+    _close(buffer)
+    argv = ["--data-dir", str(data_dir), "--database-url", sqlite_url, "pseudo-gt", "regenerate"]
+    assert main([*argv, "--model-version", str(stage1_folder), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert (report["mode"], report["processed"], report["skipped"]) == ("stale", len(ids), [])
+
+    # Another data folder with no stage-1 model at all: one line and exit code 2.
+    other = data_dir / "empty"
+    other.mkdir()
+    assert main(["--data-dir", str(other), "pseudo-gt", "regenerate", "--all"]) == 2
+    assert "no pseudo-ground-truth model" in capsys.readouterr().err
+
+
+def _close(buffer: Any) -> None:
+    close = getattr(buffer, "close", None)
+    if callable(close):
+        close()

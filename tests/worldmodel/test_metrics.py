@@ -1,0 +1,88 @@
+"""Road IoU and the Table 3 layout, on hand-made maps whose IoU is known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.grid import N_CHANNELS, Channel
+from worldmodel.metrics import Table3Accumulator, evaluate_samples, road_iou
+
+
+def _state(road: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    s = np.zeros((N_CHANNELS, *road.shape), dtype=np.float32)
+    s[Channel.ROAD] = np.where(seen, road.astype(np.float32), 0.5)
+    s[Channel.OBSERVED] = seen
+    return s
+
+
+def test_road_iou_counts_only_the_region() -> None:
+    target = np.zeros((4, 4), bool)
+    target[0, :] = True  # 4 road cells
+    pred = np.zeros((4, 4), np.float32)
+    pred[0, :2] = 0.9  # 2 right
+    pred[1, 0] = 0.8  # 1 wrong
+    everywhere = np.ones((4, 4), bool)
+    assert road_iou(pred, target, everywhere) == pytest.approx(2 / 5)
+    top = np.zeros((4, 4), bool)
+    top[0] = True
+    assert road_iou(pred, target, top) == pytest.approx(2 / 4)
+    assert np.isnan(road_iou(np.zeros((4, 4)), np.zeros((4, 4), bool), everywhere))
+    assert road_iou(np.stack([pred, pred]), target, everywhere).shape == (2,)
+
+
+def test_threshold_is_strictly_above_one_half() -> None:
+    target = np.ones((2, 2), bool)
+    assert road_iou(np.full((2, 2), 0.5), target, np.ones((2, 2), bool)) == 0.0
+
+
+def _toy() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    road = np.zeros((8, 8), bool)
+    road[:, 3:5] = True
+    past_seen = np.zeros((8, 8), bool)
+    past_seen[:4] = True
+    full = _state(road, np.ones((8, 8), bool))
+    past = _state(road, past_seen)
+    # Sample 0 is perfect; sample 1 misses the unobserved half of the road.
+    good = road.astype(np.float32)
+    half = good.copy()
+    half[4:] = 0.0
+    samples = np.stack([half, good, half, half])[:, None].repeat(2, axis=1)
+    return samples, past, full
+
+
+def test_table3_mean_and_best_of_n_on_a_known_case() -> None:
+    samples, past, full = _toy()
+    table = evaluate_samples([samples], [past], [full], ns=(1, 2, 4))
+    # All regions: half = 8/16, good = 1. Unobserved: half = 0, good = 1.
+    assert table.value("mean_all", 1) == pytest.approx(50.0)
+    assert table.value("best_all", 2) == pytest.approx(100.0)
+    assert table.value("mean_all", 2) == pytest.approx(75.0)
+    assert table.value("mean_unobserved", 4) == pytest.approx(25.0)
+    assert table.value("best_unobserved", 1) == pytest.approx(0.0)
+    assert table.value("best_unobserved", 4) == pytest.approx(100.0)
+    assert table.n_states == 1
+    text = table.as_text()
+    assert "Mean (all regions)" in text and "Best (unob. only)" in text
+    assert table.as_dict()["rows"]["best_all"] == [50.0, 100.0, 100.0]
+
+
+def test_best_is_never_below_mean_and_too_few_samples_leave_a_gap() -> None:
+    rng = np.random.default_rng(0)
+    _, past, full = _toy()
+    samples = rng.random((4, 2, 8, 8)).astype(np.float32)
+    table = evaluate_samples([samples], [past], [full], ns=(1, 2, 4, 8))
+    for n in (1, 2, 4):
+        assert table.value("best_all", n) >= table.value("mean_all", n)  # type: ignore[operator]
+    assert table.value("mean_all", 8) is None
+    assert "-" in table.as_text()
+
+
+def test_deterministic_baseline_stands_for_every_n_and_truth_rows_appear() -> None:
+    samples, past, full = _toy()
+    acc = Table3Accumulator((1, 4, 32))
+    acc.add(samples[1:2], past, full, truth=full, deterministic=True)
+    table = acc.table()
+    assert table.rows["mean_all"] == [100.0, 100.0, 100.0]
+    assert table.rows["best_unobserved"] == [100.0, 100.0, 100.0]
+    assert table.rows["truth_mean_unobserved"] == [100.0, 100.0, 100.0]
