@@ -35,7 +35,8 @@ class StateSnapshot:
 def read_snapshot(jobs: JobQueue, buffer: Any | None) -> StateSnapshot:
     """Buffer size and fine-tune state as the database holds them now (blocking: call off the event loop)."""
     counts = jobs.counts().get("fine-tune", {})
-    newest = jobs.recent(kind="fine-tune", limit=1)
+    # The running round's figures; the newest round's when none runs.
+    newest = jobs.recent(kind="fine-tune", status="running", limit=1) or jobs.recent(kind="fine-tune", limit=1)
     progress = newest[0].progress if newest else {}
     stats = buffer.stats() if buffer is not None else None
     return StateSnapshot(

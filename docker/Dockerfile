@@ -8,7 +8,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PWM_DATA_DIR=/var/lib/pwm
 
-# libgomp for torch's OpenMP; curl for the HEALTHCHECK; nothing else.
+# libgomp for torch's OpenMP; curl for the HEALTHCHECK; nothing else. Not pinned: bookworm's security updates
+# replace exact versions, and a pin that no longer exists breaks the build.
+# hadolint ignore=DL3008
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libgomp1 curl \
  && rm -rf /var/lib/apt/lists/*
@@ -26,16 +28,15 @@ COPY replay ./replay
 COPY api ./api
 COPY perception ./perception
 COPY sim ./sim
-RUN pip install .
-
-# An unprivileged user owns only the data folder.
-RUN useradd --system --uid 10001 --home-dir /var/lib/pwm --create-home pwm
-USER pwm
+# An unprivileged user (numeric, so Kubernetes' runAsNonRoot can verify it) owns only the data folder.
+RUN pip install . \
+ && useradd --system --uid 10001 --home-dir /var/lib/pwm --create-home pwm
+USER 10001
 VOLUME ["/var/lib/pwm"]
 EXPOSE 8000
 
 HEALTHCHECK --interval=15s --timeout=3s --start-period=30s --retries=3 \
-  CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
+  CMD ["curl", "-fsS", "http://127.0.0.1:8000/healthz"]
 
 # The API by default; the compose file runs `pwm worker` from the same image.
 CMD ["pwm", "serve", "--host", "0.0.0.0", "--port", "8000"]

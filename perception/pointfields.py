@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -130,19 +130,17 @@ def decode_packed(
             f"data holds {len(data)} bytes but height x row_step is {expected} "
             f"({height} x {row_step}; width {width}, point_step {point_step})"
         )
-    order = ">" if big_endian else "<"
+    order: Literal["<", ">"] = ">" if big_endian else "<"
     wanted = [names[n] for n in _wanted_names(names)]
-    dtype = np.dtype(
-        {
-            "names": [f.name for f in wanted],
-            "formats": [
-                f.dtype.newbyteorder(order) if f.count == 1 else (f.dtype.newbyteorder(order), (f.count,))
-                for f in wanted
-            ],
-            "offsets": [f.offset for f in wanted],
-            "itemsize": point_step,
-        }
-    )
+    spec: dict[str, Any] = {
+        "names": [f.name for f in wanted],
+        "formats": [
+            f.dtype.newbyteorder(order) if f.count == 1 else (f.dtype.newbyteorder(order), (f.count,)) for f in wanted
+        ],
+        "offsets": [f.offset for f in wanted],
+        "itemsize": point_step,
+    }
+    dtype = np.dtype(spec)  # type: ignore[call-overload]
     if n_points == 0:
         return DecodedCloud(np.zeros((0, 3)), None, None, None)
     # A strided view: no copy of the message bytes, padding between rows skipped.

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any, BinaryIO, Literal
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
@@ -299,10 +298,15 @@ class LogReader:
         for factory in factories:
             try:
                 decoder = factory.decoder_for(channel.message_encoding, schema)
-            except (McapError, ValueError, TypeError, KeyError, IndexError) as exc:
-                raise InvalidLogError(f"schema of topic {channel.topic} cannot be parsed: {exc}") from exc
+            except Exception as exc:  # schema parsers raise their own types (InvalidFieldDefinition, NameError...)
+                if channel.topic == self.topic:
+                    raise InvalidLogError(f"schema of topic {channel.topic} cannot be parsed: {exc}") from exc
+                # A broken pose schema costs the ground truth, not the clouds.
+                log.warning("%s: ignoring pose topic %s: bad schema: %s", self.path.name, channel.topic, exc)
+                self._problems.append(f"pose topic {channel.topic} unreadable: {exc}")
+                return None
             if decoder is not None:
-                return decoder  # type: ignore[no-any-return]
+                return decoder
         if channel.topic == self.topic:
             raise InvalidLogError(f"no decoder for topic {channel.topic} ({channel.message_encoding})")
         return None

@@ -78,6 +78,8 @@ class SampleRow(Base):
         Index("ix_samples_split_priority", "split", "priority"),
         Index("ix_samples_pseudo_gt_version", "pseudo_gt_version"),
         Index("ix_samples_x_star_key", "x_star_key"),
+        Index("ix_samples_blob_key", "blob_key"),
+        Index("ix_samples_log_frame", "log_id", "frame_index"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

@@ -127,6 +127,8 @@ def _generate(style: str, seed: int, size_m: float, cell_m: float) -> World:
     layout_rng, surface_rng, object_rng = (np.random.default_rng([seed, k]) for k in range(3))
     network = LAYOUTS[style](layout_rng, size_m)
     surface = rasterise(network, size_m, cell_m, surface_rng)
+    # The truth attachment stores intensity as uint8; quantise here so the world and its attachment agree exactly.
+    surface.intensity = (np.round(surface.intensity * 255) / 255).astype(np.float32)
     scene = furnish(network, surface, object_rng, size_m)
     log.info("world %s seed %d: %d roads, %d objects", style, seed, len(network.edges), scene.count)
     return World(style, seed, size_m, network, surface, scene)

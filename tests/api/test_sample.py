@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.lib import format as npy_format
 from PIL import Image
 
 from api.npy import decode_npy, encode_b64_npy, encode_npy
@@ -169,11 +170,13 @@ def test_bad_media_types_and_bodies(ready_server: LiveServer) -> None:
             422,
         )
         assert "elements" in str(bomb["detail"])
-        pickled = client.post(
-            "/v1/sample", content=encode_npy(np.array([{"a": 1}], dtype=object)) if False else b"\x80\x04",
-            headers={"Content-Type": "application/x-npy"},
+        pickled = io.BytesIO()
+        npy_format.write_array(pickled, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+        refused = _problem(
+            client.post("/v1/sample", content=pickled.getvalue(), headers={"Content-Type": "application/x-npy"}),
+            422,
         )
-        _problem(pickled, 422)
+        assert "must hold numbers" in str(refused["detail"])
         _problem(
             client.post(
                 "/v1/sample",

@@ -67,7 +67,8 @@ def test_loss_terms_are_non_negative_and_matching_kl_vanishes_when_encoders_agre
     past, full, _ = road_dataset(2, seed=1)
     x_full = torch.from_numpy(target_input(full, full[:, 2] > 0.5))
     eps = [torch.randn(2, *s) for s in net.latent_shapes()]
-    terms = net(torch.from_numpy(partial_input(past)), x_full, eps)
+    with torch.no_grad():
+        terms = net(torch.from_numpy(partial_input(past)), x_full, eps)
     for t in (terms.nll, terms.kl_prior, terms.kl_match):
         assert t.shape == (2,) and float(t.min()) >= 0.0
     assert float(terms.kl_match.min()) > 0.0
@@ -75,6 +76,7 @@ def test_loss_terms_are_non_negative_and_matching_kl_vanishes_when_encoders_agre
     net.partial_encoder.load_state_dict(net.oracle_encoder.state_dict())
     for block in net.decoder.blocks:
         block.partial.load_state_dict(block.oracle.state_dict())
-    same = net(x_full, x_full, eps)
+    with torch.no_grad():
+        same = net(x_full, x_full, eps)
     assert torch.equal(same.kl_match, torch.zeros(2))
     torch.testing.assert_close(same.loss, same.nll + same.kl_prior)

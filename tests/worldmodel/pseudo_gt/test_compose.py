@@ -15,7 +15,9 @@ def _random_full(rng: np.random.Generator, b: int = 3, size: int = 32) -> np.nda
     x = rng.random((b, N_CHANNELS, size, size)).astype(np.float32)
     observed = rng.random((b, size, size)) < 0.5
     x[:, Channel.OBSERVED] = observed
-    x[:, Channel.ROAD] = np.where(observed, rng.choice([0.05, 0.2, 0.25, 0.5, 0.6, 0.75, 0.8, 0.95], observed.shape), 0.5)
+    x[:, Channel.ROAD] = np.where(
+        observed, rng.choice([0.05, 0.2, 0.25, 0.5, 0.6, 0.75, 0.8, 0.95], observed.shape), 0.5
+    )
     x[:, Channel.INTENSITY] = np.where(observed, x[:, Channel.INTENSITY], 0.0)
     return x
 

@@ -53,7 +53,12 @@ def _samples(n: int, seed: int) -> list[BevSample]:
 
 def _settings(data_dir: Path, url: str, **overrides: Any) -> Settings:
     return load_settings(
-        None, data_dir=data_dir, database_url=url, replay={"val_fraction": 0.0}, worldmodel={"device": "cpu"}, **overrides
+        None,
+        data_dir=data_dir,
+        database_url=url,
+        replay={"val_fraction": 0.0},
+        worldmodel={"device": "cpu"},
+        **overrides,
     )
 
 
@@ -84,7 +89,8 @@ def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_noth
 
         batch = buffer.get(ids)
         expected = model.fill(np.asarray(batch.x_full, np.float32))
-        np.testing.assert_allclose(np.asarray(batch.x_target), expected, atol=1e-6)  # x_target is now x_star
+        # x_target is now x_star, stored at the buffer's 8-bit precision (steps of 1/254).
+        np.testing.assert_allclose(np.asarray(batch.x_target), expected, atol=0.5 / 254 + 1e-6)
 
         second = regenerate(settings, version=str(stage1_folder), buffer=buffer)
         assert (second["candidates"], second["processed"]) == (0, 0)

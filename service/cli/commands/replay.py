@@ -1,0 +1,105 @@
+"""``pwm replay stats|check|vacuum``: look into the replay buffer and keep it healthy."""
+
+from __future__ import annotations
+
+import argparse
+
+from service.cli.output import Subparsers, emit
+from service.settings import Settings
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "replay",
+        help="replay buffer: statistics, integrity check, vacuum",
+        description="The replay buffer holds every BEV sample ingested from drive logs: rows in the database "
+        "(PWM_DATABASE_URL), arrays in content-addressed blob files under the data folder.",
+    )
+    actions = parser.add_subparsers(dest="action", metavar="ACTION")
+    actions.required = True
+    stats = actions.add_parser(
+        "stats",
+        help="totals, per split and per log, observed-fraction histogram, pseudo-GT coverage, counters",
+        description="Statistics computed with SQL aggregates (fast even for 100,000 samples).",
+    )
+    stats.add_argument("--json", action="store_true", help="print the statistics as one JSON object")
+    stats.add_argument("--logs", action="store_true", help="also list every log (human output)")
+    stats.set_defaults(handler=run_stats)
+    check = actions.add_parser(
+        "check",
+        help="verify every row's blobs exist and hash right; exit 1 with a list when not",
+        description="Reads every blob a row names, checks its sha256 and decodes it, and checks that the "
+        "counters, slots and priority trees add up. Orphan blobs (no row names them) are reported, not errors: "
+        "`pwm replay vacuum` removes them.",
+    )
+    check.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    check.set_defaults(handler=run_check)
+    vacuum = actions.add_parser(
+        "vacuum",
+        help="remove orphan blobs and temporary files, rebuild priority trees, VACUUM the database",
+    )
+    vacuum.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    vacuum.set_defaults(handler=run_vacuum)
+
+
+def open_buffer(settings: Settings):  # type: ignore[no-untyped-def]
+    """The buffer the settings describe (migrations run on open)."""
+    from replay.buffer import ReplayBuffer  # lazy: every CLI command imports this module
+
+    r = settings.replay
+    return ReplayBuffer(
+        settings.resolved_database_url,
+        settings.blob_dir,
+        capacity_samples=r.capacity_samples,
+        capacity_bytes=r.capacity_bytes,
+        eviction=r.eviction,
+        val_fraction=r.val_fraction,
+        seed=r.seed,
+    )
+
+
+def _mib(n: int) -> str:
+    return f"{n / 2**20:.1f} MiB"
+
+
+def run_stats(args: argparse.Namespace, settings: Settings) -> int:
+    with open_buffer(settings) as buffer:
+        stats = buffer.stats()
+    per_split = "  ".join(f"{name}={s.samples} ({s.logs} logs)" for name, s in stats.per_split.items())
+    lines = [
+        f"{stats.samples} samples from {stats.logs} logs, {_mib(stats.bytes)} on disk  {per_split}",
+        f"pseudo-GT coverage {stats.pseudo_gt.coverage:.0%} {stats.pseudo_gt.versions}  "
+        f"sampled {stats.counters['sampled']} times in {stats.counters['sample_calls']} batches  "
+        f"inserted {stats.counters['inserted']}  evicted {stats.counters['evicted']}  "
+        f"dropped {stats.counters['dropped']}  duplicates {stats.counters['duplicates']}",
+    ]
+    if args.logs:
+        lines += [
+            f"  log {s.log_id:>5} {s.split:<5} {s.status:<9} {s.samples:>7} samples {_mib(s.bytes):>10}  {s.original_name}"
+            for s in stats.per_log
+        ]
+    emit(stats, args.json, "\n".join(lines))
+    return 0
+
+
+def run_check(args: argparse.Namespace, settings: Settings) -> int:
+    with open_buffer(settings) as buffer:
+        report = buffer.check()
+    summary = (
+        f"{'ok' if report.ok else 'PROBLEMS'}: {report.rows_checked} rows, {report.blobs_checked} blobs checked, "
+        f"{len(report.problems)} problems, {report.orphan_blobs} orphan blobs ({report.seconds:.1f} s)"
+    )
+    emit(report, args.json, "\n".join([summary, *report.problems]))
+    return 0 if report.ok else 1
+
+
+def run_vacuum(args: argparse.Namespace, settings: Settings) -> int:
+    with open_buffer(settings) as buffer:
+        report = buffer.vacuum()
+    emit(
+        report,
+        args.json,
+        f"removed {report.orphans_removed} orphan blobs ({_mib(report.orphan_bytes)}) and "
+        f"{report.temp_files_removed} temporary files; kept {report.blobs_kept}; {report.database} done",
+    )
+    return 0

@@ -1,0 +1,93 @@
+"""``pwm sample``: complete worlds for one partial state with a world model."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.cli.output import Subparsers, emit
+from service.settings import Settings
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "sample",
+        help="sample complete worlds for one partial state (.npy)",
+        description="Reads a (6, H, W) perception state or a (3, H, W) road/intensity/observed state in [0, 1], "
+        "writes (n, 2, H, W) float32 worlds (road probability, intensity) to --out, optionally a PNG contact "
+        "sheet (input first, then the samples). Uses the promoted world model unless --model names another.",
+    )
+    parser.add_argument("--input", required=True, type=Path, help="partial state, .npy")
+    parser.add_argument("-n", type=int, default=32, help="number of worlds (default 32)")
+    parser.add_argument("--out", required=True, type=Path, help="where to write the samples, .npy")
+    parser.add_argument("--png", type=Path, help="also write a contact sheet PNG")
+    parser.add_argument("--model", help="checkpoint folder or registered version (default: promoted)")
+    parser.add_argument("--temperature", type=float, default=1.0)
+    parser.add_argument("--seed", type=int, help="seed for reproducible samples")
+    parser.add_argument("--keep-observed", action="store_true", help="copy observed cells into every sample")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.set_defaults(handler=run)
+
+
+def _load_state(path: Path) -> NDArray[np.generic]:
+    from worldmodel.errors import InvalidStateError
+
+    try:
+        return np.asarray(np.load(path, allow_pickle=False))
+    except (ValueError, EOFError) as exc:  # not an .npy file, a pickled object array, a torn file
+        raise InvalidStateError(f"{path} is not a readable .npy array: {exc}") from None
+
+
+def contact_sheet(state: NDArray[np.floating], worlds: NDArray[np.floating], columns: int = 8) -> NDArray[np.uint8]:
+    """Greyscale tiles: road probability, with intensity brightening road cells; unseen input cells mid-grey."""
+    from perception.grid import Channel
+
+    def tile(road: NDArray[np.floating], intensity: NDArray[np.floating]) -> NDArray[np.float32]:
+        return np.clip(0.15 + 0.55 * road + 0.3 * intensity * (road > 0.5), 0, 1).astype(np.float32)
+
+    seen = state[Channel.OBSERVED] > 0.5
+    first = np.where(seen, tile(state[Channel.ROAD], state[Channel.INTENSITY]), 0.5)
+    tiles = [first] + [tile(w[0], w[1]) for w in worlds]
+    size = first.shape[-1]
+    rows = -(-len(tiles) // columns)
+    sheet = np.ones((rows * (size + 2), columns * (size + 2)), dtype=np.float32)
+    for k, t in enumerate(tiles):
+        r, c = divmod(k, columns)
+        sheet[r * (size + 2) + 1 : r * (size + 2) + 1 + size, c * (size + 2) + 1 : c * (size + 2) + 1 + size] = t
+    return (sheet * 255).round().astype(np.uint8)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    from PIL import Image
+
+    from service.training import resolve_model_path
+    from worldmodel.model import WorldModel
+
+    state = _load_state(args.input)
+    path, _ = resolve_model_path(settings, args.model)
+    model = WorldModel.load(path, device=settings.worldmodel.device)
+    worlds = model.sample(
+        state,
+        args.n,
+        temperature=args.temperature,
+        seed=args.seed,
+        keep_observed=args.keep_observed,  # type: ignore[arg-type]
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    np.save(args.out, worlds)
+    if args.png is not None:
+        args.png.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(contact_sheet(np.asarray(state, np.float32), worlds)).save(args.png)
+    result = {
+        "version": model.version,
+        "n": int(worlds.shape[0]),
+        "shape": list(worlds.shape),
+        "out": str(args.out),
+        "png": str(args.png) if args.png else None,
+        "mean_road_fraction": float((worlds[:, 0] > 0.5).mean()),
+    }
+    emit(result, args.json, f"{worlds.shape[0]} worlds from {model.version} -> {args.out}")
+    return 0

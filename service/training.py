@@ -1,0 +1,274 @@
+"""Service glue for stage 2: train the world model from the replay buffer, publish and register the checkpoint,
+and evaluate a version on a buffer split in the paper's Table 3 layout.
+
+Layout under ``settings.checkpoint_dir / "world-model"``:
+
+* ``runs/<preset>-<UTC time>/`` — a training run folder (``step-XXXXXXXX/`` checkpoints and ``latest``), what
+  ``--resume`` continues;
+* ``<version>/`` — the published checkpoint of a finished run, immutable, the path the registry records.
+
+Batches are drawn from the buffer's training split with the configured sampling strategy, each sample's past and
+target given one identical augmentation (``perception.augment.augment`` when available; otherwise the paper's
+training-time augmentation through :func:`paper_augment`).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import os
+import shutil
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
+from replay.db import make_engine, session_factory
+from service.continual import ReplayMixSource
+from service.errors import ConflictError, NoModelError, NotFoundError
+from service.registry import ModelRegistry
+from service.runtime import open_buffer
+from service.settings import Settings
+
+if TYPE_CHECKING:
+    from replay.buffer import ReplayBuffer
+    from worldmodel.train import TrainProgress
+
+log = logging.getLogger(__name__)
+
+KIND = "world-model"
+RUNS = "runs"
+EVAL_CHUNK = 16  # states loaded from the buffer at a time during evaluation
+MAX_SHIFT_M = 10.0  # the paper's translation augmentation, about 10 m
+
+Augment = Callable[[NDArray[np.float32], np.random.Generator], NDArray[np.float32]]
+
+
+def world_model_root(settings: Settings) -> Path:
+    return settings.checkpoint_dir / KIND
+
+
+def paper_augment(stack: NDArray[np.float32], rng: np.random.Generator, cell_m: float = 0.3125) -> NDArray[np.float32]:
+    """One random 90° rotation and a translation of up to about 10 m, identical on every channel of ``stack``.
+
+    ``stack`` is (C, H, W), C a multiple of the six perception channels (past and target stacked). Cells shifted
+    in from outside the grid are unseen: road 0.5, every other channel 0 (observed included, so they carry no
+    loss). Used only when ``perception.augment`` is not installed.
+    """
+    out = np.rot90(stack, int(rng.integers(0, 4)), axes=(1, 2))
+    size = stack.shape[-1]
+    max_shift = min(int(MAX_SHIFT_M / cell_m), size // 4)
+    dr, dc = (int(v) for v in rng.integers(-max_shift, max_shift + 1, size=2))
+    shifted = np.zeros_like(stack)
+    if stack.shape[0] % N_CHANNELS == 0:
+        shifted[Channel.ROAD :: N_CHANNELS] = UNSEEN_ROAD
+    src_r = slice(max(0, -dr), size - max(0, dr))
+    dst_r = slice(max(0, dr), size - max(0, -dr))
+    src_c = slice(max(0, -dc), size - max(0, dc))
+    dst_c = slice(max(0, dc), size - max(0, -dc))
+    shifted[:, dst_r, dst_c] = out[:, src_r, src_c]
+    return shifted
+
+
+def _augmentation(settings: Settings) -> Augment:
+    try:
+        from perception.augment import augment
+    except ImportError:
+        log.warning("perception.augment is not available; using the built-in 90° rotation + translation")
+        cell_m = settings.perception.extent_m / settings.perception.grid_size
+
+        def fallback(stack: NDArray[np.float32], rng: np.random.Generator) -> NDArray[np.float32]:
+            return paper_augment(stack, rng, cell_m)
+
+        return fallback
+    return augment
+
+
+def _registry(settings: Settings) -> ModelRegistry:
+    return ModelRegistry(session_factory(make_engine(settings.resolved_database_url)))
+
+
+def _new_run_dir(root: Path, preset: str) -> Path:
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
+    return root / RUNS / f"{preset}-{stamp}"
+
+
+def _resumable_run(root: Path, preset: str) -> Path | None:
+    """The newest run folder of ``preset`` that holds a checkpoint."""
+    runs = sorted((root / RUNS).glob(f"{preset}-*")) if (root / RUNS).is_dir() else []
+    for run in reversed(runs):
+        if (run / "latest").is_file():
+            return run
+    return None
+
+
+def publish_checkpoint(checkpoint: Path, root: Path, version: str) -> Path:
+    """Copy a run's checkpoint to ``root/<version>`` (atomically: copy under a temporary name, then rename)."""
+    final = root / version
+    if final.is_dir():
+        return final  # versions name their weights' digest: the same version is the same checkpoint
+    tmp = root / f".tmp-{version}-{uuid.uuid4().hex[:8]}"
+    shutil.copytree(checkpoint, tmp)
+    try:
+        os.replace(tmp, final)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not final.is_dir():
+            raise
+    return final
+
+
+def _parent_checkpoint(settings: Settings, init_from: str | Path | None) -> Path | None:
+    """``init_from`` as a folder, a registered version, or ``"current"`` (the promoted model)."""
+    if init_from is None:
+        return None
+    if Path(init_from).exists():
+        return Path(init_from)
+    registry = _registry(settings)
+    if str(init_from) == "current":
+        current = registry.current(KIND)
+        if current is None:
+            raise NoModelError("no promoted world model to fine-tune from")
+        return Path(current.path)
+    return Path(registry.get(str(init_from), KIND).path)
+
+
+def train_stage2(
+    settings: Settings,
+    *,
+    steps: int | None = None,
+    preset: str | None = None,
+    resume: bool = False,
+    init_from: str | Path | None = None,
+    buffer: ReplayBuffer | None = None,
+    on_progress: Callable[[TrainProgress], None] | None = None,
+    register: bool = True,
+) -> dict[str, Any]:
+    """Train the world model on the buffer's training split; publish and (optionally) register the checkpoint.
+
+    ``steps`` and ``preset`` default to ``settings.worldmodel``; ``resume`` continues the newest run of the preset;
+    ``init_from`` fine-tunes from a checkpoint folder, a registered version or ``"current"``. The first world model
+    registered is promoted by the registry. Returns a JSON-able summary.
+    """
+    from worldmodel.train import TrainConfig, train_world_model  # lazy: torch only when training
+
+    wm = settings.worldmodel
+    preset_name = preset or wm.preset
+    root = world_model_root(settings)
+    run_dir = (_resumable_run(root, preset_name) if resume else None) or _new_run_dir(root, preset_name)
+    buf = buffer if buffer is not None else open_buffer(settings)
+    source = ReplayMixSource(
+        buf, [], new_fraction=0.0, strategy=settings.scheduler.strategy, seed=wm.seed, augment=_augmentation(settings)
+    )
+    total = steps if steps is not None else wm.steps
+    config = TrainConfig(
+        preset=preset_name,
+        steps=total,
+        batch_size=wm.batch_size,
+        lr=wm.lr,
+        warmup_steps=min(100, max(1, total // 10)),
+        seed=wm.seed,
+        device=wm.device,
+        num_threads=wm.num_threads,
+        checkpoint_every=max(100, total // 10),
+    )
+    parent_dir = _parent_checkpoint(settings, init_from)
+    log.info("training %s for %d steps in %s", preset_name, total, run_dir)
+    result = train_world_model(source, config, run_dir, resume=resume, init_from=parent_dir, on_progress=on_progress)
+    if result.checkpoint is None or result.version is None:
+        raise NotFoundError(f"training in {run_dir} produced no checkpoint")
+    published = publish_checkpoint(result.checkpoint, root, result.version)
+    summary: dict[str, Any] = {
+        "stage": KIND,
+        "version": result.version,
+        "parent": result.parent,
+        "preset": preset_name,
+        "path": str(published),
+        "run_dir": str(run_dir),
+        "steps": result.step,
+        "steps_run": result.steps_run,
+        "final_loss": result.final_loss,
+        "skipped_updates": result.skipped_updates,
+        "steps_per_s": round(result.steps_per_s, 3),
+        "seconds": round(result.seconds, 3),
+        "registered": False,
+        "promoted": False,
+    }
+    if register:
+        train_metrics = {k: summary[k] for k in ("steps", "final_loss", "skipped_updates", "steps_per_s")}
+        try:
+            row = _registry(settings).register(
+                KIND, result.version, published, preset_name, {"train": train_metrics}, parent=result.parent
+            )
+            summary["registered"] = True
+            summary["promoted"] = row.status == "promoted"
+        except ConflictError:
+            log.info("world model %s was already registered (same weights)", result.version)
+    return summary
+
+
+def resolve_model_path(settings: Settings, version_or_path: str | Path | None) -> tuple[Path, str | None]:
+    """A checkpoint folder as given, a registered version's folder, or (None) the promoted model's folder."""
+    if version_or_path is not None and Path(version_or_path).exists():
+        return Path(version_or_path), None
+    registry = _registry(settings)
+    if version_or_path is None:
+        current = registry.current(KIND)
+        if current is None:
+            raise NoModelError("no promoted world model: train one with `pwm train --stage world-model`")
+        return Path(current.path), current.version
+    row = registry.get(str(version_or_path), KIND)
+    return Path(row.path), row.version
+
+
+def evaluate_model(
+    settings: Settings,
+    version_or_path: str | Path | None = None,
+    n_samples: int = 32,
+    split: str = "val",
+    *,
+    max_states: int = 64,
+    seed: int = 0,
+    buffer: ReplayBuffer | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Table 3 of a world model on up to ``max_states`` evenly spaced states of a buffer split.
+
+    ``version_or_path`` is a checkpoint folder, a registered version, or None for the promoted model. State i is
+    sampled with seed ``seed + i``, so two models are compared on identical noise.
+    """
+    from service.continual import validation_ids
+    from worldmodel.metrics import SAMPLE_COUNTS, Table3Accumulator
+    from worldmodel.model import WorldModel
+
+    path, version = resolve_model_path(settings, version_or_path)
+    model = WorldModel.load(path, device=settings.worldmodel.device)
+    buf = buffer if buffer is not None else open_buffer(settings)
+    ids = validation_ids(buf.ids(split=split), max_states)
+    if not ids:
+        raise NotFoundError(f"the replay buffer has no {split!r} samples to evaluate on")
+    n = min(int(n_samples), model.max_samples)
+    acc = Table3Accumulator(tuple(m for m in SAMPLE_COUNTS if m <= n) or (n,))
+    for start in range(0, len(ids), EVAL_CHUNK):
+        batch = buf.get(ids[start : start + EVAL_CHUNK])
+        for i in range(len(batch.ids)):
+            past = np.asarray(batch.x_past[i], np.float32)
+            samples = model.sample(past, n, seed=seed + start + i)
+            acc.add(samples, past, np.asarray(batch.x_full[i], np.float32))
+        if on_progress is not None:
+            on_progress(min(start + EVAL_CHUNK, len(ids)), len(ids))
+    table = acc.table()
+    return {
+        "version": model.version if version is None else version,
+        "path": str(path),
+        "preset": model.preset,
+        "split": split,
+        "n_samples": n,
+        "states": len(ids),
+        "table": table.as_dict(),
+        "text": table.as_text(f"road IoU (%) of {model.version}, {split} split"),
+    }

@@ -1,0 +1,226 @@
+"""Drive a simulated world and write the drive as an MCAP log (ROS 2 profile, zstd chunks).
+
+Topics: ``/lidar/points`` (``sensor_msgs/msg/PointCloud2``, sensor frame ``lidar``: x, y, z, intensity float32
+and label uint32) and ``/odom/ground_truth`` (``nav_msgs/msg/Odometry``: the true sensor pose in frame ``map``,
+written at twice the scan rate). Attachment ``world_truth.npz`` holds the world's road, intensity and label
+rasters; the metadata record ``pwm.world`` holds their world-to-raster transform (see ``sim.truth``).
+
+Scans are cast and written one at a time, so memory stays flat however long the drive. The same config gives a
+byte-identical file.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType
+from mcap_ros2.writer import Writer
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from sim import messages
+from sim.errors import InvalidSimConfigError, OutputPathError
+from sim.layouts import STYLES
+from sim.lidar import LidarCaster, LidarModel
+from sim.route import plan_route
+from sim.traffic import Traffic
+from sim.world import DEFAULT_CELL_M, SENSOR_HEIGHT_M, World, generate_world
+
+log = logging.getLogger(__name__)
+
+POINTS_TOPIC = "/lidar/points"
+ODOM_TOPIC = "/odom/ground_truth"
+TRUTH_ATTACHMENT = "world_truth.npz"
+WORLD_METADATA = "pwm.world"
+SENSOR_FRAME = "lidar"
+MAP_FRAME = "map"
+START_NS = 1_700_000_000 * 1_000_000_000  # fixed start time: logs of the same config are byte-identical
+CHUNK_BYTES = 4 * 1024 * 1024
+
+ProgressFn = Callable[[int, int], None]
+
+
+class SimConfig(BaseModel):
+    """Everything that decides a simulated log."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    world: str = "grid"
+    duration_s: float = Field(20.0, gt=0, le=3600)
+    beams: int = Field(32, ge=4, le=128)
+    hz: float = Field(10.0, ge=1, le=30)
+    columns: int = Field(1800, ge=90, le=8192, description="azimuth steps per revolution")
+    fov_up_deg: float | None = None
+    fov_down_deg: float | None = None
+    max_range_m: float = Field(100.0, ge=5, le=300)
+    size_m: float = Field(600.0, ge=200, le=2000)
+    cell_m: float = Field(DEFAULT_CELL_M, ge=0.1, le=1.0)
+    moving_cars: int = Field(12, ge=0, le=200)
+    v_min: float = Field(5.0, gt=0, le=40)
+    v_max: float = Field(15.0, gt=0, le=40)
+    range_noise_m: float = Field(0.02, ge=0, le=1)
+    dropout: float = Field(0.02, ge=0, lt=1)
+
+    @field_validator("world")
+    @classmethod
+    def _known_style(cls, value: str) -> str:
+        if value not in STYLES:
+            raise ValueError(f"unknown world style {value!r}; choose one of {', '.join(STYLES)}")
+        return value
+
+    @model_validator(mode="after")
+    def _speeds(self) -> SimConfig:
+        if self.v_min > self.v_max:
+            raise ValueError(f"v_min ({self.v_min}) must not exceed v_max ({self.v_max})")
+        return self
+
+    @classmethod
+    def build(cls, **values: object) -> SimConfig:
+        """Like the constructor, but a bad value raises ``InvalidSimConfigError`` with a one-line message."""
+        try:
+            return cls.model_validate(values)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "config"
+            raise InvalidSimConfigError(f"{where}: {first['msg']}") from None
+
+    def lidar(self) -> LidarModel:
+        return LidarModel(
+            beams=self.beams, fov_up_deg=self.fov_up_deg, fov_down_deg=self.fov_down_deg, columns=self.columns,
+            max_range_m=self.max_range_m, range_noise_m=self.range_noise_m, dropout=self.dropout,
+        )
+
+    @property
+    def frames(self) -> int:
+        return max(int(np.floor(self.duration_s * self.hz + 1e-9)), 1)
+
+
+class SimSummary(BaseModel):
+    """What a simulation wrote, and how fast."""
+
+    path: str
+    world: str
+    seed: int
+    frames: int
+    duration_s: float
+    path_length_m: float
+    points_per_frame: float
+    points: int
+    seconds: float
+    scans_per_s: float
+    points_per_s: float
+    bytes: int
+    beams: int
+    hz: float
+
+
+def _check_output(path: Path) -> None:
+    if path.exists() and path.is_dir():
+        raise OutputPathError(f"output path {path} is a directory")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputPathError(f"output folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise OutputPathError(f"output folder {parent} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OutputPathError(f"output file {path} is not writable")
+
+
+def truth_npz(world: World) -> bytes:
+    """The attachment: road (bool), intensity (uint8, value / 255) and SemanticKITTI label rasters."""
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        road=world.road_raster,
+        intensity_u8=np.round(world.intensity_raster * 255).astype(np.uint8),
+        labels=world.label_raster,
+    )
+    return buf.getvalue()
+
+
+def world_metadata(world: World, config: SimConfig) -> dict[str, str]:
+    ox, oy = world.raster_origin_xy
+    rows, cols = world.surface.shape
+    return {
+        "origin_x": repr(float(ox)),
+        "origin_y": repr(float(oy)),
+        "cell_m": repr(float(world.raster_cell_m)),
+        "rows": str(rows),
+        "cols": str(cols),
+        "style": world.style,
+        "seed": str(world.seed),
+        "size_m": repr(float(world.size_m)),
+        "convention": "col = floor((x - origin_x) / cell_m), row = floor((y - origin_y) / cell_m); frame map",
+        "beams": str(config.beams),
+        "hz": repr(float(config.hz)),
+        "sensor_height_m": repr(SENSOR_HEIGHT_M),
+    }
+
+
+def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: ProgressFn | None = None) -> SimSummary:
+    """Simulate ``config`` and write it to ``path`` (written under a temporary name, then moved into place)."""
+    out = Path(path)
+    _check_output(out)
+    model = config.lidar()
+    world = generate_world(config.world, config.seed, config.size_m, config.cell_m)
+    started = time.perf_counter()
+    route = plan_route(world.network, np.random.default_rng([config.seed, 10]), config.duration_s, config.v_min, config.v_max)
+    start = route.pose(0.0)
+    traffic = Traffic.spawn(
+        world.network, world.surface, np.random.default_rng([config.seed, 11]), config.moving_cars,
+        config.duration_s + 1.0, (start.x, start.y),
+    )
+    caster = LidarCaster(model, world.surface, world.scene)
+    noise = np.random.default_rng([config.seed, 12])
+
+    tmp = out.with_name(f".{out.name}.partial")
+    frames, points = config.frames, 0
+    dt_odom = 0.5 / config.hz
+    try:
+        with open(tmp, "wb") as stream:
+            writer = Writer(stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+            cloud_schema = writer.register_msgdef(messages.POINTCLOUD2, messages.POINTCLOUD2_DEF)
+            odom_schema = writer.register_msgdef(messages.ODOMETRY, messages.ODOMETRY_DEF)
+            writer.add_metadata(WORLD_METADATA, world_metadata(world, config))
+            writer.add_attachment(START_NS, START_NS, TRUTH_ATTACHMENT, "application/x-npz", truth_npz(world))
+            for i in range(frames):
+                t = i / config.hz
+                for k, tk in enumerate((t, t + dt_odom)):
+                    pose = route.pose(tk)
+                    ahead = route.pose(tk + 0.05)
+                    yaw_rate = float(np.angle(np.exp(1j * (ahead.yaw - pose.yaw)))) / 0.05
+                    z = float(world.ground_height(np.array([pose.x]), np.array([pose.y]))[0]) + SENSOR_HEIGHT_M
+                    ns = START_NS + int(round(tk * 1e9))
+                    msg = messages.odometry(ns, MAP_FRAME, SENSOR_FRAME, (pose.x, pose.y, z), pose.yaw, (pose.speed, 0.0, 0.0), yaw_rate)
+                    writer.write_message(ODOM_TOPIC, odom_schema, msg, log_time=ns, publish_time=ns, sequence=2 * i + k)
+                    if k == 0:
+                        scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, traffic.boxes_at(t, (pose.x, pose.y)))
+                        cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, scan.label)
+                        writer.write_message(POINTS_TOPIC, cloud_schema, cloud, log_time=ns, publish_time=ns, sequence=i)
+                        points += len(scan.xyz)
+                if on_progress is not None:
+                    on_progress(i + 1, frames)
+            writer.finish()
+        os.replace(tmp, out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OutputPathError(f"cannot write {out}: {exc.strerror or exc}") from exc
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    seconds = time.perf_counter() - started
+    length = route.length_until((frames - 1) / config.hz)
+    summary = SimSummary(
+        path=str(out), world=config.world, seed=config.seed, frames=frames, duration_s=frames / config.hz,
+        path_length_m=round(length, 3), points_per_frame=round(points / frames, 1), points=points,
+        seconds=round(seconds, 3), scans_per_s=round(frames / max(seconds, 1e-9), 2),
+        points_per_s=round(points / max(seconds, 1e-9), 1), bytes=out.stat().st_size, beams=config.beams, hz=config.hz,
+    )
+    log.info("simulated %s: %d frames, %.0f m, %.1f scans/s", out, frames, length, summary.scans_per_s)
+    return summary

@@ -1,0 +1,119 @@
+"""The ROS 2 messages the simulator writes (``sensor_msgs/msg/PointCloud2``, ``nav_msgs/msg/Odometry``): their
+``ros2msg`` definitions with dependencies appended in the ``MSG:`` block format, and dict builders for
+``mcap_ros2``. Kept inside ``sim`` so the simulator stays an independent writer that the perception reader is
+tested against.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+ODOMETRY = "nav_msgs/msg/Odometry"
+FLOAT32, UINT32 = 7, 6  # sensor_msgs/PointField datatype codes
+
+_SEP = "=" * 80 + "\n"
+_HEADER = "builtin_interfaces/Time stamp\nstring frame_id\n"
+_TIME = "int32 sec\nuint32 nanosec\n"
+
+
+def _with_deps(body: str, deps: list[tuple[str, str]]) -> str:
+    return body + "".join(f"{_SEP}MSG: {name}\n{text}" for name, text in deps)
+
+
+POINTCLOUD2_DEF = _with_deps(
+    "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\n"
+    "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n",
+    [
+        ("std_msgs/Header", _HEADER),
+        ("builtin_interfaces/Time", _TIME),
+        (
+            "sensor_msgs/PointField",
+            "uint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\n"
+            "uint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count\n",
+        ),
+    ],
+)
+
+ODOMETRY_DEF = _with_deps(
+    "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+    "geometry_msgs/TwistWithCovariance twist\n",
+    [
+        ("std_msgs/Header", _HEADER),
+        ("builtin_interfaces/Time", _TIME),
+        ("geometry_msgs/PoseWithCovariance", "geometry_msgs/Pose pose\nfloat64[36] covariance\n"),
+        ("geometry_msgs/Pose", "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n"),
+        ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z\n"),
+        ("geometry_msgs/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"),
+        ("geometry_msgs/TwistWithCovariance", "geometry_msgs/Twist twist\nfloat64[36] covariance\n"),
+        ("geometry_msgs/Twist", "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n"),
+        ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
+    ],
+)
+
+# x, y, z, intensity as float32 then the SemanticKITTI label as uint32: 20 bytes per point, no padding.
+POINT_DTYPE = np.dtype(
+    {"names": ["x", "y", "z", "intensity", "label"], "formats": ["<f4", "<f4", "<f4", "<f4", "<u4"],
+     "offsets": [0, 4, 8, 12, 16], "itemsize": 20}
+)
+POINT_FIELDS = [
+    {"name": "x", "offset": 0, "datatype": FLOAT32, "count": 1},
+    {"name": "y", "offset": 4, "datatype": FLOAT32, "count": 1},
+    {"name": "z", "offset": 8, "datatype": FLOAT32, "count": 1},
+    {"name": "intensity", "offset": 12, "datatype": FLOAT32, "count": 1},
+    {"name": "label", "offset": 16, "datatype": UINT32, "count": 1},
+]
+
+
+def stamp(ns: int) -> dict[str, int]:
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+def pointcloud2(
+    ns: int, frame_id: str, xyz: NDArray[np.float32], intensity: NDArray[np.float32], label: NDArray[np.uint32]
+) -> dict[str, Any]:
+    """An unorganised cloud (height 1) with the fields of ``POINT_DTYPE``."""
+    packed = np.empty(len(xyz), dtype=POINT_DTYPE)
+    packed["x"], packed["y"], packed["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    packed["intensity"] = intensity
+    packed["label"] = label
+    return {
+        "header": {"stamp": stamp(ns), "frame_id": frame_id},
+        "height": 1,
+        "width": len(xyz),
+        "fields": POINT_FIELDS,
+        "is_bigendian": False,
+        "point_step": POINT_DTYPE.itemsize,
+        "row_step": POINT_DTYPE.itemsize * len(xyz),
+        "data": packed.tobytes(),
+        "is_dense": True,
+    }
+
+
+def odometry(
+    ns: int, frame_id: str, child_frame_id: str, xyz: tuple[float, float, float], yaw: float,
+    velocity: tuple[float, float, float], yaw_rate: float,
+) -> dict[str, Any]:
+    """A pose with heading only (the simulated sensor stays level); twist in the child frame."""
+    zero36 = [0.0] * 36
+    return {
+        "header": {"stamp": stamp(ns), "frame_id": frame_id},
+        "child_frame_id": child_frame_id,
+        "pose": {
+            "pose": {
+                "position": {"x": xyz[0], "y": xyz[1], "z": xyz[2]},
+                "orientation": {"x": 0.0, "y": 0.0, "z": float(np.sin(yaw / 2)), "w": float(np.cos(yaw / 2))},
+            },
+            "covariance": zero36,
+        },
+        "twist": {
+            "twist": {
+                "linear": {"x": velocity[0], "y": velocity[1], "z": velocity[2]},
+                "angular": {"x": 0.0, "y": 0.0, "z": yaw_rate},
+            },
+            "covariance": zero36,
+        },
+    }
