@@ -13,6 +13,7 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from pydantic import BaseModel
 
 from api.deps import Services
 from api.metrics import ApiMetrics, RequestTimer
@@ -135,11 +136,11 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
     app.include_router(replay.router)
     app.include_router(models.router)
     app.include_router(training.router)
-    _document(app)
+    _document(app, settings.api.max_samples_per_request)
     return app
 
 
-def _document(app: FastAPI) -> None:
+def _document(app: FastAPI, max_samples: int) -> None:
     """Add what FastAPI cannot infer: the problem schema and the hand-parsed request bodies' schemas."""
 
     def openapi() -> dict[str, Any]:
@@ -153,7 +154,8 @@ def _document(app: FastAPI) -> None:
             routes=app.routes,
         )
         components = schema.setdefault("components", {}).setdefault("schemas", {})
-        for model in (Problem, *sample.documented_models()):
+        documented: tuple[type[BaseModel], ...] = (Problem, *sample.documented_models(max_samples))
+        for model in documented:
             body = model.model_json_schema(ref_template="#/components/schemas/{model}")
             for name, definition in body.pop("$defs", {}).items():
                 components.setdefault(name, definition)

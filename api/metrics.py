@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.jobs import JobQueue
@@ -136,6 +137,9 @@ class RequestTimer:
 
         try:
             await self.app(scope, receive, send_wrapper)
+        except ClientDisconnect:
+            status["code"] = 499  # the client went away mid-request (nginx's code): not a server failure
+            raise
         finally:
             # The router left the matched route in the scope: label by its template, not the raw path.
             route = scope.get("route")

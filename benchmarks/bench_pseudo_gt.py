@@ -86,7 +86,7 @@ def simulate(folder: Path, worlds: tuple[tuple[str, int], ...], plan: BenchPlan)
     pasts, fulls, truths, originals = [], [], [], []
     for style, seed in worlds:
         path = folder / f"{style}-{seed}.mcap"
-        simulate_log(path, SimConfig(style=style, seed=seed, duration_s=plan.duration_s))
+        simulate_log(path, SimConfig(world=style, seed=seed, duration_s=plan.duration_s))
         world = generate_world(style, seed)
         config = IngestConfig(
             grid=plan.grid,

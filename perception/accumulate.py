@@ -22,6 +22,7 @@ from perception.labels import PointClass
 
 OVERSAMPLE = 2  # world cells per BEV cell side
 _TILE = 256  # world cells per tile side
+_DENSE_KEYS = 1 << 23  # largest lookup table (cells of a frame's bounding box) worth allocating
 
 
 @dataclass(frozen=True)
@@ -59,10 +60,22 @@ def frame_counts(
     x0, y0 = int(ix.min()), int(iy.min())
     width = int(iy.max()) - y0 + 1
     keys = (ix - x0) * width + (iy - y0)
-    unique, inverse = np.unique(keys, return_inverse=True)
+    n_keys = (int(ix.max()) - x0 + 1) * width
+    if n_keys <= _DENSE_KEYS:
+        # Compact the keys through a dense lookup table: O(points + box) instead of np.unique's sort.
+        unique = np.flatnonzero(np.bincount(keys, minlength=n_keys))
+        lookup = np.empty(n_keys, dtype=np.int64)
+        lookup[unique] = np.arange(len(unique))
+        inverse = lookup[keys]
+    else:  # a frame spread over an absurd area: sorting is cheaper than a huge table
+        unique, inverse = np.unique(keys, return_inverse=True)
     counts = point_counts(
-        inverse.astype(np.int64), classes[keep], ground[keep], None if intensity is None else intensity[keep],
-        pts[:, 2], len(unique),
+        inverse.astype(np.int64, copy=False),
+        classes[keep],
+        ground[keep],
+        None if intensity is None else intensity[keep],
+        pts[:, 2],
+        len(unique),
     )
     return FrameCounts(unique // width + x0, unique % width + y0, counts.astype(np.float32))
 

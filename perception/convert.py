@@ -40,6 +40,9 @@ DEFAULT_TOPIC = "/lidar/points"
 # One scan is at most this many points (an HDL-64 sweep has ~120k; a corrupt header may claim billions).
 MAX_POINTS_PER_SCAN = 10_000_000
 _PCD_HEADER_MAX_BYTES = 64 * 1024
+# A scan's decoded data is at most this large (10 M points of 16 float64 fields is 1.3 GB: no real sensor).
+MAX_SCAN_BYTES = 1 << 30
+_LZF_MAX_RATIO = 90
 _PCD_TYPES = {("F", 4): np.float32, ("F", 8): np.float64, ("I", 1): np.int8, ("I", 2): np.int16,
               ("I", 4): np.int32, ("I", 8): np.int64, ("U", 1): np.uint8, ("U", 2): np.uint16,
               ("U", 4): np.uint32, ("U", 8): np.uint64}  # fmt: skip
@@ -195,6 +198,8 @@ def read_pcd(path: Path) -> Columns:
     else:
         point_size = sum(s * c for s, c in zip(header.sizes, header.counts, strict=True))
         expected = point_size * header.points
+        if expected > MAX_SCAN_BYTES:
+            raise ConversionError(f"{path.name}: header describes {expected} bytes of points, over {MAX_SCAN_BYTES}")
         if header.data == "binary_compressed":
             body = _pcd_inflate(body, expected, path.name)
             columns = _pcd_column_major(body, header, dtypes)
@@ -292,6 +297,11 @@ def _pcd_inflate(body: bytes, expected: int, name: str) -> bytes:
         raise ConversionError(f"{name}: binary_compressed declares {uncompressed} bytes, the header needs {expected}")
     if int(compressed) > len(body) - 8:
         raise ConversionError(f"{name}: binary_compressed payload is cut short")
+    # LZF cannot expand more than ~88:1 (a 3-byte reference copies at most 264 bytes): more is a lie or a bomb.
+    if expected > _LZF_MAX_RATIO * int(compressed) + 64:
+        raise ConversionError(
+            f"{name}: binary_compressed claims {expected} bytes from {int(compressed)}; impossible for LZF, refused"
+        )
     try:
         return lzf_decompress(body[8 : 8 + int(compressed)], expected, where=name)
     except CorruptChunkError as exc:

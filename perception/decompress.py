@@ -23,7 +23,7 @@ class CorruptChunkError(InvalidLogError):
 
 def inflate_chunk(
     compression: str, payload: bytes | memoryview, declared_size: int, crc: int = 0, where: str = "chunk"
-) -> bytes:
+) -> bytes | bytearray:
     """Decompress ``payload`` to exactly ``declared_size`` bytes or raise.
 
     Raises ``DecompressionBombError`` when the payload inflates beyond its declared size, ``CorruptChunkError``
@@ -32,7 +32,7 @@ def inflate_chunk(
     if compression == "":
         if len(payload) != declared_size:
             raise CorruptChunkError(f"{where}: uncompressed payload is {len(payload)} bytes, declared {declared_size}")
-        data = bytes(payload)
+        data: bytes | bytearray = bytes(payload)
     elif compression == "zstd":
         data = _inflate_zstd(payload, declared_size, where)
     elif compression == "lz4":
@@ -44,7 +44,7 @@ def inflate_chunk(
     return data
 
 
-def _inflate_zstd(payload: bytes | memoryview, declared_size: int, where: str) -> bytes:
+def _inflate_zstd(payload: bytes | memoryview, declared_size: int, where: str) -> bytearray:
     out = bytearray(declared_size + 1)  # one spare byte detects a payload longer than declared
     filled = 0
     try:
@@ -62,7 +62,7 @@ def _inflate_zstd(payload: bytes | memoryview, declared_size: int, where: str) -
     return _checked(out, filled, declared_size, where)
 
 
-def _inflate_lz4(payload: bytes | memoryview, declared_size: int, where: str) -> bytes:
+def _inflate_lz4(payload: bytes | memoryview, declared_size: int, where: str) -> bytearray:
     decompressor = lz4.frame.LZ4FrameDecompressor()
     try:
         data = decompressor.decompress(bytes(payload), max_length=declared_size + 1)
@@ -73,13 +73,13 @@ def _inflate_lz4(payload: bytes | memoryview, declared_size: int, where: str) ->
     return _checked(bytearray(data), len(data), declared_size, where)
 
 
-def _checked(out: bytearray, filled: int, declared_size: int, where: str) -> bytes:
+def _checked(out: bytearray, filled: int, declared_size: int, where: str) -> bytearray:
     if filled > declared_size:
         raise DecompressionBombError(f"{where}: payload inflates beyond its declared {declared_size} bytes; refused")
     if filled < declared_size:
         raise CorruptChunkError(f"{where}: payload inflates to {filled} bytes, declared {declared_size}")
-    del out[declared_size:]
-    return bytes(out)
+    del out[declared_size:]  # drops the spare byte in place; returning the bytearray avoids a copy of the chunk
+    return out
 
 
 def lzf_decompress(payload: bytes | memoryview, declared_size: int, where: str = "payload") -> bytes:

@@ -33,7 +33,7 @@ class GroundRules:
     min_flat_fraction: float = 0.7  # share of a cell's points in the band for the cell to be flat
     max_step_m: float = 0.08  # ground height change allowed between neighbouring road cells (curbs are ~0.12)
     seed_radius_m: float = 8.0  # flat cells this close to the sensor and near the local ground level seed road
-    seed_tolerance_m: float = 0.2
+    seed_tolerance_m: float = 0.07  # below a curb height, so sidewalks next to the car never seed road
     road_max_intensity: float | None = 0.55  # mean ground intensity above which a cell is not road; None = off
 
     def __post_init__(self) -> None:

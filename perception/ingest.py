@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -95,6 +95,8 @@ class IngestReport(BaseModel):
     gt_path_length_m: float | None = None
     odometry: OdometryName = "kiss-icp"
     odometry_resets: int = 0
+    peak_kept_frames: int = 0  # frames held for the windows at once: bounded by path length, not log length
+    peak_kept_bytes: int = 0
     labels: Literal["labels", "geometric"] = "geometric"
     seconds: float = 0.0
     frames_per_s: float = 0.0
@@ -120,8 +122,9 @@ class _Kept:
     counts: FrameCounts
 
 
-def ingest_log(path: str | Path, config: IngestConfig = IngestConfig(), on_progress: ProgressCallback | None = None
-               ) -> IngestRun:
+def ingest_log(
+    path: str | Path, config: IngestConfig = IngestConfig(), on_progress: ProgressCallback | None = None
+) -> IngestRun:
     """Open ``path`` (raising the reader's typed errors at once) and return the sample iterator."""
     return IngestRun(Path(path), config, on_progress)
 
@@ -133,9 +136,18 @@ class IngestRun(Iterator[BevSample]):
     def __init__(self, path: Path, config: IngestConfig, on_progress: ProgressCallback | None) -> None:
         self.config = config
         self._on_progress = on_progress
-        self._reader: LogReader = open_log(path, config.topic, config.max_chunk_bytes, config.max_ratio)
-        self.report = IngestReport(log_name=config.log_name or path.name, topic=self._reader.topic,
-                                   odometry=config.odometry)
+        # Inconsistent cloud messages skip their frame (counted) instead of ending the log.
+        self._reader: LogReader = open_log(
+            path,
+            config.topic,
+            config.max_chunk_bytes,
+            config.max_ratio,
+            max_abs_coordinate_m=config.max_abs_coord_m,
+            skip_invalid_frames=True,
+        )
+        self.report = IngestReport(
+            log_name=config.log_name or path.name, topic=self._reader.topic, odometry=config.odometry
+        )
         self._samples = self._run()
 
     def __iter__(self) -> IngestRun:
@@ -159,10 +171,11 @@ class IngestRun(Iterator[BevSample]):
         return self._reader.expected_frames
 
     # -- the pipeline -------------------------------------------------------------------------------------------
-    def _run(self) -> Iterator[BevSample]:
+    def _run(self) -> Generator[BevSample, None, None]:
         cfg, report = self.config, self.report
-        odometry = make_odometry(cfg.odometry, cfg.max_range_m, cfg.min_range_m, cfg.voxel_size_m, cfg.deskew,
-                                 cfg.icp_threads)
+        odometry = make_odometry(
+            cfg.odometry, cfg.max_range_m, cfg.min_range_m, cfg.voxel_size_m, cfg.deskew, cfg.icp_threads
+        )
         cell_m = world_cell_m(cfg.grid)
         kept: dict[int, _Kept] = {}
         order: deque[int] = deque()  # kept keys, oldest first
@@ -182,6 +195,7 @@ class IngestRun(Iterator[BevSample]):
         try:
             for frame in self._reader:
                 report.frames_read += 1
+                report.drop_points("invalid_coordinates", frame.dropped_points)
                 if self._on_progress is not None:
                     self._on_progress(report.frames_read, expected)
                 if frame.gt_pose is not None:
@@ -219,6 +233,9 @@ class IngestRun(Iterator[BevSample]):
                     candidates.append(seq)
                     last_candidate_s = s_total
                 self._forget(kept, order, candidates, seq, past_span, past_win, full_win)
+                if len(kept) > report.peak_kept_frames:
+                    report.peak_kept_frames = len(kept)
+                    report.peak_kept_bytes = max(report.peak_kept_bytes, sum(k.counts.nbytes for k in kept.values()))
                 seq += 1
         except PerceptionError as exc:
             # A log that breaks off mid-way keeps what was read; one that yields nothing is an error.
@@ -232,6 +249,9 @@ class IngestRun(Iterator[BevSample]):
             sample = emit(candidates.popleft())
             if sample is not None:
                 yield sample
+        for reason, n in self._reader.frames_skipped.items():
+            report.skip(reason, n)
+            report.frames_read += n
         report.odometry_resets = odometry.resets
         report.path_length_m = s_total
         report.gt_path_length_m = gt_length if gt_complete and last_gt is not None else None
@@ -268,8 +288,14 @@ class IngestRun(Iterator[BevSample]):
         return classify_geometric(frame.points, frame.intensity, self.config.ground_rules)
 
     def _forget(
-        self, kept: dict[int, _Kept], order: deque[int], candidates: deque[int], newest: int, past_span: float,
-        past_win: WindowSum, full_win: WindowSum,
+        self,
+        kept: dict[int, _Kept],
+        order: deque[int],
+        candidates: deque[int],
+        newest: int,
+        past_span: float,
+        past_win: WindowSum,
+        full_win: WindowSum,
     ) -> None:
         """Drop frames no pending or future sample can reach (before the oldest candidate's past window)."""
         anchor = kept[candidates[0]].s if candidates else kept[newest].s
@@ -281,7 +307,12 @@ class IngestRun(Iterator[BevSample]):
             del kept[key]
 
     def _sample(
-        self, p: int, kept: dict[int, _Kept], order: deque[int], past_win: WindowSum, full_win: WindowSum,
+        self,
+        p: int,
+        kept: dict[int, _Kept],
+        order: deque[int],
+        past_win: WindowSum,
+        full_win: WindowSum,
         past_span: float,
     ) -> BevSample | None:
         cfg, report = self.config, self.report

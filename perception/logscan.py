@@ -200,19 +200,20 @@ def _discover_channels_in_chunks(stream: BinaryIO, layout: LogLayout) -> None:
     for chunk in layout.chunks:
         try:
             data = read_chunk_payload(stream, chunk)
-        except CorruptChunkError as exc:
+            for opcode, start, end in iter_chunk_records(data, chunk.offset):
+                if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                    record = parse_meta_record(opcode, bytes(data[start:end]))
+                    if isinstance(record, Schema):
+                        layout.schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        layout.channels[record.id] = record
+        except DecompressionBombError:
+            raise  # hostile, not merely damaged: refuse the log
+        except InvalidLogError as exc:  # a damaged chunk costs its own records, not the log
             layout.corrupt_chunks.append(str(exc))
-            continue
-        for opcode, start, end in iter_chunk_records(data, chunk.offset):
-            if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-                record = parse_meta_record(opcode, data[start:end])
-                if isinstance(record, Schema):
-                    layout.schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    layout.channels[record.id] = record
 
 
-def read_chunk_payload(stream: BinaryIO, chunk: ChunkInfo) -> bytes:
+def read_chunk_payload(stream: BinaryIO, chunk: ChunkInfo) -> bytes | bytearray:
     """Read and inflate one chunk (its header already passed ``check_chunk``)."""
     stream.seek(chunk.payload_offset)
     payload = stream.read(chunk.compressed_size)
@@ -227,7 +228,7 @@ def read_chunk_payload(stream: BinaryIO, chunk: ChunkInfo) -> bytes:
     )
 
 
-def iter_chunk_records(data: bytes, chunk_offset: int) -> Iterator[tuple[int, int, int]]:
+def iter_chunk_records(data: bytes | bytearray, chunk_offset: int) -> Iterator[tuple[int, int, int]]:
     """(opcode, payload start, payload end) of the records inside an inflated chunk; a record running past the
     end raises ``CorruptChunkError``."""
     pos = 0

@@ -230,6 +230,12 @@ def _apply_foxglove_pose(pose: Any, points: NDArray[np.float64]) -> NDArray[np.f
 def drop_bad_points(cloud: DecodedCloud, max_abs_coordinate_m: float) -> tuple[DecodedCloud, int]:
     """The cloud without points whose x/y/z is NaN, infinite or beyond ``max_abs_coordinate_m``, and how many
     were dropped (drivers mark missing returns with NaN; corrupt files produce 1e38)."""
+    if cloud.points.size == 0:
+        return cloud, 0
+    # Fast path first: min and max propagate NaN, so two passes without temporaries clear a clean cloud.
+    low, high = float(cloud.points.min()), float(cloud.points.max())
+    if -max_abs_coordinate_m <= low and high <= max_abs_coordinate_m:
+        return cloud, 0
     with np.errstate(invalid="ignore"):
         keep = np.all(np.abs(cloud.points) <= max_abs_coordinate_m, axis=1)  # False for NaN too
     dropped = int(keep.size - np.count_nonzero(keep))

@@ -42,6 +42,7 @@ from perception.logscan import (
     MAGIC,
     RECORD_PREFIX,
     LogLayout,
+    check_chunk,
     iter_chunk_records,
     iter_records,
     parse_meta_record,
@@ -138,6 +139,7 @@ class LogReader:
         # Cloud messages refused (only with skip_invalid_frames): reason -> count; the last message of each.
         self.frames_skipped: dict[str, int] = {}
         self.skip_details: dict[str, str] = {}
+        self.bad_pose_messages = 0
         self._problems: list[str] = []
         if layout.truncated and layout.truncation:
             self._problems.append(layout.truncation)
@@ -239,7 +241,11 @@ class LogReader:
                 message = decoder(bytes(payload))
             except Exception as exc:  # decoders raise anything (struct.error, IndexError...) on bad bytes
                 error = InvalidPointCloudError(f"message on {channel.topic} cannot be decoded: {exc}")
-                if channel.topic != self.topic or not self._skip_invalid_frames:
+                if channel.topic != self.topic:  # a bad pose message costs one pose, not the log
+                    log.warning("%s: ignoring a pose message: %s", self.path.name, error)
+                    self.bad_pose_messages += 1
+                    return None
+                if not self._skip_invalid_frames:
                     raise error from exc
                 self._skip("undecodable_message", str(error))
                 return None
@@ -260,6 +266,8 @@ class LogReader:
             if opcode == Opcode.CHUNK:
                 try:
                     chunk = read_chunk_header(stream, offset, length)
+                    # Checked again here, not only in the scan: the file may have changed under us.
+                    check_chunk(chunk, self._max_chunk_bytes, self._max_ratio)
                     data = read_chunk_payload(stream, chunk)
                     records = list(iter_chunk_records(data, offset))
                 except CorruptChunkError as exc:
@@ -273,7 +281,10 @@ class LogReader:
                         if item is not None:
                             yield item
                     elif inner_opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-                        _register(parse_meta_record(inner_opcode, bytes(view[start:end])), schemas, channels)
+                        try:
+                            _register(parse_meta_record(inner_opcode, bytes(view[start:end])), schemas, channels)
+                        except InvalidLogError as exc:  # the summary (or an earlier copy) may still know it
+                            self._problems.append(f"chunk at byte {offset}: {exc}")
             elif opcode == Opcode.MESSAGE:
                 stream.seek(offset + RECORD_PREFIX)
                 view = memoryview(stream.read(length))

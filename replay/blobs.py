@@ -1,10 +1,14 @@
 """Content-addressed blob files: the bytes of one sample (or one pseudo ground truth) under their sha256.
 
 A blob is written to a temporary file in its final folder, fsynced, renamed into place and the folder fsynced,
-so a reader (or a crash) never sees half a blob under a real key. Keys fan out over two folder levels
-(``ab/cd/abcd…``) to keep folders small. Reads check the sha256 against the key, so a torn or bit-rotted file is
+so a reader (or a crash) never sees half a blob under a real key. Reads check the sha256 against the key, so a torn or bit-rotted file is
 a ``BlobError``, never silently wrong data. Files that no database row names are orphans; ``sweep_orphans``
 removes them (and temporary files a crashed writer left behind).
+
+Keys fan out over one folder level (``ab/abcd…``): 256 folders keep each below a few thousand files up to a
+million blobs, and a new blob rarely needs a new folder (each costs two extra fsyncs). ``put_many`` writes a
+batch from a few threads so the filesystem journal can merge their fsyncs into one commit, and fsyncs each
+folder once per batch.
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ import os
 import re
 import secrets
 import time
-from collections.abc import Container, Iterator, Mapping
+from collections.abc import Container, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +35,7 @@ log = logging.getLogger(__name__)
 
 _KEY = re.compile(r"[0-9a-f]{64}")
 TMP_PREFIX = ".tmp-"
+_WRITER_THREADS = 8  # fsync waits on the disk, not the CPU: a few threads let the journal batch them
 
 
 @dataclass(frozen=True)
@@ -75,7 +81,7 @@ class BlobStore:
         if not _KEY.fullmatch(key):
             # Keys come from the database; refuse anything that could name a path outside the store.
             raise BlobError(f"malformed blob key {key[:80]!r}")
-        return self.root / key[:2] / key[2:4] / key
+        return self.root / key[:2] / key
 
     def exists(self, key: str) -> bool:
         return self.path(key).is_file()
@@ -83,6 +89,23 @@ class BlobStore:
     # ---- writing -----------------------------------------------------------------------------------------
     def put(self, data: bytes) -> StoredBlob:
         """Store ``data`` under its sha256 (atomically; a no-op when an intact copy is already there)."""
+        return self._put(data, sync_folder=True)
+
+    def put_many(self, blobs: Sequence[bytes]) -> list[StoredBlob]:
+        """``put`` for a batch: every blob durable (file and folder fsynced) when this returns."""
+        if len(blobs) <= 1:
+            return [self.put(b) for b in blobs]
+        with ThreadPoolExecutor(max_workers=min(_WRITER_THREADS, len(blobs))) as pool:
+            results = list(pool.map(lambda data: self._put(data, sync_folder=False), blobs))
+        folders = sorted({self.path(r.key).parent for r in results if r.written})
+        try:
+            with ThreadPoolExecutor(max_workers=min(_WRITER_THREADS, max(1, len(folders)))) as pool:
+                list(pool.map(_fsync_dir, folders))
+        except OSError as exc:
+            raise BlobError(f"cannot sync blob folders: {exc.strerror or exc}") from exc
+        return results
+
+    def _put(self, data: bytes, sync_folder: bool) -> StoredBlob:
         key = blob_key(data)
         path = self.path(key)
         try:
@@ -90,17 +113,16 @@ class BlobStore:
                 return StoredBlob(key, len(data), written=False)
         except FileNotFoundError:
             pass
-        self._write_atomic(path, data)
+        self._write_atomic(path, data, sync_folder)
         return StoredBlob(key, len(data), written=True)
 
-    def _write_atomic(self, path: Path, data: bytes) -> None:
+    def _write_atomic(self, path: Path, data: bytes, sync_folder: bool = True) -> None:
         folder = path.parent
         try:
             if not folder.is_dir():
                 folder.mkdir(parents=True, exist_ok=True)
-                # New fan-out folders must themselves survive a crash, or the renamed file could vanish.
+                # A new fan-out folder must itself survive a crash, or the renamed file could vanish.
                 _fsync_dir(folder.parent)
-                _fsync_dir(folder.parent.parent)
             tmp = folder / f"{TMP_PREFIX}{path.name}-{os.getpid()}-{secrets.token_hex(4)}"
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         except OSError as exc:
@@ -112,7 +134,8 @@ class BlobStore:
             finally:
                 os.close(fd)
             os.replace(tmp, path)
-            _fsync_dir(folder)
+            if sync_folder:
+                _fsync_dir(folder)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             reason = "disk full" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
@@ -178,12 +201,9 @@ class BlobStore:
         for first in os.scandir(self.root):
             if not (first.is_dir() and len(first.name) == 2):
                 continue
-            for second in os.scandir(first.path):
-                if not (second.is_dir() and len(second.name) == 2):
-                    continue
-                for entry in os.scandir(second.path):
-                    if entry.is_file():
-                        yield Path(entry.path)
+            for entry in os.scandir(first.path):
+                if entry.is_file():
+                    yield Path(entry.path)
 
     def sweep_orphans(self, known_keys: Container[str], tmp_grace_s: float = 3600.0) -> SweepReport:
         """Delete blobs not in ``known_keys`` and temporary files older than ``tmp_grace_s``.

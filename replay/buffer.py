@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import time
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,6 +58,8 @@ log = logging.getLogger(__name__)
 
 _S = SampleRow.__table__
 _L = LogRow.__table__
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 EVICTIONS = ("fifo", "reservoir")
 UPDATABLE_LOG_FIELDS = {
     "status": str,
@@ -68,6 +72,7 @@ UPDATABLE_LOG_FIELDS = {
     "world": (str, type(None)),
     "path": (str, type(None)),
 }
+INPUT_X_STAR_VERSION = "input"  # the version of an x_star that came with the sample
 _CHUNK = 500  # ids per IN (...) list, below every driver's parameter limit
 _SAMPLE_ATTEMPTS = 5
 _ROW_COLUMNS = (
@@ -91,6 +96,18 @@ def assign_split(sha256: str, val_fraction: float, seed: int) -> str:
     """The split of a log: a pure function of its bytes' hash and the seed, so it never changes."""
     digest = hashlib.sha256(f"pwm-split:{seed}:{sha256}".encode()).digest()
     return "val" if int.from_bytes(digest[:8], "big") / 2**64 < val_fraction else "train"
+
+
+_CODEC_THREADS = max(1, min(4, os.cpu_count() or 1))
+
+
+def _parallel(fn: Callable[[_T], _R], items: Sequence[_T]) -> list[_R]:
+    """Map over a few threads: the codec (numpy, zstd) and fsync release the GIL, so encoding or decoding a
+    batch overlaps across cores. Small batches stay on the calling thread."""
+    if len(items) < 4 or _CODEC_THREADS == 1:
+        return [fn(item) for item in items]
+    with ThreadPoolExecutor(max_workers=_CODEC_THREADS) as pool:
+        return list(pool.map(fn, items))
 
 
 def _chunks(values: Sequence[Any]) -> Iterator[Sequence[Any]]:
@@ -328,7 +345,7 @@ class ReplayBuffer:
             log_row = conn.execute(select(_L.c.split).where(_L.c.id == log_id)).one_or_none()
             if log_row is None:
                 raise UnknownLogError(f"no log with id {log_id}")
-            pending = [_Pending(s, log_id) for s in batch]
+            pending = _parallel(lambda s: _Pending(s, log_id), batch)
             if self.capacity_bytes is not None:
                 biggest = max(p.nbytes for p in pending)
                 if biggest > self.capacity_bytes:
@@ -336,11 +353,9 @@ class ReplayBuffer:
             existing = self._existing(conn, [p.content_hash for p in pending])
             conn.rollback()
             fresh = self._plan(pending, existing, state)
-            for p in fresh:
-                if p.accept:
-                    self.blobs.put(p.blob)
-                    if p.x_star is not None:
-                        self.blobs.put(p.x_star)
+            to_write = [p.blob for p in fresh if p.accept]
+            to_write += [p.x_star for p in fresh if p.accept and p.x_star is not None]
+            self.blobs.put_many(to_write)
             with self._write_txn(conn):
                 report, freed = self._apply(conn, log_id, str(log_row.split), int(grid or 0), pending, existing)
             self._delete_unreferenced(conn, freed)
@@ -405,6 +420,8 @@ class ReplayBuffer:
             if self.capacity_samples is not None and self._held(state) >= self.capacity_samples:
                 self._evict_one(conn, state, log_samples, p.rng, evicted_ids, freed)
             meta = p.sample.meta
+            observed_past = p.sample.observed_fraction("past")
+            observed_full = p.sample.observed_fraction("full")
             values = {
                 "log_id": log_id,
                 "content_hash": p.content_hash,
@@ -415,8 +432,10 @@ class ReplayBuffer:
                 "pose_yaw": float(meta.pose_xy_yaw[2]),
                 "split": split,
                 "grid_size": grid,
-                "observed_past": p.sample.observed_fraction("past"),
-                "observed_full": p.sample.observed_fraction("full"),
+                "observed_past": observed_past,
+                "observed_full": observed_full,
+                "observed_past_bin": statistics.observed_bin(observed_past),
+                "observed_full_bin": statistics.observed_bin(observed_full),
                 "labels_source": str(meta.labels_source)[:16],
                 "odometry": str(meta.odometry)[:16],
                 "extras": {k: float(v) for k, v in p.sample.extras.items()},
@@ -424,7 +443,7 @@ class ReplayBuffer:
                 "blob_bytes": len(p.blob),
                 "x_star_key": p.x_star_key,
                 "x_star_bytes": len(p.x_star) if p.x_star is not None else 0,
-                "pseudo_gt_version": None,
+                "pseudo_gt_version": INPUT_X_STAR_VERSION if p.x_star is not None else None,
                 "priority": priority,
                 "times_sampled": 0,
                 "created_at": now,
@@ -553,22 +572,26 @@ class ReplayBuffer:
         metas: list[SampleMeta] = []
         first: dict[int, int] = {}
         for b, sample_id in enumerate(ids):
-            row = rows[sample_id]
-            if sample_id in first:  # drawn twice: copy instead of decoding again
-                a = first[sample_id]
-                x_past[b], x_full[b], x_target[b] = x_past[a], x_full[a], x_target[a]
-                has_star[b] = has_star[a]
-                trajectories.append(trajectories[a])
-                metas.append(metas[a])
-                continue
-            first[sample_id] = b
+            first.setdefault(sample_id, b)
+
+        def decode(b: int) -> NDArray[np.float32]:
+            row = rows[ids[b]]
             arrays = self.blobs.load(row.blob_key, {"x_past": x_past[b], "x_full": x_full[b]})
             if row.x_star_key is not None:
                 self.blobs.load(row.x_star_key, {"x_star": x_target[b]})
                 has_star[b] = True
             else:
                 x_target[b] = x_full[b]
-            trajectories.append(arrays["trajectory"])
+            return arrays["trajectory"]
+
+        decoded = dict(zip(first.values(), _parallel(decode, list(first.values())), strict=True))
+        for b, sample_id in enumerate(ids):
+            a = first[sample_id]
+            if a != b:  # drawn twice: copy instead of decoding again
+                x_past[b], x_full[b], x_target[b] = x_past[a], x_full[a], x_target[a]
+                has_star[b] = has_star[a]
+            trajectories.append(decoded[a])
+            row = rows[sample_id]
             metas.append(
                 SampleMeta(
                     log_name=row.original_name,
@@ -600,6 +623,10 @@ class ReplayBuffer:
         for attempt in range(10):
             try:
                 with self.engine.connect() as conn, self._write_txn(conn):
+                    if conn.dialect.name == "postgresql":
+                        # Counters only: not waiting for the WAL flush halves a batch's cost; a crash can lose
+                        # the last few milliseconds of counts, never consistency.
+                        conn.exec_driver_sql("SET LOCAL synchronous_commit = off")
                     for count, group in by_count.items():
                         for chunk in _chunks(sorted(group)):
                             conn.execute(

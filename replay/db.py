@@ -46,7 +46,12 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         raise DatabaseUnavailableError(f"invalid database URL {redact_url(url)}") from exc
     if parsed.get_backend_name() == "sqlite":
         if parsed.database and parsed.database != ":memory:":
-            Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+            try:
+                Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise DatabaseUnavailableError(
+                    f"database {redact_url(url)} is unreachable: cannot create its folder ({exc.strerror or exc})"
+                ) from exc
         engine = create_engine(url, connect_args={"timeout": 30}, **kwargs)
         event.listen(engine, "connect", _sqlite_pragmas)
     else:

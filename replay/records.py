@@ -87,9 +87,6 @@ class LogStats(BaseModel):
     status: str
     samples: int
     bytes: int
-    mean_observed_past: float | None
-    mean_priority: float | None
-    times_sampled: int
 
 
 class Histogram(BaseModel):

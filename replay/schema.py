@@ -18,6 +18,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    SmallInteger,
     String,
     Text,
     UniqueConstraint,
@@ -80,6 +81,10 @@ class SampleRow(Base):
         Index("ix_samples_x_star_key", "x_star_key"),
         Index("ix_samples_blob_key", "blob_key"),
         Index("ix_samples_log_frame", "log_id", "frame_index"),
+        # Covering indexes for stats(): SQL aggregates read these instead of the wide rows.
+        Index("ix_samples_log_stats", "log_id", "blob_bytes", "x_star_bytes"),
+        Index("ix_samples_observed_bins", "observed_past_bin", "observed_full_bin"),
+        Index("ix_samples_times_sampled", "times_sampled"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -97,6 +102,8 @@ class SampleRow(Base):
     grid_size: Mapped[int] = mapped_column(Integer)
     observed_past: Mapped[float] = mapped_column(Float)
     observed_full: Mapped[float] = mapped_column(Float)
+    observed_past_bin: Mapped[int] = mapped_column(SmallInteger, default=0)  # histogram bin (tenths), for stats
+    observed_full_bin: Mapped[int] = mapped_column(SmallInteger, default=0)
     labels_source: Mapped[str] = mapped_column(String(16), default="")
     odometry: Mapped[str] = mapped_column(String(16), default="")
     extras: Mapped[dict[str, Any]] = mapped_column(default=dict)

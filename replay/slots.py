@@ -19,6 +19,7 @@ from replay.schema import LogRow, SampleRow
 
 _S = SampleRow.__table__
 _L = LogRow.__table__
+_INSERT = insert(_S).returning(_S.c.id)
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,8 @@ def insert_row(
     n = state[st.size_key(split)]
     m = log_samples[log_id]
     row = dict(values, seq=state[st.SEQ], slot=n, log_slot=m)
-    sample_id = int(conn.execute(insert(_S).values(**row).returning(_S.c.id)).scalar_one())
+    # Values as parameters of one cached statement: building .values(**row) per row costs more than the insert.
+    sample_id = int(conn.execute(_INSERT, row).scalar_one())
     sumtree.append(conn, split, n, [float(values["priority"])])
     state[st.size_key(split)] = n + 1
     state[st.SEQ] += 1

@@ -122,9 +122,9 @@ class _Pending:
 
 
 def partial_state(
-    road: NDArray[np.floating],
-    intensity: NDArray[np.floating] | None = None,
-    observed: NDArray[np.floating] | None = None,
+    road: NDArray[Any],
+    intensity: NDArray[Any] | None = None,
+    observed: NDArray[Any] | None = None,
 ) -> NDArray[np.float32]:
     """Build a (6, H, W) state from the wire channels (each (H, W)).
 
@@ -155,7 +155,7 @@ def partial_state(
     return state
 
 
-def stacked_state(stack: NDArray[np.floating]) -> NDArray[np.float32]:
+def stacked_state(stack: NDArray[Any]) -> NDArray[np.float32]:
     """A (C, H, W) array: C = 1 (road), 2 (road, intensity), 3 (road, intensity, observed) or 6 (the perception
     layout, whose first three channels are the same) → a (6, H, W) state by :func:`partial_state`."""
     stack = np.asarray(stack)
@@ -167,7 +167,7 @@ def stacked_state(stack: NDArray[np.floating]) -> NDArray[np.float32]:
     return partial_state(road, intensity, observed)
 
 
-def _channel(values: NDArray[np.floating], name: str, shape: tuple[int, ...]) -> NDArray[np.float32]:
+def _channel(values: NDArray[Any], name: str, shape: tuple[int, ...]) -> NDArray[np.float32]:
     arr = np.asarray(values)
     if arr.shape != shape:
         raise InvalidStateError(f"{name} has shape {arr.shape}; road has {shape}")

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -154,6 +154,13 @@ class Settings(BaseSettings):
     pseudo_gt: PseudoGtSettings = Field(default_factory=PseudoGtSettings)
     api: ApiSettings = Field(default_factory=ApiSettings)
     scheduler: SchedulerSettings = Field(default_factory=SchedulerSettings)
+
+    @model_validator(mode="after")
+    def _short_api_key(self) -> Settings:
+        # PWM_API_KEY (the documented name) stands for PWM_API__API_KEY when that one is not given.
+        if self.api.api_key is None and os.environ.get("PWM_API_KEY"):
+            self.api = self.api.model_copy(update={"api_key": os.environ["PWM_API_KEY"]})
+        return self
 
     @field_validator("log_level")
     @classmethod

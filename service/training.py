@@ -93,17 +93,18 @@ def _registry(settings: Settings) -> ModelRegistry:
 
 
 def _new_run_dir(root: Path, preset: str) -> Path:
+    run_id = os.environ.get("TORCHELASTIC_RUN_ID")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and run_id:
+        # Under torchrun every rank must name the same folder (rank 0 writes, all resume from it).
+        return root / RUNS / f"{preset}-torchrun-{run_id}"
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
     return root / RUNS / f"{preset}-{stamp}"
 
 
 def _resumable_run(root: Path, preset: str) -> Path | None:
-    """The newest run folder of ``preset`` that holds a checkpoint."""
-    runs = sorted((root / RUNS).glob(f"{preset}-*")) if (root / RUNS).is_dir() else []
-    for run in reversed(runs):
-        if (run / "latest").is_file():
-            return run
-    return None
+    """The run folder of ``preset`` whose latest checkpoint was written last."""
+    runs = [r for r in (root / RUNS).glob(f"{preset}-*") if (r / "latest").is_file()] if (root / RUNS).is_dir() else []
+    return max(runs, key=lambda r: (r / "latest").stat().st_mtime_ns, default=None)
 
 
 def publish_checkpoint(checkpoint: Path, root: Path, version: str) -> Path:
@@ -120,6 +121,16 @@ def publish_checkpoint(checkpoint: Path, root: Path, version: str) -> Path:
         if not final.is_dir():
             raise
     return final
+
+
+def torch_rank() -> int:
+    import torch.distributed as dist
+
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
+def _is_worker_rank() -> bool:
+    return torch_rank() != 0
 
 
 def _parent_checkpoint(settings: Settings, init_from: str | Path | None) -> Path | None:
@@ -180,6 +191,9 @@ def train_stage2(
     log.info("training %s for %d steps in %s", preset_name, total, run_dir)
     result = train_world_model(source, config, run_dir, resume=resume, init_from=parent_dir, on_progress=on_progress)
     if result.checkpoint is None or result.version is None:
+        if _is_worker_rank():
+            # Under torchrun only rank 0 writes, publishes and registers; the other ranks just report.
+            return {"stage": KIND, "rank": torch_rank(), "steps": result.step, "run_dir": str(run_dir)}
         raise NotFoundError(f"training in {run_dir} produced no checkpoint")
     published = publish_checkpoint(result.checkpoint, root, result.version)
     summary: dict[str, Any] = {

@@ -23,9 +23,14 @@ from sim.surface import Surface
 
 F = NDArray[np.float64]
 
-# Vertical fields of view of the common spinning lidars (degrees): VLP-16, HDL-32E, HDL-64E.
-DEFAULT_FOV_DEG: dict[int, tuple[float, float]] = {16: (15.0, -15.0), 32: (10.67, -30.67), 64: (2.0, -24.8)}
-GROUND_ITERATIONS = 4
+# Default vertical field of view (degrees), whatever the beam count: KITTI's HDL-64E, so that simulated scans
+# look like the real data the world model also sees. Wider upward fields are available (HDL-32E: 10.67, -30.67)
+# but note: many beams above the horizon on large smooth facades make KISS-ICP drift in pitch (measured here:
+# about 2 degrees over 50 m with the HDL-32E field, 0.15 degrees with this one).
+DEFAULT_FOV_DEG = (2.0, -24.8)
+GROUND_SAMPLES = 8  # coarse samples per ray across its height bracket
+GROUND_MAX_BISECTIONS = 10
+HEIGHT_TILE_M = 16.0
 
 
 @dataclass(frozen=True)
@@ -33,7 +38,7 @@ class LidarModel:
     """Geometry and error model of the sensor."""
 
     beams: int = 32
-    fov_up_deg: float | None = None  # None: the usual sensor with that many beams (DEFAULT_FOV_DEG)
+    fov_up_deg: float | None = None  # None: DEFAULT_FOV_DEG
     fov_down_deg: float | None = None
     columns: int = 1800  # azimuth steps per revolution (0.2 degrees)
     max_range_m: float = 100.0
@@ -57,9 +62,8 @@ class LidarModel:
 
     @property
     def fov_deg(self) -> tuple[float, float]:
-        default = DEFAULT_FOV_DEG.get(self.beams, (10.0, -30.0))
-        up = default[0] if self.fov_up_deg is None else self.fov_up_deg
-        down = default[1] if self.fov_down_deg is None else self.fov_down_deg
+        up = DEFAULT_FOV_DEG[0] if self.fov_up_deg is None else self.fov_up_deg
+        down = DEFAULT_FOV_DEG[1] if self.fov_down_deg is None else self.fov_down_deg
         return up, down
 
     @property
@@ -169,6 +173,17 @@ def _cylinder_footprint(cyl: Cylinders, obj: NDArray[np.intp], ox: float, oy: fl
     return t_in, t_out
 
 
+def _height_tiles(surface: Surface, tile_m: float) -> tuple[F, F, float]:
+    """Min and max ground height per square tile of ``tile_m`` metres."""
+    step = max(int(round(tile_m / surface.cell_m)), 1)
+    h = surface.height
+    rows = -(-h.shape[0] // step) * step
+    cols = -(-h.shape[1] // step) * step
+    padded = np.pad(h, ((0, rows - h.shape[0]), (0, cols - h.shape[1])), mode="edge")
+    blocks = padded.reshape(rows // step, step, cols // step, step)
+    return blocks.min(axis=(1, 3)).astype(np.float64), blocks.max(axis=(1, 3)).astype(np.float64), step * surface.cell_m
+
+
 class LidarCaster:
     """Casts scans of one world; dynamic boxes (moving cars) are passed per scan."""
 
@@ -177,8 +192,23 @@ class LidarCaster:
         self.surface = surface
         self.scene = scene
         self._tan_e = np.tan(model.elevations)
+        self._base_az = model.azimuths
         self._az = model.azimuths
         self._cos_e = np.cos(model.elevations)
+        self._height_tiles = _height_tiles(surface, HEIGHT_TILE_M)
+        self._height_flat = surface.height.astype(np.float64).ravel()
+        self._inv_cell = 1.0 / surface.cell_m
+
+    def _height(self, x: F, y: F) -> F:
+        """Ground height at world points, clamped to the raster (the hot loop of the ground search)."""
+        rows_n, cols_n = self.surface.shape
+        c = ((x - self.surface.origin_xy[0]) * self._inv_cell).astype(np.intp)  # truncation: clipped below anyway
+        r = ((y - self.surface.origin_xy[1]) * self._inv_cell).astype(np.intp)
+        np.clip(c, 0, cols_n - 1, out=c)
+        np.clip(r, 0, rows_n - 1, out=r)
+        r *= cols_n
+        r += c
+        return np.take(self._height_flat, r)
 
     def _cast_extruded(
         self, hits: _Hits, prims: Boxes | Cylinders, sensor: tuple[float, float, float], yaw: float
@@ -227,27 +257,74 @@ class LidarCaster:
         hits.offer(beam * self.model.columns + col[pair], t, ell.label[o], ell.intensity[o])
 
     def _cast_ground(self, hits: _Hits, sensor: tuple[float, float, float], yaw: float) -> None:
+        """First crossing of each downward ray with the heightfield: bracket, bisect, then interpolate.
+
+        The local height range around the sensor bounds where each beam can meet the ground; a coarse scan of
+        that bracket finds the first sign change of (ray height - ground height), bisection narrows it, and a
+        final secant step places the hit to well under a centimetre. A fixed-point iteration would not do:
+        beams flatter than the terrain slope make it diverge, and the ground would then ride along with the
+        sensor (scan matching sees that as vertical drift).
+        """
         down = np.flatnonzero(self._tan_e < -1e-4)
         if not len(down):
             return
+        m = self.model
         ox, oy, oz = sensor
-        cols = self.model.columns
+        h_lo, h_hi = self._local_height_range(ox, oy)
+        cols = m.columns
         beam = np.repeat(down, cols)
         col = np.tile(np.arange(cols), len(down))
         slope = -self._tan_e[beam]
         dx, dy = np.cos(yaw + self._az[col]), np.sin(yaw + self._az[col])
-        h = np.full(len(beam), float(self.surface.height_at(np.array([ox]), np.array([oy]))[0]))
-        t = (oz - h) / slope
-        for _ in range(GROUND_ITERATIONS):
-            h = self.surface.height_at(ox + t * dx, oy + t * dy).astype(np.float64)
-            t = np.maximum((oz - h) / slope, 0.0)
         ray = beam * cols + col
-        ok = (t < hits.t[ray]) & (t < self.model.max_range_m) & (t >= self.model.min_range_m * 0.9)
+        t_lo = np.maximum((oz - h_hi) / slope, m.min_range_m * 0.9)
+        # Nothing beyond the nearest object can be seen: rays already blocked need no ground search at all.
+        t_hi = np.minimum(np.minimum((oz - h_lo) / slope, m.max_range_m), hits.t[ray])
+        live = t_lo < t_hi
+        ray, slope, dx, dy, t_lo, t_hi = (a[live] for a in (ray, slope, dx, dy, t_lo, t_hi))
+        height = self._height
+
+        def above(t: F, slope: F, dx: F, dy: F) -> F:  # ray height minus ground height at horizontal distance t
+            return oz - slope * t - height(ox + t * dx, oy + t * dy)
+
+        frac = np.linspace(0.0, 1.0, GROUND_SAMPLES)[:, None]
+        ts = t_lo[None, :] + frac * (t_hi - t_lo)[None, :]
+        f = np.stack([above(row, slope, dx, dy) for row in ts])
+        below = f <= 0
+        hit = below.any(axis=0) & ~below[0]
+        first = np.argmax(below, axis=0)
+        keep = np.flatnonzero(hit)
+        k = first[keep]
+        a, b = ts[k - 1, keep], ts[k, keep]
+        fa, fb = f[k - 1, keep], f[k, keep]
+        ray, slope, dx, dy = ray[keep], slope[keep], dx[keep], dy[keep]
+        # Bisect until every bracket is within about one raster cell: the heightfield is flat inside a cell, so
+        # the final secant step is then exact (or lands on the step between two cells).
+        for _ in range(GROUND_MAX_BISECTIONS):
+            if not len(a) or float(np.max(b - a)) <= self.surface.cell_m:
+                break
+            mid = 0.5 * (a + b)
+            fm = above(mid, slope, dx, dy)
+            up = fm > 0
+            a, fa = np.where(up, mid, a), np.where(up, fm, fa)
+            b, fb = np.where(up, b, mid), np.where(up, fb, fm)
+        t = a + (b - a) * fa / np.maximum(fa - fb, 1e-12)
+        ok = t < hits.t[ray]
         ray, t, dx, dy = ray[ok], t[ok], dx[ok], dy[ok]
         rows, cc = self.surface.cell_index(ox + t * dx, oy + t * dy)
         hits.t[ray] = t
         hits.label[ray] = self.surface.labels[rows, cc]
         hits.intensity[ray] = self.surface.intensity[rows, cc]
+
+    def _local_height_range(self, ox: float, oy: float) -> tuple[float, float]:
+        """Lowest and highest ground within sensor range (from 16 m tiles, padded a little)."""
+        tiles_lo, tiles_hi, tile_m = self._height_tiles
+        r0, c0 = self.surface.cell_index(np.array([ox - self.model.max_range_m]), np.array([oy - self.model.max_range_m]))
+        r1, c1 = self.surface.cell_index(np.array([ox + self.model.max_range_m]), np.array([oy + self.model.max_range_m]))
+        step = int(round(tile_m / self.surface.cell_m))
+        rs, re = int(r0[0]) // step, int(r1[0]) // step + 1
+        cs, ce = int(c0[0]) // step, int(c1[0]) // step + 1
+        return float(tiles_lo[rs:re, cs:ce].min()) - 0.05, float(tiles_hi[rs:re, cs:ce].max()) + 0.05
 
     def scan(
         self,
@@ -259,6 +336,8 @@ class LidarCaster:
         """One revolution from ``sensor`` (world x, y, z) heading ``yaw``; points come back in the sensor frame."""
         m = self.model
         n_rays = m.beams * m.columns
+        # A spinning sensor does not fire at the same azimuths every turn: a random phase per revolution.
+        self._az = self._base_az + rng.uniform(0.0, 2 * np.pi / m.columns)
         hits = _Hits(np.full(n_rays, np.inf), np.zeros(n_rays, dtype=np.int64), np.zeros(n_rays))
         self._cast_extruded(hits, self.scene.boxes, sensor, yaw)
         if dynamic is not None:

@@ -29,14 +29,13 @@ from sim.layouts import STYLES
 from sim.lidar import LidarCaster, LidarModel
 from sim.route import plan_route
 from sim.traffic import Traffic
+from sim.truth import TRUTH_ATTACHMENT, WORLD_METADATA
 from sim.world import DEFAULT_CELL_M, SENSOR_HEIGHT_M, World, generate_world
 
 log = logging.getLogger(__name__)
 
 POINTS_TOPIC = "/lidar/points"
 ODOM_TOPIC = "/odom/ground_truth"
-TRUTH_ATTACHMENT = "world_truth.npz"
-WORLD_METADATA = "pwm.world"
 SENSOR_FRAME = "lidar"
 MAP_FRAME = "map"
 START_NS = 1_700_000_000 * 1_000_000_000  # fixed start time: logs of the same config are byte-identical
@@ -170,7 +169,10 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
     model = config.lidar()
     world = generate_world(config.world, config.seed, config.size_m, config.cell_m)
     started = time.perf_counter()
-    route = plan_route(world.network, np.random.default_rng([config.seed, 10]), config.duration_s, config.v_min, config.v_max)
+    route = plan_route(
+        world.network, np.random.default_rng([config.seed, 10]), config.duration_s, config.v_min, config.v_max,
+        start_speed=config.v_min,
+    )
     start = route.pose(0.0)
     traffic = Traffic.spawn(
         world.network, world.surface, np.random.default_rng([config.seed, 11]), config.moving_cars,

@@ -21,6 +21,7 @@ STEP_M = 0.5
 SMOOTH_SIGMA_M = 4.0  # rounds junction corners into turns of roughly 6-10 m radius
 LATERAL_ACCEL = 3.0  # m/s^2, what a calm driver accepts in a turn
 ACCEL, DECEL = 1.5, 2.5  # m/s^2
+MIN_SPEED = 0.5  # m/s: a route never stands still (time along it must keep moving)
 
 
 @dataclass(frozen=True)
@@ -109,17 +110,22 @@ def random_walk(
     return np.concatenate(parts)
 
 
-def speed_profile(points: F, cruise: F, v_min: float, v_max: float) -> F:
-    """Speeds along ``points``: cruise speed, slowed for curvature, then limited by acceleration and braking."""
+def speed_profile(points: F, cruise: F, v_min: float, v_max: float, start_speed: float | None = None) -> F:
+    """Speeds along ``points``: cruise speed, slowed for curvature, then limited by acceleration and braking.
+
+    With ``start_speed`` the vehicle starts at that speed (pulling away from rest) and accelerates from there.
+    """
     kappa = polyline.curvature(points)
     v = np.minimum(cruise, np.sqrt(LATERAL_ACCEL / np.maximum(kappa, 1e-6)))
     v = np.clip(v, v_min, v_max)
+    if start_speed is not None:
+        v[0] = max(start_speed, MIN_SPEED)
     ds = np.diff(polyline.arc_length(points))
     for i in range(1, len(v)):  # forward: cannot speed up faster than ACCEL
         v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * ACCEL * ds[i - 1]))
     for i in range(len(v) - 2, -1, -1):  # backward: must brake in time for what comes
         v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * DECEL * ds[i]))
-    return np.maximum(v, 0.5)
+    return np.maximum(v, MIN_SPEED)
 
 
 def plan_route(
@@ -129,15 +135,17 @@ def plan_route(
     v_min: float = 5.0,
     v_max: float = 15.0,
     start: tuple[int, bool] | None = None,
+    start_speed: float | None = None,
 ) -> Route:
-    """A route the vehicle can drive for at least ``duration_s`` seconds between ``v_min`` and ``v_max`` m/s."""
+    """A route the vehicle can drive for at least ``duration_s`` seconds between ``v_min`` and ``v_max`` m/s
+    (after pulling away from ``start_speed`` when given)."""
     raw = random_walk(network, rng, length_m=duration_s * v_max + 60.0, start=start)
     pts = polyline.smooth(raw, SMOOTH_SIGMA_M, STEP_M)
     s = polyline.arc_length(pts)
     # Cruise speed drifts slowly along the route (a new target about every 150 m).
     knots = np.arange(0.0, s[-1] + 150.0, 150.0)
     cruise = np.interp(s, knots, rng.uniform(max(v_min, 0.6 * v_max), v_max, len(knots)))
-    speed = speed_profile(pts, cruise, v_min, v_max)
+    speed = speed_profile(pts, cruise, v_min, v_max, start_speed)
     ds = np.diff(s)
     time_s = np.concatenate([[0.0], np.cumsum(ds / (0.5 * (speed[1:] + speed[:-1])))])
     tan = polyline.tangents(pts)

@@ -245,6 +245,10 @@ def rasterise(network: RoadNetwork, size_m: float, cell_m: float, rng: np.random
     ramp = np.clip((margin - sidewalk_w) / 3.0, 0.0, 1.0)
     height = base + np.where(road, 0.0, np.where(has_curb, CURB_HEIGHT_M, 0.03)) + np.where(road, 0.0, bumps * ramp)
     del bumps, ramp, base
+    # Surface roughness per cell (smooth asphalt, rougher grass): real ground is never a perfect plane, and a
+    # perfect plane scanned by sensor-fixed rings gives scan matching a pull towards zero motion.
+    rough_sd = np.where(road, 0.006, np.where(labels == Label.TERRAIN, 0.03, 0.01)).astype(np.float32)
+    height += rough_sd * rng.standard_normal(shape, dtype=np.float32)
 
     intensity = np.empty(shape, dtype=np.float32)
     for label, wavelength in (

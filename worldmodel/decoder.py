@@ -112,6 +112,8 @@ class Decoder(nn.Module):
         self.grid_size = config.grid_size
         self.zdim = config.zdim
         self.blocks = nn.ModuleList(DecoderBlock(config, layer, len(layers)) for layer in layers)
+        # The same blocks, typed (ModuleList items are plain Modules to the type checker).
+        self._typed_blocks: list[DecoderBlock] = list(self.blocks)  # type: ignore[arg-type]
         resolutions = sorted({layer.resolution for layer in layers})
         self.bias = nn.ParameterDict(
             {str(r): nn.Parameter(torch.zeros(1, widths[r], r, r)) for r in resolutions if r <= config.no_bias_above}
@@ -120,7 +122,7 @@ class Decoder(nn.Module):
 
     def latent_shapes(self) -> list[tuple[int, int, int]]:
         """Shape (zdim, res, res) of each block's latent, in decoding order."""
-        return [(self.zdim, b.resolution, b.resolution) for b in self.blocks]  # type: ignore[misc]
+        return [(self.zdim, b.resolution, b.resolution) for b in self._typed_blocks]
 
     def _start(self) -> dict[int, torch.Tensor]:
         return {int(r): p for r, p in self.bias.items()}
@@ -134,7 +136,7 @@ class Decoder(nn.Module):
     ) -> tuple[torch.Tensor, list[BlockKL]]:
         states = self._start()
         kls = []
-        for block, e in zip(self.blocks, eps, strict=True):
+        for block, e in zip(self._typed_blocks, eps, strict=True):
             res = block.resolution
             kls.append(block.forward_train(states, acts_oracle[res], acts_partial[res], e, detach_oracle))
         return states[self.grid_size], kls
@@ -149,6 +151,6 @@ class Decoder(nn.Module):
         """Decode one sample per entry of ``index`` (which row of ``acts_partial`` it is conditioned on)."""
         acts = {res: a.index_select(0, index) for res, a in acts_partial.items()}
         states = self._start()
-        for block, e in zip(self.blocks, eps, strict=True):
+        for block, e in zip(self._typed_blocks, eps, strict=True):
             block.forward_sample(states, acts[block.resolution], e, temperature)
         return states[self.grid_size]

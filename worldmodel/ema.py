@@ -28,6 +28,6 @@ def ema_rate(target_rate: float, updates: int) -> float:
 @torch.no_grad()
 def update_ema(ema: nn.Module, model: nn.Module, rate: float) -> None:
     """ema ← rate · ema + (1 − rate) · model, over all parameters."""
-    ema_params = list(ema.parameters())
-    params = [p.detach() for p in model.parameters()]
+    ema_params: list[torch.Tensor] = list(ema.parameters())
+    params: list[torch.Tensor] = [p.detach() for p in model.parameters()]
     torch._foreach_lerp_(ema_params, params, 1.0 - rate)

@@ -1,6 +1,6 @@
 """Output likelihoods p(x | z) over (road, intensity) in the model's [-1, 1] space.
 
-Two are implemented and measured (see ``benchmarks/bench_quality.py --likelihood``):
+Two are implemented; compare them with ``python benchmarks/bench_quality.py --likelihood dmol``:
 
 * ``bernoulli-logistic`` (the default): road is a Bernoulli probability trained by cross-entropy against the
   soft Beta-mean target; intensity is a discretised logistic scored only on road cells (off road it is 0 by

@@ -85,7 +85,7 @@ class Table3Accumulator:
     """Adds states one at a time (so N samples of a whole validation split never sit in memory together)."""
 
     def __init__(self, ns: Sequence[int] = SAMPLE_COUNTS) -> None:
-        self.ns = tuple(sorted(set(int(n) for n in ns)))
+        self.ns = tuple(sorted({int(n) for n in ns}))
         if not self.ns or self.ns[0] < 1:
             raise ValueError("sample counts must be positive")
         self._values: dict[str, list[list[float]]] = {}
@@ -100,7 +100,9 @@ class Table3Accumulator:
             head = ious[:n]
             if np.all(np.isnan(head)):
                 continue
-            rows[i].append(float(np.nanmean(head)) if key.startswith(("mean", "truth_mean")) else float(np.nanmax(head)))
+            rows[i].append(
+                float(np.nanmean(head)) if key.startswith(("mean", "truth_mean")) else float(np.nanmax(head))
+            )
 
     def add(
         self,

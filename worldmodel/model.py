@@ -38,7 +38,8 @@ class WorldModel:
     """A loaded HVAE (EMA weights) in inference mode on one device."""
 
     def __init__(self, network: HierarchicalVAE, version: str, device: torch.device, path: Path | None = None):
-        self.network = network.to(device).eval()
+        # Frozen: serving never needs gradients (and autograd hooks, e.g. FLOP counters, then stay out of the way).
+        self.network = network.to(device).eval().requires_grad_(False)
         self.version = version
         self.device = device
         self.path = path
@@ -138,9 +139,7 @@ class WorldModel:
         sample_seeds = [derive_seed(s, j) for n, _, s in requests for j in range(n)]
         sample_temps = np.concatenate([np.full(n, t, dtype=np.float32) for n, t, _ in requests])
         out = np.empty((len(owner), 2, self.grid_size, self.grid_size), dtype=np.float32)
-        uniform_shape = (
-            (self.network.n_uniforms, self.grid_size, self.grid_size) if self.network.n_uniforms else None
-        )
+        uniform_shape = (self.network.n_uniforms, self.grid_size, self.grid_size) if self.network.n_uniforms else None
         chunk = self.config.sample_chunk
         with torch.inference_mode():
             acts = self.network.encode_partial(torch.from_numpy(partial_input(stacked)).to(self.device))
@@ -149,8 +148,8 @@ class WorldModel:
                 index = torch.from_numpy(owner[start:stop]).to(self.device)
                 noise = draw_noise(sample_seeds[start:stop], self._latent_shapes, self.device, uniform_shape)
                 temp = torch.from_numpy(sample_temps[start:stop]).to(self.device).view(-1, 1, 1, 1)
-                worlds = self.network.decode_samples(acts, index, noise, temp)
-                out[start:stop] = worlds.float().cpu().numpy()
+                decoded = self.network.decode_samples(acts, index, noise, temp)
+                out[start:stop] = decoded.float().cpu().numpy()
         # Storage convention: intensity is 0 off road.
         out[:, 1] *= out[:, 0] >= 0.5
         results: list[NDArray[np.float32]] = []

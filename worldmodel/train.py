@@ -228,6 +228,9 @@ def train_world_model(
     torch.manual_seed(config.seed)  # identical initial weights on every rank
     model = HierarchicalVAE(arch).to(device)
     ema = make_ema(model)
+    if ctx.is_main:
+        n_params = sum(p.numel() for p in model.parameters())
+        log.info("world model %s: %.2f M parameters on %s", arch.name, n_params / 1e6, device)
     optimizer = torch.optim.AdamW(
         model.parameters(),
         lr=config.lr,

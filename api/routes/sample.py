@@ -4,7 +4,7 @@ The body is parsed by hand because one path accepts two media types: JSON (valid
 model that documents it) and ``application/x-npy`` (the options then come as query parameters).
 """
 
-
+import asyncio
 import json
 import time
 from typing import Annotated, Any
@@ -35,9 +35,9 @@ _MAX_JSON_BYTES = 64 * 2**20
 _request_models: dict[int, type[SampleRequestBase]] = {}
 
 
-def documented_models() -> tuple[type[BaseModel], ...]:
-    """Schemas referenced by this route's hand-written OpenAPI request body."""
-    return (*_request_models.values(), NamedChannels)
+def documented_models(max_samples: int) -> tuple[type[BaseModel], ...]:
+    """Schemas referenced by the hand-written OpenAPI request body of the route built for ``max_samples``."""
+    return (_request_models[max_samples], NamedChannels)
 
 
 def _decode_state(state: str | NamedChannels) -> NDArray[np.float32]:
@@ -47,6 +47,10 @@ def _decode_state(state: str | NamedChannels) -> NDArray[np.float32]:
     intensity = decode_b64_npy(state.intensity, _MAX_STATE_ELEMENTS, 2, "intensity") if state.intensity else None
     observed = decode_b64_npy(state.observed, _MAX_STATE_ELEMENTS, 2, "observed") if state.observed else None
     return partial_state(road, intensity, observed)
+
+
+def _decode_stack(data: bytes) -> NDArray[np.float32]:
+    return stacked_state(decode_npy(data, _MAX_STATE_ELEMENTS, 3, "state"))
 
 
 def _wants(request: Request) -> str:
@@ -69,20 +73,24 @@ def build_router(max_samples: int) -> APIRouter:
     _request_models[max_samples] = request_model
     router = APIRouter(tags=["sampling"])
 
-    async def _parse(request: Request, n: int | None, temperature: float, seed: int | None) -> SampleRequestBase:
+    async def _parse(
+        request: Request, n: int | None, temperature: float, seed: int | None
+    ) -> tuple[SampleRequestBase, NDArray[np.float32]]:
+        """The validated options and the (6, H, W) state, from either media type."""
         media = request.headers.get("content-type", "").split(";")[0].strip().lower()
         body = await request.body()
         if media == NPY_MEDIA_TYPE:
-            stack = decode_npy(body, _MAX_STATE_ELEMENTS, 3, "state")
-            fields: dict[str, Any] = {"state": encode_b64_npy(np.asarray(stack)), "temperature": temperature}
+            # The options come from the query; the state is the body itself (no detour through base64).
+            fields: dict[str, Any] = {"state": "", "temperature": temperature}
             if n is not None:
                 fields["n"] = n
             if seed is not None:
                 fields["seed"] = seed
             try:
-                return request_model.model_validate(fields)
+                options = request_model.model_validate(fields)
             except ValidationError as exc:
                 raise RequestValidationError(exc.errors(include_url=False, include_context=False)) from None
+            return options, await asyncio.to_thread(_decode_stack, body)
         if media not in ("application/json", ""):
             raise ApiProblem(
                 415,
@@ -97,12 +105,14 @@ def build_router(max_samples: int) -> APIRouter:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ApiProblem(422, "invalid-json", "Invalid JSON", f"the body is not JSON: {exc}") from None
         try:
-            return request_model.model_validate(data)
+            options = request_model.model_validate(data)
         except ValidationError as exc:
             errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors(include_url=False)]
             for e in errors:
                 e.pop("ctx", None)
             raise RequestValidationError(errors) from None
+        # Decoding and validating arrays is CPU work: off the event loop, so probes stay fast under load.
+        return options, await asyncio.to_thread(_decode_state, options.state)
 
     @router.post(
         "/v1/sample",
@@ -147,8 +157,7 @@ def build_router(max_samples: int) -> APIRouter:
     ) -> Response:
         started = time.perf_counter()
         wants = _wants(request)
-        body = await _parse(request, n, temperature, seed)
-        state = _decode_state(body.state)
+        body, state = await _parse(request, n, temperature, seed)
         count = int(getattr(body, "n"))  # noqa: B009 - n is added by the factory-built model
         result: SampleResult = await services.sampling.sample(
             state, count, temperature=body.temperature, seed=body.seed, keep_observed=body.keep_observed
@@ -164,13 +173,15 @@ def build_router(max_samples: int) -> APIRouter:
             "X-Batch-Samples": str(result.batch_samples),
         }
         if wants == NPY_MEDIA_TYPE:
-            return Response(encode_npy(samples16), media_type=NPY_MEDIA_TYPE, headers=headers)
+            payload = await asyncio.to_thread(encode_npy, samples16)
+            return Response(payload, media_type=NPY_MEDIA_TYPE, headers=headers)
         if wants == PNG_MEDIA_TYPE:
-            return Response(contact_sheet(state, samples16), media_type=PNG_MEDIA_TYPE, headers=headers)
+            picture = await asyncio.to_thread(contact_sheet, state, samples16)
+            return Response(picture, media_type=PNG_MEDIA_TYPE, headers=headers)
         answer = SampleResponse(
             model_version=result.model_version,
             shape=list(samples16.shape),
-            samples=encode_b64_npy(samples16),
+            samples=await asyncio.to_thread(encode_b64_npy, samples16),
             seed=result.seed,
             elapsed_ms=elapsed_ms,
             batch_samples=result.batch_samples,

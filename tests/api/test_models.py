@@ -119,9 +119,9 @@ def test_the_api_key_guards_mutating_calls_and_leaves_probes_open(
 
 
 def test_training_trigger_queues_one_pending_round_and_state_reports_it(
-    live_server: Callable[..., LiveServer], data_dir: Path
+    live_server: Callable[..., LiveServer], data_dir: Path, db_url: str
 ) -> None:
-    server = live_server(make_settings(data_dir))
+    server = live_server(make_settings(data_dir, database_url=db_url))
     with server.client() as client:
         idle = client.get("/v1/training").json()
         assert idle["state"] == "idle" and idle["active"] is None and idle["queued"] == 0

@@ -90,8 +90,9 @@ def test_binary_round_trip_carries_the_version_in_a_header(
         assert answer.status_code == 200, answer.text
         assert answer.headers["content-type"] == "application/x-npy"
         assert answer.headers["x-model-version"] == tiny_models[0].version
-        samples = decode_npy(answer.content, 10**8, 4)
-        assert samples.dtype == np.float16 and samples.shape == (4, 2, GRID, GRID)
+        raw = decode_npy(answer.content, 10**8, 4)
+        assert raw.dtype == np.float16 and raw.shape == (4, 2, GRID, GRID)
+        samples: np.ndarray = np.asarray(raw, dtype=np.float32)
         assert samples.min() >= 0 and samples.max() <= 1
         as_json = client.post("/v1/sample", json={"state": encode_b64_npy(partial_road()), "n": 4, "seed": 5})
         np.testing.assert_allclose(samples, _decode(as_json.json()["samples"]), atol=1e-3)

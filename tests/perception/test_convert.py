@@ -144,6 +144,16 @@ def test_binary_compressed_lying_about_its_size(tmp_path: Path) -> None:
     path.write_bytes(header + np.array([10, 2**31], dtype="<u4").tobytes() + bytes(10))
     with pytest.raises(ConversionError, match="declares 2147483648 bytes"):
         read_pcd(path)
+    # The right size, but from 10 bytes: no LZF stream expands 20000:1.
+    header = _pcd_header(10_000, "binary_compressed")
+    path.write_bytes(header + np.array([10, 10_000 * 20], dtype="<u4").tobytes() + bytes(10))
+    with pytest.raises(ConversionError, match="impossible for LZF"):
+        read_pcd(path)
+    huge = _pcd_header(9_000_000, "binary", "x y z a b c d e f g h i j k l m", " ".join(["8"] * 16),
+                       " ".join(["F"] * 16), " ".join(["1"] * 16))  # fmt: skip
+    path.write_bytes(huge)
+    with pytest.raises(ConversionError, match="bytes of points"):
+        read_pcd(path)
 
 
 def test_conversion_errors_leave_nothing_behind(tmp_path: Path) -> None:

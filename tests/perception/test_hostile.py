@@ -8,6 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as RawWriter
+from mcap_protobuf.writer import Writer as ProtobufWriter
 
 from perception.errors import (
     DecompressionBombError,
@@ -22,8 +26,10 @@ from tests.perception.mcap_fixtures import (
     T0_NS,
     cloud_columns,
     declared_bomb_bytes,
+    foxglove_cloud,
     lying_chunk_bytes,
     ratio_bomb_bytes,
+    straight_poses,
     truncate_file,
     write_log_without_clouds,
     write_pointcloud2_log,
@@ -247,3 +253,85 @@ def test_reader_closes_its_file_on_error(tmp_path: Path) -> None:
         with pytest.raises(DecompressionBombError):
             open_log(path)
     assert len(list(fd_dir.iterdir())) == before
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+def test_mutated_logs_raise_only_typed_errors(
+    tmp_path: Path, compression: CompressionType, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Random byte flips, overwritten spans and cuts of a valid log: every outcome is frames or a PerceptionError."""
+    clouds = [cloud_columns(150, seed) for seed in range(5)]
+    base = write_pointcloud2_log(
+        tmp_path / "base.mcap", clouds, poses=straight_poses(5), chunk_size=2500, compression=compression
+    ).read_bytes()
+    rng = np.random.default_rng(7)
+    outcomes = {"frames": 0, "typed_error": 0}
+    path = tmp_path / "mutant.mcap"
+    for trial in range(120):
+        data = bytearray(base)
+        if trial % 3 == 0:
+            for _ in range(int(rng.integers(1, 6))):
+                data[int(rng.integers(0, len(data)))] = int(rng.integers(0, 256))
+        elif trial % 3 == 1:
+            start = int(rng.integers(8, len(data) - 16))
+            data[start : start + 16] = rng.bytes(16)
+        else:
+            del data[int(rng.integers(0, len(data))) :]
+        path.write_bytes(bytes(data))
+        try:
+            with open_log(path, skip_invalid_frames=bool(trial % 2)) as reader:
+                frames = list(reader)
+            assert all(np.isfinite(f.points).all() for f in frames)
+            outcomes["frames"] += 1
+        except PerceptionError:
+            outcomes["typed_error"] += 1
+    capfd.readouterr()  # the ROS message-definition parser prints what it cannot parse
+    assert outcomes["frames"] > 10 and outcomes["typed_error"] > 10
+
+
+def test_undecodable_cdr_messages(tmp_path: Path) -> None:
+    """A cloud message and a pose message whose CDR bytes are cut: the cloud is an error (or skipped and
+    counted), the pose is ignored and counted; the good frames around them are read."""
+    source = write_pointcloud2_log(
+        tmp_path / "good.mcap", [cloud_columns(20, s) for s in range(3)], poses=straight_poses(3)
+    )
+    out = tmp_path / "cut_messages.mcap"
+    with source.open("rb") as stream, out.open("wb") as sink:
+        writer = RawWriter(sink)
+        writer.start(profile="ros2", library="pwm-tests")
+        ids: dict[int, int] = {}
+        for index, (schema, channel, message) in enumerate(make_reader(stream).iter_messages()):
+            if channel.id not in ids:
+                assert schema is not None
+                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
+            data = message.data[:12] if index in (2, 5) else message.data  # 2: second cloud, 5: third pose
+            writer.add_message(ids[channel.id], message.log_time, data, message.publish_time)
+        writer.finish()
+    with pytest.raises(InvalidPointCloudError, match="cannot be decoded"):
+        _read_all(out)
+    with open_log(out, skip_invalid_frames=True) as reader:
+        frames = list(reader)
+        assert reader.frames_skipped == {"undecodable_message": 1}
+        assert reader.bad_pose_messages == 1
+    assert len(frames) == 2
+    assert frames[0].gt_pose is not None and frames[0].gt_pose[0, 3] == 0.0
+
+
+def test_foxglove_cloud_with_bad_stride(tmp_path: Path) -> None:
+    path = tmp_path / "fox.mcap"
+    message = foxglove_cloud(cloud_columns(10, 0), T0_NS)
+    message.point_stride = 7  # 10 points of 20 bytes are not a whole number of 7-byte points
+    with path.open("wb") as stream:
+        writer = ProtobufWriter(stream)
+        writer.write_message("/velodyne", message, log_time=T0_NS)
+        writer.finish()
+    with pytest.raises(InvalidPointCloudError, match="not a multiple of point_stride 7"):
+        _read_all(path)
+    message.point_stride = 8  # 200 bytes hold 25 points of 8 bytes, but z at offset 8 is outside them
+    with path.open("wb") as stream:
+        writer = ProtobufWriter(stream)
+        writer.write_message("/velodyne", message, log_time=T0_NS)
+        writer.finish()
+    with pytest.raises(InvalidPointCloudError, match="smaller than its fields"):
+        _read_all(path)

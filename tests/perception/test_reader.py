@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer as RawWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from perception.errors import AmbiguousTopicError, InvalidLogError, NoPointCloudTopicError
@@ -178,3 +180,27 @@ def test_reader_iterates_once(tmp_path: Path) -> None:
         list(reader)
         with pytest.raises(RuntimeError):
             list(reader)
+
+
+def test_unchunked_log_is_read(tmp_path: Path) -> None:
+    """Messages at the top level (a writer with chunking off), copied byte for byte from a chunked log."""
+    clouds = [cloud_columns(40, seed) for seed in range(3)]
+    source = write_pointcloud2_log(tmp_path / "chunked.mcap", clouds, poses=straight_poses(3))
+    out = tmp_path / "flat.mcap"
+    with source.open("rb") as stream, out.open("wb") as sink:
+        writer = RawWriter(sink, use_chunking=False)
+        writer.start(profile="ros2", library="pwm-tests")
+        ids: dict[int, int] = {}
+        for schema, channel, message in make_reader(stream).iter_messages():
+            if channel.id not in ids:
+                assert schema is not None
+                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
+            writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    with open_log(out) as reader:
+        frames = list(reader)
+        assert reader.status == "ok" and reader.odometry_topic == ODOM_TOPIC
+    assert len(frames) == 3
+    np.testing.assert_array_equal(frames[2].points[:, 0], clouds[2]["x"])
+    assert frames[2].gt_pose is not None and frames[2].gt_pose[0, 3] == pytest.approx(1.6)

@@ -56,7 +56,9 @@ def test_bad_layer_strings_name_the_problem(parser, spec: str, message: str) -> 
 
 def test_config_refuses_a_decoder_resolution_the_encoder_never_produces() -> None:
     with pytest.raises(ValueError, match="no encoder activation"):
-        ModelConfig(name="x", grid_size=64, encoder="64d4,16d16,1x1", decoder="1x1,4m1,64m4", widths="64:8,16:8,4:8,1:8")
+        ModelConfig(
+            name="x", grid_size=64, encoder="64d4,16d16,1x1", decoder="1x1,4m1,64m4", widths="64:8,16:8,4:8,1:8"
+        )
     with pytest.raises(ValueError, match="lacks resolutions"):
         ModelConfig(name="x", grid_size=64, encoder="64d64,1x1", decoder="1x1,64m1", widths="64:8")
 

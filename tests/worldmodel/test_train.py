@@ -27,9 +27,15 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _config(**kw: object) -> TrainConfig:
-    base: dict[str, object] = dict(
-        preset="tiny", steps=4, batch_size=2, lr=1e-3, warmup_steps=2, checkpoint_every=0, num_threads=1
-    )
+    base: dict[str, object] = {
+        "preset": "tiny",
+        "steps": 4,
+        "batch_size": 2,
+        "lr": 1e-3,
+        "warmup_steps": 2,
+        "checkpoint_every": 0,
+        "num_threads": 1,
+    }
     base.update(kw)
     return TrainConfig(**base)  # type: ignore[arg-type]
 
@@ -58,7 +64,9 @@ def test_tiny_model_overfits_one_sample(tmp_path: Path) -> None:
 
 def test_progress_is_reported_and_checkpoints_are_complete(tmp_path: Path) -> None:
     seen: list[TrainProgress] = []
-    result = train_world_model(_source(), _config(steps=6, log_every=2, checkpoint_every=3), tmp_path, on_progress=seen.append)
+    result = train_world_model(
+        _source(), _config(steps=6, log_every=2, checkpoint_every=3), tmp_path, on_progress=seen.append
+    )
     assert [p.step for p in seen] == [2, 4, 6]
     assert all(np.isfinite(p.loss) and p.loss > 0 and p.steps == 6 for p in seen)
     assert [c.step for c in result.checkpoints] == [3, 6]

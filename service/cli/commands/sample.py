@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +33,7 @@ def register(sub: Subparsers) -> None:
     parser.set_defaults(handler=run)
 
 
-def _load_state(path: Path) -> NDArray[np.generic]:
+def _load_state(path: Path) -> NDArray[Any]:
     from worldmodel.errors import InvalidStateError
 
     try:
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         args.n,
         temperature=args.temperature,
         seed=args.seed,
-        keep_observed=args.keep_observed,  # type: ignore[arg-type]
+        keep_observed=args.keep_observed,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     np.save(args.out, worlds)

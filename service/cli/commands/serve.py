@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from service.cli.output import Subparsers
 from service.settings import Settings
@@ -27,7 +28,7 @@ def register(sub: Subparsers) -> None:
     )
     parser.add_argument("--host", help="interface to bind (PWM_API__HOST, default 127.0.0.1)")
     parser.add_argument("--port", type=_port, help="TCP port (PWM_API__PORT, default 8000; 0 picks a free one)")
-    parser.add_argument("--api-key", help="require this key on mutating calls (PWM_API__API_KEY)")
+    parser.add_argument("--api-key", help="require this key on mutating calls (PWM_API_KEY)")
     parser.add_argument("--access-log", action="store_true", help="log every request")
     parser.set_defaults(handler=run)
 
@@ -46,6 +47,9 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         updates["api_key"] = args.api_key
     if updates:
         settings = settings.model_copy(update={"api": settings.api.model_copy(update=updates)})
+    # The sampler thread runs Python-heavy forward passes; a shorter GIL switch interval (default 5 ms) lets the
+    # event loop answer probes and small calls promptly while sampling keeps every core busy.
+    sys.setswitchinterval(0.001)
     app = create_app(settings)
     uvicorn.run(
         app,

@@ -17,7 +17,7 @@ def register(sub: Subparsers) -> None:
         "else x_full), publishes the checkpoint under <data>/checkpoints/world-model/<version>/ and registers it "
         "(the first world model is promoted). Stage `pseudo-gt` trains the stage-1 structure and texture models. "
         "Runs on CUDA when present, else on the CPU (preset bev64-cpu trains usefully in minutes). Under "
-        "`torchrun --nproc_per_node N -m service.cli train ...` it trains with DistributedDataParallel.",
+        "`torchrun --nproc_per_node N $(which pwm) train ...` it trains with DistributedDataParallel.",
     )
     parser.add_argument("--stage", choices=["world-model", "pseudo-gt"], default="world-model")
     parser.add_argument("--preset", help="architecture preset (world model): bev256-paper, bev128, bev64-cpu, tiny")
@@ -60,6 +60,9 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         )
     finally:
         bar.close()
+    if "version" not in summary:  # a torchrun worker rank: rank 0 publishes and reports the result
+        emit(summary, args.json, f"rank {summary['rank']} done at step {summary['steps']}")
+        return 0
     status = "promoted" if summary["promoted"] else ("registered" if summary["registered"] else "not registered")
     loss = summary["final_loss"]
     line = (

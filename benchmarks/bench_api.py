@@ -1,0 +1,225 @@
+"""The API end to end against a direct model call, measured in the same run on the same model.
+
+Figures: ``POST /v1/sample`` (N = 32, binary in and out) against ``WorldModel.sample`` (target ≤ 1.15×); JSON with
+base64 against binary; 8 concurrent clients with and without request batching (throughput ratio); ``/healthz``
+p99 latency while those clients keep the sampler busy (target ≤ 20 ms). A real uvicorn on a free port, httpx
+clients in threads. Quick mode: the ``tiny`` preset; full: ``bev64-cpu``. Weights are a few training steps
+old: sampling cost does not depend on what the weights learned.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import numpy as np
+from numpy.typing import NDArray
+
+from api.npy import encode_b64_npy, encode_npy
+from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
+from replay.db import make_engine, session_factory
+from replay.migrate import upgrade
+from service.registry import ModelRegistry
+from service.settings import load_settings
+
+log = logging.getLogger(__name__)
+
+N = 32
+CLIENTS = 8
+
+
+def _train(out_dir: Path, quick: bool) -> tuple[Path, str, str]:
+    from worldmodel.presets import get_preset
+    from worldmodel.sources import ArrayBatchSource
+    from worldmodel.train import TrainConfig, train_world_model
+
+    preset = "tiny" if quick else "bev64-cpu"
+    arch = get_preset(preset).model_copy(update={"max_samples": max(64, get_preset(preset).max_samples)})
+    size = arch.grid_size
+    states = np.zeros((4, N_CHANNELS, size, size), dtype=np.float32)
+    states[:, Channel.ROAD, :, size // 2 - 3 : size // 2 + 3] = 1.0
+    states[:, Channel.OBSERVED] = 1.0
+    config = TrainConfig(model=arch, steps=1, batch_size=2, warmup_steps=1, device="cpu", checkpoint_every=0)
+    result = train_world_model(ArrayBatchSource(states, states), config, out_dir)
+    assert result.checkpoint is not None and result.version is not None
+    return result.checkpoint, result.version, preset
+
+
+def _state(size: int) -> NDArray[np.float32]:
+    """(road, intensity, observed): the lower half seen, a road running through it; the upper half unseen."""
+    state = np.zeros((3, size, size), dtype=np.float32)
+    state[0] = UNSEEN_ROAD
+    state[0, size // 2 :] = 0.0
+    state[0, size // 2 :, size // 2 - 3 : size // 2 + 3] = 1.0
+    state[2, size // 2 :] = 1.0
+    return state
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@contextmanager
+def _server(data_dir: Path, **api: str) -> Iterator[str]:
+    """``pwm serve`` in its own process (clients here never share its GIL), ready once a model is loaded."""
+    port = _free_port()
+    env = {**os.environ, **{f"PWM_API__{key.upper()}": value for key, value in api.items()}}
+    command = [sys.executable, "-c", "from service.cli import entry_point; entry_point()"]
+    command += ["--data-dir", str(data_dir), "--log-level", "WARNING", "serve", "--port", str(port)]
+    proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"pwm serve exited: {proc.stderr.read().decode()[-2000:] if proc.stderr else ''}")
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("pwm serve did not become ready")
+            time.sleep(0.1)
+        yield url
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _interleaved_ms(calls: dict[str, Callable[[], object]], reps: int) -> dict[str, float]:
+    """Median milliseconds of each call, alternating between them so all see the same machine load."""
+    for call in calls.values():
+        call()  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(reps):
+        for name, call in calls.items():
+            started = time.perf_counter()
+            call()
+            times[name].append((time.perf_counter() - started) * 1000.0)
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
+def _load(url: str, body: bytes, per_client: int, health: list[float] | None = None) -> float:
+    """CLIENTS threads each posting ``per_client`` requests; returns requests per second. With ``health``,
+    another thread probes /healthz all along and records its latencies (ms)."""
+    stop = threading.Event()
+    errors: list[str] = []
+
+    def client() -> None:
+        with httpx.Client(base_url=url, timeout=120) as http:
+            for _ in range(per_client):
+                answer = http.post(
+                    "/v1/sample",
+                    params={"n": 4},
+                    content=body,
+                    headers={"Content-Type": "application/x-npy", "Accept": "application/x-npy"},
+                )
+                if answer.status_code != 200:
+                    errors.append(answer.text[:200])
+
+    def prober() -> None:
+        assert health is not None
+        with httpx.Client(base_url=url, timeout=30) as http:
+            while not stop.is_set():
+                started = time.perf_counter()
+                http.get("/healthz").raise_for_status()
+                health.append((time.perf_counter() - started) * 1000.0)
+                time.sleep(0.005)
+
+    workers = [threading.Thread(target=client) for _ in range(CLIENTS)]
+    probe = threading.Thread(target=prober) if health is not None else None
+    if probe is not None:
+        probe.start()
+    started = time.perf_counter()
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    elapsed = time.perf_counter() - started
+    stop.set()
+    if probe is not None:
+        probe.join()
+    if errors:
+        raise RuntimeError(f"{len(errors)} failed requests under load: {errors[0]}")
+    return CLIENTS * per_client / elapsed
+
+
+def main(quick: bool) -> None:
+    from worldmodel.model import WorldModel
+
+    reps, per_client, rounds = (5, 3, 2) if quick else (20, 8, 5)
+    with tempfile.TemporaryDirectory(prefix="pwm-bench-api-") as tmp:
+        root = Path(tmp)
+        checkpoint, version, preset = _train(root / "model", quick)
+        settings = load_settings(data_dir=root / "var", api={"max_samples_per_request": 64})
+        engine = make_engine(settings.resolved_database_url)
+        upgrade(engine)
+        ModelRegistry(session_factory(engine)).register("world-model", version, checkpoint, preset)
+        engine.dispose()
+
+        model = WorldModel.load(checkpoint, device="cpu")
+        state = _state(model.grid_size)
+        full_state = np.zeros((N_CHANNELS, model.grid_size, model.grid_size), dtype=np.float32)
+        full_state[:3] = state
+        npy_body = encode_npy(state.astype(np.float16))
+        json_body = json.dumps({"state": encode_b64_npy(state.astype(np.float16)), "n": N, "seed": 1}).encode()
+        npy_headers = {"Content-Type": "application/x-npy", "Accept": "application/x-npy"}
+
+        # Two servers side by side; a batch cap of one sample is batching off (every request its own pass).
+        # Load rounds alternate between them so both see the same machine load.
+        with (
+            _server(root / "var", max_samples_per_request="64") as url,
+            _server(root / "var", max_samples_per_request="64", max_batch_size="1") as unbatched_url,
+            httpx.Client(base_url=url, timeout=120) as http,
+        ):
+            timings = _interleaved_ms(
+                {
+                    "direct": lambda: model.sample(full_state, N, seed=1),
+                    "binary": lambda: http.post(
+                        "/v1/sample", params={"n": N, "seed": 1}, content=npy_body, headers=npy_headers
+                    ).raise_for_status(),
+                    "json": lambda: http.post(
+                        "/v1/sample", content=json_body, headers={"Content-Type": "application/json"}
+                    ).raise_for_status(),
+                },
+                reps,
+            )
+            health: list[float] = []
+            batched, unbatched = [], []
+            for _ in range(rounds):
+                batched.append(_load(url, npy_body, per_client, health))
+                unbatched.append(_load(unbatched_url, npy_body, per_client))
+            batched_rps, unbatched_rps = statistics.median(batched), statistics.median(unbatched)
+    direct_ms, binary_ms, json_ms = timings["direct"], timings["binary"], timings["json"]
+
+    p99 = float(np.percentile(health, 99)) if health else float("nan")
+    print(
+        f"preset {preset}, grid {model.grid_size}, N = {N}, {reps} reps; load: {rounds} rounds of "
+        f"{CLIENTS} clients x {per_client} requests of n = 4"
+    )
+    print(f"direct WorldModel.sample     {direct_ms:8.1f} ms  (anchor)")
+    print(f"POST /v1/sample binary       {binary_ms:8.1f} ms  ratio {binary_ms / direct_ms:5.2f}x  (target <= 1.15x)")
+    print(f"POST /v1/sample JSON-base64  {json_ms:8.1f} ms  ratio {json_ms / binary_ms:5.2f}x of binary")
+    print(f"8 clients, batching on       {batched_rps:8.1f} req/s")
+    print(f"8 clients, batching off      {unbatched_rps:8.1f} req/s  batching gain {batched_rps / unbatched_rps:5.2f}x")
+    print(f"/healthz under load          p99 {p99:6.1f} ms over {len(health)} probes  (target <= 20 ms)")

@@ -1,0 +1,112 @@
+"""``pwm ingest LOG.mcap``: a drive log into BEV samples, stored in the replay buffer or as .npz files."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from perception.grid import SUPPORTED_SIZES, GridSpec
+from perception.ingest import IngestConfig, IngestReport, ingest_log
+from perception.sample import BevSample
+from service.cli.output import Subparsers, emit, progress_bar
+from service.ingestion import ingest_config, ingest_into_buffer
+from service.settings import Settings
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "ingest",
+        help="turn an MCAP drive log into partial BEV world states",
+        description=(
+            "Read the log's point clouds (sensor_msgs/msg/PointCloud2 or foxglove.PointCloud), localise each frame "
+            "(KISS-ICP or the log's poses), accumulate frames by path distance and write one sample per stride: "
+            "into the replay buffer of the settings, or as .npz files into --out-dir. Re-running on the same log "
+            "skips the samples the buffer already holds. Defaults come from the perception settings."
+        ),
+    )
+    parser.add_argument("log", type=Path, metavar="LOG.mcap", help="the drive log")
+    parser.add_argument("--topic", help="point-cloud topic (needed when the log has several)")
+    parser.add_argument("--grid", type=int, choices=SUPPORTED_SIZES, help="BEV cells per side")
+    parser.add_argument("--past-m", type=float, help="path length of past frames per sample (m)")
+    parser.add_argument("--future-m", type=float, help="path length of future frames per sample (m)")
+    parser.add_argument("--stride-m", type=float, help="minimum path between samples (m)")
+    parser.add_argument("--memory-m", type=float, help="accumulation memory (m of path)")
+    parser.add_argument("--poses", choices=("kiss-icp", "log"), help="odometry source")
+    parser.add_argument("--out-dir", type=Path, metavar="DIR", help="write .npz samples here instead of the buffer")
+    parser.add_argument("--no-skip-existing", action="store_true", help="recompose samples the buffer holds")
+    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    grid = GridSpec(args.grid, settings.perception.extent_m) if args.grid else None
+    config = ingest_config(
+        settings,
+        grid=grid,
+        past_m=args.past_m,
+        future_m=args.future_m,
+        stride_m=args.stride_m,
+        memory_m=args.memory_m,
+        odometry=args.poses,
+        topic=args.topic,
+    )
+    with progress_bar(None, "ingest", unit="frame") as bar:
+
+        def on_progress(done: int, total: int | None) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        if args.out_dir is not None:
+            report = _ingest_to_folder(args.log, args.out_dir, config, on_progress)
+            where = str(args.out_dir)
+        else:
+            from service.cli.commands.replay import open_buffer  # lazy: opening runs migrations
+
+            with open_buffer(settings) as buffer:
+                report = ingest_into_buffer(
+                    args.log,
+                    buffer,
+                    settings,
+                    on_progress=on_progress,
+                    skip_existing=not args.no_skip_existing,
+                    config=config,
+                )
+            where = "replay buffer"
+    skipped = ", ".join(f"{k} {v}" for k, v in sorted(report.frames_skipped.items())) or "none"
+    line = (
+        f"{report.log_name}: {report.status}, {report.samples} samples to {where} from {report.frames_read} frames "
+        f"(skipped: {skipped}), path {report.path_length_m:.1f} m, odometry {report.odometry}, labels "
+        f"{report.labels}, {report.seconds:.1f} s ({report.frames_per_s:.1f} frames/s)"
+        + (f"; {report.error}" if report.error else "")
+    )
+    emit(report, args.json, line)
+    return 0
+
+
+def _ingest_to_folder(
+    log: Path, out_dir: Path, config: IngestConfig, on_progress: Callable[[int, int | None], None]
+) -> IngestReport:
+    run = ingest_log(log, config, on_progress=on_progress)  # a bad log fails here, before the folder exists
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with run:
+        for sample in run:
+            save_sample(out_dir / f"{log.stem}_{sample.meta.frame_index:06d}.npz", sample)
+    return run.report
+
+
+def save_sample(path: Path, sample: BevSample) -> Path:
+    """One sample as .npz (x_past, x_full, trajectory, meta as JSON), written to a temporary name then renamed so
+    a killed run leaves no half-written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    meta = json.dumps({**sample.meta.__dict__, "extras": sample.extras})
+    with tmp.open("wb") as stream:
+        np.savez_compressed(
+            stream, x_past=sample.x_past, x_full=sample.x_full, trajectory=sample.trajectory, meta=np.array(meta)
+        )
+    os.replace(tmp, path)
+    return path

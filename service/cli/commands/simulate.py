@@ -1,0 +1,62 @@
+"""``pwm simulate``: drive a procedural world with a simulated spinning lidar and write the drive as MCAP."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from service.cli.output import Subparsers, emit, progress_bar
+from service.settings import Settings
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "simulate",
+        help="simulate a lidar drive through a procedural world and write it as an MCAP log",
+        description="Generate a seeded road world (grid: Manhattan blocks; suburban: curvy streets, cul-de-sacs "
+        "and roundabouts; rural: sparse roads), drive it at 5-15 m/s and write a ROS 2 MCAP log with "
+        "/lidar/points (PointCloud2: x, y, z, intensity, SemanticKITTI label), /odom/ground_truth (Odometry) "
+        "and the true road map as the attachment world_truth.npz. The same seed gives the same log.",
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="PATH.mcap", help="output log file")
+    parser.add_argument("--seed", type=int, default=0, help="world, route and noise seed (default 0)")
+    parser.add_argument(
+        "--world", default="grid", choices=("grid", "suburban", "rural"), help="world style (default grid)"
+    )
+    parser.add_argument("--duration", type=float, default=20.0, metavar="SECONDS", help="drive length (default 20)")
+    parser.add_argument("--beams", type=int, default=32, help="lidar beams, e.g. 16, 32 or 64 (default 32)")
+    parser.add_argument("--hz", type=float, default=10.0, help="scan rate (default 10)")
+    parser.add_argument("--columns", type=int, default=None, help="azimuth steps per revolution (default 1800)")
+    parser.add_argument("--moving-cars", type=int, default=None, help="other cars driving about (default 12)")
+    parser.add_argument("--size", type=float, default=None, metavar="METRES", help="world side (default 600)")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    from sim.log import SimConfig, simulate_log  # lazy: keeps the simulator out of other commands' start-up
+
+    values: dict[str, object] = {
+        "seed": args.seed, "world": args.world, "duration_s": args.duration, "beams": args.beams, "hz": args.hz,
+    }
+    for key, value in (("columns", args.columns), ("moving_cars", args.moving_cars), ("size_m", args.size)):
+        if value is not None:
+            values[key] = value
+    config = SimConfig.build(**values)
+    bar = progress_bar(config.frames, "simulate", unit="scan")
+
+    def on_progress(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+
+    try:
+        summary = simulate_log(args.out, config, on_progress=on_progress)
+    finally:
+        bar.close()
+    emit(
+        summary,
+        args.json,
+        f"wrote {summary.path}: {summary.frames} scans, {summary.path_length_m:.0f} m, "
+        f"{summary.points_per_frame:.0f} points/scan, {summary.world} seed {summary.seed}, "
+        f"{summary.seconds:.1f} s ({summary.scans_per_s:.1f} scans/s)",
+    )
+    return 0

@@ -1,0 +1,129 @@
+"""A drive log into the replay buffer: hash, register, stream samples in committed batches, record the outcome.
+
+Batches are committed as they fill, so a killed ingestion keeps what it committed; running again on the same
+bytes finds the log by its sha256, asks the buffer which frames it already holds and skips composing those
+samples (the buffer's content hash would refuse duplicates anyway, this just saves the work).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Protocol
+
+from perception.grid import GridSpec
+from perception.ingest import IngestConfig, IngestReport, ingest_log
+from perception.labels import LabelMap
+from perception.sample import BevSample
+from replay.records import LogRecord
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+BATCH_SAMPLES = 16
+_HASH_BLOCK = 1 << 20
+
+
+class SampleSink(Protocol):
+    """The part of ``replay.buffer.ReplayBuffer`` ingestion uses."""
+
+    def register_log(
+        self, sha256: str, original_name: str, size_bytes: int, path: str | None = None, world: str | None = None
+    ) -> LogRecord: ...
+
+    def add(self, log_id: int, samples: list[BevSample]) -> list[int]: ...
+
+    def frame_indices(self, log_id: int) -> set[int]: ...
+
+    def update_log(self, log_id: int, **fields: Any) -> LogRecord: ...
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as stream:
+        while block := stream.read(_HASH_BLOCK):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def ingest_config(settings: Settings, **overrides: Any) -> IngestConfig:
+    """The ingestion config the settings describe; ``overrides`` (IngestConfig fields) win, None ones ignored."""
+    p = settings.perception
+    values: dict[str, Any] = {
+        "grid": GridSpec(p.grid_size, p.extent_m),
+        "past_m": p.past_m,
+        "future_m": p.future_m,
+        "memory_m": p.memory_m,
+        "stride_m": p.stride_m,
+        "min_observed_fraction": p.min_observed_fraction,
+        "odometry": p.poses,
+        "max_range_m": p.max_range_m,
+        "min_range_m": p.min_range_m,
+        "voxel_size_m": p.voxel_size_m,
+        "deskew": p.deskew,
+        "label_map": LabelMap.from_lists(p.road_labels, p.dynamic_labels, p.dropped_labels),
+        "max_chunk_bytes": p.max_chunk_bytes,
+        "max_ratio": p.max_compression_ratio,
+    }
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return IngestConfig(**values)
+
+
+def ingest_into_buffer(
+    path: str | Path,
+    buffer: SampleSink,
+    settings: Settings,
+    *,
+    topic: str | None = None,
+    on_progress: Callable[[int, int | None], None] | None = None,
+    skip_existing: bool = True,
+    config: IngestConfig | None = None,
+) -> IngestReport:
+    """Ingest one MCAP log into ``buffer``; the log row ends ``ok``, ``partial`` or ``failed`` (then re-raised)."""
+    path = Path(path)
+    size = path.stat().st_size
+    record = buffer.register_log(file_sha256(path), path.name, size, path=str(path.resolve()))
+    cfg = config or ingest_config(settings)
+    cfg = replace(cfg, topic=topic or cfg.topic, log_name=cfg.log_name or path.name)
+    if skip_existing:
+        done = buffer.frame_indices(record.id)
+        if done:
+            log.info("%s: %d samples already stored; skipping those frames", path.name, len(done))
+        cfg = cfg.with_skips(frozenset(done))
+    buffer.update_log(record.id, status="ingesting", error=None, progress=0.0)
+    batch: list[BevSample] = []
+    stored = 0
+    try:
+        run = ingest_log(path, cfg, on_progress=on_progress)
+        expected = run.expected_frames
+        with run:
+            for sample in run:
+                batch.append(sample)
+                if len(batch) >= BATCH_SAMPLES:
+                    stored += len(buffer.add(record.id, batch))
+                    batch = []
+                    progress = min(1.0, run.report.frames_read / expected) if expected else 0.0
+                    buffer.update_log(record.id, frames=run.report.frames_read, progress=progress)
+            if batch:
+                stored += len(buffer.add(record.id, batch))
+        report = run.report
+    except Exception as exc:
+        if batch:  # keep what was composed before the failure
+            stored += len(buffer.add(record.id, batch))
+        buffer.update_log(record.id, status="failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+    buffer.update_log(
+        record.id,
+        status=report.status,
+        frames=report.frames_read,
+        frames_skipped=sum(report.frames_skipped.values()),
+        path_length_m=float(report.path_length_m),
+        progress=1.0,
+        error=report.error,
+        info={**report.model_dump(mode="json"), "stored": stored},
+    )
+    log.info("%s: %d samples stored (%s)", path.name, stored, report.status)
+    return report
