@@ -1,14 +1,16 @@
 """The API end to end against a direct model call, measured in the same run on the same model.
 
 Figures: ``POST /v1/sample`` (N = 32, binary in and out) against ``WorldModel.sample`` (target ≤ 1.15×); JSON with
-base64 against binary; 8 concurrent clients with and without request batching (throughput ratio); ``/healthz``
-p99 latency while those clients keep the sampler busy (target ≤ 20 ms). A real uvicorn on a free port, httpx
-clients in threads. Quick mode: the ``tiny`` preset; full: ``bev64-cpu``. Weights are a few training steps
+base64 against binary; 8 concurrent clients with and without request batching (throughput ratio), through HTTP
+and against the sampling service alone; ``/healthz`` p99 latency while those clients keep the sampler busy
+(target ≤ 20 ms). ``pwm serve`` runs in its own process on a free port; httpx clients run in threads here.
+Timings alternate between the compared variants so a loaded machine slows all of them alike. Quick mode: the ``tiny`` preset; full: ``bev64-cpu``. Weights are a few training steps
 old: sampling cost does not depend on what the weights learned.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import os
@@ -33,6 +35,7 @@ from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
 from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.registry import ModelRegistry
+from service.serving import SamplingService, stacked_state
 from service.settings import load_settings
 
 log = logging.getLogger(__name__)
@@ -164,20 +167,48 @@ def _load(url: str, body: bytes, per_client: int, health: list[float] | None = N
     return CLIENTS * per_client / elapsed
 
 
+def _service_rps(registry: ModelRegistry, state: NDArray[np.float32], batching: bool, per_client: int) -> float:
+    """The sampling service alone (no HTTP): CLIENTS concurrent callers, requests of n = 4 per second."""
+
+    async def run() -> float:
+        service = SamplingService(registry, max_samples=64, batching=batching)
+        await service.start(watch=False)
+        try:
+
+            async def caller() -> None:
+                for i in range(per_client):
+                    await service.sample(state, 4, seed=i)
+
+            await asyncio.gather(*(caller() for _ in range(CLIENTS)))  # warm-up
+            started = time.perf_counter()
+            await asyncio.gather(*(caller() for _ in range(CLIENTS)))
+            return CLIENTS * per_client / (time.perf_counter() - started)
+        finally:
+            await service.stop()
+
+    return asyncio.run(run())
+
+
 def main(quick: bool) -> None:
     from worldmodel.model import WorldModel
 
-    reps, per_client, rounds = (5, 3, 2) if quick else (20, 8, 5)
+    reps, per_client, rounds = (5, 3, 4) if quick else (20, 8, 6)
     with tempfile.TemporaryDirectory(prefix="pwm-bench-api-") as tmp:
         root = Path(tmp)
         checkpoint, version, preset = _train(root / "model", quick)
         settings = load_settings(data_dir=root / "var", api={"max_samples_per_request": 64})
         engine = make_engine(settings.resolved_database_url)
         upgrade(engine)
-        ModelRegistry(session_factory(engine)).register("world-model", version, checkpoint, preset)
+        registry = ModelRegistry(session_factory(engine))
+        registry.register("world-model", version, checkpoint, preset)
+        model = WorldModel.load(checkpoint, device="cpu")
+        service_state = stacked_state(_state(model.grid_size))
+        service_on, service_off = [], []
+        for _ in range(rounds):
+            service_on.append(_service_rps(registry, service_state, True, per_client))
+            service_off.append(_service_rps(registry, service_state, False, per_client))
         engine.dispose()
 
-        model = WorldModel.load(checkpoint, device="cpu")
         state = _state(model.grid_size)
         full_state = np.zeros((N_CHANNELS, model.grid_size, model.grid_size), dtype=np.float32)
         full_state[:3] = state
@@ -206,9 +237,14 @@ def main(quick: bool) -> None:
             )
             health: list[float] = []
             batched, unbatched = [], []
-            for _ in range(rounds):
-                batched.append(_load(url, npy_body, per_client, health))
-                unbatched.append(_load(unbatched_url, npy_body, per_client))
+            for round_index in range(rounds):
+                # Which server goes first alternates too: neither always meets the other's leftovers.
+                if round_index % 2 == 0:
+                    batched.append(_load(url, npy_body, per_client, health))
+                    unbatched.append(_load(unbatched_url, npy_body, per_client))
+                else:
+                    unbatched.append(_load(unbatched_url, npy_body, per_client))
+                    batched.append(_load(url, npy_body, per_client, health))
             batched_rps, unbatched_rps = statistics.median(batched), statistics.median(unbatched)
     direct_ms, binary_ms, json_ms = timings["direct"], timings["binary"], timings["json"]
 
@@ -222,4 +258,7 @@ def main(quick: bool) -> None:
     print(f"POST /v1/sample JSON-base64  {json_ms:8.1f} ms  ratio {json_ms / binary_ms:5.2f}x of binary")
     print(f"8 clients, batching on       {batched_rps:8.1f} req/s")
     print(f"8 clients, batching off      {unbatched_rps:8.1f} req/s  batching gain {batched_rps / unbatched_rps:5.2f}x")
+    on, off = statistics.median(service_on), statistics.median(service_off)
+    print(f"service alone, batching on   {on:8.1f} req/s")
+    print(f"service alone, batching off  {off:8.1f} req/s  batching gain {on / off:5.2f}x (no HTTP)")
     print(f"/healthz under load          p99 {p99:6.1f} ms over {len(health)} probes  (target <= 20 ms)")

@@ -120,10 +120,22 @@ def fill_rows(buffer: ReplayBuffer, rows: int) -> None:
             result = conn.execute(
                 insert(LogRow.__table__)
                 .values(
-                    sha256=f"{k:064x}", original_name=f"log{k}.mcap", path=None, size_bytes=1, status="ok",
-                    split="val" if k % 5 == 0 else "train", world=None, frames=rows // 20, frames_skipped=0,
-                    samples=rows // 20, path_length_m=1.0, progress=1.0, error=None, info={},
-                    created_at=now, updated_at=now,
+                    sha256=f"{k:064x}",
+                    original_name=f"log{k}.mcap",
+                    path=None,
+                    size_bytes=1,
+                    status="ok",
+                    split="val" if k % 5 == 0 else "train",
+                    world=None,
+                    frames=rows // 20,
+                    frames_skipped=0,
+                    samples=rows // 20,
+                    path_length_m=1.0,
+                    progress=1.0,
+                    error=None,
+                    info={},
+                    created_at=now,
+                    updated_at=now,
                 )
                 .returning(LogRow.__table__.c.id)
             )
@@ -133,22 +145,44 @@ def fill_rows(buffer: ReplayBuffer, rows: int) -> None:
             batch = []
             for i in range(start, min(rows, start + chunk)):
                 k = i % 20
-                batch.append({
-                    "log_id": log_ids[k], "seq": i, "slot": i, "log_slot": i // 20, "content_hash": f"{i:064x}",
-                    "frame_index": i // 20, "timestamp_ns": i, "pose_x": 0.0, "pose_y": 0.0, "pose_yaw": 0.0,
-                    "split": "val" if k % 5 == 0 else "train", "grid_size": SIZE, "observed_past": float(rng.random()),
-                    "observed_full": float(rng.random()), "observed_past_bin": i % 10,
-                    "observed_full_bin": (i // 10) % 10, "labels_source": "labels", "odometry": "kiss-icp",
-                    "extras": {}, "blob_key": f"{i % 97:064x}", "blob_bytes": 40_000,
-                    "x_star_key": f"{i % 89:064x}" if i % 3 == 0 else None, "x_star_bytes": 20_000 if i % 3 == 0 else 0,
-                    "pseudo_gt_version": "v1" if i % 3 == 0 else None, "priority": float(rng.random()),
-                    "times_sampled": int(i % 4), "last_loss": None, "created_at": now,
-                })
+                batch.append(
+                    {
+                        "log_id": log_ids[k],
+                        "seq": i,
+                        "slot": i,
+                        "log_slot": i // 20,
+                        "content_hash": f"{i:064x}",
+                        "frame_index": i // 20,
+                        "timestamp_ns": i,
+                        "pose_x": 0.0,
+                        "pose_y": 0.0,
+                        "pose_yaw": 0.0,
+                        "split": "val" if k % 5 == 0 else "train",
+                        "grid_size": SIZE,
+                        "observed_past": float(rng.random()),
+                        "observed_full": float(rng.random()),
+                        "observed_past_bin": i % 10,
+                        "observed_full_bin": (i // 10) % 10,
+                        "labels_source": "labels",
+                        "odometry": "kiss-icp",
+                        "extras": {},
+                        "blob_key": f"{i % 97:064x}",
+                        "blob_bytes": 40_000,
+                        "x_star_key": f"{i % 89:064x}" if i % 3 == 0 else None,
+                        "x_star_bytes": 20_000 if i % 3 == 0 else 0,
+                        "pseudo_gt_version": "v1" if i % 3 == 0 else None,
+                        "priority": float(rng.random()),
+                        "times_sampled": int(i % 4),
+                        "last_loss": None,
+                        "created_at": now,
+                    }
+                )
             conn.execute(insert(SampleRow.__table__), batch)
         maintenance.rebuild_trees(conn)
     if buffer.engine.dialect.name == "postgresql":
+        # What autovacuum does soon after a bulk load: the visibility map lets the aggregates scan indexes only.
         with buffer.engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
-            conn.execute(text("ANALYZE"))
+            conn.execute(text("VACUUM ANALYZE"))
 
 
 def measure(name: str, samples: list[BevSample], batches: int, stat_rows: int, ring: tuple[float, float]) -> None:
@@ -172,13 +206,19 @@ def measure(name: str, samples: list[BevSample], batches: int, stat_rows: int, r
                     for _ in range(batches):
                         buf.sample(32, strategy, rng=rng)
                     rates[strategy] = batches * 32 / (time.perf_counter() - start)
-            print(f"[{name}] insert {insert_rate:8.1f} samples/s   ratio to numpy ring {insert_rate / ring_insert:.4f}"
-                  f"   (target >= 200/s: {'ok' if insert_rate >= 200 else 'MISSED'})")
+            print(
+                f"[{name}] insert {insert_rate:8.1f} samples/s   ratio to numpy ring {insert_rate / ring_insert:.4f}"
+                f"   (target >= 200/s: {'ok' if insert_rate >= 200 else 'MISSED'})"
+            )
             for strategy, rate in rates.items():
-                print(f"[{name}] sample {strategy:<11} {rate:8.1f} samples/s   ratio to numpy ring "
-                      f"{rate / ring_sample:.4f}   (target >= 1000/s: {'ok' if rate >= 1000 else 'MISSED'})")
-            print(f"[{name}] bytes per 256² sample on disk {per_sample:,.0f} "
-                  f"(float32 x_past + x_full would be {2 * N_CHANNELS * SIZE * SIZE * 4:,})")
+                print(
+                    f"[{name}] sample {strategy:<11} {rate:8.1f} samples/s   ratio to numpy ring "
+                    f"{rate / ring_sample:.4f}   (target >= 1000/s: {'ok' if rate >= 1000 else 'MISSED'})"
+                )
+            print(
+                f"[{name}] bytes per 256² sample on disk {per_sample:,.0f} "
+                f"(float32 x_past + x_full would be {2 * N_CHANNELS * SIZE * SIZE * 4:,})"
+            )
         finally:
             shutil.rmtree(blob_dir, ignore_errors=True)
     with backend(name) as url:
@@ -199,8 +239,11 @@ def measure(name: str, samples: list[BevSample], batches: int, stat_rows: int, r
                 start = time.perf_counter()
                 np.histogram(fractions, bins=10, range=(0, 1))
                 ring_ms = (time.perf_counter() - start) * 1e3
-            print(f"[{name}] stats() with {stat_rows:,} rows {best:6.1f} ms (median {np.median(timings) * 1e3:.1f})"
-                  f"   ratio to a numpy histogram {best / ring_ms:.1f}   (target <= 50 ms: {'ok' if best <= 50 else 'MISSED'})")
+            print(
+                f"[{name}] stats() with {stat_rows:,} rows {best:6.1f} ms (median {np.median(timings) * 1e3:.1f})"
+                f"   ratio to a numpy histogram {best / ring_ms:.1f}"
+                f"   (target <= 50 ms: {'ok' if best <= 50 else 'MISSED'})"
+            )
         finally:
             shutil.rmtree(blob_dir, ignore_errors=True)
 

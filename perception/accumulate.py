@@ -27,15 +27,31 @@ _DENSE_KEYS = 1 << 23  # largest lookup table (cells of a frame's bounding box) 
 
 @dataclass(frozen=True)
 class FrameCounts:
-    """Sparse counts of one frame: world cell (ix, iy) and counts (N_COUNTS, K) float32."""
+    """Sparse counts of one frame: world cell (ix, iy) and counts (K, N_COUNTS) float32, cells grouped by world
+    tile (``groups``: tile (tx, ty) and the slice of its cells; ``local``: flat index inside the tile) so adding
+    a frame to a window is one indexed add per tile."""
 
     ix: NDArray[np.int64]
     iy: NDArray[np.int64]
     values: NDArray[np.float32]
+    local: NDArray[np.int64]
+    groups: tuple[tuple[int, int, int, int], ...]
+
+    @classmethod
+    def build(cls, ix: NDArray[np.int64], iy: NDArray[np.int64], values: NDArray[np.float32]) -> FrameCounts:
+        tx, ty = ix // _TILE, iy // _TILE
+        order = np.lexsort((ty, tx))
+        ix, iy, tx, ty = ix[order], iy[order], tx[order], ty[order]
+        cell_major = np.ascontiguousarray(values.T[order])  # (K, N_COUNTS): a cell's counts are contiguous
+        local = (ix - tx * _TILE) * _TILE + (iy - ty * _TILE)
+        bounds = np.flatnonzero((np.diff(tx) != 0) | (np.diff(ty) != 0)) + 1
+        starts, stops = np.r_[0, bounds], np.r_[bounds, len(ix)]
+        groups = tuple((int(tx[a]), int(ty[a]), int(a), int(b)) for a, b in zip(starts, stops, strict=True))
+        return cls(ix, iy, cell_major, local, groups if len(ix) else ())
 
     @property
     def nbytes(self) -> int:
-        return int(self.ix.nbytes + self.iy.nbytes + self.values.nbytes)
+        return int(self.ix.nbytes + self.iy.nbytes + self.values.nbytes + self.local.nbytes)
 
 
 def world_cell_m(grid: GridSpec) -> float:
@@ -55,7 +71,7 @@ def frame_counts(
     ix = np.floor(pts[:, 0] / cell_m).astype(np.int64)
     iy = np.floor(pts[:, 1] / cell_m).astype(np.int64)
     if len(ix) == 0:
-        return FrameCounts(ix, iy, np.zeros((N_COUNTS, 0), np.float32))
+        return FrameCounts.build(ix, iy, np.zeros((N_COUNTS, 0), np.float32))
     # One key per occupied cell; offsets keep keys non-negative whatever the world coordinates.
     x0, y0 = int(ix.min()), int(iy.min())
     width = int(iy.max()) - y0 + 1
@@ -77,7 +93,7 @@ def frame_counts(
         pts[:, 2],
         len(unique),
     )
-    return FrameCounts(unique // width + x0, unique % width + y0, counts.astype(np.float32))
+    return FrameCounts.build(unique // width + x0, unique % width + y0, counts.astype(np.float32))
 
 
 class WindowSum:
@@ -93,21 +109,15 @@ class WindowSum:
             self.members.add(key)
         else:
             self.members.discard(key)
-        if len(frame.ix) == 0:
-            return
-        tx, ty = frame.ix // _TILE, frame.iy // _TILE
-        order = np.lexsort((ty, tx))
-        tx, ty = tx[order], ty[order]
-        lx, ly = frame.ix[order] - tx * _TILE, frame.iy[order] - ty * _TILE
-        values = frame.values[:, order].astype(np.float64) * sign
-        boundaries = np.flatnonzero((np.diff(tx) != 0) | (np.diff(ty) != 0)) + 1
-        for start, stop in zip(np.r_[0, boundaries], np.r_[boundaries, len(tx)], strict=True):
-            tile_key = (int(tx[start]), int(ty[start]))
-            tile = self._tiles.get(tile_key)
+        for tx, ty, start, stop in frame.groups:
+            tile = self._tiles.get((tx, ty))
             if tile is None:
-                tile = self._tiles[tile_key] = np.zeros((N_COUNTS, _TILE, _TILE), dtype=np.float64)
+                tile = self._tiles[(tx, ty)] = np.zeros((_TILE * _TILE, N_COUNTS), dtype=np.float64)
             # Each cell appears once per frame (FrameCounts is unique by cell), so fancy-index += is exact.
-            tile[:, lx[start:stop], ly[start:stop]] += values[:, start:stop]
+            if sign > 0:
+                tile[frame.local[start:stop]] += frame.values[start:stop]
+            else:
+                tile[frame.local[start:stop]] -= frame.values[start:stop]
 
     def sync(self, wanted: Iterable[int], frames: dict[int, FrameCounts]) -> None:
         """Make the window hold exactly ``wanted`` frame keys (adding new ones, subtracting the others)."""
@@ -133,7 +143,7 @@ class WindowSum:
             sy0, sy1 = max(iy0 - ay0, 0), min(iy1 - ay0, _TILE)
             if sx0 >= sx1 or sy0 >= sy1:
                 continue
-            block = tile[:, sx0:sx1, sy0:sy1]
+            block = tile.reshape(_TILE, _TILE, N_COUNTS)[sx0:sx1, sy0:sy1].transpose(2, 0, 1)
             occupied = (block[Count.ROAD] + block[Count.OTHER] + block[Count.DYNAMIC] + block[Count.GROUND_N]) > 0
             lx, ly = np.nonzero(occupied)
             if len(lx) == 0:

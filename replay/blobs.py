@@ -1,9 +1,9 @@
 """Content-addressed blob files: the bytes of one sample (or one pseudo ground truth) under their sha256.
 
 A blob is written to a temporary file in its final folder, fsynced, renamed into place and the folder fsynced,
-so a reader (or a crash) never sees half a blob under a real key. Reads check the sha256 against the key, so a torn or bit-rotted file is
-a ``BlobError``, never silently wrong data. Files that no database row names are orphans; ``sweep_orphans``
-removes them (and temporary files a crashed writer left behind).
+so a reader (or a crash) never sees half a blob under a real key. Reads check the sha256 against the key, so a
+torn or bit-rotted file is a ``BlobError``, never silently wrong data. Files that no database row names are
+orphans; ``sweep_orphans`` removes them (and temporary files a crashed writer left behind).
 
 Keys fan out over one folder level (``ab/abcd…``): 256 folders keep each below a few thousand files up to a
 million blobs, and a new blob rarely needs a new folder (each costs two extra fsyncs). ``put_many`` writes a
@@ -168,9 +168,7 @@ class BlobStore:
             raise BlobError(f"blob {key[:12]} is corrupt (sha256 mismatch)")
         return data
 
-    def load(
-        self, key: str, out: Mapping[str, NDArray[np.float32]] | None = None
-    ) -> dict[str, NDArray[np.float32]]:
+    def load(self, key: str, out: Mapping[str, NDArray[np.float32]] | None = None) -> dict[str, NDArray[np.float32]]:
         """The arrays of a blob (see ``codec.decode``)."""
         return codec.decode(self.read(key), out)
 

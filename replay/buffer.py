@@ -18,17 +18,16 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, Engine, bindparam, func, insert, or_, select, update
+from sqlalchemy import Connection, Engine, Table, bindparam, func, insert, or_, select, update
 from sqlalchemy.exc import DBAPIError, IntegrityError
 
 from perception.sample import BevSample, SampleMeta
-from replay import codec, maintenance, sampling, slots, statistics
+from replay import codec, maintenance, sampling, slots, statistics, sumtree
 from replay import state as st
-from replay import sumtree
 from replay.blobs import BlobStore, blob_key
 from replay.db import make_engine
 from replay.errors import (
@@ -56,12 +55,12 @@ from replay.validation import check_batch, check_losses, check_state
 
 log = logging.getLogger(__name__)
 
-_S = SampleRow.__table__
-_L = LogRow.__table__
+_S = cast(Table, SampleRow.__table__)
+_L = cast(Table, LogRow.__table__)
 _T = TypeVar("_T")
 _R = TypeVar("_R")
 EVICTIONS = ("fifo", "reservoir")
-UPDATABLE_LOG_FIELDS = {
+UPDATABLE_LOG_FIELDS: dict[str, type | tuple[type, ...]] = {
     "status": str,
     "frames": int,
     "frames_skipped": int,
@@ -251,7 +250,7 @@ class ReplayBuffer:
         if existing is not None:
             return existing
         now = utcnow()
-        values = {
+        values: dict[str, Any] = {
             "sha256": sha256,
             "original_name": str(original_name)[:512],
             "path": path,
@@ -459,8 +458,21 @@ class ReplayBuffer:
         state[st.RESERVOIR_SEEN] += offered
         if grid:
             state[st.GRID_SIZE] = grid
-        st.write(conn, state, (st.SEQ, st.BYTES, st.GRID_SIZE, st.RESERVOIR_SEEN, "inserted", "duplicates",
-                               "dropped", "evicted", *(st.size_key(s) for s in SPLITS)))
+        st.write(
+            conn,
+            state,
+            (
+                st.SEQ,
+                st.BYTES,
+                st.GRID_SIZE,
+                st.RESERVOIR_SEEN,
+                "inserted",
+                "duplicates",
+                "dropped",
+                "evicted",
+                *(st.size_key(s) for s in SPLITS),
+            ),
+        )
         slots.write_log_sizes(conn, log_samples)
         result = [ids[p.content_hash] for p in pending if p.content_hash in ids]
         result = [i for i in result if i not in evicted_ids]
@@ -630,9 +642,7 @@ class ReplayBuffer:
                     for count, group in by_count.items():
                         for chunk in _chunks(sorted(group)):
                             conn.execute(
-                                update(_S)
-                                .where(_S.c.id.in_(chunk))
-                                .values(times_sampled=_S.c.times_sampled + count)
+                                update(_S).where(_S.c.id.in_(chunk)).values(times_sampled=_S.c.times_sampled + count)
                             )
                     st.bump(conn, {"sampled": len(ids), "sample_calls": 1})
                 return

@@ -18,6 +18,7 @@ import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 import zstandard
@@ -46,7 +47,11 @@ class Encoding(IntEnum):
 
 
 _ITEMSIZE = {Encoding.FLOAT32: 4, Encoding.QUANT_U8: 1, Encoding.FLOAT16: 2}
-_DTYPE = {Encoding.FLOAT32: np.dtype("<f4"), Encoding.QUANT_U8: np.dtype("u1"), Encoding.FLOAT16: np.dtype("<f2")}
+_DTYPE: dict[Encoding, np.dtype[Any]] = {
+    Encoding.FLOAT32: np.dtype("<f4"),
+    Encoding.QUANT_U8: np.dtype("u1"),
+    Encoding.FLOAT16: np.dtype("<f2"),
+}
 
 
 @dataclass(frozen=True)
@@ -135,7 +140,9 @@ def decode(data: bytes, out: Mapping[str, NDArray[np.float32]] | None = None) ->
     result: dict[str, NDArray[np.float32]] = {}
     position = 0
     for spec in specs:
-        stored = np.frombuffer(raw, dtype=_DTYPE[spec.encoding], count=spec.nbytes // _ITEMSIZE[spec.encoding], offset=position)
+        stored = np.frombuffer(
+            raw, dtype=_DTYPE[spec.encoding], count=spec.nbytes // _ITEMSIZE[spec.encoding], offset=position
+        )
         stored = stored.reshape(spec.shape)
         position += spec.nbytes
         target = out.get(spec.name) if out is not None else None
@@ -158,7 +165,11 @@ def encode_sample(
 ) -> bytes:
     """A sample blob: both states quantised, the trajectory as float32."""
     return encode(
-        [("x_past", x_past, Encoding.QUANT_U8), ("x_full", x_full, Encoding.QUANT_U8), ("trajectory", trajectory, Encoding.FLOAT32)],
+        [
+            ("x_past", x_past, Encoding.QUANT_U8),
+            ("x_full", x_full, Encoding.QUANT_U8),
+            ("trajectory", trajectory, Encoding.FLOAT32),
+        ],
         level,
     )
 

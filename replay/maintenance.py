@@ -4,9 +4,10 @@ exact priority-tree rebuild, database VACUUM)."""
 from __future__ import annotations
 
 import time
+from typing import cast
 
 import numpy as np
-from sqlalchemy import Connection, Engine, func, select, text
+from sqlalchemy import Connection, Engine, Table, func, select, text
 
 from replay import state as st
 from replay import sumtree
@@ -14,8 +15,8 @@ from replay.blobs import BlobStore, SweepReport
 from replay.records import SPLITS, CheckReport, VacuumReport
 from replay.schema import LogRow, SampleRow
 
-_S = SampleRow.__table__
-_L = LogRow.__table__
+_S = cast(Table, SampleRow.__table__)
+_L = cast(Table, LogRow.__table__)
 
 
 def _consistency(conn: Connection) -> list[str]:

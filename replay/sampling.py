@@ -16,17 +16,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, func, select, tuple_
+from sqlalchemy import Connection, Table, func, select, tuple_
 
 from replay import sumtree
 from replay.errors import EmptyBufferError, UnknownStrategyError
 from replay.schema import LogRow, SampleRow
 
-_S = SampleRow.__table__
-_L = LogRow.__table__
+_S = cast(Table, SampleRow.__table__)
+_L = cast(Table, LogRow.__table__)
 
 
 @dataclass(frozen=True)
@@ -61,19 +62,12 @@ def _recency(conn: Connection, split: str, n: int, size: int, rng: np.random.Gen
     ids = []
     for age in ages:
         target = int(high) - int(age)
-        stmt = (
-            select(_S.c.id)
-            .where(_S.c.split == split, _S.c.seq <= target)
-            .order_by(_S.c.seq.desc())
-            .limit(1)
-        )
+        stmt = select(_S.c.id).where(_S.c.split == split, _S.c.seq <= target).order_by(_S.c.seq.desc()).limit(1)
         ids.append(int(conn.execute(stmt).scalar_one()))
     return Draw(ids, np.ones(size, dtype=np.float32))
 
 
-def _prioritized(
-    conn: Connection, split: str, n: int, size: int, rng: np.random.Generator, cfg: SamplerConfig
-) -> Draw:
+def _prioritized(conn: Connection, split: str, n: int, size: int, rng: np.random.Generator, cfg: SamplerConfig) -> Draw:
     total = sumtree.total(conn, split, n)
     if not total > 0.0:
         return _uniform(conn, split, n, size, rng, cfg)
@@ -82,9 +76,7 @@ def _prioritized(
     slots = sumtree.find(conn, split, n, targets)
     rng.shuffle(slots)
     wanted = sorted({int(s) for s in slots})
-    rows = conn.execute(
-        select(_S.c.slot, _S.c.id, _S.c.priority).where(_S.c.split == split, _S.c.slot.in_(wanted))
-    )
+    rows = conn.execute(select(_S.c.slot, _S.c.id, _S.c.priority).where(_S.c.split == split, _S.c.slot.in_(wanted)))
     by_slot = {int(slot): (int(i), float(p)) for slot, i, p in rows}
     ids = [by_slot[int(s)][0] for s in slots]
     probs = np.array([by_slot[int(s)][1] for s in slots], dtype=np.float64) / total

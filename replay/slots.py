@@ -9,16 +9,16 @@ updates the counters in ``state`` (written back by the caller).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import Connection, delete, insert, select, update
+from sqlalchemy import Connection, Table, delete, insert, select, update
 
 from replay import state as st
 from replay import sumtree
 from replay.schema import LogRow, SampleRow
 
-_S = SampleRow.__table__
-_L = LogRow.__table__
+_S = cast(Table, SampleRow.__table__)
+_L = cast(Table, LogRow.__table__)
 _INSERT = insert(_S).returning(_S.c.id)
 
 
@@ -69,9 +69,7 @@ def log_sizes(conn: Connection, log_ids: set[int]) -> dict[int, int]:
     return {int(i): int(n) for i, n in rows}
 
 
-def insert_row(
-    conn: Connection, values: dict[str, Any], state: dict[str, int], log_samples: dict[int, int]
-) -> int:
+def insert_row(conn: Connection, values: dict[str, Any], state: dict[str, int], log_samples: dict[int, int]) -> int:
     """Insert one sample row at the end of its split and its log; returns its id."""
     split = values["split"]
     log_id = values["log_id"]
@@ -98,18 +96,14 @@ def remove_row(conn: Connection, victim: Victim, state: dict[str, int], log_samp
     n = state[st.size_key(victim.split)]
     last = n - 1
     if victim.slot != last:
-        moved = conn.execute(
-            select(_S.c.id, _S.c.priority).where(_S.c.split == victim.split, _S.c.slot == last)
-        ).one()
+        moved = conn.execute(select(_S.c.id, _S.c.priority).where(_S.c.split == victim.split, _S.c.slot == last)).one()
         conn.execute(update(_S).where(_S.c.id == moved.id).values(slot=victim.slot))
         sumtree.add(conn, victim.split, n, {victim.slot: float(moved.priority) - victim.priority})
     sumtree.truncate(conn, victim.split, last)
     m = log_samples[victim.log_id]
     if victim.log_slot != m - 1:
         conn.execute(
-            update(_S)
-            .where(_S.c.log_id == victim.log_id, _S.c.log_slot == m - 1)
-            .values(log_slot=victim.log_slot)
+            update(_S).where(_S.c.log_id == victim.log_id, _S.c.log_slot == m - 1).values(log_slot=victim.log_slot)
         )
     state[st.size_key(victim.split)] = last
     state[st.BYTES] -= victim.nbytes

@@ -8,14 +8,15 @@ several processes without lost updates.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from typing import cast
 
-from sqlalchemy import Connection, bindparam, select, update
+from sqlalchemy import Connection, Table, bindparam, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 
 from replay.records import SPLITS
 from replay.schema import BufferStateRow
 
-_T = BufferStateRow.__table__
+_T = cast(Table, BufferStateRow.__table__)
 
 SEQ = "seq"  # next insertion sequence number
 BYTES = "bytes"  # blob bytes referenced by rows (samples and pseudo ground truth)
@@ -41,7 +42,7 @@ def ensure_keys(conn: Connection) -> None:
 
 
 def load(conn: Connection) -> dict[str, int]:
-    values = {key: 0 for key in ALL_KEYS}
+    values = dict.fromkeys(ALL_KEYS, 0)
     values.update({str(k): int(v) for k, v in conn.execute(select(_T.c.key, _T.c.value))})
     return values
 

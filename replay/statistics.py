@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import datetime as dt
 import time
-from typing import Any
+from typing import cast
 
-from sqlalchemy import Connection, case, func, select
+from sqlalchemy import Connection, Table, func, select
 
 from replay import state as st
 from replay import sumtree
@@ -24,8 +24,8 @@ from replay.records import (
 )
 from replay.schema import LogRow, SampleRow
 
-_S = SampleRow.__table__
-_L = LogRow.__table__
+_S = cast(Table, SampleRow.__table__)
+_L = cast(Table, LogRow.__table__)
 HIST_BINS = 10
 EDGES = [i / HIST_BINS for i in range(HIST_BINS + 1)]
 
@@ -59,9 +59,7 @@ def _age(now: dt.datetime, when: dt.datetime | None) -> float | None:
     return max(0.0, (now - when).total_seconds())
 
 
-def compute(
-    conn: Connection, capacity_samples: int | None, capacity_bytes: int | None, eviction: str
-) -> BufferStats:
+def compute(conn: Connection, capacity_samples: int | None, capacity_bytes: int | None, eviction: str) -> BufferStats:
     started = time.perf_counter()
     # Every column here is in ix_samples_log_stats: the database aggregates the index, not the wide rows.
     per_log_query = select(
@@ -161,5 +159,3 @@ def compute(
         newest_age_s=_age(now, newest),
         seconds=time.perf_counter() - started,
     )
-
-

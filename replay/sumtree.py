@@ -17,14 +17,15 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, bindparam, delete, insert, select, update
+from sqlalchemy import Connection, Table, bindparam, delete, insert, select, update
 
 from replay.schema import PriorityNodeRow
 
-_T = PriorityNodeRow.__table__
+_T = cast(Table, PriorityNodeRow.__table__)
 # Levels whose candidate nodes are this few are fetched in one query instead of one query per level.
 _TOP_NODES = 512
 

@@ -43,9 +43,10 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         raise NotFoundError(f"log file {path} of job {ctx.job.id} is missing")
     started = time.monotonic()
 
-    def on_progress(progress: Any) -> None:
-        values = progress.model_dump() if hasattr(progress, "model_dump") else dict(progress)
-        ctx.report(stage="ingest", elapsed_s=round(time.monotonic() - started, 1), **values)
+    def on_progress(frames: int, total: int | None) -> None:
+        elapsed = time.monotonic() - started
+        eta = round(elapsed * (total - frames) / frames, 1) if total and frames else None
+        ctx.report(stage="ingest", frames=frames, frames_total=total, elapsed_s=round(elapsed, 1), eta_s=eta)
 
     report = ingest_into_buffer(path, rt.buffer, rt.settings, topic=payload.get("topic"), on_progress=on_progress)
     return report.model_dump(mode="json")
@@ -86,7 +87,7 @@ def _jsonable(values: dict[str, Any]) -> dict[str, Any]:
 
 def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 2: fine-tune the HVAE from the promoted checkpoint on the replay mix; register the candidate."""
-    from perception.augment import augment
+    from service.training import _augmentation, publish_checkpoint, world_model_root
     from worldmodel.train import TrainConfig, train_world_model
 
     settings, sched, wm = rt.settings, rt.settings.scheduler, rt.settings.worldmodel
@@ -103,7 +104,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         new_fraction=sched.new_fraction,
         strategy=sched.strategy,
         seed=wm.seed + ctx.job.id,
-        augment=augment,
+        augment=_augmentation(settings),
     )
     config = TrainConfig(
         preset=parent.preset if parent is not None else wm.preset,
@@ -116,7 +117,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         num_threads=wm.num_threads,
         checkpoint_every=sched.checkpoint_every,
     )
-    run_dir = settings.checkpoint_dir / WORLD_MODEL / f"round-{round_no:04d}-job-{ctx.job.id}"
+    run_dir = world_model_root(settings) / "rounds" / f"round-{round_no:04d}-job-{ctx.job.id}"
     ctx.report(stage="fine-tune", round=round_no, step=0, steps=steps, new_samples=len(new_ids))
 
     def on_progress(p: Any) -> None:
@@ -143,6 +144,8 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     )
     if result.version is None or result.checkpoint is None:
         raise RuntimeError(f"training in {run_dir} produced no checkpoint")
+    # The registry records an immutable published copy, not a run folder that later checkpoints may prune.
+    published = publish_checkpoint(result.checkpoint, world_model_root(settings), result.version)
     train_summary = {
         "steps": result.step,
         "final_loss": result.final_loss,
@@ -156,7 +159,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         rt.registry.register(
             WORLD_MODEL,
             result.version,
-            result.checkpoint,
+            published,
             config.preset,
             {"train": train_summary},
             parent=parent.version if parent is not None else None,
@@ -164,7 +167,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     except ConflictError:
         log.info("version %s was registered by an earlier attempt of job %d", result.version, ctx.job.id)
     follow = rt.queue.enqueue("evaluate", {**_round_payload(payload), "version": result.version}, unique_on="version")
-    return {"version": result.version, "parent": train_summary, "next_job": follow.id, "path": str(result.checkpoint)}
+    return {"version": result.version, "train": train_summary, "next_job": follow.id, "path": str(published)}
 
 
 def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:

@@ -310,8 +310,12 @@ class LidarCaster:
             b, fb = np.where(up, b, mid), np.where(up, fb, fm)
         t = a + (b - a) * fa / np.maximum(fa - fb, 1e-12)
         ok = t < hits.t[ray]
-        ray, t, dx, dy = ray[ok], t[ok], dx[ok], dy[ok]
-        rows, cc = self.surface.cell_index(ox + t * dx, oy + t * dy)
+        ray, t, b, slope, dx, dy = ray[ok], t[ok], b[ok], slope[ok], dx[ok], dy[ok]
+        # A ray that ends on the vertical face of a step (a curb) sits exactly on the cell boundary; the face
+        # belongs to the raised cell it runs into, so take the material from there, not from the cell below.
+        on_face = np.abs(above(t, slope, dx, dy)) > 1e-6
+        at = np.where(on_face, b, t)
+        rows, cc = self.surface.cell_index(ox + at * dx, oy + at * dy)
         hits.t[ray] = t
         hits.label[ray] = self.surface.labels[rows, cc]
         hits.intensity[ray] = self.surface.intensity[rows, cc]

@@ -206,7 +206,9 @@ def test_capacity_in_bytes(db_url: str, data_dir: Path) -> None:
         stats = buf.stats()
         assert stats.bytes <= budget
         assert 3 <= stats.samples <= 5
-        assert stats.bytes == sum(p.stat().st_size for p in Path(buf.blobs.root).rglob("*") if p.is_file() and p.name[0] != ".")
+        assert stats.bytes == sum(
+            p.stat().st_size for p in Path(buf.blobs.root).rglob("*") if p.is_file() and p.name[0] != "."
+        )
         assert buf.check().ok
     with pytest.raises(CapacityError):
         ReplayBuffer(db_url, data_dir / "x", capacity_samples=0)
@@ -281,7 +283,9 @@ def test_stats_values(buffer: ReplayBuffer) -> None:
     assert stats.observed.full == [0] * 9 + [7]
     assert stats.counters["sampled"] == 5 and stats.times_sampled_total == 5
     assert stats.never_sampled >= 2
-    assert stats.bytes == sum(p.stat().st_size for p in Path(buffer.blobs.root).rglob("*") if p.is_file() and p.name[0] != ".")
+    assert stats.bytes == sum(
+        p.stat().st_size for p in Path(buffer.blobs.root).rglob("*") if p.is_file() and p.name[0] != "."
+    )
     assert stats.oldest_age_s is not None and stats.oldest_age_s >= stats.newest_age_s >= 0
 
 

@@ -38,7 +38,8 @@ def run_upgrade(args: argparse.Namespace, settings: Settings) -> int:
     finally:
         engine.dispose()
     result = {"database_url": redact_url(url), "from": before, "to": head, "changed": before != head}
-    line = f"{result['database_url']}: {'upgraded ' + str(before) + ' -> ' + head if before != head else 'already at ' + head}"
+    change = f"upgraded {before} -> {head}" if before != head else f"already at {head}"
+    line = f"{result['database_url']}: {change}"
     emit(result, args.json, line)
     return 0
 

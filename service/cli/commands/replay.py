@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from service.cli.output import Subparsers, emit
 from service.settings import Settings
+
+if TYPE_CHECKING:
+    from replay.buffer import ReplayBuffer
 
 
 def register(sub: Subparsers) -> None:
@@ -42,7 +46,7 @@ def register(sub: Subparsers) -> None:
     vacuum.set_defaults(handler=run_vacuum)
 
 
-def open_buffer(settings: Settings):  # type: ignore[no-untyped-def]
+def open_buffer(settings: Settings) -> ReplayBuffer:
     """The buffer the settings describe (migrations run on open)."""
     from replay.buffer import ReplayBuffer  # lazy: every CLI command imports this module
 
@@ -75,7 +79,8 @@ def run_stats(args: argparse.Namespace, settings: Settings) -> int:
     ]
     if args.logs:
         lines += [
-            f"  log {s.log_id:>5} {s.split:<5} {s.status:<9} {s.samples:>7} samples {_mib(s.bytes):>10}  {s.original_name}"
+            f"  log {s.log_id:>5} {s.split:<5} {s.status:<9} {s.samples:>7} samples {_mib(s.bytes):>10}"
+            f"  {s.original_name}"
             for s in stats.per_log
         ]
     emit(stats, args.json, "\n".join(lines))
