@@ -118,6 +118,8 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
         finally:
             await sampling.stop()
             app.state.services = None
+            if buffer is not None:
+                buffer.close()
             engine.dispose()
 
     app = FastAPI(

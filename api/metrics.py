@@ -15,6 +15,7 @@ from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.jobs import JobQueue
+from service.scheduler import ROUND_KINDS
 
 METRICS_MEDIA_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -28,16 +29,22 @@ class StateSnapshot:
     replay_samples: int | None = None
     replay_logs: int | None = None
     replay_bytes: int | None = None
-    training_jobs: dict[str, int] = field(default_factory=dict)  # status -> count of fine-tune jobs
+    training_jobs: dict[str, int] = field(default_factory=dict)  # status -> count of round jobs
     training_round: int | None = None
     training_step: int | None = None
 
 
 def read_snapshot(jobs: JobQueue, buffer: Any | None) -> StateSnapshot:
     """Buffer size and fine-tune state as the database holds them now (blocking: call off the event loop)."""
-    counts = jobs.counts().get("fine-tune", {})
-    # The running round's figures; the newest round's when none runs.
-    newest = jobs.recent(kind="fine-tune", status="running", limit=1) or jobs.recent(kind="fine-tune", limit=1)
+    counts: dict[str, int] = {}
+    for kind, by_status in jobs.counts().items():
+        if kind in ROUND_KINDS:
+            for status, count in by_status.items():
+                counts[status] = counts.get(status, 0) + count
+    # The running round job's figures; the newest round job's when none runs.
+    running = [j for kind in ROUND_KINDS for j in jobs.recent(kind=kind, status="running", limit=1)]
+    newest = running or [j for kind in ROUND_KINDS for j in jobs.recent(kind=kind, limit=1)]
+    newest.sort(key=lambda j: j.id, reverse=True)
     progress = newest[0].progress if newest else {}
     stats = buffer.stats() if buffer is not None else None
     return StateSnapshot(
@@ -85,9 +92,14 @@ class ApiMetrics:
         self.replay_samples = Gauge("pwm_replay_samples", "samples in the replay buffer", registry=r)
         self.replay_logs = Gauge("pwm_replay_logs", "drive logs known to the buffer", registry=r)
         self.replay_bytes = Gauge("pwm_replay_blob_bytes", "bytes of sample blobs", registry=r)
-        self.training_jobs = Gauge("pwm_training_jobs", "fine-tune jobs by status", ["status"], registry=r)
+        self.training_jobs = Gauge(
+            "pwm_training_jobs",
+            "jobs of training rounds (pseudo-gt, fine-tune, evaluate) by status",
+            ["status"],
+            registry=r,
+        )
         self.training_round = Gauge("pwm_training_round", "continual-learning round of the newest job", registry=r)
-        self.training_step = Gauge("pwm_training_step", "optimiser step of the running fine-tune", registry=r)
+        self.training_step = Gauge("pwm_training_step", "step of the running round job", registry=r)
         self.model_info.info({"version": "none"})
 
     def observe_batch(self, samples: int, requests: int, seconds: float) -> None:

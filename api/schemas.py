@@ -186,7 +186,9 @@ class CurrentModel(BaseModel):
 
 
 class TrainingJob(BaseModel):
-    job_id: int = Field(description="fine-tune job id")
+    job_id: int = Field(description="job id")
+    kind: str = Field(description="the round's step: pseudo-gt (stage 1 + x_star), fine-tune (HVAE) or evaluate")
+    stage: str | None = Field(None, description="what the job is doing now, as it last reported")
     status: str = Field(description="queued | running | done | failed")
     reason: str | None = Field(description="why it was queued (manual, new-samples, timer...)")
     round: int | None = Field(description="continual-learning round")
@@ -206,12 +208,12 @@ class TrainingState(BaseModel):
     state: Literal["idle", "queued", "running"] = Field(description="what continual learning is doing now")
     current_model: str | None = Field(description="promoted world-model version")
     active: TrainingJob | None = Field(description="the running job, else the oldest queued one")
-    history: list[TrainingJob] = Field(description="recent fine-tune jobs, newest first (at most 10)")
-    queued: int = Field(description="fine-tune jobs waiting", ge=0)
+    history: list[TrainingJob] = Field(description="recent jobs of training rounds, newest first (at most 10)")
+    queued: int = Field(description="round jobs waiting", ge=0)
 
 
 class TrainingTriggered(BaseModel):
-    job_id: int = Field(description="the queued fine-tune job")
+    job_id: int = Field(description="the round's first job (pseudo-gt), or the running round's newest job")
     status: str = Field(description="its status (queued, or running when one was already under way)")
 
 

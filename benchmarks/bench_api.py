@@ -4,8 +4,9 @@ Figures: ``POST /v1/sample`` (N = 32, binary in and out) against ``WorldModel.sa
 base64 against binary; 8 concurrent clients with and without request batching (throughput ratio), through HTTP
 and against the sampling service alone; ``/healthz`` p99 latency while those clients keep the sampler busy
 (target ≤ 20 ms). ``pwm serve`` runs in its own process on a free port; httpx clients run in threads here.
-Timings alternate between the compared variants so a loaded machine slows all of them alike. Quick mode: the ``tiny`` preset; full: ``bev64-cpu``. Weights are a few training steps
-old: sampling cost does not depend on what the weights learned.
+Timings alternate between the compared variants so a loaded machine slows all of them alike. Quick mode: the
+``tiny`` preset; full: ``bev64-cpu``. Weights are one training step old: sampling cost does not depend on what
+the weights learned.
 """
 
 from __future__ import annotations

@@ -72,9 +72,9 @@ def bench_ingestion(quick: bool, folder: Path) -> None:
             f"grid {size}: ingestion {fps:.1f} frames/s ({n} samples) | KISS-ICP alone {kiss_fps:.1f} frames/s "
             f"| ratio {fps / kiss_fps:.2f} (want >= 0.7) | {fps / HZ:.1f}x real time (want >= 2)"
         )
-    minutes = 1.0 if quick else 10.0
+    minutes = 0.5 if quick else 10.0
     long_path = folder / "long.mcap"
-    simulate_log(long_path, SimConfig(seed=4, duration_s=60.0 * minutes, beams=32, hz=HZ))
+    simulate_log(long_path, SimConfig(seed=4, duration_s=60.0 * minutes, beams=32, columns=900, hz=HZ))
     rss, (n, frames_read, seconds, kept, kept_bytes) = _peak_rss_ingest(long_path, 128)
     print(
         f"{minutes:.0f}-minute log ({frames_read} frames, {n} samples, {seconds:.0f} s): peak RSS {rss:.0f} MiB "

@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,7 @@ from worldmodel.pseudo_gt.config import StructureConfig, TextureConfig, TrainCon
 log = logging.getLogger(__name__)
 
 MARKING_BRIGHT = 0.45  # between asphalt (about 0.22) and paint (about 0.72) in sim.labels.REFLECTIVITY
-CLOSING_RADII = (2, 4, 8)  # cells; the best one on the test set is reported (favours the baseline)
+CLOSING_RADII = (2, 4, 6, 8, 12)  # cells; the best one on the test set is reported (favours the baseline)
 
 
 @dataclass(frozen=True)
@@ -48,25 +48,30 @@ class BenchPlan:
 
 
 def _plan(quick: bool) -> BenchPlan:
-    grid = GridSpec(64, 64.0)
+    # 2 m cells over 128 m: the lidar sees the near roads whole, so the holes worth filling (crossing streets
+    # behind buildings, roads beyond range) only appear on a grid wider than the sensor's clear view.
+    grid = GridSpec(64, 128.0)
+    # Measured here: without skips and at the paper's lr 2e-4 the structure loss stayed at the prior's
+    # entropy (0.45) after 200 steps; with skips and lr 1e-3 it reached 0.18. CPU budgets need the latter.
+    structure = StructureConfig(grid_size=64, base_width=8, max_width=64, skips=True)
+    texture = TextureConfig(grid_size=64, gen_width=8, disc_width=8, max_width=64)
+    fast = TrainConfig(structure_lr=1e-3, texture_lr=5e-4, structure_batch=16, texture_batch=8)
     if quick:
-        stage1 = Stage1Config(
-            structure=StructureConfig(grid_size=64, base_width=8, max_width=64, code_dim=128),
-            texture=TextureConfig(grid_size=64, gen_width=8, gen_depth=4, disc_width=8, disc_depth=3, max_width=64),
-            train=TrainConfig(structure_steps=150, texture_steps=80, structure_batch=16, texture_batch=8),
+        stage1 = Stage1Config(structure, texture, replace(fast, structure_steps=150, texture_steps=100))
+        return BenchPlan(
+            grid, 40.0, 40.0, 3.0, 25.0, (("grid", 1), ("suburban", 2), ("rural", 3)), (("grid", 11),), stage1, 0
         )
-        return BenchPlan(grid, 32.0, 32.0, 3.0, 20.0, (("grid", 1), ("suburban", 2)), (("grid", 11),), stage1, 0)
-    stage1 = Stage1Config.for_grid(64, structure_steps=600, texture_steps=400, structure_batch=32, texture_batch=16)
+    stage1 = Stage1Config(structure, texture, replace(fast, structure_steps=600, texture_steps=400))
     return BenchPlan(
         grid,
         40.0,
         40.0,
         2.0,
-        45.0,
+        30.0,
         (("grid", 1), ("suburban", 2), ("rural", 3), ("grid", 4), ("suburban", 5)),
         (("grid", 11), ("suburban", 12)),
         stage1,
-        300,
+        1000,
     )
 
 
@@ -225,7 +230,7 @@ def world_model_report(
 
     truth = test.truth[:, Channel.ROAD] > 0.5
     unobserved = test.x_past[:, Channel.OBSERVED] <= 0.5
-    print(f"  world model (tiny, {steps} steps), road IoU of 4 samples vs the true world, cells unseen in x_past:")
+    print(f"  world model (tiny, {steps} steps) vs the true world on cells unseen in x_past (4 samples each):")
     for name, target in (("trained on x_full", train.x_full), ("trained on x_star", train_star)):
         out = folder / name.replace(" ", "-")
         torch.manual_seed(0)
@@ -234,12 +239,15 @@ def world_model_report(
         if result.checkpoint is None:
             raise RuntimeError(f"world-model training ({name}) wrote no checkpoint")
         model = WorldModel.load(result.checkpoint, device="cpu")
-        scores = []
+        scores, bce = [], []
         for i, state in enumerate(test.x_past):
-            samples = model.sample(state, 4, seed=i)
-            pred = samples[:, 0] > 0.5
-            scores.append(np.mean([iou(p, truth[i], unobserved[i]) for p in pred]))
-        print(f"    {name:<20s} {np.nanmean(scores):.3f}")
+            road = model.sample(state, 4, seed=i)[:, 0]
+            scores.append(np.mean([iou(p > 0.5, truth[i], unobserved[i]) for p in road]))
+            # Threshold-free as well: a weakly trained model may never cross 0.5.
+            p = np.clip(road.mean(0)[unobserved[i]], 1e-4, 1 - 1e-4)
+            t = truth[i][unobserved[i]]
+            bce.append(float(-np.mean(t * np.log(p) + (1 - t) * np.log(1 - p))) if t.size else np.nan)
+        print(f"    {name:<20s} IoU {np.nanmean(scores):.3f}   BCE of mean road probability {np.nanmean(bce):.3f}")
 
 
 def main(quick: bool) -> None:

@@ -22,9 +22,6 @@ from replay.errors import MigrationError
 from replay.locking import MIGRATION_LOCK_KEY, advisory_lock, begin_write, file_lock
 
 log = logging.getLogger(__name__)
-# Alembic announces every plugin it sets up at INFO on each run; that is noise on every pwm start.
-logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)
-logging.getLogger("alembic.runtime.migration").setLevel(logging.WARNING)
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 

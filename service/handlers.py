@@ -20,7 +20,7 @@ from service.continual import ReplayMixSource, gate_metrics, promotion_gate, val
 from service.errors import ConflictError, NotFoundError
 from service.registry import WORLD_MODEL
 from service.runtime import Runtime
-from service.scheduler import new_sample_ids, newest_seq
+from service.scheduler import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.worker import Handler, JobContext
 from worldmodel.metrics import EvalTable, Table3Accumulator
 
@@ -60,19 +60,23 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     sched = rt.settings.scheduler
     ctx.report(stage="pseudo-gt: training stage 1", round=payload.get("round"))
 
-    def on_train(progress: Any) -> None:
-        values = progress if isinstance(progress, dict) else getattr(progress, "__dict__", {})
-        ctx.report(stage="pseudo-gt: training stage 1", round=payload.get("round"), **_jsonable(values))
+    def reporter(step_name: str) -> Any:
+        def on_progress(progress: Any) -> None:
+            values = progress if isinstance(progress, dict) else getattr(progress, "__dict__", {})
+            detail = values.get("stage")
+            stage = f"pseudo-gt: {step_name}" + (f" ({detail})" if detail else "")
+            ctx.report(**{**_jsonable(values), "stage": stage, "round": payload.get("round")})
+
+        return on_progress
 
     trained = train_stage1(
-        rt.settings, steps=sched.stage1_steps_per_round, resume=True, buffer=rt.buffer, on_progress=on_train
+        rt.settings,
+        steps=sched.stage1_steps_per_round,
+        resume=True,
+        buffer=rt.buffer,
+        on_progress=reporter("training stage 1"),
     )
-
-    def on_regen(progress: Any) -> None:
-        values = progress if isinstance(progress, dict) else getattr(progress, "__dict__", {})
-        ctx.report(stage="pseudo-gt: regenerating x_star", round=payload.get("round"), **_jsonable(values))
-
-    regenerated = regenerate(rt.settings, mode="stale", buffer=rt.buffer, on_progress=on_regen)
+    regenerated = regenerate(rt.settings, mode="stale", buffer=rt.buffer, on_progress=reporter("regenerating x_star"))
     follow = rt.queue.enqueue("fine-tune", _round_payload(payload), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
 
@@ -93,8 +97,8 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     settings, sched, wm = rt.settings, rt.settings.scheduler, rt.settings.worldmodel
     payload = ctx.job.payload
     round_no = int(payload.get("round", 0))
-    since = int(payload.get("since_seq", 0))
-    until = int(payload.get("until_seq") or newest_seq(rt.factory))
+    since = int(payload.get("since_seq", BEFORE_FIRST_SEQ))
+    until = int(payload["until_seq"]) if "until_seq" in payload else newest_seq(rt.factory)
     parent = rt.registry.current(WORLD_MODEL)
     steps = sched.steps_per_round if parent is not None else sched.bootstrap_steps
     new_ids = new_sample_ids(rt.factory, since, until)
@@ -126,10 +130,12 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
             round=round_no,
             step=p.step,
             steps=p.steps,
-            loss=round(p.loss, 5),
-            nll=round(p.nll, 5),
-            kl_prior=round(p.kl_prior, 5),
-            kl_match=round(p.kl_match, 5),
+            losses={
+                "total": round(p.loss, 5),
+                "nll": round(p.nll, 5),
+                "kl_prior": round(p.kl_prior, 5),
+                "kl_match": round(p.kl_match, 5),
+            },
             steps_per_s=round(p.steps_per_s, 3),
             eta_s=_eta(p.step, p.steps, p.steps_per_s),
         )

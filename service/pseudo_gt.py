@@ -21,7 +21,7 @@ from pydantic import BaseModel
 
 from replay.db import make_engine, session_factory
 from replay.errors import BlobError, ReplayError
-from service.errors import ConflictError, NoModelError, NotFoundError
+from service.errors import ConflictError, NoModelError, NotFoundError, ServiceError
 from service.registry import ModelRegistry
 from service.settings import Settings
 from worldmodel.errors import WorldModelError
@@ -274,7 +274,7 @@ def regenerate_buffer(
     right after the first writes nothing.
     """
     if mode not in ("stale", "all"):
-        raise ValueError(f"unknown regeneration mode {mode!r}; use 'stale' or 'all'")
+        raise ServiceError(f"unknown regeneration mode {mode!r}; use 'stale' or 'all'")
     start = time.perf_counter()
     progress = _Throttled(on_progress)
     ids = list(buffer.stale_ids(model.version)) if mode == "stale" else list(buffer.ids())

@@ -44,11 +44,15 @@ class RoundDecision:
     until_seq: int
 
 
+# Insertion sequence numbers start at 0, so "nothing seen yet" is one below.
+BEFORE_FIRST_SEQ = -1
+
+
 def newest_seq(factory: sessionmaker[Session], split: str = "train") -> int:
-    """The insertion sequence number of the newest sample of ``split`` (0 on an empty buffer)."""
+    """The insertion sequence number of the newest sample of ``split`` (``BEFORE_FIRST_SEQ`` when empty)."""
     with factory() as session:
         value = session.scalar(select(func.max(SampleRow.seq)).where(SampleRow.split == split))
-    return int(value or 0)
+    return int(value) if value is not None else BEFORE_FIRST_SEQ
 
 
 def count_new(
@@ -102,7 +106,7 @@ class ContinualPolicy:
     def decide(self, now: dt.datetime | None = None) -> RoundDecision:
         now = now or dt.datetime.now(dt.UTC)
         last = self.last_round()
-        since = int(last.payload.get("until_seq", 0)) if last is not None else 0
+        since = int(last.payload.get("until_seq", BEFORE_FIRST_SEQ)) if last is not None else BEFORE_FIRST_SEQ
         until = newest_seq(self._factory)
         new = count_new(self._factory, since, until)
         if self.round_running():
@@ -152,6 +156,6 @@ class ContinualPolicy:
         last = self.last_round()
         if last is not None and self.round_running():
             return last  # one round at a time: a trigger during a round is that round
-        since = int(last.payload.get("until_seq", 0)) if last is not None else 0
+        since = int(last.payload.get("until_seq", BEFORE_FIRST_SEQ)) if last is not None else BEFORE_FIRST_SEQ
         until = newest_seq(self._factory)
         return self.start_round(since, until, reason=reason)

@@ -78,6 +78,14 @@ class JobContext:
 Handler = Callable[[JobContext], dict[str, Any]]
 
 
+def _short(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_short(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
 class _Heartbeat(threading.Thread):
     """Renews the lease every ``interval`` seconds and publishes progress until stopped."""
 
@@ -95,7 +103,7 @@ class _Heartbeat(threading.Thread):
     def beat(self) -> None:
         progress = self._ctx.snapshot()
         if progress:  # the CLI's view of long jobs: one line per heartbeat
-            shown = ", ".join(f"{k}={v}" for k, v in progress.items() if isinstance(v, str | int | float))
+            shown = ", ".join(f"{k}={_short(v)}" for k, v in progress.items() if v is not None)
             log.info("%s job %d: %s", self._ctx.job.kind, self._ctx.job.id, shown)
         try:
             self._ctx.queue.heartbeat(self._ctx.job.id, self._ctx.worker, progress, lease_s=self._lease)

@@ -279,7 +279,9 @@ def suburban_layout(rng: np.random.Generator, size_m: float) -> RoadNetwork:
             on_border = j in (0, ny - 1)
             prof = SUBURB_COLLECTOR if (j in collectors_y) else SUBURB_LOCAL
             bend = 0.0 if on_border else rng.uniform(-0.15, 0.15)
-            k = b.edge(int(ids[i, j]), int(ids[i + 1, j]), _bent(b.nodes[ids[i, j]], b.nodes[ids[i + 1, j]], bend), prof)
+            k = b.edge(
+                int(ids[i, j]), int(ids[i + 1, j]), _bent(b.nodes[ids[i, j]], b.nodes[ids[i + 1, j]], bend), prof
+            )
             if on_border:
                 border.add(k)
     for i in range(nx):
@@ -287,7 +289,9 @@ def suburban_layout(rng: np.random.Generator, size_m: float) -> RoadNetwork:
             on_border = i in (0, nx - 1)
             prof = SUBURB_COLLECTOR if (i in collectors_x) else SUBURB_LOCAL
             bend = 0.0 if on_border else rng.uniform(-0.15, 0.15)
-            k = b.edge(int(ids[i, j]), int(ids[i, j + 1]), _bent(b.nodes[ids[i, j]], b.nodes[ids[i, j + 1]], bend), prof)
+            k = b.edge(
+                int(ids[i, j]), int(ids[i, j + 1]), _bent(b.nodes[ids[i, j]], b.nodes[ids[i, j + 1]], bend), prof
+            )
             if on_border:
                 border.add(k)
     interior = [int(ids[i, j]) for i in range(1, nx - 1) for j in range(1, ny - 1)]

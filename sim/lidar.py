@@ -28,8 +28,7 @@ F = NDArray[np.float64]
 # but note: many beams above the horizon on large smooth facades make KISS-ICP drift in pitch (measured here:
 # about 2 degrees over 50 m with the HDL-32E field, 0.15 degrees with this one).
 DEFAULT_FOV_DEG = (2.0, -24.8)
-GROUND_SAMPLES = 8  # coarse samples per ray across its height bracket
-GROUND_MAX_BISECTIONS = 10
+GROUND_STEP_M = 4.0  # longest step of the ground march along a ray
 HEIGHT_TILE_M = 16.0
 
 
@@ -73,7 +72,7 @@ class LidarModel:
 
     @property
     def azimuths(self) -> F:
-        return np.arange(self.columns) * (2 * np.pi / self.columns)
+        return np.arange(self.columns, dtype=np.float64) * (2 * np.pi / self.columns)
 
 
 @dataclass
@@ -216,7 +215,9 @@ class LidarCaster:
         if not len(prims.cx):
             return
         ox, oy, oz = sensor
-        obj, col = _sector_pairs(prims.cx - ox, prims.cy - oy, prims.bound, yaw, self.model.columns, self.model.max_range_m)
+        obj, col = _sector_pairs(
+            prims.cx - ox, prims.cy - oy, prims.bound, yaw, self.model.columns, self.model.max_range_m
+        )
         if not len(obj):
             return
         theta = yaw + self._az[col]
@@ -287,27 +288,38 @@ class LidarCaster:
         def above(t: F, slope: F, dx: F, dy: F) -> F:  # ray height minus ground height at horizontal distance t
             return oz - slope * t - height(ox + t * dx, oy + t * dy)
 
-        frac = np.linspace(0.0, 1.0, GROUND_SAMPLES)[:, None]
-        ts = t_lo[None, :] + frac * (t_hi - t_lo)[None, :]
-        f = np.stack([above(row, slope, dx, dy) for row in ts])
-        below = f <= 0
-        hit = below.any(axis=0) & ~below[0]
-        first = np.argmax(below, axis=0)
-        keep = np.flatnonzero(hit)
-        k = first[keep]
-        a, b = ts[k - 1, keep], ts[k, keep]
-        fa, fb = f[k - 1, keep], f[k, keep]
+        # March each ray in steps of at most GROUND_STEP_M until it first dips under the ground; rays drop out
+        # as soon as they cross or leave their bracket, so steep beams cost one or two lookups.
+        a = t_lo.copy()
+        fa = above(a, slope, dx, dy)
+        b = np.zeros_like(a)
+        fb = np.zeros_like(a)
+        found = np.zeros(len(a), dtype=bool)
+        act = np.flatnonzero(fa > 0)  # a ray already under the ground at its bracket start is left out
+        while len(act):
+            t_next = np.minimum(a[act] + GROUND_STEP_M, t_hi[act])
+            f_next = above(t_next, slope[act], dx[act], dy[act])
+            crossed = f_next <= 0
+            hit = act[crossed]
+            b[hit], fb[hit], found[hit] = t_next[crossed], f_next[crossed], True
+            go = ~crossed & (t_next < t_hi[act])
+            moving = act[go]
+            a[moving], fa[moving] = t_next[go], f_next[go]
+            act = moving
+        keep = np.flatnonzero(found)
         ray, slope, dx, dy = ray[keep], slope[keep], dx[keep], dy[keep]
+        a, b, fa, fb = a[keep], b[keep], fa[keep], fb[keep]
         # Bisect until every bracket is within about one raster cell: the heightfield is flat inside a cell, so
         # the final secant step is then exact (or lands on the step between two cells).
-        for _ in range(GROUND_MAX_BISECTIONS):
-            if not len(a) or float(np.max(b - a)) <= self.surface.cell_m:
-                break
-            mid = 0.5 * (a + b)
-            fm = above(mid, slope, dx, dy)
+        act = np.flatnonzero(b - a > self.surface.cell_m)
+        while len(act):
+            mid = 0.5 * (a[act] + b[act])
+            fm = above(mid, slope[act], dx[act], dy[act])
             up = fm > 0
-            a, fa = np.where(up, mid, a), np.where(up, fm, fa)
-            b, fb = np.where(up, b, mid), np.where(up, fb, fm)
+            lo, hi = act[up], act[~up]
+            a[lo], fa[lo] = mid[up], fm[up]
+            b[hi], fb[hi] = mid[~up], fm[~up]
+            act = act[b[act] - a[act] > self.surface.cell_m]
         t = a + (b - a) * fa / np.maximum(fa - fb, 1e-12)
         ok = t < hits.t[ray]
         ray, t, b, slope, dx, dy = ray[ok], t[ok], b[ok], slope[ok], dx[ok], dy[ok]
@@ -323,8 +335,12 @@ class LidarCaster:
     def _local_height_range(self, ox: float, oy: float) -> tuple[float, float]:
         """Lowest and highest ground within sensor range (from 16 m tiles, padded a little)."""
         tiles_lo, tiles_hi, tile_m = self._height_tiles
-        r0, c0 = self.surface.cell_index(np.array([ox - self.model.max_range_m]), np.array([oy - self.model.max_range_m]))
-        r1, c1 = self.surface.cell_index(np.array([ox + self.model.max_range_m]), np.array([oy + self.model.max_range_m]))
+        r0, c0 = self.surface.cell_index(
+            np.array([ox - self.model.max_range_m]), np.array([oy - self.model.max_range_m])
+        )
+        r1, c1 = self.surface.cell_index(
+            np.array([ox + self.model.max_range_m]), np.array([oy + self.model.max_range_m])
+        )
         step = int(round(tile_m / self.surface.cell_m))
         rs, re = int(r0[0]) // step, int(r1[0]) // step + 1
         cs, ce = int(c0[0]) // step, int(c1[0]) // step + 1

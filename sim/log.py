@@ -16,6 +16,7 @@ import logging
 import os
 import time
 from collections.abc import Callable
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -91,8 +92,13 @@ class SimConfig(BaseModel):
 
     def lidar(self) -> LidarModel:
         return LidarModel(
-            beams=self.beams, fov_up_deg=self.fov_up_deg, fov_down_deg=self.fov_down_deg, columns=self.columns,
-            max_range_m=self.max_range_m, range_noise_m=self.range_noise_m, dropout=self.dropout,
+            beams=self.beams,
+            fov_up_deg=self.fov_up_deg,
+            fov_down_deg=self.fov_down_deg,
+            columns=self.columns,
+            max_range_m=self.max_range_m,
+            range_noise_m=self.range_noise_m,
+            dropout=self.dropout,
         )
 
     @property
@@ -133,6 +139,13 @@ def _check_output(path: Path) -> None:
 
 def truth_npz(world: World) -> bytes:
     """The attachment: road (bool), intensity (uint8, value / 255) and SemanticKITTI label rasters."""
+    return _truth_npz(world.style, world.seed, world.size_m, world.raster_cell_m)
+
+
+@lru_cache(maxsize=4)
+def _truth_npz(style: str, seed: int, size_m: float, cell_m: float) -> bytes:
+    # Compressing the rasters takes about a second; logs of the same world share the bytes.
+    world = generate_world(style, seed, size_m, cell_m)
     buf = io.BytesIO()
     np.savez_compressed(
         buf,
@@ -170,13 +183,21 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
     world = generate_world(config.world, config.seed, config.size_m, config.cell_m)
     started = time.perf_counter()
     route = plan_route(
-        world.network, np.random.default_rng([config.seed, 10]), config.duration_s, config.v_min, config.v_max,
+        world.network,
+        np.random.default_rng([config.seed, 10]),
+        config.duration_s,
+        config.v_min,
+        config.v_max,
         start_speed=config.v_min,
     )
     start = route.pose(0.0)
     traffic = Traffic.spawn(
-        world.network, world.surface, np.random.default_rng([config.seed, 11]), config.moving_cars,
-        config.duration_s + 1.0, (start.x, start.y),
+        world.network,
+        world.surface,
+        np.random.default_rng([config.seed, 11]),
+        config.moving_cars,
+        config.duration_s + 1.0,
+        (start.x, start.y),
     )
     caster = LidarCaster(model, world.surface, world.scene)
     noise = np.random.default_rng([config.seed, 12])
@@ -199,12 +220,16 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
                     yaw_rate = float(np.angle(np.exp(1j * (ahead.yaw - pose.yaw)))) / 0.05
                     z = float(world.ground_height(np.array([pose.x]), np.array([pose.y]))[0]) + SENSOR_HEIGHT_M
                     ns = START_NS + int(round(tk * 1e9))
-                    msg = messages.odometry(ns, MAP_FRAME, SENSOR_FRAME, (pose.x, pose.y, z), pose.yaw, (pose.speed, 0.0, 0.0), yaw_rate)
+                    msg = messages.odometry(
+                        ns, MAP_FRAME, SENSOR_FRAME, (pose.x, pose.y, z), pose.yaw, (pose.speed, 0.0, 0.0), yaw_rate
+                    )
                     writer.write_message(ODOM_TOPIC, odom_schema, msg, log_time=ns, publish_time=ns, sequence=2 * i + k)
                     if k == 0:
                         scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, traffic.boxes_at(t, (pose.x, pose.y)))
                         cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, scan.label)
-                        writer.write_message(POINTS_TOPIC, cloud_schema, cloud, log_time=ns, publish_time=ns, sequence=i)
+                        writer.write_message(
+                            POINTS_TOPIC, cloud_schema, cloud, log_time=ns, publish_time=ns, sequence=i
+                        )
                         points += len(scan.xyz)
                 if on_progress is not None:
                     on_progress(i + 1, frames)
@@ -219,10 +244,20 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
     seconds = time.perf_counter() - started
     length = route.length_until((frames - 1) / config.hz)
     summary = SimSummary(
-        path=str(out), world=config.world, seed=config.seed, frames=frames, duration_s=frames / config.hz,
-        path_length_m=round(length, 3), points_per_frame=round(points / frames, 1), points=points,
-        seconds=round(seconds, 3), scans_per_s=round(frames / max(seconds, 1e-9), 2),
-        points_per_s=round(points / max(seconds, 1e-9), 1), bytes=out.stat().st_size, beams=config.beams, hz=config.hz,
+        path=str(out),
+        world=config.world,
+        seed=config.seed,
+        frames=frames,
+        duration_s=frames / config.hz,
+        path_length_m=round(length, 3),
+        points_per_frame=round(points / frames, 1),
+        points=points,
+        seconds=round(seconds, 3),
+        scans_per_s=round(frames / max(seconds, 1e-9), 2),
+        points_per_s=round(points / max(seconds, 1e-9), 1),
+        bytes=out.stat().st_size,
+        beams=config.beams,
+        hz=config.hz,
     )
     log.info("simulated %s: %d frames, %.0f m, %.1f scans/s", out, frames, length, summary.scans_per_s)
     return summary

@@ -56,8 +56,12 @@ ODOMETRY_DEF = _with_deps(
 
 # x, y, z, intensity as float32 then the SemanticKITTI label as uint32: 20 bytes per point, no padding.
 POINT_DTYPE = np.dtype(
-    {"names": ["x", "y", "z", "intensity", "label"], "formats": ["<f4", "<f4", "<f4", "<f4", "<u4"],
-     "offsets": [0, 4, 8, 12, 16], "itemsize": 20}
+    {
+        "names": ["x", "y", "z", "intensity", "label"],
+        "formats": ["<f4", "<f4", "<f4", "<f4", "<u4"],
+        "offsets": [0, 4, 8, 12, 16],
+        "itemsize": 20,
+    }
 )
 POINT_FIELDS = [
     {"name": "x", "offset": 0, "datatype": FLOAT32, "count": 1},
@@ -94,8 +98,13 @@ def pointcloud2(
 
 
 def odometry(
-    ns: int, frame_id: str, child_frame_id: str, xyz: tuple[float, float, float], yaw: float,
-    velocity: tuple[float, float, float], yaw_rate: float,
+    ns: int,
+    frame_id: str,
+    child_frame_id: str,
+    xyz: tuple[float, float, float],
+    yaw: float,
+    velocity: tuple[float, float, float],
+    yaw_rate: float,
 ) -> dict[str, Any]:
     """A pose with heading only (the simulated sensor stays level); twist in the child frame."""
     zero36 = [0.0] * 36

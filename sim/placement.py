@@ -52,9 +52,7 @@ def _material(rng: np.random.Generator, label: int, count: int) -> F:
     return np.clip(refl.mean + refl.spread * rng.standard_normal(count), 0.03, 1.0)
 
 
-def _side_samples(
-    network: RoadNetwork, spacing: float, rng: np.random.Generator
-) -> tuple[F, F, NDArray[np.int64]]:
+def _side_samples(network: RoadNetwork, spacing: float, rng: np.random.Generator) -> tuple[F, F, NDArray[np.int64]]:
     """Points every ~``spacing`` m along both sides of every road: centreline xy, outward unit normal, edge."""
     xy, normal, edges = [], [], []
     for k, edge in enumerate(network.edges):
@@ -103,7 +101,9 @@ def _half_widths(network: RoadNetwork, edges: NDArray[np.int64]) -> tuple[F, F, 
     return half_w, drive, walk
 
 
-def _add_poles(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, spacing: float) -> None:
+def _add_poles(
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, spacing: float
+) -> None:
     """Street lights on the sidewalk (or verge) 0.6 m behind the curb, some carrying a sign."""
     base, normal, edges = _side_samples(network, spacing, rng)
     if not len(base):
@@ -120,18 +120,40 @@ def _add_poles(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.
     signs = rng.random(len(xy)) < 0.3
     for (x, y), (nx, ny), z0 in zip(xy[signs], normal[signs], z[signs], strict=True):
         yaw = float(np.arctan2(ny, nx))
-        b.box(x - 0.1 * nx, y - 0.1 * ny, 0.04, 0.35, yaw, z0 + 2.2, z0 + 2.9, Label.TRAFFIC_SIGN, float(_material(rng, Label.TRAFFIC_SIGN, 1)[0]))
+        b.box(
+            x - 0.1 * nx,
+            y - 0.1 * ny,
+            0.04,
+            0.35,
+            yaw,
+            z0 + 2.2,
+            z0 + 2.9,
+            Label.TRAFFIC_SIGN,
+            float(_material(rng, Label.TRAFFIC_SIGN, 1)[0]),
+        )
 
 
 def _add_tree(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, z0: float, scale: float) -> None:
     trunk_h = rng.uniform(1.8, 3.0) * scale
     crown_r = rng.uniform(1.4, 3.0) * scale
     crown_h = crown_r * rng.uniform(0.8, 1.4)
-    b.cylinder(x, y, rng.uniform(0.12, 0.3) * scale, z0, z0 + trunk_h + crown_h * 0.5, Label.TRUNK, float(_material(rng, Label.TRUNK, 1)[0]))
-    b.ellipsoid(x, y, z0 + trunk_h + crown_h, crown_r, crown_h, Label.VEGETATION, float(_material(rng, Label.VEGETATION, 1)[0]))
+    b.cylinder(
+        x,
+        y,
+        rng.uniform(0.12, 0.3) * scale,
+        z0,
+        z0 + trunk_h + crown_h * 0.5,
+        Label.TRUNK,
+        float(_material(rng, Label.TRUNK, 1)[0]),
+    )
+    b.ellipsoid(
+        x, y, z0 + trunk_h + crown_h, crown_r, crown_h, Label.VEGETATION, float(_material(rng, Label.VEGETATION, 1)[0])
+    )
 
 
-def _add_street_trees(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects) -> None:
+def _add_street_trees(
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects
+) -> None:
     """Trees on wide sidewalks, or on the verge just behind a narrow one."""
     base, normal, edges = _side_samples(network, style.tree_spacing, rng)
     if not len(base):
@@ -145,7 +167,9 @@ def _add_street_trees(b: SceneBuilder, network: RoadNetwork, surface: Surface, r
         _add_tree(b, rng, float(x), float(y), float(surface.height_at(np.array([x]), np.array([y]))[0]), 1.0)
 
 
-def _add_parked_cars(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, chance: float) -> None:
+def _add_parked_cars(
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, chance: float
+) -> None:
     """Cars in the parking strips, nose to tail with gaps."""
     base, normal, edges = _side_samples(network, 6.5, rng)
     if not len(base) or chance <= 0:
@@ -157,7 +181,15 @@ def _add_parked_cars(b: SceneBuilder, network: RoadNetwork, surface: Surface, rn
     rows, cols = surface.cell_index(xy[:, 0], xy[:, 1])
     ok &= surface.labels[rows, cols] == Label.PARKING
     for (x, y), (nx, ny) in zip(xy[ok], normal[ok], strict=True):
-        add_car(b, rng, float(x), float(y), float(np.arctan2(nx, -ny)), float(surface.height_at(np.array([x]), np.array([y]))[0]), Label.CAR)
+        add_car(
+            b,
+            rng,
+            float(x),
+            float(y),
+            float(np.arctan2(nx, -ny)),
+            float(surface.height_at(np.array([x]), np.array([y]))[0]),
+            Label.CAR,
+        )
 
 
 def add_car(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, yaw: float, z0: float, label: int) -> None:
@@ -166,7 +198,17 @@ def add_car(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, yaw: 
     width = rng.uniform(1.7, 1.9)
     refl = float(_material(rng, label, 1)[0])
     b.box(x, y, length / 2, width / 2, yaw, z0 + 0.25, z0 + 0.95, label, refl)
-    b.box(x - 0.15 * length * np.cos(yaw), y - 0.15 * length * np.sin(yaw), length * 0.27, width * 0.45, yaw, z0 + 0.95, z0 + rng.uniform(1.4, 1.6), label, refl)
+    b.box(
+        x - 0.15 * length * np.cos(yaw),
+        y - 0.15 * length * np.sin(yaw),
+        length * 0.27,
+        width * 0.45,
+        yaw,
+        z0 + 0.95,
+        z0 + rng.uniform(1.4, 1.6),
+        label,
+        refl,
+    )
 
 
 def _footprint_points(cx: float, cy: float, hx: float, hy: float, yaw: float, step: float) -> F:
@@ -177,7 +219,9 @@ def _footprint_points(cx: float, cy: float, hx: float, hy: float, yaw: float, st
     return np.stack([cx + c * uu - s * vv, cy + s * uu + c * vv], axis=1)
 
 
-def _add_buildings(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects) -> None:
+def _add_buildings(
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects
+) -> None:
     """Blocks facing the road behind the sidewalk; each footprint must clear every road, sidewalk and building."""
     spacing = float(np.mean(style.building_spacing))
     base, normal, edges = _side_samples(network, spacing, rng)
@@ -213,10 +257,22 @@ def _add_buildings(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng:
         height = rng.uniform(*style.building_height)
         b.box(float(cx), float(cy), depth / 2, width / 2, yaw, z0, z0 + height, Label.BUILDING, float(refl_all[i]))
         if rng.random() < 0.35:  # an annex or a storey set back: breaks up flat facades
-            b.box(float(cx), float(cy), depth * 0.3, width * 0.3, yaw, z0 + height, z0 + height + rng.uniform(2, 5), Label.BUILDING, float(refl_all[i]))
+            b.box(
+                float(cx),
+                float(cy),
+                depth * 0.3,
+                width * 0.3,
+                yaw,
+                z0 + height,
+                z0 + height + rng.uniform(2, 5),
+                Label.BUILDING,
+                float(refl_all[i]),
+            )
 
 
-def _add_fences(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, chance: float) -> None:
+def _add_fences(
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, chance: float
+) -> None:
     """Fence or hedge runs behind the verge of some road sides, in segments with gaps."""
     base, normal, edges = _side_samples(network, 8.0, rng)
     if not len(base) or chance <= 0:
@@ -232,12 +288,26 @@ def _add_fences(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np
         yaw = float(np.arctan2(ny, nx))
         z0 = float(surface.height_at(np.array([x]), np.array([y]))[0])
         if rng.random() < 0.5:
-            b.box(float(x), float(y), 0.05, 3.6, yaw, z0, z0 + 1.2, Label.FENCE, float(_material(rng, Label.FENCE, 1)[0]))
+            b.box(
+                float(x), float(y), 0.05, 3.6, yaw, z0, z0 + 1.2, Label.FENCE, float(_material(rng, Label.FENCE, 1)[0])
+            )
         else:
-            b.box(float(x), float(y), 0.6, 3.6, yaw, z0, z0 + rng.uniform(1.2, 2.2), Label.VEGETATION, float(_material(rng, Label.VEGETATION, 1)[0]))
+            b.box(
+                float(x),
+                float(y),
+                0.6,
+                3.6,
+                yaw,
+                z0,
+                z0 + rng.uniform(1.2, 2.2),
+                Label.VEGETATION,
+                float(_material(rng, Label.VEGETATION, 1)[0]),
+            )
 
 
-def _add_open_vegetation(b: SceneBuilder, surface: Surface, rng: np.random.Generator, per_ha: float, size_m: float) -> None:
+def _add_open_vegetation(
+    b: SceneBuilder, surface: Surface, rng: np.random.Generator, per_ha: float, size_m: float
+) -> None:
     """Bushes and trees scattered over open terrain (kept off roads and sidewalks)."""
     count = int(per_ha * size_m * size_m / 10_000)
     xy = rng.uniform(surface.origin_xy[0] + 5, surface.origin_xy[0] + size_m - 5, (count, 2))
@@ -248,7 +318,15 @@ def _add_open_vegetation(b: SceneBuilder, surface: Surface, rng: np.random.Gener
             _add_tree(b, rng, float(x), float(y), z0, rng.uniform(0.8, 1.4))
         else:
             r = rng.uniform(0.6, 1.6)
-            b.ellipsoid(float(x), float(y), z0 + r * 0.6, r, r * 0.7, Label.VEGETATION, float(_material(rng, Label.VEGETATION, 1)[0]))
+            b.ellipsoid(
+                float(x),
+                float(y),
+                z0 + r * 0.6,
+                r,
+                r * 0.7,
+                Label.VEGETATION,
+                float(_material(rng, Label.VEGETATION, 1)[0]),
+            )
 
 
 def furnish(network: RoadNetwork, surface: Surface, rng: np.random.Generator, size_m: float) -> Scene:
@@ -262,5 +340,12 @@ def furnish(network: RoadNetwork, surface: Surface, rng: np.random.Generator, si
     _add_fences(b, network, surface, rng, style.fence_chance)
     _add_open_vegetation(b, surface, rng, style.bush_per_ha, size_m)
     for island in network.islands:
-        _add_tree(b, rng, island.centre[0], island.centre[1], float(surface.height_at(np.array([island.centre[0]]), np.array([island.centre[1]]))[0]), 1.3)
+        _add_tree(
+            b,
+            rng,
+            island.centre[0],
+            island.centre[1],
+            float(surface.height_at(np.array([island.centre[0]]), np.array([island.centre[1]]))[0]),
+            1.3,
+        )
     return b.build()

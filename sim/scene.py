@@ -85,7 +85,8 @@ def _pack(kind: type, columns: dict[str, list[float]]) -> Boxes | Cylinders | El
     arrays = {
         name: np.asarray(values, dtype=np.int64 if name == "label" else np.float64) for name, values in columns.items()
     }
-    return kind(**arrays)  # type: ignore[no-any-return]
+    packed: Boxes | Cylinders | Ellipsoids = kind(**arrays)
+    return packed
 
 
 def concat_boxes(a: Boxes, b: Boxes) -> Boxes:

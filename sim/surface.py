@@ -124,7 +124,7 @@ def _centrelines(network: RoadNetwork, spacing: float) -> _Centrelines:
         x, y = network.nodes[node]
         parts.append(tuple(np.array([v]) for v in (x, y, 1.0, 0.0, 0.0, radius, -1, 0.0)))
     cols = [np.concatenate([p[i] for p in parts]) for i in range(8)]
-    return _Centrelines(*cols[:6], cols[6].astype(np.int64), cols[7])
+    return _Centrelines(cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6].astype(np.int64), cols[7])
 
 
 def _nearest_road(
@@ -180,8 +180,12 @@ def _junction_mask(
 
 
 def _markings(
-    v: NDArray[np.float32], s: NDArray[np.float32], lanes: NDArray[np.int64], lane_w: NDArray[np.float32],
-    parking: NDArray[np.bool_], oneway: NDArray[np.bool_],
+    v: NDArray[np.float32],
+    s: NDArray[np.float32],
+    lanes: NDArray[np.int64],
+    lane_w: NDArray[np.float32],
+    parking: NDArray[np.bool_],
+    oneway: NDArray[np.bool_],
 ) -> NDArray[np.bool_]:
     """Painted cells, from the lateral offset ``v`` (m, left positive) and arc length ``s`` along the road."""
     av = np.abs(v)
@@ -252,7 +256,10 @@ def rasterise(network: RoadNetwork, size_m: float, cell_m: float, rng: np.random
 
     intensity = np.empty(shape, dtype=np.float32)
     for label, wavelength in (
-        (Label.ROAD, 15.0), (Label.PARKING, 12.0), (Label.LANE_MARKING, 6.0), (Label.SIDEWALK, 10.0),
+        (Label.ROAD, 15.0),
+        (Label.PARKING, 12.0),
+        (Label.LANE_MARKING, 6.0),
+        (Label.SIDEWALK, 10.0),
         (Label.TERRAIN, 8.0),
     ):
         where = labels == label

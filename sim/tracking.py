@@ -86,7 +86,7 @@ def track_log(path: str | os.PathLike[str], max_range_m: float = 100.0, voxel_si
     for _, points, true_pose in iter_scans(path):
         odometry.register_frame(points, np.zeros(len(points)))
         if first is None:
-            first = np.linalg.inv(true_pose)
+            first = np.asarray(np.linalg.inv(true_pose), dtype=np.float64)
         last_true = first @ true_pose
         positions.append(last_true[:3, 3])
         frames += 1

@@ -27,19 +27,28 @@ class Traffic:
 
     @classmethod
     def spawn(
-        cls, network: RoadNetwork, surface: Surface, rng: np.random.Generator, count: int, duration_s: float,
-        near_xy: tuple[float, float], radius_m: float = 250.0,
+        cls,
+        network: RoadNetwork,
+        surface: Surface,
+        rng: np.random.Generator,
+        count: int,
+        duration_s: float,
+        near_xy: tuple[float, float],
+        radius_m: float = 250.0,
     ) -> Traffic:
         """``count`` cars starting on two-way roads within ``radius_m`` of ``near_xy``, so the ego meets them."""
         mids = np.array([e.points[len(e.points) // 2] for e in network.edges])
         close = [
-            k for k, e in enumerate(network.edges)
+            k
+            for k, e in enumerate(network.edges)
             if not e.profile.oneway and np.hypot(*(mids[k] - np.asarray(near_xy))) < radius_m
         ] or [k for k, e in enumerate(network.edges) if not e.profile.oneway]
         routes = []
         for _ in range(count if close else 0):
             start = (int(rng.choice(close)), bool(rng.random() < 0.5))
-            routes.append(plan_route(network, rng, duration_s, v_min=4.0, v_max=float(rng.uniform(9.0, 14.0)), start=start))
+            routes.append(
+                plan_route(network, rng, duration_s, v_min=4.0, v_max=float(rng.uniform(9.0, 14.0)), start=start)
+            )
         refl = REFLECTIVITY[Label.MOVING_CAR]
         return cls(
             routes,

@@ -32,7 +32,9 @@ class WorldTruth:
     style: str
     seed: int
 
-    def cells(self, x: NDArray[np.floating], y: NDArray[np.floating]) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]]:
+    def cells(
+        self, x: NDArray[np.floating], y: NDArray[np.floating]
+    ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]]:
         """(rows, cols, inside) of world points."""
         rows = np.floor((y - self.origin_xy[1]) / self.cell_m).astype(np.intp)
         cols = np.floor((x - self.origin_xy[0]) / self.cell_m).astype(np.intp)

@@ -1,4 +1,4 @@
-"""Continual-learning state from the database (fine-tune and evaluate jobs, the registry) and a manual trigger."""
+"""Continual-learning state from the database (the jobs of each round, the registry) and a manual trigger."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
-from api.deps import ApiKeyDep, ServicesDep
+from api.deps import ApiKeyDep, Services, ServicesDep
 from api.problems import problem_responses
 from api.schemas import TrainingJob, TrainingState, TrainingTriggered
 from service.jobs import Job
 from service.registry import WORLD_MODEL
+from service.scheduler import ROUND_KINDS, ContinualPolicy
 
 router = APIRouter(tags=["training"])
 
@@ -31,6 +32,8 @@ def _job_out(job: Job, last_evaluation: dict[str, Any] | None) -> TrainingJob:
     losses = progress.get("losses")
     return TrainingJob(
         job_id=job.id,
+        kind=job.kind,
+        stage=str(progress["stage"]) if isinstance(progress.get("stage"), str) else None,
         status=job.status,
         reason=str(payload["reason"]) if payload.get("reason") is not None else None,
         round=_number(progress.get("round", payload.get("round")), int),
@@ -52,11 +55,15 @@ def _job_out(job: Job, last_evaluation: dict[str, Any] | None) -> TrainingJob:
 @router.get("/v1/training", summary="Continual-learning state and recent rounds", response_model=TrainingState)
 def training_state(services: ServicesDep) -> TrainingState:
     jobs = services.jobs
-    history = jobs.recent(kind="fine-tune", limit=_HISTORY)
+    rounds = [job for kind in ROUND_KINDS for job in jobs.recent(kind=kind, limit=_HISTORY)]
+    history = sorted(rounds, key=lambda job: job.id, reverse=True)[:_HISTORY]
     evaluations = jobs.recent(kind="evaluate", status="done", limit=1)
     last_evaluation = evaluations[0].result if evaluations else None
-    running = jobs.recent(kind="fine-tune", status="running", limit=1)
-    queued = jobs.recent(kind="fine-tune", status="queued", limit=1000, newest_first=False)
+    running = [job for job in history if job.status == "running"]
+    queued = sorted(
+        (job for kind in ROUND_KINDS for job in jobs.recent(kind=kind, status="queued", limit=1000)),
+        key=lambda job: job.id,
+    )
     active = running[0] if running else (queued[0] if queued else None)
     current = services.registry.current(WORLD_MODEL)
     return TrainingState(
@@ -68,15 +75,22 @@ def training_state(services: ServicesDep) -> TrainingState:
     )
 
 
+def _trigger(services: Services) -> tuple[Job, bool]:
+    policy = ContinualPolicy(services.factory, services.jobs, services.settings.scheduler)
+    before = policy.last_round()
+    job = policy.trigger(reason="manual")
+    return job, before is None or job.id != before.id
+
+
 @router.post(
     "/v1/training/trigger",
     status_code=202,
-    summary="Queue a fine-tune round now (at most one waits at a time)",
+    summary="Start a continual-learning round now (one round at a time)",
     response_model=TrainingTriggered,
-    responses={200: {"description": "a round was already waiting: that one"}, **problem_responses(401)},
+    responses={200: {"description": "a round was already under way: that one"}, **problem_responses(401)},
     dependencies=[ApiKeyDep],
 )
 async def trigger_training(services: ServicesDep) -> JSONResponse:
-    job, created = await asyncio.to_thread(services.jobs.enqueue_unless_pending, "fine-tune", {"reason": "manual"})
+    job, created = await asyncio.to_thread(_trigger, services)
     body = TrainingTriggered(job_id=job.id, status=job.status)
     return JSONResponse(body.model_dump(), status_code=202 if created else 200)

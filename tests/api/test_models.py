@@ -147,7 +147,7 @@ def test_a_running_round_shows_its_progress_and_a_new_trigger_queues_the_next(
     queue = JobQueue(session_factory(engine))
     with server.client() as client:
         job_id = client.post("/v1/training/trigger").json()["job_id"]
-        job = queue.claim("worker-1", ["fine-tune"], lease_s=60)
+        job = queue.claim("worker-1", ["pseudo-gt"], lease_s=60)
         assert job is not None and job.id == job_id
         queue.heartbeat(job.id, "worker-1", {"round": 2, "step": 40, "steps": 200, "losses": {"total": 1.25}})
         state = client.get("/v1/training").json()
@@ -155,8 +155,11 @@ def test_a_running_round_shows_its_progress_and_a_new_trigger_queues_the_next(
         active = state["active"]
         assert (active["round"], active["step"], active["steps"]) == (2, 40, 200)
         assert active["losses"] == {"total": 1.25} and active["worker"] == "worker-1"
-        assert client.post("/v1/training/trigger").status_code == 202  # the next round waits behind it
-        assert client.get("/v1/training").json()["queued"] == 1
+        # One round at a time: a trigger during a round answers with that round.
+        during = client.post("/v1/training/trigger")
+        assert during.status_code == 200 and during.json()["job_id"] == job_id
+        assert client.get("/v1/training").json()["queued"] == 0
+        assert active["kind"] == "pseudo-gt"
         metrics = client.get("/metrics").text
         assert 'pwm_training_jobs{status="running"} 1.0' in metrics
         assert "pwm_training_step 40.0" in metrics

@@ -186,3 +186,16 @@ def test_bad_media_types_and_bodies(ready_server: LiveServer) -> None:
             ),
             406,
         )
+
+
+def test_keep_observed_copies_the_seen_cells_into_every_sample(ready_server: LiveServer) -> None:
+    state = partial_road()
+    seen = state[2] >= 0.5
+    with ready_server.client() as client:
+        answer = client.post(
+            "/v1/sample", json={"state": encode_b64_npy(state), "n": 3, "seed": 2, "keep_observed": True}
+        )
+    assert answer.status_code == 200, answer.text
+    samples = _decode(answer.json()["samples"]).astype(np.float32)
+    for world in samples:
+        np.testing.assert_allclose(world[0][seen], state[0][seen], atol=1e-3)

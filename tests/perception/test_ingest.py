@@ -294,7 +294,7 @@ def test_bad_points_are_dropped_and_tiny_frames_skipped(tmp_path: Path) -> None:
 
 
 def test_simulated_log_meets_the_acceptance_figures(tmp_path: Path) -> None:
-    """On sim.log's drive (ray-cast 16-beam lidar, parked and moving cars): KISS-ICP path within 2 % of the
+    """On sim.log's drive (ray-cast 32-beam lidar, parked and moving cars): KISS-ICP path within 2 % of the
     truth, and x_full road IoU at least 0.9 against the world's true road on observed cells."""
     sim_log = pytest.importorskip("sim.log")
     from perception.odometry import pose_xy_yaw
@@ -302,13 +302,14 @@ def test_simulated_log_meets_the_acceptance_figures(tmp_path: Path) -> None:
     from sim.truth import read_truth
 
     path = tmp_path / "sim.mcap"
-    config = sim_log.SimConfig(seed=2, duration_s=10.0, beams=16, columns=900, moving_cars=4, max_range_m=60)
+    config = sim_log.SimConfig(seed=2, duration_s=10.0, beams=32, columns=900, moving_cars=4, max_range_m=60)
     sim_log.simulate_log(path, config)
     truth = read_truth(path)
     assert truth is not None
     with open_log(path) as reader:
         true_pose = {f.index: f.gt_pose for f in reader}
-    run = ingest_log(path, IngestConfig(grid=GRID, icp_threads=1, max_range_m=60.0, **WINDOWS))
+    # A 0.3 m voxel: KISS-ICP's default (max range / 100 = 0.6 m) reads this sparse 32-beam drive 1.6 % short.
+    run = ingest_log(path, IngestConfig(grid=GRID, icp_threads=1, max_range_m=60.0, voxel_size_m=0.3, **WINDOWS))
     samples = list(run)
     report = run.report
     assert report.gt_path_length_m is not None and report.gt_path_length_m > 50

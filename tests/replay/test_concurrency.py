@@ -51,7 +51,9 @@ def _sampler(url: str, blob_dir: str, seconds: float, out: Connection) -> None:
         drawn = calls = 0
         deadline = time.monotonic() + seconds
         strategies = ("uniform", "prioritized", "balanced", "recency")
-        while time.monotonic() < deadline:
+        hard_stop = deadline + 60.0
+        # Until the deadline, and in any case until one batch was drawn (a loaded box may be slow to fill up).
+        while (time.monotonic() < deadline or calls == 0) and time.monotonic() < hard_stop:
             try:
                 batch = buf.sample(8, strategies[calls % 4], rng=rng)
             except Exception as exc:  # only an empty buffer at the very start is acceptable

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
 import signal
 import time
 from multiprocessing.connection import Connection
@@ -37,30 +38,37 @@ def test_sigkill_at_random_moments_never_breaks_the_buffer(db_url: str, data_dir
     rng = np.random.default_rng(1234)
     blob_dir = data_dir / "blobs"
     next_sample = 0
-    committed_ids: list[int] = []
-    for _ in range(KILLS):
+    confirmed = 0  # batches the children reported committed
+    for kill in range(KILLS):
         parent_end, child_end = ctx.Pipe(duplex=False)
         child = ctx.Process(target=_inserter, args=(db_url, str(blob_dir), next_sample, child_end), daemon=True)
         child.start()
         child_end.close()
-        assert parent_end.poll(30), "the inserter did not start"
+        assert parent_end.poll(60), "the inserter did not start"
         parent_end.recv()
+        messages = []
+        if kill % 2 == 0:
+            # Every other child first commits once (however loaded the box), so the children make progress;
+            # the others die anywhere, start-up and first insert included.
+            assert parent_end.poll(60), "the inserter committed nothing"
+            messages.append(parent_end.recv())
         time.sleep(float(rng.uniform(0.02, 0.25)))
         os.kill(child.pid, signal.SIGKILL)
         child.join(10)
         assert child.exitcode == -signal.SIGKILL
-        last_ids: list[int] = []
         while parent_end.poll():
             try:
-                message = parent_end.recv()
-            except EOFError:
-                break
+                messages.append(parent_end.recv())
+            except (EOFError, OSError, ValueError, pickle.UnpicklingError):
+                break  # a message cut short by the kill
+        parent_end.close()
+        last_ids: list[int] = []
+        for message in messages:
             if message[0] == "committed":
                 next_sample = message[1]
                 last_ids = message[2]
-        parent_end.close()
+                confirmed += 1
         next_sample += 3  # the batch in flight may or may not have committed: never reuse its samples
-        committed_ids.extend(last_ids)
         with ReplayBuffer(db_url, blob_dir, capacity_samples=CAPACITY, val_fraction=0.0) as buf:
             report = buf.check()
             assert report.ok, report.problems
@@ -76,7 +84,8 @@ def test_sigkill_at_random_moments_never_breaks_the_buffer(db_url: str, data_dir
         report = buf.check()
         assert report.ok and report.orphan_blobs == 0
         assert not any(p.name.startswith(".tmp-") for p in _blob_files(blob_dir))
-        assert buf.stats().counters["inserted"] >= 3 * KILLS // 2  # the children did real work
+        assert confirmed >= KILLS // 2
+        assert buf.stats().counters["inserted"] >= 3 * confirmed  # every confirmed batch was really inserted
 
 
 def _blob_files(root: Path) -> list[Path]:

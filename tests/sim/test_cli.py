@@ -14,7 +14,9 @@ FAST = ["--duration", "0.5", "--size", "300", "--columns", "360", "--beams", "16
 
 def test_simulate_prints_a_json_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "drive.mcap"
-    code = main(["--data-dir", str(tmp_path), "simulate", "--out", str(out), "--seed", "4", "--world", "rural", "--json", *FAST])
+    code = main(
+        ["--data-dir", str(tmp_path), "simulate", "--out", str(out), "--seed", "4", "--world", "rural", "--json", *FAST]
+    )
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["frames"] == 5 and summary["path_length_m"] > 1.0

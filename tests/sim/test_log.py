@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,10 +21,10 @@ from sim.world import generate_world
 FLOAT32, UINT32 = 7, 6
 
 
-def _decoded(path: Path) -> list[tuple[str, str, int, object]]:
+def _decoded(path: Path) -> list[tuple[str, str, int, Any]]:
     with open(path, "rb") as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        return [(c.topic, s.name, m.log_time, d) for s, c, m, d in reader.iter_decoded_messages()]
+        return [(c.topic, s.name if s else "", m.log_time, d) for s, c, m, d in reader.iter_decoded_messages()]
 
 
 def _clouds(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -35,8 +36,12 @@ def _clouds(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
             poses[t] = _pose_matrix(msg)
         else:
             dtype = np.dtype(
-                {"names": [f.name for f in msg.fields], "formats": ["<f4" if f.datatype == FLOAT32 else "<u4" for f in msg.fields],
-                 "offsets": [f.offset for f in msg.fields], "itemsize": msg.point_step}
+                {
+                    "names": [f.name for f in msg.fields],
+                    "formats": ["<f4" if f.datatype == FLOAT32 else "<u4" for f in msg.fields],
+                    "offsets": [f.offset for f in msg.fields],
+                    "itemsize": msg.point_step,
+                }
             )
             out.append((np.frombuffer(msg.data, dtype=dtype), poses[t]))
     return out
@@ -57,7 +62,10 @@ def test_log_reads_back_with_the_official_reader(small_log: tuple[Path, SimSumma
     assert {m[1] for m in odoms} == {"nav_msgs/msg/Odometry"}
     cloud = clouds[0][3]
     assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [
-        ("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1), ("intensity", 12, FLOAT32, 1),
+        ("x", 0, FLOAT32, 1),
+        ("y", 4, FLOAT32, 1),
+        ("z", 8, FLOAT32, 1),
+        ("intensity", 12, FLOAT32, 1),
         ("label", 16, UINT32, 1),
     ]
     assert cloud.point_step == 20 and cloud.height == 1 and not cloud.is_bigendian
@@ -73,7 +81,9 @@ def test_log_reads_back_with_the_official_reader(small_log: tuple[Path, SimSumma
         assert reader.get_header().profile == "ros2"
 
 
-def test_labels_intensity_and_geometry_agree_with_the_world(small_log: tuple[Path, SimSummary], small_config: SimConfig) -> None:
+def test_labels_intensity_and_geometry_agree_with_the_world(
+    small_log: tuple[Path, SimSummary], small_config: SimConfig
+) -> None:
     path, _ = small_log
     world = generate_world(small_config.world, small_config.seed, small_config.size_m, small_config.cell_m)
     truth = read_truth(path)
@@ -126,7 +136,9 @@ def test_scans_reprojected_with_the_true_pose_land_on_the_world(
         assert np.mean(_box_surface_distance(_world_xyz(wall, shifted), buildings) < 0.1) < 0.5
 
 
-def test_the_same_seed_gives_the_same_log(tmp_path: Path, small_log: tuple[Path, SimSummary], small_config: SimConfig) -> None:
+def test_the_same_seed_gives_the_same_log(
+    tmp_path: Path, small_log: tuple[Path, SimSummary], small_config: SimConfig
+) -> None:
     path, _ = small_log
     again = tmp_path / "again.mcap"
     simulate_log(again, small_config)

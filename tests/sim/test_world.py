@@ -40,7 +40,9 @@ def test_default_world_covers_at_least_500_m_with_every_surface_and_object() -> 
 
 def test_styles_have_different_road_shapes(worlds: dict[str, World]) -> None:
     def mean_curvature(world: World) -> float:
-        return float(np.mean([np.median(polyline.curvature(polyline.resample(e.points, 2.0))) for e in world.network.edges]))
+        return float(
+            np.mean([np.median(polyline.curvature(polyline.resample(e.points, 2.0))) for e in world.network.edges])
+        )
 
     grid, suburb, rural = worlds["grid"], worlds["suburban"], worlds["rural"]
     assert mean_curvature(grid) < 1e-3 < mean_curvature(suburb)

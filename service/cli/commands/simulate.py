@@ -37,7 +37,11 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     from sim.log import SimConfig, simulate_log  # lazy: keeps the simulator out of other commands' start-up
 
     values: dict[str, object] = {
-        "seed": args.seed, "world": args.world, "duration_s": args.duration, "beams": args.beams, "hz": args.hz,
+        "seed": args.seed,
+        "world": args.world,
+        "duration_s": args.duration,
+        "beams": args.beams,
+        "hz": args.hz,
     }
     for key, value in (("columns", args.columns), ("moving_cars", args.moving_cars), ("size_m", args.size)):
         if value is not None:

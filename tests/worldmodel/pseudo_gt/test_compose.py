@@ -75,4 +75,6 @@ def test_mismatched_shapes_are_refused() -> None:
     with pytest.raises(InvalidStateError):
         compose_x_star(x_full, np.zeros((16, 16), np.float32), np.zeros((32, 32), np.float32))
     with pytest.raises(InvalidStateError):
-        compose_x_star(np.zeros((3, 32, 32), np.float32), np.zeros((32, 32)), np.zeros((32, 32)))
+        compose_x_star(
+            np.zeros((3, 32, 32), np.float32), np.zeros((32, 32), np.float32), np.zeros((32, 32), np.float32)
+        )

@@ -14,7 +14,7 @@ from .toy_worlds import toy_pairs
 TINY = StructureConfig(grid_size=16, base_width=8, max_width=16, code_dim=32, z_dim=8, n_modes=5, prior_hidden=32)
 
 
-def _numpy_kl(mu_q, lv_q, mu_p, lv_p):  # type: ignore[no-untyped-def]
+def _numpy_kl(mu_q, lv_q, mu_p, lv_p):
     return 0.5 * np.sum(lv_p - lv_q + (np.exp(lv_q) + (mu_q - mu_p) ** 2) / np.exp(lv_p) - 1.0, axis=-1)
 
 
@@ -51,7 +51,7 @@ def test_inside_the_model_the_prior_receives_gradient_only_at_each_samples_winne
     x_past, x_full, _ = toy_pairs(4, 16, seed=0)
     captured: list[torch.Tensor] = []
 
-    def keep(_module, _inp, out):  # type: ignore[no-untyped-def]
+    def keep(_module, _inp, out):
         out.retain_grad()
         captured.append(out)
 
@@ -65,7 +65,7 @@ def test_inside_the_model_the_prior_receives_gradient_only_at_each_samples_winne
     for i, w in enumerate(losses.winners.tolist()):
         assert per_mode[i, w] > 0
         assert torch.count_nonzero(per_mode[i]) == 1
-    assert int(model.mode_wins.sum()) == 4
+    assert int(model.get_buffer("mode_wins").sum()) == 4
 
 
 def test_mode_wins_count_in_training_only_and_pick_the_inference_mode() -> None:
@@ -74,8 +74,8 @@ def test_mode_wins_count_in_training_only_and_pick_the_inference_mode() -> None:
     model.eval()
     with torch.no_grad():
         model.losses(torch.from_numpy(x_past), torch.from_numpy(x_full))
-    assert int(model.mode_wins.sum()) == 0 and model.default_mode() == 0
-    model.mode_wins[3] = 7
+    assert int(model.get_buffer("mode_wins").sum()) == 0 and model.default_mode() == 0
+    model.get_buffer("mode_wins")[3] = 7
     assert model.default_mode() == 3
 
 
@@ -107,11 +107,11 @@ def test_a_fixed_batch_is_learned(skips: bool) -> None:
     x_past, x_full, _ = toy_pairs(8, 16, seed=4)
     past, full = torch.from_numpy(x_past), torch.from_numpy(x_full)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    first = None
+    first: float | None = None
     for _ in range(40):
         losses = model.losses(past, full, torch.Generator().manual_seed(0))
         opt.zero_grad()
         losses.total.backward()
         opt.step()
         first = first if first is not None else losses.reconstruction.item()
-    assert losses.reconstruction.item() < 0.5 * first
+    assert first is not None and losses.reconstruction.item() < 0.5 * first

@@ -62,6 +62,7 @@ def test_generator_loss_reads_observed_road_for_mse_and_unobserved_road_for_the_
     generated.grad = None
     mse_only = generator_loss(disc, t, generated, adv_weight=0.0)
     mse_only.total.backward()
+    assert generated.grad is not None
     assert torch.all(generated.grad[t.m_fake > 0] == 0)  # without the adversary nothing asks about holes
 
 

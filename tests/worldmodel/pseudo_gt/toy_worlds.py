@@ -7,6 +7,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.grid import N_CHANNELS, Channel
+from worldmodel.pseudo_gt import Stage1Batch
 
 ROAD_SEEN = 0.9
 NOT_ROAD_SEEN = 0.1
@@ -66,8 +67,6 @@ class ToySource:
         self.x_past, self.x_full = x_past, x_full
         self.rng = np.random.default_rng(seed)
 
-    def next_batch(self, batch_size: int):  # type: ignore[no-untyped-def]
-        from worldmodel.pseudo_gt import Stage1Batch
-
+    def next_batch(self, batch_size: int) -> Stage1Batch:
         idx = self.rng.integers(0, len(self.x_full), batch_size)
         return Stage1Batch(self.x_past[idx], self.x_full[idx])
