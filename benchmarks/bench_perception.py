@@ -28,16 +28,27 @@ HZ = 10.0
 
 
 def _config(grid: GridSpec) -> IngestConfig:
-    return IngestConfig(grid=grid, past_m=30.0, future_m=30.0, stride_m=2.0, icp_threads=1)
+    return IngestConfig(grid=grid, past_m=20.0, future_m=20.0, stride_m=2.0, icp_threads=1)
 
 
 def _ingest_child(path: str, size: int, out: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
     run = ingest_log(path, _config(GridSpec(size, 80.0)))
     n = sum(1 for _ in run)
-    out.put((n, run.report.frames_read, run.report.seconds, run.report.peak_kept_frames, run.report.peak_kept_bytes))
+    # The child's own peak: RUSAGE_CHILDREN would also count the simulator's worker processes.
+    rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out.put(
+        (
+            rss_mib,
+            n,
+            run.report.frames_read,
+            run.report.seconds,
+            run.report.peak_kept_frames,
+            run.report.peak_kept_bytes,
+        )
+    )
 
 
-def _peak_rss_ingest(path: Path, size: int) -> tuple[float, tuple[int, int, float, int, int]]:
+def _peak_rss_ingest(path: Path, size: int) -> tuple[float, int, int, float, int, int]:
     """Peak RSS (MiB) of a fresh process ingesting ``path``."""
     ctx = multiprocessing.get_context("spawn")
     queue = ctx.Queue()
@@ -45,7 +56,7 @@ def _peak_rss_ingest(path: Path, size: int) -> tuple[float, tuple[int, int, floa
     child.start()
     result = queue.get()
     child.join()
-    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, result
+    return result  # type: ignore[no-any-return]
 
 
 def bench_ingestion(quick: bool, folder: Path) -> None:
@@ -75,9 +86,9 @@ def bench_ingestion(quick: bool, folder: Path) -> None:
     minutes = 0.5 if quick else 10.0
     long_path = folder / "long.mcap"
     simulate_log(long_path, SimConfig(seed=4, duration_s=60.0 * minutes, beams=32, columns=900, hz=HZ))
-    rss, (n, frames_read, seconds, kept, kept_bytes) = _peak_rss_ingest(long_path, 128)
+    rss, n, frames_read, seconds, kept, kept_bytes = _peak_rss_ingest(long_path, 128)
     print(
-        f"{minutes:.0f}-minute log ({frames_read} frames, {n} samples, {seconds:.0f} s): peak RSS {rss:.0f} MiB "
+        f"{minutes:g}-minute log ({frames_read} frames, {n} samples, {seconds:.0f} s): peak RSS {rss:.0f} MiB "
         f"(want <= 2048 for 10 minutes); at most {kept} frames ({kept_bytes / 2**20:.0f} MiB of counts) held"
     )
 

@@ -67,6 +67,9 @@ class IngestConfig:
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
     max_ratio: float = DEFAULT_MAX_RATIO
     min_points: int = 50  # frames with fewer usable points are skipped
+    # A frame closer than this to the last accumulated one adds nothing new (the car stands still): it is not
+    # accumulated, so a long stop neither inflates the counts nor grows the memory (windows are by path).
+    min_step_m: float = 0.05
     max_abs_coord_m: float = 1000.0  # sensor-frame coordinates beyond this are absurd
     skip_sample_frames: frozenset[int] = frozenset()  # present frames already stored: not rasterised again
     log_name: str | None = None
@@ -215,11 +218,14 @@ class IngestRun(Iterator[BevSample]):
                     report.skip("odometry_failed" if cfg.odometry == "kiss-icp" else "no_pose")
                     odometry.reset()
                     continue
+                step = 0.0 if last_pose is None else float(np.hypot(*(pose[:2, 3] - last_pose[:2, 3])))
+                if last_pose is not None and step < cfg.min_step_m:
+                    report.skip("stationary")
+                    continue
                 classes, ground = self._classify(cleaned)
                 world = cleaned.points @ pose[:3, :3].T + pose[:3, 3]
                 counts = frame_counts(world, classes, ground, cleaned.intensity, cell_m)
-                if last_pose is not None:
-                    s_total += float(np.hypot(*(pose[:2, 3] - last_pose[:2, 3])))
+                s_total += step
                 last_pose = pose
                 kept[seq] = _Kept(frame.index, frame.timestamp_ns, pose, s_total, counts)
                 order.append(seq)
@@ -261,15 +267,14 @@ class IngestRun(Iterator[BevSample]):
         report.frames_per_s = report.frames_read / report.seconds if report.seconds > 0 else 0.0
 
     def _clean(self, frame: Frame) -> Frame:
+        """Keep points within the range band. The reader already dropped NaN / inf / absurd coordinates; a NaN
+        that slipped through fails both range comparisons, so it goes too (counted as non-finite)."""
         points = frame.points
-        finite = np.all(np.isfinite(points), axis=1)
-        sane = finite & np.all(np.abs(np.where(finite[:, None], points, 0.0)) <= self.config.max_abs_coord_m, axis=1)
-        rng = np.linalg.norm(np.where(sane[:, None], points, 0.0), axis=1)
-        keep = sane & (rng >= self.config.min_range_m) & (rng <= self.config.max_range_m)
-        self.report.drop_points("non_finite", int(np.count_nonzero(~finite)))
-        self.report.drop_points("absurd", int(np.count_nonzero(finite & ~sane)))
+        r2 = np.einsum("ij,ij->i", points, points)
+        keep = (r2 >= self.config.min_range_m**2) & (r2 <= self.config.max_range_m**2)
         if keep.all():
             return frame
+        self.report.drop_points("non_finite", int(np.count_nonzero(np.isnan(r2))))
         intensity = frame.intensity[keep] if frame.intensity is not None else None
         if intensity is not None and not np.all(np.isfinite(intensity)):
             intensity = np.nan_to_num(intensity, nan=0.0, posinf=0.0, neginf=0.0)

@@ -349,3 +349,16 @@ def test_real_kitti_scans_give_a_17_m_path_and_a_plausible_road(kitti_dir: Path,
             observed[100:156, 128 - 80 : 128 - 48].ravel(), observed[100:156, 128 + 48 : 128 + 80].ravel()
         ]
         assert sides[side_observed].mean() < 0.5
+
+
+def test_a_standing_car_adds_no_frames_and_no_path(tmp_path: Path) -> None:
+    scene = Scene(seed=6, length_m=30)
+    xs = [float(i) for i in range(10)] + [9.0] * 10 + [float(i) for i in range(10, 20)]  # a 10-frame stop
+    poses = [scene.pose(x) for x in xs]
+    write_pointcloud2_log(tmp_path / "stop.mcap", [scene.scan(p) for p in poses], poses=poses)
+    config = IngestConfig(grid=GridSpec(64, 80.0), odometry="log", past_m=5.0, future_m=5.0, stride_m=2.0)
+    run = ingest_log(tmp_path / "stop.mcap", config)
+    samples = list(run)
+    assert run.report.frames_skipped == {"stationary": 10} and run.report.frames_used == 20
+    assert run.report.path_length_m == pytest.approx(run.report.gt_path_length_m, rel=1e-6)
+    assert run.report.peak_kept_frames <= 12 and samples
