@@ -8,10 +8,12 @@ reading, classification, accumulation and cropping on top: the ratio should stay
 
 from __future__ import annotations
 
-import multiprocessing
-import resource
+import json
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -31,32 +33,25 @@ def _config(grid: GridSpec) -> IngestConfig:
     return IngestConfig(grid=grid, past_m=20.0, future_m=20.0, stride_m=2.0, icp_threads=1)
 
 
-def _ingest_child(path: str, size: int, out: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
-    run = ingest_log(path, _config(GridSpec(size, 80.0)))
-    n = sum(1 for _ in run)
-    # The child's own peak: RUSAGE_CHILDREN would also count the simulator's worker processes.
-    rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out.put(
-        (
-            rss_mib,
-            n,
-            run.report.frames_read,
-            run.report.seconds,
-            run.report.peak_kept_frames,
-            run.report.peak_kept_bytes,
-        )
+_CHILD = """
+import json, resource, sys
+from perception.grid import GridSpec
+from perception.ingest import IngestConfig, ingest_log
+run = ingest_log(sys.argv[1], IngestConfig(grid=GridSpec(int(sys.argv[2]), 80.0), past_m=20.0, future_m=20.0,
+                                           stride_m=2.0, icp_threads=1))
+n = sum(1 for _ in run)
+r = run.report
+print(json.dumps([resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, n, r.frames_read, r.seconds,
+                  r.peak_kept_frames, r.peak_kept_bytes]))
+"""
+
+
+def _peak_rss_ingest(path: Path, size: int) -> list[float]:
+    """Peak RSS (MiB) of a fresh interpreter that imports only perception and ingests ``path``."""
+    done = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(path), str(size)], check=True, capture_output=True, text=True
     )
-
-
-def _peak_rss_ingest(path: Path, size: int) -> tuple[float, int, int, float, int, int]:
-    """Peak RSS (MiB) of a fresh process ingesting ``path``."""
-    ctx = multiprocessing.get_context("spawn")
-    queue = ctx.Queue()
-    child = ctx.Process(target=_ingest_child, args=(str(path), size, queue))
-    child.start()
-    result = queue.get()
-    child.join()
-    return result  # type: ignore[no-any-return]
+    return list(json.loads(done.stdout.strip().splitlines()[-1]))
 
 
 def bench_ingestion(quick: bool, folder: Path) -> None:
@@ -86,10 +81,11 @@ def bench_ingestion(quick: bool, folder: Path) -> None:
     minutes = 0.5 if quick else 10.0
     long_path = folder / "long.mcap"
     simulate_log(long_path, SimConfig(seed=4, duration_s=60.0 * minutes, beams=32, columns=900, hz=HZ))
-    rss, n, frames_read, seconds, kept, kept_bytes = _peak_rss_ingest(long_path, 128)
+    rss, samples, frames_read, seconds, kept, kept_bytes = _peak_rss_ingest(long_path, 128)
     print(
-        f"{minutes:g}-minute log ({frames_read} frames, {n} samples, {seconds:.0f} s): peak RSS {rss:.0f} MiB "
-        f"(want <= 2048 for 10 minutes); at most {kept} frames ({kept_bytes / 2**20:.0f} MiB of counts) held"
+        f"{minutes:g}-minute log ({frames_read:.0f} frames, {samples:.0f} samples, {seconds:.0f} s): peak RSS "
+        f"{rss:.0f} MiB (want <= 2048 for 10 minutes); at most {kept:.0f} frames ({kept_bytes / 2**20:.0f} MiB "
+        "of counts) held"
     )
 
 
@@ -104,7 +100,7 @@ def bench_rasterisation(quick: bool) -> None:
     edges = np.linspace(-40, 40, 257)
     repeats = 3
 
-    def best(fn) -> float:  # type: ignore[no-untyped-def]
+    def best(fn: Callable[[], object]) -> float:
         times = []
         for _ in range(repeats):
             start = time.perf_counter()

@@ -120,13 +120,12 @@ def _sector_pairs(
 
 
 def _z_interval_hit(
-    t_in: F, t_out: F, z0: F, z1: F, zs: float, tan_e: F, min_t: float
+    t_in: F, t_out: F, z0: F, z1: F, zs: float, te: F, min_t: float
 ) -> tuple[NDArray[np.intp], NDArray[np.intp], F]:
     """For each (pair, beam): first horizontal distance inside both [t_in, t_out] and the height span.
 
-    Returns (pair index, beam index, t) of the rays that hit.
+    ``te`` is the (pair, beam) slope of each ray. Returns (pair index, beam index, t) of the rays that hit.
     """
-    te = tan_e[None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
         a = (z0[:, None] - zs) / te
         b = (z1[:, None] - zs) / te
@@ -172,6 +171,14 @@ def _cylinder_footprint(cyl: Cylinders, obj: NDArray[np.intp], ox: float, oy: fl
     return t_in, t_out
 
 
+def _tilt(pitch: float, roll: float) -> F:
+    """Ry(pitch) @ Rx(roll): the sensor's attitude relative to its yaw-aligned level frame."""
+    cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return ry @ rx
+
+
 def _height_tiles(surface: Surface, tile_m: float) -> tuple[F, F, float]:
     """Min and max ground height per square tile of ``tile_m`` metres."""
     step = max(int(round(tile_m / surface.cell_m)), 1)
@@ -190,10 +197,11 @@ class LidarCaster:
         self.model = model
         self.surface = surface
         self.scene = scene
-        self._tan_e = np.tan(model.elevations)
         self._base_az = model.azimuths
+        # Per scan: the azimuth of every column and the world slope (tan of elevation) of every (beam, column)
+        # ray, which a tilted sensor makes vary around the revolution. Set by ``_aim``.
         self._az = model.azimuths
-        self._cos_e = np.cos(model.elevations)
+        self._tan = np.repeat(np.tan(model.elevations)[:, None], model.columns, axis=1)
         self._height_tiles = _height_tiles(surface, HEIGHT_TILE_M)
         self._height_flat = surface.height.astype(np.float64).ravel()
         self._inv_cell = 1.0 / surface.cell_m
@@ -228,7 +236,7 @@ class LidarCaster:
         keep = (t_out >= np.maximum(t_in, 0.0)) & (t_in < self.model.max_range_m)
         obj, col, t_in, t_out = obj[keep], col[keep], t_in[keep], t_out[keep]
         pair, beam, t = _z_interval_hit(
-            t_in, t_out, prims.z0[obj], prims.z1[obj], oz, self._tan_e, self.model.min_range_m * 0.9
+            t_in, t_out, prims.z0[obj], prims.z1[obj], oz, self._tan[:, col].T, self.model.min_range_m * 0.9
         )
         o = obj[pair]
         hits.offer(beam * self.model.columns + col[pair], t, prims.label[o], prims.intensity[o])
@@ -244,7 +252,7 @@ class LidarCaster:
         rx, ry, rz = ox - ell.cx[obj], oy - ell.cy[obj], oz - ell.cz[obj]
         dx, dy = np.cos(theta), np.sin(theta)
         k2 = (ell.r[obj] / ell.h[obj]) ** 2
-        te = self._tan_e[None, :]
+        te = self._tan[:, col].T
         a = 1.0 + k2[:, None] * te * te
         b = 2.0 * ((rx * dx + ry * dy)[:, None] + (k2 * rz)[:, None] * te)
         c = (rx * rx + ry * ry + k2 * rz * rz - ell.r[obj] ** 2)[:, None]
@@ -266,23 +274,21 @@ class LidarCaster:
         beams flatter than the terrain slope make it diverge, and the ground would then ride along with the
         sensor (scan matching sees that as vertical drift).
         """
-        down = np.flatnonzero(self._tan_e < -1e-4)
-        if not len(down):
+        ray = np.flatnonzero(self._tan.ravel() < -1e-4)
+        if not len(ray):
             return
         m = self.model
         ox, oy, oz = sensor
         h_lo, h_hi = self._local_height_range(ox, oy)
-        cols = m.columns
-        beam = np.repeat(down, cols)
-        col = np.tile(np.arange(cols), len(down))
-        slope = -self._tan_e[beam]
+        col = ray % m.columns
+        slope = -self._tan.ravel()[ray]
         dx, dy = np.cos(yaw + self._az[col]), np.sin(yaw + self._az[col])
-        ray = beam * cols + col
         t_lo = np.maximum((oz - h_hi) / slope, m.min_range_m * 0.9)
         # Nothing beyond the nearest object can be seen: rays already blocked need no ground search at all.
         t_hi = np.minimum(np.minimum((oz - h_lo) / slope, m.max_range_m), hits.t[ray])
         live = t_lo < t_hi
-        ray, slope, dx, dy, t_lo, t_hi = (a[live] for a in (ray, slope, dx, dy, t_lo, t_hi))
+        ray = ray[live]
+        slope, dx, dy, t_lo, t_hi = (np.asarray(v[live], dtype=np.float64) for v in (slope, dx, dy, t_lo, t_hi))
         height = self._height
 
         def above(t: F, slope: F, dx: F, dy: F) -> F:  # ray height minus ground height at horizontal distance t
@@ -332,6 +338,28 @@ class LidarCaster:
         hits.label[ray] = self.surface.labels[rows, cc]
         hits.intensity[ray] = self.surface.intensity[rows, cc]
 
+    def _aim(self, rng: np.random.Generator, pitch: float, roll: float) -> None:
+        """Column azimuths and per-ray world slopes of this revolution.
+
+        A spinning sensor does not fire at the same azimuths every turn (a random phase per revolution), and a
+        tilted one sweeps each beam up and down around the turn. Rays are cast exactly along the tilted
+        directions' world elevation at the nominal column azimuth; the points are then rotated into the tilted
+        sensor frame, so they are exact either way (the firing pattern is only nominal to second order).
+        """
+        m = self.model
+        self._az = self._base_az + rng.uniform(0.0, 2 * np.pi / m.columns)
+        if pitch == 0.0 and roll == 0.0:
+            self._tan = np.repeat(np.tan(m.elevations)[:, None], m.columns, axis=1)
+            return
+        # World elevation of a nominal (e, a) ray after Ry(pitch) Rx(roll): sin E = R[2] . u.
+        e = m.elevations[:, None]
+        a = self._az[None, :]
+        u = (np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e) + 0.0 * a)
+        r = _tilt(pitch, roll)
+        sin_el = r[2, 0] * u[0] + r[2, 1] * u[1] + r[2, 2] * u[2]
+        el = np.arcsin(np.clip(sin_el, -1.0, 1.0))
+        self._tan = np.tan(el)
+
     def _local_height_range(self, ox: float, oy: float) -> tuple[float, float]:
         """Lowest and highest ground within sensor range (from 16 m tiles, padded a little)."""
         tiles_lo, tiles_hi, tile_m = self._height_tiles
@@ -352,12 +380,14 @@ class LidarCaster:
         yaw: float,
         rng: np.random.Generator,
         dynamic: Boxes | None = None,
+        pitch: float = 0.0,
+        roll: float = 0.0,
     ) -> Scan:
-        """One revolution from ``sensor`` (world x, y, z) heading ``yaw``; points come back in the sensor frame."""
+        """One revolution from ``sensor`` (world x, y, z) with attitude yaw, pitch, roll (radians, ROS: z-y-x;
+        positive pitch tips the nose down); points come back in the sensor frame (x forward, y left, z up)."""
         m = self.model
         n_rays = m.beams * m.columns
-        # A spinning sensor does not fire at the same azimuths every turn: a random phase per revolution.
-        self._az = self._base_az + rng.uniform(0.0, 2 * np.pi / m.columns)
+        self._aim(rng, pitch, roll)
         hits = _Hits(np.full(n_rays, np.inf), np.zeros(n_rays, dtype=np.int64), np.zeros(n_rays))
         self._cast_extruded(hits, self.scene.boxes, sensor, yaw)
         if dynamic is not None:
@@ -368,16 +398,18 @@ class LidarCaster:
 
         ray = np.flatnonzero(np.isfinite(hits.t))
         beam, col = np.divmod(ray, m.columns)
-        slant = hits.t[ray] / self._cos_e[beam]
+        tan = self._tan.ravel()[ray]
+        slant = hits.t[ray] * np.sqrt(1.0 + tan * tan)
         slant = slant + m.range_noise_m * rng.standard_normal(len(ray))
         refl = hits.intensity[ray]
         # Far and dark targets return too little light more often: dropout grows with range, falls with brightness.
         p_drop = m.dropout + 0.3 * (slant / m.max_range_m) ** 2 * (1.0 - refl)
         keep = (rng.random(len(ray)) >= p_drop) & (slant <= m.max_range_m) & (slant >= m.min_range_m)
-        beam, col, slant, refl = beam[keep], col[keep], slant[keep], refl[keep]
+        col, slant, refl, tan = col[keep], slant[keep], refl[keep], tan[keep]
         label = hits.label[ray[keep]]
-        el, az = m.elevations[beam], self._az[col]
-        horiz = slant * np.cos(el)
-        xyz = np.stack([horiz * np.cos(az), horiz * np.sin(az), slant * np.sin(el)], axis=1).astype(np.float32)
+        az = self._az[col]
+        horiz = slant / np.sqrt(1.0 + tan * tan)
+        level = np.stack([horiz * np.cos(az), horiz * np.sin(az), horiz * tan], axis=1)  # yaw-aligned, level
+        xyz = (level @ _tilt(pitch, roll)).astype(np.float32)  # row vectors: p @ R == R^T p, into the sensor frame
         intensity = refl * (1.0 - 0.25 * slant / m.max_range_m) + m.intensity_noise * rng.standard_normal(len(refl))
         return Scan(xyz, np.clip(intensity, 0.0, 1.0).astype(np.float32), label.astype(np.uint32))

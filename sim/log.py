@@ -66,6 +66,7 @@ class SimConfig(BaseModel):
     v_max: float = Field(15.0, gt=0, le=40)
     range_noise_m: float = Field(0.02, ge=0, le=1)
     dropout: float = Field(0.02, ge=0, lt=1)
+    tilt_sd_deg: float = Field(0.3, ge=0, le=5, description="pitch/roll sway of the sensor on its car")
 
     @field_validator("world")
     @classmethod
@@ -175,6 +176,22 @@ def world_metadata(world: World, config: SimConfig) -> dict[str, str]:
     }
 
 
+def _sway(rng: np.random.Generator, count: int, sd: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pitch and roll per scan: a slow AR(1) sway of standard deviation ``sd`` (a car rocking on its springs).
+
+    Besides realism it matters for scan matching: a perfectly rigid sensor paints the same rings on the ground
+    every scan, and those rings pull ICP towards zero motion on open roads.
+    """
+    rho = 0.9
+    out = np.zeros((2, count))
+    if sd > 0:
+        shocks = rng.standard_normal((2, count)) * sd * np.sqrt(1 - rho**2)
+        out[:, 0] = rng.standard_normal(2) * sd
+        for k in range(1, count):
+            out[:, k] = rho * out[:, k - 1] + shocks[:, k]
+    return out[0], out[1]
+
+
 def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: ProgressFn | None = None) -> SimSummary:
     """Simulate ``config`` and write it to ``path`` (written under a temporary name, then moved into place)."""
     out = Path(path)
@@ -201,6 +218,7 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
     )
     caster = LidarCaster(model, world.surface, world.scene)
     noise = np.random.default_rng([config.seed, 12])
+    pitch, roll = _sway(np.random.default_rng([config.seed, 13]), config.frames + 1, np.deg2rad(config.tilt_sd_deg))
 
     tmp = out.with_name(f".{out.name}.partial")
     frames, points = config.frames, 0
@@ -216,16 +234,28 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
                 t = i / config.hz
                 for k, tk in enumerate((t, t + dt_odom)):
                     pose = route.pose(tk)
+                    # Between scans the attitude is halfway between the two scans' (odometry runs at 2x).
+                    p_k = pitch[i] if k == 0 else 0.5 * (pitch[i] + pitch[i + 1])
+                    r_k = roll[i] if k == 0 else 0.5 * (roll[i] + roll[i + 1])
                     ahead = route.pose(tk + 0.05)
                     yaw_rate = float(np.angle(np.exp(1j * (ahead.yaw - pose.yaw)))) / 0.05
                     z = float(world.ground_height(np.array([pose.x]), np.array([pose.y]))[0]) + SENSOR_HEIGHT_M
                     ns = START_NS + int(round(tk * 1e9))
                     msg = messages.odometry(
-                        ns, MAP_FRAME, SENSOR_FRAME, (pose.x, pose.y, z), pose.yaw, (pose.speed, 0.0, 0.0), yaw_rate
+                        ns,
+                        MAP_FRAME,
+                        SENSOR_FRAME,
+                        (pose.x, pose.y, z),
+                        pose.yaw,
+                        (pose.speed, 0.0, 0.0),
+                        yaw_rate,
+                        pitch=float(p_k),
+                        roll=float(r_k),
                     )
                     writer.write_message(ODOM_TOPIC, odom_schema, msg, log_time=ns, publish_time=ns, sequence=2 * i + k)
                     if k == 0:
-                        scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, traffic.boxes_at(t, (pose.x, pose.y)))
+                        dynamic = traffic.boxes_at(t, (pose.x, pose.y))
+                        scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, dynamic, float(p_k), float(r_k))
                         cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, scan.label)
                         writer.write_message(
                             POINTS_TOPIC, cloud_schema, cloud, log_time=ns, publish_time=ns, sequence=i

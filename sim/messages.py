@@ -97,6 +97,19 @@ def pointcloud2(
     }
 
 
+def quaternion_zyx(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> dict[str, float]:
+    """The rotation Rz(yaw) Ry(pitch) Rx(roll) as a unit quaternion (x, y, z, w)."""
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    return {
+        "x": float(sr * cp * cy - cr * sp * sy),
+        "y": float(cr * sp * cy + sr * cp * sy),
+        "z": float(cr * cp * sy - sr * sp * cy),
+        "w": float(cr * cp * cy + sr * sp * sy),
+    }
+
+
 def odometry(
     ns: int,
     frame_id: str,
@@ -105,8 +118,10 @@ def odometry(
     yaw: float,
     velocity: tuple[float, float, float],
     yaw_rate: float,
+    pitch: float = 0.0,
+    roll: float = 0.0,
 ) -> dict[str, Any]:
-    """A pose with heading only (the simulated sensor stays level); twist in the child frame."""
+    """The sensor pose (attitude Rz(yaw) Ry(pitch) Rx(roll)); twist in the child frame."""
     zero36 = [0.0] * 36
     return {
         "header": {"stamp": stamp(ns), "frame_id": frame_id},
@@ -114,7 +129,7 @@ def odometry(
         "pose": {
             "pose": {
                 "position": {"x": xyz[0], "y": xyz[1], "z": xyz[2]},
-                "orientation": {"x": 0.0, "y": 0.0, "z": float(np.sin(yaw / 2)), "w": float(np.cos(yaw / 2))},
+                "orientation": quaternion_zyx(yaw, pitch, roll),
             },
             "covariance": zero36,
         },

@@ -270,6 +270,33 @@ def _add_buildings(
             )
 
 
+def _add_rail_fence(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, yaw: float, z0: float) -> None:
+    """A 7.2 m post-and-rail fence segment across ``yaw`` (the road normal): posts every 2.4 m and two rails.
+
+    The posts matter beyond looks: along an open rural road they are what pins scan matching down along the road.
+    """
+    refl = float(_material(rng, Label.FENCE, 1)[0])
+    along = np.array([-np.sin(yaw), np.cos(yaw)])
+    for k in (-1.5, -0.5, 0.5, 1.5):
+        px, py = np.array([x, y]) + k * 2.4 * along
+        b.cylinder(float(px), float(py), 0.07, z0, z0 + 1.25, Label.FENCE, refl)
+    for rail_z in (0.45, 0.95):
+        b.box(x, y, 0.03, 3.6, yaw, z0 + rail_z, z0 + rail_z + 0.12, Label.FENCE, refl)
+
+
+def _add_delineators(b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator) -> None:
+    """Reflector posts every 25 m on both verges of roads without sidewalks (rural roads and tracks)."""
+    base, normal, edges = _side_samples(network, 25.0, rng)
+    if not len(base):
+        return
+    half_w, _, walk = _half_widths(network, edges)
+    xy = base + normal * (half_w + 0.75)[:, None]
+    ok = (walk == 0) & _away_from_junctions(network, xy, 2.0) & (surface.margin_at(xy[:, 0], xy[:, 1]) > 0.3)
+    z = surface.height_at(xy[ok, 0], xy[ok, 1]).astype(np.float64)
+    for (x, y), z0 in zip(xy[ok], z, strict=True):
+        b.cylinder(float(x), float(y), 0.06, float(z0), float(z0) + 1.0, Label.POLE, float(rng.uniform(0.7, 0.95)))
+
+
 def _add_fences(
     b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, chance: float
 ) -> None:
@@ -288,9 +315,7 @@ def _add_fences(
         yaw = float(np.arctan2(ny, nx))
         z0 = float(surface.height_at(np.array([x]), np.array([y]))[0])
         if rng.random() < 0.5:
-            b.box(
-                float(x), float(y), 0.05, 3.6, yaw, z0, z0 + 1.2, Label.FENCE, float(_material(rng, Label.FENCE, 1)[0])
-            )
+            _add_rail_fence(b, rng, float(x), float(y), yaw, z0)
         else:
             b.box(
                 float(x),
@@ -338,6 +363,7 @@ def furnish(network: RoadNetwork, surface: Surface, rng: np.random.Generator, si
     _add_street_trees(b, network, surface, rng, style)
     _add_parked_cars(b, network, surface, rng, style.parked_chance)
     _add_fences(b, network, surface, rng, style.fence_chance)
+    _add_delineators(b, network, surface, rng)
     _add_open_vegetation(b, surface, rng, style.bush_per_ha, size_m)
     for island in network.islands:
         _add_tree(
