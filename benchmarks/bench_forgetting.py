@@ -24,12 +24,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.ingest import ingest_log
-from service.continual import ReplayMixSource, evaluate_model
+from service.continual import ReplayMixSource, score_states
 from service.ingestion import ingest_config, ingest_into_buffer
 from service.runtime import open_runtime
 from service.scheduler import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.settings import Settings, load_settings
-from service.training import _augmentation
+from service.training import augmentation
 from sim.log import SimConfig, simulate_log
 from worldmodel.model import WorldModel
 from worldmodel.train import TrainConfig, train_world_model
@@ -82,7 +82,7 @@ def _score(checkpoint: Path, held: dict[str, Any], plan: Plan) -> dict[str, floa
     model = WorldModel.load(checkpoint, device="cpu")
     out: dict[str, float | None] = {}
     for world, (past, full) in held.items():
-        table = evaluate_model(model, past, full, plan.eval_samples, seed=0)
+        table = score_states(model, past, full, plan.eval_samples, seed=0)
         for metric in METRICS:
             out[f"{world}/{metric}"] = table.value(metric, plan.eval_samples)
     return out
@@ -102,7 +102,7 @@ def main(quick: bool) -> None:
         root = Path(tmp)
         settings = _settings(root, plan)
         rt = open_runtime(settings)
-        augment = _augmentation(settings)
+        augment = augmentation(settings)
         held: dict[str, Any] = {}
         seqs: dict[str, tuple[int, int]] = {}
         for w_index, world in enumerate(("grid", "suburban")):

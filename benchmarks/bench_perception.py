@@ -34,14 +34,16 @@ def _config(grid: GridSpec) -> IngestConfig:
 
 
 _CHILD = """
-import json, resource, sys
+import json, sys
 from perception.grid import GridSpec
 from perception.ingest import IngestConfig, ingest_log
 run = ingest_log(sys.argv[1], IngestConfig(grid=GridSpec(int(sys.argv[2]), 80.0), past_m=20.0, future_m=20.0,
                                            stride_m=2.0, icp_threads=1))
 n = sum(1 for _ in run)
 r = run.report
-print(json.dumps([resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, n, r.frames_read, r.seconds,
+# VmHWM, not ru_maxrss: after fork + exec, ru_maxrss still counts the parent's memory at fork time (Linux).
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(json.dumps([hwm / 1024, n, r.frames_read, r.seconds,
                   r.peak_kept_frames, r.peak_kept_bytes]))
 """
 

@@ -136,7 +136,7 @@ class _Sampler(Protocol):
     def sample(self, state: NDArray[np.float32], n: int, temperature: float = ..., seed: int | None = ...) -> Any: ...
 
 
-def evaluate_model(
+def score_states(
     model: _Sampler,
     x_past: NDArray[np.floating],
     x_full: NDArray[np.floating],

@@ -91,7 +91,7 @@ def _jsonable(values: dict[str, Any]) -> dict[str, Any]:
 
 def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 2: fine-tune the HVAE from the promoted checkpoint on the replay mix; register the candidate."""
-    from service.training import _augmentation, publish_checkpoint, world_model_root
+    from service.training import augmentation, publish_checkpoint, world_model_root
     from worldmodel.train import TrainConfig, train_world_model
 
     settings, sched, wm = rt.settings, rt.settings.scheduler, rt.settings.worldmodel
@@ -108,7 +108,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         new_fraction=sched.new_fraction,
         strategy=sched.strategy,
         seed=wm.seed + ctx.job.id,
-        augment=_augmentation(settings),
+        augment=augmentation(settings),
     )
     config = TrainConfig(
         preset=parent.preset if parent is not None else wm.preset,

@@ -31,7 +31,9 @@ DEFAULT_DROPPED_LABELS: list[int] = [0, 1, 11, 15, 30, 31, 32]
 class PerceptionSettings(BaseModel):
     """How drive logs become BEV world states."""
 
-    grid_size: Literal[64, 128, 256] = Field(128, description="BEV cells per side")
+    grid_size: Literal[64, 128, 256] = Field(
+        64, description="BEV cells per side; 64 matches the CPU preset bev64-cpu, 256 the paper (bev256-paper)"
+    )
     extent_m: float = Field(80.0, gt=0, description="side of the BEV square in metres")
     past_m: float = Field(80.0, gt=0, description="path length of past frames in a sample (m)")
     future_m: float = Field(80.0, gt=0, description="path length of future frames in a sample (m)")
@@ -66,7 +68,9 @@ class WorldModelSettings(BaseModel):
     preset: str = Field("bev64-cpu", description="architecture preset")
     batch_size: int = Field(8, gt=0)
     steps: int = Field(300, gt=0, description="optimiser steps per training run")
-    lr: float = Field(3e-4, gt=0)
+    lr: float = Field(
+        2e-3, gt=0, description="AdamW peak learning rate (2e-3 measured best for bev64-cpu on CPU budgets)"
+    )
     seed: int = 0
     device: str = Field("auto", description="'auto' picks CUDA when present, else CPU")
     num_threads: int | None = Field(None, gt=0, description="torch CPU threads; None = torch default")

@@ -74,7 +74,7 @@ def paper_augment(stack: NDArray[np.float32], rng: np.random.Generator, cell_m: 
     return shifted
 
 
-def _augmentation(settings: Settings) -> Augment:
+def augmentation(settings: Settings) -> Augment:
     try:
         from perception.augment import augment
     except ImportError:
@@ -173,7 +173,7 @@ def train_stage2(
     run_dir = (_resumable_run(root, preset_name) if resume else None) or _new_run_dir(root, preset_name)
     buf = buffer if buffer is not None else open_buffer(settings)
     source = ReplayMixSource(
-        buf, [], new_fraction=0.0, strategy=settings.scheduler.strategy, seed=wm.seed, augment=_augmentation(settings)
+        buf, [], new_fraction=0.0, strategy=settings.scheduler.strategy, seed=wm.seed, augment=augmentation(settings)
     )
     total = steps if steps is not None else wm.steps
     config = TrainConfig(

@@ -50,11 +50,11 @@ def test_grid_refuses_unsupported_sizes() -> None:
 
 def test_env_overrides_yaml_and_yaml_overrides_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     config = tmp_path / "pwm.yaml"
-    config.write_text("data_dir: /from/yaml\nperception:\n  grid_size: 64\n  stride_m: 3.0\n")
+    config.write_text("data_dir: /from/yaml\nperception:\n  grid_size: 256\n  stride_m: 3.0\n")
     monkeypatch.setenv("PWM_PERCEPTION__STRIDE_M", "2.5")
     settings = load_settings(config)
     assert settings.data_dir == Path("/from/yaml")
-    assert settings.perception.grid_size == 64
+    assert settings.perception.grid_size == 256
     assert settings.perception.stride_m == 2.5
     assert settings.resolved_database_url == "sqlite:////from/yaml/pwm.db"
 

@@ -3,6 +3,10 @@
 ``bev256-paper`` is the paper-era configuration (widths 64 up to 32², 256 at 16² and 8², 512 at 4² and 1²;
 about 32 M parameters) for GPUs; ``bev128`` the same family at 128²; ``bev64-cpu`` is sized to train usefully on
 two CPU cores in half an hour; ``tiny`` builds and trains in seconds, for tests.
+
+Learning rate: the paper's 1.5e-4 suits long GPU runs. For ``bev64-cpu`` on a CPU budget use about 2e-3
+(measured in benchmarks/bench_quality.py: mean road IoU 86 % on simulated logs after 200 steps at 2e-3, while
+3e-4 left the model predicting no road at all after 60 steps).
 """
 
 from __future__ import annotations

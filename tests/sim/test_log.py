@@ -168,3 +168,24 @@ def test_beam_count_sets_the_rings(tmp_path: Path, beams: int) -> None:
     assert summary.frames == 2
     assert len(np.unique(np.round(elevation, 0))) <= beams + 2
     assert elevation.max() < 2.5 and elevation.min() > -25.5  # the default HDL-64E field of view
+
+
+def test_the_sensor_sways_and_its_attitude_is_in_the_ground_truth(small_log: tuple[Path, SimSummary]) -> None:
+    path, _ = small_log
+    poses = [_pose_matrix(msg) for topic, _, _, msg in _decoded(path) if topic == "/odom/ground_truth"]
+    tilt = np.degrees(np.array([np.arccos(np.clip(p[2, 2], -1.0, 1.0)) for p in poses]))
+    assert 0.05 < np.median(tilt) < 2.0  # rocking on its springs, a few tenths of a degree
+    # Level it by hand and the scans no longer sit on the ground: the attitude in the log is the one used.
+    clouds = _clouds(path)
+    points, pose = clouds[len(clouds) // 2]
+    ground = points[np.isin(points["label"], GROUND_LABELS)]
+    world = generate_world("grid", 5, 300.0)
+    level = pose.copy()
+    yaw = np.arctan2(pose[1, 0], pose[0, 0])
+    level[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+
+    def misfit(p: np.ndarray) -> float:
+        xyz = _world_xyz(ground, p)
+        return float(np.quantile(np.abs(xyz[:, 2] - world.ground_height(xyz[:, 0], xyz[:, 1])), 0.9))
+
+    assert misfit(pose) < 0.05 and misfit(level) > 2 * misfit(pose), (misfit(pose), misfit(level))
