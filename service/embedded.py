@@ -16,6 +16,7 @@ import shutil
 import signal
 import threading
 from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -81,12 +82,21 @@ def queue_local_log(runtime: Runtime, path: Path, original_name: str | None = No
     return int(record.id), job.id, str(record.split)
 
 
-def bootstrap_logs(runtime: Runtime) -> list[int]:
-    """On a buffer without logs, simulate drive logs until there are ``bootstrap_logs`` of them and at least one
-    lands in the validation split (splits are assigned per log by hash, so that is a matter of luck), and queue
-    them for ingestion. Returns the new log ids (empty when the buffer already had logs)."""
+def _simulate(path: str, seed: int, style: str, duration_s: float) -> str:
+    """One bootstrap drive (runs in a pool process, so two drives simulate at once on two cores)."""
     from sim.log import SimConfig, simulate_log
 
+    summary = simulate_log(path, SimConfig(seed=seed, world=style, duration_s=duration_s))
+    return f"{summary.frames} frames, {summary.path_length_m:.0f} m in {summary.seconds:.0f} s"
+
+
+def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
+    """On a buffer without logs, simulate drive logs until there are ``bootstrap_logs`` of them and at least one
+    lands in the validation split (splits are assigned per log by hash, so that is a matter of luck), and queue
+    them for ingestion. Returns the new log ids (empty when the buffer already had logs).
+
+    All drives of a batch are queued together once simulated, so the continual-learning policy (which waits while
+    ingestion jobs are pending) starts the first round on all of them rather than on the first one alone."""
     settings, sched = runtime.settings, runtime.settings.scheduler
     if sched.bootstrap_logs == 0 or runtime.buffer.stats().logs > 0:
         return []
@@ -95,20 +105,30 @@ def bootstrap_logs(runtime: Runtime) -> list[int]:
     ids: list[int] = []
     splits: list[str] = []
     seed = 0
-    while len(ids) < sched.bootstrap_logs or (
-        "val" not in splits and len(ids) < sched.bootstrap_logs + MAX_EXTRA_BOOTSTRAP_LOGS
-    ):
-        style = BOOTSTRAP_STYLES[seed % len(BOOTSTRAP_STYLES)]
-        path = sim_dir / f"bootstrap-{style}-{seed}.mcap"
-        if not path.exists():
-            log.info("bootstrap: simulating a %.0f s %s drive (seed %d)", sched.bootstrap_duration_s, style, seed)
-            summary = simulate_log(path, SimConfig(seed=seed, world=style, duration_s=sched.bootstrap_duration_s))
-            log.info("bootstrap: %s", summary)
-        log_id, job_id, split = queue_local_log(runtime, path)
-        log.info("bootstrap: log %d (%s split) queued as ingest job %d", log_id, split, job_id)
-        ids.append(log_id)
-        splits.append(split)
-        seed += 1
+    limit = sched.bootstrap_logs + MAX_EXTRA_BOOTSTRAP_LOGS
+    with ProcessPoolExecutor(max_workers=parallel, mp_context=mp.get_context("spawn")) as pool:
+        while len(ids) < sched.bootstrap_logs or ("val" not in splits and len(ids) < limit):
+            count = sched.bootstrap_logs - len(ids) if len(ids) < sched.bootstrap_logs else parallel
+            batch: list[tuple[Path, Future[str] | None]] = []
+            for _ in range(count):
+                style = BOOTSTRAP_STYLES[seed % len(BOOTSTRAP_STYLES)]
+                path = sim_dir / f"bootstrap-{style}-{seed}.mcap"
+                if path.exists():  # simulated by an earlier, interrupted start (written atomically, so whole)
+                    batch.append((path, None))
+                else:
+                    log.info(
+                        "bootstrap: simulating a %.0f s %s drive (seed %d)", sched.bootstrap_duration_s, style, seed
+                    )
+                    batch.append((path, pool.submit(_simulate, str(path), seed, style, sched.bootstrap_duration_s)))
+                seed += 1
+            for path, future in batch:
+                if future is not None:
+                    log.info("bootstrap: %s: %s", path.name, future.result())
+            for path, _ in batch:
+                log_id, job_id, split = queue_local_log(runtime, path)
+                log.info("bootstrap: log %d (%s split) queued as ingest job %d", log_id, split, job_id)
+                ids.append(log_id)
+                splits.append(split)
     if "val" not in splits:
         log.warning("bootstrap: no simulated log fell into the validation split; rounds promote unevaluated")
     return ids
@@ -128,25 +148,37 @@ def _worker_process(settings_data: dict[str, Any]) -> None:
         runtime.close()
 
 
+def _bootstrap_in_background(settings: Settings) -> threading.Thread:
+    def work() -> None:
+        runtime = open_runtime(settings)
+        try:
+            new = bootstrap_logs(runtime)
+            if new:
+                log.info("bootstrap: %d simulated logs queued; the first model trains once they are ingested", len(new))
+        except Exception:  # the server keeps running; the log says why there is no demo data
+            log.exception("bootstrap failed")
+        finally:
+            runtime.close()
+
+    thread = threading.Thread(target=work, name="bootstrap", daemon=True)
+    thread.start()
+    return thread
+
+
 def run_embedded(settings: Settings, host: str | None = None, port: int | None = None) -> int:
-    """Bootstrap if the buffer is empty, start the worker child, serve the API until interrupted."""
+    """Serve the API, run the worker child, and (on an empty buffer) simulate bootstrap drives meanwhile."""
     import uvicorn
 
     from api.app import create_app
 
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
-    runtime = open_runtime(settings)  # migrates the database before any child touches it
-    try:
-        new = bootstrap_logs(runtime)
-        if new:
-            log.info("bootstrap: %d simulated logs queued; the first model trains once they are ingested", len(new))
-    finally:
-        runtime.close()
+    open_runtime(settings).close()  # migrates the database before any child touches it
 
     ctx = mp.get_context("spawn")
     child = ctx.Process(target=_worker_process, args=(settings.model_dump(mode="json"),), name="pwm-worker")
     child.start()
     log.info("worker process %d started", child.pid)
+    _bootstrap_in_background(settings)
     host = host or settings.api.host
     port = port if port is not None else settings.api.port
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="info"))

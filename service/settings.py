@@ -116,8 +116,8 @@ class SchedulerSettings(BaseModel):
     eval_samples: int = Field(8, gt=0, le=64, description="N sampled worlds per validation state")
     eval_max_states: int = Field(64, gt=0, description="validation states scored per evaluation (fixed, by id)")
     bootstrap_logs: int = Field(3, ge=0, description="simulated logs `pwm run` creates on an empty buffer")
-    bootstrap_duration_s: float = Field(40.0, gt=0, description="length of each bootstrap log in seconds")
-    bootstrap_steps: int = Field(400, gt=0, description="HVAE steps of the first round (no parent model)")
+    bootstrap_duration_s: float = Field(30.0, gt=0, description="length of each bootstrap log in seconds")
+    bootstrap_steps: int = Field(300, gt=0, description="HVAE steps of the first round (no parent model)")
     enabled: bool = Field(True, description="run the continual-learning policy in workers")
 
 
