@@ -69,10 +69,15 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
         return on_progress
 
+    # First attempt: fine-tune from the promoted stage-1 version (fresh on the first round). A re-claimed job
+    # (its worker died) continues the newest stage-1 checkpoint, which is this round's own partial one.
+    resume = ctx.job.attempts > 1
+    current = rt.registry.current("pseudo-gt")
     trained = train_stage1(
         rt.settings,
         steps=sched.stage1_steps_per_round,
-        resume=True,
+        resume=resume,
+        init_from=current.version if current is not None and not resume else None,
         buffer=rt.buffer,
         on_progress=reporter("training stage 1"),
     )

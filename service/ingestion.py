@@ -23,7 +23,6 @@ from service.settings import Settings
 
 log = logging.getLogger(__name__)
 
-BATCH_SAMPLES = 16
 _HASH_BLOCK = 1 << 20
 
 
@@ -102,7 +101,7 @@ def ingest_into_buffer(
         with run:
             for sample in run:
                 batch.append(sample)
-                if len(batch) >= BATCH_SAMPLES:
+                if len(batch) >= settings.replay.insert_batch:
                     stored += len(buffer.add(record.id, batch))
                     batch = []
                     progress = min(1.0, run.report.frames_read / expected) if expected else 0.0

@@ -193,6 +193,9 @@ def train_stage1(
             texture_steps=pg.texture_steps if steps is None else steps,
             structure_batch=pg.structure_batch,
             texture_batch=pg.texture_batch,
+            skips=pg.skips,
+            structure_lr=pg.structure_lr,
+            texture_lr=pg.texture_lr,
         )
         result = train_stage1_models(
             source,

@@ -59,6 +59,9 @@ class ReplaySettings(BaseModel):
     capacity_bytes: int | None = Field(None, gt=0, description="evict beyond this many blob bytes")
     eviction: Literal["fifo", "reservoir"] = "reservoir"
     val_fraction: float = Field(0.2, ge=0, lt=1, description="fraction of logs held out for validation")
+    insert_batch: int = Field(
+        16, gt=0, description="samples committed per transaction while ingesting (what a crash can lose at most)"
+    )
     seed: int = 0
 
 
@@ -84,6 +87,11 @@ class PseudoGtSettings(BaseModel):
     structure_batch: int = Field(32, gt=0)
     texture_batch: int = Field(16, gt=0)
     regenerate_batch: int = Field(16, gt=0, description="x_full states filled per forward pass")
+    # Not the paper's values (no skips, 2e-4 / 1e-4): those barely learn within a CPU step budget. Measured on
+    # simulated drives: structure loss 0.18 instead of 0.45 after 200 steps, x_star IoU on holes 2.4x closing's.
+    skips: bool = Field(True, description="U-Net skips from the past encoder into the structure decoder")
+    structure_lr: float = Field(1e-3, gt=0, description="structure-model learning rate")
+    texture_lr: float = Field(5e-4, gt=0, description="texture generator/discriminator learning rate")
 
 
 class ApiSettings(BaseModel):

@@ -95,7 +95,9 @@ def test_rounds_train_evaluate_and_promote(sim_logs: SimLogs, data_dir: Path, sq
 
 
 def test_sigkilled_worker_resumes_ingestion_and_training(sim_logs: SimLogs, data_dir: Path, sqlite_url: str) -> None:
-    settings = loop_settings(data_dir, sqlite_url, scheduler={"bootstrap_steps": 40, "checkpoint_every": 5})
+    settings = loop_settings(
+        data_dir, sqlite_url, scheduler={"bootstrap_steps": 40, "checkpoint_every": 5}, replay={"insert_batch": 2}
+    )
     config = write_config(settings, data_dir / "pwm.yaml")
     rt = open_runtime(settings)
     logs = data_dir / "worker.log"

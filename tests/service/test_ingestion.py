@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import service.ingestion as ingestion
 from replay.buffer import ReplayBuffer
 from service.cli import main
 from service.ingestion import ingest_into_buffer
@@ -52,8 +51,8 @@ def test_ingest_stores_samples_and_records_the_log(drive_log: Path, db_url: str,
 def test_killed_ingestion_keeps_committed_batches_and_resumes(
     drive_log: Path, sqlite_url: str, data_dir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    settings = _settings(data_dir, sqlite_url)
-    monkeypatch.setattr(ingestion, "BATCH_SAMPLES", 1)
+    settings = _settings(data_dir, sqlite_url).model_copy(deep=True)
+    settings.replay.insert_batch = 1
 
     def kill(frames: int, expected: int | None) -> None:
         if frames == 30:

@@ -112,11 +112,11 @@ class Stage1Config:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     @classmethod
-    def for_grid(cls, grid_size: int, **train: Any) -> Stage1Config:
+    def for_grid(cls, grid_size: int, skips: bool = False, **train: Any) -> Stage1Config:
         """Defaults for a grid size: one more encoder level at 128, one more U-Net level at 128 and 256."""
         extra = max(0, int(math.log2(grid_size)) - 6)
         return cls(
-            structure=StructureConfig(grid_size=grid_size),
+            structure=StructureConfig(grid_size=grid_size, skips=skips),
             texture=TextureConfig(grid_size=grid_size, gen_depth=4 + extra, disc_depth=3 + extra),
             train=TrainConfig(**train),
         )
