@@ -167,6 +167,12 @@ class Worker:
             log.warning("job %d finished after its lease was lost; the other worker's result stands", job.id)
             return self.queue.get(job.id)
 
+    def _pending(self) -> bool:
+        """Jobs of this worker's kinds still queued or running (perhaps under the lease of a dead worker, which
+        this worker takes over once it expires): "idle" means none are left."""
+        counts = self.queue.counts()
+        return any(counts.get(kind, {}).get(status, 0) for kind in self.kinds for status in ("queued", "running"))
+
     def _settle(self, ctx: JobContext, error: str, retry: bool) -> Job:
         try:
             return self.queue.fail(ctx.job.id, self.name, error, retry=retry)
@@ -174,7 +180,7 @@ class Worker:
             return self.queue.get(ctx.job.id)
 
     def run(self, stop: threading.Event | None = None, max_jobs: int | None = None, until_idle: bool = False) -> int:
-        """Work until ``stop`` is set (or ``max_jobs`` ran, or the queue is idle with ``until_idle``).
+        """Work until ``stop`` is set (or ``max_jobs`` ran, or with ``until_idle`` no job of its kinds is left).
 
         Returns the number of jobs run."""
         stop = stop or threading.Event()
@@ -193,7 +199,7 @@ class Worker:
                 if max_jobs is not None and done >= max_jobs:
                     break
                 continue
-            if until_idle:
+            if until_idle and not self._pending():
                 break
             stop.wait(max(0.0, self.settings.scheduler.poll_s - (time.monotonic() - started)))
         return done
