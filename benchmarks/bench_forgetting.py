@@ -49,7 +49,7 @@ class Plan:
 
 
 QUICK = Plan("tiny", 2, 10.0, 16, 60, 60, 20, 8, 4)
-FULL = Plan("bev64-cpu", 4, 40.0, 32, 1500, 600, 150, 48, 8)
+FULL = Plan("bev64-cpu", 3, 30.0, 32, 400, 300, 100, 32, 8)
 METRICS = ("mean_all", "mean_unobserved")
 
 
@@ -88,10 +88,10 @@ def _score(checkpoint: Path, held: dict[str, Any], plan: Plan) -> dict[str, floa
     return out
 
 
-def _config(plan: Plan, steps: int, seed: int) -> TrainConfig:
+def _config(plan: Plan, steps: int, seed: int, lr: float) -> TrainConfig:
     return TrainConfig(
-        preset=plan.preset, steps=steps, batch_size=8, warmup_steps=min(100, steps // 10), seed=seed, device="auto",
-        checkpoint_every=0,
+        preset=plan.preset, steps=steps, batch_size=8, lr=lr, warmup_steps=min(100, steps // 10), seed=seed,
+        device="auto", checkpoint_every=0,
     )  # fmt: skip
 
 
@@ -117,7 +117,7 @@ def main(quick: bool) -> None:
         grid_ids = new_sample_ids(rt.factory, BEFORE_FIRST_SEQ, seqs["grid"][1])
         phase1 = train_world_model(
             ReplayMixSource(rt.buffer, grid_ids, new_fraction=1.0, seed=1, augment=augment),
-            _config(plan, plan.phase1_steps, seed=1),
+            _config(plan, plan.phase1_steps, seed=1, lr=settings.worldmodel.lr),
             root / "phase1",
         )
         assert phase1.checkpoint is not None
@@ -132,7 +132,8 @@ def main(quick: bool) -> None:
             curves[arm] = [{"step": 0, **anchor}]
             for step in range(plan.curve_every, plan.phase2_steps + 1, plan.curve_every):
                 result = train_world_model(
-                    source, _config(plan, step, seed=2), run_dir, resume=step > plan.curve_every,
+                    source, _config(plan, step, seed=2, lr=settings.worldmodel.lr), run_dir,
+                    resume=step > plan.curve_every,
                     init_from=phase1.checkpoint,
                 )  # fmt: skip
                 assert result.checkpoint is not None

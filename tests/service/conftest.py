@@ -65,7 +65,9 @@ def sim_logs(tmp_path_factory: pytest.TempPathFactory) -> SimLogs:
     seed = 0
     while (len(train) < 4 or len(val) < 1) and seed < 40:
         path = root / f"drive-{seed}.mcap"
-        simulate_log(path, SimConfig(seed=seed, world="grid", duration_s=8.0, beams=16, columns=720, moving_cars=4))
+        simulate_log(
+            path, SimConfig(seed=seed, world="grid", duration_s=8.0, beams=16, columns=720, moving_cars=4, size_m=300.0)
+        )
         kind = train if assign_split(_sha256(path), 0.2, 0) == "train" else val
         if (kind is train and len(train) < 4) or (kind is val and len(val) < 1):
             kind.append(path)
