@@ -23,6 +23,7 @@ from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.jobs import JobQueue
 from service.registry import ModelRegistry
+from service.runtime import open_buffer
 from service.serving import SamplingService
 from service.settings import Settings
 from service.uploads import LogIntake, UploadStore
@@ -43,20 +44,7 @@ intensity in [0, 1]. Arrays travel as `.npy` (base64 in JSON, or raw with `appli
 def _open_buffer(settings: Settings, engine: Any) -> tuple[Any | None, str | None]:
     """The replay buffer over the app's engine; (None, reason) when it cannot be opened, so the rest serves."""
     try:
-        from replay.buffer import ReplayBuffer
-    except ImportError as exc:
-        return None, f"the replay buffer is not installed: {exc}"
-    cfg = settings.replay
-    try:
-        buffer = ReplayBuffer(
-            engine,
-            settings.blob_dir,
-            capacity_samples=cfg.capacity_samples,
-            capacity_bytes=cfg.capacity_bytes,
-            eviction=cfg.eviction,
-            val_fraction=cfg.val_fraction,
-            seed=cfg.seed,
-        )
+        buffer = open_buffer(settings, engine)
     except Exception as exc:  # a broken blob folder must not take sampling down with it
         log.error("replay buffer unavailable: %s", exc)
         return None, f"the replay buffer could not be opened: {exc}"

@@ -20,7 +20,7 @@ from typing import Any, Literal, get_args
 from sqlalchemy import Engine, and_, func, or_, select, text, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from replay.db import transaction
+from replay.db import as_utc, transaction
 from replay.schema import JobRow
 from service.errors import ConflictError, NotFoundError, ServiceError
 
@@ -34,13 +34,6 @@ JOB_STATUSES: tuple[str, ...] = get_args(JobStatus)
 
 def _utcnow() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
-
-
-def _aware(value: dt.datetime | None) -> dt.datetime | None:
-    # SQLite hands timestamps back without a zone; every time pwm writes is UTC.
-    if value is None or value.tzinfo is not None:
-        return value
-    return value.replace(tzinfo=dt.UTC)
 
 
 @dataclass(frozen=True)
@@ -72,11 +65,11 @@ class Job:
             result=dict(row.result or {}),
             worker=row.worker,
             attempts=row.attempts or 0,
-            lease_until=_aware(row.lease_until),
-            heartbeat_at=_aware(row.heartbeat_at),
+            lease_until=as_utc(row.lease_until),
+            heartbeat_at=as_utc(row.heartbeat_at),
             error=row.error,
-            created_at=_aware(row.created_at),
-            updated_at=_aware(row.updated_at),
+            created_at=as_utc(row.created_at),
+            updated_at=as_utc(row.updated_at),
         )
 
 
@@ -184,7 +177,7 @@ class JobQueue:
             row = self._held(session, job_id, worker)
             now = _utcnow()
             if lease_s is None:
-                granted = (_aware(row.lease_until) or now) - (_aware(row.heartbeat_at) or now)
+                granted = (as_utc(row.lease_until) or now) - (as_utc(row.heartbeat_at) or now)
                 lease = max(granted, dt.timedelta(seconds=1))
             else:
                 if not lease_s > 0:

@@ -23,6 +23,7 @@ from replay.db import make_engine, session_factory
 from replay.errors import BlobError, ReplayError
 from service.errors import ConflictError, NoModelError, NotFoundError, ServiceError
 from service.registry import ModelRegistry
+from service.runtime import open_buffer
 from service.settings import Settings
 from worldmodel.errors import WorldModelError
 from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Batch, Stage1Config, latest_checkpoint
@@ -72,22 +73,6 @@ class BufferPairSource:
 
 def stage1_root(settings: Settings) -> Path:
     return settings.checkpoint_dir / KIND
-
-
-def open_buffer(settings: Settings) -> ReplayBuffer:
-    """The replay buffer the settings describe (runs migrations on open)."""
-    from replay.buffer import ReplayBuffer  # lazy: the CLI imports this module for every command
-
-    r = settings.replay
-    return ReplayBuffer(
-        settings.resolved_database_url,
-        settings.blob_dir,
-        capacity_samples=r.capacity_samples,
-        capacity_bytes=r.capacity_bytes,
-        eviction=r.eviction,
-        val_fraction=r.val_fraction,
-        seed=r.seed,
-    )
 
 
 @contextmanager

@@ -20,7 +20,7 @@ from sqlalchemy import Engine, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from replay.db import transaction
+from replay.db import as_utc, transaction
 from replay.schema import ModelRow
 from service.errors import ConflictError, NotFoundError
 
@@ -31,13 +31,6 @@ ModelStatus = Literal["candidate", "promoted", "rejected", "retired"]
 MODEL_KINDS: tuple[str, ...] = get_args(ModelKind)
 MODEL_STATUSES: tuple[str, ...] = get_args(ModelStatus)
 WORLD_MODEL = "world-model"
-
-
-def _aware(value: dt.datetime | None) -> dt.datetime | None:
-    # SQLite returns naive timestamps; pwm writes UTC only.
-    if value is None or value.tzinfo is not None:
-        return value
-    return value.replace(tzinfo=dt.UTC)
 
 
 @dataclass(frozen=True)
@@ -66,8 +59,8 @@ class ModelVersion:
             path=row.path,
             status=row.status,
             metrics=dict(row.metrics or {}),
-            created_at=_aware(row.created_at),
-            promoted_at=_aware(row.promoted_at),
+            created_at=as_utc(row.created_at),
+            promoted_at=as_utc(row.promoted_at),
         )
 
 

@@ -25,6 +25,7 @@ from typing import Any, Protocol
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from replay.db import as_utc
 from replay.schema import LogRow
 from service.errors import NotFoundError, UploadError, UploadTooLargeError
 from service.jobs import Job, JobQueue
@@ -274,8 +275,8 @@ class LogIntake:
             samples=row.samples or 0,
             path_length_m=float(row.path_length_m or 0.0),
             error=row.error or (job.error if job is not None and job.status == "failed" else None),
-            created_at=_aware(row.created_at),
-            updated_at=_aware(row.updated_at),
+            created_at=as_utc(row.created_at),
+            updated_at=as_utc(row.updated_at),
             job_id=job.id if job is not None else None,
             job_status=job.status if job is not None else None,
             job_progress=job.progress if job is not None else {},
@@ -287,9 +288,3 @@ def _clean_name(name: str) -> str:
     base = name.replace("\\", "/").rsplit("/", 1)[-1]
     printable = "".join(ch for ch in base if ch.isprintable())
     return printable[:200] or "upload.mcap"
-
-
-def _aware(value: dt.datetime | None) -> dt.datetime | None:
-    if value is None or value.tzinfo is not None:
-        return value
-    return value.replace(tzinfo=dt.UTC)

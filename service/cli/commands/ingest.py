@@ -65,7 +65,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             report = _ingest_to_folder(args.log, args.out_dir, config, on_progress)
             where = str(args.out_dir)
         else:
-            from service.cli.commands.replay import open_buffer  # lazy: opening runs migrations
+            from service.runtime import open_buffer  # lazy: opening runs migrations
 
             with open_buffer(settings) as buffer:
                 report = ingest_into_buffer(

@@ -58,7 +58,7 @@ def _load(sample: str, settings: Settings) -> tuple[np.ndarray, np.ndarray]:
             return data["x_past"], data["x_full"]
     if not sample.isdigit():
         raise NotFoundError(f"{sample!r} is neither a .npz file nor a buffer sample id")
-    from service.cli.commands.replay import open_buffer  # lazy: opening runs migrations
+    from service.runtime import open_buffer  # lazy: opening runs migrations
 
     with open_buffer(settings) as buffer:
         if int(sample) not in set(buffer.ids()):

@@ -6,10 +6,11 @@ import argparse
 from typing import TYPE_CHECKING
 
 from service.cli.output import Subparsers, emit
+from service.runtime import open_buffer
 from service.settings import Settings
 
 if TYPE_CHECKING:
-    from replay.buffer import ReplayBuffer
+    pass
 
 
 def register(sub: Subparsers) -> None:
@@ -44,22 +45,6 @@ def register(sub: Subparsers) -> None:
     )
     vacuum.add_argument("--json", action="store_true", help="print the report as one JSON object")
     vacuum.set_defaults(handler=run_vacuum)
-
-
-def open_buffer(settings: Settings) -> ReplayBuffer:
-    """The buffer the settings describe (migrations run on open)."""
-    from replay.buffer import ReplayBuffer  # lazy: every CLI command imports this module
-
-    r = settings.replay
-    return ReplayBuffer(
-        settings.resolved_database_url,
-        settings.blob_dir,
-        capacity_samples=r.capacity_samples,
-        capacity_bytes=r.capacity_bytes,
-        eviction=r.eviction,
-        val_fraction=r.val_fraction,
-        seed=r.seed,
-    )
 
 
 def _mib(n: int) -> str:
