@@ -239,8 +239,14 @@ class ReplayBuffer:
         size_bytes: int,
         path: str | None = None,
         world: str | None = None,
+        split: str | None = None,
     ) -> LogRecord:
-        """The log with these bytes, registered now (status ``queued``) unless it already was."""
+        """The log with these bytes, registered now (status ``queued``) unless it already was.
+
+        ``split`` designates the log's split (an operator's fixed validation drive, say); by default it follows
+        from the content hash. Either way it is fixed at registration, so a log's samples never change sides."""
+        if split is not None and split not in ("train", "val"):
+            raise InvalidFieldError(f"split must be 'train' or 'val', got {split!r}")
         sha256 = str(sha256).lower()
         if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):
             raise InvalidFieldError("sha256 must be 64 hexadecimal digits")
@@ -256,7 +262,7 @@ class ReplayBuffer:
             "path": path,
             "size_bytes": int(size_bytes),
             "status": "queued",
-            "split": assign_split(sha256, self.val_fraction, self.seed),
+            "split": split or assign_split(sha256, self.val_fraction, self.seed),
             "world": world,
             "frames": 0,
             "frames_skipped": 0,

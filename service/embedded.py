@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import multiprocessing as mp
+import os
 import shutil
 import signal
 import threading
@@ -27,7 +28,6 @@ from service.worker import Worker
 log = logging.getLogger(__name__)
 
 BOOTSTRAP_STYLES = ("suburban", "grid", "rural")
-MAX_EXTRA_BOOTSTRAP_LOGS = 6  # how many more logs to simulate while no validation log has appeared
 
 
 def build_worker(
@@ -64,18 +64,26 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def queue_local_log(runtime: Runtime, path: Path, original_name: str | None = None) -> tuple[int, int, str]:
-    """Store a log from this machine like an upload (``uploads/<sha256>.mcap``), register it, queue its
-    ingestion. Returns (log id, job id, split). Idempotent: the same bytes give the same log and job."""
+def queue_local_log(
+    runtime: Runtime, path: Path, original_name: str | None = None, split: str | None = None
+) -> tuple[int, int, str]:
+    """Store a log from this machine like an upload (``uploads/<sha256>.mcap``), register it (``split`` overrides
+    the hash-based split), queue its ingestion. Returns (log id, job id, split). Idempotent: the same bytes give
+    the same log and job."""
     settings = runtime.settings
     sha = _sha256(path)
     settings.upload_dir.mkdir(parents=True, exist_ok=True)
     stored = settings.upload_dir / f"{sha}.mcap"
     if not stored.exists():
         partial = stored.with_suffix(".incoming")
-        shutil.copyfile(path, partial)
+        try:
+            os.link(path, partial)  # same filesystem: no second copy of a log that may be gigabytes
+        except OSError:
+            shutil.copyfile(path, partial)
         partial.replace(stored)
-    record = runtime.buffer.register_log(sha, original_name or path.name, stored.stat().st_size, path=str(stored))
+    record = runtime.buffer.register_log(
+        sha, original_name or path.name, stored.stat().st_size, path=str(stored), split=split
+    )
     job = runtime.queue.enqueue(
         "ingest", {"log_id": int(record.id), "path": str(stored), "sha256": sha}, unique_on="log_id"
     )
@@ -91,46 +99,42 @@ def _simulate(path: str, seed: int, style: str, duration_s: float) -> str:
 
 
 def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
-    """On a buffer without logs, simulate drive logs until there are ``bootstrap_logs`` of them and at least one
-    lands in the validation split (splits are assigned per log by hash, so that is a matter of luck), and queue
-    them for ingestion. Returns the new log ids (empty when the buffer already had logs).
+    """On a buffer without logs, simulate ``bootstrap_logs`` drives and queue them for ingestion. Returns the new
+    log ids (empty when the buffer already had logs).
 
-    All drives of a batch are queued together once simulated, so the continual-learning policy (which waits while
-    ingestion jobs are pending) starts the first round on all of them rather than on the first one alone."""
+    Splits follow the content hash as for any log, except that when none of the drives would land in the
+    validation split the last one is designated a validation drive: the promotion gate needs one to compare
+    models on. All drives are queued together once simulated, so the continual-learning policy (which waits while
+    ingestion jobs are pending) starts the first round on all of them rather than on the first alone."""
+    from replay.buffer import assign_split
+
     settings, sched = runtime.settings, runtime.settings.scheduler
     if sched.bootstrap_logs == 0 or runtime.buffer.stats().logs > 0:
         return []
     sim_dir = settings.data_dir / "sim"
     sim_dir.mkdir(parents=True, exist_ok=True)
-    ids: list[int] = []
-    splits: list[str] = []
-    seed = 0
-    limit = sched.bootstrap_logs + MAX_EXTRA_BOOTSTRAP_LOGS
+    paths: list[Path] = []
     with ProcessPoolExecutor(max_workers=parallel, mp_context=mp.get_context("spawn")) as pool:
-        while len(ids) < sched.bootstrap_logs or ("val" not in splits and len(ids) < limit):
-            count = sched.bootstrap_logs - len(ids) if len(ids) < sched.bootstrap_logs else parallel
-            batch: list[tuple[Path, Future[str] | None]] = []
-            for _ in range(count):
-                style = BOOTSTRAP_STYLES[seed % len(BOOTSTRAP_STYLES)]
-                path = sim_dir / f"bootstrap-{style}-{seed}.mcap"
-                if path.exists():  # simulated by an earlier, interrupted start (written atomically, so whole)
-                    batch.append((path, None))
-                else:
-                    log.info(
-                        "bootstrap: simulating a %.0f s %s drive (seed %d)", sched.bootstrap_duration_s, style, seed
-                    )
-                    batch.append((path, pool.submit(_simulate, str(path), seed, style, sched.bootstrap_duration_s)))
-                seed += 1
-            for path, future in batch:
-                if future is not None:
-                    log.info("bootstrap: %s: %s", path.name, future.result())
-            for path, _ in batch:
-                log_id, job_id, split = queue_local_log(runtime, path)
-                log.info("bootstrap: log %d (%s split) queued as ingest job %d", log_id, split, job_id)
-                ids.append(log_id)
-                splits.append(split)
-    if "val" not in splits:
-        log.warning("bootstrap: no simulated log fell into the validation split; rounds promote unevaluated")
+        pending: list[tuple[Path, Future[str]]] = []
+        for seed in range(sched.bootstrap_logs):
+            style = BOOTSTRAP_STYLES[seed % len(BOOTSTRAP_STYLES)]
+            path = sim_dir / f"bootstrap-{style}-{seed}.mcap"
+            paths.append(path)
+            if path.exists():  # simulated by an earlier, interrupted start (written atomically, so whole)
+                continue
+            log.info("bootstrap: simulating a %.0f s %s drive (seed %d)", sched.bootstrap_duration_s, style, seed)
+            pending.append((path, pool.submit(_simulate, str(path), seed, style, sched.bootstrap_duration_s)))
+        for path, future in pending:
+            log.info("bootstrap: %s: %s", path.name, future.result())
+    r = settings.replay
+    splits = [assign_split(_sha256(p), r.val_fraction, r.seed) for p in paths]
+    if "val" not in splits and len(paths) > 1 and r.val_fraction > 0:
+        splits[-1] = "val"
+    ids: list[int] = []
+    for path, split in zip(paths, splits, strict=True):
+        log_id, job_id, got = queue_local_log(runtime, path, split=split)
+        log.info("bootstrap: log %d (%s split) queued as ingest job %d", log_id, got, job_id)
+        ids.append(log_id)
     return ids
 
 
