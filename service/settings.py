@@ -84,8 +84,10 @@ class PseudoGtSettings(BaseModel):
 
     structure_steps: int = Field(400, ge=0, description="structure-model optimiser steps per training run")
     texture_steps: int = Field(300, ge=0, description="texture-GAN optimiser steps per training run")
-    structure_batch: int = Field(32, gt=0)
-    texture_batch: int = Field(16, gt=0)
+    # Half the reference code's batches: on two CPU cores a 64² structure step at 32 took ~3 s, which would have
+    # put the first model of `pwm run` past its 15-minute budget.
+    structure_batch: int = Field(16, gt=0)
+    texture_batch: int = Field(8, gt=0)
     regenerate_batch: int = Field(16, gt=0, description="x_full states filled per forward pass")
     # Not the paper's values (no skips, 2e-4 / 1e-4): those barely learn within a CPU step budget. Measured on
     # simulated drives: structure loss 0.18 instead of 0.45 after 200 steps, x_star IoU on holes 2.4x closing's.
@@ -119,7 +121,7 @@ class SchedulerSettings(BaseModel):
     lease_s: float = Field(60.0, gt=0, description="job lease; a silent worker loses its job after this")
     heartbeat_s: float = Field(10.0, gt=0, description="how often a worker renews its lease and reports progress")
     poll_s: float = Field(2.0, gt=0, description="how often an idle worker looks for jobs and runs the policy")
-    stage1_steps_per_round: int = Field(100, gt=0, description="stage-1 (pseudo-GT) fine-tune steps per round")
+    stage1_steps_per_round: int = Field(50, gt=0, description="stage-1 (pseudo-GT) fine-tune steps per round")
     checkpoint_every: int = Field(50, gt=0, description="training steps between resumable checkpoints")
     eval_samples: int = Field(8, gt=0, le=64, description="N sampled worlds per validation state")
     eval_max_states: int = Field(64, gt=0, description="validation states scored per evaluation (fixed, by id)")
