@@ -17,7 +17,6 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.grid import Channel
 from worldmodel.metrics import EvalTable, Table3Accumulator
 from worldmodel.train import TrainBatch
 
@@ -26,13 +25,6 @@ log = logging.getLogger(__name__)
 # The gate's metric: mean-of-N road IoU on cells unobserved in x_past (what the model exists to imagine), with
 # all-region IoU as a second guard so a candidate cannot trade the seen world for the unseen one.
 GATE_ROWS = ("mean_unobserved", "mean_all")
-
-
-class _Batch(Protocol):
-    ids: Sequence[int]
-    x_past: NDArray[np.floating]
-    x_full: NDArray[np.floating]
-    x_target: NDArray[np.floating]
 
 
 class _Buffer(Protocol):
@@ -185,7 +177,3 @@ def promotion_gate(
     if worse:
         return GateDecision(False, "worse than the current model: " + "; ".join(worse))
     return GateDecision(True, "not worse than the current model beyond the margin")
-
-
-def observed_fraction(states: NDArray[np.floating]) -> float:
-    return float(np.mean(np.asarray(states)[:, Channel.OBSERVED] > 0.5)) if len(states) else 0.0

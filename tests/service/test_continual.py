@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from service.continual import promotion_gate, validation_ids
+from pathlib import Path
+
+from replay.buffer import ReplayBuffer
+from service.continual import ReplayMixSource, promotion_gate, validation_ids
+from tests.replay.helpers import fake_sha, make_sample
 
 
 def test_gate_promotes_within_the_margin_and_rejects_beyond_it() -> None:
@@ -27,3 +31,21 @@ def test_validation_subset_is_fixed_and_evenly_spread() -> None:
     assert picked == validation_ids(ids, 10)
     assert picked[0] == 100 and picked[-1] == 199 and len(set(picked)) == 10
     assert validation_ids([5, 3, 4], 10) == [3, 4, 5]
+
+
+def test_replay_mix_draws_its_share_from_the_new_samples(data_dir: Path, sqlite_url: str) -> None:
+    with ReplayBuffer(sqlite_url, data_dir / "blobs", val_fraction=0.0) as buffer:
+        old_log = buffer.register_log(fake_sha("old"), "old.mcap", 1).id
+        new_log = buffer.register_log(fake_sha("new"), "new.mcap", 1).id
+        old = buffer.add(old_log, [make_sample(i, frame=i) for i in range(12)])
+        new = buffer.add(new_log, [make_sample(100 + i, frame=i) for i in range(4)])
+        source = ReplayMixSource(buffer, new, new_fraction=0.25, seed=3)
+        assert source.split_counts(8) == (2, 6)
+        drawn = [i for _ in range(20) for i in source.next_batch(8).ids]
+        from_new = sum(i in set(new) for i in drawn)
+        # 2 of every 8 come from the new samples for sure; replay (uniform over all 16) adds about a quarter more.
+        assert from_new >= 40 and set(drawn) <= set(old) | set(new)
+        assert (source.drawn_new, source.drawn_replay) == (40, 120)
+        only_new = ReplayMixSource(buffer, new, new_fraction=1.0, seed=3).next_batch(8)
+        assert set(only_new.ids) <= set(new) and only_new.x_past.shape == (8, 6, 64, 64)
+        assert ReplayMixSource(buffer, [], new_fraction=1.0).split_counts(8) == (0, 8)  # nothing new: all replay
