@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import multiprocessing as mp
 import os
 import signal
 import socket
@@ -26,6 +27,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -123,10 +125,22 @@ def _interleaved_ms(calls: dict[str, Callable[[], object]], reps: int) -> dict[s
     return {name: statistics.median(values) for name, values in times.items()}
 
 
+def _probe(url: str, stop: Any, out: Any) -> None:
+    """/healthz latencies (ms) until ``stop`` is set. Runs in a process of its own: a prober thread beside the
+    eight client threads would mostly measure the benchmark's own GIL, not the server."""
+    latencies: list[float] = []
+    with httpx.Client(base_url=url, timeout=30) as http:
+        while not stop.is_set():
+            started = time.perf_counter()
+            http.get("/healthz").raise_for_status()
+            latencies.append((time.perf_counter() - started) * 1000.0)
+            time.sleep(0.005)
+    out.put(latencies)
+
+
 def _load(url: str, body: bytes, per_client: int, health: list[float] | None = None) -> float:
     """CLIENTS threads each posting ``per_client`` requests; returns requests per second. With ``health``,
-    another thread probes /healthz all along and records its latencies (ms)."""
-    stop = threading.Event()
+    a separate process probes /healthz all along and its latencies (ms) are appended."""
     errors: list[str] = []
 
     def client() -> None:
@@ -141,19 +155,13 @@ def _load(url: str, body: bytes, per_client: int, health: list[float] | None = N
                 if answer.status_code != 200:
                     errors.append(answer.text[:200])
 
-    def prober() -> None:
-        assert health is not None
-        with httpx.Client(base_url=url, timeout=30) as http:
-            while not stop.is_set():
-                started = time.perf_counter()
-                http.get("/healthz").raise_for_status()
-                health.append((time.perf_counter() - started) * 1000.0)
-                time.sleep(0.005)
-
+    ctx = mp.get_context("spawn")
+    stop, out = ctx.Event(), ctx.Queue()
     workers = [threading.Thread(target=client) for _ in range(CLIENTS)]
-    probe = threading.Thread(target=prober) if health is not None else None
+    probe = ctx.Process(target=_probe, args=(url, stop, out)) if health is not None else None
     if probe is not None:
         probe.start()
+        time.sleep(1.0)  # let the prober's interpreter start before the load does
     started = time.perf_counter()
     for worker in workers:
         worker.start()
@@ -161,7 +169,8 @@ def _load(url: str, body: bytes, per_client: int, health: list[float] | None = N
         worker.join()
     elapsed = time.perf_counter() - started
     stop.set()
-    if probe is not None:
+    if probe is not None and health is not None:
+        health.extend(out.get(timeout=60))
         probe.join()
     if errors:
         raise RuntimeError(f"{len(errors)} failed requests under load: {errors[0]}")
