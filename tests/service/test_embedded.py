@@ -5,6 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
+from service.cli import main
 from service.embedded import bootstrap_logs, queue_local_log
 from service.runtime import open_runtime
 from service.settings import load_settings
@@ -35,3 +38,20 @@ def test_bootstrap_simulates_once_and_guarantees_a_validation_drive(data_dir: Pa
         assert again[:2] == (ids[0], jobs[0].id)
     finally:
         rt.close()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["worker", "--kinds", "ingest,bogus"], "pwm worker: error: argument --kinds: unknown job kind(s) bogus"),
+        (["run", "--port", "99999"], "pwm run: error: argument --port: a port lies in 0..65535, got 99999"),
+        (["run", "--port", "eighty"], "pwm run: error: argument --port: not a port number: 'eighty'"),
+    ],
+)
+def test_bad_worker_and_run_arguments_are_one_line_exit_2(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.startswith(message) and len(err.strip().splitlines()) == 1
