@@ -146,6 +146,30 @@ def score_states(
     return acc.table()
 
 
+def score_buffer_states(
+    model: _Sampler,
+    buffer: _Buffer,
+    ids: Sequence[int],
+    n_samples: int,
+    ns: Sequence[int],
+    seed: int = 0,
+    on_progress: Callable[[int, int], None] | None = None,
+    chunk: int = 16,
+) -> EvalTable:
+    """Table 3 over buffer states, loaded ``chunk`` at a time so a whole split never sits in memory. State ``i`` is
+    sampled with seed ``seed + i``, so two models are scored on identical noise. ``on_progress(done, total)``."""
+    acc = Table3Accumulator(ns)
+    for start in range(0, len(ids), chunk):
+        batch = buffer.get(list(ids[start : start + chunk]))
+        for i in range(len(batch.ids)):
+            past = np.asarray(batch.x_past[i], np.float32)
+            samples = model.sample(past, n_samples, seed=seed + start + i)
+            acc.add(np.asarray(samples), past, np.asarray(batch.x_full[i], np.float32))
+        if on_progress is not None:
+            on_progress(min(start + chunk, len(ids)), len(ids))
+    return acc.table()
+
+
 def gate_metrics(table: EvalTable, n: int) -> dict[str, float | None]:
     """The numbers the promotion gate compares, from one evaluation table."""
     n = max(m for m in table.ns if m <= n)

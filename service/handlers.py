@@ -14,15 +14,19 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from service.continual import ReplayMixSource, gate_metrics, promotion_gate, validation_ids
+from service.continual import (
+    ReplayMixSource,
+    gate_metrics,
+    promotion_gate,
+    score_buffer_states,
+    validation_ids,
+)
 from service.errors import ConflictError, NotFoundError
 from service.registry import WORLD_MODEL
 from service.runtime import Runtime
 from service.scheduler import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.worker import Handler, JobContext
-from worldmodel.metrics import EvalTable, Table3Accumulator
+from worldmodel.metrics import EvalTable
 
 log = logging.getLogger(__name__)
 
@@ -235,17 +239,13 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
 
 def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: int, which: str) -> EvalTable:
-    """Table 3 over the validation states, loaded from the buffer a chunk at a time; seeded per state, so the
-    candidate and the current model are scored on identical noise."""
-    acc = Table3Accumulator(tuple(m for m in (1, 2, 4, 8, 16, 32, 64) if m <= n))
-    for start in range(0, len(ids), EVAL_CHUNK):
-        batch = rt.buffer.get(ids[start : start + EVAL_CHUNK])
-        for i in range(len(batch.ids)):
-            past = np.asarray(batch.x_past[i], np.float32)
-            samples = model.sample(past, n, seed=start + i)
-            acc.add(np.asarray(samples), past, np.asarray(batch.x_full[i]))
-        ctx.report(stage="evaluate", which=which, done=min(start + EVAL_CHUNK, len(ids)), states=len(ids))
-    return acc.table()
+    """Table 3 over the validation states; seeded per state, so candidate and current see identical noise."""
+
+    def progress(done: int, total: int) -> None:
+        ctx.report(stage="evaluate", which=which, done=done, states=total)
+
+    ns = tuple(m for m in (1, 2, 4, 8, 16, 32, 64) if m <= n)
+    return score_buffer_states(model, rt.buffer, ids, n, ns, on_progress=progress, chunk=EVAL_CHUNK)
 
 
 def build_handlers(rt: Runtime) -> dict[str, Handler]:

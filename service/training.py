@@ -255,8 +255,8 @@ def evaluate_model(
     ``version_or_path`` is a checkpoint folder, a registered version, or None for the promoted model. State i is
     sampled with seed ``seed + i``, so two models are compared on identical noise.
     """
-    from service.continual import validation_ids
-    from worldmodel.metrics import SAMPLE_COUNTS, Table3Accumulator
+    from service.continual import score_buffer_states, validation_ids
+    from worldmodel.metrics import SAMPLE_COUNTS
     from worldmodel.model import WorldModel
 
     path, version = resolve_model_path(settings, version_or_path)
@@ -266,16 +266,8 @@ def evaluate_model(
     if not ids:
         raise NotFoundError(f"the replay buffer has no {split!r} samples to evaluate on")
     n = min(int(n_samples), model.max_samples)
-    acc = Table3Accumulator(tuple(m for m in SAMPLE_COUNTS if m <= n) or (n,))
-    for start in range(0, len(ids), EVAL_CHUNK):
-        batch = buf.get(ids[start : start + EVAL_CHUNK])
-        for i in range(len(batch.ids)):
-            past = np.asarray(batch.x_past[i], np.float32)
-            samples = model.sample(past, n, seed=seed + start + i)
-            acc.add(samples, past, np.asarray(batch.x_full[i], np.float32))
-        if on_progress is not None:
-            on_progress(min(start + EVAL_CHUNK, len(ids)), len(ids))
-    table = acc.table()
+    ns = tuple(m for m in SAMPLE_COUNTS if m <= n) or (n,)
+    table = score_buffer_states(model, buf, ids, n, ns, seed=seed, on_progress=on_progress, chunk=EVAL_CHUNK)
     return {
         "version": model.version if version is None else version,
         "path": str(path),
