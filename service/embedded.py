@@ -9,7 +9,6 @@ promoted and picked up by the server's registry poll. From then on uploaded logs
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import multiprocessing as mp
 import os
@@ -56,22 +55,20 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def queue_local_log(
-    runtime: Runtime, path: Path, original_name: str | None = None, split: str | None = None
+    runtime: Runtime,
+    path: Path,
+    original_name: str | None = None,
+    split: str | None = None,
+    sha256: str | None = None,
 ) -> tuple[int, int, str]:
     """Store a log from this machine like an upload (``uploads/<sha256>.mcap``), register it (``split`` overrides
     the hash-based split), queue its ingestion. Returns (log id, job id, split). Idempotent: the same bytes give
-    the same log and job."""
+    the same log and job. ``sha256``: the file's digest when the caller already has it."""
+    from service.ingestion import file_sha256
+
     settings = runtime.settings
-    sha = _sha256(path)
+    sha = sha256 or file_sha256(path)
     settings.upload_dir.mkdir(parents=True, exist_ok=True)
     stored = settings.upload_dir / f"{sha}.mcap"
     if not stored.exists():
@@ -107,6 +104,7 @@ def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
     models on. All drives are queued together once simulated, so the continual-learning policy (which waits while
     ingestion jobs are pending) starts the first round on all of them rather than on the first alone."""
     from replay.buffer import assign_split
+    from service.ingestion import file_sha256
 
     settings, sched = runtime.settings, runtime.settings.scheduler
     if sched.bootstrap_logs == 0 or runtime.buffer.stats().logs > 0:
@@ -127,12 +125,13 @@ def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
         for path, future in pending:
             log.info("bootstrap: %s: %s", path.name, future.result())
     r = settings.replay
-    splits = [assign_split(_sha256(p), r.val_fraction, r.seed) for p in paths]
+    digests = [file_sha256(p) for p in paths]
+    splits = [assign_split(d, r.val_fraction, r.seed) for d in digests]
     if "val" not in splits and len(paths) > 1 and r.val_fraction > 0:
         splits[-1] = "val"
     ids: list[int] = []
-    for path, split in zip(paths, splits, strict=True):
-        log_id, job_id, got = queue_local_log(runtime, path, split=split)
+    for path, split, digest in zip(paths, splits, digests, strict=True):
+        log_id, job_id, got = queue_local_log(runtime, path, split=split, sha256=digest)
         log.info("bootstrap: log %d (%s split) queued as ingest job %d", log_id, got, job_id)
         ids.append(log_id)
     return ids

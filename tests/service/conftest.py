@@ -3,7 +3,6 @@ simulator and MCAP writer) and settings small enough that a whole round runs in 
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
@@ -17,6 +16,7 @@ import pytest
 import yaml
 
 from replay.buffer import assign_split
+from service.ingestion import file_sha256
 from service.settings import Settings, load_settings
 
 PWM = Path(sys.executable).with_name("pwm")
@@ -49,10 +49,6 @@ class SimLogs:
     val: list[Path]
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 @pytest.fixture(scope="session")
 def sim_logs(tmp_path_factory: pytest.TempPathFactory) -> SimLogs:
     """Four training logs and one validation log (splits are assigned per log by content hash; seeds are tried
@@ -68,7 +64,7 @@ def sim_logs(tmp_path_factory: pytest.TempPathFactory) -> SimLogs:
         simulate_log(
             path, SimConfig(seed=seed, world="grid", duration_s=8.0, beams=16, columns=720, moving_cars=4, size_m=300.0)
         )
-        kind = train if assign_split(_sha256(path), 0.2, 0) == "train" else val
+        kind = train if assign_split(file_sha256(path), 0.2, 0) == "train" else val
         if (kind is train and len(train) < 4) or (kind is val and len(val) < 1):
             kind.append(path)
         seed += 1
