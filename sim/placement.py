@@ -73,6 +73,85 @@ def _side_samples(network: RoadNetwork, spacing: float, rng: np.random.Generator
     return np.concatenate(xy), np.concatenate(normal), np.concatenate(edges)
 
 
+@dataclass(frozen=True)
+class _Turnaround:
+    """A turning circle (cul-de-sac bulb) or a roundabout: centre, outer curb radius, sidewalk width behind it."""
+
+    centre: F
+    curb_r: float
+    walk: float
+
+
+def _turnarounds(network: RoadNetwork) -> list[_Turnaround]:
+    """Every bulb and roundabout of the network.
+
+    Their surroundings need furniture of their own: road-side objects stop short of junctions and bulbs, and an ego
+    circling an empty turnaround in open ground sees too little vertical structure for scan matching (measured:
+    KISS-ICP lost track in a bare suburban cul-de-sac).
+    """
+    out: list[_Turnaround] = []
+    for node, radius in network.bulbs.items():
+        walk = max((e.profile.sidewalk_w for e in network.edges if node in (e.a, e.b)), default=0.0)
+        out.append(_Turnaround(network.nodes[node], radius, walk))
+    for island in network.islands:
+        ring = next((e.profile for e in network.edges if e.profile.oneway), None)
+        ring_w = 2 * ring.half_w if ring is not None else 7.0
+        walk = ring.sidewalk_w if ring is not None else 2.0
+        out.append(_Turnaround(np.asarray(island.centre, dtype=np.float64), island.radius + ring_w, walk))
+    return out
+
+
+def _ring_samples(turnarounds: list[_Turnaround], spacing: float, rng: np.random.Generator) -> tuple[F, F, F, F]:
+    """Points every ~``spacing`` m of arc around each turnaround's curb: centre xy, outward unit normal, curb
+    radius and sidewalk width (shaped like ``_side_samples`` + ``_half_widths``, the centre standing in for the
+    centreline and the curb radius for the half width)."""
+    base, normal, radius, walk = [], [], [], []
+    for t in turnarounds:
+        count = max(int(2 * np.pi * (t.curb_r + t.walk + 5.0) / spacing), 4)
+        angles = rng.uniform(0, 2 * np.pi) + np.arange(count) * 2 * np.pi / count
+        base.append(np.repeat(t.centre[None, :], count, axis=0))
+        normal.append(np.stack([np.cos(angles), np.sin(angles)], axis=1))
+        radius.append(np.full(count, t.curb_r))
+        walk.append(np.full(count, t.walk))
+    if not base:
+        empty = np.zeros((0, 2))
+        return empty, empty, np.zeros(0), np.zeros(0)
+    return np.concatenate(base), np.concatenate(normal), np.concatenate(radius), np.concatenate(walk)
+
+
+def _add_turnaround_furniture(
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects
+) -> None:
+    """Street lights (or reflector posts where there is no sidewalk) and trees around bulbs and roundabouts."""
+    turnarounds = _turnarounds(network)
+    base, normal, radius, walk = _ring_samples(turnarounds, 14.0, rng)
+    if len(base):
+        lit = walk > 0
+        xy = base + normal * np.where(lit, radius + 0.6, radius + 0.75)[:, None]
+        ok = (surface.margin_at(xy[:, 0], xy[:, 1]) > 0.3) & _inside(surface, xy, 2.0)
+        z = surface.height_at(xy[:, 0], xy[:, 1]).astype(np.float64)
+        for (x, y), z0, has_light in zip(xy[ok], z[ok], lit[ok], strict=True):
+            if has_light:
+                b.cylinder(
+                    float(x),
+                    float(y),
+                    0.12,
+                    z0,
+                    z0 + rng.uniform(5.0, 8.0),
+                    Label.POLE,
+                    float(_material(rng, Label.POLE, 1)[0]),
+                )
+            else:
+                b.cylinder(float(x), float(y), 0.06, z0, z0 + 1.0, Label.POLE, float(rng.uniform(0.7, 0.95)))
+    base, normal, radius, walk = _ring_samples(turnarounds, style.tree_spacing, rng)
+    if len(base):
+        xy = base + normal * (radius + walk + rng.uniform(1.5, 4.0, len(base)))[:, None]
+        ok = (rng.random(len(xy)) < style.tree_chance) & (surface.margin_at(xy[:, 0], xy[:, 1]) > 0.8)
+        ok &= _inside(surface, xy, 2.0)
+        for x, y in xy[ok]:
+            _add_tree(b, rng, float(x), float(y), float(surface.height_at(np.array([x]), np.array([y]))[0]), 1.0)
+
+
 def _away_from_junctions(network: RoadNetwork, xy: F, extra: float) -> NDArray[np.bool_]:
     keep = np.ones(len(xy), dtype=bool)
     for node, radius in network.junction_radius().items():
@@ -225,9 +304,13 @@ def _add_buildings(
     """Blocks facing the road behind the sidewalk; each footprint must clear every road, sidewalk and building."""
     spacing = float(np.mean(style.building_spacing))
     base, normal, edges = _side_samples(network, spacing, rng)
+    half_w, _, walk = _half_widths(network, edges)
+    # Houses around cul-de-sacs and roundabouts too, facing the turning circle.
+    ring_base, ring_normal, ring_r, ring_walk = _ring_samples(_turnarounds(network), spacing, rng)
+    base, normal = np.concatenate([base, ring_base]), np.concatenate([normal, ring_normal])
+    half_w, walk = np.concatenate([half_w, ring_r]), np.concatenate([walk, ring_walk])
     if not len(base):
         return
-    half_w, _, walk = _half_widths(network, edges)
     occupied = np.zeros((surface.shape[0] // 4 + 1, surface.shape[1] // 4 + 1), dtype=bool)  # 1 m cells
     cell = surface.cell_m * 4
     refl_all = _material(rng, Label.BUILDING, len(base))
@@ -364,6 +447,7 @@ def furnish(network: RoadNetwork, surface: Surface, rng: np.random.Generator, si
     _add_parked_cars(b, network, surface, rng, style.parked_chance)
     _add_fences(b, network, surface, rng, style.fence_chance)
     _add_delineators(b, network, surface, rng)
+    _add_turnaround_furniture(b, network, surface, rng, style)
     _add_open_vegetation(b, surface, rng, style.bush_per_ha, size_m)
     for island in network.islands:
         _add_tree(

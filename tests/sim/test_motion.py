@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sim.route import plan_route
 from sim.traffic import Traffic
@@ -23,6 +24,20 @@ def test_ego_route_stays_on_the_road_within_speed_limits_and_turns() -> None:
     mid_yaw = np.angle(np.exp(1j * yaw[:-1]) + np.exp(1j * yaw[1:]))
     assert np.quantile(np.abs(np.angle(np.exp(1j * (heading - mid_yaw)))), 0.99) < 0.05  # yaw follows travel
     assert np.ptp(np.unwrap(yaw)) > np.pi / 3  # it turned somewhere
+
+
+@pytest.mark.parametrize("style", ["grid", "suburban", "rural"])
+def test_routes_turn_like_a_car_no_spinning_through_junctions_or_bulbs(style: str) -> None:
+    # Lane paths used to be butted together at junctions: a right turn doubled back and the ego spun through
+    # the cusp at over 300 deg/s, which KISS-ICP cannot follow. Calm turns at 5 m/s stay well under 90 deg/s.
+    for seed in range(3):
+        world = generate_world(style, seed, size_m=400.0)
+        route = plan_route(world.network, np.random.default_rng(seed), 40.0, 5.0, 15.0, start_speed=5.0)
+        t = np.arange(0.0, 40.0, 0.1)
+        x, y, yaw, _ = route.poses(t)
+        rate = np.abs(np.diff(np.unwrap(yaw))) / 0.1
+        assert np.degrees(rate.max()) < 90.0, (style, seed)
+        assert world.on_road(x, y).mean() > 0.98
 
 
 def test_traffic_cars_move_along_their_lanes() -> None:
