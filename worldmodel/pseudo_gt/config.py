@@ -69,8 +69,15 @@ class TextureConfig:
     # 0 keeps the paper's recipe (MSE on observed road, adversarial on never-observed road only).
     hole_weight: float = 0.0
     leaky_slope: float = 0.2
+    # Per-cell N(0, 1) noise planes fed to the generator. Without them the generator is a deterministic function
+    # of its input and can only paint the conditional mean into a hole (flat grey, no markings); with them the
+    # adversarial term can pull it towards samples. Inference draws the noise from a seed hashed from the sample,
+    # so a stage-1 version still writes the same x_star for the same x_full. 0 is the paper's generator.
+    noise_channels: int = 0
 
     def __post_init__(self) -> None:
+        if self.noise_channels < 0:
+            raise ValueError("noise_channels must be >= 0")
         if self.grid_size < 4 or self.grid_size & (self.grid_size - 1):
             raise ValueError(f"texture grid size must be a power of two >= 4, got {self.grid_size}")
         if self.grid_size >> self.gen_depth < 1 or self.grid_size >> self.disc_depth < 1:

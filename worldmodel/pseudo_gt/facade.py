@@ -1,11 +1,12 @@
 """``PseudoGroundTruth``: a trained stage 1 (structure + texture generator) that turns x_full into x_star.
 
-This is what regeneration and the benchmarks use; it runs in eval mode with no randomness, so the same
-version always writes the same x_star for the same x_full.
+This is what regeneration and the benchmarks use; it runs in eval mode, and the generator's noise (when it takes
+any) is seeded from a hash of each sample, so the same version always writes the same x_star for the same x_full.
 """
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from worldmodel.pseudo_gt.compose import completed_structure, compose_x_star
 from worldmodel.pseudo_gt.config import Stage1Config
 from worldmodel.pseudo_gt.structure import StructureModel
 from worldmodel.pseudo_gt.targets import check_states
-from worldmodel.pseudo_gt.texture import TextureGenerator
+from worldmodel.pseudo_gt.texture import TextureGenerator, seeded_noise
 
 
 def resolve_device(device: str) -> torch.device:
@@ -81,6 +82,8 @@ class PseudoGroundTruth:
             states = torch.as_tensor(np.ascontiguousarray(x_full[start : start + batch_size]), device=self.device)
             prob = self.structure.predict(states, mode=self.mode)
             inputs = completed_structure(states, prob)
+            seeds = [zlib.crc32(state.tobytes()) for state in x_full[start : start + batch_size]]
+            inputs = seeded_noise(inputs, self.config.texture.noise_channels, seeds)
             roads.append(prob.cpu().numpy())
             textures.append(self.texture(inputs).cpu().numpy())
         return np.concatenate(roads).astype(np.float32), np.concatenate(textures).astype(np.float32)

@@ -67,19 +67,48 @@ class TextureInputs:
     intensity: Tensor  # observed intensity on m_real, 0 elsewhere
     m_real: Tensor  # road and observed: intensity is known
     m_fake: Tensor  # road and never observed: intensity is to be inpainted
+    noise: Tensor | None = None  # (B, noise_channels, H, W) N(0, 1), when the generator takes noise
+
+
+def sample_noise(t: TextureInputs, channels: int, generator: torch.Generator | None = None) -> TextureInputs:
+    """``t`` with fresh N(0, 1) noise planes drawn from ``generator`` (no-op for a noise-free generator)."""
+    if channels == 0:
+        return t
+    b, h, w = t.road.shape
+    # Drawn on the CPU (the trainer's generator lives there), then moved.
+    noise = torch.randn((b, channels, h, w), generator=generator).to(device=t.road.device, dtype=t.road.dtype)
+    return TextureInputs(t.road, t.intensity, t.m_real, t.m_fake, noise)
+
+
+def seeded_noise(t: TextureInputs, channels: int, seeds: list[int]) -> TextureInputs:
+    """``t`` with noise planes drawn per sample from its own seed: the same sample gets the same noise whatever
+    batch it is in, which keeps regeneration reproducible."""
+    if channels == 0:
+        return t
+    _, h, w = t.road.shape
+    planes = [torch.randn((channels, h, w), generator=torch.Generator().manual_seed(s)) for s in seeds]
+    noise = torch.stack(planes).to(device=t.road.device, dtype=t.road.dtype)
+    return TextureInputs(t.road, t.intensity, t.m_real, t.m_fake, noise)
 
 
 class TextureGenerator(nn.Module):
-    """Inpaints intensity: reads [road, intensity, m_real, m_fake] (road and intensity in [-1, 1])."""
+    """Inpaints intensity: reads [road, intensity, m_real, m_fake] (road and intensity in [-1, 1]) and, when
+    configured, ``noise_channels`` planes of noise."""
 
     def __init__(self, cfg: TextureConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.net = UNet(4, 1, cfg.gen_width, cfg.gen_depth, cfg.max_width, cfg.leaky_slope, norm=True)
+        c_in = 4 + cfg.noise_channels
+        self.net = UNet(c_in, 1, cfg.gen_width, cfg.gen_depth, cfg.max_width, cfg.leaky_slope, norm=True)
 
     def forward(self, t: TextureInputs) -> Tensor:
         """Raw generated intensity in [0, 1] at every cell, ``(B, H, W)``."""
-        x = torch.stack([t.road * 2 - 1, t.intensity * 2 - 1, t.m_real, t.m_fake], dim=1)
+        planes = [t.road * 2 - 1, t.intensity * 2 - 1, t.m_real, t.m_fake]
+        x = torch.stack(planes, dim=1)
+        if self.cfg.noise_channels:
+            if t.noise is None or t.noise.shape[1] != self.cfg.noise_channels:
+                raise ValueError(f"this generator takes {self.cfg.noise_channels} noise planes (see sample_noise)")
+            x = torch.cat([x, t.noise], dim=1)
         return torch.sigmoid(self.net(x)).squeeze(1)
 
     @staticmethod

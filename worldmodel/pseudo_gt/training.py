@@ -32,6 +32,7 @@ from worldmodel.pseudo_gt.texture import (
     TextureInputs,
     discriminator_loss,
     generator_loss,
+    sample_noise,
 )
 
 log = logging.getLogger(__name__)
@@ -205,7 +206,7 @@ class Stage1Trainer:
             mask[i, r : r + hh, c : c + ww] = 1.0
         hidden = t.m_real * mask
         keep = 1.0 - hidden
-        return TextureInputs(t.road, t.intensity * keep, t.m_real * keep, t.m_fake + hidden), hidden
+        return TextureInputs(t.road, t.intensity * keep, t.m_real * keep, t.m_fake + hidden, t.noise), hidden
 
     def texture_step(self, batch: Stage1Batch) -> dict[str, float]:
         cfg = self.config.texture
@@ -217,6 +218,7 @@ class Stage1Trainer:
             prob = self.structure.predict(x_full)
         full = completed_structure(x_full, prob)
         inputs, hidden = self._holes(full) if cfg.hole_weight > 0 else (full, None)
+        inputs = sample_noise(inputs, cfg.noise_channels, self.rng)
 
         generated = self.generator(inputs)
         composed = TextureGenerator.compose(inputs, generated)

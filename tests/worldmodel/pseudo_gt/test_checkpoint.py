@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -141,3 +142,13 @@ def test_init_from_starts_a_fresh_run_from_another_checkpoints_weights(tmp_path:
     assert load_checkpoint(second.path).state["steps"] == {"structure": 1, "texture": 1}
     with pytest.raises(CheckpointError, match="no stage-1 checkpoint"):
         train_stage1(source, TINY, tmp_path / "c", init_from=tmp_path / "missing")
+
+
+def test_a_noisy_texture_generator_still_fills_reproducibly(tmp_path: Path, source: ToySource) -> None:
+    noisy = Stage1Config(TINY.structure, replace(TINY.texture, noise_channels=1), TINY.train)
+    result = train_stage1(source, noisy, tmp_path)
+    model = PseudoGroundTruth.load(result.path)
+    _, x_full, _ = toy_pairs(3, 16, seed=5)
+    first = model.fill(x_full)
+    assert np.array_equal(first, PseudoGroundTruth.load(result.path).fill(x_full))
+    assert np.allclose(model.fill(x_full[1]), first[1], atol=1e-5)  # each sample's noise comes from its own seed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from worldmodel.pseudo_gt.config import TextureConfig
@@ -12,6 +13,8 @@ from worldmodel.pseudo_gt.texture import (
     UNet,
     discriminator_loss,
     generator_loss,
+    sample_noise,
+    seeded_noise,
 )
 
 TINY = TextureConfig(grid_size=16, gen_width=8, gen_depth=2, disc_width=8, disc_depth=2, max_width=16)
@@ -87,3 +90,26 @@ def test_discriminator_loss_is_low_for_a_discriminator_that_knows_observed_from_
     composed = TextureGenerator.compose(t, torch.full((2, 16, 16), 0.5))
     assert discriminator_loss(Oracle(TINY), t, composed).item() < 1e-6
     assert discriminator_loss(CellDiscriminator(TINY), t, composed).item() > 0.1
+
+
+def test_a_noisy_generator_needs_noise_and_its_output_depends_on_it() -> None:
+    noisy = TextureConfig(
+        grid_size=16, gen_width=8, gen_depth=2, disc_width=8, disc_depth=2, max_width=16, noise_channels=2
+    )
+    torch.manual_seed(0)
+    gen = TextureGenerator(noisy).eval()
+    t = _inputs()
+    with pytest.raises(ValueError, match="noise"):
+        gen(t)
+    a = gen(sample_noise(t, 2, torch.Generator().manual_seed(1))).detach()
+    b = gen(sample_noise(t, 2, torch.Generator().manual_seed(2))).detach()
+    assert not torch.allclose(a, b)
+    assert sample_noise(t, 0) is t  # the paper's generator takes none
+
+
+def test_seeded_noise_is_per_sample_whatever_the_batch() -> None:
+    t = _inputs()
+    both = seeded_noise(t, 1, [7, 8]).noise
+    alone = seeded_noise(TextureInputs(t.road[1:], t.intensity[1:], t.m_real[1:], t.m_fake[1:]), 1, [8]).noise
+    assert both is not None and alone is not None
+    assert torch.equal(both[1], alone[0]) and not torch.equal(both[0], both[1])
