@@ -40,6 +40,10 @@ class WorldModel:
     def __init__(self, network: HierarchicalVAE, version: str, device: torch.device, path: Path | None = None):
         # Frozen: serving never needs gradients (and autograd hooks, e.g. FLOP counters, then stay out of the way).
         self.network = network.to(device).eval().requires_grad_(False)
+        # NHWC weights let oneDNN pick faster convolution kernels on the CPU: measured +11 % samples/s for N = 32
+        # and +20 % for a batch-1 loop on bev64-cpu (2 cores). Values agree up to float rounding.
+        if device.type == "cpu":
+            self.network.to(memory_format=torch.channels_last)
         self.version = version
         self.device = device
         self.path = path
