@@ -7,7 +7,7 @@ samples of another. Printed:
   taken as not road (what a model trained on x_full learns), and a morphological closing of x_full's road;
 - intensity statistics (mean, std, fraction of marking-bright cells) of the inpainted road against observed road;
 - regeneration throughput through a real replay buffer (SQLite), against the model-only fill rate (anchor);
-- full mode only: the world model (``tiny`` preset) trained on x_star against the same model trained on x_full,
+- full mode only: the world model (``bev64-cpu``, 400 steps) trained on x_star against the same model trained on x_full,
   both scored against the true world.
 """
 
@@ -74,7 +74,7 @@ def _plan(quick: bool) -> BenchPlan:
         (("grid", 1), ("suburban", 2), ("rural", 3), ("grid", 4), ("suburban", 5)),
         (("grid", 11), ("suburban", 12)),
         stage1,
-        1000,
+        400,
     )
 
 
@@ -233,11 +233,15 @@ def world_model_report(
 
     truth = test.truth[:, Channel.ROAD] > 0.5
     unobserved = test.x_past[:, Channel.OBSERVED] <= 0.5
-    print(f"  world model (tiny, {steps} steps) vs the true world on cells unseen in x_past (4 samples each):")
+    print(f"  world model (bev64-cpu, {steps} steps) vs the true world on cells unseen in x_past (4 samples each):")
     for name, target in (("trained on x_full", train.x_full), ("trained on x_star", train_star)):
         out = folder / name.replace(" ", "-")
         torch.manual_seed(0)
-        config = TrainConfig(preset="tiny", steps=steps, batch_size=4, device="cpu", checkpoint_every=0)
+        # bev64-cpu, not tiny: measured, tiny never crossed 0.5 on unseen cells after 1000 steps in either arm
+        # (IoU 0.000 for both), which compares nothing.
+        config = TrainConfig(
+            preset="bev64-cpu", steps=steps, batch_size=8, lr=2e-3, warmup_steps=20, device="cpu", checkpoint_every=0
+        )
         result = train_world_model(Targets(target), config, out)
         if result.checkpoint is None:
             raise RuntimeError(f"world-model training ({name}) wrote no checkpoint")

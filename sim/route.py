@@ -158,9 +158,9 @@ def random_walk(
         edge, forward = options[int(rng.integers(len(options)))]
         following = _lane_path(network, edge, forward)
         arriving = parts[-1]
-        turn = abs(_signed_angle(_direction(arriving[-2], arriving[-1]), _direction(following[0], following[1])))
+        bend = abs(_signed_angle(_direction(arriving[-2], arriving[-1]), _direction(following[0], following[1])))
         # A bend in the road (a degree-2 node) turns as wide as a junction does once it is sharp.
-        trim = junctions.get(node, network.edges[edge].profile.half_w + 3.0 if turn > SHARP_BEND else 2.0)
+        trim = junctions.get(node, network.edges[edge].profile.half_w + 3.0 if bend > SHARP_BEND else 2.0)
         _join(parts, following, trim_end_m=trim, trim_start_m=trim)
     return np.concatenate(parts)
 

@@ -43,7 +43,7 @@ class WorldModel:
         # NHWC weights let oneDNN pick faster convolution kernels on the CPU: measured +11 % samples/s for N = 32
         # and +20 % for a batch-1 loop on bev64-cpu (2 cores). Values agree up to float rounding.
         if device.type == "cpu":
-            self.network.to(memory_format=torch.channels_last)
+            self.network.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # untyped overload
         self.version = version
         self.device = device
         self.path = path
