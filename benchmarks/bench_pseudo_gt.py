@@ -64,7 +64,9 @@ def _plan(quick: bool) -> BenchPlan:
         return BenchPlan(
             grid, 40.0, 40.0, 3.0, 25.0, (("grid", 1), ("suburban", 2), ("rural", 3)), (("grid", 11),), stage1, 0
         )
-    stage1 = Stage1Config(structure, texture, replace(fast, structure_steps=600, texture_steps=400))
+    # 1500 structure steps, not 600: measured on this plan's data, x_star / best closing went from 1.19x to 2.83x
+    # (seed 0) and from 0.41x to 0.87x (seed 1). The seed spread is that large at this budget.
+    stage1 = Stage1Config(structure, texture, replace(fast, structure_steps=1500, texture_steps=400))
     return BenchPlan(
         grid,
         40.0,

@@ -85,9 +85,9 @@ class _Turnaround:
 def _turnarounds(network: RoadNetwork) -> list[_Turnaround]:
     """Every bulb and roundabout of the network.
 
-    Their surroundings need furniture of their own: road-side objects stop short of junctions and bulbs, and an ego
-    circling an empty turnaround in open ground sees too little vertical structure for scan matching (measured:
-    KISS-ICP lost track in a bare suburban cul-de-sac).
+    Their surroundings need furniture of their own: road-side objects stop short of junctions and bulbs. Measured
+    in a suburban cul-de-sac: about 21 objects stood within 40 m of the ego at the bulb, against about 60 on the
+    street before it. (KISS-ICP lost track there mainly because the route itself had a cusp; see sim.route._join.)
     """
     out: list[_Turnaround] = []
     for node, radius in network.bulbs.items():

@@ -48,6 +48,10 @@ def stage1_version(config: Stage1Config, structure: dict[str, Tensor], texture: 
     """sha256 over the model config and every structure/generator tensor (name, dtype, shape, bytes)."""
     digest = hashlib.sha256()
     model_cfg = {"structure": config.to_json()["structure"], "texture": config.to_json()["texture"]}
+    # Fields added after checkpoints were already written hash only when they differ from their default, so
+    # those checkpoints keep their version (and still load).
+    if not model_cfg["texture"].get("noise_channels"):
+        model_cfg["texture"].pop("noise_channels", None)
     digest.update(json.dumps(model_cfg, sort_keys=True).encode())
     for prefix, tensors in (("structure", structure), ("texture", texture)):
         for name in sorted(tensors):

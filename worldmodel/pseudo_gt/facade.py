@@ -82,8 +82,9 @@ class PseudoGroundTruth:
             states = torch.as_tensor(np.ascontiguousarray(x_full[start : start + batch_size]), device=self.device)
             prob = self.structure.predict(states, mode=self.mode)
             inputs = completed_structure(states, prob)
-            seeds = [zlib.crc32(state.tobytes()) for state in x_full[start : start + batch_size]]
-            inputs = seeded_noise(inputs, self.config.texture.noise_channels, seeds)
+            if self.config.texture.noise_channels:
+                seeds = [zlib.crc32(state.tobytes()) for state in x_full[start : start + batch_size]]
+                inputs = seeded_noise(inputs, self.config.texture.noise_channels, seeds)
             roads.append(prob.cpu().numpy())
             textures.append(self.texture(inputs).cpu().numpy())
         return np.concatenate(roads).astype(np.float32), np.concatenate(textures).astype(np.float32)

@@ -152,3 +152,13 @@ def test_a_noisy_texture_generator_still_fills_reproducibly(tmp_path: Path, sour
     first = model.fill(x_full)
     assert np.array_equal(first, PseudoGroundTruth.load(result.path).fill(x_full))
     assert np.allclose(model.fill(x_full[1]), first[1], atol=1e-5)  # each sample's noise comes from its own seed
+
+
+def test_adding_the_noise_channels_field_kept_the_versions_of_noise_free_models() -> None:
+    # Pinned: what stage1_version gave for these weights before TextureConfig had noise_channels (commit
+    # 8db2a02). Had the new field entered the hash, every stage-1 checkpoint on disk would fail its version check.
+    config = Stage1Config(TINY.structure, TINY.texture)
+    weights = ({"w": torch.arange(4.0)}, {"v": torch.ones(2, 3)})
+    assert stage1_version(config, *weights) == "720ff216bd0ccc2b"
+    noisy = Stage1Config(TINY.structure, replace(TINY.texture, noise_channels=1))
+    assert stage1_version(noisy, *weights) != "720ff216bd0ccc2b"
