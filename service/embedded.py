@@ -137,7 +137,7 @@ def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
     return ids
 
 
-def _worker_process(settings_data: dict[str, Any]) -> None:
+def _worker_process(settings_data: dict[str, Any], parent_pid: int | None = None) -> None:
     """Entry point of the worker child (spawned: a fresh interpreter, no inherited locks or threads)."""
     from service.logging_setup import configure_logging
 
@@ -145,10 +145,34 @@ def _worker_process(settings_data: dict[str, Any]) -> None:
     configure_logging(settings.log_level)
     worker, runtime = build_worker(settings, name="embedded-worker")
     stop = stop_on_signals()
+    _stop_when_orphaned(stop, os.getppid() if parent_pid is None else parent_pid)
     try:
         worker.run(stop=stop)
     finally:
         runtime.close()
+
+
+def _stop_when_orphaned(stop: threading.Event, parent: int, poll_s: float = 1.0) -> threading.Thread:
+    """Set ``stop`` once the parent process ``parent`` is gone (this process re-parented), however it died: a
+    SIGKILLed ``pwm run`` must not leave a worker training on its own. ``parent`` comes from the parent itself:
+    read here, it would already be the new parent if the old one died while this child was still starting."""
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                log.warning("parent process %d is gone: stopping after the current step", parent)
+                stop.set()
+                return
+            if stop.wait(poll_s):
+                return
+
+    thread = threading.Thread(target=watch, name="parent-watch", daemon=True)
+    thread.start()
+    return thread
+
+
+def _exit_on_signal(signum: int, _frame: Any) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _bootstrap_in_background(settings: Settings) -> threading.Thread:
@@ -178,7 +202,7 @@ def run_embedded(settings: Settings, host: str | None = None, port: int | None =
     open_runtime(settings).close()  # migrates the database before any child touches it
 
     ctx = mp.get_context("spawn")
-    child = ctx.Process(target=_worker_process, args=(settings.model_dump(mode="json"),), name="pwm-worker")
+    child = ctx.Process(target=_worker_process, args=(settings.model_dump(mode="json"), os.getpid()), name="pwm-worker")
     child.start()
     log.info("worker process %d started", child.pid)
     _bootstrap_in_background(settings)
@@ -186,6 +210,11 @@ def run_embedded(settings: Settings, host: str | None = None, port: int | None =
     port = port if port is not None else settings.api.port
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="info"))
     log.info("serving on http://%s:%d (docs at /docs); Ctrl-C stops", host, port)
+    # Uvicorn shuts down gracefully on SIGTERM/SIGINT, then restores the handlers it found and re-raises the
+    # signal. With the default SIGTERM handler that killed this process on the spot, skipping the ``finally``
+    # below, and the worker child lived on (seen after `kill <pwm run>`). These handlers turn the re-raised
+    # signal into SystemExit, so the child is always stopped.
+    signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
         server.run()
     finally:
