@@ -7,8 +7,8 @@ samples of another. Printed:
   taken as not road (what a model trained on x_full learns), and a morphological closing of x_full's road;
 - intensity statistics (mean, std, fraction of marking-bright cells) of the inpainted road against observed road;
 - regeneration throughput through a real replay buffer (SQLite), against the model-only fill rate (anchor);
-- full mode only: the world model (``bev64-cpu``, 400 steps) trained on x_star against the same model trained on x_full,
-  both scored against the true world.
+- full mode only: the world model (``bev64-cpu``) trained on x_star against the same model trained on x_full, both
+  scored against the true world.
 """
 
 from __future__ import annotations

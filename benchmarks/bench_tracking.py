@@ -20,26 +20,18 @@ from pathlib import Path
 import numpy as np
 
 from sim.log import SimConfig, simulate_log
-from sim.tracking import track_log
+from sim.tracking import TrackingResult, track_log
 
 STYLES = ("grid", "suburban", "rural")
 ACCEPT_FRACTION = 0.015
 
 
-def _one(style: str, seed: int, duration_s: float) -> tuple[str, int, float, float, float, float]:
-    """(style, seed, path m, end error m, end error fraction, KISS-ICP scans/s) for one simulated drive."""
+def _one(style: str, seed: int, duration_s: float) -> TrackingResult:
+    """KISS-ICP over one simulated drive of ``style`` and ``seed``."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "drive.mcap"
         simulate_log(path, SimConfig(seed=seed, world=style, duration_s=duration_s, beams=32, hz=10.0))
-        result = track_log(path)
-    return (
-        style,
-        seed,
-        result.path_length_m,
-        result.end_error_m,
-        result.end_error_fraction,
-        result.frames / result.seconds,
-    )
+        return track_log(path)
 
 
 def main(quick: bool) -> None:
@@ -50,20 +42,20 @@ def main(quick: bool) -> None:
     with ProcessPoolExecutor(max_workers=2) as pool:
         results = list(pool.map(_one, *zip(*jobs, strict=True), [duration] * len(jobs)))
     wall = time.perf_counter() - started
-    for style, seed, path_m, err_m, frac, _ in results:
-        flag = "" if frac < ACCEPT_FRACTION else "   <-- lost track"
+    for (style, seed), r in zip(jobs, results, strict=True):
+        flag = "" if r.end_error_fraction < ACCEPT_FRACTION else "   <-- lost track"
         print(
-            f"tracking {style:>8} seed {seed}: path {path_m:6.1f} m, "
-            f"end error {err_m:6.2f} m = {100 * frac:6.2f} %{flag}"
+            f"tracking {style:>8} seed {seed}: path {r.path_length_m:6.1f} m, "
+            f"end error {r.end_error_m:6.2f} m = {100 * r.end_error_fraction:6.2f} %{flag}"
         )
     for style in STYLES:
-        fracs = np.array([r[4] for r in results if r[0] == style])
+        fracs = np.array([r.end_error_fraction for (s, _), r in zip(jobs, results, strict=True) if s == style])
         ok = int((fracs < ACCEPT_FRACTION).sum())
         print(
             f"tracking {style:>8}: median {100 * np.median(fracs):.2f} %, worst {100 * fracs.max():.2f} %, "
             f"{ok}/{len(fracs)} drives under {100 * ACCEPT_FRACTION:.1f} %"
         )
-    anchor = results[0][5]
+    anchor = results[0].frames / results[0].seconds
     print(
         f"anchor kiss-icp {anchor:.1f} scans/s on the first drive; survey of {len(jobs)} drives of {duration:.0f} s "
         f"took {wall:.0f} s = {wall * anchor / (len(jobs) * duration * 10):.2f}x the KISS-ICP time of its scans "

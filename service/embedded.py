@@ -137,7 +137,7 @@ def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
     return ids
 
 
-def _worker_process(settings_data: dict[str, Any], parent_pid: int | None = None) -> None:
+def _worker_process(settings_data: dict[str, Any], parent_pid: int) -> None:
     """Entry point of the worker child (spawned: a fresh interpreter, no inherited locks or threads)."""
     from service.logging_setup import configure_logging
 
@@ -145,7 +145,7 @@ def _worker_process(settings_data: dict[str, Any], parent_pid: int | None = None
     configure_logging(settings.log_level)
     worker, runtime = build_worker(settings, name="embedded-worker")
     stop = stop_on_signals()
-    _stop_when_orphaned(stop, os.getppid() if parent_pid is None else parent_pid)
+    _stop_when_orphaned(stop, parent_pid)
     try:
         worker.run(stop=stop)
     finally:

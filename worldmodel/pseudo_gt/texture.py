@@ -6,7 +6,7 @@ cell (as in U-Net GAN), trained to tell observed road from generated road. Only 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor, nn
@@ -77,7 +77,7 @@ def sample_noise(t: TextureInputs, channels: int, generator: torch.Generator | N
     b, h, w = t.road.shape
     # Drawn on the CPU (the trainer's generator lives there), then moved.
     noise = torch.randn((b, channels, h, w), generator=generator).to(device=t.road.device, dtype=t.road.dtype)
-    return TextureInputs(t.road, t.intensity, t.m_real, t.m_fake, noise)
+    return replace(t, noise=noise)
 
 
 def seeded_noise(t: TextureInputs, channels: int, seeds: list[int]) -> TextureInputs:
@@ -87,8 +87,7 @@ def seeded_noise(t: TextureInputs, channels: int, seeds: list[int]) -> TextureIn
         return t
     _, h, w = t.road.shape
     planes = [torch.randn((channels, h, w), generator=torch.Generator().manual_seed(s)) for s in seeds]
-    noise = torch.stack(planes).to(device=t.road.device, dtype=t.road.dtype)
-    return TextureInputs(t.road, t.intensity, t.m_real, t.m_fake, noise)
+    return replace(t, noise=torch.stack(planes).to(device=t.road.device, dtype=t.road.dtype))
 
 
 class TextureGenerator(nn.Module):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -206,7 +206,7 @@ class Stage1Trainer:
             mask[i, r : r + hh, c : c + ww] = 1.0
         hidden = t.m_real * mask
         keep = 1.0 - hidden
-        return TextureInputs(t.road, t.intensity * keep, t.m_real * keep, t.m_fake + hidden, t.noise), hidden
+        return replace(t, intensity=t.intensity * keep, m_real=t.m_real * keep, m_fake=t.m_fake + hidden), hidden
 
     def texture_step(self, batch: Stage1Batch) -> dict[str, float]:
         cfg = self.config.texture

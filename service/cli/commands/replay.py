@@ -3,14 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from typing import TYPE_CHECKING
 
 from service.cli.output import Subparsers, emit
-from service.runtime import open_buffer
+from service.runtime import open_buffer  # keeps replay.buffer itself lazy
 from service.settings import Settings
-
-if TYPE_CHECKING:
-    pass
 
 
 def register(sub: Subparsers) -> None:
