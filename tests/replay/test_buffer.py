@@ -51,6 +51,16 @@ def test_register_log_is_idempotent_by_sha256(buffer: ReplayBuffer) -> None:
         buffer.register_log("not-a-hash", "x", 1)
 
 
+def test_a_designated_split_overrides_the_hash_and_a_bogus_one_is_refused(buffer: ReplayBuffer) -> None:
+    sha = fake_sha("a")
+    assert assign_split(sha, buffer.val_fraction, buffer.seed) == "train"
+    assert buffer.register_log(sha, "a.mcap", 1, split="val").split == "val"
+    assert buffer.register_log(sha, "a.mcap", 1, split="train").split == "val"  # fixed at first registration
+    with pytest.raises(InvalidFieldError, match="split must be 'train' or 'val', got 'test'"):
+        buffer.register_log(fake_sha("b"), "b.mcap", 1, split="test")
+    assert [log.original_name for log in buffer.logs()] == ["a.mcap"]  # the refused log was not registered
+
+
 def test_split_is_deterministic_and_val_logs_never_train(db_url: str, data_dir: Path) -> None:
     shas = [fake_sha(f"log{i}") for i in range(40)]
     expected = [assign_split(s, 0.3, seed=7) for s in shas]

@@ -113,3 +113,8 @@ def test_seeded_noise_is_per_sample_whatever_the_batch() -> None:
     alone = seeded_noise(TextureInputs(t.road[1:], t.intensity[1:], t.m_real[1:], t.m_fake[1:]), 1, [8]).noise
     assert both is not None and alone is not None
     assert torch.equal(both[1], alone[0]) and not torch.equal(both[0], both[1])
+
+
+def test_a_negative_noise_plane_count_is_refused() -> None:
+    with pytest.raises(ValueError, match="noise_channels must be >= 0"):
+        TextureConfig(grid_size=16, noise_channels=-1)
