@@ -182,6 +182,9 @@ def train_stage1(
             structure_lr=pg.structure_lr,
             texture_lr=pg.texture_lr,
         )
+        # The prior modes are scored on the validation split when it has pairs (logs training never saw).
+        holdout = BufferPairSource(source_buffer, split="val", seed=settings.worldmodel.seed + 1)
+        has_holdout = bool(source_buffer.ids(split="val"))
         result = train_stage1_models(
             source,
             config,
@@ -190,6 +193,7 @@ def train_stage1(
             init_from=init_path,
             device=settings.worldmodel.device,
             on_progress=report,
+            holdout=holdout if has_holdout else None,
         )
     losses = {
         "structure": result.structure_loss,
@@ -202,6 +206,7 @@ def train_stage1(
         "structure_steps": result.structure_steps,
         "texture_steps": result.texture_steps,
         "seconds": round(result.seconds, 3),
+        "mode": result.mode,
     }
     with open_registry(settings) as registry:
         preset = f"stage1-{grid_size}"

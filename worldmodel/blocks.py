@@ -53,14 +53,36 @@ class Block(nn.Module):
         self.c4 = conv(mid_ch, out_ch, 1, zero=zero_last, scale=out_scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.c1(F.gelu(x))
-        h = self.c2(F.gelu(h))
-        h = self.c3(F.gelu(h))
-        h = self.c4(F.gelu(h))
+        h = self.after_first(self.c1(F.gelu(x)))
         out = x + h if self.residual else h
         if self.down_rate is not None:
             out = F.avg_pool2d(out, kernel_size=self.down_rate, stride=self.down_rate)
         return out
+
+    def after_first(self, h: torch.Tensor, first_output: int = 0) -> torch.Tensor:
+        """The block from the first convolution's output on (no residual, no pooling).
+
+        ``first_output`` > 0 computes only the last convolution's output channels from that index on: sampling
+        needs the prior block's state update, not its mean and scale.
+        """
+        h = self.c2(F.gelu(h))
+        h = self.c3(F.gelu(h))
+        if first_output == 0:
+            return self.c4(F.gelu(h))
+        bias = self.c4.bias[first_output:] if self.c4.bias is not None else None
+        return F.conv2d(F.gelu(h), self.c4.weight[first_output:], bias)
+
+    def first_split(self, gelu_x: torch.Tensor, split: int) -> torch.Tensor:
+        """The first convolution over input channels ``[:split]`` only, given their GELU, without the bias.
+
+        With :meth:`first_rest` this splits ``c1(gelu(cat([x, a])))`` into a part per sample and a part per
+        conditioning state, which sampling computes once and broadcasts (the convolution is linear).
+        """
+        return F.conv2d(gelu_x, self.c1.weight[:, :split])
+
+    def first_rest(self, a: torch.Tensor, split: int) -> torch.Tensor:
+        """The first convolution over input channels ``[split:]`` (from their pre-GELU values), plus the bias."""
+        return F.conv2d(F.gelu(a), self.c1.weight[:, split:], self.c1.bias)
 
 
 def match_width(x: torch.Tensor, width: int) -> torch.Tensor:

@@ -90,14 +90,28 @@ class DecoderBlock(nn.Module):
         self,
         states: dict[int, torch.Tensor],
         acts_partial: torch.Tensor,
+        index: torch.Tensor,
         eps: torch.Tensor,
         temperature: torch.Tensor,
     ) -> None:
-        """Advance ``states`` with z ~ q_ψ(z | z_>k, x_past), its spread scaled by ``temperature`` (B, 1, 1, 1)."""
-        batch = acts_partial.shape[0]
-        x = self._inputs(states, batch, acts_partial)
-        m_mu, m_logsigma = self.partial(torch.cat([x, acts_partial], dim=1)).chunk(2, dim=1)
-        _, _, x_prior = self._prior(x)
+        """Advance ``states`` with z ~ q_ψ(z | z_>k, x_past), its spread scaled by ``temperature`` (B, 1, 1, 1).
+
+        ``acts_partial`` holds one row per conditioning state and ``index`` says which row each sample reads.
+        Equal to the training path's blocks, regrouped so that no work is repeated per sample: the q_ψ head's
+        first 1×1 convolution is linear, so its half over the encoder activations is computed once per state
+        and broadcast; GELU(x) is shared by the q_ψ and prior heads; the prior's mean and scale, unused here,
+        are not computed. Measured on bev64-cpu (2 cores): see benchmarks/bench_worldmodel.py.
+        """
+        batch = eps.shape[0]
+        x = self._inputs(states, batch, eps)
+        gelu_x = F.gelu(x)
+        per_state = self.partial.first_rest(acts_partial, self.width)
+        if per_state.shape[0] == 1:
+            per_sample = self.partial.first_split(gelu_x, self.width) + per_state  # broadcast, no copy
+        else:
+            per_sample = self.partial.first_split(gelu_x, self.width) + per_state.index_select(0, index)
+        m_mu, m_logsigma = self.partial.after_first(per_sample).chunk(2, dim=1)
+        x_prior = self.prior.after_first(self.prior.c1(gelu_x), first_output=2 * self.zdim)
         z = draw(m_mu, m_logsigma, eps, temperature)
         states[self.resolution] = self.resnet(x + x_prior + self.z_proj(z))
 
@@ -149,8 +163,7 @@ class Decoder(nn.Module):
         temperature: torch.Tensor,
     ) -> torch.Tensor:
         """Decode one sample per entry of ``index`` (which row of ``acts_partial`` it is conditioned on)."""
-        acts = {res: a.index_select(0, index) for res, a in acts_partial.items()}
         states = self._start()
         for block, e in zip(self._typed_blocks, eps, strict=True):
-            block.forward_sample(states, acts[block.resolution], e, temperature)
+            block.forward_sample(states, acts_partial[block.resolution], index, e, temperature)
         return states[self.grid_size]

@@ -123,3 +123,39 @@ def test_residual_outputs_are_scaled_by_sqrt_one_over_depth() -> None:
     torch.manual_seed(0)
     w_shallow = HierarchicalVAE(shallow).decoder.blocks[1].resnet.c4.weight.std().item()
     assert w_deep / w_shallow == pytest.approx((2 / 16) ** 0.5, rel=0.15)
+
+
+def _plain_decode(net: HierarchicalVAE, acts: dict[int, torch.Tensor], index: torch.Tensor, eps, temp):  # type: ignore[no-untyped-def]
+    """The decoder as the training path's blocks compute it: gathered activations, whole q_ψ and prior heads."""
+    states = net.decoder._start()
+    for block, e in zip(net.decoder._typed_blocks, eps, strict=True):
+        x = block._inputs(states, e.shape[0], e)
+        a = acts[block.resolution].index_select(0, index)
+        m_mu, m_logsigma = block.partial(torch.cat([x, a], dim=1)).chunk(2, dim=1)
+        _, _, x_prior = block._prior(x)
+        z = m_mu + torch.exp(m_logsigma) * e * temp
+        states[block.resolution] = block.resnet(x + x_prior + block.z_proj(z))
+    return states[net.config.grid_size]
+
+
+@pytest.mark.parametrize("owners", [[0, 0, 0], [1, 0, 1, 1, 0]])
+def test_factored_sampling_path_equals_the_plain_blocks(owners: list[int]) -> None:
+    # Sampling regroups the q_ψ and prior heads (per-state half of the first conv broadcast, prior mean/scale
+    # skipped). Every weight is randomised, the zero-initialised ones included, so no term hides behind a zero.
+    torch.manual_seed(3)
+    net = HierarchicalVAE(PRESETS["tiny"]).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(0.0, 0.3)
+    g = net.config.grid_size
+    states = 1 + max(owners)
+    x = torch.rand(states, 3, g, g) * 2 - 1
+    index = torch.tensor(owners)
+    eps = [torch.randn(len(owners), *s) for s in net.latent_shapes()]
+    temp = torch.linspace(0.5, 1.5, len(owners)).view(-1, 1, 1, 1)
+    with torch.inference_mode():
+        acts = net.encode_partial(x)
+        fast = net.decoder.forward_sample(acts, index, eps, temp)
+        plain = _plain_decode(net, acts, index, eps, temp)
+    assert float(plain.abs().max()) > 1.0  # the comparison is not between two near-zero tensors
+    torch.testing.assert_close(fast, plain, rtol=1e-4, atol=1e-4)

@@ -30,6 +30,8 @@ from worldmodel.pseudo_gt.config import Stage1Config
 VERSION_CHARS = 16
 LATEST = "LATEST"
 WEIGHT_FILES = ("structure", "texture", "discriminator")
+# Config fields added after checkpoints were written: (section, field), each hashed only when it is not 0.
+LATE_FIELDS = (("texture", "noise_channels"), ("structure", "mode_recon_weight"))
 
 
 @dataclass
@@ -50,8 +52,9 @@ def stage1_version(config: Stage1Config, structure: dict[str, Tensor], texture: 
     model_cfg = {"structure": config.to_json()["structure"], "texture": config.to_json()["texture"]}
     # Fields added after checkpoints were already written hash only when they differ from their default, so
     # those checkpoints keep their version (and still load).
-    if not model_cfg["texture"].get("noise_channels"):
-        model_cfg["texture"].pop("noise_channels", None)
+    for part, name in LATE_FIELDS:
+        if not model_cfg[part].get(name):
+            model_cfg[part].pop(name, None)
     digest.update(json.dumps(model_cfg, sort_keys=True).encode())
     for prefix, tensors in (("structure", structure), ("texture", texture)):
         for name in sorted(tensors):

@@ -9,13 +9,14 @@ A learned prior with ``n_modes`` one-hot modes is trained by winner-takes-all KL
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from perception.grid import Channel
 from worldmodel.pseudo_gt.config import StructureConfig
-from worldmodel.pseudo_gt.targets import model_input, structure_loss
+from worldmodel.pseudo_gt.targets import model_input, per_cell_loss, road_target, structure_loss
 
 
 def conv_block(c_in: int, c_out: int, stride: int, slope: float) -> nn.Sequential:
@@ -122,9 +123,18 @@ class StructureModel(nn.Module):
             nn.Linear(cfg.prior_hidden, 2 * cfg.z_dim),
         )
         self.decoder = StructureDecoder(cfg)
-        # How often each prior mode won during training: inference uses the most used mode, since with
-        # winner-takes-all a fixed mode 0 may be one that never won and so never learned.
+        # How often each prior mode won during training: with winner-takes-all a fixed mode 0 may be one that
+        # never won and so never learned. Inference uses the most used mode unless the modes were scored.
         self.register_buffer("mode_wins", torch.zeros(cfg.n_modes, dtype=torch.int64))
+        # Held-out loss of each mode (see mode_losses); +inf until scored. Measured on the pseudo-GT benchmark's
+        # data, the modes' IoU against the true world spread from 0.28 to 0.48 in one model, and the most used
+        # mode was not the best; this score ranked the best one first on two seeds.
+        self.register_buffer("mode_scores", torch.full((cfg.n_modes,), float("inf")))
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        # Checkpoints written before modes were scored lack the buffer: they keep the most-used-mode rule.
+        state_dict.setdefault(prefix + "mode_scores", torch.full((self.cfg.n_modes,), float("inf")))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def encode_past(self, states: Tensor) -> tuple[Tensor, list[Tensor]]:
         code, feats = self.encoder(model_input(states))
@@ -162,14 +172,50 @@ class StructureModel(nn.Module):
         mu_p, logvar_p = self.prior_modes(h_past)
         kl, winners = winner_takes_all_kl(mu_q, logvar_q, mu_p, logvar_p)
         kl_mean = kl.mean()
+        total = reconstruction + self.cfg.kl_weight * kl_mean
+        if self.cfg.mode_recon_weight > 0:
+            chosen = mu_p[torch.arange(mu_p.shape[0], device=mu_p.device), winners]
+            from_mode = structure_loss(self.decoder(h_past, chosen, feats), x_full[:, Channel.ROAD], self.cfg.loss)
+            total = total + self.cfg.mode_recon_weight * from_mode
         if self.training:
             wins: Tensor = self.mode_wins  # type: ignore[assignment]
             wins += torch.bincount(winners, minlength=self.cfg.n_modes)
-        return StructureLosses(reconstruction + self.cfg.kl_weight * kl_mean, reconstruction, kl_mean, winners)
+        return StructureLosses(total, reconstruction, kl_mean, winners)
 
     def default_mode(self) -> int:
+        """The mode inference decodes: the best scored one, else the most used one, else 0."""
+        scores: Tensor = self.mode_scores  # type: ignore[assignment]
+        if bool(torch.isfinite(scores).any()):
+            return int(scores.argmin())
         wins: Tensor = self.mode_wins  # type: ignore[assignment]
         return int(wins.argmax()) if int(wins.sum()) > 0 else 0
+
+    @torch.no_grad()
+    def mode_losses(self, x_past: Tensor, x_full: Tensor) -> tuple[Tensor, Tensor]:
+        """Summed loss of every prior mode, ``(K,)``, and the number of cells it is summed over.
+
+        The task at inference is to predict road where the input saw nothing. Its stand-in on data without a
+        ground truth: predict ``x_full``'s confident road on the cells ``x_full`` observed and ``x_past`` did
+        not, from ``x_past`` alone, decoding each mode's prior mean.
+        """
+        h_past, feats = self.encode_past(x_past)
+        mu_p, _ = self.prior_modes(h_past)
+        target, confident = road_target(x_full[:, Channel.ROAD])
+        hidden = (x_full[:, Channel.OBSERVED] > 0.5) & (x_past[:, Channel.OBSERVED] <= 0.5)
+        mask = confident * hidden.to(confident.dtype)
+        sums = []
+        for k in range(self.cfg.n_modes):
+            pred = self.decoder(h_past, mu_p[:, k], feats)
+            sums.append((per_cell_loss(pred, target, self.cfg.loss) * mask).sum())
+        return torch.stack(sums), mask.sum()
+
+    def set_mode_scores(self, scores: Tensor) -> None:
+        """Record held-out per-mode losses (lower is better); non-finite entries never get chosen."""
+        if scores.shape != (self.cfg.n_modes,):
+            raise ValueError(f"need {self.cfg.n_modes} mode scores, got shape {tuple(scores.shape)}")
+        cleaned = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, float("inf")))
+        buffer: Tensor = self.mode_scores  # type: ignore[assignment]
+        buffer.copy_(cleaned.to(buffer.dtype))
 
     @torch.no_grad()
     def predict(self, states: Tensor, mode: int | None = None) -> Tensor:

@@ -35,16 +35,19 @@ def masked_mean(loss: Tensor, mask: Tensor) -> Tensor:
     return (loss * mask).sum() / (mask.sum() + 1.0)
 
 
+def per_cell_loss(pred: Tensor, target: Tensor, kind: str = "bce") -> Tensor:
+    """Unreduced loss of road probability ``pred`` against a 0/1 ``target``: BCE or squared error."""
+    if kind == "bce":
+        return torch.nn.functional.binary_cross_entropy(pred.clamp(1e-6, 1 - 1e-6), target, reduction="none")
+    if kind == "l2":
+        return (pred - target) ** 2
+    raise ValueError(f"unknown structure loss {kind!r}")
+
+
 def structure_loss(pred: Tensor, road: Tensor, kind: str = "bce") -> Tensor:
     """Masked, thresholded loss of predicted road probability ``pred`` against observed ``road`` (same shape)."""
     target, mask = road_target(road)
-    if kind == "bce":
-        per_cell = torch.nn.functional.binary_cross_entropy(pred.clamp(1e-6, 1 - 1e-6), target, reduction="none")
-    elif kind == "l2":
-        per_cell = (pred - target) ** 2
-    else:
-        raise ValueError(f"unknown structure loss {kind!r}")
-    return masked_mean(per_cell, mask)
+    return masked_mean(per_cell_loss(pred, target, kind), mask)
 
 
 def model_input(states: Tensor) -> Tensor:

@@ -38,6 +38,7 @@ from worldmodel.pseudo_gt.texture import (
 log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[str, int, int, dict[str, float]], None]  # (phase, step, total, losses)
+MODE_SCORE_STATES = 256  # pairs the prior modes are scored on after structure training
 
 
 @dataclass
@@ -67,6 +68,8 @@ class Stage1Result:
     structure_loss: float | None  # mean reconstruction loss over the last 10 % of the run's steps
     texture_mse: float | None
     seconds: float
+    mode: int = 0  # the prior mode inference decodes
+    mode_scores: list[float] = field(default_factory=list)  # held-out loss per mode, when scored
     losses: dict[str, list[float]] = field(default_factory=dict)
 
 
@@ -194,6 +197,31 @@ class Stage1Trainer:
             "kl": losses.kl.item(),
         }
 
+    def score_modes(self, source: Stage1Source, states: int = MODE_SCORE_STATES) -> list[float]:
+        """Score every prior mode on about ``states`` pairs from ``source`` (see ``StructureModel.mode_losses``)
+        and record the scores, so inference and the texture model use the best mode. Returns the mean losses
+        (empty when no pair had such cells; the most used mode then stays the choice)."""
+        self.structure.eval()
+        sums = torch.zeros(self.config.structure.n_modes, device=self.device)
+        cells = torch.zeros((), device=self.device)
+        batch = self.config.train.structure_batch
+        for _ in range(max(1, -(-states // batch))):
+            pairs = source.next_batch(batch)
+            x_past = torch.as_tensor(np.ascontiguousarray(pairs.x_past, dtype=np.float32), device=self.device)
+            x_full = torch.as_tensor(np.ascontiguousarray(pairs.x_full, dtype=np.float32), device=self.device)
+            check_states(x_past, self.config.structure.grid_size, "x_past")
+            check_states(x_full, self.config.structure.grid_size, "x_full")
+            s, n = self.structure.mode_losses(x_past, x_full)
+            sums += s
+            cells += n
+        if float(cells) == 0:
+            log.warning("mode scoring found no cell the future saw and the past did not; keeping the most used mode")
+            return []
+        means = sums / cells
+        self.structure.set_mode_scores(means)
+        log.info("prior mode %d chosen; held-out losses %s", self.structure.default_mode(), means.tolist())
+        return [float(v) for v in means]
+
     def _holes(self, t: TextureInputs) -> tuple[TextureInputs, Tensor]:
         """Hide random rectangles of observed road from the generator (context-encoder training)."""
         b, h, w = t.road.shape
@@ -258,12 +286,15 @@ def train_stage1(
     texture_steps: int | None = None,
     device: str = "cpu",
     on_progress: ProgressFn | None = None,
+    holdout: Stage1Source | None = None,
 ) -> Stage1Result:
     """Train structure then texture and write a checkpoint under ``out_root/<version>`` (marked LATEST).
 
     With ``resume`` the newest checkpoint under ``out_root`` (if any) is continued, optimiser state included.
     Otherwise ``init_from`` (a checkpoint folder) seeds the weights of a fresh run. Either way the new version
     records the checkpoint it started from as its parent. Step counts default to the config's.
+    After the structure steps the prior modes are scored on ``holdout`` pairs (``source`` when None) and the
+    best becomes the inference mode, before the texture model trains on its predictions.
     """
     start = time.perf_counter()
     trainer = Stage1Trainer(config, device=device)
@@ -286,6 +317,7 @@ def train_stage1(
             history["structure"].append(losses["reconstruction"])
         if on_progress is not None:
             on_progress("structure", step + 1, n_structure, losses)
+    mode_scores = trainer.score_modes(holdout or source) if n_structure > 0 else []
     for step in range(n_texture):
         losses = trainer.texture_step(source.next_batch(config.train.texture_batch))
         if "mse" in losses:
@@ -296,10 +328,13 @@ def train_stage1(
             on_progress("texture", step + 1, n_texture, losses)
 
     seconds = time.perf_counter() - start
-    summary = {
-        "structure_loss": _tail_mean(history["structure"]),
-        "texture_mse": _tail_mean(history["texture_mse"]),
+    structure_loss, texture_mse = _tail_mean(history["structure"]), _tail_mean(history["texture_mse"])
+    summary: dict[str, Any] = {
+        "structure_loss": structure_loss,
+        "texture_mse": texture_mse,
         "seconds": seconds,
+        "mode": trainer.structure.default_mode(),
+        "mode_scores": mode_scores,
     }
     version, path = save_checkpoint(out_root, trainer.checkpoint(summary))
     log.info("stage 1 trained in %.1f s: version %s", seconds, version)
@@ -310,8 +345,10 @@ def train_stage1(
         structure_steps=n_structure,
         texture_steps=n_texture,
         skipped_steps=trainer.skipped,
-        structure_loss=summary["structure_loss"],
-        texture_mse=summary["texture_mse"],
+        structure_loss=structure_loss,
+        texture_mse=texture_mse,
         seconds=seconds,
         losses=history,
+        mode=int(summary["mode"]),
+        mode_scores=mode_scores,
     )

@@ -162,3 +162,22 @@ def test_adding_the_noise_channels_field_kept_the_versions_of_noise_free_models(
     assert stage1_version(config, *weights) == "720ff216bd0ccc2b"
     noisy = Stage1Config(TINY.structure, replace(TINY.texture, noise_channels=1))
     assert stage1_version(noisy, *weights) != "720ff216bd0ccc2b"
+
+
+def test_training_scores_the_prior_modes_on_the_holdout_and_serves_the_best(tmp_path: Path, source: ToySource) -> None:
+    x_past, x_full, _ = toy_pairs(6, 16, seed=9)
+    holdout = ToySource(x_past, x_full, seed=1)
+    result = train_stage1(source, TINY, tmp_path, holdout=holdout)
+    assert len(result.mode_scores) == TINY.structure.n_modes
+    assert all(np.isfinite(result.mode_scores))
+    assert result.mode == int(np.argmin(result.mode_scores))
+    state = json.loads((result.path / "state.json").read_text())
+    assert state["mode"] == result.mode and state["mode_scores"] == pytest.approx(result.mode_scores)
+    assert PseudoGroundTruth.load(result.path).mode == result.mode
+    # The scores are weights of the checkpoint: they enter its version and survive the round trip.
+    assert torch.equal(
+        load_checkpoint(result.path).structure["mode_scores"], torch.tensor(result.mode_scores, dtype=torch.float32)
+    )
+    # A texture-only continuation keeps the scores it resumed with.
+    again = train_stage1(source, TINY, tmp_path, resume=True, structure_steps=0, texture_steps=1)
+    assert again.mode_scores == [] and PseudoGroundTruth.load(again.path).mode == result.mode

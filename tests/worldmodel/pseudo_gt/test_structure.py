@@ -115,3 +115,38 @@ def test_a_fixed_batch_is_learned(skips: bool) -> None:
         opt.step()
         first = first if first is not None else losses.reconstruction.item()
     assert first is not None and losses.reconstruction.item() < 0.5 * first
+
+
+def test_mode_losses_score_each_mode_on_the_cells_only_the_future_saw() -> None:
+    torch.manual_seed(0)
+    model = StructureModel(TINY).eval()
+    x_past, x_full, _ = toy_pairs(4, 16, seed=3)
+    past, full = torch.from_numpy(x_past), torch.from_numpy(x_full)
+    sums, cells = model.mode_losses(past, full)
+    road, seen_full, seen_past = x_full[:, 0], x_full[:, 2] > 0.5, x_past[:, 2] > 0.5
+    where = seen_full & ~seen_past & ((road > 0.75) | (road < 0.25))
+    assert int(cells) == int(where.sum()) > 0
+    for k in range(TINY.n_modes):
+        p = model.predict(past, mode=k).numpy().clip(1e-6, 1 - 1e-6)[where]
+        t = road[where] > 0.75
+        expected = -(t * np.log(p) + (~t) * np.log(1 - p)).sum()
+        assert float(sums[k]) == pytest.approx(float(expected), rel=1e-4)
+
+
+def test_scored_modes_override_the_most_used_mode_and_ignore_non_finite_scores() -> None:
+    model = StructureModel(TINY)
+    model.get_buffer("mode_wins")[1] = 9
+    assert model.default_mode() == 1
+    model.set_mode_scores(torch.tensor([0.5, 0.4, float("nan"), 0.2, float("inf")]))
+    assert model.default_mode() == 3
+    with pytest.raises(ValueError, match="mode scores"):
+        model.set_mode_scores(torch.zeros(3))
+
+
+def test_a_checkpoint_from_before_mode_scoring_loads_and_keeps_the_most_used_mode() -> None:
+    old = StructureModel(TINY).state_dict()
+    del old["mode_scores"]
+    old["mode_wins"] = torch.tensor([0, 0, 4, 1, 0])
+    model = StructureModel(TINY)
+    model.load_state_dict(old)  # strict: a missing buffer would raise
+    assert model.default_mode() == 2
