@@ -31,7 +31,7 @@ VERSION_CHARS = 16
 LATEST = "LATEST"
 WEIGHT_FILES = ("structure", "texture", "discriminator")
 # Config fields added after checkpoints were written: (section, field), each hashed only when it is not 0.
-LATE_FIELDS = (("texture", "noise_channels"), ("structure", "mode_recon_weight"))
+LATE_FIELDS = (("texture", "noise_channels"),)
 
 
 @dataclass

@@ -35,10 +35,6 @@ class StructureConfig:
     # [h_past, z] alone; on, the decoder keeps the observed layout sharper at the cost of the code's role.
     skips: bool = False
     leaky_slope: float = 0.2
-    # Weight of a second reconstruction, decoded from the winning prior mode's mean instead of the oracle's z
-    # (multiple-choice learning). Inference decodes from a prior mode, which the paper's loss never trains the
-    # decoder on; 0 is the paper's loss.
-    mode_recon_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.grid_size < 4 or self.grid_size & (self.grid_size - 1):

@@ -173,10 +173,6 @@ class StructureModel(nn.Module):
         kl, winners = winner_takes_all_kl(mu_q, logvar_q, mu_p, logvar_p)
         kl_mean = kl.mean()
         total = reconstruction + self.cfg.kl_weight * kl_mean
-        if self.cfg.mode_recon_weight > 0:
-            chosen = mu_p[torch.arange(mu_p.shape[0], device=mu_p.device), winners]
-            from_mode = structure_loss(self.decoder(h_past, chosen, feats), x_full[:, Channel.ROAD], self.cfg.loss)
-            total = total + self.cfg.mode_recon_weight * from_mode
         if self.training:
             wins: Tensor = self.mode_wins  # type: ignore[assignment]
             wins += torch.bincount(winners, minlength=self.cfg.n_modes)
