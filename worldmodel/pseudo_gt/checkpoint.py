@@ -2,7 +2,9 @@
 
 Layout of ``<root>/<version>/``: ``config.json``, ``structure.safetensors``, ``texture.safetensors`` (the
 generator), ``discriminator.safetensors``, ``optimizer.safetensors`` + ``state.json`` (steps, parent, losses,
-optimizer hyper-parameters). ``<root>/LATEST`` names the newest version. No pickles anywhere.
+optimizer hyper-parameters), and ``generator-raw.safetensors`` when the generator is averaged (texture.safetensors
+then holds the average, which serves; the raw weights are training state).
+``<root>/LATEST`` names the newest version. No pickles anywhere.
 
 The version is a stable hash of the config and of the weights that decide x_star (structure and generator),
 so identical weights give the identical version, and any change of them gives a new one.
@@ -30,6 +32,7 @@ from worldmodel.pseudo_gt.config import Stage1Config
 VERSION_CHARS = 16
 LATEST = "LATEST"
 WEIGHT_FILES = ("structure", "texture", "discriminator")
+RAW_GENERATOR = "generator-raw.safetensors"
 # Config fields added after checkpoints were written: (section, field), each hashed only when it is not 0.
 LATE_FIELDS = (("texture", "noise_channels"),)
 
@@ -43,6 +46,7 @@ class Stage1Checkpoint:
     texture: dict[str, Tensor]
     discriminator: dict[str, Tensor] = field(default_factory=dict)
     optimizers: dict[str, dict[str, Any]] = field(default_factory=dict)  # torch optimizer state dicts
+    generator_raw: dict[str, Tensor] = field(default_factory=dict)  # the trained weights behind an EMA texture
     state: dict[str, Any] = field(default_factory=dict)  # steps, parent, losses...
 
 
@@ -141,6 +145,8 @@ def save_checkpoint(root: Path, ckpt: Stage1Checkpoint, mark_latest: bool = True
             _write_bytes(tmp / "texture.safetensors", save_tensors(_cpu(ckpt.texture)))
             _write_bytes(tmp / "discriminator.safetensors", save_tensors(_cpu(ckpt.discriminator)))
             _write_bytes(tmp / "optimizer.safetensors", save_tensors(opt_tensors))
+            if ckpt.generator_raw:
+                _write_bytes(tmp / RAW_GENERATOR, save_tensors(_cpu(ckpt.generator_raw)))
             _write_bytes(tmp / "state.json", json.dumps(state, indent=2, sort_keys=True, default=str).encode())
             _fsync_dir(tmp)
             os.replace(tmp, final)
@@ -204,6 +210,8 @@ def load_checkpoint(folder: Path, training_state: bool = False) -> Stage1Checkpo
     ckpt = Stage1Checkpoint(config, structure, texture, state=state)
     if training_state:
         ckpt.discriminator = _read_tensors(folder / "discriminator.safetensors")
+        if (folder / RAW_GENERATOR).exists():
+            ckpt.generator_raw = _read_tensors(folder / RAW_GENERATOR)
         ckpt.optimizers = _unflatten_optimizers(
             _read_tensors(folder / "optimizer.safetensors"), state.get("optimizers", {})
         )

@@ -101,13 +101,20 @@ class TrainConfig:
     texture_betas: tuple[float, float] = (0.5, 0.999)
     augment: bool = True  # random 90-degree rotations and flips, identical on every channel
     seed: int = 0
+    # Structure models trained from different seeds in a fresh run; the best on the holdout is kept.
+    structure_restarts: int = 1
+    # Exponential moving average of the generator's weights, which then serves (0: off, the paper's recipe).
+    # The adversarial game oscillates; the average sits nearer its centre.
+    texture_ema: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("structure_batch", "texture_batch"):
+        for name in ("structure_batch", "texture_batch", "structure_restarts"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
         if self.structure_steps < 0 or self.texture_steps < 0:
             raise ValueError("steps must be >= 0")
+        if not 0.0 <= self.texture_ema < 1.0:
+            raise ValueError("texture_ema must lie in [0, 1)")
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,6 @@ A learned prior with ``n_modes`` one-hot modes is trained by winner-takes-all KL
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -123,18 +122,9 @@ class StructureModel(nn.Module):
             nn.Linear(cfg.prior_hidden, 2 * cfg.z_dim),
         )
         self.decoder = StructureDecoder(cfg)
-        # How often each prior mode won during training: with winner-takes-all a fixed mode 0 may be one that
-        # never won and so never learned. Inference uses the most used mode unless the modes were scored.
+        # How often each prior mode won during training: inference uses the most used mode, since with
+        # winner-takes-all a fixed mode 0 may be one that never won and so never learned.
         self.register_buffer("mode_wins", torch.zeros(cfg.n_modes, dtype=torch.int64))
-        # Held-out loss of each mode (see mode_losses); +inf until scored. Measured on the pseudo-GT benchmark's
-        # data, the modes' IoU against the true world spread from 0.28 to 0.48 in one model, and the most used
-        # mode was not the best; this score ranked the best one first on two seeds.
-        self.register_buffer("mode_scores", torch.full((cfg.n_modes,), float("inf")))
-
-    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
-        # Checkpoints written before modes were scored lack the buffer: they keep the most-used-mode rule.
-        state_dict.setdefault(prefix + "mode_scores", torch.full((self.cfg.n_modes,), float("inf")))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def encode_past(self, states: Tensor) -> tuple[Tensor, list[Tensor]]:
         code, feats = self.encoder(model_input(states))
@@ -179,10 +169,11 @@ class StructureModel(nn.Module):
         return StructureLosses(total, reconstruction, kl_mean, winners)
 
     def default_mode(self) -> int:
-        """The mode inference decodes: the best scored one, else the most used one, else 0."""
-        scores: Tensor = self.mode_scores  # type: ignore[assignment]
-        if bool(torch.isfinite(scores).any()):
-            return int(scores.argmin())
+        """The mode inference decodes: the most used one in training (0 before any training).
+
+        Measured on the pseudo-GT benchmark (3 seeds), picking instead the mode with the lowest
+        :meth:`mode_losses` gave x_star IoU 0.481 / 0.144 / 0.348 against 0.469 / 0.144 / 0.438 for this rule.
+        """
         wins: Tensor = self.mode_wins  # type: ignore[assignment]
         return int(wins.argmax()) if int(wins.sum()) > 0 else 0
 
@@ -204,14 +195,6 @@ class StructureModel(nn.Module):
             pred = self.decoder(h_past, mu_p[:, k], feats)
             sums.append((per_cell_loss(pred, target, self.cfg.loss) * mask).sum())
         return torch.stack(sums), mask.sum()
-
-    def set_mode_scores(self, scores: Tensor) -> None:
-        """Record held-out per-mode losses (lower is better); non-finite entries never get chosen."""
-        if scores.shape != (self.cfg.n_modes,):
-            raise ValueError(f"need {self.cfg.n_modes} mode scores, got shape {tuple(scores.shape)}")
-        cleaned = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, float("inf")))
-        buffer: Tensor = self.mode_scores  # type: ignore[assignment]
-        buffer.copy_(cleaned.to(buffer.dtype))
 
     @torch.no_grad()
     def predict(self, states: Tensor, mode: int | None = None) -> Tensor:

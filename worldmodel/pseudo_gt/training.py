@@ -19,6 +19,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from worldmodel.ema import ema_rate, make_ema, update_ema
 from worldmodel.errors import CheckpointError, WorldModelError
 from worldmodel.pseudo_gt.checkpoint import Stage1Checkpoint, latest_checkpoint, load_checkpoint, save_checkpoint
 from worldmodel.pseudo_gt.compose import completed_structure
@@ -39,6 +40,7 @@ log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[str, int, int, dict[str, float]], None]  # (phase, step, total, losses)
 MODE_SCORE_STATES = 256  # pairs the prior modes are scored on after structure training
+RESTART_SEED_STRIDE = 1  # seed offset between structure candidates
 
 
 @dataclass
@@ -69,7 +71,7 @@ class Stage1Result:
     texture_mse: float | None
     seconds: float
     mode: int = 0  # the prior mode inference decodes
-    mode_scores: list[float] = field(default_factory=list)  # held-out loss per mode, when scored
+    mode_scores: list[float] = field(default_factory=list)  # holdout loss per mode, when scored
     losses: dict[str, list[float]] = field(default_factory=dict)
 
 
@@ -101,6 +103,8 @@ class Stage1Trainer:
         self.opt_discriminator = torch.optim.Adam(
             self.discriminator.parameters(), lr=train.texture_lr, betas=train.texture_betas
         )
+        # With texture_ema the average serves; it starts as a copy, so a run without texture steps is unchanged.
+        self.generator_ema = make_ema(self.generator) if train.texture_ema > 0 else None
         self.rng = torch.Generator().manual_seed(train.seed)
         self.steps = {"structure": 0, "texture": 0}
         self.skipped = 0
@@ -111,7 +115,8 @@ class Stage1Trainer:
         return Stage1Checkpoint(
             config=self.config,
             structure=self.structure.state_dict(),
-            texture=self.generator.state_dict(),
+            texture=self.serving_generator.state_dict(),
+            generator_raw=self.generator.state_dict() if self.generator_ema is not None else {},
             discriminator=self.discriminator.state_dict(),
             optimizers={
                 "structure": self.opt_structure.state_dict(),
@@ -121,13 +126,26 @@ class Stage1Trainer:
             state={"steps": dict(self.steps), "parent": self.parent, "skipped": self.skipped, **(extra_state or {})},
         )
 
+    @property
+    def serving_generator(self) -> TextureGenerator:
+        """The generator that fills x_star: the weight average when ``texture_ema`` is on."""
+        ema = self.generator_ema
+        return ema if isinstance(ema, TextureGenerator) else self.generator
+
+    def _load_generators(self, ckpt: Stage1Checkpoint) -> None:
+        # texture.safetensors holds what serves; the raw weights behind an average travel separately. A
+        # checkpoint from a run without an average (or before averaging existed) starts both from its weights.
+        self.generator.load_state_dict(ckpt.generator_raw or ckpt.texture)
+        if self.generator_ema is not None:
+            self.generator_ema.load_state_dict(ckpt.texture)
+
     def restore(self, ckpt: Stage1Checkpoint) -> None:
         """Continue from a checkpoint read with ``training_state=True``; its version becomes the parent."""
         if ckpt.config.structure != self.config.structure or ckpt.config.texture != self.config.texture:
             raise CheckpointError("cannot resume: the checkpoint's architecture differs from the requested one")
         try:
             self.structure.load_state_dict(ckpt.structure)
-            self.generator.load_state_dict(ckpt.texture)
+            self._load_generators(ckpt)
             if ckpt.discriminator:
                 self.discriminator.load_state_dict(ckpt.discriminator)
             for name, opt in (
@@ -155,7 +173,7 @@ class Stage1Trainer:
             raise CheckpointError("cannot initialise: the checkpoint's architecture differs from the requested one")
         try:
             self.structure.load_state_dict(ckpt.structure)
-            self.generator.load_state_dict(ckpt.texture)
+            self._load_generators(ckpt)
             if ckpt.discriminator:
                 self.discriminator.load_state_dict(ckpt.discriminator)
         except (RuntimeError, KeyError, ValueError) as exc:
@@ -198,9 +216,8 @@ class Stage1Trainer:
         }
 
     def score_modes(self, source: Stage1Source, states: int = MODE_SCORE_STATES) -> list[float]:
-        """Score every prior mode on about ``states`` pairs from ``source`` (see ``StructureModel.mode_losses``)
-        and record the scores, so inference and the texture model use the best mode. Returns the mean losses
-        (empty when no pair had such cells; the most used mode then stays the choice)."""
+        """Mean loss of every prior mode on about ``states`` pairs from ``source`` (``StructureModel.mode_losses``:
+        predicting road the future saw from the past alone). Empty when no pair had such cells."""
         self.structure.eval()
         sums = torch.zeros(self.config.structure.n_modes, device=self.device)
         cells = torch.zeros((), device=self.device)
@@ -215,12 +232,9 @@ class Stage1Trainer:
             sums += s
             cells += n
         if float(cells) == 0:
-            log.warning("mode scoring found no cell the future saw and the past did not; keeping the most used mode")
+            log.warning("mode scoring found no cell the future saw and the past did not")
             return []
-        means = sums / cells
-        self.structure.set_mode_scores(means)
-        log.info("prior mode %d chosen; held-out losses %s", self.structure.default_mode(), means.tolist())
-        return [float(v) for v in means]
+        return [float(v) for v in sums / cells]
 
     def _holes(self, t: TextureInputs) -> tuple[TextureInputs, Tensor]:
         """Hide random rectangles of observed road from the generator (context-encoder training)."""
@@ -266,6 +280,13 @@ class Stage1Trainer:
         self.opt_generator.zero_grad(set_to_none=True)
         g.total.backward()
         self.opt_generator.step()
+        if self.generator_ema is not None:
+            update_ema(
+                self.generator_ema, self.generator, ema_rate(self.config.train.texture_ema, self.steps["texture"])
+            )
+            # Batch-norm statistics are not averaged: the average uses the trained generator's running ones.
+            for mine, theirs in zip(self.generator_ema.buffers(), self.generator.buffers(), strict=True):
+                mine.copy_(theirs)
         self.steps["texture"] += 1
         return {
             "generator": g.total.item(),
@@ -293,8 +314,9 @@ def train_stage1(
     With ``resume`` the newest checkpoint under ``out_root`` (if any) is continued, optimiser state included.
     Otherwise ``init_from`` (a checkpoint folder) seeds the weights of a fresh run. Either way the new version
     records the checkpoint it started from as its parent. Step counts default to the config's.
-    After the structure steps the prior modes are scored on ``holdout`` pairs (``source`` when None) and the
-    best becomes the inference mode, before the texture model trains on its predictions.
+    After the structure steps every prior mode is scored on ``holdout`` pairs (``source`` when None); with
+    ``config.train.structure_restarts`` > 1 a fresh run trains that many structure candidates and keeps the one
+    whose inference mode scores best, before the texture model trains on its predictions.
     """
     start = time.perf_counter()
     trainer = Stage1Trainer(config, device=device)
@@ -311,13 +333,36 @@ def train_stage1(
         raise WorldModelError("step counts must be >= 0")
     history: dict[str, list[float]] = {"structure": [], "texture_mse": [], "adversarial": [], "discriminator": []}
 
-    for step in range(n_structure):
-        losses = trainer.structure_step(source.next_batch(config.train.structure_batch))
-        if "reconstruction" in losses:
-            history["structure"].append(losses["reconstruction"])
-        if on_progress is not None:
-            on_progress("structure", step + 1, n_structure, losses)
-    mode_scores = trainer.score_modes(holdout or source) if n_structure > 0 else []
+    # Fresh runs may train several structure candidates from seeds seed, seed + 1, ... and keep the one whose
+    # inference mode scores lowest on the holdout. Measured on the pseudo-GT benchmark's data, the same recipe
+    # gave x_star IoU 0.469 / 0.144 / 0.438 on seeds 0 / 1 / 2, and that score (0.102 / 0.167 / 0.112) singled
+    # out the weak seed.
+    fresh = previous is None and init_from is None
+    candidates = config.train.structure_restarts if fresh and n_structure > 0 else 1
+    best: tuple[float, Stage1Trainer, list[float], list[float]] | None = None
+    candidate_scores: list[float] = []
+    for i in range(candidates):
+        seed = config.train.seed + RESTART_SEED_STRIDE * i
+        candidate = (
+            trainer if i == 0 else Stage1Trainer(replace(config, train=replace(config.train, seed=seed)), device)
+        )
+        curve: list[float] = []
+        for step in range(n_structure):
+            losses = candidate.structure_step(source.next_batch(config.train.structure_batch))
+            if "reconstruction" in losses:
+                curve.append(losses["reconstruction"])
+            if on_progress is not None:
+                on_progress("structure", i * n_structure + step + 1, candidates * n_structure, losses)
+        scores = candidate.score_modes(holdout or source) if n_structure > 0 else []
+        score = scores[candidate.structure.default_mode()] if scores else float("inf")
+        if scores:
+            candidate_scores.append(score)
+        if candidates > 1:
+            log.info("structure candidate %d (seed %d): holdout loss %.4f", i, seed, score)
+        if best is None or score < best[0]:
+            best = (score, candidate, scores, curve)
+    assert best is not None
+    _, trainer, mode_scores, history["structure"] = best
     for step in range(n_texture):
         losses = trainer.texture_step(source.next_batch(config.train.texture_batch))
         if "mse" in losses:
@@ -335,6 +380,8 @@ def train_stage1(
         "seconds": seconds,
         "mode": trainer.structure.default_mode(),
         "mode_scores": mode_scores,
+        "structure_seed": trainer.config.train.seed,
+        "structure_candidate_scores": candidate_scores,
     }
     version, path = save_checkpoint(out_root, trainer.checkpoint(summary))
     log.info("stage 1 trained in %.1f s: version %s", seconds, version)

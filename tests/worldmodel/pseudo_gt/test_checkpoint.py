@@ -164,20 +164,68 @@ def test_adding_the_noise_channels_field_kept_the_versions_of_noise_free_models(
     assert stage1_version(noisy, *weights) != "720ff216bd0ccc2b"
 
 
-def test_training_scores_the_prior_modes_on_the_holdout_and_serves_the_best(tmp_path: Path, source: ToySource) -> None:
+def test_training_scores_the_prior_modes_on_the_holdout(tmp_path: Path, source: ToySource) -> None:
     x_past, x_full, _ = toy_pairs(6, 16, seed=9)
-    holdout = ToySource(x_past, x_full, seed=1)
-    result = train_stage1(source, TINY, tmp_path, holdout=holdout)
+    result = train_stage1(source, TINY, tmp_path, holdout=ToySource(x_past, x_full, seed=1))
     assert len(result.mode_scores) == TINY.structure.n_modes
-    assert all(np.isfinite(result.mode_scores))
-    assert result.mode == int(np.argmin(result.mode_scores))
+    assert all(np.isfinite(result.mode_scores)) and all(v > 0 for v in result.mode_scores)
+    model = PseudoGroundTruth.load(result.path)
+    assert model.mode == result.mode == model.structure.default_mode()  # scores inform, the rule stays
     state = json.loads((result.path / "state.json").read_text())
     assert state["mode"] == result.mode and state["mode_scores"] == pytest.approx(result.mode_scores)
-    assert PseudoGroundTruth.load(result.path).mode == result.mode
-    # The scores are weights of the checkpoint: they enter its version and survive the round trip.
-    assert torch.equal(
-        load_checkpoint(result.path).structure["mode_scores"], torch.tensor(result.mode_scores, dtype=torch.float32)
-    )
-    # A texture-only continuation keeps the scores it resumed with.
+    assert state["structure_candidate_scores"] == [pytest.approx(result.mode_scores[result.mode])]
+    # A texture-only continuation scores nothing.
     again = train_stage1(source, TINY, tmp_path, resume=True, structure_steps=0, texture_steps=1)
     assert again.mode_scores == [] and PseudoGroundTruth.load(again.path).mode == result.mode
+
+
+def test_structure_restarts_keep_the_candidate_that_scores_best_on_the_holdout(
+    tmp_path: Path, source: ToySource
+) -> None:
+    x_past, x_full, _ = toy_pairs(6, 16, seed=9)
+    config = replace(TINY, train=replace(TINY.train, structure_restarts=3, seed=5))
+    result = train_stage1(source, config, tmp_path / "r", holdout=ToySource(x_past, x_full, seed=1))
+    state = json.loads((result.path / "state.json").read_text())
+    scores = state["structure_candidate_scores"]
+    assert len(scores) == 3 and len(set(scores)) == 3  # three different models were trained
+    chosen = int(np.argmin(scores))
+    assert state["structure_seed"] == 5 + chosen
+    assert result.mode_scores[result.mode] == pytest.approx(scores[chosen])
+    assert len(result.losses["structure"]) == TINY.train.structure_steps  # the kept candidate's curve only
+    # A continuation trains the one model it resumed: no restarts.
+    again = train_stage1(source, config, tmp_path / "r", resume=True, structure_steps=1, texture_steps=0)
+    assert json.loads((again.path / "state.json").read_text())["structure_candidate_scores"] == [
+        pytest.approx(again.mode_scores[again.mode])
+    ]
+    with pytest.raises(ValueError, match="structure_restarts"):
+        TrainConfig(structure_restarts=0)
+
+
+def _generator_tensors(ckpt_dir: Path, name: str) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(ckpt_dir / name))
+
+
+def test_an_averaged_generator_serves_and_training_resumes_from_its_raw_weights(tmp_path: Path) -> None:
+    config = replace(TINY, train=replace(TINY.train, texture_ema=0.9, structure_steps=2, texture_steps=4))
+    x_past, x_full, _ = toy_pairs(8, 16, seed=0)
+    result = train_stage1(ToySource(x_past, x_full), config, tmp_path)
+    served = _generator_tensors(result.path, "texture.safetensors")
+    raw = _generator_tensors(result.path, "generator-raw.safetensors")
+    assert any(not torch.equal(served[k], raw[k]) for k in served if k.endswith("weight"))  # not the last step
+    loaded = PseudoGroundTruth.load(result.path)
+    assert all(torch.equal(v, served[k]) for k, v in loaded.texture.state_dict().items())  # x_star: the average
+    trainer = Stage1Trainer(config)
+    trainer.restore(load_checkpoint(result.path, training_state=True))
+    assert all(torch.equal(v, raw[k]) for k, v in trainer.generator.state_dict().items())
+    assert trainer.generator_ema is not None
+    assert all(torch.equal(v, served[k]) for k, v in trainer.generator_ema.state_dict().items())
+    # Without an average the folder keeps its old layout, and a trainer with one starts both from its weights.
+    plain = train_stage1(ToySource(x_past, x_full), TINY, tmp_path / "plain")
+    assert not (plain.path / "generator-raw.safetensors").exists()
+    trainer.initialise_from(load_checkpoint(plain.path, training_state=True))
+    pairs = zip(trainer.generator.parameters(), trainer.generator_ema.parameters(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
+    with pytest.raises(ValueError, match="texture_ema"):
+        TrainConfig(texture_ema=1.0)

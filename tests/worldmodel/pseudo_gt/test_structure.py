@@ -131,22 +131,3 @@ def test_mode_losses_score_each_mode_on_the_cells_only_the_future_saw() -> None:
         t = road[where] > 0.75
         expected = -(t * np.log(p) + (~t) * np.log(1 - p)).sum()
         assert float(sums[k]) == pytest.approx(float(expected), rel=1e-4)
-
-
-def test_scored_modes_override_the_most_used_mode_and_ignore_non_finite_scores() -> None:
-    model = StructureModel(TINY)
-    model.get_buffer("mode_wins")[1] = 9
-    assert model.default_mode() == 1
-    model.set_mode_scores(torch.tensor([0.5, 0.4, float("nan"), 0.2, float("inf")]))
-    assert model.default_mode() == 3
-    with pytest.raises(ValueError, match="mode scores"):
-        model.set_mode_scores(torch.zeros(3))
-
-
-def test_a_checkpoint_from_before_mode_scoring_loads_and_keeps_the_most_used_mode() -> None:
-    old = StructureModel(TINY).state_dict()
-    del old["mode_scores"]
-    old["mode_wins"] = torch.tensor([0, 0, 4, 1, 0])
-    model = StructureModel(TINY)
-    model.load_state_dict(old)  # strict: a missing buffer would raise
-    assert model.default_mode() == 2
