@@ -13,7 +13,9 @@ samples of another. Printed:
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import tempfile
 import time
 from dataclasses import dataclass, replace
@@ -276,11 +278,20 @@ def main(quick: bool) -> None:
         print(f"  sanity: observed road IoU of x_full vs the true world {aligned:.3f}")
 
         start = time.perf_counter()
-        result = train_stage1(ArraySource(train), plan.stage1, folder / "stage1")
-        print(
-            f"stage 1 trained: {result.structure_steps} + {result.texture_steps} steps in {result.seconds:.0f} s, "
-            f"structure loss {result.structure_loss:.3f}, texture mse {result.texture_mse:.4f}"
+        seed = plan.stage1.train.seed
+        # The holdout that scores the structure candidates: other draws of the training worlds (the service
+        # uses its validation split). The test worlds stay unseen.
+        result = train_stage1(
+            ArraySource(train, seed), plan.stage1, folder / "stage1", holdout=ArraySource(train, seed + 1)
         )
+        state = json.loads((result.path / "state.json").read_text())
+        print(
+            f"stage 1 trained (seed {seed}): {result.structure_steps} structure steps x "
+            f"{plan.stage1.train.structure_restarts} candidates + {result.texture_steps} texture steps in "
+            f"{result.seconds:.0f} s, structure loss {result.structure_loss:.3f}, texture mse {result.texture_mse:.4f}"
+        )
+        scores = ", ".join(f"{v:.4f}" for v in state["structure_candidate_scores"])
+        print(f"  structure candidates' holdout losses [{scores}]: kept seed {state['structure_seed']}, mode {result.mode}")
         model = PseudoGroundTruth.load(result.path)
         x_star = model.fill(test.x_full)
         structure_report(test, x_star)

@@ -181,6 +181,8 @@ def train_stage1(
             skips=pg.skips,
             structure_lr=pg.structure_lr,
             texture_lr=pg.texture_lr,
+            structure_restarts=pg.structure_restarts,
+            texture_ema=pg.texture_ema,
         )
         # The prior modes are scored on the validation split when it has pairs (logs training never saw).
         holdout = BufferPairSource(source_buffer, split="val", seed=settings.worldmodel.seed + 1)

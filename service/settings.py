@@ -94,6 +94,12 @@ class PseudoGtSettings(BaseModel):
     skips: bool = Field(True, description="U-Net skips from the past encoder into the structure decoder")
     structure_lr: float = Field(1e-3, gt=0, description="structure-model learning rate")
     texture_lr: float = Field(5e-4, gt=0, description="texture generator/discriminator learning rate")
+    structure_restarts: int = Field(
+        1, gt=0, description="structure models trained per fresh run from successive seeds; the best on the holdout"
+    )
+    texture_ema: float = Field(
+        0.0, ge=0, lt=1, description="moving-average rate of the texture generator's weights (0: off); it then serves"
+    )
 
 
 class ApiSettings(BaseModel):

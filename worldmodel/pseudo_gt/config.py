@@ -106,6 +106,9 @@ class TrainConfig:
     # Exponential moving average of the generator's weights, which then serves (0: off, the paper's recipe).
     # The adversarial game oscillates; the average sits nearer its centre.
     texture_ema: float = 0.0
+    # Every this many texture steps the serving generator is scored on holdout states (earth mover's distance of
+    # inpainted to observed road intensity) and the best snapshot serves (see pseudo_gt.selection); 0: the last.
+    texture_select_every: int = 0
 
     def __post_init__(self) -> None:
         for name in ("structure_batch", "texture_batch", "structure_restarts"):
@@ -113,6 +116,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive")
         if self.structure_steps < 0 or self.texture_steps < 0:
             raise ValueError("steps must be >= 0")
+        if self.texture_select_every < 0:
+            raise ValueError("texture_select_every must be >= 0")
         if not 0.0 <= self.texture_ema < 1.0:
             raise ValueError("texture_ema must lie in [0, 1)")
 

@@ -25,6 +25,7 @@ from worldmodel.pseudo_gt.checkpoint import Stage1Checkpoint, latest_checkpoint,
 from worldmodel.pseudo_gt.compose import completed_structure
 from worldmodel.pseudo_gt.config import Stage1Config
 from worldmodel.pseudo_gt.facade import PseudoGroundTruth, resolve_device
+from worldmodel.pseudo_gt.selection import SnapshotSelector
 from worldmodel.pseudo_gt.structure import StructureModel
 from worldmodel.pseudo_gt.targets import check_states, future_half_state, random_dihedral
 from worldmodel.pseudo_gt.texture import (
@@ -41,6 +42,7 @@ log = logging.getLogger(__name__)
 ProgressFn = Callable[[str, int, int, dict[str, float]], None]  # (phase, step, total, losses)
 MODE_SCORE_STATES = 256  # pairs the prior modes are scored on after structure training
 RESTART_SEED_STRIDE = 1  # seed offset between structure candidates
+SELECTION_STATES = 64  # holdout states the texture snapshots are scored on
 
 
 @dataclass
@@ -73,6 +75,12 @@ class Stage1Result:
     mode: int = 0  # the prior mode inference decodes
     mode_scores: list[float] = field(default_factory=list)  # holdout loss per mode, when scored
     losses: dict[str, list[float]] = field(default_factory=dict)
+
+
+def _holdout_states(source: Stage1Source, states: int, batch: int) -> NDArray[np.float32]:
+    """A fixed set of about ``states`` x_full states drawn from ``source``."""
+    drawn = [source.next_batch(batch).x_full for _ in range(max(1, -(-states // batch)))]
+    return np.ascontiguousarray(np.concatenate(drawn), dtype=np.float32)
 
 
 def _tail_mean(values: list[float]) -> float | None:
@@ -363,14 +371,21 @@ def train_stage1(
             best = (score, candidate, scores, curve)
     assert best is not None
     _, trainer, mode_scores, history["structure"] = best
+    every = config.train.texture_select_every
+    selector = None
+    if every > 0 and n_texture > 0:
+        selector = SnapshotSelector(_holdout_states(holdout or source, SELECTION_STATES, config.train.texture_batch))
     for step in range(n_texture):
         losses = trainer.texture_step(source.next_batch(config.train.texture_batch))
         if "mse" in losses:
             history["texture_mse"].append(losses["mse"])
             history["adversarial"].append(losses["adversarial"])
             history["discriminator"].append(losses["discriminator"])
+        if selector is not None and ((step + 1) % every == 0 or step + 1 == n_texture):
+            selector.consider(step + 1, trainer.pseudo_ground_truth().fill(selector.x_full), trainer.serving_generator)
         if on_progress is not None:
             on_progress("texture", step + 1, n_texture, losses)
+    chosen = selector.restore_best(trainer.serving_generator) if selector is not None else None
 
     seconds = time.perf_counter() - start
     structure_loss, texture_mse = _tail_mean(history["structure"]), _tail_mean(history["texture_mse"])
@@ -382,6 +397,8 @@ def train_stage1(
         "mode_scores": mode_scores,
         "structure_seed": trainer.config.train.seed,
         "structure_candidate_scores": candidate_scores,
+        "texture_snapshot": None if chosen is None else {"step": chosen.step, "distance": chosen.distance},
+        "texture_snapshot_scores": [] if selector is None else selector.history,
     }
     version, path = save_checkpoint(out_root, trainer.checkpoint(summary))
     log.info("stage 1 trained in %.1f s: version %s", seconds, version)
