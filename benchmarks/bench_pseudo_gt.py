@@ -9,6 +9,8 @@ samples of another. Printed:
 - regeneration throughput through a real replay buffer (SQLite), against the model-only fill rate (anchor);
 - full mode only: the world model (``bev64-cpu``) trained on x_star against the same model trained on x_full, both
   scored against the true world.
+
+``PWM_BENCH_SEED`` (default 0) seeds stage 1: its results swing with the seed, so compare several.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from worldmodel.pseudo_gt.config import StructureConfig, TextureConfig, TrainCon
 log = logging.getLogger(__name__)
 
 MARKING_BRIGHT = 0.45  # between asphalt (about 0.22) and paint (about 0.72) in sim.labels.REFLECTIVITY
+NOISE_PLANES = 4
 CLOSING_RADII = (2, 4, 6, 8, 12)  # cells; the best one on the test set is reported (favours the baseline)
 
 
@@ -59,16 +62,33 @@ def _plan(quick: bool) -> BenchPlan:
     structure = StructureConfig(grid_size=64, base_width=8, max_width=64, skips=True)
     # Context-encoder holes: measured here, they lift the inpainted marking-bright fraction from 0.001 to
     # 0.10 (observed road 0.16) within the same step budget.
-    texture = TextureConfig(grid_size=64, gen_width=8, disc_width=8, max_width=64, hole_weight=1.0)
-    fast = TrainConfig(structure_lr=1e-3, texture_lr=5e-4, structure_batch=16, texture_batch=8)
+    # Noise planes let the generator paint samples rather than the conditional mean (std 0.36x -> about 1x of
+    # observed road); holes at 0.6 rather than 1.0 kept it from over-painting markings (bright 3.4x -> 1.8x).
+    texture = TextureConfig(
+        grid_size=64, gen_width=8, disc_width=8, max_width=64, hole_weight=0.6, noise_channels=NOISE_PLANES
+    )
+    # The generator's average serves, and of its snapshots the one nearest observed road on the holdout: one GAN
+    # run alone drifted 0.67x-1.52x around the target statistics (see worldmodel/pseudo_gt/selection.py).
+    fast = TrainConfig(
+        structure_lr=1e-3,
+        texture_lr=5e-4,
+        structure_batch=16,
+        texture_batch=8,
+        seed=int(os.environ.get("PWM_BENCH_SEED", "0")),
+        texture_ema=0.99,
+        texture_select_every=50,
+    )
     if quick:
         stage1 = Stage1Config(structure, texture, replace(fast, structure_steps=250, texture_steps=100))
         return BenchPlan(
             grid, 40.0, 40.0, 3.0, 25.0, (("grid", 1), ("suburban", 2), ("rural", 3)), (("grid", 11),), stage1, 0
         )
     # 1500 structure steps, not 600: measured on this plan's data, x_star / best closing went from 1.19x to 2.83x
-    # (seed 0) and from 0.41x to 0.87x (seed 1). The seed spread is that large at this budget.
-    stage1 = Stage1Config(structure, texture, replace(fast, structure_steps=1500, texture_steps=400))
+    # (seed 0) and from 0.41x to 0.87x (seed 1). The seed spread is that large at this budget, so two structure
+    # candidates train and the holdout keeps one (x_star IoU 0.469 / 0.144 / 0.438 on seeds 0 / 1 / 2 alone).
+    stage1 = Stage1Config(
+        structure, texture, replace(fast, structure_steps=1500, texture_steps=800, structure_restarts=2)
+    )
     return BenchPlan(
         grid,
         40.0,
@@ -291,7 +311,13 @@ def main(quick: bool) -> None:
             f"{result.seconds:.0f} s, structure loss {result.structure_loss:.3f}, texture mse {result.texture_mse:.4f}"
         )
         scores = ", ".join(f"{v:.4f}" for v in state["structure_candidate_scores"])
-        print(f"  structure candidates' holdout losses [{scores}]: kept seed {state['structure_seed']}, mode {result.mode}")
+        print(
+            f"  structure candidates' holdout losses [{scores}]: "
+            f"kept seed {state['structure_seed']}, mode {result.mode}"
+        )
+        if state.get("texture_snapshot"):
+            snap = state["texture_snapshot"]
+            print(f"  texture snapshot of step {snap['step']} serves (holdout distance {snap['distance']:.4f})")
         model = PseudoGroundTruth.load(result.path)
         x_star = model.fill(test.x_full)
         structure_report(test, x_star)

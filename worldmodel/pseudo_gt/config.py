@@ -106,8 +106,8 @@ class TrainConfig:
     # Exponential moving average of the generator's weights, which then serves (0: off, the paper's recipe).
     # The adversarial game oscillates; the average sits nearer its centre.
     texture_ema: float = 0.0
-    # Every this many texture steps the serving generator is scored on holdout states (earth mover's distance of
-    # inpainted to observed road intensity) and the best snapshot serves (see pseudo_gt.selection); 0: the last.
+    # Every this many texture steps the serving generator is scored on holdout states (inpainted against observed
+    # road intensity: mean, std, bright tail) and the best snapshot serves (see pseudo_gt.selection); 0: the last.
     texture_select_every: int = 0
 
     def __post_init__(self) -> None:

@@ -5,8 +5,7 @@ pseudo-GT benchmark's data, one 400- or 800-step run of the same recipe put the 
 and bright fraction anywhere from 0.67x to 1.52x those of observed road, while the average over runs sat within
 6 % of it. So training scores the serving generator every few steps on a fixed set of holdout states and keeps
 the best snapshot, the way image GANs keep the checkpoint with the best validation FID. The score needs no
-ground truth: it compares the distribution of inpainted intensities with that of the observed road intensities
-of the same states.
+ground truth: it compares the inpainted intensities with the observed road intensities of the same states.
 """
 
 from __future__ import annotations
@@ -24,14 +23,30 @@ from worldmodel.pseudo_gt.config import ROAD_CONFIDENT
 
 log = logging.getLogger(__name__)
 
-QUANTILES = np.linspace(0.0, 1.0, 101)
+TAIL_QUANTILE = 0.9  # the bright tail: above this quantile of observed road (lane paint, on simulated roads)
 
 
-def wasserstein_1d(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
-    """Earth mover's distance between two 1-D samples, from 101 matched quantiles (no threshold to pick)."""
-    if a.size == 0 or b.size == 0:
+def statistics_distance(inpainted: NDArray[np.floating], observed: NDArray[np.floating]) -> float:
+    """How far inpainted intensities are from observed road's: the largest |log ratio| of mean, std and the share
+    above observed road's 90th percentile (which is 0.1 for observed road itself).
+
+    An earth mover's distance was tried first. It ranks by the bulk of the distribution, and its best snapshot
+    still painted 0.60x the bright cells of observed road in one of two runs; the tail needs its own term.
+    """
+    if inpainted.size == 0 or observed.size == 0:
         return float("inf")
-    return float(np.mean(np.abs(np.quantile(a, QUANTILES) - np.quantile(b, QUANTILES))))
+    tail = float(np.quantile(observed, TAIL_QUANTILE))
+    above_inpainted, above_observed = float(np.mean(inpainted > tail)), float(np.mean(observed > tail))
+    if above_observed == 0:  # the top decile is one repeated value (saturated paint): count it in
+        above_inpainted, above_observed = float(np.mean(inpainted >= tail)), float(np.mean(observed >= tail))
+    pairs = (
+        (float(inpainted.mean()), float(observed.mean())),
+        (float(inpainted.std()), float(observed.std())),
+        (above_inpainted, above_observed),
+    )
+    if any(b <= 1e-9 for _, b in pairs):
+        return float("inf")  # a degenerate reference (constant intensity) cannot rank anything
+    return max(abs(float(np.log(max(a, 1e-6) / b))) for a, b in pairs)
 
 
 def observed_road_intensity(x_full: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -66,7 +81,7 @@ class SnapshotSelector:
 
     def consider(self, step: int, x_star: NDArray[np.float32], generator: torch.nn.Module) -> float:
         """Score the snapshot whose fill of ``self.x_full`` is ``x_star``; keep its weights if it is the best."""
-        distance = wasserstein_1d(inpainted_intensity(self.x_full, x_star), self.reference)
+        distance = statistics_distance(inpainted_intensity(self.x_full, x_star), self.reference)
         self.history.append((step, distance))
         if np.isfinite(distance) and (self.best is None or distance < self.best.distance):
             self.best = Snapshot(step, distance, copy.deepcopy(generator.state_dict()))
