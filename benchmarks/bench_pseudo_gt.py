@@ -84,10 +84,11 @@ def _plan(quick: bool) -> BenchPlan:
             grid, 40.0, 40.0, 3.0, 25.0, (("grid", 1), ("suburban", 2), ("rural", 3)), (("grid", 11),), stage1, 0
         )
     # 1500 structure steps, not 600: measured on this plan's data, x_star / best closing went from 1.19x to 2.83x
-    # (seed 0) and from 0.41x to 0.87x (seed 1). The seed spread is that large at this budget, so two structure
-    # candidates train and the holdout keeps one (x_star IoU 0.469 / 0.144 / 0.438 on seeds 0 / 1 / 2 alone).
+    # (seed 0) and from 0.41x to 0.87x (seed 1). The seed spread is that large at this budget, so three structure
+    # candidates train and the holdout keeps one. Measured on 7 single runs, about half were weak (x_star IoU
+    # 0.09-0.14 against 0.29-0.48), and the holdout score told them apart (>= 0.16 against <= 0.11).
     stage1 = Stage1Config(
-        structure, texture, replace(fast, structure_steps=1500, texture_steps=800, structure_restarts=2)
+        structure, texture, replace(fast, structure_steps=1500, texture_steps=800, structure_restarts=3)
     )
     return BenchPlan(
         grid,
