@@ -25,7 +25,7 @@ from worldmodel.pseudo_gt.checkpoint import Stage1Checkpoint, latest_checkpoint,
 from worldmodel.pseudo_gt.compose import completed_structure
 from worldmodel.pseudo_gt.config import Stage1Config
 from worldmodel.pseudo_gt.facade import PseudoGroundTruth, resolve_device
-from worldmodel.pseudo_gt.selection import SnapshotSelector
+from worldmodel.pseudo_gt.selection import Snapshot, SnapshotSelector
 from worldmodel.pseudo_gt.structure import StructureModel
 from worldmodel.pseudo_gt.targets import check_states, future_half_state, random_dihedral
 from worldmodel.pseudo_gt.texture import (
@@ -341,51 +341,12 @@ def train_stage1(
         raise WorldModelError("step counts must be >= 0")
     history: dict[str, list[float]] = {"structure": [], "texture_mse": [], "adversarial": [], "discriminator": []}
 
-    # Fresh runs may train several structure candidates from seeds seed, seed + 1, ... and keep the one whose
-    # inference mode scores lowest on the holdout. Measured on the pseudo-GT benchmark's data, the same recipe
-    # gave x_star IoU 0.469 / 0.144 / 0.438 on seeds 0 / 1 / 2, and that score (0.102 / 0.167 / 0.112) singled
-    # out the weak seed.
     fresh = previous is None and init_from is None
     candidates = config.train.structure_restarts if fresh and n_structure > 0 else 1
-    best: tuple[float, Stage1Trainer, list[float], list[float]] | None = None
-    candidate_scores: list[float] = []
-    for i in range(candidates):
-        seed = config.train.seed + RESTART_SEED_STRIDE * i
-        candidate = (
-            trainer if i == 0 else Stage1Trainer(replace(config, train=replace(config.train, seed=seed)), device)
-        )
-        curve: list[float] = []
-        for step in range(n_structure):
-            losses = candidate.structure_step(source.next_batch(config.train.structure_batch))
-            if "reconstruction" in losses:
-                curve.append(losses["reconstruction"])
-            if on_progress is not None:
-                on_progress("structure", i * n_structure + step + 1, candidates * n_structure, losses)
-        scores = candidate.score_modes(holdout or source) if n_structure > 0 else []
-        score = scores[candidate.structure.default_mode()] if scores else float("inf")
-        if scores:
-            candidate_scores.append(score)
-        if candidates > 1:
-            log.info("structure candidate %d (seed %d): holdout loss %.4f", i, seed, score)
-        if best is None or score < best[0]:
-            best = (score, candidate, scores, curve)
-    assert best is not None
-    _, trainer, mode_scores, history["structure"] = best
-    every = config.train.texture_select_every
-    selector = None
-    if every > 0 and n_texture > 0:
-        selector = SnapshotSelector(_holdout_states(holdout or source, SELECTION_STATES, config.train.texture_batch))
-    for step in range(n_texture):
-        losses = trainer.texture_step(source.next_batch(config.train.texture_batch))
-        if "mse" in losses:
-            history["texture_mse"].append(losses["mse"])
-            history["adversarial"].append(losses["adversarial"])
-            history["discriminator"].append(losses["discriminator"])
-        if selector is not None and ((step + 1) % every == 0 or step + 1 == n_texture):
-            selector.consider(step + 1, trainer.pseudo_ground_truth().fill(selector.x_full), trainer.serving_generator)
-        if on_progress is not None:
-            on_progress("texture", step + 1, n_texture, losses)
-    chosen = selector.restore_best(trainer.serving_generator) if selector is not None else None
+    trainer, mode_scores, candidate_scores, history["structure"] = _best_structure(
+        trainer, source, holdout or source, n_structure, candidates, on_progress
+    )
+    chosen, snapshot_scores = _train_texture(trainer, source, holdout or source, n_texture, history, on_progress)
 
     seconds = time.perf_counter() - start
     structure_loss, texture_mse = _tail_mean(history["structure"]), _tail_mean(history["texture_mse"])
@@ -398,7 +359,7 @@ def train_stage1(
         "structure_seed": trainer.config.train.seed,
         "structure_candidate_scores": candidate_scores,
         "texture_snapshot": None if chosen is None else {"step": chosen.step, "distance": chosen.distance},
-        "texture_snapshot_scores": [] if selector is None else selector.history,
+        "texture_snapshot_scores": snapshot_scores,
     }
     version, path = save_checkpoint(out_root, trainer.checkpoint(summary))
     log.info("stage 1 trained in %.1f s: version %s", seconds, version)
@@ -416,3 +377,77 @@ def train_stage1(
         mode=int(summary["mode"]),
         mode_scores=mode_scores,
     )
+
+
+def _best_structure(
+    first: Stage1Trainer,
+    source: Stage1Source,
+    holdout: Stage1Source,
+    steps: int,
+    candidates: int,
+    on_progress: ProgressFn | None,
+) -> tuple[Stage1Trainer, list[float], list[float], list[float]]:
+    """Train ``candidates`` structure models (``first``, then fresh trainers seeded seed + 1, ...) and keep the one
+    whose inference mode scores lowest on ``holdout``.
+
+    Returns (kept trainer, its per-mode scores, every candidate's score, its loss curve). Measured on the pseudo-GT
+    benchmark's data, about half of 7 single runs of the same recipe were weak (x_star IoU 0.09-0.14 against
+    0.29-0.48 on cells x_full never saw) and this score told them apart (>= 0.16 against <= 0.11).
+    """
+    config = first.config
+    best: tuple[float, Stage1Trainer, list[float], list[float]] | None = None
+    candidate_scores: list[float] = []
+    for i in range(candidates):
+        seed = config.train.seed + RESTART_SEED_STRIDE * i
+        trainer = (
+            first
+            if i == 0
+            else Stage1Trainer(replace(config, train=replace(config.train, seed=seed)), str(first.device))
+        )
+        curve: list[float] = []
+        for step in range(steps):
+            losses = trainer.structure_step(source.next_batch(config.train.structure_batch))
+            if "reconstruction" in losses:
+                curve.append(losses["reconstruction"])
+            if on_progress is not None:
+                on_progress("structure", i * steps + step + 1, candidates * steps, losses)
+        scores = trainer.score_modes(holdout) if steps > 0 else []
+        score = scores[trainer.structure.default_mode()] if scores else float("inf")
+        if scores:
+            candidate_scores.append(score)
+        if candidates > 1:
+            log.info("structure candidate %d (seed %d): holdout loss %.4f", i, seed, score)
+        if best is None or score < best[0]:
+            best = (score, trainer, scores, curve)
+    if best is None:  # candidates >= 1 always; this keeps the type checker and a future caller honest
+        raise WorldModelError("no structure candidate was trained")
+    return best[1], best[2], candidate_scores, best[3]
+
+
+def _train_texture(
+    trainer: Stage1Trainer,
+    source: Stage1Source,
+    holdout: Stage1Source,
+    steps: int,
+    history: dict[str, list[float]],
+    on_progress: ProgressFn | None,
+) -> tuple[Snapshot | None, list[tuple[int, float]]]:
+    """The texture GAN's steps; with ``texture_select_every`` the best-scored snapshot serves at the end."""
+    train = trainer.config.train
+    every = train.texture_select_every
+    selector = None
+    if every > 0 and steps > 0:
+        selector = SnapshotSelector(_holdout_states(holdout, SELECTION_STATES, train.texture_batch))
+    for step in range(steps):
+        losses = trainer.texture_step(source.next_batch(train.texture_batch))
+        if "mse" in losses:
+            history["texture_mse"].append(losses["mse"])
+            history["adversarial"].append(losses["adversarial"])
+            history["discriminator"].append(losses["discriminator"])
+        if selector is not None and ((step + 1) % every == 0 or step + 1 == steps):
+            selector.consider(step + 1, trainer.pseudo_ground_truth().fill(selector.x_full), trainer.serving_generator)
+        if on_progress is not None:
+            on_progress("texture", step + 1, steps, losses)
+    if selector is None:
+        return None, []
+    return selector.restore_best(trainer.serving_generator), selector.history
