@@ -183,6 +183,7 @@ def train_stage1(
             texture_lr=pg.texture_lr,
             structure_restarts=pg.structure_restarts,
             texture_ema=pg.texture_ema,
+            texture_select_every=pg.texture_select_every,
         )
         # The prior modes are scored on the validation split when it has pairs (logs training never saw).
         holdout = BufferPairSource(source_buffer, split="val", seed=settings.worldmodel.seed + 1)

@@ -100,6 +100,9 @@ class PseudoGtSettings(BaseModel):
     texture_ema: float = Field(
         0.0, ge=0, lt=1, description="moving-average rate of the texture generator's weights (0: off); it then serves"
     )
+    texture_select_every: int = Field(
+        0, ge=0, description="score the generator every N texture steps on the validation split; the best serves"
+    )
 
 
 class ApiSettings(BaseModel):

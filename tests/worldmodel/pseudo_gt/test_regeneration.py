@@ -186,3 +186,31 @@ def _close(buffer: Any) -> None:
     close = getattr(buffer, "close", None)
     if callable(close):
         close()
+
+
+def test_service_settings_reach_stage1_restarts_averaging_and_snapshot_selection(
+    data_dir: Path, sqlite_url: str
+) -> None:
+    from service.pseudo_gt import train_stage1 as service_train
+
+    pseudo_gt = {
+        "structure_batch": 2,
+        "texture_batch": 2,
+        "structure_restarts": 2,
+        "texture_ema": 0.5,
+        "texture_select_every": 1,
+    }
+    settings = _settings(data_dir, sqlite_url, pseudo_gt=pseudo_gt)
+    buffer, _ = _filled_buffer(settings)
+    try:
+        val_log = buffer.register_log("cd" * 32, "val.mcap", 456, split="val")
+        buffer.add(val_log.id, _samples(4, seed=8))  # the holdout the candidates and snapshots are scored on
+        result = service_train(settings, steps=2, buffer=buffer)
+        folder = Path(result["path"])
+        state = json.loads((folder / "state.json").read_text())
+        assert len(state["structure_candidate_scores"]) == 2
+        assert [step for step, _ in state["texture_snapshot_scores"]] == [1, 2]
+        assert (folder / "generator-raw.safetensors").is_file()
+        assert result["mode"] == state["mode"]
+    finally:
+        _close(buffer)
