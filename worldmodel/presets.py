@@ -107,7 +107,9 @@ PRESETS: dict[str, ModelConfig] = {
         zdim=16,
         no_bias_above=128,
         max_samples=64,
-        sample_chunk=16,
+        # Measured on 2 CPU cores, N = 32: 6.4 samples/s at chunks of 4, 5.5 at 8, 5.4 at 16 (128² maps of a
+        # bigger chunk fall out of cache).
+        sample_chunk=4,
         grad_clip=175.0,
         skip_threshold=280.0,
     ),
