@@ -194,12 +194,18 @@ class Stage1Trainer:
         return PseudoGroundTruth.from_checkpoint(ckpt, device=str(self.device))
 
     # -- steps -------------------------------------------------------------------------------------------
-    def _tensors(self, batch: Stage1Batch) -> tuple[Tensor, Tensor]:
+    def _checked(self, batch: Stage1Batch) -> tuple[Tensor, Tensor]:
+        """The batch's (x_past, x_full) as float32 tensors on the device, refused if malformed."""
         size = self.config.structure.grid_size
         x_past = torch.as_tensor(np.ascontiguousarray(batch.x_past, dtype=np.float32), device=self.device)
         x_full = torch.as_tensor(np.ascontiguousarray(batch.x_full, dtype=np.float32), device=self.device)
         check_states(x_past, size, "x_past")
         check_states(x_full, size, "x_full")
+        return x_past, x_full
+
+    def _tensors(self, batch: Stage1Batch) -> tuple[Tensor, Tensor]:
+        """:meth:`_checked`, then the training augmentation."""
+        x_past, x_full = self._checked(batch)
         if self.config.train.augment:
             x_past, x_full = random_dihedral([x_past, x_full], self.rng)
         return x_past, x_full
@@ -231,12 +237,7 @@ class Stage1Trainer:
         cells = torch.zeros((), device=self.device)
         batch = self.config.train.structure_batch
         for _ in range(max(1, -(-states // batch))):
-            pairs = source.next_batch(batch)
-            x_past = torch.as_tensor(np.ascontiguousarray(pairs.x_past, dtype=np.float32), device=self.device)
-            x_full = torch.as_tensor(np.ascontiguousarray(pairs.x_full, dtype=np.float32), device=self.device)
-            check_states(x_past, self.config.structure.grid_size, "x_past")
-            check_states(x_full, self.config.structure.grid_size, "x_full")
-            s, n = self.structure.mode_losses(x_past, x_full)
+            s, n = self.structure.mode_losses(*self._checked(source.next_batch(batch)))
             sums += s
             cells += n
         if float(cells) == 0:
