@@ -162,11 +162,10 @@ class StructureModel(nn.Module):
         mu_p, logvar_p = self.prior_modes(h_past)
         kl, winners = winner_takes_all_kl(mu_q, logvar_q, mu_p, logvar_p)
         kl_mean = kl.mean()
-        total = reconstruction + self.cfg.kl_weight * kl_mean
         if self.training:
             wins: Tensor = self.mode_wins  # type: ignore[assignment]
             wins += torch.bincount(winners, minlength=self.cfg.n_modes)
-        return StructureLosses(total, reconstruction, kl_mean, winners)
+        return StructureLosses(reconstruction + self.cfg.kl_weight * kl_mean, reconstruction, kl_mean, winners)
 
     def default_mode(self) -> int:
         """The mode inference decodes: the most used one in training (0 before any training).
