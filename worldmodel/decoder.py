@@ -107,10 +107,9 @@ class DecoderBlock(nn.Module):
         x = self._inputs(states, batch, eps)
         gelu_x = F.gelu(x)
         per_state = self.partial.first_rest(acts_partial, self.width)
-        if per_state.shape[0] == 1:
-            per_sample = self.partial.first_split(gelu_x, self.width) + per_state  # broadcast, no copy
-        else:
-            per_sample = self.partial.first_split(gelu_x, self.width) + per_state.index_select(0, index)
+        if per_state.shape[0] > 1:  # a merged request: each sample reads its own state's row
+            per_state = per_state.index_select(0, index)
+        per_sample = self.partial.first_split(gelu_x, self.width) + per_state  # one state: broadcast, no copy
         m_mu, m_logsigma = self.partial.after_first(per_sample).chunk(2, dim=1)
         x_prior = self.prior.after_first(self.prior.c1(gelu_x), first_output=2 * self.zdim)
         z = draw(m_mu, m_logsigma, eps, temperature)
