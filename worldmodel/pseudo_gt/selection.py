@@ -1,11 +1,12 @@
 """Choosing the texture generator snapshot that serves: the one whose inpainted road looks most like observed road.
 
-A GAN's samples keep drifting around the target distribution rather than settling on it. Measured on the
-pseudo-GT benchmark's data, one 400- or 800-step run of the same recipe put the inpainted intensity's mean, std
-and bright fraction anywhere from 0.67x to 1.52x those of observed road, while the average over runs sat within
-6 % of it. So training scores the serving generator every few steps on a fixed set of holdout states and keeps
-the best snapshot, the way image GANs keep the checkpoint with the best validation FID. The score needs no
-ground truth: it compares the inpainted intensities with the observed road intensities of the same states.
+A GAN's samples keep drifting around the target distribution rather than settling on it. Measured on the pseudo-GT
+benchmark's data, one 400- or 800-step run of the same recipe put its weight average's inpainted intensity mean, std
+and bright fraction anywhere from 0.67x to 1.52x those of observed road (the raw generator's up to 2.67x), while the
+average over four runs sat within 6 % of it. So training scores the serving generator every few steps on a fixed set
+of holdout states and keeps the best snapshot, the way image GANs keep the checkpoint with the best validation FID.
+The score needs no ground truth: it compares the inpainted intensities with the observed road intensities of the
+same states.
 """
 
 from __future__ import annotations

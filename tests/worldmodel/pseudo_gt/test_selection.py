@@ -82,3 +82,10 @@ def test_training_serves_the_best_scored_texture_snapshot(tmp_path: Path) -> Non
     states = np.concatenate([h_full[: config.train.texture_batch]] * 16)
     served = PseudoGroundTruth.load(result.path).fill(states)
     assert SnapshotSelector(states).consider(0, served, torch.nn.Linear(1, 1)) == pytest.approx(best_distance, rel=1e-6)
+
+
+def test_a_negative_selection_interval_is_refused() -> None:
+    from worldmodel.pseudo_gt.config import TrainConfig
+
+    with pytest.raises(ValueError, match="texture_select_every must be >= 0"):
+        TrainConfig(texture_select_every=-1)
