@@ -3,6 +3,12 @@ batched sampling against a batch-1 loop, and training steps/s.
 
 Weights are freshly initialised: speed does not depend on their values. FLOPs are counted by
 ``torch.utils.flop_counter`` on the real forward passes (convolutions and matrix products, 2 FLOPs per MAC).
+
+Two diagnostics say where the time goes. The full run sweeps the sample-group budget (``WorldModel.group_bytes``,
+the default's source) in interleaved rounds, so a drift of the machine's speed hits every budget alike. And a
+profile of one batched call splits its time into convolutions (with their own FLOP rate against the GEMM
+anchor), the noise draws, and the element-wise rest: the share of fp32 GEMM the whole call can reach is bounded
+by the convolutions' own share times their fraction of the time.
 """
 
 from __future__ import annotations
@@ -14,17 +20,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from worldmodel.device import resolve_device
 from worldmodel.hvae import HierarchicalVAE
-from worldmodel.model import WorldModel
+from worldmodel.model import CPU_GROUP_BYTES, WorldModel
 from worldmodel.presets import PRESETS
 from worldmodel.sources import ArrayBatchSource
 from worldmodel.state import partial_input
 from worldmodel.train import TrainConfig, train_world_model
 
 N = 32
+MIB = 1024 * 1024
+GROUP_BUDGETS: list[int | None] = [None, 1 * MIB, 2 * MIB, 4 * MIB, 8 * MIB, 16 * MIB]
 
 
 def _best_time(fn: Callable[[], object], repeats: int) -> float:
@@ -70,7 +79,39 @@ def sampling_flops(model: WorldModel, state: np.ndarray, n: int) -> float:
     return float(counter.get_total_flops())
 
 
-def bench_sampling(preset: str, device: torch.device, repeats: int, gemm: float) -> None:
+def time_by_kind(model: WorldModel, state: np.ndarray, n: int) -> dict[str, float]:
+    """Seconds of one ``sample(state, n)`` call by operation kind: convolution, noise draw, everything else."""
+    model.sample(state, n, seed=1)  # warm-up outside the profile
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        model.sample(state, n, seed=1)
+    kinds = {"convolution": 0.0, "noise": 0.0, "other": 0.0}
+    for event in prof.key_averages():
+        seconds = event.self_cpu_time_total / 1e6
+        if "convolution" in event.key:
+            kinds["convolution"] += seconds
+        elif event.key in ("aten::normal_", "aten::randn", "aten::uniform_", "aten::rand"):
+            kinds["noise"] += seconds
+        else:
+            kinds["other"] += seconds
+    return kinds
+
+
+def sweep_group_budgets(model: WorldModel, state: np.ndarray, n: int, rounds: int) -> dict[int | None, float]:
+    """Best seconds of ``sample(state, n)`` per group budget, the budgets interleaved round by round."""
+    default = model.group_bytes
+    best: dict[int | None, float] = dict.fromkeys(GROUP_BUDGETS, float("inf"))
+    model.sample(state, n, seed=1)
+    for _ in range(rounds):
+        for budget in GROUP_BUDGETS:
+            model.group_bytes = budget
+            start = time.perf_counter()
+            model.sample(state, n, seed=1)
+            best[budget] = min(best[budget], time.perf_counter() - start)
+    model.group_bytes = default
+    return best
+
+
+def bench_sampling(preset: str, device: torch.device, repeats: int, gemm: float, diagnose: bool) -> None:
     torch.manual_seed(0)
     model = WorldModel(HierarchicalVAE(PRESETS[preset]), f"{preset}-bench", device)
     state = _state(model.grid_size)
@@ -84,10 +125,27 @@ def bench_sampling(preset: str, device: torch.device, repeats: int, gemm: float)
 
     single = _best_time(loop, max(1, repeats // 2))
     rate = flops / batched
+    budget = "none" if model.group_bytes is None else f"{model.group_bytes / MIB:g} MiB"
     print(
         f"{preset:>12}: N={n}: {n / batched:8.1f} samples/s ({1e3 * batched / n:.2f} ms/sample), "
         f"{flops / n / 1e9:.3f} GFLOP/sample, {rate / 1e9:.1f} GFLOP/s = {rate / gemm:.2f} of fp32 GEMM; "
-        f"batch-1 loop {n / single:.1f} samples/s -> batched/loop = {single / batched:.2f}x"
+        f"batch-1 loop {n / single:.1f} samples/s -> batched/loop = {single / batched:.2f}x (groups: {budget})"
+    )
+    if not diagnose or device.type != "cpu":
+        return
+    kinds = time_by_kind(model, state, n)
+    total = sum(kinds.values())
+    conv_rate = flops / kinds["convolution"]
+    print(
+        f"{'':>12}  time by kind: "
+        + ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in kinds.items())
+        + f"; convolutions alone run at {conv_rate / 1e9:.1f} GFLOP/s = {conv_rate / gemm:.2f} of fp32 GEMM"
+    )
+    sweep = sweep_group_budgets(model, state, n, repeats)
+    print(
+        f"{'':>12}  group budget sweep (samples/s): "
+        + ", ".join(f"{'none' if b is None else f'{b / MIB:g} MiB'} {n / t:.1f}" for b, t in sweep.items())
+        + f" (default {CPU_GROUP_BYTES / MIB:g} MiB)"
     )
 
 
@@ -129,7 +187,7 @@ def main(quick: bool) -> None:
     if device.type == "cuda":
         presets.append("bev256-paper")
     for preset in presets:
-        bench_sampling(preset, device, 2 if quick else 5, gemm)
+        bench_sampling(preset, device, 2 if quick else 5, gemm, diagnose=not quick or preset == "bev64-cpu")
     bench_training("bev64-cpu", device, 6 if quick else 30, 8)
 
 

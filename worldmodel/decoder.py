@@ -6,6 +6,7 @@ Training draws z from q_θ and scores KL(q_θ ‖ p) and KL(q_θ ‖ q_ψ) per b
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -16,6 +17,9 @@ from worldmodel.blocks import Block, conv, match_width, residual_scale
 from worldmodel.gaussian import draw, gaussian_kl
 from worldmodel.layer_strings import DecoderLayer
 from worldmodel.presets import ModelConfig
+
+# (start, stop, features): decoder output for samples start..stop-1 of a sampling call.
+Group = tuple[int, int, torch.Tensor]
 
 
 @dataclass
@@ -45,6 +49,12 @@ class DecoderBlock(nn.Module):
         self.prior = Block(width, mid, 2 * self.zdim + width, residual=False, use_3x3=use_3x3, zero_last=True)
         self.z_proj = conv(self.zdim, width, 1, scale=scale)
         self.resnet = Block(width, mid, width, residual=True, use_3x3=use_3x3, out_scale=scale)
+
+    def group_size(self, group_bytes: int | None, element_size: int) -> int | None:
+        """Most samples whose state at this block fits ``group_bytes`` (at least 1); None when unbounded."""
+        if group_bytes is None:
+            return None
+        return max(1, group_bytes // (self.width * self.resolution**2 * element_size))
 
     def _inputs(self, states: dict[int, torch.Tensor], batch: int, like: torch.Tensor) -> torch.Tensor:
         x = states.get(self.resolution)
@@ -161,9 +171,32 @@ class Decoder(nn.Module):
         index: torch.Tensor,
         eps: list[torch.Tensor],
         temperature: torch.Tensor,
-    ) -> torch.Tensor:
-        """Decode one sample per entry of ``index`` (which row of ``acts_partial`` it is conditioned on)."""
-        states = self._start()
-        for block, e in zip(self._typed_blocks, eps, strict=True):
-            block.forward_sample(states, acts_partial[block.resolution], index, e, temperature)
-        return states[self.grid_size]
+        group_bytes: int | None = None,
+    ) -> Iterator[Group]:
+        """Decode one sample per entry of ``index`` (which row of ``acts_partial`` it is conditioned on).
+
+        Yields ``(start, stop, features)`` for consecutive groups of samples. Without ``group_bytes`` there is one
+        group. With it, the samples are split, depth first, before any block whose state for the current group
+        would exceed that many bytes: the coarse blocks, whose tiny maps leave per-operation overhead dominant,
+        run over all samples at once, and the fine ones in groups whose maps stay in the CPU's cache through the
+        block's chain of convolutions and element-wise passes.
+        """
+        blocks = self._typed_blocks
+
+        def decode(states: dict[int, torch.Tensor], start: int, stop: int, first: int) -> Iterator[Group]:
+            count = stop - start
+            for i in range(first, len(blocks)):
+                block = blocks[i]
+                size = block.group_size(group_bytes, eps[i].element_size())
+                if size is not None and count > size:
+                    for s in range(start, stop, size):
+                        e = min(s + size, stop)
+                        # Per-sample states are sliced; the learned start states (batch 1) broadcast as they are.
+                        sub = {r: t[s - start : e - start] if t.shape[0] == count else t for r, t in states.items()}
+                        yield from decode(sub, s, e, i)
+                    return
+                a = acts_partial[block.resolution]
+                block.forward_sample(states, a, index[start:stop], eps[i][start:stop], temperature[start:stop])
+            yield start, stop, states[self.grid_size]
+
+        yield from decode(self._start(), 0, int(index.shape[0]), 0)

@@ -77,7 +77,17 @@ class HierarchicalVAE(nn.Module):
         index: torch.Tensor,
         noise: SampleNoise,
         temperature: torch.Tensor,
+        group_bytes: int | None = None,
     ) -> torch.Tensor:
-        """(n, 2, H, W) in [0, 1], sample j conditioned on row ``index[j]`` of the encoded partial states."""
-        features = self.decoder.forward_sample(acts_partial, index, noise.latents, temperature)
-        return self.head.sample(self.head(features), noise.uniforms)
+        """(n, 2, H, W) in [0, 1], sample j conditioned on row ``index[j]`` of the encoded partial states.
+
+        ``group_bytes`` bounds the decoder state of one group of samples (see :meth:`Decoder.forward_sample`);
+        the output head runs per group too, so the full-resolution features of all samples never coexist.
+        """
+        grid = self.config.grid_size
+        out = temperature.new_empty(int(index.shape[0]), 2, grid, grid)
+        groups = self.decoder.forward_sample(acts_partial, index, noise.latents, temperature, group_bytes)
+        for start, stop, features in groups:
+            uniforms = noise.uniforms[start:stop] if noise.uniforms is not None else None
+            out[start:stop] = self.head.sample(self.head(features), uniforms)
+        return out

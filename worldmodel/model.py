@@ -15,6 +15,7 @@ import math
 import secrets
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -33,11 +34,25 @@ log = logging.getLogger(__name__)
 
 MAX_TEMPERATURE = 10.0
 
+# Decoder state per group of samples on the CPU (see Decoder.forward_sample): about the two cores' L2 caches
+# (2 MiB each here). Tuned in benchmarks/bench_worldmodel.py, which sweeps it.
+CPU_GROUP_BYTES = 4 * 1024 * 1024
+
 
 class WorldModel:
     """A loaded HVAE (EMA weights) in inference mode on one device."""
 
-    def __init__(self, network: HierarchicalVAE, version: str, device: torch.device, path: Path | None = None):
+    def __init__(
+        self,
+        network: HierarchicalVAE,
+        version: str,
+        device: torch.device,
+        path: Path | None = None,
+        group_bytes: int | None | Literal["auto"] = "auto",
+    ):
+        """``group_bytes`` bounds the decoder state of one group of samples (None: one group per chunk). "auto" is
+        ``CPU_GROUP_BYTES`` on the CPU, where cache-sized groups are faster, and None on an accelerator, which
+        wants the widest batch."""
         # Frozen: serving never needs gradients (and autograd hooks, e.g. FLOP counters, then stay out of the way).
         self.network = network.to(device).eval().requires_grad_(False)
         # NHWC weights let oneDNN pick faster convolution kernels on the CPU: measured +11 % samples/s for N = 32
@@ -47,6 +62,9 @@ class WorldModel:
         self.version = version
         self.device = device
         self.path = path
+        if group_bytes == "auto":
+            group_bytes = CPU_GROUP_BYTES if device.type == "cpu" else None
+        self.group_bytes = group_bytes
         self._latent_shapes = network.latent_shapes()
 
     @classmethod
@@ -152,7 +170,7 @@ class WorldModel:
                 index = torch.from_numpy(owner[start:stop]).to(self.device)
                 noise = draw_noise(sample_seeds[start:stop], self._latent_shapes, self.device, uniform_shape)
                 temp = torch.from_numpy(sample_temps[start:stop]).to(self.device).view(-1, 1, 1, 1)
-                decoded = self.network.decode_samples(acts, index, noise, temp)
+                decoded = self.network.decode_samples(acts, index, noise, temp, self.group_bytes)
                 out[start:stop] = decoded.float().cpu().numpy()
         # Storage convention: intensity is 0 off road.
         out[:, 1] *= out[:, 0] >= 0.5

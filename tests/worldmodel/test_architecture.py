@@ -139,7 +139,12 @@ def _plain_decode(net: HierarchicalVAE, acts: dict[int, torch.Tensor], index: to
 
 
 @pytest.mark.parametrize("owners", [[0, 0, 0], [1, 0, 1, 1, 0]])
-def test_factored_sampling_path_equals_the_plain_blocks(owners: list[int]) -> None:
+# None: one group. 300 KiB: tiny's 64² states (128 KiB per sample) go in pairs, coarser ones all together.
+# 1 byte: every sample alone from the first block on.
+@pytest.mark.parametrize(("group_bytes", "last_group"), [(None, 5), (300 * 1024, 2), (1, 1)])
+def test_factored_sampling_path_equals_the_plain_blocks(
+    owners: list[int], group_bytes: int | None, last_group: int
+) -> None:
     # Sampling regroups the q_ψ and prior heads (per-state half of the first conv broadcast, prior mean/scale
     # skipped). Every weight is randomised, the zero-initialised ones included, so no term hides behind a zero.
     torch.manual_seed(3)
@@ -155,7 +160,10 @@ def test_factored_sampling_path_equals_the_plain_blocks(owners: list[int]) -> No
     temp = torch.linspace(0.5, 1.5, len(owners)).view(-1, 1, 1, 1)
     with torch.inference_mode():
         acts = net.encode_partial(x)
-        fast = net.decoder.forward_sample(acts, index, eps, temp)
+        groups = list(net.decoder.forward_sample(acts, index, eps, temp, group_bytes))
         plain = _plain_decode(net, acts, index, eps, temp)
+    spans = [(start, stop) for start, stop, _ in groups]
+    assert spans == [(i, min(i + last_group, len(owners))) for i in range(0, len(owners), last_group)]
+    fast = torch.cat([features for _, _, features in groups])
     assert float(plain.abs().max()) > 1.0  # the comparison is not between two near-zero tensors
     torch.testing.assert_close(fast, plain, rtol=1e-4, atol=1e-4)

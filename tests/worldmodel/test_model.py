@@ -11,7 +11,7 @@ import torch
 from tests.worldmodel.roads import road_dataset
 from worldmodel.errors import CheckpointError, InvalidRequestError, InvalidStateError
 from worldmodel.hvae import HierarchicalVAE
-from worldmodel.model import WorldModel
+from worldmodel.model import CPU_GROUP_BYTES, WorldModel
 from worldmodel.presets import PRESETS
 
 
@@ -47,6 +47,19 @@ def test_sample_j_does_not_depend_on_chunking_or_n(model: WorldModel, state: np.
     many = model.sample(state, n=12, seed=3)  # 12 > sample_chunk 8: two chunks
     few = model.sample(state, n=2, seed=3)
     np.testing.assert_allclose(many[:2], few, atol=1e-5)
+
+
+def test_sample_groups_change_nothing_but_speed(model: WorldModel, state: np.ndarray) -> None:
+    # The CPU default decodes tiny's 64² blocks for all 8 samples of a chunk together; 1 byte splits every
+    # sample off at the first block, None keeps one group.
+    assert model.group_bytes == CPU_GROUP_BYTES
+    other = road_dataset(1, seed=5)[0][0]
+    grouped = model.sample_many([state, other], [3, 6], seeds=[11, 12])
+    for budget in (1, None):
+        alone = WorldModel(model.network, model.version, model.device, group_bytes=budget)
+        assert alone.group_bytes == budget
+        for got, want in zip(alone.sample_many([state, other], [3, 6], seeds=[11, 12]), grouped, strict=True):
+            np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def test_merged_requests_equal_separate_calls(model: WorldModel, state: np.ndarray) -> None:
