@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from worldmodel.metrics import EvalTable, Table3Accumulator
+from worldmodel.metrics import EvalTable, Table3Accumulator, sample_counts_up_to
 from worldmodel.train import TrainBatch
 
 log = logging.getLogger(__name__)
@@ -137,8 +137,7 @@ def score_states(
     truths: Sequence[NDArray[np.floating] | None] | None = None,
 ) -> EvalTable:
     """Table 3 on the given states with ``n_samples`` worlds each; seeded per state so runs compare exactly."""
-    ns = tuple(n for n in (1, 2, 4, 8, 16, 32, 64) if n <= n_samples)
-    acc = Table3Accumulator(ns)
+    acc = Table3Accumulator(sample_counts_up_to(n_samples))
     for i in range(len(x_past)):
         samples = model.sample(np.asarray(x_past[i], np.float32), n_samples, seed=seed + i)
         truth = None if truths is None else truths[i]

@@ -26,7 +26,7 @@ from service.registry import WORLD_MODEL
 from service.runtime import Runtime
 from service.scheduler import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.worker import Handler, JobContext
-from worldmodel.metrics import EvalTable
+from worldmodel.metrics import EvalTable, sample_counts_up_to
 
 log = logging.getLogger(__name__)
 
@@ -244,8 +244,7 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
     def progress(done: int, total: int) -> None:
         ctx.report(stage="evaluate", which=which, done=done, states=total)
 
-    ns = tuple(m for m in (1, 2, 4, 8, 16, 32, 64) if m <= n)
-    return score_buffer_states(model, rt.buffer, ids, n, ns, on_progress=progress, chunk=EVAL_CHUNK)
+    return score_buffer_states(model, rt.buffer, ids, n, sample_counts_up_to(n), on_progress=progress, chunk=EVAL_CHUNK)
 
 
 def build_handlers(rt: Runtime) -> dict[str, Handler]:

@@ -256,7 +256,7 @@ def evaluate_model(
     sampled with seed ``seed + i``, so two models are compared on identical noise.
     """
     from service.continual import score_buffer_states, validation_ids
-    from worldmodel.metrics import SAMPLE_COUNTS
+    from worldmodel.metrics import sample_counts_up_to
     from worldmodel.model import WorldModel
 
     path, version = resolve_model_path(settings, version_or_path)
@@ -266,8 +266,9 @@ def evaluate_model(
     if not ids:
         raise NotFoundError(f"the replay buffer has no {split!r} samples to evaluate on")
     n = min(int(n_samples), model.max_samples)
-    ns = tuple(m for m in SAMPLE_COUNTS if m <= n) or (n,)
-    table = score_buffer_states(model, buf, ids, n, ns, seed=seed, on_progress=on_progress, chunk=EVAL_CHUNK)
+    table = score_buffer_states(
+        model, buf, ids, n, sample_counts_up_to(n), seed=seed, on_progress=on_progress, chunk=EVAL_CHUNK
+    )
     return {
         "version": model.version if version is None else version,
         "path": str(path),

@@ -88,3 +88,30 @@ def test_cli_bad_setting_is_one_line_exit_2(
     assert main(["version"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "perception.grid_size" in err
+
+
+@pytest.mark.parametrize(
+    ("variable", "value"),
+    [
+        ("PWM_PSEUDO_GT__STRUCTURE_RESTARTS", "0"),
+        ("PWM_PSEUDO_GT__TEXTURE_EMA", "1.0"),
+        ("PWM_PSEUDO_GT__TEXTURE_EMA", "-0.1"),
+        ("PWM_PSEUDO_GT__TEXTURE_SELECT_EVERY", "-5"),
+    ],
+)
+def test_stage1_guard_settings_refuse_values_out_of_range(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], variable: str, value: str
+) -> None:
+    monkeypatch.setenv(variable, value)
+    assert main(["version"]) == 2
+    err = capsys.readouterr().err.strip()
+    name = variable.removeprefix("PWM_PSEUDO_GT__").lower()
+    assert len(err.splitlines()) == 1 and f"pseudo_gt.{name}" in err
+
+
+def test_stage1_guard_settings_accept_their_edges(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PWM_PSEUDO_GT__STRUCTURE_RESTARTS", "1")
+    monkeypatch.setenv("PWM_PSEUDO_GT__TEXTURE_EMA", "0.999")
+    monkeypatch.setenv("PWM_PSEUDO_GT__TEXTURE_SELECT_EVERY", "0")
+    pseudo_gt = load_settings().pseudo_gt
+    assert (pseudo_gt.structure_restarts, pseudo_gt.texture_ema, pseudo_gt.texture_select_every) == (1, 0.999, 0)

@@ -22,7 +22,15 @@ from numpy.typing import NDArray
 from perception.grid import Channel
 
 THRESHOLD = 0.5
-SAMPLE_COUNTS = (1, 2, 4, 8, 16, 32)
+SAMPLE_COUNTS = (1, 2, 4, 8, 16, 32)  # the paper's Table 3 columns
+
+
+def sample_counts_up_to(n: int) -> tuple[int, ...]:
+    """The Table 3 columns a run drawing ``n`` samples per state can fill: the powers of two up to ``n``."""
+    if n < 1:
+        raise ValueError(f"a table needs at least one sample per state, got {n}")
+    return tuple(2**k for k in range(n.bit_length()))
+
 
 _ROW_LABELS = {
     "mean_all": "Mean (all regions)",

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from perception.grid import N_CHANNELS, Channel
-from worldmodel.metrics import Table3Accumulator, evaluate_samples, road_iou
+from worldmodel.metrics import Table3Accumulator, evaluate_samples, road_iou, sample_counts_up_to
 
 
 def _state(road: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -86,3 +86,12 @@ def test_deterministic_baseline_stands_for_every_n_and_truth_rows_appear() -> No
     assert table.rows["mean_all"] == [100.0, 100.0, 100.0]
     assert table.rows["best_unobserved"] == [100.0, 100.0, 100.0]
     assert table.rows["truth_mean_unobserved"] == [100.0, 100.0, 100.0]
+
+
+def test_table_columns_are_the_powers_of_two_a_run_can_fill() -> None:
+    assert sample_counts_up_to(1) == (1,)
+    assert sample_counts_up_to(3) == (1, 2)
+    assert sample_counts_up_to(32) == (1, 2, 4, 8, 16, 32)
+    assert sample_counts_up_to(64) == (1, 2, 4, 8, 16, 32, 64)
+    with pytest.raises(ValueError, match="at least one sample"):
+        sample_counts_up_to(0)
