@@ -533,8 +533,13 @@ class ReplayBuffer:
         strategy: str = "uniform",
         split: str = "train",
         rng: np.random.Generator | None = None,
+        record: bool = True,
     ) -> SampleBatch:
-        """Draw a batch (with replacement) from a split; see ``replay.sampling`` for the strategies."""
+        """Draw a batch (with replacement) from a split; see ``replay.sampling`` for the strategies.
+
+        ``record`` counts the draw in ``times_sampled`` and the counters; holdout scoring passes False, so the
+        statistics say how often training used each sample.
+        """
         draw_fn = sampling.strategy(strategy)
         if batch_size < 1:
             raise InvalidFieldError(f"batch_size must be at least 1, got {batch_size}")
@@ -555,7 +560,8 @@ class ReplayBuffer:
                 if attempt == _SAMPLE_ATTEMPTS - 1:
                     raise
                 continue
-            self._record_sampling(draw.ids)
+            if record:
+                self._record_sampling(draw.ids)
             return batch
         raise AssertionError("unreachable")  # pragma: no cover
 

@@ -58,16 +58,29 @@ class RegenerationReport(BaseModel):
 
 
 class BufferPairSource:
-    """A stage-1 ``Stage1Source`` over the replay buffer: (x_past, x_full) pairs of the training split."""
+    """A stage-1 ``Stage1Source`` over the replay buffer: (x_past, x_full) pairs of one split.
 
-    def __init__(self, buffer: ReplayBuffer, strategy: str = "uniform", split: str = "train", seed: int = 0) -> None:
+    ``record`` False keeps the draws out of the buffer's sampling statistics (a holdout, not training use).
+    """
+
+    def __init__(
+        self,
+        buffer: ReplayBuffer,
+        strategy: str = "uniform",
+        split: str = "train",
+        seed: int = 0,
+        record: bool = True,
+    ) -> None:
         self.buffer = buffer
         self.strategy = strategy
         self.split = split
+        self.record = record
         self.rng = np.random.default_rng(seed)
 
     def next_batch(self, batch_size: int) -> Stage1Batch:
-        batch = self.buffer.sample(batch_size, strategy=self.strategy, split=self.split, rng=self.rng)
+        batch = self.buffer.sample(
+            batch_size, strategy=self.strategy, split=self.split, rng=self.rng, record=self.record
+        )
         return Stage1Batch(np.asarray(batch.x_past, np.float32), np.asarray(batch.x_full, np.float32))
 
 
@@ -186,7 +199,7 @@ def train_stage1(
             texture_select_every=pg.texture_select_every,
         )
         # The prior modes are scored on the validation split when it has pairs (logs training never saw).
-        holdout = BufferPairSource(source_buffer, split="val", seed=settings.worldmodel.seed + 1)
+        holdout = BufferPairSource(source_buffer, split="val", seed=settings.worldmodel.seed + 1, record=False)
         has_holdout = bool(source_buffer.ids(split="val"))
         result = train_stage1_models(
             source,

@@ -293,6 +293,15 @@ def test_stats_values(buffer: ReplayBuffer) -> None:
     assert stats.observed.full == [0] * 9 + [7]
     assert stats.counters["sampled"] == 5 and stats.times_sampled_total == 5
     assert stats.never_sampled >= 2
+    # An unrecorded draw (holdout scoring) returns samples and leaves the statistics alone.
+    assert len(buffer.sample(4, rng=np.random.default_rng(2), record=False).ids) == 4
+    again = buffer.stats()
+    assert (again.counters["sampled"], again.times_sampled_total, again.never_sampled) == (
+        5,
+        5,
+        stats.never_sampled,
+    )
+    assert again.counters.get("sample_calls") == stats.counters.get("sample_calls")
     assert stats.bytes == sum(
         p.stat().st_size for p in Path(buffer.blobs.root).rglob("*") if p.is_file() and p.name[0] != "."
     )

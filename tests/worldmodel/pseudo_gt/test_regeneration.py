@@ -12,6 +12,7 @@ import pytest
 from sqlalchemy import select
 
 from perception.sample import BevSample, SampleMeta
+from replay.schema import SampleRow
 from service.settings import Settings, load_settings
 from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Config, train_stage1
 from worldmodel.pseudo_gt.config import StructureConfig, TextureConfig, TrainConfig
@@ -212,5 +213,10 @@ def test_service_settings_reach_stage1_restarts_averaging_and_snapshot_selection
         assert [step for step, _ in state["texture_snapshot_scores"]] == [1, 2]
         assert (folder / "generator-raw.safetensors").is_file()
         assert result["mode"] == state["mode"]
+        # Holdout draws score models; they are not training use, so the val split stays never sampled.
+        val_ids = buffer.ids(split="val")
+        with buffer.engine.connect() as conn:
+            counts = conn.execute(select(SampleRow.times_sampled).where(SampleRow.id.in_(val_ids))).scalars()
+            assert len(val_ids) == 4 and set(counts) == {0}
     finally:
         _close(buffer)
