@@ -46,17 +46,37 @@ def _best_time(fn: Callable[[], object], repeats: int) -> float:
     return best
 
 
-def gemm_rate(size: int, repeats: int, device: torch.device) -> float:
-    """fp32 GEMM FLOP/s on this machine and thread setting: the anchor the model's rate is judged against."""
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
+def _best_times_interleaved(fns: list[Callable[[], object]], rounds: int) -> list[float]:
+    """Best seconds of each function over ``rounds`` rounds that run them in turn.
 
-    def run() -> None:
-        torch.mm(a, b)
-        if device.type == "cuda":
+    A ratio of two timings is only as good as the conditions they share: this box's speed drifts by tens of
+    per cent within a minute, and timing one function to the end before the other let the batched/loop ratio of
+    one commit read 2.05x and 4.46x in two runs.
+    """
+    for fn in fns:
+        fn()  # warm-up
+    best = [float("inf")] * len(fns)
+    for _ in range(rounds):
+        for i, fn in enumerate(fns):
+            start = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - start)
+    return best
+
+
+class Gemm:
+    """An fp32 matrix product of two size² matrices: the anchor the model's FLOP rate is judged against."""
+
+    def __init__(self, size: int, device: torch.device) -> None:
+        self.a = torch.randn(size, size, device=device)
+        self.b = torch.randn(size, size, device=device)
+        self.flops = 2.0 * size**3
+        self.device = device
+
+    def __call__(self) -> None:
+        torch.mm(self.a, self.b)
+        if self.device.type == "cuda":
             torch.cuda.synchronize()
-
-    return 2.0 * size**3 / _best_time(run, repeats)
 
 
 def _state(grid: int) -> np.ndarray:
@@ -111,25 +131,27 @@ def sweep_group_budgets(model: WorldModel, state: np.ndarray, n: int, rounds: in
     return best
 
 
-def bench_sampling(preset: str, device: torch.device, repeats: int, gemm: float, diagnose: bool) -> None:
+def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm, diagnose: bool) -> None:
     torch.manual_seed(0)
     model = WorldModel(HierarchicalVAE(PRESETS[preset]), f"{preset}-bench", device)
     state = _state(model.grid_size)
     n = min(N, model.max_samples)
     flops = sampling_flops(model, state, n)
-    batched = _best_time(lambda: model.sample(state, n, seed=1), repeats)
 
     def loop() -> None:
         for j in range(n):
             model.sample(state, 1, seed=j)
 
-    single = _best_time(loop, max(1, repeats // 2))
+    # The anchor runs in the same rounds, so the FLOP share compares rates seen under the same conditions.
+    gemm_s, batched, single = _best_times_interleaved([anchor, lambda: model.sample(state, n, seed=1), loop], repeats)
+    gemm = anchor.flops / gemm_s
     rate = flops / batched
     budget = "none" if model.group_bytes is None else f"{model.group_bytes / MIB:g} MiB"
     print(
         f"{preset:>12}: N={n}: {n / batched:8.1f} samples/s ({1e3 * batched / n:.2f} ms/sample), "
         f"{flops / n / 1e9:.3f} GFLOP/sample, {rate / 1e9:.1f} GFLOP/s = {rate / gemm:.2f} of fp32 GEMM; "
-        f"batch-1 loop {n / single:.1f} samples/s -> batched/loop = {single / batched:.2f}x (groups: {budget})"
+        f"batch-1 loop {n / single:.1f} samples/s -> batched/loop = {single / batched:.2f}x (groups: {budget}; "
+        f"GEMM in the same rounds {gemm / 1e9:.1f} GFLOP/s)"
     )
     if not diagnose or device.type != "cpu":
         return
@@ -181,13 +203,13 @@ def bench_training(preset: str, device: torch.device, steps: int, batch: int) ->
 def main(quick: bool) -> None:
     device = resolve_device("auto")
     print(f"device {device}, torch threads {torch.get_num_threads()}")
-    gemm = gemm_rate(1024 if quick else 2048, 3 if quick else 10, device)
-    print(f"anchor: fp32 GEMM {gemm / 1e9:.1f} GFLOP/s")
+    anchor = Gemm(1024 if quick else 2048, device)
+    print(f"anchor: fp32 GEMM {anchor.flops / _best_time(anchor, 3 if quick else 10) / 1e9:.1f} GFLOP/s")
     presets = ["bev64-cpu"] if quick else ["tiny", "bev64-cpu", "bev128"]
     if device.type == "cuda":
         presets.append("bev256-paper")
     for preset in presets:
-        bench_sampling(preset, device, 2 if quick else 5, gemm, diagnose=not quick or preset == "bev64-cpu")
+        bench_sampling(preset, device, 3 if quick else 5, anchor, diagnose=not quick or preset == "bev64-cpu")
     bench_training("bev64-cpu", device, 6 if quick else 30, 8)
 
 
