@@ -4,11 +4,12 @@ batched sampling against a batch-1 loop, and training steps/s.
 Weights are freshly initialised: speed does not depend on their values. FLOPs are counted by
 ``torch.utils.flop_counter`` on the real forward passes (convolutions and matrix products, 2 FLOPs per MAC).
 
-Two diagnostics say where the time goes. The full run sweeps the sample-group budget (``WorldModel.group_bytes``,
-the default's source) in interleaved rounds, so a drift of the machine's speed hits every budget alike. And a
-profile of one batched call splits its time into convolutions (with their own FLOP rate against the GEMM
-anchor), the noise draws, and the element-wise rest: the share of fp32 GEMM the whole call can reach is bounded
-by the convolutions' own share times their fraction of the time.
+On the CPU two diagnostics say where the time goes. A profile of one batched call splits its time into
+convolutions (with their own FLOP rate against the GEMM anchor), the noise draws, and the element-wise rest. The
+counted FLOPs are all convolution FLOPs, so the whole call's share of fp32 GEMM is the convolutions' own share
+times their fraction of the time: it cannot exceed the convolutions' own share however fast the rest becomes.
+And a sweep of the sample-group budget (``WorldModel.group_bytes``; the CPU default was chosen from it) runs the
+budgets in interleaved rounds, so a drift of the machine's speed hits every budget alike.
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def sweep_group_budgets(model: WorldModel, state: np.ndarray, n: int, rounds: in
     return best
 
 
-def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm, diagnose: bool) -> None:
+def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm) -> None:
     torch.manual_seed(0)
     model = WorldModel(HierarchicalVAE(PRESETS[preset]), f"{preset}-bench", device)
     state = _state(model.grid_size)
@@ -153,7 +154,7 @@ def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm
         f"batch-1 loop {n / single:.1f} samples/s -> batched/loop = {single / batched:.2f}x (groups: {budget}; "
         f"GEMM in the same rounds {gemm / 1e9:.1f} GFLOP/s)"
     )
-    if not diagnose or device.type != "cpu":
+    if device.type != "cpu":
         return
     kinds = time_by_kind(model, state, n)
     total = sum(kinds.values())
@@ -209,7 +210,7 @@ def main(quick: bool) -> None:
     if device.type == "cuda":
         presets.append("bev256-paper")
     for preset in presets:
-        bench_sampling(preset, device, 3 if quick else 5, anchor, diagnose=not quick or preset == "bev64-cpu")
+        bench_sampling(preset, device, 3 if quick else 5, anchor)
     bench_training("bev64-cpu", device, 6 if quick else 30, 8)
 
 

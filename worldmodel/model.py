@@ -35,7 +35,9 @@ log = logging.getLogger(__name__)
 MAX_TEMPERATURE = 10.0
 
 # Decoder state per group of samples on the CPU (see Decoder.forward_sample): about the two cores' L2 caches
-# (2 MiB each here). Tuned in benchmarks/bench_worldmodel.py, which sweeps it.
+# (2 MiB each here). Against one group, N = 32, interleaved rounds on 2 cores: bev64-cpu 143 -> 159 samples/s
+# best and 103 -> 110 median (faster in 25 of 40 rounds), bev128 4.7 -> 5.0 best and 4.3 -> 4.7 median (7 of 8).
+# benchmarks/bench_worldmodel.py sweeps it.
 CPU_GROUP_BYTES = 4 * 1024 * 1024
 
 
