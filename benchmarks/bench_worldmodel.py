@@ -143,8 +143,10 @@ def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm
         for j in range(n):
             model.sample(state, 1, seed=j)
 
-    # The anchor runs in the same rounds, so the FLOP share compares rates seen under the same conditions.
-    gemm_s, batched, single = _best_times_interleaved([anchor, lambda: model.sample(state, n, seed=1), loop], repeats)
+    # The anchor runs in the same rounds, so the FLOP share compares rates seen under the same conditions. The
+    # loop comes right after it: a call straight after a GEMM looked up to ~10 % slower (caches, AVX-512 clocks),
+    # which the loop spreads over its n calls and the single batched call would take whole.
+    single, batched, gemm_s = _best_times_interleaved([loop, lambda: model.sample(state, n, seed=1), anchor], repeats)
     gemm = anchor.flops / gemm_s
     rate = flops / batched
     budget = "none" if model.group_bytes is None else f"{model.group_bytes / MIB:g} MiB"
