@@ -62,6 +62,16 @@ def test_sample_groups_change_nothing_but_speed(model: WorldModel, state: np.nda
             np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def test_mixture_head_samples_read_their_own_uniforms_in_every_group(state: np.ndarray) -> None:
+    # The dmol head draws per cell from uniform noise: each group must get its own samples' rows of it.
+    torch.manual_seed(0)
+    network = HierarchicalVAE(PRESETS["tiny"].model_copy(update={"likelihood": "dmol"}))
+    one_group = WorldModel(network, "tiny-dmol", torch.device("cpu"), group_bytes=None).sample(state, 5, seed=21)
+    alone = WorldModel(network, "tiny-dmol", torch.device("cpu"), group_bytes=1).sample(state, 5, seed=21)
+    np.testing.assert_allclose(alone, one_group, atol=1e-5)
+    assert not np.allclose(one_group[0], one_group[1])  # the samples differ, so a row mix-up would show
+
+
 def test_merged_requests_equal_separate_calls(model: WorldModel, state: np.ndarray) -> None:
     other = road_dataset(1, seed=5)[0][0]
     merged = model.sample_many([state, other], [3, 2], [1.0, 0.5], [11, 12])
