@@ -11,6 +11,7 @@ import base64
 import binascii
 import io
 import math
+import threading
 
 import numpy as np
 from numpy.lib import format as npy_format
@@ -21,6 +22,11 @@ from api.problems import ApiProblem
 NPY_MEDIA_TYPE = "application/x-npy"
 _MAX_HEADER = 4096  # a (C, H, W) header is about 100 bytes
 _NUMERIC_KINDS = "biuf"
+# numpy parses a .npy header with ast.literal_eval. CPython 3.11 keeps the AST builder's recursion depth in
+# interpreter-wide state, so two request threads parsing at once can fail with "SystemError: AST constructor
+# recursion depth mismatch" (seen in CI as a 500 under concurrent POST /v1/sample; CPython gh-106905). Header
+# parsing takes microseconds, so one at a time costs nothing measurable.
+_HEADER_LOCK = threading.Lock()
 
 
 def _invalid(detail: str) -> ApiProblem:
@@ -34,12 +40,13 @@ def decode_npy(data: bytes, max_elements: int, max_ndim: int = 3, what: str = "a
     stream = io.BytesIO(data)
     try:
         version = npy_format.read_magic(stream)
-        if version == (1, 0):
-            shape, fortran, dtype = npy_format.read_array_header_1_0(stream, max_header_size=_MAX_HEADER)
-        elif version in ((2, 0), (3, 0)):
-            shape, fortran, dtype = npy_format.read_array_header_2_0(stream, max_header_size=_MAX_HEADER)
-        else:
-            raise _invalid(f"{what}: unsupported .npy version {version}")
+        with _HEADER_LOCK:
+            if version == (1, 0):
+                shape, fortran, dtype = npy_format.read_array_header_1_0(stream, max_header_size=_MAX_HEADER)
+            elif version in ((2, 0), (3, 0)):
+                shape, fortran, dtype = npy_format.read_array_header_2_0(stream, max_header_size=_MAX_HEADER)
+            else:
+                raise _invalid(f"{what}: unsupported .npy version {version}")
     except ApiProblem:
         raise
     except (ValueError, SyntaxError, TypeError, EOFError) as exc:

@@ -199,3 +199,41 @@ def test_keep_observed_copies_the_seen_cells_into_every_sample(ready_server: Liv
     samples = _decode(answer.json()["samples"]).astype(np.float32)
     for world in samples:
         np.testing.assert_allclose(world[0][seen], state[0][seen], atol=1e-3)
+
+
+def test_npy_headers_are_parsed_one_at_a_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    # CPython 3.11's AST builder is not safe for two threads at once (a 500 seen in CI under concurrent
+    # POST /v1/sample): numpy's header parser must never run in two request threads together.
+    import threading
+    import time
+
+    real = npy_format.read_array_header_1_0
+    active = 0
+    most = 0
+    guard = threading.Lock()
+
+    def slow_header(*args, **kwargs):  # type: ignore[no-untyped-def]
+        nonlocal active, most
+        with guard:
+            active += 1
+            most = max(most, active)
+        time.sleep(0.005)  # long enough for the other threads to arrive
+        try:
+            return real(*args, **kwargs)
+        finally:
+            with guard:
+                active -= 1
+
+    monkeypatch.setattr(npy_format, "read_array_header_1_0", slow_header)
+    data = encode_npy(partial_road())
+    results: list[tuple[int, ...]] = []
+    threads = [
+        threading.Thread(target=lambda: results.extend(decode_npy(data, 10**6).shape for _ in range(5)))
+        for _ in range(4)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert results == [partial_road().shape] * 20
+    assert most == 1
