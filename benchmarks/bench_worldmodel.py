@@ -38,13 +38,7 @@ GROUP_BUDGETS: list[int | None] = [None, 1 * MIB, 2 * MIB, 4 * MIB, 8 * MIB, 16 
 
 
 def _best_time(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up (allocations, kernel selection)
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
+    return _best_times_interleaved([fn], repeats)[0]
 
 
 def _best_times_interleaved(fns: list[Callable[[], object]], rounds: int) -> list[float]:
@@ -120,16 +114,17 @@ def time_by_kind(model: WorldModel, state: np.ndarray, n: int) -> dict[str, floa
 def sweep_group_budgets(model: WorldModel, state: np.ndarray, n: int, rounds: int) -> dict[int | None, float]:
     """Best seconds of ``sample(state, n)`` per group budget, the budgets interleaved round by round."""
     default = model.group_bytes
-    best: dict[int | None, float] = dict.fromkeys(GROUP_BUDGETS, float("inf"))
-    model.sample(state, n, seed=1)
-    for _ in range(rounds):
-        for budget in GROUP_BUDGETS:
+
+    def with_budget(budget: int | None) -> Callable[[], object]:
+        def run() -> object:
             model.group_bytes = budget
-            start = time.perf_counter()
-            model.sample(state, n, seed=1)
-            best[budget] = min(best[budget], time.perf_counter() - start)
+            return model.sample(state, n, seed=1)
+
+        return run
+
+    times = _best_times_interleaved([with_budget(b) for b in GROUP_BUDGETS], rounds)
     model.group_bytes = default
-    return best
+    return dict(zip(GROUP_BUDGETS, times, strict=True))
 
 
 def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm) -> None:
