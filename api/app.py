@@ -59,7 +59,7 @@ def _sampling_service(settings: Settings, registry: ModelRegistry) -> SamplingSe
         max_batch_samples=api.max_batch_size,
         max_wait_s=api.max_batch_wait_ms / 1000.0,
         poll_s=api.model_poll_s,
-        num_threads=settings.worldmodel.num_threads,
+        num_threads=settings.threads.api,
     )
 
 

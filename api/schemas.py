@@ -130,7 +130,11 @@ class LogOut(BaseModel):
     sha256: str = Field(description="sha256 of the log's bytes, hex")
     original_name: str = Field(description="client file name, metadata only")
     size_bytes: int = Field(description="size in bytes", ge=0)
-    status: str = Field(description="queued | ingesting | ok | partial | failed", examples=["queued"])
+    status: str = Field(
+        description="queued | ingesting | ok | partial | too_short (read, but its path is shorter than one sample "
+        "needs; error says by how much) | failed",
+        examples=["queued"],
+    )
     split: str = Field(description="train | val: the split every sample of this log belongs to")
     progress: float = Field(description="ingestion progress, 0 to 1", ge=0, le=1)
     frames: int = Field(description="lidar frames read", ge=0)
@@ -159,7 +163,13 @@ class ModelOut(BaseModel):
     parent: str | None = Field(description="version it was fine-tuned from")
     preset: str = Field(description="architecture preset", examples=["bev64-cpu"])
     status: str = Field(description="candidate | promoted | rejected | retired")
-    metrics: dict[str, Any] = Field(description="evaluation figures (road IoU in [0, 1], losses...)")
+    metrics: dict[str, Any] = Field(
+        description="what training and evaluation recorded. World models: 'train' (steps, final_loss in nats per "
+        "cell, skipped_updates, steps_per_s) and, once a round evaluated them, 'eval' (its 'gate' figures such as "
+        "'mean_unobserved@8' and its Table 3 'table' are road IoU in percent, 0 to 100; 'decision', 'reason'). "
+        "Stage-1 models: their final losses, steps and seconds",
+        examples=[{"train": {"steps": 300, "final_loss": 0.41}, "eval": {"gate": {"mean_unobserved@8": 61.3}}}],
+    )
     created_at: dt.datetime | None = Field(description="registration time (UTC)")
     promoted_at: dt.datetime | None = Field(description="last promotion time (UTC)")
 
@@ -190,7 +200,10 @@ class TrainingJob(BaseModel):
     kind: str = Field(description="the round's step: pseudo-gt (stage 1 + x_star), fine-tune (HVAE) or evaluate")
     stage: str | None = Field(None, description="what the job is doing now, as it last reported")
     status: str = Field(description="queued | running | done | failed")
-    reason: str | None = Field(description="why it was queued (manual, new-samples, timer...)")
+    reason: str | None = Field(
+        description="why its round started: manual, new samples, a timer, or an idle round (no new data) and its "
+        "progress, e.g. 'idle round 4: improving (+1.2 IoU over the last 3 rounds)'"
+    )
     round: int | None = Field(description="continual-learning round")
     step: int | None = Field(description="optimiser step reached", ge=0)
     steps: int | None = Field(description="steps planned for this round", ge=0)
@@ -204,12 +217,29 @@ class TrainingJob(BaseModel):
     result: dict[str, Any] = Field(description="what a finished round produced (candidate version, metrics)")
 
 
+class PolicyDecision(BaseModel):
+    start: bool = Field(description="whether the worker's next policy tick starts a round")
+    idle: bool = Field(
+        description="that round is an idle round: no new data, fine-tune the promoted model on the whole buffer"
+    )
+    reason: str = Field(
+        description="why the next round starts or waits, e.g. 'idle round 4: improving (+1.2 IoU over the last 3 "
+        "rounds)', 'plateau: +0.2 IoU over the last 3 rounds (needs +0.5); waiting for new data', "
+        "'12 new samples, waiting for 64', 'a round is running'",
+        examples=["plateau: +0.2 IoU over the last 3 rounds (needs +0.5); waiting for new data"],
+    )
+    new_samples: int = Field(description="training samples not yet covered by a data round", ge=0)
+
+
 class TrainingState(BaseModel):
     state: Literal["idle", "queued", "running"] = Field(description="what continual learning is doing now")
     current_model: str | None = Field(description="promoted world-model version")
     active: TrainingJob | None = Field(description="the running job, else the oldest queued one")
     history: list[TrainingJob] = Field(description="recent jobs of training rounds, newest first (at most 10)")
     queued: int = Field(description="round jobs waiting", ge=0)
+    policy: PolicyDecision | None = Field(
+        description="the continual-learning policy's view now (None when it is disabled in the settings)"
+    )
 
 
 class TrainingTriggered(BaseModel):

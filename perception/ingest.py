@@ -32,12 +32,15 @@ from pydantic import BaseModel, Field
 from perception.accumulate import FrameCounts, WindowSum, frame_counts, world_cell_m
 from perception.bev import BevParams, compose_state, paint_path
 from perception.errors import PerceptionError
+from perception.geometry import DEFAULT_GEOMETRY
 from perception.grid import Channel, GridSpec
 from perception.ground import GroundRules, classify_geometric
 from perception.labels import LabelMap
 from perception.odometry import OdometryFailure, OdometryName, make_odometry, pose_xy_yaw
 from perception.reader import DEFAULT_MAX_CHUNK_BYTES, DEFAULT_MAX_RATIO, Frame, LogReader, open_log
+from perception.road_features import RoadLabeller
 from perception.sample import BevSample, SampleMeta
+from perception.sweeps import PathMemory
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +49,13 @@ ProgressCallback = Callable[[int, int | None], None]  # (frames read, frames exp
 
 @dataclass(frozen=True)
 class IngestConfig:
-    """Everything ingestion needs; the service builds it from ``Settings.perception`` (``from_settings``)."""
+    """Everything ingestion needs; the service builds it from ``Settings.perception``
+    (``service.ingestion.get_ingest_config``). The geometry defaults are ``perception.geometry.DEFAULT_GEOMETRY``,
+    the world-model recipe's."""
 
-    grid: GridSpec = field(default_factory=lambda: GridSpec(128, 80.0))
-    past_m: float = 80.0
-    future_m: float = 80.0
+    grid: GridSpec = field(default_factory=lambda: DEFAULT_GEOMETRY.grid)
+    past_m: float = DEFAULT_GEOMETRY.past_m
+    future_m: float = DEFAULT_GEOMETRY.future_m
     memory_m: float = 200.0  # the past window never reaches further back than this
     stride_m: float = 1.0
     min_observed_fraction: float = 0.01
@@ -62,6 +67,8 @@ class IngestConfig:
     icp_threads: int = 0  # 0 = KISS-ICP's automatic choice
     label_map: LabelMap = field(default_factory=LabelMap)
     ground_rules: GroundRules = field(default_factory=GroundRules)
+    # Labels clouds that carry none (a learned labeller); None: the geometric classifier, the last resort.
+    road_labeller: RoadLabeller | None = None
     bev: BevParams = field(default_factory=BevParams)
     topic: str | None = None
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
@@ -81,9 +88,15 @@ class IngestConfig:
     def with_skips(self, frames: frozenset[int]) -> IngestConfig:
         return replace(self, skip_sample_frames=frames)
 
+    @property
+    def min_path_m(self) -> float:
+        """The path a log must cover to make one sample: its (memory-capped) past window, then its future."""
+        return min(self.past_m, self.memory_m) + self.future_m
+
 
 class IngestReport(BaseModel):
-    """What an ingestion did. ``status`` is ``partial`` when the log was truncated or broke off mid-way."""
+    """What an ingestion did. ``status`` is ``partial`` when the log was truncated or broke off mid-way, and
+    ``too_short`` when its path never covered one sample's past + future (``min_path_m``; ``error`` says so)."""
 
     log_name: str
     topic: str | None = None
@@ -95,15 +108,17 @@ class IngestReport(BaseModel):
     samples_existing: int = 0  # candidates skipped because their frame was already stored
     samples_dropped_sparse: int = 0  # under min_observed_fraction observed in x_past
     path_length_m: float = 0.0
+    min_path_m: float = 0.0  # the path one sample needs (past + future windows)
     gt_path_length_m: float | None = None
     odometry: OdometryName = "kiss-icp"
     odometry_resets: int = 0
     peak_kept_frames: int = 0  # frames held for the windows at once: bounded by path length, not log length
     peak_kept_bytes: int = 0
-    labels: Literal["labels", "geometric"] = "geometric"
+    labels: Literal["labels", "learned", "geometric"] = "geometric"
+    labeller_version: str | None = None  # the learned labeller's version when labels == "learned"
     seconds: float = 0.0
     frames_per_s: float = 0.0
-    status: Literal["ok", "partial"] = "ok"
+    status: Literal["ok", "partial", "too_short"] = "ok"
     error: str | None = None
 
     def skip(self, reason: str, n: int = 1) -> None:
@@ -187,6 +202,7 @@ class IngestRun(Iterator[BevSample]):
         past_span = min(cfg.past_m, cfg.memory_m)
         s_total, last_candidate_s = 0.0, -np.inf
         last_pose: NDArray[np.float64] | None = None
+        path = PathMemory()  # the recent path, for the learned labeller's distance-to-path feature
         gt_length, last_gt, gt_complete = 0.0, None, True
         seq = 0
         started = time.perf_counter()
@@ -222,7 +238,8 @@ class IngestRun(Iterator[BevSample]):
                 if last_pose is not None and step < cfg.min_step_m:
                     report.skip("stationary")
                     continue
-                classes, ground = self._classify(cleaned)
+                path.add(pose)
+                classes, ground = self._classify(cleaned, path.in_frame(pose))
                 world = cleaned.points @ pose[:3, :3].T + pose[:3, 3]
                 counts = frame_counts(world, classes, ground, cleaned.intensity, cell_m)
                 s_total += step
@@ -263,6 +280,15 @@ class IngestRun(Iterator[BevSample]):
         report.gt_path_length_m = gt_length if gt_complete and last_gt is not None else None
         if self._reader.status == "partial" and report.status == "ok":
             report.status, report.error = "partial", self._reader.error
+        report.min_path_m = cfg.min_path_m
+        if report.status == "ok" and s_total < cfg.min_path_m:
+            # Not an error of the log, but it taught nothing: say why instead of a silent "ok, 0 samples".
+            report.status = "too_short"
+            report.error = (
+                f"the drive's path ({s_total:.1f} m) is shorter than one sample needs ({cfg.min_path_m:g} m: "
+                f"past {min(cfg.past_m, cfg.memory_m):g} m + future {cfg.future_m:g} m); ingest it with shorter "
+                "past/future windows"
+            )
         report.seconds = time.perf_counter() - started
         report.frames_per_s = report.frames_read / report.seconds if report.seconds > 0 else 0.0
 
@@ -286,10 +312,16 @@ class IngestRun(Iterator[BevSample]):
             point_times=frame.point_times[keep] if frame.point_times is not None else None,
         )
 
-    def _classify(self, frame: Frame) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    def _classify(self, frame: Frame, path_xy: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+        """Log labels when the cloud has them, else the learned labeller when one is configured, else geometry.
+        The report names the source (and the labeller's version), so every sample records what labelled it."""
         if frame.labels is not None:
             self.report.labels = "labels"
             return self.config.label_map.classify(frame.labels)
+        labeller = self.config.road_labeller
+        if labeller is not None:
+            self.report.labels, self.report.labeller_version = "learned", labeller.version
+            return labeller.classify(frame.points, frame.intensity, path_xy)
         return classify_geometric(frame.points, frame.intensity, self.config.ground_rules)
 
     def _forget(
@@ -348,6 +380,7 @@ class IngestRun(Iterator[BevSample]):
             timestamp_ns=present.timestamp_ns,
             pose_xy_yaw=xyyaw,
             labels_source=report.labels,
+            labeller_version=report.labeller_version,
             odometry=cfg.odometry,
         )
         extras = {"past_frames": float(n_past), "full_frames": float(len(full_keys)), "path_s_m": present.s}

@@ -18,8 +18,9 @@ class SampleMeta:
     frame_index: int
     timestamp_ns: int
     pose_xy_yaw: tuple[float, float, float]
-    labels_source: str  # "labels" (per-point semantic ids) or "geometric" (fallback road classifier)
+    labels_source: str  # "labels" (the log's semantic ids), "learned" (road labeller) or "geometric" (fallback)
     odometry: str  # "kiss-icp" or "log"
+    labeller_version: str | None = None  # the learned labeller's version when labels_source == "learned"
 
 
 @dataclass

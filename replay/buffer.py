@@ -9,6 +9,7 @@ restarts. See ``replay.sampling`` for the strategies and ``replay.slots`` for th
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import os
@@ -84,6 +85,7 @@ _ROW_COLUMNS = (
     _S.c.pose_yaw,
     _S.c.grid_size,
     _S.c.labels_source,
+    _S.c.labeller_version,
     _S.c.odometry,
     _S.c.blob_key,
     _S.c.x_star_key,
@@ -442,6 +444,7 @@ class ReplayBuffer:
                 "observed_past_bin": statistics.observed_bin(observed_past),
                 "observed_full_bin": statistics.observed_bin(observed_full),
                 "labels_source": str(meta.labels_source)[:16],
+                "labeller_version": meta.labeller_version,
                 "odometry": str(meta.odometry)[:16],
                 "extras": {k: float(v) for k, v in p.sample.extras.items()},
                 "blob_key": p.key,
@@ -534,11 +537,13 @@ class ReplayBuffer:
         split: str = "train",
         rng: np.random.Generator | None = None,
         record: bool = True,
+        priority_beta: float | None = None,
     ) -> SampleBatch:
         """Draw a batch (with replacement) from a split; see ``replay.sampling`` for the strategies.
 
         ``record`` counts the draw in ``times_sampled`` and the counters; holdout scoring passes False, so the
-        statistics say how often training used each sample.
+        statistics say how often training used each sample. ``priority_beta`` overrides the buffer's
+        importance-sampling exponent for this draw (training anneals it towards 1).
         """
         draw_fn = sampling.strategy(strategy)
         if batch_size < 1:
@@ -546,12 +551,17 @@ class ReplayBuffer:
         if split not in SPLITS:
             raise InvalidFieldError(f"split must be one of {SPLITS}, got {split!r}")
         generator = rng if rng is not None else self._rng
+        config = self.sampler_config
+        if priority_beta is not None:
+            if not 0.0 <= priority_beta <= 1.0:
+                raise InvalidFieldError(f"priority_beta must be in [0, 1], got {priority_beta}")
+            config = dataclasses.replace(config, priority_beta=priority_beta)
         for attempt in range(_SAMPLE_ATTEMPTS):
             with self._snapshot() as conn:
                 n = st.load(conn)[st.size_key(split)]
                 if n == 0:
                     raise EmptyBufferError(f"the {split} split of the buffer is empty")
-                draw = draw_fn(conn, split, n, batch_size, generator, self.sampler_config)
+                draw = draw_fn(conn, split, n, batch_size, generator, config)
                 rows = self._rows(conn, draw.ids)
             try:
                 batch = self._assemble(draw.ids, rows, draw.weights)
@@ -624,6 +634,7 @@ class ReplayBuffer:
                     pose_xy_yaw=(float(row.pose_x), float(row.pose_y), float(row.pose_yaw)),
                     labels_source=row.labels_source,
                     odometry=row.odometry,
+                    labeller_version=row.labeller_version,
                 )
             )
         return SampleBatch(
@@ -747,6 +758,76 @@ class ReplayBuffer:
         )
         with self.engine.connect() as conn:
             return [int(i) for i in conn.execute(stmt).scalars()]
+
+    def relabel_stale_logs(self, version: str) -> list[int]:
+        """Logs holding samples that a road labeller other than ``version`` labelled, or the geometric fallback:
+        what a newly promoted labeller re-labels. Samples with the log's own labels are never stale."""
+        stmt = (
+            select(_S.c.log_id)
+            .where(
+                _S.c.labels_source.in_(("learned", "geometric")),
+                or_(_S.c.labeller_version.is_(None), _S.c.labeller_version != version),
+            )
+            .distinct()
+            .order_by(_S.c.log_id)
+        )
+        with self.engine.connect() as conn:
+            return [int(i) for i in conn.execute(stmt).scalars()]
+
+    def relabel(self, log_id: int, samples: Sequence[BevSample]) -> int:
+        """Replace the states of a log's samples in place with ``samples`` (matched by frame index) labelled
+        again: new blobs, label source and labeller version; pseudo ground truth is cleared (it was made from the
+        old road, regeneration refills it). Ids, splits, priorities and counters stay. Returns how many rows
+        changed; samples whose frame the buffer does not hold are ignored (relabelling never adds samples)."""
+        batch = list(samples)
+        if not batch:
+            return 0
+        with self._writer() as conn:
+            state = st.load(conn)
+            check_batch(batch, state[st.GRID_SIZE] or None)
+            rows = {
+                int(r.frame_index): r
+                for r in conn.execute(
+                    select(
+                        _S.c.id, _S.c.frame_index, _S.c.blob_key, _S.c.blob_bytes, _S.c.x_star_key, _S.c.x_star_bytes
+                    ).where(_S.c.log_id == log_id)
+                )
+            }
+            pending = [
+                p for p in _parallel(lambda s: _Pending(s, log_id), batch) if int(p.sample.meta.frame_index) in rows
+            ]
+            self.blobs.put_many([p.blob for p in pending])
+            conn.rollback()
+            freed: list[str] = []
+            with self._write_txn(conn):
+                state = st.load(conn)
+                for p in pending:
+                    row = rows[int(p.sample.meta.frame_index)]
+                    past, full = p.sample.observed_fraction("past"), p.sample.observed_fraction("full")
+                    conn.execute(
+                        update(_S)
+                        .where(_S.c.id == row.id)
+                        .values(
+                            content_hash=p.content_hash,
+                            blob_key=p.key,
+                            blob_bytes=len(p.blob),
+                            observed_past=past,
+                            observed_full=full,
+                            observed_past_bin=statistics.observed_bin(past),
+                            observed_full_bin=statistics.observed_bin(full),
+                            labels_source=str(p.sample.meta.labels_source)[:16],
+                            labeller_version=p.sample.meta.labeller_version,
+                            x_star_key=None,
+                            x_star_bytes=0,
+                            pseudo_gt_version=None,
+                        )
+                    )
+                    state[st.BYTES] += len(p.blob) - int(row.blob_bytes) - int(row.x_star_bytes)
+                    freed += [k for k in (row.blob_key, row.x_star_key) if k is not None and k != p.key]
+                st.write(conn, state, (st.BYTES,))
+            self._delete_unreferenced(conn, freed)
+        log.info("log %d: %d samples re-labelled", log_id, len(pending))
+        return len(pending)
 
     # ---- statistics and maintenance ------------------------------------------------------------------------
     def stats(self) -> BufferStats:

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict
 from perception.sample import SampleMeta
 
 SPLITS = ("train", "val")
-LOG_STATUSES = ("queued", "ingesting", "ok", "partial", "failed")
+LOG_STATUSES = ("queued", "ingesting", "ok", "partial", "too_short", "failed")
 
 
 class LogRecord(BaseModel):
@@ -104,6 +104,15 @@ class PseudoGtStats(BaseModel):
     coverage: float  # share of samples that carry any pseudo ground truth
 
 
+class LabelSourceStats(BaseModel):
+    """Samples labelled one way: ``labels`` (the log's own), ``learned`` (a road-labeller version), ``geometric``."""
+
+    source: str
+    labeller_version: str | None
+    samples: int
+    per_split: dict[str, int]
+
+
 class BufferStats(BaseModel):
     samples: int
     logs: int
@@ -117,6 +126,7 @@ class BufferStats(BaseModel):
     per_log: list[LogStats]
     observed: Histogram
     pseudo_gt: PseudoGtStats
+    label_sources: list[LabelSourceStats]  # the buffer broken down by what labelled its road
     priority_min: float | None
     priority_max: float | None
     priority_mean: float | None

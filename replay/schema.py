@@ -45,7 +45,7 @@ class LogRow(Base):
     original_name: Mapped[str] = mapped_column(String(512))  # metadata only, never a path
     path: Mapped[str | None] = mapped_column(Text)  # server-side location of the stored log
     size_bytes: Mapped[int] = mapped_column(BigInteger)
-    status: Mapped[str] = mapped_column(String(16), index=True)  # queued|ingesting|ok|partial|failed
+    status: Mapped[str] = mapped_column(String(16), index=True)  # queued|ingesting|ok|partial|too_short|failed
     split: Mapped[str] = mapped_column(String(8), index=True)  # train|val, fixed per log
     world: Mapped[str | None] = mapped_column(String(32))  # simulator world style, when known
     frames: Mapped[int] = mapped_column(Integer, default=0)
@@ -85,6 +85,7 @@ class SampleRow(Base):
         Index("ix_samples_log_stats", "log_id", "blob_bytes", "x_star_bytes"),
         Index("ix_samples_observed_bins", "observed_past_bin", "observed_full_bin"),
         Index("ix_samples_times_sampled", "times_sampled"),
+        Index("ix_samples_label_source", "labels_source", "labeller_version"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -105,6 +106,7 @@ class SampleRow(Base):
     observed_past_bin: Mapped[int] = mapped_column(SmallInteger, default=0)  # histogram bin (tenths), for stats
     observed_full_bin: Mapped[int] = mapped_column(SmallInteger, default=0)
     labels_source: Mapped[str] = mapped_column(String(16), default="")
+    labeller_version: Mapped[str | None] = mapped_column(String(64))  # set when labels_source == "learned"
     odometry: Mapped[str] = mapped_column(String(16), default="")
     extras: Mapped[dict[str, Any]] = mapped_column(default=dict)
     blob_key: Mapped[str] = mapped_column(String(64))

@@ -18,6 +18,7 @@ from replay.records import (
     SPLITS,
     BufferStats,
     Histogram,
+    LabelSourceStats,
     LogStats,
     PseudoGtStats,
     SplitStats,
@@ -108,6 +109,17 @@ def compute(conn: Connection, capacity_samples: int | None, capacity_bytes: int 
             .group_by(_S.c.pseudo_gt_version)
         )
     }
+    sources: dict[tuple[str, str | None], dict[str, int]] = {}
+    for source, version, split, count in conn.execute(
+        select(_S.c.labels_source, _S.c.labeller_version, _S.c.split, func.count()).group_by(
+            _S.c.labels_source, _S.c.labeller_version, _S.c.split
+        )
+    ):
+        sources.setdefault((str(source), version), {})[str(split)] = int(count)
+    label_sources = [
+        LabelSourceStats(source=src, labeller_version=ver, samples=sum(splits.values()), per_split=splits)
+        for (src, ver), splits in sorted(sources.items(), key=lambda kv: (kv[0][0], kv[0][1] or ""))
+    ]
     # min/max per split walk the (split, priority) index, the sum is the priority tree's root path; the
     # oldest/newest rows come from the seq index.
     lows, highs = [], []
@@ -140,6 +152,7 @@ def compute(conn: Connection, capacity_samples: int | None, capacity_bytes: int 
         per_split={s: SplitStats(**v) for s, v in split_acc.items()},
         per_log=log_stats,
         observed=Histogram(edges=EDGES, past=past, full=full),
+        label_sources=label_sources,
         pseudo_gt=PseudoGtStats(
             versions=versions,
             with_x_star=with_gt,

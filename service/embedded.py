@@ -22,6 +22,7 @@ from typing import Any
 
 from service.runtime import Runtime, open_runtime
 from service.settings import Settings
+from service.threads import child_environment, limit_torch_threads, openmp_env, prepare_process
 from service.worker import Worker
 
 log = logging.getLogger(__name__)
@@ -34,11 +35,21 @@ def build_worker(
 ) -> tuple[Worker, Runtime]:
     """A worker with every job handler and (optionally) the continual-learning policy, over a fresh runtime."""
     from service.handlers import build_handlers
+    from service.road_labeller import queue_labeller_job
     from service.scheduler import ContinualPolicy
 
     runtime = open_runtime(settings)
-    tick = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler).tick if policy else None
-    worker = Worker(settings, runtime.queue, build_handlers(runtime), name=name, kinds=kinds, policy=tick)
+    limit_torch_threads(settings.threads.worker)
+    continual = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler)
+
+    def tick() -> None:
+        continual.tick()
+        # The road labeller trains on labelled logs and re-labels after a promotion, as the data calls for it.
+        queue_labeller_job(runtime.buffer, runtime.registry, runtime.queue, settings)
+
+    worker = Worker(
+        settings, runtime.queue, build_handlers(runtime), name=name, kinds=kinds, policy=tick if policy else None
+    )
     return worker, runtime
 
 
@@ -199,11 +210,15 @@ def run_embedded(settings: Settings, host: str | None = None, port: int | None =
     from api.app import create_app
 
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
+    prepare_process(settings.threads)  # before torch loads here; the worker child inherits it
     open_runtime(settings).close()  # migrates the database before any child touches it
 
     ctx = mp.get_context("spawn")
     child = ctx.Process(target=_worker_process, args=(settings.model_dump(mode="json"), os.getpid()), name="pwm-worker")
-    child.start()
+    # A spawned child is a fresh interpreter: its libgomp reads the wait policy and thread count from the
+    # environment it starts with, so they are set for the spawn (GOMP_SPINCOUNT cannot be changed later).
+    with child_environment(openmp_env(settings.threads, settings.threads.worker)):
+        child.start()
     log.info("worker process %d started", child.pid)
     _bootstrap_in_background(settings)
     host = host or settings.api.host

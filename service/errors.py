@@ -23,3 +23,7 @@ class NoModelError(ServiceError, RuntimeError):
 
 class ConflictError(ServiceError, ValueError):
     """A state transition that is not allowed (promoting a rejected model that failed to load...)."""
+
+
+class InvalidArgumentsError(ServiceError, ValueError):
+    """Command-line options that do not go together (the CLI's one-line message, exit code 2)."""

@@ -17,12 +17,13 @@ from typing import Any
 from service.continual import (
     ReplayMixSource,
     gate_metrics,
+    primary_metric,
     promotion_gate,
     score_buffer_states,
     validation_ids,
 )
 from service.errors import ConflictError, NotFoundError
-from service.registry import WORLD_MODEL
+from service.registry import WORLD_MODEL, ModelVersion
 from service.runtime import Runtime
 from service.scheduler import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.worker import Handler, JobContext
@@ -52,7 +53,16 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         eta = round(elapsed * (total - frames) / frames, 1) if total and frames else None
         ctx.report(stage="ingest", frames=frames, frames_total=total, elapsed_s=round(elapsed, 1), eta_s=eta)
 
-    report = ingest_into_buffer(path, rt.buffer, rt.settings, topic=payload.get("topic"), on_progress=on_progress)
+    from service.road_labeller import promoted_labeller
+
+    report = ingest_into_buffer(
+        path,
+        rt.buffer,
+        rt.settings,
+        topic=payload.get("topic"),
+        on_progress=on_progress,
+        road_labeller=promoted_labeller(rt.registry, rt.settings),
+    )
     return report.model_dump(mode="json")
 
 
@@ -91,7 +101,7 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
 
 def _round_payload(payload: dict[str, Any]) -> dict[str, Any]:
-    return {k: payload[k] for k in ("round", "since_seq", "until_seq", "reason") if k in payload}
+    return {k: payload[k] for k in ("round", "since_seq", "until_seq", "reason", "idle") if k in payload}
 
 
 def _jsonable(values: dict[str, Any]) -> dict[str, Any]:
@@ -100,8 +110,15 @@ def _jsonable(values: dict[str, Any]) -> dict[str, Any]:
 
 def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 2: fine-tune the HVAE from the promoted checkpoint on the replay mix; register the candidate."""
-    from service.training import augmentation, publish_checkpoint, world_model_root
-    from worldmodel.train import TrainConfig, train_world_model
+    from service.training import (
+        augmentation,
+        build_train_config,
+        check_buffer_geometry,
+        publish_checkpoint,
+        sample_geometry,
+        world_model_root,
+    )
+    from worldmodel.train import train_world_model
 
     settings, sched, wm = rt.settings, rt.settings.scheduler, rt.settings.worldmodel
     payload = ctx.job.payload
@@ -118,18 +135,19 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         strategy=sched.strategy,
         seed=wm.seed + ctx.job.id,
         augment=augmentation(settings),
+        beta_start=sched.priority_beta_start,
+        anneal_steps=steps,
+        source_weights=wm.label_source_weights,
     )
-    config = TrainConfig(
-        preset=parent.preset if parent is not None else wm.preset,
+    # The settings' recipe, with the parent's preset so its weights fit; the buffer must hold the recipe's geometry.
+    config = build_train_config(
+        settings,
         steps=steps,
-        batch_size=wm.batch_size,
-        lr=wm.lr,
-        warmup_steps=min(100, max(1, steps // 10)),
         seed=wm.seed + round_no,
-        device=wm.device,
-        num_threads=wm.num_threads,
         checkpoint_every=sched.checkpoint_every,
+        preset=parent.preset if parent is not None else None,
     )
+    check_buffer_geometry(rt.buffer, sample_geometry(settings))
     run_dir = world_model_root(settings) / "rounds" / f"round-{round_no:04d}-job-{ctx.job.id}"
     ctx.report(stage="fine-tune", round=round_no, step=0, steps=steps, new_samples=len(new_ids))
 
@@ -186,7 +204,8 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
 
 def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
-    """Round step 3: score candidate and current model on the fixed validation states; promote or reject."""
+    """Round step 3: score the candidate, the current model and the best promoted model on the fixed validation
+    states (identical noise); promote the candidate unless it is worse than the best beyond the margin."""
     from worldmodel.model import WorldModel
 
     settings, sched = rt.settings, rt.settings.scheduler
@@ -196,34 +215,50 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     val = validation_ids(rt.buffer.ids(split="val"), sched.eval_max_states)
     n = sched.eval_samples
     ctx.report(stage="evaluate", version=version, states=len(val))
+    cand_gate: dict[str, Any] = {}
+    cand_table: dict[str, Any] = {}
+    scored: dict[str, dict[str, float | None]] = {}  # reference version -> its gate metrics on these states
+    best: str | None = None
     if not val:
         # No validation log yet: nothing to compare on. Keep the candidate promotable rather than block learning
         # forever, and say so in its metrics.
         decision_promote, reason = True, "no validation states yet; promoted unevaluated"
-        cand_gate: dict[str, Any] = {}
-        cur_gate: dict[str, Any] | None = None
-        cand_table: dict[str, Any] = {}
     else:
         device = settings.worldmodel.device
-        cand_model = WorldModel.load(candidate.path, device=device)
-        cand_eval = _evaluate_ids(ctx, rt, cand_model, val, n, "candidate")
+        cand_eval = _evaluate_ids(ctx, rt, WorldModel.load(candidate.path, device=device), val, n, "candidate")
         cand_gate = gate_metrics(cand_eval, n)
         cand_table = cand_eval.as_dict()
-        cur_gate = None
-        if current is not None and current.version != version:
-            cur_model = WorldModel.load(current.path, device=device)
-            cur_gate = gate_metrics(_evaluate_ids(ctx, rt, cur_model, val, n, "current"), n)
-        decision = promotion_gate(cand_gate, cur_gate, sched.promotion_margin * 100.0)
-        decision_promote, reason = decision.promote, decision.reason
+        for ref in _references(rt, current, exclude=version):
+            model = WorldModel.load(ref.path, device=device)
+            scored[ref.version] = gate_metrics(_evaluate_ids(ctx, rt, model, val, n, ref.version), n)
+            # Kept with the reference, so the next evaluation picks the best by a recent score on these states.
+            rt.registry.update_metrics(ref.version, {"latest_gate": {**scored[ref.version], "states": len(val)}})
+        if scored:
+            best = max(scored, key=lambda v: _or_minus_inf(primary_metric(scored[v])))
+        decision = promotion_gate(cand_gate, scored[best] if best else None, sched.promotion_margin * 100.0)
+        decision_promote, reason = decision.promote, decision.reason + (f" ({best})" if best else "")
+    best_before = primary_metric(scored[best]) if best else None
+    best_after = best_before
+    cand_primary = primary_metric(cand_gate)
+    if decision_promote and cand_primary is not None and (best_before is None or cand_primary > best_before):
+        best_after = cand_primary
+    current_gate = scored.get(current.version) if current else None
+    best_entry = {"version": best, "gate": scored.get(best) if best else None}
     evaluation = {
         "states": len(val),
         "n_samples": n,
         "gate": cand_gate,
-        "current": {"version": current.version if current else None, "gate": cur_gate},
+        "current": {"version": current.version if current else None, "gate": current_gate},
+        "best": best_entry,
         "table": cand_table,
         "decision": "promote" if decision_promote else "reject",
         "reason": reason,
         "round": ctx.job.payload.get("round"),
+        "idle": bool(ctx.job.payload.get("idle", False)),
+        # How far this round raised the best promoted model (IoU points): what the idle-training plateau sums.
+        "best_before": best_before,
+        "best_after": best_after,
+        "best_gain": round(best_after - best_before, 4) if best_after is not None and best_before is not None else 0.0,
     }
     rt.registry.update_metrics(version, {**candidate.metrics, "eval": evaluation}, WORLD_MODEL)
     if current is not None and current.version == version:
@@ -235,7 +270,42 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         rt.registry.reject(version, WORLD_MODEL, reason=reason)
         outcome = "rejected"
     log.info("round %s: %s %s (%s)", ctx.job.payload.get("round"), version, outcome, reason)
-    return {"version": version, "outcome": outcome, "reason": reason, "gate": cand_gate, "current_gate": cur_gate}
+    return {
+        "version": version,
+        "outcome": outcome,
+        "reason": reason,
+        "gate": cand_gate,
+        "current_gate": current_gate,
+        "best": best_entry,
+        "idle": evaluation["idle"],
+        "best_gain": evaluation["best_gain"],
+    }
+
+
+def _or_minus_inf(value: float | None) -> float:
+    return value if value is not None else float("-inf")
+
+
+def _references(rt: Runtime, current: ModelVersion | None, exclude: str) -> list[ModelVersion]:
+    """What a candidate is compared with: the current model and the best model ever promoted (by its most recent
+    score), re-scored on today's validation states so all three numbers are comparable."""
+    promoted = [
+        m
+        for m in rt.registry.list(WORLD_MODEL)
+        if m.promoted_at is not None and m.status != "rejected" and m.version != exclude
+    ]
+
+    def recorded(m: ModelVersion) -> float:
+        latest = m.metrics.get("latest_gate")
+        own = m.metrics.get("eval", {}).get("gate") if isinstance(m.metrics.get("eval"), dict) else None
+        return _or_minus_inf(primary_metric(latest if isinstance(latest, dict) else own))
+
+    refs = [current] if current is not None and current.version != exclude else []
+    if promoted:
+        best = max(promoted, key=recorded)
+        if all(best.version != r.version for r in refs):
+            refs.append(best)
+    return refs
 
 
 def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: int, which: str) -> EvalTable:
@@ -245,6 +315,26 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
         ctx.report(stage="evaluate", which=which, done=done, states=total)
 
     return score_buffer_states(model, rt.buffer, ids, n, sample_counts_up_to(n), on_progress=progress, chunk=EVAL_CHUNK)
+
+
+def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
+    """Train, gate and maybe promote a road-labeller version on the labelled logs, then re-label the samples an
+    older labeller or the geometric fallback labelled (payload ``relabel_only``: skip the training)."""
+    from service.road_labeller import relabel_buffer, train_road_labeller
+
+    result: dict[str, Any] = {}
+    if not ctx.job.payload.get("relabel_only"):
+
+        def on_progress(stage: str, done: int, total: int) -> None:
+            ctx.report(stage=f"road labeller: {stage}", step=done, steps=total)
+
+        result = train_road_labeller(rt.settings, rt.buffer, rt.registry, on_progress=on_progress)
+
+    def on_relabel(done: int, total: int) -> None:
+        ctx.report(stage="road labeller: re-label", logs_done=done, logs_total=total)
+
+    result["relabelled"] = relabel_buffer(rt.settings, rt.buffer, rt.registry, on_progress=on_relabel)
+    return result  # plain JSON values all the way down (scores are floats, names strings)
 
 
 def build_handlers(rt: Runtime) -> dict[str, Handler]:
@@ -258,4 +348,5 @@ def build_handlers(rt: Runtime) -> dict[str, Handler]:
         "pseudo-gt": bind(handle_pseudo_gt),
         "fine-tune": bind(handle_fine_tune),
         "evaluate": bind(handle_evaluate),
+        "road-labeller": bind(handle_road_labeller),
     }

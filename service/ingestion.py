@@ -10,13 +10,15 @@ from __future__ import annotations
 import hashlib
 import logging
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any, Protocol
 
+from perception.geometry import SampleGeometry
 from perception.grid import GridSpec
 from perception.ingest import IngestConfig, IngestReport, ingest_log
 from perception.labels import LabelMap
+from perception.road_features import RoadLabeller
 from perception.sample import BevSample
 from replay.records import LogRecord
 from service.settings import Settings
@@ -48,27 +50,39 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def ingest_config(settings: Settings, **overrides: Any) -> IngestConfig:
+# Perception settings whose IngestConfig field has another name; every other setting keeps its name, except the
+# ones the factory composes (grid, label map). A new setting that fits none of these fails the test that builds a
+# config from every setting, instead of being silently ignored.
+_RENAMED = {"poses": "odometry", "max_compression_ratio": "max_ratio"}
+_COMPOSED = {"grid_size", "extent_m", "road_labels", "dynamic_labels", "dropped_labels"}
+
+
+def get_ingest_config(settings: Settings, **overrides: Any) -> IngestConfig:
     """The ingestion config the settings describe; ``overrides`` (IngestConfig fields) win, None ones ignored."""
     p = settings.perception
-    values: dict[str, Any] = {
-        "grid": GridSpec(p.grid_size, p.extent_m),
-        "past_m": p.past_m,
-        "future_m": p.future_m,
-        "memory_m": p.memory_m,
-        "stride_m": p.stride_m,
-        "min_observed_fraction": p.min_observed_fraction,
-        "odometry": p.poses,
-        "max_range_m": p.max_range_m,
-        "min_range_m": p.min_range_m,
-        "voxel_size_m": p.voxel_size_m,
-        "deskew": p.deskew,
-        "label_map": LabelMap.from_lists(p.road_labels, p.dynamic_labels, p.dropped_labels),
-        "max_chunk_bytes": p.max_chunk_bytes,
-        "max_ratio": p.max_compression_ratio,
-    }
+    names = {f.name for f in fields(IngestConfig)}
+    values: dict[str, Any] = {}
+    for key, value in p.model_dump().items():
+        if key in _COMPOSED:
+            continue
+        name = _RENAMED.get(key, key)
+        if name not in names:
+            raise TypeError(f"perception setting {key!r} has no IngestConfig field")
+        values[name] = value
+    values["grid"] = GridSpec(p.grid_size, p.extent_m)
+    values["icp_threads"] = settings.threads.ingestion or 0  # the ingestion's share of the cores (0: KISS-ICP's)
+    values["label_map"] = LabelMap.from_lists(p.road_labels, p.dynamic_labels, p.dropped_labels)
     values.update({k: v for k, v in overrides.items() if v is not None})
     return IngestConfig(**values)
+
+
+# The name the CLI, the evaluation and the benchmarks import.
+ingest_config = get_ingest_config
+
+
+def config_geometry(config: IngestConfig) -> SampleGeometry:
+    """The geometry of the samples ``config`` makes (recorded with each log; training checks it)."""
+    return SampleGeometry(config.grid.size, config.grid.extent_m, min(config.past_m, config.memory_m), config.future_m)
 
 
 def ingest_into_buffer(
@@ -80,13 +94,20 @@ def ingest_into_buffer(
     on_progress: Callable[[int, int | None], None] | None = None,
     skip_existing: bool = True,
     config: IngestConfig | None = None,
+    road_labeller: RoadLabeller | None = None,
 ) -> IngestReport:
-    """Ingest one MCAP log into ``buffer``; the log row ends ``ok``, ``partial`` or ``failed`` (then re-raised)."""
+    """Ingest one MCAP log into ``buffer``; the log row ends ``ok``, ``partial``, ``too_short`` or ``failed``
+    (then re-raised). ``road_labeller`` labels clouds without labels (else the geometric fallback does)."""
     path = Path(path)
     size = path.stat().st_size
     record = buffer.register_log(file_sha256(path), path.name, size, path=str(path.resolve()))
-    cfg = config or ingest_config(settings)
-    cfg = replace(cfg, topic=topic or cfg.topic, log_name=cfg.log_name or path.name)
+    cfg = config or get_ingest_config(settings)
+    cfg = replace(
+        cfg,
+        topic=topic or cfg.topic,
+        log_name=cfg.log_name or path.name,
+        road_labeller=road_labeller or cfg.road_labeller,
+    )
     if skip_existing:
         done = buffer.frame_indices(record.id)
         if done:
@@ -114,6 +135,7 @@ def ingest_into_buffer(
             stored += len(buffer.add(record.id, batch))
         buffer.update_log(record.id, status="failed", error=f"{type(exc).__name__}: {exc}")
         raise
+    # "too_short" is a final status of its own: the log was read, but its path never covered one sample.
     buffer.update_log(
         record.id,
         status=report.status,
@@ -122,7 +144,7 @@ def ingest_into_buffer(
         path_length_m=float(report.path_length_m),
         progress=1.0,
         error=report.error,
-        info={**report.model_dump(mode="json"), "stored": stored},
+        info={**report.model_dump(mode="json"), "stored": stored, "geometry": asdict(config_geometry(cfg))},
     )
     log.info("%s: %d samples stored (%s)", path.name, stored, report.status)
     return report

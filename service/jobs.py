@@ -26,7 +26,7 @@ from service.errors import ConflictError, NotFoundError, ServiceError
 
 log = logging.getLogger(__name__)
 
-JobKind = Literal["ingest", "pseudo-gt", "fine-tune", "evaluate"]
+JobKind = Literal["ingest", "pseudo-gt", "fine-tune", "evaluate", "road-labeller"]
 JobStatus = Literal["queued", "running", "done", "failed"]
 JOB_KINDS: tuple[str, ...] = get_args(JobKind)
 JOB_STATUSES: tuple[str, ...] = get_args(JobStatus)

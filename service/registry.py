@@ -26,7 +26,7 @@ from service.errors import ConflictError, NotFoundError
 
 log = logging.getLogger(__name__)
 
-ModelKind = Literal["world-model", "pseudo-gt"]
+ModelKind = Literal["world-model", "pseudo-gt", "road-labeller"]
 ModelStatus = Literal["candidate", "promoted", "rejected", "retired"]
 MODEL_KINDS: tuple[str, ...] = get_args(ModelKind)
 MODEL_STATUSES: tuple[str, ...] = get_args(ModelStatus)
@@ -87,8 +87,10 @@ class ModelRegistry:
         preset: str,
         metrics: dict[str, Any] | None = None,
         parent: str | None = None,
+        auto_promote: bool = True,
     ) -> ModelVersion:
-        """Record a new version as a candidate; promote it when no version of ``kind`` is promoted yet.
+        """Record a new version as a candidate; promote it when no version of ``kind`` is promoted yet (unless
+        ``auto_promote`` is off: a kind with its own gate, such as the road labeller, promotes explicitly).
 
         Raises ``ConflictError`` when the version is already registered for that kind."""
         _check_kind(kind)
@@ -99,7 +101,7 @@ class ModelRegistry:
                 self._serialise(session, kind)
                 if self._row(session, kind, version) is not None:
                     raise ConflictError(f"{kind} version {version} is already registered")
-                first = self._promoted(session, kind) is None
+                first = auto_promote and self._promoted(session, kind) is None
                 now = dt.datetime.now(dt.UTC)
                 row = ModelRow(
                     kind=kind,

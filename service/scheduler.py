@@ -5,8 +5,13 @@ A round is a chain of three jobs sharing a ``round`` number in their payload:
 1. ``pseudo-gt``: fine-tune the stage-1 models on a replay mix, then regenerate stale ``x_star``;
 2. ``fine-tune``: fine-tune the HVAE from the promoted checkpoint on a replay mix of the round's new samples and
    the whole buffer (the replay that prevents forgetting);
-3. ``evaluate``: score the candidate and the current model on the fixed validation states; promote the candidate
-   when it is not worse beyond the promotion margin, else keep it as a rejected candidate.
+3. ``evaluate``: score the candidate, the current and the best promoted model on the fixed validation states;
+   promote the candidate when it is not worse than the best beyond the promotion margin, else reject it.
+
+With no new data the policy keeps training in *idle rounds* (``scheduler.idle_training``): a ``fine-tune`` from the
+promoted model on replay from the whole buffer, then the same ``evaluate`` (stage 1 is left as it is: nothing new
+to fit). They go on while the best promoted model gains ``plateau_min_gain`` IoU points over ``plateau_rounds``
+idle rounds, then wait for new data; the next data round restarts the count.
 
 Each job enqueues the next when it finishes, so a round survives worker restarts job by job. The new data of a
 round are the training samples whose insertion ``seq`` lies in ``(since_seq, until_seq]``; the next round starts
@@ -17,13 +22,14 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from replay.schema import JobRow, SampleRow
+from replay.schema import JobRow, ModelRow, SampleRow
 from service.jobs import Job, JobQueue
 from service.settings import SchedulerSettings
 
@@ -42,6 +48,37 @@ class RoundDecision:
     new_samples: int
     since_seq: int
     until_seq: int
+    idle: bool = False
+
+
+@dataclass(frozen=True)
+class IdleVerdict:
+    """Whether another idle round (no new data) is worth training, and why (shown by ``GET /v1/training``)."""
+
+    train: bool
+    reason: str
+
+
+def idle_verdict(gains: Sequence[float], plateau_rounds: int, min_gain_points: float) -> IdleVerdict:
+    """Decide on the next idle round from the gains of the idle rounds since the last data round, oldest first.
+
+    A round's gain is how many IoU points the best promoted model rose in it (0 for a rejected candidate or a
+    round that failed), so the sum over a window is the best model's rise over it. Idle rounds go on while the
+    last ``plateau_rounds`` of them raised it by at least ``min_gain_points``; fewer rounds than that always go on.
+    """
+    done = len(gains)
+    if done < plateau_rounds:
+        return IdleVerdict(True, f"idle round {done + 1}: improving ({done} of {plateau_rounds} rounds before a check)")
+    window = float(sum(gains[-plateau_rounds:]))
+    if window < min_gain_points:
+        return IdleVerdict(
+            False,
+            f"plateau: {window:+.1f} IoU over the last {plateau_rounds} rounds (needs {min_gain_points:+.1f}); "
+            "waiting for new data",
+        )
+    return IdleVerdict(
+        True, f"idle round {done + 1}: improving ({window:+.1f} IoU over the last {plateau_rounds} rounds)"
+    )
 
 
 # Insertion sequence numbers start at 0, so "nothing seen yet" is one below.
@@ -87,11 +124,70 @@ class ContinualPolicy:
         self.last_decision: RoundDecision | None = None
 
     def last_round(self) -> Job | None:
-        """The newest round-opening job (``pseudo-gt`` with a round number), whatever its status."""
-        for job in self._queue.recent(kind="pseudo-gt", limit=20):
-            if "round" in job.payload:
-                return job
-        return None
+        """The opening job of the newest round, whatever its status: ``pseudo-gt`` for a data round,
+        ``fine-tune`` for an idle one (both carry the round number)."""
+        openers = [
+            job
+            for kind in ("pseudo-gt", "fine-tune")
+            for job in self._queue.recent(kind=kind, limit=20)
+            if "round" in job.payload
+        ]
+        if not openers:
+            return None
+        newest = max(int(job.payload["round"]) for job in openers)
+        return min((job for job in openers if int(job.payload["round"]) == newest), key=lambda job: job.id)
+
+    def idle_gains(self, limit: int = 200) -> list[float]:
+        """The gains (IoU points of the best promoted model) of the idle rounds since the last data round, oldest
+        first; a round whose evaluation did not finish counts 0, so failing rounds also reach a plateau."""
+        rounds: dict[int, tuple[bool, float]] = {}
+        for kind in ROUND_KINDS:
+            for job in self._queue.recent(kind=kind, limit=limit):
+                if "round" not in job.payload:
+                    continue
+                number = int(job.payload["round"])
+                idle, gain = rounds.get(number, (False, 0.0))
+                idle = idle or bool(job.payload.get("idle", False))
+                if kind == "evaluate" and job.status == "done":
+                    gain = float(job.result.get("best_gain") or 0.0)
+                rounds[number] = (idle, gain)
+        gains: list[float] = []
+        for number in sorted(rounds, reverse=True):
+            idle, gain = rounds[number]
+            if not idle:
+                break
+            gains.append(gain)
+        return gains[::-1]
+
+    def _idle(self, waiting: RoundDecision, last: Job | None) -> RoundDecision:
+        """An idle round instead of ``waiting`` (no data round due), when one is worth training."""
+        if last is None or self._live(("ingest",)):
+            return waiting
+        if not self._has_model() or self._count_val() == 0:
+            needs = "a promoted model" if not self._has_model() else "validation states to measure progress"
+            return RoundDecision(False, f"{waiting.reason}; idle training needs {needs}", *_counts(waiting))
+        verdict: IdleVerdict = idle_verdict(
+            self.idle_gains(), self._settings.plateau_rounds, self._settings.plateau_min_gain
+        )
+        if not verdict.train:
+            detail = "" if waiting.new_samples == 0 else f" ({waiting.reason})"
+            return RoundDecision(False, verdict.reason + detail, *_counts(waiting))
+        # The round's data window stays where the last round ended, so samples arriving meanwhile stay "new".
+        seq = int(last.payload.get("until_seq", waiting.since_seq))
+        return RoundDecision(True, verdict.reason, waiting.new_samples, seq, seq, idle=True)
+
+    def _has_model(self) -> bool:
+        with self._factory() as session:
+            found = session.scalar(
+                select(func.count())
+                .select_from(ModelRow)
+                .where(ModelRow.kind == "world-model", ModelRow.status == "promoted")
+            )
+        return bool(found)
+
+    def _count_val(self) -> int:
+        with self._factory() as session:
+            return int(session.scalar(select(func.count()).select_from(SampleRow).where(SampleRow.split == "val")) or 0)
 
     def _live(self, kinds: tuple[str, ...]) -> int:
         with self._factory() as session:
@@ -104,6 +200,14 @@ class ContinualPolicy:
         return self._live(ROUND_KINDS) > 0
 
     def decide(self, now: dt.datetime | None = None) -> RoundDecision:
+        """The next step: a data round when enough new samples arrived, else an idle round while they improve
+        the model (``idle_training``), else wait; ``reason`` says which and why."""
+        decision = self._decide_data(now)
+        if decision.start or not self._settings.idle_training or self.round_running():
+            return decision
+        return self._idle(decision, self.last_round())
+
+    def _decide_data(self, now: dt.datetime | None = None) -> RoundDecision:
         now = now or dt.datetime.now(dt.UTC)
         last = self.last_round()
         since = int(last.payload.get("until_seq", BEFORE_FIRST_SEQ)) if last is not None else BEFORE_FIRST_SEQ
@@ -121,7 +225,9 @@ class ContinualPolicy:
             return RoundDecision(
                 True, f"{new} new samples (threshold {self._settings.min_new_samples})", new, since, until
             )
-        started = last.created_at if last is not None and last.created_at is not None else None
+        # The wait counts from the last data round: idle rounds in between do not postpone new data.
+        data_round = next((j for j in self._queue.recent(kind="pseudo-gt", limit=20) if "round" in j.payload), None)
+        started = data_round.created_at if data_round is not None else None
         waited_min = (now - started).total_seconds() / 60 if started is not None else None
         if waited_min is not None and waited_min >= self._settings.max_wait_minutes:
             return RoundDecision(
@@ -136,17 +242,25 @@ class ContinualPolicy:
         if not self._settings.enabled:
             return None
         decision = self.decide()
+        if self.last_decision is None or decision.reason != self.last_decision.reason:
+            log.info("continual learning: %s", decision.reason)
         self.last_decision = decision
         if not decision.start:
             return None
-        return self.start_round(decision.since_seq, decision.until_seq, reason=decision.reason)
+        return self.start_round(decision.since_seq, decision.until_seq, reason=decision.reason, idle=decision.idle)
 
-    def start_round(self, since_seq: int, until_seq: int, reason: str) -> Job:
+    def start_round(self, since_seq: int, until_seq: int, reason: str, idle: bool = False) -> Job:
+        """Queue a round's first job: ``pseudo-gt`` for a data round, ``fine-tune`` for an idle one."""
         last = self.last_round()
         number = int(last.payload.get("round", 0)) + 1 if last is not None else 1
         payload: dict[str, Any] = {"round": number, "since_seq": since_seq, "until_seq": until_seq, "reason": reason}
+        if idle:
+            payload["idle"] = True
         job = self._queue.enqueue(
-            "pseudo-gt", payload, unique_on="round", unique_among=("queued", "running", "done", "failed")
+            "fine-tune" if idle else "pseudo-gt",
+            payload,
+            unique_on="round",
+            unique_among=("queued", "running", "done", "failed"),
         )
         log.info("round %d started: %s (job %d)", number, reason, job.id)
         return job
@@ -159,3 +273,7 @@ class ContinualPolicy:
         since = int(last.payload.get("until_seq", BEFORE_FIRST_SEQ)) if last is not None else BEFORE_FIRST_SEQ
         until = newest_seq(self._factory)
         return self.start_round(since, until, reason=reason)
+
+
+def _counts(decision: RoundDecision) -> tuple[int, int, int]:
+    return decision.new_samples, decision.since_seq, decision.until_seq

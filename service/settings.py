@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from contextvars import ContextVar
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import yaml
 from pydantic import BaseModel, Field, field_validator, model_validator
@@ -20,24 +20,40 @@ from pydantic_settings import (
     SettingsConfigDict,
 )
 
+from perception.augment import AugmentParams
+from perception.geometry import DEFAULT_GEOMETRY
+from worldmodel.recipe import DEFAULT_RECIPE
+
 # SemanticKITTI ids (https://www.semantic-kitti.org/dataset.html). Road-like surfaces a car may drive on.
 DEFAULT_ROAD_LABELS: list[int] = [40, 44, 60]
 # Vehicles, parked or moving: not-road, and the "dynamic" channel.
 DEFAULT_DYNAMIC_LABELS: list[int] = [10, 13, 18, 20, 252, 253, 254, 255, 256, 257, 258, 259]
 # People and riders are dropped: they say nothing about the static road.
 DEFAULT_DROPPED_LABELS: list[int] = [0, 1, 11, 15, 30, 31, 32]
+_AUGMENT = AugmentParams()
+
+
+# What can label a sample's road: the log's own per-point labels, the learned road labeller, the geometric fallback.
+LABEL_SOURCES = ("labels", "learned", "geometric")
 
 
 class PerceptionSettings(BaseModel):
     """How drive logs become BEV world states."""
 
+    # The sample geometry defaults are perception.geometry.DEFAULT_GEOMETRY, the recipe's (docs/recipe.md).
     grid_size: Literal[64, 128, 256] = Field(
-        64, description="BEV cells per side; 64 matches the CPU preset bev64-cpu, 256 the paper (bev256-paper)"
+        cast(Literal[64, 128, 256], DEFAULT_GEOMETRY.grid_size),  # SampleGeometry checks it is one of these
+        description="BEV cells per side; must match the preset's input (64: bev64-cpu, 256: bev256-paper)",
     )
-    extent_m: float = Field(80.0, gt=0, description="side of the BEV square in metres")
-    past_m: float = Field(80.0, gt=0, description="path length of past frames in a sample (m)")
-    future_m: float = Field(80.0, gt=0, description="path length of future frames in a sample (m)")
-    memory_m: float = Field(200.0, gt=0, description="path length kept in the accumulation memory (m)")
+    extent_m: float = Field(DEFAULT_GEOMETRY.extent_m, gt=0, description="side of the BEV square in metres")
+    past_m: float = Field(DEFAULT_GEOMETRY.past_m, gt=0, description="path length of past frames in a sample (m)")
+    future_m: float = Field(DEFAULT_GEOMETRY.future_m, gt=0, description="path length of future frames in a sample (m)")
+    memory_m: float = Field(
+        200.0,
+        gt=0,
+        description="cap on the past window (m of path): a sample's past spans min(past_m, memory_m); frames are "
+        "kept in memory only as long as a pending sample's past or future can reach them",
+    )
     stride_m: float = Field(1.0, gt=0, description="minimum path between consecutive samples (m)")
     min_observed_fraction: float = Field(0.01, ge=0, le=1, description="samples below this are dropped")
     max_range_m: float = Field(100.0, gt=0, description="KISS-ICP maximum range (m)")
@@ -50,6 +66,25 @@ class PerceptionSettings(BaseModel):
     road_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_ROAD_LABELS))
     dynamic_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_DYNAMIC_LABELS))
     dropped_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_DROPPED_LABELS))
+
+
+class RoadLabellerSettings(BaseModel):
+    """The learned road labeller for logs without per-point labels (``pwm train --stage road-labeller``)."""
+
+    mode: Literal["auto", "geometric"] = Field(
+        "auto",
+        description="auto: unlabelled logs use the promoted learned labeller, the geometric classifier when none "
+        "is promoted yet; geometric: always the geometric classifier",
+    )
+    steps: int = Field(300, gt=0, description="optimiser steps per labeller training run")
+    batch: int = Field(8, gt=0, description="sweeps per step")
+    crop: int = Field(80, ge=16, description="side of the random training crop in feature cells (0.5 m)")
+    lr: float = Field(3e-3, gt=0, description="peak learning rate (one-cycle)")
+    every: int = Field(4, ge=1, description="use every N-th sweep of a labelled log (neighbours see the same cells)")
+    min_gain: float = Field(
+        0.5, ge=0, description="road-cell IoU points a new version must beat geometric and the promoted one by"
+    )
+    seed: int = 0
 
 
 class ReplaySettings(BaseModel):
@@ -65,18 +100,53 @@ class ReplaySettings(BaseModel):
     seed: int = 0
 
 
-class WorldModelSettings(BaseModel):
-    """World-model training defaults."""
+class AugmentSettings(BaseModel):
+    """Training-time augmentation of world states (perception.augment.AugmentParams); distances in metres."""
 
-    preset: str = Field("bev64-cpu", description="architecture preset")
-    batch_size: int = Field(8, gt=0)
-    steps: int = Field(300, gt=0, description="optimiser steps per training run")
-    lr: float = Field(
-        2e-3, gt=0, description="AdamW peak learning rate (2e-3 measured best for bev64-cpu on CPU budgets)"
+    enabled: bool = Field(True, description="augment training pairs at all")
+    max_rotation_deg: float = Field(_AUGMENT.max_rotation_deg, ge=0, le=180)
+    max_translation_m: float = Field(_AUGMENT.max_translation_m, ge=0, description="shift range of the world (m)")
+    max_zoom: float = Field(_AUGMENT.max_zoom, ge=0, lt=1, description="scale in [1 - z, 1 + z]")
+    warp_strength_m: float = Field(_AUGMENT.warp_strength_m, ge=0, description="peak smooth-warp displacement (m)")
+    rot90: bool = Field(_AUGMENT.rot90, description="random multiples of 90 degrees")
+    intensity: bool = Field(_AUGMENT.intensity, description="sharpen or blur, then scale, road intensity")
+    max_intensity_scale: float = Field(_AUGMENT.max_intensity_scale, ge=0)
+
+
+class WorldModelSettings(BaseModel):
+    """World-model training: the recipe's fields (worldmodel.recipe.DEFAULT_RECIPE holds the defaults) plus where
+    it runs. The BEV geometry comes from the perception section."""
+
+    preset: str = Field(DEFAULT_RECIPE.preset, description="architecture preset; its grid must be perception's")
+    batch_size: int = Field(DEFAULT_RECIPE.batch_size, gt=0)
+    steps: int = Field(DEFAULT_RECIPE.steps, gt=0, description="optimiser steps of a `pwm train` run")
+    lr: float = Field(DEFAULT_RECIPE.lr.peak, gt=0, description="AdamW peak learning rate")
+    warmup_fraction: float = Field(
+        DEFAULT_RECIPE.lr.warmup_fraction, ge=0, le=1, description="share of a run spent warming the lr up"
+    )
+    max_warmup_steps: int = Field(DEFAULT_RECIPE.lr.max_warmup_steps, ge=0, description="cap on the warm-up")
+    likelihood: Literal["bernoulli-logistic", "dmol"] | None = Field(
+        DEFAULT_RECIPE.likelihood, description="output likelihood; None keeps the preset's"
+    )
+    augment: AugmentSettings = Field(default_factory=AugmentSettings)
+    label_source_weights: dict[str, float] = Field(
+        default_factory=lambda: {"labels": 1.0, "learned": 1.0, "geometric": 1.0},
+        description="loss weight of samples by what labelled their road (the log's labels, the learned road "
+        "labeller, the geometric fallback); 0 leaves that source out of training; a missing source weighs 1",
     )
     seed: int = 0
     device: str = Field("auto", description="'auto' picks CUDA when present, else CPU")
     num_threads: int | None = Field(None, gt=0, description="torch CPU threads; None = torch default")
+
+    @field_validator("label_source_weights")
+    @classmethod
+    def _known_sources(cls, value: dict[str, float]) -> dict[str, float]:
+        unknown = sorted(set(value) - set(LABEL_SOURCES))
+        if unknown:
+            raise ValueError(f"unknown label source(s) {unknown}; known: {', '.join(LABEL_SOURCES)}")
+        if any(not w >= 0 for w in value.values()):
+            raise ValueError("label source weights must be non-negative")
+        return value
 
 
 class PseudoGtSettings(BaseModel):
@@ -105,6 +175,20 @@ class PseudoGtSettings(BaseModel):
     )
 
 
+class ThreadSettings(BaseModel):
+    """CPU thread budgets per process, so training, serving and ingestion sharing a few cores do not oversubscribe
+    them (see ``service/threads.py``). None: the library's default (all cores)."""
+
+    api: int | None = Field(1, gt=0, description="torch threads of the API's sampling thread")
+    worker: int | None = Field(None, gt=0, description="torch threads of a worker's training and evaluation")
+    ingestion: int | None = Field(1, gt=0, description="KISS-ICP threads of an ingestion (IngestConfig.icp_threads)")
+    passive_wait: bool = Field(
+        True,
+        description="OpenMP threads sleep instead of spinning when idle (OMP_WAIT_POLICY=PASSIVE, GOMP_SPINCOUNT=0)"
+        " in every pwm command and the processes it spawns; a spinning barrier steals another process's core",
+    )
+
+
 class ApiSettings(BaseModel):
     """The HTTP front door."""
 
@@ -126,7 +210,26 @@ class SchedulerSettings(BaseModel):
     new_fraction: float = Field(0.5, ge=0, le=1, description="share of new samples in a replay batch")
     strategy: str = Field("uniform", description="replay sampling strategy for old samples")
     steps_per_round: int = Field(200, gt=0)
-    promotion_margin: float = Field(0.01, ge=0, description="allowed IoU drop before a candidate is rejected")
+    promotion_margin: float = Field(
+        0.01,
+        ge=0,
+        description="allowed road-IoU drop (fraction: 0.01 = 1 point) below the best promoted model, re-scored on "
+        "the same validation states, before a candidate is rejected",
+    )
+    priority_beta_start: float = Field(
+        0.4,
+        ge=0,
+        le=1,
+        description="strategy 'prioritized': importance-sampling exponent at a round's first step, annealed "
+        "linearly to 1 at its last (weights (n P(i))^-beta / max, applied per sample in the loss)",
+    )
+    idle_training: bool = Field(
+        True, description="with no new data, keep fine-tuning the promoted model on the whole buffer until a plateau"
+    )
+    plateau_rounds: int = Field(3, gt=0, description="idle rounds over which the best validation IoU must rise")
+    plateau_min_gain: float = Field(
+        0.5, ge=0, description="IoU points the best promoted model must gain over plateau_rounds idle rounds"
+    )
     lease_s: float = Field(60.0, gt=0, description="job lease; a silent worker loses its job after this")
     heartbeat_s: float = Field(10.0, gt=0, description="how often a worker renews its lease and reports progress")
     poll_s: float = Field(2.0, gt=0, description="how often an idle worker looks for jobs and runs the policy")
@@ -173,10 +276,12 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
     perception: PerceptionSettings = Field(default_factory=PerceptionSettings)
     replay: ReplaySettings = Field(default_factory=ReplaySettings)
+    road_labeller: RoadLabellerSettings = Field(default_factory=RoadLabellerSettings)
     worldmodel: WorldModelSettings = Field(default_factory=WorldModelSettings)
     pseudo_gt: PseudoGtSettings = Field(default_factory=PseudoGtSettings)
     api: ApiSettings = Field(default_factory=ApiSettings)
     scheduler: SchedulerSettings = Field(default_factory=SchedulerSettings)
+    threads: ThreadSettings = Field(default_factory=ThreadSettings)
 
     @model_validator(mode="after")
     def _short_api_key(self) -> Settings:

@@ -8,8 +8,8 @@ Layout under ``settings.checkpoint_dir / "world-model"``:
 * ``<version>/`` — the published checkpoint of a finished run, immutable, the path the registry records.
 
 Batches are drawn from the buffer's training split with the configured sampling strategy, each sample's past and
-target given one identical augmentation (``perception.augment.augment`` when available; otherwise the paper's
-training-time augmentation through :func:`paper_augment`).
+target given one identical augmentation. What is trained, and how, is the settings' recipe
+(:func:`get_train_recipe`); :func:`build_train_config` is the one place a service run's ``TrainConfig`` is made.
 """
 
 from __future__ import annotations
@@ -26,24 +26,25 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
+from perception.augment import AugmentParams
+from perception.geometry import SampleGeometry
 from replay.db import make_engine, session_factory
 from service.continual import ReplayMixSource
 from service.errors import ConflictError, NoModelError, NotFoundError
 from service.registry import ModelRegistry
 from service.runtime import open_buffer
 from service.settings import Settings
+from worldmodel.recipe import LrSchedule, TrainRecipe, check_geometries
 
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
-    from worldmodel.train import TrainProgress
+    from worldmodel.train import TrainConfig, TrainProgress
 
 log = logging.getLogger(__name__)
 
 KIND = "world-model"
 RUNS = "runs"
 EVAL_CHUNK = 16  # states loaded from the buffer at a time during evaluation
-MAX_SHIFT_M = 10.0  # the paper's translation augmentation, about 10 m
 
 Augment = Callable[[NDArray[np.float32], np.random.Generator], NDArray[np.float32]]
 
@@ -52,40 +53,61 @@ def world_model_root(settings: Settings) -> Path:
     return settings.checkpoint_dir / KIND
 
 
-def paper_augment(stack: NDArray[np.float32], rng: np.random.Generator, cell_m: float = 0.3125) -> NDArray[np.float32]:
-    """One random 90° rotation and a translation of up to about 10 m, identical on every channel of ``stack``.
+def get_train_recipe(settings: Settings, preset: str | None = None) -> TrainRecipe:
+    """The training recipe the settings describe (geometry from ``perception``, the rest from ``worldmodel``).
 
-    ``stack`` is (C, H, W), C a multiple of the six perception channels (past and target stacked). Cells shifted
-    in from outside the grid are unseen: road 0.5, every other channel 0 (observed included, so they carry no
-    loss). Used only when ``perception.augment`` is not installed.
+    ``preset`` overrides the settings' (a fine-tune keeps its parent's). Raises
+    :class:`~worldmodel.errors.GeometryMismatchError` when the preset's grid is not the perception grid.
     """
-    out = np.rot90(stack, int(rng.integers(0, 4)), axes=(1, 2))
-    size = stack.shape[-1]
-    max_shift = min(int(MAX_SHIFT_M / cell_m), size // 4)
-    dr, dc = (int(v) for v in rng.integers(-max_shift, max_shift + 1, size=2))
-    shifted = np.zeros_like(stack)
-    if stack.shape[0] % N_CHANNELS == 0:
-        shifted[Channel.ROAD :: N_CHANNELS] = UNSEEN_ROAD
-    src_r = slice(max(0, -dr), size - max(0, dr))
-    dst_r = slice(max(0, dr), size - max(0, -dr))
-    src_c = slice(max(0, -dc), size - max(0, dc))
-    dst_c = slice(max(0, dc), size - max(0, -dc))
-    shifted[:, dst_r, dst_c] = out[:, src_r, src_c]
-    return shifted
+    wm = settings.worldmodel
+    aug = wm.augment
+    return TrainRecipe(
+        preset=preset or wm.preset,
+        geometry=sample_geometry(settings),
+        batch_size=wm.batch_size,
+        lr=LrSchedule(peak=wm.lr, warmup_fraction=wm.warmup_fraction, max_warmup_steps=wm.max_warmup_steps),
+        augment=AugmentParams(**aug.model_dump(exclude={"enabled"})) if aug.enabled else None,
+        likelihood=wm.likelihood,
+        steps=wm.steps,
+    )
 
 
-def augmentation(settings: Settings) -> Augment:
-    try:
-        from perception.augment import augment
-    except ImportError:
-        log.warning("perception.augment is not available; using the built-in 90° rotation + translation")
-        cell_m = settings.perception.extent_m / settings.perception.grid_size
+def sample_geometry(settings: Settings) -> SampleGeometry:
+    """The BEV geometry the perception settings ingest with (a past window is capped at ``memory_m``)."""
+    p = settings.perception
+    return SampleGeometry(p.grid_size, p.extent_m, min(p.past_m, p.memory_m), p.future_m)
 
-        def fallback(stack: NDArray[np.float32], rng: np.random.Generator) -> NDArray[np.float32]:
-            return paper_augment(stack, rng, cell_m)
 
-        return fallback
-    return augment
+def build_train_config(
+    settings: Settings, *, steps: int, seed: int, checkpoint_every: int | None = None, preset: str | None = None
+) -> TrainConfig:
+    """The ``TrainConfig`` of a service training run (``pwm train``, every continual round, the bootstrap)."""
+    wm = settings.worldmodel
+    return get_train_recipe(settings, preset).train_config(
+        steps=steps, seed=seed, device=wm.device, num_threads=wm.num_threads, checkpoint_every=checkpoint_every
+    )
+
+
+def augmentation(settings: Settings) -> Augment | None:
+    """The recipe's training augmentation for (past + target) channel stacks; None when it is switched off."""
+    return get_train_recipe(settings).augmenter()
+
+
+def check_buffer_geometry(buffer: object, expected: SampleGeometry) -> None:
+    """Refuse to train on a buffer whose logs were ingested with another geometry than the recipe's.
+
+    Ingestion records each log's geometry in its ``info`` (logs from before that are not checked; a wrong grid
+    size still fails on the first batch).
+    """
+    logs = getattr(buffer, "logs", None)
+    if not callable(logs):
+        return
+    found = []
+    for record in logs():
+        geometry = (record.info or {}).get("geometry")
+        if isinstance(geometry, dict):
+            found.append((record.original_name, SampleGeometry(**geometry)))
+    check_geometries(expected, found)
 
 
 def _registry(settings: Settings) -> ModelRegistry:
@@ -165,27 +187,24 @@ def train_stage2(
     ``init_from`` fine-tunes from a checkpoint folder, a registered version or ``"current"``. The first world model
     registered is promoted by the registry. Returns a JSON-able summary.
     """
-    from worldmodel.train import TrainConfig, train_world_model  # lazy: torch only when training
+    from worldmodel.train import train_world_model  # lazy: torch only when training
 
     wm = settings.worldmodel
     preset_name = preset or wm.preset
+    total = steps if steps is not None else wm.steps
+    config = build_train_config(settings, steps=total, seed=wm.seed, preset=preset_name)
     root = world_model_root(settings)
     run_dir = (_resumable_run(root, preset_name) if resume else None) or _new_run_dir(root, preset_name)
     buf = buffer if buffer is not None else open_buffer(settings)
+    check_buffer_geometry(buf, sample_geometry(settings))
     source = ReplayMixSource(
-        buf, [], new_fraction=0.0, strategy=settings.scheduler.strategy, seed=wm.seed, augment=augmentation(settings)
-    )
-    total = steps if steps is not None else wm.steps
-    config = TrainConfig(
-        preset=preset_name,
-        steps=total,
-        batch_size=wm.batch_size,
-        lr=wm.lr,
-        warmup_steps=min(100, max(1, total // 10)),
+        buf,
+        [],
+        new_fraction=0.0,
+        strategy=settings.scheduler.strategy,
         seed=wm.seed,
-        device=wm.device,
-        num_threads=wm.num_threads,
-        checkpoint_every=max(100, total // 10),
+        augment=augmentation(settings),
+        source_weights=wm.label_source_weights,
     )
     parent_dir = _parent_checkpoint(settings, init_from)
     log.info("training %s for %d steps in %s", preset_name, total, run_dir)
@@ -255,7 +274,7 @@ def evaluate_model(
     ``version_or_path`` is a checkpoint folder, a registered version, or None for the promoted model. State i is
     sampled with seed ``seed + i``, so two models are compared on identical noise.
     """
-    from service.continual import score_buffer_states, validation_ids
+    from service.continual import score_by_label_source, validation_ids
     from worldmodel.metrics import sample_counts_up_to
     from worldmodel.model import WorldModel
 
@@ -266,8 +285,12 @@ def evaluate_model(
     if not ids:
         raise NotFoundError(f"the replay buffer has no {split!r} samples to evaluate on")
     n = min(int(n_samples), model.max_samples)
-    table = score_buffer_states(
+    table, by_source = score_by_label_source(
         model, buf, ids, n, sample_counts_up_to(n), seed=seed, on_progress=on_progress, chunk=EVAL_CHUNK
+    )
+    per_source = "; ".join(
+        f"{source}: " + (f"{v:.1f}" if (v := t.value("mean_unobserved", n)) is not None else "n/a")
+        for source, t in by_source.items()
     )
     return {
         "version": model.version if version is None else version,
@@ -277,5 +300,7 @@ def evaluate_model(
         "n_samples": n,
         "states": len(ids),
         "table": table.as_dict(),
-        "text": table.as_text(f"road IoU (%) of {model.version}, {split} split"),
+        "by_label_source": {source: t.as_dict() for source, t in by_source.items()},
+        "text": table.as_text(f"road IoU (%) of {model.version}, {split} split")
+        + f"\nunobserved mean-of-{n} by label source ({per_source})",
     }

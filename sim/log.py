@@ -67,6 +67,9 @@ class SimConfig(BaseModel):
     range_noise_m: float = Field(0.02, ge=0, le=1)
     dropout: float = Field(0.02, ge=0, lt=1)
     tilt_sd_deg: float = Field(0.3, ge=0, le=5, description="pitch/roll sway of the sensor on its car")
+    labels: bool = Field(
+        True, description="write per-point SemanticKITTI labels (off: an unlabelled drive, as real logs are)"
+    )
 
     @field_validator("world")
     @classmethod
@@ -256,7 +259,8 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
                     if k == 0:
                         dynamic = traffic.boxes_at(t, (pose.x, pose.y))
                         scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, dynamic, float(p_k), float(r_k))
-                        cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, scan.label)
+                        label = scan.label if config.labels else None
+                        cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, label)
                         writer.write_message(
                             POINTS_TOPIC, cloud_schema, cloud, log_time=ns, publish_time=ns, sequence=i
                         )

@@ -76,22 +76,34 @@ def stamp(ns: int) -> dict[str, int]:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
+# The same without the label: what a real, unlabelled drive carries (16 bytes per point).
+UNLABELLED_DTYPE = np.dtype(
+    {"names": ["x", "y", "z", "intensity"], "formats": ["<f4"] * 4, "offsets": [0, 4, 8, 12], "itemsize": 16}
+)
+
+
 def pointcloud2(
-    ns: int, frame_id: str, xyz: NDArray[np.float32], intensity: NDArray[np.float32], label: NDArray[np.uint32]
+    ns: int,
+    frame_id: str,
+    xyz: NDArray[np.float32],
+    intensity: NDArray[np.float32],
+    label: NDArray[np.uint32] | None,
 ) -> dict[str, Any]:
-    """An unorganised cloud (height 1) with the fields of ``POINT_DTYPE``."""
-    packed = np.empty(len(xyz), dtype=POINT_DTYPE)
+    """An unorganised cloud (height 1) with the fields of ``POINT_DTYPE`` (no label field when ``label`` is None)."""
+    dtype = POINT_DTYPE if label is not None else UNLABELLED_DTYPE
+    packed = np.empty(len(xyz), dtype=dtype)
     packed["x"], packed["y"], packed["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     packed["intensity"] = intensity
-    packed["label"] = label
+    if label is not None:
+        packed["label"] = label
     return {
         "header": {"stamp": stamp(ns), "frame_id": frame_id},
         "height": 1,
         "width": len(xyz),
-        "fields": POINT_FIELDS,
+        "fields": POINT_FIELDS if label is not None else POINT_FIELDS[:4],
         "is_bigendian": False,
-        "point_step": POINT_DTYPE.itemsize,
-        "row_step": POINT_DTYPE.itemsize * len(xyz),
+        "point_step": dtype.itemsize,
+        "row_step": dtype.itemsize * len(xyz),
         "data": packed.tobytes(),
         "is_dense": True,
     }

@@ -19,3 +19,11 @@ class CheckpointError(WorldModelError, OSError):
 
 class UnknownPresetError(WorldModelError, ValueError):
     """An architecture preset that does not exist."""
+
+
+class GeometryMismatchError(WorldModelError, ValueError):
+    """States whose BEV geometry (grid size, extent, past/future windows) is not the one a model expects."""
+
+
+class UnlabelledLogError(WorldModelError, ValueError):
+    """A log given as road-labeller training data carries no per-point labels."""

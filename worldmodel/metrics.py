@@ -8,16 +8,21 @@ world is a second target: "all" = every cell, "unobserved" = every cell not obse
 IoU is computed per state and per sample; "mean of N" averages a state's first N samples, "best of N" takes
 their maximum; both are then averaged over states (in percent). A state whose region holds no road in either
 the target or the prediction has no defined IoU there and is left out of that average.
+
+Two deterministic baselines complete ``x_past`` without learning anything, so a model's table can be read
+against them on the same states: "past only" (unseen cells are not road) and "nearest observed cell" (each
+unseen cell copies the road value of the observed cell nearest to it).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from perception.grid import Channel
 
@@ -161,6 +166,34 @@ class Table3Accumulator:
         if not rows:
             rows = {k: [None] * len(self.ns) for k in list(_ROW_LABELS)[:4]}
         return EvalTable(ns=self.ns, rows=rows, n_states=self.n_states, counted=counted)
+
+
+def past_only_road(x_past: NDArray[np.floating]) -> NDArray[np.float32]:
+    """The "past only" baseline: ``x_past``'s road where it was observed, not road (0) everywhere else. (H, W)."""
+    seen = np.asarray(x_past[Channel.OBSERVED]) > 0.5
+    return np.where(seen, x_past[Channel.ROAD], 0.0).astype(np.float32)
+
+
+def nearest_observed_road(x_past: NDArray[np.floating]) -> NDArray[np.float32]:
+    """The "nearest observed cell" baseline: every cell takes the road value of the observed cell nearest to it
+    (Euclidean distance in cells; observed cells keep their own). With nothing observed, nothing is road. (H, W).
+    """
+    seen = np.asarray(x_past[Channel.OBSERVED]) > 0.5
+    road = np.asarray(x_past[Channel.ROAD], dtype=np.float32)
+    if not seen.any():
+        return np.zeros_like(road)
+    # The transform measures the distance to the nearest zero of its input: zeros at the observed cells.
+    _, (rows, cols) = ndimage.distance_transform_edt(~seen, return_indices=True)
+    return road[rows, cols]
+
+
+Baseline = Callable[[NDArray[np.floating]], NDArray[np.float32]]
+
+# Name -> (what it does, in a few words; the completion of one x_past). Scored with ``deterministic=True``.
+BASELINES: dict[str, tuple[str, Baseline]] = {
+    "past_only": ("past only (unseen = not road)", past_only_road),
+    "nearest_observed": ("nearest observed cell", nearest_observed_road),
+}
 
 
 def evaluate_samples(

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from torch.nn.parallel import DistributedDataParallel
 
+from perception.geometry import SampleGeometry
 from worldmodel.checkpoint import (
     CheckpointInfo,
     latest_checkpoint,
@@ -33,7 +34,7 @@ from worldmodel.checkpoint import (
 from worldmodel.device import resolve_device
 from worldmodel.distributed import DistContext, barrier, mean_across, setup_distributed
 from worldmodel.ema import ema_rate, make_ema, update_ema
-from worldmodel.errors import CheckpointError, InvalidRequestError
+from worldmodel.errors import CheckpointError, GeometryMismatchError, InvalidRequestError
 from worldmodel.hvae import HierarchicalVAE
 from worldmodel.noise import derive_seed, draw_noise
 from worldmodel.presets import ModelConfig, get_preset
@@ -48,13 +49,15 @@ class TrainBatch:
 
     ``target_mask`` (B, H, W) marks the target cells that carry loss: all cells when the target is x_star,
     the cells observed in x_full otherwise. None means "the target's observed channel" (all cells if it has
-    fewer than three channels).
+    fewer than three channels). ``weights`` (B,) scale each sample's loss (prioritized replay's importance
+    weights); None weighs all samples 1.
     """
 
     ids: Sequence[int]
     x_past: NDArray[np.float32]
     x_target: NDArray[np.float32]
     target_mask: NDArray[np.bool_] | None = None
+    weights: NDArray[np.float32] | None = None
 
 
 @runtime_checkable
@@ -70,7 +73,11 @@ class BatchSource(Protocol):
 
 
 class TrainConfig(BaseModel):
-    """Training hyper-parameters. ``steps`` is the run's total: a resumed run continues up to it."""
+    """Training hyper-parameters. ``steps`` is the run's total: a resumed run continues up to it.
+
+    Build it from a recipe (``worldmodel.recipe.TrainRecipe.train_config``) rather than field by field; the
+    defaults here are for tests and library use.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
@@ -94,6 +101,9 @@ class TrainConfig(BaseModel):
     checkpoint_every: int = Field(1000, ge=0, description="0: only at the end")
     log_every: int = Field(10, gt=0)
     loss_history: int = Field(10000, ge=0, description="losses kept in state.json")
+    geometry: SampleGeometry | None = Field(
+        None, description="what the training states cover; recorded in the checkpoint so users ingest to match"
+    )
 
     def architecture(self) -> ModelConfig:
         return self.model if self.model is not None else get_preset(self.preset)
@@ -139,6 +149,11 @@ def _to_tensors(
     x_past = np.asarray(batch.x_past, dtype=np.float32)
     x_target = np.asarray(batch.x_target, dtype=np.float32)
     for name, arr in (("x_past", x_past), ("x_target", x_target)):
+        if arr.ndim == 4 and arr.shape[2:] != (grid, grid):
+            raise GeometryMismatchError(
+                f"batch {name} holds {arr.shape[2]}x{arr.shape[3]}-cell states but the model takes {grid}x{grid}: "
+                "the buffer was ingested with another perception.grid_size than the preset's"
+            )
         if arr.ndim != 4 or arr.shape[0] != expected or arr.shape[2:] != (grid, grid) or arr.shape[1] < 2:
             raise InvalidRequestError(f"batch {name} has shape {arr.shape}; expected ({expected}, C, {grid}, {grid})")
         if not np.isfinite(arr).all():
@@ -159,6 +174,16 @@ def _to_tensors(
     part = torch.from_numpy(partial_input(x_past)).to(device)
     targ = torch.from_numpy(target_input(x_target, mask)).to(device)
     return part, targ, x_past
+
+
+def _weighted_mean(per_sample: torch.Tensor, weights: NDArray[np.float32] | None, device: torch.device) -> torch.Tensor:
+    """The batch loss: the mean of per-sample losses, each scaled by its importance weight when given."""
+    if weights is None:
+        return per_sample.mean()
+    w = np.asarray(weights, dtype=np.float32)
+    if w.shape != tuple(per_sample.shape) or not np.isfinite(w).all() or (w < 0).any():
+        raise InvalidRequestError(f"batch weights must be {tuple(per_sample.shape)} finite non-negative values")
+    return (per_sample * torch.from_numpy(w).to(device)).mean()
 
 
 def _unwrap(model: torch.nn.Module) -> HierarchicalVAE:
@@ -322,7 +347,7 @@ def train_world_model(
         seeds = [derive_seed(config.seed, step, offset + i) for i in range(config.batch_size)]
         noise = draw_noise(seeds, latent_shapes, device)
         terms = trained(x_part, x_targ, noise.latents, config.match_weight, config.detach_oracle)
-        loss = terms.loss.mean()
+        loss = _weighted_mean(terms.loss, batch.weights, device)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 
 from api.deps import ApiKeyDep, Services, ServicesDep
 from api.problems import problem_responses
-from api.schemas import TrainingJob, TrainingState, TrainingTriggered
+from api.schemas import PolicyDecision, TrainingJob, TrainingState, TrainingTriggered
 from service.jobs import Job
 from service.registry import WORLD_MODEL
 from service.scheduler import ROUND_KINDS, ContinualPolicy
@@ -66,12 +66,20 @@ def training_state(services: ServicesDep) -> TrainingState:
     )
     active = running[0] if running else (queued[0] if queued else None)
     current = services.registry.current(WORLD_MODEL)
+    policy = None
+    if services.settings.scheduler.enabled:
+        # The same decision the worker's next tick takes (read-only here): why the next round starts or waits.
+        decision = ContinualPolicy(services.factory, jobs, services.settings.scheduler).decide()
+        policy = PolicyDecision(
+            start=decision.start, idle=decision.idle, reason=decision.reason, new_samples=max(0, decision.new_samples)
+        )
     return TrainingState(
         state="running" if running else ("queued" if queued else "idle"),
         current_model=current.version if current is not None else None,
         active=_job_out(active, last_evaluation) if active is not None else None,
         history=[_job_out(job, last_evaluation) for job in history],
         queued=len(queued),
+        policy=policy,
     )
 
 

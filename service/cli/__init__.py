@@ -21,6 +21,7 @@ from replay.errors import ReplayError
 from service.errors import ServiceError
 from service.logging_setup import configure_logging
 from service.settings import Settings, load_settings
+from service.threads import prepare_process
 from sim.errors import SimError
 from worldmodel.errors import WorldModelError
 
@@ -96,6 +97,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pwm: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
+    # OpenMP's wait policy is read once when torch loads: set it before any command imports torch.
+    prepare_process(settings.threads)
     try:
         code: int = args.handler(args, settings)
     except USER_ERRORS as exc:

@@ -39,7 +39,10 @@ LOOP_SETTINGS: dict[str, Any] = {
         "lease_s": 3.0,
         "heartbeat_s": 0.5,
         "poll_s": 0.2,
+        "idle_training": False,  # the loop tests count rounds; idle rounds have their own tests
     },
+    # The loop tests count the round's jobs; the road labeller's jobs have their own tests (test_road_labeller).
+    "road_labeller": {"mode": "geometric"},
 }
 
 

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
+import pytest
+
+from perception.sample import BevSample
 from replay.buffer import ReplayBuffer
 from service.continual import ReplayMixSource, promotion_gate, validation_ids
+from service.errors import NotFoundError
 from tests.replay.helpers import fake_sha, make_sample
 
 
@@ -49,3 +54,34 @@ def test_replay_mix_draws_its_share_from_the_new_samples(data_dir: Path, sqlite_
         only_new = ReplayMixSource(buffer, new, new_fraction=1.0, seed=3).next_batch(8)
         assert set(only_new.ids) <= set(new) and only_new.x_past.shape == (8, 6, 64, 64)
         assert ReplayMixSource(buffer, [], new_fraction=1.0).split_counts(8) == (0, 8)  # nothing new: all replay
+
+
+def _with_source(seed: int, source: str, frame: int) -> BevSample:
+    sample = make_sample(seed, frame=frame)
+    version = "rl-test" if source == "learned" else None
+    return replace(sample, meta=replace(sample.meta, labels_source=source, labeller_version=version))
+
+
+def test_a_buffer_of_mixed_label_sources_trains_with_the_configured_weights(data_dir: Path, sqlite_url: str) -> None:
+    with ReplayBuffer(sqlite_url, data_dir / "blobs", val_fraction=0.0) as buffer:
+        ids: dict[str, list[int]] = {}
+        for k, source in enumerate(("labels", "learned", "geometric")):
+            log_id = buffer.register_log(fake_sha(source), f"{source}.mcap", 1).id
+            ids[source] = buffer.add(log_id, [_with_source(10 * k + i, source, i) for i in range(6)])
+        weights = {"labels": 1.0, "learned": 0.5, "geometric": 0.0}
+        source = ReplayMixSource(buffer, [], new_fraction=0.0, seed=4, source_weights=weights)
+        by_id = {i: s for s, group in ids.items() for i in group}
+        drawn: list[str] = []
+        for _ in range(15):
+            batch = source.next_batch(8)
+            assert batch.weights is not None and len(batch.ids) == 8
+            for sample_id, w in zip(batch.ids, batch.weights, strict=True):
+                drawn.append(by_id[sample_id])
+                assert w == weights[by_id[sample_id]]  # the source's weight is the sample's loss weight
+        assert "geometric" not in drawn  # weight 0: left out of training
+        assert {"labels", "learned"} <= set(drawn)
+        plain = ReplayMixSource(buffer, [], new_fraction=0.0, seed=4).next_batch(8)
+        assert plain.weights is None  # no weights set: an unweighted mean, as before
+        only_geometric = ReplayMixSource(buffer, ids["geometric"], new_fraction=1.0, seed=4, source_weights=weights)
+        with pytest.raises(NotFoundError, match="positive weight"):
+            only_geometric.next_batch(4)

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from perception.grid import N_CHANNELS, Channel
-from worldmodel.metrics import Table3Accumulator, evaluate_samples, road_iou, sample_counts_up_to
+from worldmodel.metrics import (
+    BASELINES,
+    Table3Accumulator,
+    evaluate_samples,
+    nearest_observed_road,
+    past_only_road,
+    road_iou,
+    sample_counts_up_to,
+)
 
 
 def _state(road: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -95,3 +103,50 @@ def test_table_columns_are_the_powers_of_two_a_run_can_fill() -> None:
     assert sample_counts_up_to(64) == (1, 2, 4, 8, 16, 32, 64)
     with pytest.raises(ValueError, match="at least one sample"):
         sample_counts_up_to(0)
+
+
+def test_nearest_observed_cell_copies_the_closest_observed_road_value() -> None:
+    # Observed: the left column (road 0.8) and the right column (road 0.2) of a 3 x 6 grid.
+    road = np.zeros((3, 6), np.float32)
+    road[:, 0], road[:, 5] = 0.8, 0.2
+    seen = np.zeros((3, 6), bool)
+    seen[:, 0] = seen[:, 5] = True
+    filled = nearest_observed_road(_state(road, seen))
+    expected = np.array([[0.8, 0.8, 0.8, 0.2, 0.2, 0.2]] * 3, np.float32)
+    np.testing.assert_array_equal(filled, expected)
+    # One observed cell in a corner: every cell takes its value, whatever the distance.
+    corner = np.zeros((4, 4), bool)
+    corner[3, 3] = True
+    np.testing.assert_array_equal(
+        nearest_observed_road(_state(np.full((4, 4), 0.9), corner)), np.full((4, 4), 0.9, np.float32)
+    )
+    # Nearest by Euclidean distance: (0, 3) is 3 cells from (0, 0) but sqrt(5) from (2, 4).
+    two = np.zeros((3, 5), bool)
+    two[0, 0] = two[2, 4] = True
+    values = np.zeros((3, 5), np.float32)
+    values[0, 0], values[2, 4] = 1.0, 0.0
+    assert nearest_observed_road(_state(values, two))[0, 3] == 0.0
+    assert nearest_observed_road(_state(values, two))[0, 1] == 1.0
+    # Nothing observed: nothing is road.
+    none_seen = np.zeros((3, 3), bool)
+    assert not nearest_observed_road(_state(np.ones((3, 3)), none_seen)).any()
+
+
+def test_past_only_keeps_the_observed_road_and_calls_the_rest_not_road() -> None:
+    road = np.ones((2, 3), np.float32)
+    seen = np.array([[True, False, True], [False, False, True]])
+    np.testing.assert_array_equal(past_only_road(_state(road, seen)), seen.astype(np.float32))
+
+
+def test_baselines_on_a_straight_road_seen_half_way() -> None:
+    # The toy road runs straight down; the past saw its top half. Copying the nearest observed cell continues it
+    # exactly; "past only" finds none of the unobserved road.
+    _, past, full = _toy()
+    tables = {}
+    for name, (_, complete) in BASELINES.items():
+        acc = Table3Accumulator((1, 8))
+        acc.add(complete(past)[None], past, full, deterministic=True)
+        tables[name] = acc.table()
+    assert tables["nearest_observed"].rows["mean_unobserved"] == [100.0, 100.0]
+    assert tables["past_only"].rows["best_unobserved"] == [0.0, 0.0]
+    assert tables["past_only"].value("mean_all", 8) == pytest.approx(50.0)

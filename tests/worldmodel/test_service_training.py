@@ -15,7 +15,7 @@ from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
 from service.cli import main
 from service.settings import Settings, load_settings
-from service.training import evaluate_model, paper_augment, train_stage2, world_model_root
+from service.training import augmentation, evaluate_model, train_stage2, world_model_root
 from tests.worldmodel.roads import road_dataset
 
 pytest.importorskip("replay.buffer")
@@ -78,6 +78,10 @@ def test_evaluate_model_gives_table3_on_the_validation_split(settings: Settings)
         mean, best = table["rows"]["mean_all"][n], table["rows"]["best_all"][n]
         assert mean is None or 0.0 <= mean <= best <= 100.0
     assert "Best (unob. only)" in result["text"]
+    # Every state's label source gets its own table; here all states come from labelled simulated drives.
+    assert set(result["by_label_source"]) == {"labels"}
+    assert result["by_label_source"]["labels"]["rows"] == table["rows"]
+    assert "by label source (labels: " in result["text"]
 
 
 def test_cli_train_sample_evaluate(settings: Settings, data_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -109,14 +113,18 @@ def test_cli_train_sample_evaluate(settings: Settings, data_dir: Path, capsys: p
     assert "between 1" in capsys.readouterr().err
 
 
-def test_paper_augment_keeps_channels_aligned_and_fills_unseen() -> None:
+def test_service_augmentation_keeps_past_and_target_aligned_and_fills_unseen(settings: Settings) -> None:
     past, full, _ = road_dataset(1, seed=0)
-    stack = np.concatenate([past[0], full[0]])
-    out = paper_augment(stack, np.random.default_rng(3), cell_m=0.3125)
+    stack = np.concatenate([past[0], full[0]])  # how the replay source hands a pair over
+    augment = augmentation(settings)
+    assert augment is not None
+    out = augment(stack, np.random.default_rng(3))
     assert out.shape == stack.shape
     # Whatever the transform, the past is still a sub-view of the full state: road agrees where both saw it.
     seen = (out[Channel.OBSERVED] > 0.5) & (out[N_CHANNELS + Channel.OBSERVED] > 0.5)
     assert seen.any()
     np.testing.assert_array_equal(out[Channel.ROAD][seen], out[N_CHANNELS + Channel.ROAD][seen])
-    unseen = out[N_CHANNELS + Channel.OBSERVED] < 0.5
-    assert np.all(out[N_CHANNELS + Channel.ROAD][unseen] == 0.5)
+    # Cells unseen in either state read exactly 0.5, in the target half too (each state is augmented as one).
+    for offset in (0, N_CHANNELS):
+        unseen = out[offset + Channel.OBSERVED] < 0.5
+        assert np.all(out[offset + Channel.ROAD][unseen] == 0.5)

@@ -17,7 +17,7 @@ from safetensors.torch import load_file
 from tests.worldmodel.ddp_worker import ddp_config, ddp_source
 from tests.worldmodel.roads import road_dataset
 from worldmodel.checkpoint import latest_checkpoint, read_checkpoint
-from worldmodel.errors import CheckpointError, InvalidRequestError
+from worldmodel.errors import CheckpointError, GeometryMismatchError, InvalidRequestError
 from worldmodel.model import WorldModel
 from worldmodel.presets import PRESETS
 from worldmodel.sources import ArrayBatchSource
@@ -128,7 +128,7 @@ def test_huge_gradient_norms_skip_the_update(tmp_path: Path) -> None:
 def test_bad_batches_are_typed_errors(tmp_path: Path) -> None:
     past, full, _ = road_dataset(2, seed=0)
     wrong_grid = ArrayBatchSource(past[:, :, :32, :32], full[:, :, :32, :32])
-    with pytest.raises(InvalidRequestError, match="expected"):
+    with pytest.raises(GeometryMismatchError, match="32x32-cell states but the model takes 64x64"):
         train_world_model(wrong_grid, _config(steps=1), tmp_path)
     nan_past = past.copy()
     nan_past[:, 0, 0, 0] = np.nan

@@ -1,35 +1,69 @@
-"""``pwm evaluate``: road IoU of a world model on a buffer split, in the paper's Table 3 layout."""
+"""``pwm evaluate``: road IoU of a world model in the paper's Table 3 layout, on a buffer split or, with
+``--log``, on a drive log it never saw beside two trivial baselines."""
 
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from service.cli.output import Subparsers, emit, progress_bar
+from service.errors import InvalidArgumentsError
 from service.settings import Settings
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
 
 
 def register(sub: Subparsers) -> None:
     parser = sub.add_parser(
         "evaluate",
-        help="Table 3 (road IoU, mean and best of N) of a world model on the replay buffer",
-        description="Samples N worlds for each of up to --max-states evenly spaced states of a buffer split and "
-        "prints road IoU against x_full (cells observed in x_full; 'unob.' = not observed in x_past), mean and "
-        "best of N for N in 1, 2, 4, 8, 16, 32. Seeded per state, so two models compare on the same noise.",
+        help="Table 3 (road IoU, mean and best of N) of a world model on the buffer or on a held-out drive log",
+        description="Samples N worlds for each of up to --max-states evenly spaced states and prints road IoU "
+        "against x_full (cells observed in x_full; 'unob.' = not observed in x_past), mean and best of N for N in "
+        "1, 2, 4, ... up to -n. Seeded per state, so two models compare on the same noise. Without --log the "
+        "states come from a split of the replay buffer. With --log DRIVE.mcap the drive is ingested into a "
+        "temporary buffer (deleted afterwards; the training buffer is not touched) with the model's geometry (the "
+        "BEV extent and past/future windows its checkpoint records; for older checkpoints the settings' perception "
+        "values on the model's grid), using the log's semantic labels or, without them, "
+        "the geometric road classifier, and two baselines are scored on the same states: 'past only' (unseen "
+        "cells are not road) and 'nearest observed cell' (each unseen cell copies the nearest observed one).",
+        epilog="examples: pwm evaluate --log drive.mcap -n 8 | pwm evaluate --log drive.mcap --model VERSION --json",
     )
-    parser.add_argument("--model", help="checkpoint folder or registered version (default: promoted)")
-    parser.add_argument("-n", "--samples", type=int, default=32, help="samples per state (default 32)")
-    parser.add_argument("--split", choices=["val", "train"], default="val")
-    parser.add_argument("--max-states", type=int, default=64, help="states scored at most (default 64)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--model", help="checkpoint folder or registered version (default: the promoted model)")
+    parser.add_argument("--log", metavar="DRIVE.mcap", help="evaluate on this drive log instead of the buffer")
+    parser.add_argument("--topic", help="point-cloud topic of --log (default: the only one in the log)")
+    parser.add_argument(
+        "-n",
+        "--n",
+        "--samples",
+        dest="samples",
+        metavar="N",
+        type=_positive,
+        default=32,
+        help="samples per state (default 32; at most the model's max_samples)",
+    )
+    parser.add_argument("--split", choices=["val", "train"], default="val", help="buffer split (without --log)")
+    parser.add_argument("--max-states", type=_positive, default=64, help="states scored at most (default 64)")
+    parser.add_argument("--seed", type=int, default=0, help="state i is sampled with seed SEED + i")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
+    if args.log is None and args.topic is not None:
+        raise InvalidArgumentsError("--topic needs --log")
+    result = _on_log(args, settings) if args.log is not None else _on_buffer(args, settings)
+    emit(result, args.json, result["text"])
+    return 0
+
+
+def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
     from service.training import evaluate_model
 
-    if args.samples < 1 or args.max_states < 1:
-        raise ValueError("--samples and --max-states must be positive")
     bar = progress_bar(None, "evaluate", unit="state")
 
     def on_progress(done: int, total: int) -> None:
@@ -38,7 +72,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         bar.refresh()
 
     try:
-        result = evaluate_model(
+        return evaluate_model(
             settings,
             args.model,
             args.samples,
@@ -49,5 +83,33 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         )
     finally:
         bar.close()
-    emit(result, args.json, result["text"])
-    return 0
+
+
+def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
+    from service.evaluation import Phase, evaluate_log
+
+    bars = {"ingest": progress_bar(None, "ingest", unit="frame"), "evaluate": progress_bar(None, "evaluate", "state")}
+
+    def on_progress(phase: Phase, done: int, total: int | None) -> None:
+        if phase == "evaluate":
+            bars["ingest"].close()
+        bar = bars[phase]
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        result = evaluate_log(
+            settings,
+            args.log,
+            args.model,
+            args.samples,
+            max_states=args.max_states,
+            seed=args.seed,
+            topic=args.topic,
+            on_progress=on_progress,
+        )
+    finally:
+        for bar in bars.values():
+            bar.close()
+    return result.model_dump(mode="json")

@@ -35,7 +35,9 @@ def register(sub: Subparsers) -> None:
     parser.add_argument("--past-m", type=float, help="path length of past frames per sample (m)")
     parser.add_argument("--future-m", type=float, help="path length of future frames per sample (m)")
     parser.add_argument("--stride-m", type=float, help="minimum path between samples (m)")
-    parser.add_argument("--memory-m", type=float, help="accumulation memory (m of path)")
+    parser.add_argument(
+        "--memory-m", type=float, help="cap on the past window (m of path; past spans min(past, memory))"
+    )
     parser.add_argument("--poses", choices=("kiss-icp", "log"), help="odometry source")
     parser.add_argument("--out-dir", type=Path, metavar="DIR", help="write .npz samples here instead of the buffer")
     parser.add_argument("--no-skip-existing", action="store_true", help="recompose samples the buffer holds")
@@ -65,9 +67,13 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             report = _ingest_to_folder(args.log, args.out_dir, config, on_progress)
             where = str(args.out_dir)
         else:
+            from replay.db import session_factory
+            from service.registry import ModelRegistry
+            from service.road_labeller import promoted_labeller
             from service.runtime import open_buffer  # lazy: opening runs migrations
 
             with open_buffer(settings) as buffer:
+                labeller = promoted_labeller(ModelRegistry(session_factory(buffer.engine)), settings)
                 report = ingest_into_buffer(
                     args.log,
                     buffer,
@@ -75,13 +81,15 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
                     on_progress=on_progress,
                     skip_existing=not args.no_skip_existing,
                     config=config,
+                    road_labeller=labeller,
                 )
             where = "replay buffer"
+    labels = report.labels + (f" {report.labeller_version}" if report.labeller_version else "")
     skipped = ", ".join(f"{k} {v}" for k, v in sorted(report.frames_skipped.items())) or "none"
     line = (
         f"{report.log_name}: {report.status}, {report.samples} samples to {where} from {report.frames_read} frames "
         f"(skipped: {skipped}), path {report.path_length_m:.1f} m, odometry {report.odometry}, labels "
-        f"{report.labels}, {report.seconds:.1f} s ({report.frames_per_s:.1f} frames/s)"
+        f"{labels}, {report.seconds:.1f} s ({report.frames_per_s:.1f} frames/s)"
         + (f"; {report.error}" if report.error else "")
     )
     emit(report, args.json, line)

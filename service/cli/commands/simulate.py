@@ -29,6 +29,11 @@ def register(sub: Subparsers) -> None:
     parser.add_argument("--columns", type=int, default=None, help="azimuth steps per revolution (default 1800)")
     parser.add_argument("--moving-cars", type=int, default=None, help="other cars driving about (default 12)")
     parser.add_argument("--size", type=float, default=None, metavar="METRES", help="world side (default 600)")
+    parser.add_argument(
+        "--no-labels",
+        action="store_true",
+        help="leave out the per-point semantic labels: an unlabelled drive, as real logs are (ground truth stays)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.set_defaults(handler=run)
 
@@ -42,6 +47,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         "duration_s": args.duration,
         "beams": args.beams,
         "hz": args.hz,
+        "labels": not args.no_labels,
     }
     for key, value in (("columns", args.columns), ("moving_cars", args.moving_cars), ("size_m", args.size)):
         if value is not None:

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from service.cli.output import Subparsers, emit, progress_bar
+from service.errors import InvalidArgumentsError
 from service.settings import Settings
 
 
@@ -16,26 +18,66 @@ def register(sub: Subparsers) -> None:
         description="Stage `world-model` trains the HVAE on the buffer's training split (x_star where present, "
         "else x_full), publishes the checkpoint under <data>/checkpoints/world-model/<version>/ and registers it "
         "(the first world model is promoted). Stage `pseudo-gt` trains the stage-1 structure and texture models. "
+        "Stage `road-labeller` trains the learned road labeller for logs without labels on the buffer's labelled "
+        "logs (and --log files), scores it on held-out logs against the geometric classifier and the promoted "
+        "labeller, and promotes it only when it beats both; the buffer's samples labelled otherwise are then "
+        "re-labelled. "
         "Runs on CUDA when present, else on the CPU (preset bev64-cpu trains usefully in minutes). Under "
         "`torchrun --nproc_per_node N $(which pwm) train ...` it trains with DistributedDataParallel.",
     )
-    parser.add_argument("--stage", choices=["world-model", "pseudo-gt"], default="world-model")
-    parser.add_argument("--preset", help="architecture preset (world model): bev256-paper, bev128, bev64-cpu, tiny")
-    parser.add_argument("--steps", type=int, help="total optimiser steps (default: settings)")
-    parser.add_argument("--resume", action="store_true", help="continue the newest run of this preset exactly")
+    parser.add_argument("--stage", choices=["world-model", "pseudo-gt", "road-labeller"], default="world-model")
+    parser.add_argument(
+        "--log",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="LOG.mcap",
+        help="road labeller only: a labelled log to learn from besides the buffer's labelled logs (repeatable)",
+    )
+    parser.add_argument("--preset", help="architecture preset, world model only: bev256-paper, bev128, bev64-cpu, tiny")
+    parser.add_argument(
+        "--steps", type=int, help="total optimiser steps (default: settings; stage 1: for each of its two models)"
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the newest run (of this preset; stage 1: its newest checkpoint)"
+    )
     parser.add_argument("--init-from", help="fine-tune from a checkpoint folder, a version, or 'current'")
-    parser.add_argument("--no-register", action="store_true", help="do not record the result in the registry")
+    parser.add_argument(
+        "--no-register", action="store_true", help="do not record the result in the registry (world model only)"
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps must be positive, got {args.steps}")
+        raise InvalidArgumentsError(f"--steps must be positive, got {args.steps}")
+    if args.stage != "road-labeller" and args.log:
+        raise InvalidArgumentsError("--log applies to --stage road-labeller only")
+    if args.stage == "road-labeller":
+        return _train_road_labeller(args, settings)
     if args.stage == "pseudo-gt":
         from service.pseudo_gt import train_stage1
 
-        summary: dict[str, Any] = train_stage1(settings, steps=args.steps, resume=args.resume)
+        # Stage 1's architecture follows the buffer's grid, and service.pseudo_gt always registers its result.
+        refused = [flag for flag, given in (("--preset", args.preset), ("--no-register", args.no_register)) if given]
+        if refused:
+            verb = "applies" if len(refused) == 1 else "apply"
+            raise InvalidArgumentsError(f"{' and '.join(refused)} {verb} to --stage world-model only")
+        stage1_bar = progress_bar(None, "stage 1", unit="step")
+
+        def on_stage1_progress(update: dict[str, Any]) -> None:
+            if "step" in update and "steps" in update:
+                stage1_bar.set_description(f"stage 1 {update.get('phase', '')}".strip(), refresh=False)
+                stage1_bar.total, stage1_bar.n = update["steps"], update["step"]
+                stage1_bar.refresh()
+
+        try:
+            summary: dict[str, Any] = train_stage1(
+                settings, steps=args.steps, resume=args.resume, init_from=args.init_from, on_progress=on_stage1_progress
+            )
+        finally:
+            stage1_bar.close()
         emit(summary, args.json, f"stage 1 trained: version {summary['version']}  ({summary['seconds']:.1f} s)")
         return 0
 
@@ -72,5 +114,52 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         if loss is not None
         else f"world model {summary['version']} ({status}) -> {summary['path']}"
     )
+    emit(summary, args.json, line)
+    return 0
+
+
+def _train_road_labeller(args: argparse.Namespace, settings: Settings) -> int:
+    from replay.db import session_factory
+    from service.registry import ModelRegistry
+    from service.road_labeller import relabel_buffer, train_road_labeller
+    from service.runtime import open_buffer
+
+    flags = (
+        ("--preset", args.preset),
+        ("--resume", args.resume),
+        ("--init-from", args.init_from),
+        ("--no-register", args.no_register),
+    )
+    refused = [flag for flag, given in flags if given]
+    if refused:
+        raise InvalidArgumentsError(f"{' and '.join(refused)} do not apply to --stage road-labeller")
+    missing = [str(p) for p in args.log if not p.is_file()]
+    if missing:
+        raise InvalidArgumentsError(f"no such log: {', '.join(missing)}")
+    bar = progress_bar(None, "road labeller", unit="step")
+
+    def on_progress(stage: str, done: int, total: int) -> None:
+        bar.set_description(f"road labeller: {stage}", refresh=False)
+        bar.total, bar.n = total, done
+        bar.refresh()
+
+    try:
+        with open_buffer(settings) as buffer:
+            registry = ModelRegistry(session_factory(buffer.engine))
+            summary = train_road_labeller(
+                settings, buffer, registry, extra_logs=args.log, steps=args.steps, on_progress=on_progress
+            )
+            if summary["promoted"]:
+                summary["relabelled"] = relabel_buffer(settings, buffer, registry)
+    finally:
+        bar.close()
+    held = summary["held_out"]
+    line = (
+        f"road labeller {summary['version']} {'promoted' if summary['promoted'] else 'rejected'}: {summary['reason']}"
+        f" (held-out precision {held['learned']['precision']:.1f}, recall {held['learned']['recall']:.1f}; "
+        f"{summary['seconds']:.0f} s)"
+    )
+    if "relabelled" in summary:
+        line += f"; re-labelled {summary['relabelled']['samples']} samples"
     emit(summary, args.json, line)
     return 0

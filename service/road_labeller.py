@@ -1,0 +1,260 @@
+"""The learned road labeller as a versioned service model: train it on the buffer's labelled logs, gate it on
+held-out logs, promote it, hand the promoted one to ingestion, and re-label what older labellers labelled.
+
+Training data are the logs whose clouds carried semantic labels (simulated drives, converted SemanticKITTI
+scans) and whose files the service still holds, plus any labelled logs named explicitly. Validation-split logs
+are the held-out set (the last training log when there is none). A new version is promoted only when it beats the
+geometric classifier and the promoted version by ``min_gain`` road-cell IoU points on the same held-out sweeps;
+after a promotion every sample labelled by another labeller version or by the geometric fallback is re-labelled
+(its log ingested again with the new labeller, states replaced in place).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from perception.ground import GroundRules
+from perception.ingest import ingest_log
+from perception.labels import LabelMap
+from perception.road_features import FeatureSpec
+from perception.sample import BevSample
+from replay.buffer import ReplayBuffer
+from service.errors import NotFoundError
+from service.jobs import Job, JobQueue
+from service.registry import ModelRegistry
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+ROAD_LABELLER = "road-labeller"
+ARCHITECTURE = "roadnet"
+
+# The promoted labeller, loaded once per version per process (ingestion asks for it per log).
+_loaded: dict[str, Any] = {}
+
+
+def labeller_root(settings: Settings) -> Path:
+    return settings.checkpoint_dir / ROAD_LABELLER
+
+
+def _label_map(settings: Settings) -> LabelMap:
+    p = settings.perception
+    return LabelMap.from_lists(p.road_labels, p.dynamic_labels, p.dropped_labels)
+
+
+def labelled_logs(buffer: ReplayBuffer) -> tuple[list[Path], list[Path]]:
+    """(training, held-out) files of the buffer's logs ingested with their own labels and still on disk."""
+    train: list[Path] = []
+    val: list[Path] = []
+    for record in buffer.logs():
+        if record.status not in ("ok", "partial") or not record.path or record.info.get("labels") != "labels":
+            continue
+        path = Path(record.path)
+        if path.is_file():
+            (val if record.split == "val" else train).append(path)
+    return train, val
+
+
+def promoted_labeller(registry: ModelRegistry, settings: Settings) -> Any | None:
+    """The promoted ``LearnedRoadLabeller`` (None when none is promoted or the settings say geometric)."""
+    if settings.road_labeller.mode == "geometric":
+        return None
+    current = registry.current(ROAD_LABELLER)
+    if current is None:
+        return None
+    if current.version not in _loaded:
+        from worldmodel.road_labeller.labeller import LearnedRoadLabeller
+
+        _loaded.clear()
+        _loaded[current.version] = LearnedRoadLabeller.load(current.path, GroundRules())
+    return _loaded[current.version]
+
+
+def train_road_labeller(
+    settings: Settings,
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
+    *,
+    extra_logs: Sequence[Path] = (),
+    steps: int | None = None,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Train a labeller version, gate it on the held-out logs and register it (promoted or rejected).
+
+    Raises ``NotFoundError`` when no labelled log is available to learn from."""
+    from worldmodel.road_labeller.checkpoint import LabellerCheckpoint, save_labeller
+    from worldmodel.road_labeller.labeller import LearnedRoadLabeller
+    from worldmodel.road_labeller.network import RoadNetConfig
+    from worldmodel.road_labeller.training import (
+        LabelledCells,
+        LabellerTrainConfig,
+        collect_cells,
+        geometric_scores,
+        predict,
+        score_cells,
+        train_road_net,
+    )
+
+    cfg = settings.road_labeller
+    started = time.monotonic()
+    train_logs, val_logs = labelled_logs(buffer)
+    train_logs += [Path(p) for p in extra_logs]
+    if not train_logs and not val_logs:
+        raise NotFoundError("no labelled log to train the road labeller on: ingest a log with per-point labels first")
+    if not val_logs:
+        if len(train_logs) < 2:
+            raise NotFoundError("the road labeller needs two labelled logs: one to learn from, one to hold out")
+        val_logs = [train_logs.pop()]
+    if not train_logs:
+        train_logs = [val_logs.pop(0)] if len(val_logs) > 1 else []
+        if not train_logs:
+            raise NotFoundError("the road labeller needs two labelled logs: one to learn from, one to hold out")
+    spec, label_map = FeatureSpec(), _label_map(settings)
+    odometry = settings.perception.poses
+
+    def gather(paths: Sequence[Path], stage: str) -> LabelledCells:
+        parts = []
+        for i, path in enumerate(paths):
+            if on_progress is not None:
+                on_progress(stage, i, len(paths))
+            parts.append(collect_cells(path, label_map, spec, every=cfg.every, odometry=odometry))
+        return LabelledCells.concat(parts)
+
+    train, val = gather(train_logs, "collect train"), gather(val_logs, "collect held-out")
+    total = steps or cfg.steps
+    train_cfg = LabellerTrainConfig(steps=total, batch=cfg.batch, lr=cfg.lr, crop=cfg.crop, seed=cfg.seed)
+    net = train_road_net(
+        train,
+        train_cfg,
+        RoadNetConfig(),
+        on_progress=(lambda s, _loss: on_progress("train", s, total)) if on_progress is not None else None,
+    )
+    learned = score_cells(predict(net, val), val.target, val.mask)
+    geometric = geometric_scores(val)
+    current = registry.current(ROAD_LABELLER)
+    current_iou: float | None = None
+    if current is not None:
+        try:
+            old = LearnedRoadLabeller.load(current.path)
+            current_iou = score_cells(predict(old.net, val), val.target, val.mask).iou
+        except Exception as exc:  # an unreadable promoted checkpoint must not block a better one
+            log.warning("promoted road labeller %s cannot be scored: %s", current.version, exc)
+    beats_geometric = learned.iou > geometric.iou + cfg.min_gain
+    beats_current = current_iou is None or learned.iou >= current_iou + cfg.min_gain
+    promote = beats_geometric and beats_current
+    if not beats_geometric:
+        reason = f"IoU {learned.iou:.1f} does not beat the geometric classifier's {geometric.iou:.1f}"
+    elif not beats_current:
+        reason = f"IoU {learned.iou:.1f} under {current_iou:.1f} + {cfg.min_gain} of the promoted {current.version}"  # type: ignore[union-attr]
+    else:
+        reason = f"IoU {learned.iou:.1f} against geometric {geometric.iou:.1f}" + (
+            f" and promoted {current_iou:.1f}" if current_iou is not None else ""
+        )
+    metrics = {
+        "held_out": {"learned": learned.model_dump(), "geometric": geometric.model_dump(), "current_iou": current_iou},
+        "train_logs": [p.name for p in train_logs],
+        "held_out_logs": [p.name for p in val_logs],
+        "train_sweeps": len(train),
+        "held_out_sweeps": len(val),
+        "steps": total,
+        "decision": "promote" if promote else "reject",
+        "reason": reason,
+    }
+    ckpt = LabellerCheckpoint(RoadNetConfig(), spec, dict(net.state_dict()), 0.5, {"metrics": metrics})
+    version, folder = save_labeller(labeller_root(settings), ckpt)
+    parent = current.version if current is not None else None
+    registry.register(ROAD_LABELLER, version, folder, ARCHITECTURE, metrics=metrics, parent=parent, auto_promote=False)
+    if promote:
+        registry.promote(version, ROAD_LABELLER)
+    else:
+        registry.reject(version, ROAD_LABELLER, reason=reason)
+    log.info("road labeller %s %s: %s", version, "promoted" if promote else "rejected", reason)
+    return {
+        "version": version,
+        "path": str(folder),
+        "promoted": promote,
+        "reason": reason,
+        "held_out": metrics["held_out"],
+        "train_logs": len(train_logs),
+        "held_out_logs": len(val_logs),
+        "seconds": round(time.monotonic() - started, 1),
+    }
+
+
+def relabel_buffer(
+    settings: Settings,
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Re-label every log holding samples of another labeller version or of the geometric fallback with the
+    promoted labeller; only those samples change. Resumable: a log done is no longer stale."""
+    from service.ingestion import get_ingest_config
+
+    labeller = promoted_labeller(registry, settings)
+    if labeller is None:
+        return {"version": None, "logs": 0, "samples": 0, "reason": "no road labeller promoted"}
+    stale = buffer.relabel_stale_logs(labeller.version)
+    changed = skipped = 0
+    for i, log_id in enumerate(stale):
+        if on_progress is not None:
+            on_progress(i, len(stale))
+        record = buffer.log(log_id)
+        if not record.path or not Path(record.path).is_file():
+            log.warning("log %d (%s): file gone, its samples keep their labels", log_id, record.original_name)
+            skipped += 1
+            continue
+        config = replace(get_ingest_config(settings), road_labeller=labeller, log_name=record.original_name)
+        batch: list[BevSample] = []
+        with ingest_log(record.path, config) as run:
+            for sample in run:
+                batch.append(sample)
+                if len(batch) >= settings.replay.insert_batch:
+                    changed += buffer.relabel(log_id, batch)
+                    batch = []
+        changed += buffer.relabel(log_id, batch)
+    return {"version": labeller.version, "logs": len(stale) - skipped, "logs_missing": skipped, "samples": changed}
+
+
+def labeller_job_due(buffer: ReplayBuffer, registry: ModelRegistry, settings: Settings) -> dict[str, Any] | None:
+    """The payload of a ``road-labeller`` job worth queuing now, or None.
+
+    Training is due when at least two labelled logs are held and the newest labeller version learned from fewer
+    (new labelled data arrived), but only once a world model is promoted, so a fresh installation's first model is
+    not delayed. Re-labelling alone is due when the promoted labeller has stale samples whose logs are still on
+    disk (after a rollback through the API, say)."""
+    if settings.road_labeller.mode == "geometric" or registry.current("world-model") is None:
+        return None
+    train, val = labelled_logs(buffer)
+    available = len(train) + len(val)
+    versions = registry.list(ROAD_LABELLER)
+    newest = max(versions, key=lambda v: v.id) if versions else None
+    seen = 0
+    if newest is not None:
+        seen = len(newest.metrics.get("train_logs", [])) + len(newest.metrics.get("held_out_logs", []))
+    if available >= 2 and available > seen:
+        reason = f"{available} labelled logs; the newest labeller learned from {seen}"
+        return {"reason": reason, "key": f"train:{available}"}
+    current = registry.current(ROAD_LABELLER)
+    if current is not None:
+        stale = [buffer.log(i) for i in buffer.relabel_stale_logs(current.version)]
+        if any(r.path and Path(r.path).is_file() for r in stale):
+            reason = f"{len(stale)} logs labelled by another labeller than {current.version}"
+            return {"reason": reason, "relabel_only": True, "key": f"relabel:{current.version}"}
+    return None
+
+
+def queue_labeller_job(
+    buffer: ReplayBuffer, registry: ModelRegistry, queue: JobQueue, settings: Settings
+) -> Job | None:
+    """Queue the due ``road-labeller`` job (see :func:`labeller_job_due`); each key runs once, whatever its
+    outcome, so a labeller that keeps losing its gate or a log that cannot be re-labelled is not retried forever."""
+    payload = labeller_job_due(buffer, registry, settings)
+    if payload is None:
+        return None
+    return queue.enqueue(ROAD_LABELLER, payload, unique_on="key", unique_among=("queued", "running", "done", "failed"))

@@ -1,0 +1,68 @@
+"""CPU thread budgets of pwm's processes, and OpenMP waits that sleep instead of spin.
+
+Training, serving and ingestion share a few cores. torch's CPU kernels run on libgomp (the OpenMP runtime bundled
+with the torch 2.13 CPU wheel on Linux; MKL uses it too), whose idle threads by default spin in a barrier before
+they sleep: a spinning thread holds a core the other process needs (measured: training beside one CPU-heavy
+process fell from 0.38 to 0.11 steps/s, most native stack samples inside libgomp's barrier spin). libgomp reads
+its wait policy once, when it loads, so the variables must be in the environment before ``import torch``:
+:func:`prepare_process` runs first thing in every ``pwm`` command, and processes pwm spawns inherit them.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+
+from service.settings import ThreadSettings
+
+log = logging.getLogger(__name__)
+
+# OMP_WAIT_POLICY=PASSIVE: idle OpenMP threads sleep at once (libgomp then also drops its spin count to 0);
+# GOMP_SPINCOUNT=0 says the same to libgomp directly; KMP_BLOCKTIME=0 is the equivalent for Intel's libiomp.
+PASSIVE_OPENMP: dict[str, str] = {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "0", "KMP_BLOCKTIME": "0"}
+
+
+def openmp_env(threads: ThreadSettings, num_threads: int | None = None) -> dict[str, str]:
+    """Environment variables for a process pwm starts: the wait policy, and its thread count when given."""
+    env = dict(PASSIVE_OPENMP) if threads.passive_wait else {}
+    if num_threads is not None:
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(num_threads)
+    return env
+
+
+def prepare_process(threads: ThreadSettings) -> None:
+    """Put the wait policy into this process's environment (values already set by the user win). Too late for
+    this process once torch is imported (libgomp has read them), so that case is logged; children still get it."""
+    if not threads.passive_wait:
+        return
+    for key, value in PASSIVE_OPENMP.items():
+        os.environ.setdefault(key, value)
+    if "torch" in sys.modules:
+        log.debug("torch was imported before the OpenMP wait policy was set; it applies to child processes only")
+
+
+def limit_torch_threads(num_threads: int | None) -> None:
+    """torch's intra-op threads of this process (None: leave torch's default, one per core)."""
+    if num_threads is None:
+        return
+    import torch
+
+    torch.set_num_threads(num_threads)
+
+
+@contextmanager
+def child_environment(env: Mapping[str, str]) -> Iterator[None]:
+    """Set ``env`` while a child process is spawned (it copies the environment at start), then restore."""
+    saved = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value

@@ -1,0 +1,166 @@
+"""``pwm evaluate --log``: a held-out drive is ingested into a throw-away buffer and scored in the Table 3 layout
+beside the "past only" and "nearest observed cell" baselines; the training buffer stays as it was."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from perception.sample import BevSample, SampleMeta
+from replay.db import make_engine, session_factory
+from service.cli import main
+from service.evaluation import log_ingest_config
+from service.registry import ModelRegistry
+from service.settings import Settings, load_settings
+from service.training import resolve_model_path
+from sim.log import SimConfig, simulate_log
+from tests.perception.test_ingest import write_drive
+from tests.worldmodel.roads import road_dataset
+from worldmodel.sources import ArrayBatchSource
+from worldmodel.train import TrainConfig, train_world_model
+
+ROWS = ("mean_all", "best_all", "mean_unobserved", "best_unobserved")
+# Ground-truth poses (no KISS-ICP) and short windows keep the ingestion of a held-out drive to a few seconds.
+PERCEPTION = {"grid_size": 64, "extent_m": 40.0, "past_m": 20.0, "future_m": 20.0, "stride_m": 4.0, "poses": "log"}
+
+
+def _sim_log(path: Path, duration_s: float, seed: int = 3) -> Path:
+    config = SimConfig(
+        seed=seed, world="grid", duration_s=duration_s, beams=16, columns=720, moving_cars=2, size_m=300.0
+    )
+    simulate_log(path, config)
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Settings]:
+    """Settings whose training buffer holds a few hand-made states and a promoted tiny model trained on them."""
+    from replay.buffer import ReplayBuffer
+
+    data_dir = tmp_path_factory.mktemp("evaluate-log")
+    config = {
+        "data_dir": str(data_dir),
+        "perception": PERCEPTION,
+        "worldmodel": {"preset": "tiny", "num_threads": 1, "device": "cpu"},
+    }
+    config_file = data_dir / "pwm.yaml"
+    config_file.write_text(yaml.safe_dump(config))
+    settings = load_settings(config_file)
+    past, full, _ = road_dataset(4, seed=1)
+    with ReplayBuffer(settings.resolved_database_url, settings.blob_dir, val_fraction=0.0) as buffer:
+        record = buffer.register_log(hashlib.sha256(b"train").hexdigest(), "train.mcap", 10)
+        meta = [SampleMeta("train", i, i, (0.0, 0.0, 0.0), "labels", "log") for i in range(4)]
+        buffer.add(record.id, [BevSample(past[i], full[i], np.zeros((2, 3), np.float32), meta[i]) for i in range(4)])
+    # The library trainer, then the registry (the first world model registered is promoted): this fixture needs a
+    # real promoted tiny model, not the service's training recipe.
+    config = TrainConfig(preset="tiny", steps=2, batch_size=2, warmup_steps=1, device="cpu", num_threads=1)
+    result = train_world_model(ArrayBatchSource(past, full), config, data_dir / "run")
+    assert result.checkpoint is not None and result.version is not None
+    registry = ModelRegistry(session_factory(make_engine(settings.resolved_database_url)))
+    assert registry.register("world-model", result.version, result.checkpoint, "tiny").status == "promoted"
+    return config_file, settings
+
+
+def _buffer_fingerprint(settings: Settings) -> tuple[int, list[int], list[str]]:
+    from replay.buffer import ReplayBuffer
+
+    with ReplayBuffer(settings.resolved_database_url, settings.blob_dir) as buffer:
+        ids = buffer.ids()
+        names = [log.original_name for log in buffer.logs()]
+    blobs = sorted(p.name for p in settings.blob_dir.rglob("*") if p.is_file())
+    return len(ids), ids, [*names, *blobs]
+
+
+def _check_tables(result: dict[str, object]) -> None:
+    for table in (result["table"], *result["baselines"].values()):  # type: ignore[attr-defined]
+        assert table["ns"] == [1, 2, 4, 8]
+        for row in ROWS:
+            values = table["rows"][row]
+            assert len(values) == 4 and any(v is not None for v in values), row
+            assert all(v is None or 0.0 <= v <= 100.0 for v in values), (row, values)
+
+
+def test_evaluate_log_prints_table3_and_both_baselines_and_leaves_the_training_buffer_alone(
+    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config_file, settings = trained
+    log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
+    before = _buffer_fingerprint(settings)
+
+    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "8", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["labels"] == "labels" and result["grid_size"] == 64 and result["extent_m"] == 40.0
+    assert result["states"] >= 2 and result["states"] == result["samples_in_log"]
+    assert set(result["baselines"]) == {"past_only", "nearest_observed"}
+    _check_tables(result)
+    # Deterministic baselines: one prediction per state, so mean = best in every column; past only never finds
+    # road the past did not see.
+    for baseline in result["baselines"].values():
+        assert baseline["rows"]["mean_unobserved"] == baseline["rows"]["best_unobserved"]
+    assert result["baselines"]["past_only"]["rows"]["mean_unobserved"][0] == 0.0
+    nearest = result["baselines"]["nearest_observed"]["rows"]["mean_unobserved"][0]
+    assert nearest > 0.0
+    assert _buffer_fingerprint(settings) == before
+
+    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "-n", "2", "--max-states", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "semantic labels from the log" in text and "2 of " in text
+    assert "Best (unob. only)" in text and "nearest observed cell" in text and "past only" in text
+    assert _buffer_fingerprint(settings) == before
+
+
+def test_evaluate_log_on_an_unlabelled_drive_uses_the_geometric_road(
+    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config_file, _ = trained
+    log, _, _ = write_drive(tmp_path / "plain.mcap", n_frames=50, labels=False)
+    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "8", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["labels"] == "geometric" and result["states"] >= 1
+    _check_tables(result)
+
+
+def test_a_log_too_short_for_one_state_is_one_line_and_exit_code_2(
+    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config_file, settings = trained
+    log = _sim_log(tmp_path / "short.mcap", duration_s=1.0)
+    before = _buffer_fingerprint(settings)
+    assert main(["--config", str(config_file), "evaluate", "--log", str(log)]) == 2
+    # (Only the error line: log records of earlier tests may reach this test's stderr too.)
+    [err] = [line for line in capsys.readouterr().err.splitlines() if line.startswith("pwm evaluate: error:")]
+    assert "short.mcap is too short to make one state" in err and "20 m of past and 20 m of future" in err
+    assert _buffer_fingerprint(settings) == before
+
+
+def test_a_missing_log_is_one_line_and_exit_code_2(
+    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config_file, _ = trained
+    assert main(["--config", str(config_file), "evaluate", "--log", str(tmp_path / "nope.mcap")]) == 2
+    assert "no such log file" in capsys.readouterr().err
+
+
+def test_a_checkpoint_that_records_its_geometry_is_evaluated_on_states_of_that_geometry(
+    trained: tuple[Path, Settings], tmp_path: Path
+) -> None:
+    _, settings = trained
+    checkpoint = shutil.copytree(resolve_model_path(settings, None)[0], tmp_path / "checkpoint")
+    config_json = json.loads((checkpoint / "config.json").read_text())
+    # Without a record (checkpoints from before geometry was recorded): the settings' windows on the model's grid.
+    config_json["train"]["geometry"] = None
+    (checkpoint / "config.json").write_text(json.dumps(config_json))
+    config, source = log_ingest_config(settings, checkpoint, 64)
+    assert source == "settings"
+    assert (config.grid.size, config.grid.extent_m, config.past_m, config.future_m) == (64, 40.0, 20.0, 20.0)
+    config_json["train"]["geometry"] = {"grid_size": 64, "extent_m": 48.0, "past_m": 10.0, "future_m": 25.0}
+    (checkpoint / "config.json").write_text(json.dumps(config_json))
+    config, source = log_ingest_config(settings, checkpoint, 64)
+    assert source == "checkpoint"
+    assert (config.grid.size, config.grid.extent_m, config.past_m, config.future_m) == (64, 48.0, 10.0, 25.0)

@@ -1,0 +1,203 @@
+"""The learned road labeller in the service: label source recorded and reported, the geometric fallback before any
+labeller exists, the held-out gate, ingestion with the promoted labeller, and re-labelling that touches only the
+samples another labeller (or the fallback) labelled. Real simulated drives, a real SQLite buffer, real training."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay.buffer import ReplayBuffer
+from replay.db import session_factory
+from service.ingestion import ingest_into_buffer
+from service.registry import ModelRegistry
+from service.road_labeller import (
+    ROAD_LABELLER,
+    labeller_root,
+    promoted_labeller,
+    relabel_buffer,
+    train_road_labeller,
+)
+from service.runtime import open_buffer
+from service.settings import Settings
+from tests.service.conftest import loop_settings
+
+
+@dataclass(frozen=True)
+class Drives:
+    labelled: list[Path]
+    unlabelled: Path
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory: pytest.TempPathFactory) -> Drives:
+    from sim.log import SimConfig, simulate_log
+
+    root = tmp_path_factory.mktemp("labeller-drives")
+    small = {"world": "grid", "duration_s": 6.0, "beams": 16, "columns": 720, "moving_cars": 2, "size_m": 300.0}
+    labelled = []
+    for seed in (11, 12):
+        path = root / f"labelled-{seed}.mcap"
+        simulate_log(path, SimConfig(seed=seed, **small))
+        labelled.append(path)
+    unlabelled = root / "unlabelled-13.mcap"
+    simulate_log(unlabelled, SimConfig(seed=13, labels=False, **small))
+    return Drives(labelled, unlabelled)
+
+
+def _settings(tmp_path: Path, **labeller: object) -> Settings:
+    return loop_settings(
+        tmp_path,
+        f"sqlite:///{tmp_path / 'pwm.db'}",
+        road_labeller={"mode": "auto", "steps": 4, "batch": 2, "crop": 32, "every": 10, **labeller},
+    )
+
+
+def _registry(buffer: ReplayBuffer) -> ModelRegistry:
+    return ModelRegistry(session_factory(buffer.engine))
+
+
+def _sources(buffer: ReplayBuffer) -> dict[tuple[str, str | None], int]:
+    return {(s.source, s.labeller_version): s.samples for s in buffer.stats().label_sources}
+
+
+def _make_labeller(settings: Settings, registry: ModelRegistry, seed: int) -> str:
+    """A real (briefly trained) labeller checkpoint, registered and promoted through the registry's own API,
+    as `POST /v1/models/{version}/promote` would: the re-labelling tests need versions, not quality."""
+    from perception.road_features import FEATURES, FeatureSpec
+    from worldmodel.road_labeller.checkpoint import LabellerCheckpoint, save_labeller
+    from worldmodel.road_labeller.network import RoadNetConfig
+    from worldmodel.road_labeller.training import LabelledCells, LabellerTrainConfig, train_road_net
+
+    spec = FeatureSpec()
+    rng = np.random.default_rng(seed)
+    cells = LabelledCells(
+        rng.random((2, len(FEATURES), spec.side, spec.side)).astype(np.float16),
+        (rng.random((2, spec.side, spec.side)) > 0.5).astype(np.uint8),
+        np.ones((2, spec.side, spec.side), bool),
+    )
+    net = train_road_net(cells, LabellerTrainConfig(steps=1, batch=1, crop=16, seed=seed))
+    ckpt = LabellerCheckpoint(RoadNetConfig(), spec, net.state_dict())
+    version, folder = save_labeller(labeller_root(settings), ckpt)
+    registry.register(ROAD_LABELLER, version, folder, "roadnet", auto_promote=False)
+    registry.promote(version, ROAD_LABELLER)
+    return version
+
+
+def test_an_unlabelled_log_before_any_labeller_is_labelled_geometrically_and_says_so(
+    tmp_path: Path, drives: Drives
+) -> None:
+    settings = _settings(tmp_path)
+    with open_buffer(settings) as buffer:
+        assert promoted_labeller(_registry(buffer), settings) is None
+        report = ingest_into_buffer(drives.unlabelled, buffer, settings)
+        labelled = ingest_into_buffer(drives.labelled[0], buffer, settings)
+        assert report.labels == "geometric" and report.labeller_version is None and report.samples > 0
+        assert labelled.labels == "labels"
+        assert _sources(buffer) == {("geometric", None): report.samples, ("labels", None): labelled.samples}
+        metas = buffer.get(buffer.ids()).metas
+        assert {m.labels_source for m in metas} == {"geometric", "labels"}
+
+
+def test_the_gate_rejects_a_labeller_that_does_not_beat_the_geometric_classifier(
+    tmp_path: Path, drives: Drives
+) -> None:
+    settings = _settings(tmp_path, min_gain=1000.0)  # no labeller beats geometry by 1000 IoU points
+    with open_buffer(settings) as buffer:
+        for path in drives.labelled:
+            ingest_into_buffer(path, buffer, settings)
+        registry = _registry(buffer)
+        summary = train_road_labeller(settings, buffer, registry)
+        assert summary["promoted"] is False and "does not beat the geometric" in summary["reason"]
+        version = registry.get(summary["version"], ROAD_LABELLER)
+        assert version.status == "rejected" and registry.current(ROAD_LABELLER) is None
+        held = version.metrics["held_out"]
+        assert 0 <= held["learned"]["iou"] <= 100 and 0 <= held["geometric"]["iou"] <= 100
+        assert held["learned"]["cells"] == held["geometric"]["cells"] > 0  # scored on the same held-out cells
+        assert ingest_into_buffer(drives.unlabelled, buffer, settings).labels == "geometric"
+
+
+def test_no_labelled_log_is_a_clear_error(tmp_path: Path, drives: Drives) -> None:
+    from service.errors import NotFoundError
+
+    settings = _settings(tmp_path)
+    with open_buffer(settings) as buffer:
+        ingest_into_buffer(drives.unlabelled, buffer, settings)
+        with pytest.raises(NotFoundError, match="no labelled log"):
+            train_road_labeller(settings, buffer, _registry(buffer))
+
+
+def test_a_new_labeller_version_relabels_only_the_samples_it_affects(tmp_path: Path, drives: Drives) -> None:
+    settings = _settings(tmp_path)
+    with open_buffer(settings) as buffer:
+        registry = _registry(buffer)
+        ingest_into_buffer(drives.labelled[0], buffer, settings)
+        ingest_into_buffer(drives.unlabelled, buffer, settings)
+        logs = {r.original_name: r.id for r in buffer.logs()}
+        lab_ids = buffer.ids(log_id=logs[drives.labelled[0].name])
+        unl_ids = buffer.ids(log_id=logs[drives.unlabelled.name])
+        before = buffer.get(lab_ids + unl_ids)
+        buffer.set_pseudo_gt(unl_ids[0], before.x_full[len(lab_ids)], "stage1-a")
+
+        v1 = _make_labeller(settings, registry, seed=1)
+        first = relabel_buffer(settings, buffer, registry)
+        assert first == {"version": v1, "logs": 1, "logs_missing": 0, "samples": len(unl_ids)}
+        after = buffer.get(lab_ids + unl_ids)
+        assert {m.labeller_version for m in after.metas[len(lab_ids) :]} == {v1}
+        assert {m.labels_source for m in after.metas[len(lab_ids) :]} == {"learned"}
+        np.testing.assert_array_equal(after.x_past[: len(lab_ids)], before.x_past[: len(lab_ids)])  # untouched
+        assert buffer.stale_ids("stage1-a")[0] == lab_ids[0] and unl_ids[0] in buffer.stale_ids("stage1-a")
+        assert relabel_buffer(settings, buffer, registry)["samples"] == 0  # nothing stale: nothing to do
+
+        v2 = _make_labeller(settings, registry, seed=2)
+        assert v2 != v1
+        assert relabel_buffer(settings, buffer, registry)["samples"] == len(unl_ids)
+        assert _sources(buffer) == {("labels", None): len(lab_ids), ("learned", v2): len(unl_ids)}
+        assert buffer.ids() == sorted(lab_ids + unl_ids)  # same ids: re-labelled in place, nothing added
+        assert buffer.check().ok
+
+
+def test_ingestion_uses_the_promoted_labeller_and_records_its_version(tmp_path: Path, drives: Drives) -> None:
+    settings = _settings(tmp_path)
+    with open_buffer(settings) as buffer:
+        registry = _registry(buffer)
+        version = _make_labeller(settings, registry, seed=3)
+        labeller = promoted_labeller(registry, settings)
+        report = ingest_into_buffer(drives.unlabelled, buffer, settings, road_labeller=labeller)
+        assert report.labels == "learned" and report.labeller_version == version
+        assert _sources(buffer) == {("learned", version): report.samples}
+        geometric = _settings(tmp_path, mode="geometric")
+        assert promoted_labeller(registry, geometric) is None  # the setting turns the learned labeller off
+
+
+def test_cli_trains_the_labeller_and_refuses_world_model_flags(
+    tmp_path: Path, drives: Drives, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from service.cli import main
+
+    settings = _settings(tmp_path)
+    with open_buffer(settings) as buffer:
+        ingest_into_buffer(drives.labelled[0], buffer, settings)
+    config = tmp_path / "pwm.yaml"
+    config.write_text(
+        json.dumps(
+            {
+                "data_dir": str(tmp_path),
+                "database_url": f"sqlite:///{tmp_path / 'pwm.db'}",
+                "road_labeller": {"steps": 3, "batch": 2, "crop": 32, "every": 10},
+            }
+        )
+    )
+    args = ["--config", str(config), "train", "--stage", "road-labeller"]
+    assert main([*args, "--log", str(drives.labelled[1]), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["train_logs"] + summary["held_out_logs"] == 2
+    assert set(summary["held_out"]) == {"learned", "geometric", "current_iou"}
+    assert main([*args, "--preset", "tiny"]) == 2
+    assert "--preset do not apply to --stage road-labeller" in capsys.readouterr().err
+    assert main([*args, "--log", str(drives.unlabelled)]) == 2
+    assert "has no per-point labels" in capsys.readouterr().err
