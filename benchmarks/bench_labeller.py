@@ -119,6 +119,8 @@ def main(quick: bool) -> None:
                 f"road share {sc.road_share:4.1f} % (true {sc.true_road_share:4.1f} %)"
             )
 
+        print(f"per sweep, this process ({torch.get_num_threads()} torch threads): {_speed(labeller, b_unl[0])}")
+
         # 2. BEV states of B's unlabelled copy, labelled each way, against the labelled copy's states.
         start = time.perf_counter()
         datasets: dict[str, tuple[list[NDArray[np.float32]], list[NDArray[np.float32]]]] = {
@@ -186,12 +188,34 @@ def main(quick: bool) -> None:
         print(f"real HDL-64 scans: {out}")
 
 
+def _speed(labeller: LearnedRoadLabeller, log: Path, n: int = 30) -> str:
+    """The labeller's time per sweep against KISS-ICP's on the same sweeps, interleaved (this box is noisy)."""
+    from perception.odometry import make_odometry
+    from perception.reader import Frame
+    from perception.sweeps import localised_sweeps
+
+    sweeps = [s for _, s in zip(range(n), localised_sweeps(log, "log"), strict=False)]
+    icp = make_odometry("kiss-icp", 100.0, 2.0, None, False, 0)
+    t_label = t_icp = 0.0
+    for s in sweeps:
+        t0 = time.perf_counter()
+        labeller.classify(s.points, s.intensity, s.path_xy)
+        t1 = time.perf_counter()
+        icp.pose(Frame(s.index, 0, s.points, s.intensity, None, None))
+        t_label, t_icp = t_label + t1 - t0, t_icp + time.perf_counter() - t1
+    k = max(len(sweeps), 1)
+    return (
+        f"learned labeller {1e3 * t_label / k:.0f} ms, KISS-ICP {1e3 * t_icp / k:.0f} ms "
+        f"(labeller / KISS-ICP = {t_label / max(t_icp, 1e-9):.2f}x, {len(sweeps)} sweeps)"
+    )
+
+
 def draw_real(labeller: LearnedRoadLabeller, out: Path) -> None:
     """Both labellers over the 22 real scans, accumulated with KISS-ICP: geometric left, learned right."""
     from perception.convert import convert_folder
     from perception.ground import classify_geometric
     from perception.labels import PointClass
-    from perception.render import side_by_side, write_png
+    from perception.render import side_by_side
     from perception.sweeps import localised_sweeps
 
     cell, half = 0.2, 150  # 60 m square around the middle of the drive
@@ -223,4 +247,16 @@ def draw_real(labeller: LearnedRoadLabeller, out: Path) -> None:
         rgb[road] = (60, 200, 90)
         rgb[half - 2 : half + 2, half - 2 : half + 2] = (230, 30, 30)
         panels.append(np.clip(rgb, 0, 255).astype(np.uint8).repeat(2, axis=0).repeat(2, axis=1))
-    write_png(out, side_by_side(panels, gap=8))
+    from PIL import Image, ImageDraw
+
+    image = Image.fromarray(side_by_side(panels, gap=8))
+    draw = ImageDraw.Draw(image)
+    width = panels[0].shape[1]
+    for k, caption in enumerate(("geometric classifier: road (green)", "learned road labeller: road (green)")):
+        draw.text((k * (width + 8) + 8, 8), caption, fill=(255, 255, 255))
+    draw.text(
+        (8, image.height - 18),
+        "22 real HDL-64 scans, KISS-ICP poses; grey: seen, red: car; forward is up, 60 m",
+        fill=(255, 255, 255),
+    )
+    image.save(out)

@@ -4,13 +4,17 @@
 directory, deleted afterwards: the training buffer is never touched) with the model's geometry and the road labels
 training logs get (the log's own, else the promoted learned road labeller or the geometric classifier), then
 scores up to ``max_states`` evenly spaced states in the paper's Table 3 layout, and the "past only" and "nearest
-observed cell" baselines on the very same states.
+observed cell" baselines on the very same states, and the observed agreement (do the samples keep the road they were
+shown?). The two halves are separate (``held_out_states`` ingests, ``score_held_out`` scores) so a learning curve
+ingests a held-out drive once and scores each new model on the same states (``benchmarks/bench_learning.py``).
 """
 
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -25,6 +29,7 @@ from service.settings import Settings
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
     from worldmodel.metrics import EvalTable
+    from worldmodel.model import WorldModel
 
 EVAL_CHUNK = 16  # states loaded from the temporary buffer at a time
 
@@ -66,6 +71,9 @@ class LogEvaluation(BaseModel):
     n_samples: int
     seed: int
     table: dict[str, Any]
+    # Percent of the cells observed in x_past where a sample's road (> 0.5) is the given road (> 0.5), averaged over
+    # the N samples and the states (None: no state had an observed cell).
+    observed_agreement: float | None
     baselines: dict[str, dict[str, Any]]
     text: str
 
@@ -120,46 +128,53 @@ def too_short_message(log_name: str, report: IngestReport, config: IngestConfig)
     )
 
 
-def evaluate_log(
+@dataclass
+class HeldOutStates:
+    """A drive log ingested into a throw-away buffer, and the states of it a model is scored on.
+
+    Built by :func:`held_out_states`; valid while that context is open. Several models of the same geometry can be
+    scored on it one after another (:func:`score_held_out`), so a learning curve compares them on identical states
+    without ingesting the drive again per model.
+    """
+
+    settings: Settings
+    log_path: Path
+    config: IngestConfig
+    geometry_source: GeometrySource
+    report: IngestReport
+    buffer: ReplayBuffer
+    all_ids: list[int]
+    ids: list[int]
+
+
+@contextmanager
+def held_out_states(
     settings: Settings,
     log_path: str | Path,
-    version_or_path: str | Path | None = None,
-    n_samples: int = 32,
+    model_dir: Path,
+    grid_size: int,
     *,
     max_states: int = 64,
-    seed: int = 0,
     topic: str | None = None,
     on_progress: PhaseProgress | None = None,
-) -> LogEvaluation:
-    """Table 3 of a world model on ``log_path`` beside the two baselines, scored on identical states.
+) -> Iterator[HeldOutStates]:
+    """Ingest ``log_path`` with the geometry of the model in ``model_dir`` into a temporary buffer (deleted on exit;
+    the training buffer is never touched) and pick up to ``max_states`` evenly spaced states of it.
 
-    ``version_or_path``: a checkpoint folder, a registered version or None (the promoted model). State i is sampled
-    with seed ``seed + i``. Raises :class:`LogTooShortError` when the log yields no state.
+    Raises :class:`LogTooShortError` when the log yields no state.
     """
     from replay.buffer import ReplayBuffer  # lazy: keeps `pwm --help` light
-    from service.continual import score_buffer_states, validation_ids
+    from service.continual import validation_ids
     from service.ingestion import ingest_into_buffer
-    from service.training import resolve_model_path
-    from worldmodel.metrics import sample_counts_up_to
-    from worldmodel.model import WorldModel
 
     log_path = Path(log_path)
     if not log_path.is_file():
         raise FileNotFoundError(f"no such log file: {log_path}")
-    # The model first: a bad version fails before a long ingestion, and its grid decides the states' size.
-    model_dir, version = resolve_model_path(settings, version_or_path)
-    model = WorldModel.load(model_dir, device=settings.worldmodel.device)
-    config, geometry_source = log_ingest_config(settings, model.path or model_dir, model.grid_size)
-    n = min(int(n_samples), model.max_samples)
-    ns = sample_counts_up_to(n)
+    config, geometry_source = log_ingest_config(settings, model_dir, grid_size)
 
     def ingest_progress(done: int, total: int | None) -> None:
         if on_progress is not None:
             on_progress("ingest", done, total)
-
-    def eval_progress(done: int, total: int) -> None:
-        if on_progress is not None:
-            on_progress("evaluate", done, total)
 
     with tempfile.TemporaryDirectory(prefix="pwm-evaluate-") as tmp:
         # val_fraction 0: every state of the log lands in one split, all of them candidates for scoring.
@@ -177,12 +192,71 @@ def evaluate_log(
             if not all_ids:
                 raise LogTooShortError(too_short_message(log_path.name, report, config))
             ids = validation_ids(all_ids, max_states)
-            table = score_buffer_states(
-                model, buffer, ids, n, ns, seed=seed, on_progress=eval_progress, chunk=EVAL_CHUNK
-            )
-            baselines = score_baselines(buffer, ids, ns)
+            yield HeldOutStates(settings, log_path, config, geometry_source, report, buffer, all_ids, ids)
+
+
+class _AgreementTally:
+    """Passes ``sample`` through to a model and keeps, per state, how far its samples agree with the observed road
+    they were given (``worldmodel.metrics.observed_agreement``): measured on the very samples the table scores."""
+
+    def __init__(self, model: WorldModel) -> None:
+        self.model = model
+        self.per_state: list[float] = []
+
+    def sample(self, state: Any, n: int, temperature: float = 1.0, seed: int | None = None) -> Any:
+        from worldmodel.metrics import observed_agreement
+
+        samples = self.model.sample(state, n, temperature=temperature, seed=seed)
+        agreement = observed_agreement(samples, state)
+        if agreement is not None:
+            self.per_state.append(agreement)
+        return samples
+
+    def percent(self) -> float | None:
+        return 100.0 * float(np.mean(self.per_state)) if self.per_state else None
+
+
+def score_held_out(
+    model: WorldModel,
+    held: HeldOutStates,
+    n_samples: int = 32,
+    *,
+    version: str | None = None,
+    model_dir: Path | None = None,
+    seed: int = 0,
+    on_progress: PhaseProgress | None = None,
+) -> LogEvaluation:
+    """Table 3 of ``model`` on the held-out states beside the two baselines, and the observed agreement.
+
+    State i is sampled with seed ``seed + i``. ``version``/``model_dir``: what the result names (default: the
+    model's own). Raises :class:`GeometryMismatchError` when the model's geometry is not the states'.
+    """
+    from service.continual import score_buffer_states
+    from worldmodel.errors import GeometryMismatchError
+    from worldmodel.metrics import sample_counts_up_to
+
+    model_dir = model_dir or model.path or Path(".")
+    wanted, _ = log_ingest_config(held.settings, model.path or model_dir, model.grid_size)
+    if _geometry(wanted) != _geometry(held.config):
+        raise GeometryMismatchError(
+            f"{model.version} expects states of {_describe(wanted)}, the held-out states of "
+            f"{held.log_path.name} are {_describe(held.config)}: ingest the log again for this model"
+        )
+    n = min(int(n_samples), model.max_samples)
+    ns = sample_counts_up_to(n)
+
+    def eval_progress(done: int, total: int) -> None:
+        if on_progress is not None:
+            on_progress("evaluate", done, total)
+
+    tally = _AgreementTally(model)
+    table = score_buffer_states(
+        tally, held.buffer, held.ids, n, ns, seed=seed, on_progress=eval_progress, chunk=EVAL_CHUNK
+    )
+    baselines = score_baselines(held.buffer, held.ids, ns)
+    config, report = held.config, held.report
     result = LogEvaluation(
-        log=str(log_path),
+        log=str(held.log_path),
         version=model.version if version is None else version,
         path=str(model_dir),
         preset=model.preset,
@@ -190,22 +264,70 @@ def evaluate_log(
         extent_m=config.grid.extent_m,
         past_m=config.past_m,
         future_m=config.future_m,
-        geometry_source=geometry_source,
+        geometry_source=held.geometry_source,
         labels=report.labels,
         frames_read=report.frames_read,
         path_length_m=round(float(report.path_length_m), 2),
         ingest_status=report.status,
         ingest_error=report.error,
-        samples_in_log=len(all_ids),
-        states=len(ids),
+        samples_in_log=len(held.all_ids),
+        states=len(held.ids),
         n_samples=n,
         seed=seed,
         table=table.as_dict(),
+        observed_agreement=tally.percent(),
         baselines={name: t.as_dict() for name, t in baselines.items()},
         text="",
     )
     result.text = render(result, table.as_text(f"road IoU (%) of {result.version} ({result.preset})"))
     return result
+
+
+def _geometry(config: IngestConfig) -> tuple[int, float, float, float]:
+    return config.grid.size, float(config.grid.extent_m), float(config.past_m), float(config.future_m)
+
+
+def _describe(config: IngestConfig) -> str:
+    size, extent, past, future = _geometry(config)
+    return f"{size} cells over {extent:g} m, past {past:g} m / future {future:g} m"
+
+
+def evaluate_log(
+    settings: Settings,
+    log_path: str | Path,
+    version_or_path: str | Path | None = None,
+    n_samples: int = 32,
+    *,
+    max_states: int = 64,
+    seed: int = 0,
+    topic: str | None = None,
+    on_progress: PhaseProgress | None = None,
+) -> LogEvaluation:
+    """Table 3 of a world model on ``log_path`` beside the two baselines, scored on identical states.
+
+    ``version_or_path``: a checkpoint folder, a registered version or None (the promoted model). State i is sampled
+    with seed ``seed + i``. Raises :class:`LogTooShortError` when the log yields no state.
+    """
+    from service.training import resolve_model_path
+    from worldmodel.model import WorldModel
+
+    if not Path(log_path).is_file():
+        raise FileNotFoundError(f"no such log file: {log_path}")
+    # The model first: a bad version fails before a long ingestion, and its grid decides the states' size.
+    model_dir, version = resolve_model_path(settings, version_or_path)
+    model = WorldModel.load(model_dir, device=settings.worldmodel.device)
+    with held_out_states(
+        settings,
+        log_path,
+        model.path or model_dir,
+        model.grid_size,
+        max_states=max_states,
+        topic=topic,
+        on_progress=on_progress,
+    ) as held:
+        return score_held_out(
+            model, held, n_samples, version=version, model_dir=model_dir, seed=seed, on_progress=on_progress
+        )
 
 
 def score_baselines(buffer: ReplayBuffer, ids: list[int], ns: tuple[int, ...]) -> dict[str, EvalTable]:
@@ -246,8 +368,19 @@ def render(result: LogEvaluation, model_table: str) -> str:
     for name, (label, _) in BASELINES.items():
         rows = result.baselines[name]["rows"]
         lines.append(f"{label:<{width}}{_cell(rows['mean_all'][0]):>10}{_cell(rows['mean_unobserved'][0]):>10}")
+    lines.append(agreement_line(result))
     lines.append(verdict(result))
     return "\n".join(lines)
+
+
+def agreement_line(result: LogEvaluation) -> str:
+    """One line: how far the samples keep the road they were given on the cells observed in the past."""
+    if result.observed_agreement is None:
+        return "observed cells: none in these states' past, no agreement to measure"
+    return (
+        f"observed cells: the samples agree with the given road on {result.observed_agreement:.2f} % of the cells "
+        f"observed in the past (mean over {result.n_samples} samples and {result.states} states)"
+    )
 
 
 def verdict(result: LogEvaluation) -> str:

@@ -87,6 +87,7 @@ def train_road_labeller(
     """Train a labeller version, gate it on the held-out logs and register it (promoted or rejected).
 
     Raises ``NotFoundError`` when no labelled log is available to learn from."""
+    from worldmodel.errors import CheckpointError
     from worldmodel.road_labeller.checkpoint import LabellerCheckpoint, save_labeller
     from worldmodel.road_labeller.labeller import LearnedRoadLabeller
     from worldmodel.road_labeller.network import RoadNetConfig
@@ -106,14 +107,12 @@ def train_road_labeller(
     train_logs += [Path(p) for p in extra_logs]
     if not train_logs and not val_logs:
         raise NotFoundError("no labelled log to train the road labeller on: ingest a log with per-point labels first")
+    if len(train_logs) + len(val_logs) < 2:
+        raise NotFoundError("the road labeller needs two labelled logs: one to learn from, one to hold out")
     if not val_logs:
-        if len(train_logs) < 2:
-            raise NotFoundError("the road labeller needs two labelled logs: one to learn from, one to hold out")
         val_logs = [train_logs.pop()]
-    if not train_logs:
-        train_logs = [val_logs.pop(0)] if len(val_logs) > 1 else []
-        if not train_logs:
-            raise NotFoundError("the road labeller needs two labelled logs: one to learn from, one to hold out")
+    elif not train_logs:
+        train_logs = [val_logs.pop(0)]
     spec, label_map = FeatureSpec(), _label_map(settings)
     odometry = settings.perception.poses
 
@@ -142,7 +141,7 @@ def train_road_labeller(
         try:
             old = LearnedRoadLabeller.load(current.path)
             current_iou = score_cells(predict(old.net, val), val.target, val.mask).iou
-        except Exception as exc:  # an unreadable promoted checkpoint must not block a better one
+        except CheckpointError as exc:  # an unreadable promoted checkpoint must not block a better one
             log.warning("promoted road labeller %s cannot be scored: %s", current.version, exc)
     beats_geometric = learned.iou > geometric.iou + cfg.min_gain
     beats_current = current_iou is None or learned.iou >= current_iou + cfg.min_gain

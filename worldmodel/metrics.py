@@ -209,3 +209,19 @@ def evaluate_samples(
     for s, past, full, truth in zip(samples, x_past, x_full, truth_list, strict=True):
         acc.add(np.asarray(s), np.asarray(past), np.asarray(full), None if truth is None else np.asarray(truth))
     return acc.table()
+
+
+def observed_agreement(samples: NDArray[np.floating], x_past: NDArray[np.floating]) -> float | None:
+    """Share of the cells observed in ``x_past`` where a sample's road (> 0.5) is the given road (> 0.5), averaged
+    over the samples: whether a model reproduces what it was shown. ``samples`` (N, 2, H, W) or (N, H, W) road.
+
+    A fraction in [0, 1]; None when ``x_past`` observed no cell (nothing to agree with).
+    """
+    road = np.asarray(samples)
+    road = road[:, 0] if road.ndim == 4 else road
+    seen = np.asarray(x_past[Channel.OBSERVED]) > 0.5
+    if not seen.any():
+        return None
+    given = np.asarray(x_past[Channel.ROAD]) > THRESHOLD
+    agree = (road > THRESHOLD) == given  # (N, H, W)
+    return float(agree[:, seen].mean())

@@ -15,13 +15,15 @@ import yaml
 from perception.sample import BevSample, SampleMeta
 from replay.db import make_engine, session_factory
 from service.cli import main
-from service.evaluation import log_ingest_config
+from service.evaluation import evaluate_log, held_out_states, log_ingest_config, score_held_out
 from service.registry import ModelRegistry
 from service.settings import Settings, load_settings
 from service.training import resolve_model_path
 from sim.log import SimConfig, simulate_log
 from tests.perception.test_ingest import write_drive
 from tests.worldmodel.roads import road_dataset
+from worldmodel.metrics import observed_agreement
+from worldmodel.model import WorldModel
 from worldmodel.sources import ArrayBatchSource
 from worldmodel.train import TrainConfig, train_world_model
 
@@ -106,12 +108,15 @@ def test_evaluate_log_prints_table3_and_both_baselines_and_leaves_the_training_b
     assert result["baselines"]["past_only"]["rows"]["mean_unobserved"][0] == 0.0
     nearest = result["baselines"]["nearest_observed"]["rows"]["mean_unobserved"][0]
     assert nearest > 0.0
+    # Observed agreement: a percentage of the past's observed cells, measured on the samples the table scored.
+    assert isinstance(result["observed_agreement"], float) and 0.0 <= result["observed_agreement"] <= 100.0
     assert _buffer_fingerprint(settings) == before
 
     assert main(["--config", str(config_file), "evaluate", "--log", str(log), "-n", "2", "--max-states", "2"]) == 0
     text = capsys.readouterr().out
     assert "semantic labels from the log" in text and "2 of " in text
     assert "Best (unob. only)" in text and "nearest observed cell" in text and "past only" in text
+    assert "% of the cells observed in the past (mean over 2 samples and 2 states)" in text
     assert _buffer_fingerprint(settings) == before
 
 
@@ -164,3 +169,29 @@ def test_a_checkpoint_that_records_its_geometry_is_evaluated_on_states_of_that_g
     config, source = log_ingest_config(settings, checkpoint, 64)
     assert source == "checkpoint"
     assert (config.grid.size, config.grid.extent_m, config.past_m, config.future_m) == (64, 48.0, 10.0, 25.0)
+
+
+def test_states_ingested_once_score_like_pwm_evaluate_and_agreement_is_over_the_scored_samples(
+    trained: tuple[Path, Settings], tmp_path: Path
+) -> None:
+    """A learning curve ingests the held-out drive once and scores every new model on those states: the same
+    figures as `pwm evaluate --log`, and the observed agreement is the mean over the very samples scored."""
+    _, settings = trained
+    log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
+    once = evaluate_log(settings, log, None, 4, max_states=3, seed=5)
+    model_dir, version = resolve_model_path(settings, None)
+    model = WorldModel.load(model_dir, device="cpu")
+    with held_out_states(settings, log, model_dir, model.grid_size, max_states=3) as held:
+        first = score_held_out(model, held, 4, version=version, model_dir=model_dir, seed=5)
+        again = score_held_out(model, held, 4, version=version, model_dir=model_dir, seed=5)
+        batch = held.buffer.get(held.ids)
+        expected = [
+            observed_agreement(model.sample(np.asarray(past, np.float32), 4, seed=5 + i), np.asarray(past))
+            for i, past in enumerate(batch.x_past)
+        ]
+    for result in (first, again):
+        assert result.table == once.table and result.baselines == once.baselines
+        assert result.observed_agreement == once.observed_agreement
+    assert once.states == 3
+    agreements = [a for a in expected if a is not None]
+    assert once.observed_agreement == pytest.approx(100.0 * float(np.mean(agreements)))

@@ -110,7 +110,7 @@ def test_pwm_ingest_says_a_log_is_too_short(tmp_path: Path, data_dir: Path, caps
     assert "too_short, 0 samples" in line and "shorter than one sample needs (40 m" in line
     with ReplayBuffer(load_settings(data_dir / "pwm.yaml").resolved_database_url, data_dir / "blobs") as buffer:
         (record,) = buffer.logs()
-        assert record.status == "ok" and record.error is not None and "shorter than one sample" in record.error
+        assert record.status == "too_short" and record.error is not None and "shorter than one sample" in record.error
         assert (
             record.info["status"] == "too_short"
             and asdict(SampleGeometry(64, 48.0, 20.0, 20.0)) == record.info["geometry"]

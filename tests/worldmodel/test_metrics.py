@@ -11,6 +11,7 @@ from worldmodel.metrics import (
     Table3Accumulator,
     evaluate_samples,
     nearest_observed_road,
+    observed_agreement,
     past_only_road,
     road_iou,
     sample_counts_up_to,
@@ -150,3 +151,25 @@ def test_baselines_on_a_straight_road_seen_half_way() -> None:
     assert tables["nearest_observed"].rows["mean_unobserved"] == [100.0, 100.0]
     assert tables["past_only"].rows["best_unobserved"] == [0.0, 0.0]
     assert tables["past_only"].value("mean_all", 8) == pytest.approx(50.0)
+
+
+def test_observed_agreement_counts_only_observed_cells_and_averages_over_samples() -> None:
+    road = np.zeros((4, 4), bool)
+    road[0, :] = True  # the given road: the top row
+    seen = np.zeros((4, 4), bool)
+    seen[:2, :] = True  # 8 observed cells: 4 road, 4 not road
+    past = _state(road, seen)
+    exact = np.where(road, 0.9, 0.1).astype(np.float32)
+    two_wrong = exact.copy()
+    two_wrong[0, 0] = 0.5  # road given, not road sampled (the threshold is strictly above one half)
+    two_wrong[1, 3] = 0.7  # not road given, road sampled
+    unobserved_noise = exact.copy()
+    unobserved_noise[2:, :] = 1.0 - unobserved_noise[2:, :]  # whatever a sample draws where nothing was seen
+    samples = np.stack([exact, two_wrong, unobserved_noise])
+    assert observed_agreement(samples, past) == pytest.approx((1.0 + 6 / 8 + 1.0) / 3)
+    # (N, 2, H, W) samples: the road channel is scored, the intensity channel ignored.
+    with_intensity = np.stack([samples, np.ones_like(samples)], axis=1)
+    assert observed_agreement(with_intensity, past) == pytest.approx((1.0 + 6 / 8 + 1.0) / 3)
+    assert observed_agreement(samples[:1], past) == 1.0
+    assert observed_agreement(1.0 - samples[:1], past) == 0.0
+    assert observed_agreement(samples, _state(road, np.zeros((4, 4), bool))) is None
