@@ -298,7 +298,21 @@ def _follow(
             rows.append(row)
             _print_row(row)
             last = (version, model_dir)
+    _refresh_gates(rows, client)
     return last, held
+
+
+def _refresh_gates(rows: list[Row], client: httpx.Client) -> None:
+    """The service's own gate figure of each row: a promotion is seen before its round's evaluation has run."""
+    try:
+        gates = {m["version"]: _gate(m) for m in _promotions(client)}
+    except httpx.HTTPError:
+        return
+    for row in rows:
+        row.gate = gates.get(row.version, row.gate)
+    if any(row.gate is not None for row in rows):
+        print("the service's gate figure (validation split, mean_unobserved@8) per version: ", end="")
+        print(", ".join(f"{row.version} {_cell(row.gate, 0).strip()}" for row in rows), flush=True)
 
 
 def _score_final(held: Any, last: tuple[str, Path]) -> Any:
@@ -349,7 +363,7 @@ def draw_learning_curve(rows: list[Row], path: Path, duration_min: float) -> Non
     image = Image.new("RGB", (width, height), "white")
     draw = ImageDraw.Draw(image)
     font = ImageFont.load_default()
-    x_max = max(duration_min, max(r.minutes for r in rows))
+    x_max = max(duration_min, max(r.minutes for r in rows)) * 1.05  # the last point off the frame's edge
 
     def xy(minutes: float, iou: float) -> tuple[float, float]:
         x = left + (width - left - right) * minutes / x_max
@@ -388,6 +402,8 @@ def draw_learning_curve(rows: list[Row], path: Path, duration_min: float) -> Non
                 draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=colour)
         ly = top + 10 + 20 * i
         draw.line([(width - right + 15, ly + 6), (width - right + 45, ly + 6)], fill=colour, width=3)
-        draw.text((width - right + 52, ly), label, fill="black", font=font)
+        last = next((v for v in reversed(values) if v is not None), None)
+        # The value in the legend: "past only" sits on the frame's bottom edge (0 on unobserved cells).
+        draw.text((width - right + 52, ly), f"{label} ({_cell(last, 0).strip()})", fill="black", font=font)
     path.parent.mkdir(parents=True, exist_ok=True)
     image.save(path)
