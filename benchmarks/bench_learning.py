@@ -8,7 +8,8 @@ drive simulated with ``pwm simulate`` from a seed the bootstrap never uses; ``GE
 scored with the code ``pwm evaluate --log`` runs (``service.evaluation``) on the same states of the held-out drive,
 ingested once: unobserved mean-of-8 and best-of-8 road IoU, the observed agreement and the "nearest observed cell"
 and "past only" baselines. Full mode runs 60 minutes of service time (the idle rounds after the first promotion
-included), then scores the last model at N = 32 after stopping the service; quick mode runs 15 minutes. A window
+included), then scores the last model at N = 32 after stopping the service; quick mode runs 15 minutes
+(``PWM_BENCH_MINUTES`` sets another window). A window
 that ends before the first promotion is extended until it (at most 45 minutes in all), so every run has a row.
 The PNG learning curve goes to ``docs/learning-curve.png`` in full mode, to a temporary folder in quick mode.
 """
@@ -146,7 +147,8 @@ def _print_row(row: Row) -> None:
 def main(quick: bool) -> None:
     import torch
 
-    duration_min = 15.0 if quick else 60.0
+    # PWM_BENCH_MINUTES overrides the window (e.g. a 40-minute run when an hour is not to be had).
+    duration_min = float(os.environ.get("PWM_BENCH_MINUTES", 15.0 if quick else 60.0))
     torch.set_num_threads(1)  # the service's worker trains on these cores: scoring takes one thread only
     tmp = Path(tempfile.mkdtemp(prefix="pwm-learning-"))
     data_dir = tmp / "data"

@@ -4,7 +4,7 @@ TrainConfig comes from it; a geometry mismatch is a typed error; a too-short log
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,9 @@ from worldmodel.recipe import DEFAULT_RECIPE, PAPER_RECIPE, TrainRecipe, trained
 def test_default_settings_describe_the_default_recipe_and_ingestion(data_dir: Path) -> None:
     settings = load_settings(data_dir=data_dir)
     assert get_train_recipe(settings) == DEFAULT_RECIPE
-    assert get_ingest_config(settings) == IngestConfig()  # one set of ingestion defaults
+    # One set of ingestion defaults; the service adds its thread budget for KISS-ICP (threads.ingestion).
+    assert get_ingest_config(settings) == replace(IngestConfig(), icp_threads=settings.threads.ingestion)
+    assert settings.threads.ingestion == 1
     assert get_preset(DEFAULT_RECIPE.preset).grid_size == DEFAULT_GEOMETRY.grid_size == settings.perception.grid_size
     assert DEFAULT_RECIPE.geometry == SampleGeometry(64, 48.0, 10.0, 25.0)
     assert PAPER_RECIPE.geometry.grid_size == get_preset(PAPER_RECIPE.preset).grid_size == 256
