@@ -19,14 +19,9 @@ from api.deps import Services
 from api.metrics import ApiMetrics, RequestTimer
 from api.problems import Problem, install_problem_handlers
 from api.routes import health, logs, models, replay, sample, training
-from replay.db import make_engine, session_factory
-from replay.migrate import upgrade
-from service.jobs import JobQueue
-from service.registry import ModelRegistry
-from service.runtime import open_buffer
+from service.runtime import build_log_intake, build_sampling_service, open_runtime
 from service.serving import SamplingService
 from service.settings import Settings
-from service.uploads import LogIntake, UploadStore
 
 log = logging.getLogger(__name__)
 
@@ -41,74 +36,42 @@ intensity in [0, 1]. Arrays travel as `.npy` (base64 in JSON, or raw with `appli
 """
 
 
-def _open_buffer(settings: Settings, engine: Any) -> tuple[Any | None, str | None]:
-    """The replay buffer over the app's engine; (None, reason) when it cannot be opened, so the rest serves."""
-    try:
-        buffer = open_buffer(settings, engine)
-    except Exception as exc:  # a broken blob folder must not take sampling down with it
-        log.error("replay buffer unavailable: %s", exc)
-        return None, f"the replay buffer could not be opened: {exc}"
-    return buffer, None
-
-
-def _sampling_service(settings: Settings, registry: ModelRegistry) -> SamplingService:
-    api = settings.api
-    return SamplingService(
-        registry,
-        max_samples=api.max_samples_per_request,
-        max_batch_samples=api.max_batch_size,
-        max_wait_s=api.max_batch_wait_ms / 1000.0,
-        poll_s=api.model_poll_s,
-        num_threads=settings.threads.api,
-    )
-
-
 def create_app(settings: Settings, *, serving: SamplingService | None = None) -> FastAPI:
     """The pwm API. ``serving`` replaces the sampling service built from settings (benchmarks toggle batching)."""
     metrics = ApiMetrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        url = settings.resolved_database_url
-        engine = make_engine(url)
-        upgrade(engine)
-        factory = session_factory(engine)
-        registry = ModelRegistry(factory)
-        jobs = JobQueue(factory)
-        buffer, buffer_error = _open_buffer(settings, engine)
-        intake = None
-        if buffer is not None:
-            store = UploadStore(
-                settings.upload_dir,
-                settings.api.max_upload_bytes,
-                max_chunk_bytes=settings.perception.max_chunk_bytes,
-                max_compression_ratio=settings.perception.max_compression_ratio,
-            )
-            intake = LogIntake(store, buffer, jobs, factory)
-        sampling = serving if serving is not None else _sampling_service(settings, registry)
-        sampling.observe(on_batch=metrics.observe_batch, on_swap=lambda v: metrics.observe_swap(v.version, v.preset))
-        app.state.services = Services(
-            settings=settings,
-            engine=engine,
-            factory=factory,
-            registry=registry,
-            jobs=jobs,
-            buffer=buffer,
-            intake=intake,
-            sampling=sampling,
-            metrics=metrics,
-            buffer_error=buffer_error,
-        )
-        await sampling.start()
-        log.info("pwm api ready on %s (model %s)", url.split("@")[-1], sampling.model_version or "none")
+        # The composition root builds this process's one engine, migrates once, and opens buffer, queue and
+        # registry over it; a buffer that cannot be opened leaves the rest serving (its routes answer 503).
+        runtime = open_runtime(settings, buffer_optional=True)
         try:
-            yield
+            sampling = serving if serving is not None else build_sampling_service(runtime)
+            sampling.observe(
+                on_batch=metrics.observe_batch, on_swap=lambda v: metrics.observe_swap(v.version, v.preset)
+            )
+            app.state.services = Services(
+                settings=settings,
+                engine=runtime.engine,
+                factory=runtime.factory,
+                registry=runtime.registry,
+                jobs=runtime.queue,
+                buffer=runtime.replay,
+                intake=build_log_intake(runtime),
+                sampling=sampling,
+                metrics=metrics,
+                buffer_error=runtime.replay_error,
+            )
+            await sampling.start()
+            where = settings.resolved_database_url.split("@")[-1]
+            log.info("pwm api ready on %s (model %s)", where, sampling.model_version or "none")
+            try:
+                yield
+            finally:
+                await sampling.stop()
         finally:
-            await sampling.stop()
             app.state.services = None
-            if buffer is not None:
-                buffer.close()
-            engine.dispose()
+            runtime.close()
 
     app = FastAPI(
         title="pwm",

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import secrets
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import Depends, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
@@ -20,23 +20,27 @@ from service.serving import SamplingService
 from service.settings import Settings
 from service.uploads import LogIntake
 
+if TYPE_CHECKING:
+    from replay.buffer import ReplayBuffer
+
 
 @dataclass
 class Services:
-    """Everything the routes call, built once per app in its lifespan."""
+    """Everything the routes call, built once per app in its lifespan from the process's runtime
+    (``service.runtime.open_runtime``)."""
 
     settings: Settings
     engine: Engine
     factory: sessionmaker[Session]
     registry: ModelRegistry
     jobs: JobQueue
-    buffer: Any | None  # replay.buffer.ReplayBuffer; None when it could not be opened (reason below)
+    buffer: ReplayBuffer | None  # None when it could not be opened (reason below)
     intake: LogIntake | None
     sampling: SamplingService
     metrics: ApiMetrics
     buffer_error: str | None = None
 
-    def replay(self) -> Any:
+    def replay(self) -> ReplayBuffer:
         """The replay buffer, or a 503 problem naming why there is none."""
         if self.buffer is None:
             raise ApiProblem(503, "buffer-unavailable", "Replay buffer unavailable", self.buffer_error or "no buffer")

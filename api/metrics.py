@@ -14,6 +14,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.job_payloads import JobProgress
 from service.jobs import JobQueue
 from service.scheduler import ROUND_KINDS
 
@@ -45,20 +46,16 @@ def read_snapshot(jobs: JobQueue, buffer: Any | None) -> StateSnapshot:
     running = [j for kind in ROUND_KINDS for j in jobs.recent(kind=kind, status="running", limit=1)]
     newest = running or [j for kind in ROUND_KINDS for j in jobs.recent(kind=kind, limit=1)]
     newest.sort(key=lambda j: j.id, reverse=True)
-    progress = newest[0].progress if newest else {}
+    progress = JobProgress.model_validate(newest[0].progress if newest else {})
     stats = buffer.stats() if buffer is not None else None
     return StateSnapshot(
         replay_samples=getattr(stats, "samples", None),
         replay_logs=getattr(stats, "logs", None),
         replay_bytes=getattr(stats, "bytes", None),
         training_jobs=counts,
-        training_round=_int_or_none(progress.get("round")),
-        training_step=_int_or_none(progress.get("step")),
+        training_round=progress.round,
+        training_step=progress.step,
     )
-
-
-def _int_or_none(value: Any) -> int | None:
-    return int(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
 
 
 class ApiMetrics:

@@ -24,8 +24,8 @@ _MAX_HEADER = 4096  # a (C, H, W) header is about 100 bytes
 _NUMERIC_KINDS = "biuf"
 # numpy parses a .npy header with ast.literal_eval. CPython 3.11 keeps the AST builder's recursion depth in
 # interpreter-wide state, so two request threads parsing at once can fail with "SystemError: AST constructor
-# recursion depth mismatch" (seen in CI as a 500 under concurrent POST /v1/sample; CPython gh-106905). Header
-# parsing takes microseconds, so one at a time costs nothing measurable.
+# recursion depth mismatch" (seen in CI as a 500 under concurrent POST /v1/sample; CPython gh-106905). A header
+# is a few hundred bytes, so parsing them one at a time is negligible beside the request it belongs to.
 _HEADER_LOCK = threading.Lock()
 
 

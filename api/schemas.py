@@ -10,6 +10,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from api.npy import encode_b64_npy
+from service.job_payloads import JobProgress
 
 SEED_MAX = 2**63 - 1
 TEMPERATURE_MAX = 10.0
@@ -146,7 +147,9 @@ class LogOut(BaseModel):
     updated_at: dt.datetime | None = Field(description="last change (UTC)")
     job_id: int | None = Field(description="newest ingestion job of this log")
     job_status: str | None = Field(description="queued | running | done | failed")
-    job_progress: dict[str, Any] = Field(description="the ingestion worker's last progress report")
+    job_progress: JobProgress = Field(
+        description="the ingestion worker's last progress report (stage, frames, frames_total, elapsed_s, eta_s)"
+    )
 
 
 class LogList(BaseModel):

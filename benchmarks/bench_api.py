@@ -38,8 +38,9 @@ from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
 from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.registry import ModelRegistry
-from service.serving import SamplingService, stacked_state
+from service.serving import SamplingService
 from service.settings import load_settings
+from service.wire_state import stacked_state
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +86,7 @@ def _server(data_dir: Path, **api: str) -> Iterator[str]:
     """``pwm serve`` in its own process (clients here never share its GIL), ready once a model is loaded."""
     port = _free_port()
     env = {**os.environ, **{f"PWM_API__{key.upper()}": value for key, value in api.items()}}
-    command = [sys.executable, "-c", "from service.cli import entry_point; entry_point()"]
+    command = [sys.executable, "-c", "from cli import entry_point; entry_point()"]
     command += ["--data-dir", str(data_dir), "--log-level", "WARNING", "serve", "--port", str(port)]
     proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     url = f"http://127.0.0.1:{port}"

@@ -24,10 +24,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.ingest import ingest_log
+from replay.queries import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.continual import ReplayMixSource, score_states
-from service.ingestion import ingest_config, ingest_into_buffer
+from service.ingestion import get_ingest_config, ingest_into_buffer
 from service.runtime import open_runtime
-from service.scheduler import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.settings import Settings, load_settings
 from service.training import augmentation
 from sim.log import SimConfig, simulate_log
@@ -69,7 +69,7 @@ def _drive(root: Path, world: str, seed: int, plan: Plan) -> Path:
 
 
 def _held_out(path: Path, settings: Settings, limit: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    run = ingest_log(path, ingest_config(settings))
+    run = ingest_log(path, get_ingest_config(settings))
     with run:
         samples = list(run)
     picks = np.linspace(0, len(samples) - 1, min(limit, len(samples))).round().astype(int)

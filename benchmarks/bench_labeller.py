@@ -9,7 +9,8 @@ Three sets of simulated drives, one drive per world style each, with disjoint se
   labelled each of the three ways;
 - C: labelled drives no model saw, where the three world models are scored (road IoU on cells unobserved in the
   past, mean of 8 samples, against the true road of x_full).
-Poses come from the logs' ground truth, so the copies line up cell for cell.
+Poses come from the logs' ground truth, so the copies line up cell for cell. World styles the labeller never
+saw: for each style, a labeller trained on A's drives of the other two styles is scored on B's drive of that one.
 
 In full mode, when the real HDL-64 scans of ``../shared/data/kitti-hdl64-22`` are present, it also draws both
 labellers' road over those scans to ``docs/road-labeller-real.png``.
@@ -105,8 +106,9 @@ def main(quick: bool) -> None:
 
         # 1. The labeller on A, scored per sweep cell on B's labelled copy (held out: seeds it never saw).
         start = time.perf_counter()
-        train = LabelledCells.concat([collect_cells(p, every=4) for p in a])
-        held = LabelledCells.concat([collect_cells(p, every=4) for p in b_lab])
+        a_cells = [collect_cells(p, every=4) for p in a]
+        b_cells = [collect_cells(p, every=4) for p in b_lab]
+        train, held = LabelledCells.concat(a_cells), LabelledCells.concat(b_cells)
         net = train_road_net(train, LabellerTrainConfig(steps=labeller_steps))
         labeller = LearnedRoadLabeller(net, FeatureSpec(), version="bench")
         print(f"labeller: {len(train)} sweeps, {labeller_steps} steps in {time.perf_counter() - start:.0f} s")
@@ -120,6 +122,19 @@ def main(quick: bool) -> None:
             )
 
         print(f"per sweep, this process ({torch.get_num_threads()} torch threads): {_speed(labeller, b_unl[0])}")
+
+        # 1b. World styles it never saw: trained on A's drives of the other two styles, scored on B's of this one.
+        print(f"held-out world styles (trained on A's other two styles, {labeller_steps} steps; sweep cells of B):")
+        for k, style in enumerate(STYLES):
+            rest = LabelledCells.concat([c for j, c in enumerate(a_cells) if j != k])
+            held_style = b_cells[k]
+            style_net = train_road_net(rest, LabellerTrainConfig(steps=labeller_steps))
+            sc = score_cells(predict(style_net, held_style), held_style.target, held_style.mask)
+            geo = geometric_scores(held_style)
+            print(
+                f"  {style:9s} learned P/R/IoU {sc.precision:5.1f} {sc.recall:5.1f} {sc.iou:5.1f}   "
+                f"geometric {geo.precision:5.1f} {geo.recall:5.1f} {geo.iou:5.1f}   (target: learned IoU >= 70)"
+            )
 
         # 2. BEV states of B's unlabelled copy, labelled each way, against the labelled copy's states.
         start = time.perf_counter()

@@ -23,11 +23,13 @@ RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 # Dependencies before the source, so code changes do not reinstall them.
 COPY pyproject.toml README.md ./
 COPY service ./service
+COPY cli ./cli
 COPY worldmodel ./worldmodel
 COPY replay ./replay
 COPY api ./api
 COPY perception ./perception
 COPY sim ./sim
+COPY durable ./durable
 # An unprivileged user (numeric, so Kubernetes' runAsNonRoot can verify it) owns only the data folder.
 RUN pip install . \
  && useradd --system --uid 10001 --home-dir /var/lib/pwm --create-home pwm

@@ -195,6 +195,40 @@ def scan_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) -> LogLay
     return layout
 
 
+def check_whole_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) -> None:
+    """Refuse, from record headers alone, a file that is not one whole MCAP log within the caps.
+
+    Stricter than ``scan_log`` and cheaper: nothing is parsed or inflated, but a file must hold its footer and
+    end with the closing magic (no truncation, no trailing bytes), and every chunk's lengths must agree exactly.
+    Raises ``InvalidLogError`` (``DecompressionBombError`` for a chunk over the caps). The gate an upload passes
+    before it is kept."""
+    stream.seek(0, io.SEEK_END)
+    size = stream.tell()
+    if size < 2 * len(MAGIC) + RECORD_PREFIX:
+        raise InvalidLogError(f"not an MCAP file: {size} bytes is too short")
+    stream.seek(0)
+    if stream.read(len(MAGIC)) != MAGIC:
+        raise InvalidLogError("not an MCAP file: it does not start with the MCAP magic")
+    end = len(MAGIC)
+    saw_footer = False
+    for opcode, offset, length in iter_records(stream, len(MAGIC), size):
+        end = offset + RECORD_PREFIX + length
+        if opcode == Opcode.CHUNK:
+            chunk = read_chunk_header(stream, offset, length)
+            if chunk.payload_offset + chunk.compressed_size != end:
+                raise InvalidLogError(f"corrupt MCAP chunk at byte {offset}: its lengths disagree")
+            check_chunk(chunk, max_chunk_bytes, max_ratio)
+            if not chunk.compression and chunk.uncompressed_size != chunk.compressed_size:
+                raise InvalidLogError(f"corrupt MCAP chunk at byte {offset}: stored uncompressed, yet its sizes differ")
+        elif opcode == Opcode.FOOTER:
+            saw_footer = True
+    if not saw_footer:
+        raise InvalidLogError(f"truncated MCAP file: no complete record at byte {end} of {size}")
+    stream.seek(end)
+    if stream.read(len(MAGIC)) != MAGIC or end + len(MAGIC) != size:
+        raise InvalidLogError("truncated or padded MCAP file: the closing magic is not at the end")
+
+
 def _discover_channels_in_chunks(stream: BinaryIO, layout: LogLayout) -> None:
     """Without a summary, channels live only inside chunks: inflate each (bounded) and keep schemas and channels."""
     for chunk in layout.chunks:

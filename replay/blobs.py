@@ -18,7 +18,6 @@ import hashlib
 import logging
 import os
 import re
-import secrets
 import time
 from collections.abc import Container, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -28,13 +27,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from durable import TMP_PREFIX, fsync_dir, write_file_atomically
 from replay import codec
 from replay.errors import BlobError
 
 log = logging.getLogger(__name__)
 
 _KEY = re.compile(r"[0-9a-f]{64}")
-TMP_PREFIX = ".tmp-"
 _WRITER_THREADS = 8  # fsync waits on the disk, not the CPU: a few threads let the journal batch them
 
 
@@ -58,14 +57,6 @@ class SweepReport:
 def blob_key(data: bytes) -> str:
     """The content address of some bytes."""
     return hashlib.sha256(data).hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class BlobStore:
@@ -100,7 +91,7 @@ class BlobStore:
         folders = sorted({self.path(r.key).parent for r in results if r.written})
         try:
             with ThreadPoolExecutor(max_workers=min(_WRITER_THREADS, max(1, len(folders)))) as pool:
-                list(pool.map(_fsync_dir, folders))
+                list(pool.map(fsync_dir, folders))
         except OSError as exc:
             raise BlobError(f"cannot sync blob folders: {exc.strerror or exc}") from exc
         return results
@@ -122,30 +113,11 @@ class BlobStore:
             if not folder.is_dir():
                 folder.mkdir(parents=True, exist_ok=True)
                 # A new fan-out folder must itself survive a crash, or the renamed file could vanish.
-                _fsync_dir(folder.parent)
-            tmp = folder / f"{TMP_PREFIX}{path.name}-{os.getpid()}-{secrets.token_hex(4)}"
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                fsync_dir(folder.parent)
+            write_file_atomically(path, data, sync_folder=sync_folder)
         except OSError as exc:
-            raise BlobError(f"cannot write blob {path.name[:12]}: {exc.strerror or exc}") from exc
-        try:
-            try:
-                self._write_all(fd, data)
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.replace(tmp, path)
-            if sync_folder:
-                _fsync_dir(folder)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
             reason = "disk full" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
             raise BlobError(f"cannot write blob {path.name[:12]}: {reason}") from exc
-
-    def _write_all(self, fd: int, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            written = os.write(fd, view)
-            view = view[written:]
 
     def delete(self, key: str) -> bool:
         """Remove a blob; False when it was not there."""

@@ -15,42 +15,20 @@ import os
 import shutil
 import signal
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from service.runtime import Runtime, open_runtime
+from starlette.types import ASGIApp
+
+from service.runtime import Runtime, build_worker, open_runtime
 from service.settings import Settings
-from service.threads import child_environment, limit_torch_threads, openmp_env, prepare_process
-from service.worker import Worker
+from service.threads import child_environment, openmp_env, prepare_process
 
 log = logging.getLogger(__name__)
 
 BOOTSTRAP_STYLES = ("suburban", "grid", "rural")
-
-
-def build_worker(
-    settings: Settings, name: str | None = None, kinds: Sequence[str] | None = None, policy: bool = True
-) -> tuple[Worker, Runtime]:
-    """A worker with every job handler and (optionally) the continual-learning policy, over a fresh runtime."""
-    from service.handlers import build_handlers
-    from service.road_labeller import queue_labeller_job
-    from service.scheduler import ContinualPolicy
-
-    runtime = open_runtime(settings)
-    limit_torch_threads(settings.threads.worker)
-    continual = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler)
-
-    def tick() -> None:
-        continual.tick()
-        # The road labeller trains on labelled logs and re-labels after a promotion, as the data calls for it.
-        queue_labeller_job(runtime.buffer, runtime.registry, runtime.queue, settings)
-
-    worker = Worker(
-        settings, runtime.queue, build_handlers(runtime), name=name, kinds=kinds, policy=tick if policy else None
-    )
-    return worker, runtime
 
 
 def stop_on_signals() -> threading.Event:
@@ -99,7 +77,7 @@ def queue_local_log(
 
 
 def _simulate(path: str, seed: int, style: str, duration_s: float) -> str:
-    """One bootstrap drive (runs in a pool process, so two drives simulate at once on two cores)."""
+    """One bootstrap drive (runs in a pool process, so the drives simulate in parallel)."""
     from sim.log import SimConfig, simulate_log
 
     summary = simulate_log(path, SimConfig(seed=seed, world=style, duration_s=duration_s))
@@ -203,11 +181,14 @@ def _bootstrap_in_background(settings: Settings) -> threading.Thread:
     return thread
 
 
-def run_embedded(settings: Settings, host: str | None = None, port: int | None = None) -> int:
-    """Serve the API, run the worker child, and (on an empty buffer) simulate bootstrap drives meanwhile."""
-    import uvicorn
+# Builds the ASGI app to serve (``api.app.create_app``): passed down by the CLI, so this layer never imports ``api``.
+AppFactory = Callable[[Settings], ASGIApp]
 
-    from api.app import create_app
+
+def run_embedded(settings: Settings, create_app: AppFactory, host: str | None = None, port: int | None = None) -> int:
+    """Serve the app ``create_app`` builds, run the worker child, and (on an empty buffer) simulate bootstrap drives
+    meanwhile."""
+    import uvicorn
 
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
     prepare_process(settings.threads)  # before torch loads here; the worker child inherits it

@@ -104,11 +104,11 @@ def log_ingest_config(settings: Settings, model_dir: Path, grid_size: int) -> tu
 def training_road_labeller(settings: Settings) -> Any | None:
     """What labels an unlabelled training log's road (the promoted learned labeller; None: the geometric one), so a
     held-out log is labelled as the model's training data was."""
-    from replay.db import make_engine, session_factory
-    from service.registry import ModelRegistry
     from service.road_labeller import promoted_labeller
+    from service.runtime import open_registry
 
-    return promoted_labeller(ModelRegistry(session_factory(make_engine(settings.resolved_database_url))), settings)
+    with open_registry(settings) as registry:
+        return promoted_labeller(registry, settings)
 
 
 def too_short_message(log_name: str, report: IngestReport, config: IngestConfig) -> str:

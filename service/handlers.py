@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from replay.queries import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.continual import (
     ReplayMixSource,
     gate_metrics,
@@ -23,9 +24,16 @@ from service.continual import (
     validation_ids,
 )
 from service.errors import ConflictError, NotFoundError
+from service.job_payloads import (
+    EvaluatePayload,
+    FineTunePayload,
+    IngestPayload,
+    JobProgress,
+    PseudoGtPayload,
+    RoadLabellerPayload,
+)
 from service.registry import WORLD_MODEL, ModelVersion
 from service.runtime import Runtime
-from service.scheduler import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.worker import Handler, JobContext
 from worldmodel.metrics import EvalTable, sample_counts_up_to
 
@@ -42,8 +50,8 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Ingest one stored log into the buffer (payload: ``log_id``, ``path``, optional ``topic``)."""
     from service.ingestion import ingest_into_buffer
 
-    payload = ctx.job.payload
-    path = Path(str(payload["path"]))
+    payload = IngestPayload.model_validate(ctx.job.payload)
+    path = Path(payload.path)
     if not path.is_file():
         raise NotFoundError(f"log file {path} of job {ctx.job.id} is missing")
     started = time.monotonic()
@@ -51,7 +59,10 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     def on_progress(frames: int, total: int | None) -> None:
         elapsed = time.monotonic() - started
         eta = round(elapsed * (total - frames) / frames, 1) if total and frames else None
-        ctx.report(stage="ingest", frames=frames, frames_total=total, elapsed_s=round(elapsed, 1), eta_s=eta)
+        progress = JobProgress(
+            stage="ingest", frames=frames, frames_total=total, elapsed_s=round(elapsed, 1), eta_s=eta
+        )
+        ctx.report(**progress.dump())
 
     from service.road_labeller import promoted_labeller
 
@@ -59,7 +70,7 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         path,
         rt.buffer,
         rt.settings,
-        topic=payload.get("topic"),
+        topic=payload.topic,
         on_progress=on_progress,
         road_labeller=promoted_labeller(rt.registry, rt.settings),
     )
@@ -70,16 +81,18 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 1: fine-tune stage 1 on the buffer, regenerate stale x_star, then queue the HVAE fine-tune."""
     from service.pseudo_gt import regenerate, train_stage1
 
-    payload = ctx.job.payload
+    payload = PseudoGtPayload.model_validate(ctx.job.payload)
     sched = rt.settings.scheduler
-    ctx.report(stage="pseudo-gt: training stage 1", round=payload.get("round"))
+    ctx.report(**JobProgress(stage="pseudo-gt: training stage 1", round=payload.round).dump())
 
     def reporter(step_name: str) -> Any:
         def on_progress(progress: Any) -> None:
             values = progress if isinstance(progress, dict) else getattr(progress, "__dict__", {})
             detail = values.get("stage")
             stage = f"pseudo-gt: {step_name}" + (f" ({detail})" if detail else "")
-            ctx.report(**{**_jsonable(values), "stage": stage, "round": payload.get("round")})
+            ctx.report(
+                **JobProgress.model_validate({**_jsonable(values), "stage": stage, "round": payload.round}).dump()
+            )
 
         return on_progress
 
@@ -96,12 +109,8 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         on_progress=reporter("training stage 1"),
     )
     regenerated = regenerate(rt.settings, mode="stale", buffer=rt.buffer, on_progress=reporter("regenerating x_star"))
-    follow = rt.queue.enqueue("fine-tune", _round_payload(payload), unique_on="round")
+    follow = rt.queue.enqueue("fine-tune", FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
-
-
-def _round_payload(payload: dict[str, Any]) -> dict[str, Any]:
-    return {k: payload[k] for k in ("round", "since_seq", "until_seq", "reason", "idle") if k in payload}
 
 
 def _jsonable(values: dict[str, Any]) -> dict[str, Any]:
@@ -121,10 +130,10 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     from worldmodel.train import train_world_model
 
     settings, sched, wm = rt.settings, rt.settings.scheduler, rt.settings.worldmodel
-    payload = ctx.job.payload
-    round_no = int(payload.get("round", 0))
-    since = int(payload.get("since_seq", BEFORE_FIRST_SEQ))
-    until = int(payload["until_seq"]) if "until_seq" in payload else newest_seq(rt.factory)
+    payload = FineTunePayload.model_validate(ctx.job.payload)
+    round_no = payload.round or 0
+    since = payload.since_seq if payload.since_seq is not None else BEFORE_FIRST_SEQ
+    until = payload.until_seq if payload.until_seq is not None else newest_seq(rt.factory)
     parent = rt.registry.current(WORLD_MODEL)
     steps = sched.steps_per_round if parent is not None else sched.bootstrap_steps
     new_ids = new_sample_ids(rt.factory, since, until)
@@ -149,10 +158,10 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     )
     check_buffer_geometry(rt.buffer, sample_geometry(settings))
     run_dir = world_model_root(settings) / "rounds" / f"round-{round_no:04d}-job-{ctx.job.id}"
-    ctx.report(stage="fine-tune", round=round_no, step=0, steps=steps, new_samples=len(new_ids))
+    ctx.report(**JobProgress(stage="fine-tune", round=round_no, step=0, steps=steps, new_samples=len(new_ids)).dump())
 
     def on_progress(p: Any) -> None:
-        ctx.report(
+        progress = JobProgress(
             stage="fine-tune",
             round=round_no,
             step=p.step,
@@ -166,6 +175,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
             steps_per_s=round(p.steps_per_s, 3),
             eta_s=_eta(p.step, p.steps, p.steps_per_s),
         )
+        ctx.report(**progress.dump())
 
     result = train_world_model(
         source,
@@ -199,7 +209,8 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         )
     except ConflictError:
         log.info("version %s was registered by an earlier attempt of job %d", result.version, ctx.job.id)
-    follow = rt.queue.enqueue("evaluate", {**_round_payload(payload), "version": result.version}, unique_on="version")
+    evaluate = EvaluatePayload(**payload.round_fields(), version=result.version)
+    follow = rt.queue.enqueue("evaluate", evaluate.dump(), unique_on="version")
     return {"version": result.version, "train": train_summary, "next_job": follow.id, "path": str(published)}
 
 
@@ -209,12 +220,13 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     from worldmodel.model import WorldModel
 
     settings, sched = rt.settings, rt.settings.scheduler
-    version = str(ctx.job.payload["version"])
+    payload = EvaluatePayload.model_validate(ctx.job.payload)
+    version = payload.version
     candidate = rt.registry.get(version, WORLD_MODEL)
     current = rt.registry.current(WORLD_MODEL)
     val = validation_ids(rt.buffer.ids(split="val"), sched.eval_max_states)
     n = sched.eval_samples
-    ctx.report(stage="evaluate", version=version, states=len(val))
+    ctx.report(**JobProgress(stage="evaluate", version=version, states=len(val)).dump())
     cand_gate: dict[str, Any] = {}
     cand_table: dict[str, Any] = {}
     scored: dict[str, dict[str, float | None]] = {}  # reference version -> its gate metrics on these states
@@ -253,8 +265,8 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         "table": cand_table,
         "decision": "promote" if decision_promote else "reject",
         "reason": reason,
-        "round": ctx.job.payload.get("round"),
-        "idle": bool(ctx.job.payload.get("idle", False)),
+        "round": payload.round,
+        "idle": payload.idle,
         # How far this round raised the best promoted model (IoU points): what the idle-training plateau sums.
         "best_before": best_before,
         "best_after": best_after,
@@ -269,7 +281,7 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     else:
         rt.registry.reject(version, WORLD_MODEL, reason=reason)
         outcome = "rejected"
-    log.info("round %s: %s %s (%s)", ctx.job.payload.get("round"), version, outcome, reason)
+    log.info("round %s: %s %s (%s)", payload.round, version, outcome, reason)
     return {
         "version": version,
         "outcome": outcome,
@@ -312,7 +324,7 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
     """Table 3 over the validation states; seeded per state, so candidate and current see identical noise."""
 
     def progress(done: int, total: int) -> None:
-        ctx.report(stage="evaluate", which=which, done=done, states=total)
+        ctx.report(**JobProgress(stage="evaluate", which=which, done=done, states=total).dump())
 
     return score_buffer_states(model, rt.buffer, ids, n, sample_counts_up_to(n), on_progress=progress, chunk=EVAL_CHUNK)
 
@@ -323,15 +335,15 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     from service.road_labeller import relabel_buffer, train_road_labeller
 
     result: dict[str, Any] = {}
-    if not ctx.job.payload.get("relabel_only"):
+    if not RoadLabellerPayload.model_validate(ctx.job.payload).relabel_only:
 
         def on_progress(stage: str, done: int, total: int) -> None:
-            ctx.report(stage=f"road labeller: {stage}", step=done, steps=total)
+            ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
 
         result = train_road_labeller(rt.settings, rt.buffer, rt.registry, on_progress=on_progress)
 
     def on_relabel(done: int, total: int) -> None:
-        ctx.report(stage="road labeller: re-label", logs_done=done, logs_total=total)
+        ctx.report(**JobProgress(stage="road labeller: re-label", logs_done=done, logs_total=total).dump())
 
     result["relabelled"] = relabel_buffer(rt.settings, rt.buffer, rt.registry, on_progress=on_relabel)
     return result  # plain JSON values all the way down (scores are floats, names strings)

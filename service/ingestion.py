@@ -76,10 +76,6 @@ def get_ingest_config(settings: Settings, **overrides: Any) -> IngestConfig:
     return IngestConfig(**values)
 
 
-# The name the CLI, the evaluation and the benchmarks import.
-ingest_config = get_ingest_config
-
-
 def config_geometry(config: IngestConfig) -> SampleGeometry:
     """The geometry of the samples ``config`` makes (recorded with each log; training checks it)."""
     return SampleGeometry(config.grid.size, config.grid.extent_m, min(config.past_m, config.memory_m), config.future_m)

@@ -251,6 +251,16 @@ class JobQueue:
             ).first()
             return Job.from_row(row) if row is not None else None
 
+    def count(self, kinds: Sequence[str], statuses: Sequence[str]) -> int:
+        """How many jobs of one of ``kinds`` are in one of ``statuses``."""
+        query = (
+            select(func.count())
+            .select_from(JobRow)
+            .where(JobRow.kind.in_(list(kinds)), JobRow.status.in_(list(statuses)))
+        )
+        with self._factory() as session:
+            return int(session.scalar(query) or 0)
+
     def counts(self) -> dict[str, dict[str, int]]:
         """Jobs per kind and status, e.g. ``{"ingest": {"queued": 2, "done": 5}}``."""
         with self._factory() as session:

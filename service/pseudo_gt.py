@@ -19,11 +19,9 @@ import numpy as np
 import torch
 from pydantic import BaseModel
 
-from replay.db import make_engine, session_factory
 from replay.errors import BlobError, ReplayError
 from service.errors import ConflictError, NoModelError, NotFoundError, ServiceError
-from service.registry import ModelRegistry
-from service.runtime import open_buffer
+from service.runtime import open_buffer, open_registry
 from service.settings import Settings
 from worldmodel.errors import WorldModelError
 from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Batch, Stage1Config, latest_checkpoint
@@ -86,16 +84,6 @@ class BufferPairSource:
 
 def stage1_root(settings: Settings) -> Path:
     return settings.checkpoint_dir / KIND
-
-
-@contextmanager
-def open_registry(settings: Settings) -> Iterator[ModelRegistry]:
-    """The model registry of the settings' database, its engine disposed afterwards."""
-    engine = make_engine(settings.resolved_database_url)
-    try:
-        yield ModelRegistry(session_factory(engine))
-    finally:
-        engine.dispose()
 
 
 def _configure_threads(settings: Settings) -> None:

@@ -25,6 +25,7 @@ from perception.road_features import FeatureSpec
 from perception.sample import BevSample
 from replay.buffer import ReplayBuffer
 from service.errors import NotFoundError
+from service.job_payloads import RoadLabellerPayload
 from service.jobs import Job, JobQueue
 from service.registry import ModelRegistry
 from service.settings import Settings
@@ -220,7 +221,7 @@ def relabel_buffer(
     return {"version": labeller.version, "logs": len(stale) - skipped, "logs_missing": skipped, "samples": changed}
 
 
-def labeller_job_due(buffer: ReplayBuffer, registry: ModelRegistry, settings: Settings) -> dict[str, Any] | None:
+def labeller_job_due(buffer: ReplayBuffer, registry: ModelRegistry, settings: Settings) -> RoadLabellerPayload | None:
     """The payload of a ``road-labeller`` job worth queuing now, or None.
 
     Training is due when at least two labelled logs are held and the newest labeller version learned from fewer
@@ -238,13 +239,13 @@ def labeller_job_due(buffer: ReplayBuffer, registry: ModelRegistry, settings: Se
         seen = len(newest.metrics.get("train_logs", [])) + len(newest.metrics.get("held_out_logs", []))
     if available >= 2 and available > seen:
         reason = f"{available} labelled logs; the newest labeller learned from {seen}"
-        return {"reason": reason, "key": f"train:{available}"}
+        return RoadLabellerPayload(reason=reason, key=f"train:{available}")
     current = registry.current(ROAD_LABELLER)
     if current is not None:
         stale = [buffer.log(i) for i in buffer.relabel_stale_logs(current.version)]
         if any(r.path and Path(r.path).is_file() for r in stale):
             reason = f"{len(stale)} logs labelled by another labeller than {current.version}"
-            return {"reason": reason, "relabel_only": True, "key": f"relabel:{current.version}"}
+            return RoadLabellerPayload(reason=reason, relabel_only=True, key=f"relabel:{current.version}")
     return None
 
 
@@ -256,4 +257,32 @@ def queue_labeller_job(
     payload = labeller_job_due(buffer, registry, settings)
     if payload is None:
         return None
-    return queue.enqueue(ROAD_LABELLER, payload, unique_on="key", unique_among=("queued", "running", "done", "failed"))
+    return queue.enqueue(
+        ROAD_LABELLER, payload.dump(), unique_on="key", unique_among=("queued", "running", "done", "failed")
+    )
+
+
+class LabellerTrigger:
+    """Queues the due ``road-labeller`` job from the worker's idle tick, looking at most once every
+    ``road_labeller.check_every_s``: the check reads every log record and labeller version, and labelled data
+    arrive a log at a time, so a check per tick (seconds apart) would mostly repeat the last answer."""
+
+    def __init__(
+        self,
+        buffer: ReplayBuffer,
+        registry: ModelRegistry,
+        queue: JobQueue,
+        settings: Settings,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._args = (buffer, registry, queue, settings)
+        self._every = settings.road_labeller.check_every_s
+        self._clock = clock
+        self._last: float | None = None
+
+    def tick(self) -> Job | None:
+        now = self._clock()
+        if self._last is not None and now - self._last < self._every:
+            return None
+        self._last = now
+        return queue_labeller_job(*self._args)

@@ -1,12 +1,21 @@
-"""One place that turns settings into the long-lived objects a process works with.
+"""The composition root: the one place that turns settings into the long-lived objects of a process.
 
-The API server, the worker and the CLI commands all need the same engine, replay buffer, job queue and model
-registry; building them here keeps the wiring (and the migration on start) identical everywhere.
+Every process (the API server, a worker, a CLI command) builds its objects here, so the wiring is the same
+everywhere: one SQLAlchemy engine per process, the migrations applied once when it starts, the replay buffer, job
+queue and model registry over that engine, and one ``close`` that releases it all.
+
+>>> with open_runtime(load_settings()) as rt:            # doctest: +SKIP
+...     print(rt.buffer.stats().samples, rt.registry.current("world-model"))
+
+Library objects keep their own configs; the ``get_X(settings)`` factories next to their service module
+(``service.ingestion.get_ingest_config``, ``service.training.get_train_recipe``) translate settings into them.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -14,19 +23,35 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from replay.db import make_engine, session_factory
+from replay.migrate import upgrade
+from service.errors import ServiceError
 from service.jobs import JobQueue
 from service.registry import ModelRegistry
 from service.settings import Settings
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # lazy at run time: keeps `pwm --help` from importing the whole stack
     from replay.buffer import ReplayBuffer
+    from service.serving import SamplingService
+    from service.uploads import LogIntake
+    from service.worker import Worker
 
 log = logging.getLogger(__name__)
 
 
+class BufferUnavailableError(ServiceError, RuntimeError):
+    """The replay buffer could not be opened (the rest of the runtime still works)."""
+
+
+def open_engine(settings: Settings) -> Engine:
+    """The process's engine over the settings' database (its folder created for SQLite)."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    return make_engine(settings.resolved_database_url)
+
+
 def open_buffer(settings: Settings, engine: Engine | None = None) -> ReplayBuffer:
-    """The replay buffer the settings describe; opening it applies pending migrations."""
-    from replay.buffer import ReplayBuffer  # lazy: keeps `pwm --help` from importing the whole stack
+    """The replay buffer the settings describe, over ``engine`` (or an engine of its own, which it disposes on
+    close: for a one-shot command that needs nothing else). Opening it applies pending migrations."""
+    from replay.buffer import ReplayBuffer
 
     r = settings.replay
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -41,34 +66,140 @@ def open_buffer(settings: Settings, engine: Engine | None = None) -> ReplayBuffe
     )
 
 
+@contextmanager
+def open_registry(settings: Settings) -> Iterator[ModelRegistry]:
+    """A model registry on an engine of its own, disposed afterwards: for a library-style call made without a
+    runtime (a process that has one passes ``runtime.registry`` instead)."""
+    engine = make_engine(settings.resolved_database_url)
+    try:
+        yield ModelRegistry(session_factory(engine))
+    finally:
+        engine.dispose()
+
+
 @dataclass
 class Runtime:
-    """The shared objects of one process. Close it to release the database connections."""
+    """The shared objects of one process, all over one engine. Close it (or use it as a context manager) to
+    release the buffer and the database connections."""
 
     settings: Settings
     engine: Engine
     factory: sessionmaker[Session]
-    buffer: ReplayBuffer
     queue: JobQueue
     registry: ModelRegistry
+    replay: ReplayBuffer | None
+    replay_error: str | None = None  # why ``replay`` is None
+
+    @property
+    def buffer(self) -> ReplayBuffer:
+        """The replay buffer; raises :class:`BufferUnavailableError` when it could not be opened."""
+        if self.replay is None:
+            raise BufferUnavailableError(self.replay_error or "the replay buffer is not open")
+        return self.replay
 
     def close(self) -> None:
-        close = getattr(self.buffer, "close", None)
-        if callable(close):
-            close()
+        if self.replay is not None:
+            self.replay.close()
         self.engine.dispose()
 
+    def __enter__(self) -> Runtime:
+        return self
 
-def open_runtime(settings: Settings) -> Runtime:
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
-    buffer = open_buffer(settings)  # migrates first, so the queue and registry find their tables
-    engine = make_engine(settings.resolved_database_url)
-    factory = session_factory(engine)
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_runtime(settings: Settings, *, buffer_optional: bool = False) -> Runtime:
+    """Build a process's runtime: one engine, the migrations run once, then the buffer, queue and registry over it.
+
+    ``buffer_optional``: a buffer that cannot be opened (a broken blob folder) is logged and recorded in
+    ``replay_error`` instead of raised, so the API keeps serving what needs no buffer.
+    """
+    engine = open_engine(settings)
+    try:
+        upgrade(engine)  # before anything touches a table; the buffer then finds the schema current
+        factory = session_factory(engine)
+        replay: ReplayBuffer | None = None
+        replay_error: str | None = None
+        try:
+            replay = open_buffer(settings, engine)
+        except Exception as exc:
+            if not buffer_optional:
+                raise
+            log.error("replay buffer unavailable: %s", exc)
+            replay_error = f"the replay buffer could not be opened: {exc}"
+    except BaseException:
+        engine.dispose()
+        raise
     return Runtime(
         settings=settings,
         engine=engine,
         factory=factory,
-        buffer=buffer,
         queue=JobQueue(factory),
         registry=ModelRegistry(factory),
+        replay=replay,
+        replay_error=replay_error,
     )
+
+
+def build_sampling_service(runtime: Runtime) -> SamplingService:
+    """The API's dynamic-batching sampler over the runtime's registry."""
+    from service.serving import SamplingService
+
+    settings = runtime.settings
+    api = settings.api
+    return SamplingService(
+        runtime.registry,
+        max_samples=api.max_samples_per_request,
+        max_batch_samples=api.max_batch_size,
+        max_wait_s=api.max_batch_wait_ms / 1000.0,
+        poll_s=api.model_poll_s,
+        num_threads=settings.threads.api,
+    )
+
+
+def build_log_intake(runtime: Runtime) -> LogIntake | None:
+    """Where uploaded logs go (stored, registered in the buffer, queued); None without a buffer."""
+    from service.uploads import LogIntake, UploadStore
+
+    if runtime.replay is None:
+        return None
+    settings = runtime.settings
+    store = UploadStore(
+        settings.upload_dir,
+        settings.api.max_upload_bytes,
+        max_chunk_bytes=settings.perception.max_chunk_bytes,
+        max_compression_ratio=settings.perception.max_compression_ratio,
+    )
+    return LogIntake(store, runtime.replay, runtime.queue, runtime.factory)
+
+
+def build_worker(
+    settings: Settings, name: str | None = None, kinds: Sequence[str] | None = None, policy: bool = True
+) -> tuple[Worker, Runtime]:
+    """A worker with every job handler and (optionally) the continual-learning policy, over a fresh runtime that
+    the caller closes."""
+    from service.handlers import build_handlers
+    from service.road_labeller import LabellerTrigger
+    from service.scheduler import ContinualPolicy
+    from service.threads import limit_torch_threads
+    from service.worker import Worker
+
+    runtime = open_runtime(settings)
+    try:
+        limit_torch_threads(settings.threads.worker)
+        continual = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler)
+        labeller = LabellerTrigger(runtime.buffer, runtime.registry, runtime.queue, settings)
+
+        def tick() -> None:
+            continual.tick()
+            # The road labeller trains on labelled logs and re-labels after a promotion, as the data calls for it.
+            labeller.tick()
+
+        worker = Worker(
+            settings, runtime.queue, build_handlers(runtime), name=name, kinds=kinds, policy=tick if policy else None
+        )
+    except BaseException:
+        runtime.close()
+        raise
+    return worker, runtime

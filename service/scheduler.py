@@ -24,13 +24,13 @@ import datetime as dt
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from replay.schema import JobRow, ModelRow, SampleRow
+from replay.queries import BEFORE_FIRST_SEQ, count_new, count_samples, newest_seq
+from service.job_payloads import FineTunePayload, PseudoGtPayload, RoundPayload
 from service.jobs import Job, JobQueue
+from service.registry import WORLD_MODEL, ModelRegistry
 from service.settings import SchedulerSettings
 
 log = logging.getLogger(__name__)
@@ -81,45 +81,13 @@ def idle_verdict(gains: Sequence[float], plateau_rounds: int, min_gain_points: f
     )
 
 
-# Insertion sequence numbers start at 0, so "nothing seen yet" is one below.
-BEFORE_FIRST_SEQ = -1
-
-
-def newest_seq(factory: sessionmaker[Session], split: str = "train") -> int:
-    """The insertion sequence number of the newest sample of ``split`` (``BEFORE_FIRST_SEQ`` when empty)."""
-    with factory() as session:
-        value = session.scalar(select(func.max(SampleRow.seq)).where(SampleRow.split == split))
-    return int(value) if value is not None else BEFORE_FIRST_SEQ
-
-
-def count_new(
-    factory: sessionmaker[Session], since_seq: int, until_seq: int | None = None, split: str = "train"
-) -> int:
-    """Training samples inserted after ``since_seq`` (and up to ``until_seq``): one indexed range count."""
-    query = select(func.count()).select_from(SampleRow).where(SampleRow.split == split, SampleRow.seq > since_seq)
-    if until_seq is not None:
-        query = query.where(SampleRow.seq <= until_seq)
-    with factory() as session:
-        return int(session.scalar(query) or 0)
-
-
-def new_sample_ids(factory: sessionmaker[Session], since_seq: int, until_seq: int, split: str = "train") -> list[int]:
-    """Ids of the round's new samples, oldest first."""
-    query = (
-        select(SampleRow.id)
-        .where(SampleRow.split == split, SampleRow.seq > since_seq, SampleRow.seq <= until_seq)
-        .order_by(SampleRow.seq)
-    )
-    with factory() as session:
-        return [int(i) for i in session.scalars(query)]
-
-
 class ContinualPolicy:
     """Decides, on every worker tick, whether to start the next round; at most one round runs at a time."""
 
     def __init__(self, factory: sessionmaker[Session], queue: JobQueue, settings: SchedulerSettings) -> None:
         self._factory = factory
         self._queue = queue
+        self._registry = ModelRegistry(factory)
         self._settings = settings
         self.last_decision: RoundDecision | None = None
 
@@ -127,15 +95,15 @@ class ContinualPolicy:
         """The opening job of the newest round, whatever its status: ``pseudo-gt`` for a data round,
         ``fine-tune`` for an idle one (both carry the round number)."""
         openers = [
-            job
+            (job, number)
             for kind in ("pseudo-gt", "fine-tune")
             for job in self._queue.recent(kind=kind, limit=20)
-            if "round" in job.payload
+            if (number := _round_of(job)) is not None
         ]
         if not openers:
             return None
-        newest = max(int(job.payload["round"]) for job in openers)
-        return min((job for job in openers if int(job.payload["round"]) == newest), key=lambda job: job.id)
+        newest = max(number for _, number in openers)
+        return min((job for job, number in openers if number == newest), key=lambda job: job.id)
 
     def idle_gains(self, limit: int = 200) -> list[float]:
         """The gains (IoU points of the best promoted model) of the idle rounds since the last data round, oldest
@@ -143,11 +111,12 @@ class ContinualPolicy:
         rounds: dict[int, tuple[bool, float]] = {}
         for kind in ROUND_KINDS:
             for job in self._queue.recent(kind=kind, limit=limit):
-                if "round" not in job.payload:
+                payload = RoundPayload.model_validate(job.payload)
+                if payload.round is None:
                     continue
-                number = int(job.payload["round"])
+                number = payload.round
                 idle, gain = rounds.get(number, (False, 0.0))
-                idle = idle or bool(job.payload.get("idle", False))
+                idle = idle or payload.idle
                 if kind == "evaluate" and job.status == "done":
                     gain = float(job.result.get("best_gain") or 0.0)
                 rounds[number] = (idle, gain)
@@ -173,28 +142,17 @@ class ContinualPolicy:
             detail = "" if waiting.new_samples == 0 else f" ({waiting.reason})"
             return RoundDecision(False, verdict.reason + detail, *_counts(waiting))
         # The round's data window stays where the last round ended, so samples arriving meanwhile stay "new".
-        seq = int(last.payload.get("until_seq", waiting.since_seq))
+        seq = _until_seq(last, waiting.since_seq)
         return RoundDecision(True, verdict.reason, waiting.new_samples, seq, seq, idle=True)
 
     def _has_model(self) -> bool:
-        with self._factory() as session:
-            found = session.scalar(
-                select(func.count())
-                .select_from(ModelRow)
-                .where(ModelRow.kind == "world-model", ModelRow.status == "promoted")
-            )
-        return bool(found)
+        return self._registry.current(WORLD_MODEL) is not None
 
     def _count_val(self) -> int:
-        with self._factory() as session:
-            return int(session.scalar(select(func.count()).select_from(SampleRow).where(SampleRow.split == "val")) or 0)
+        return count_samples(self._factory, "val")
 
     def _live(self, kinds: tuple[str, ...]) -> int:
-        with self._factory() as session:
-            live = session.scalar(
-                select(func.count()).select_from(JobRow).where(JobRow.kind.in_(kinds), JobRow.status.in_(LIVE))
-            )
-        return int(live or 0)
+        return self._queue.count(kinds, LIVE)
 
     def round_running(self) -> bool:
         return self._live(ROUND_KINDS) > 0
@@ -210,7 +168,7 @@ class ContinualPolicy:
     def _decide_data(self, now: dt.datetime | None = None) -> RoundDecision:
         now = now or dt.datetime.now(dt.UTC)
         last = self.last_round()
-        since = int(last.payload.get("until_seq", BEFORE_FIRST_SEQ)) if last is not None else BEFORE_FIRST_SEQ
+        since = _until_seq(last, BEFORE_FIRST_SEQ)
         until = newest_seq(self._factory)
         new = count_new(self._factory, since, until)
         if self.round_running():
@@ -226,7 +184,7 @@ class ContinualPolicy:
                 True, f"{new} new samples (threshold {self._settings.min_new_samples})", new, since, until
             )
         # The wait counts from the last data round: idle rounds in between do not postpone new data.
-        data_round = next((j for j in self._queue.recent(kind="pseudo-gt", limit=20) if "round" in j.payload), None)
+        data_round = next((j for j in self._queue.recent(kind="pseudo-gt", limit=20) if _round_of(j) is not None), None)
         started = data_round.created_at if data_round is not None else None
         waited_min = (now - started).total_seconds() / 60 if started is not None else None
         if waited_min is not None and waited_min >= self._settings.max_wait_minutes:
@@ -252,13 +210,12 @@ class ContinualPolicy:
     def start_round(self, since_seq: int, until_seq: int, reason: str, idle: bool = False) -> Job:
         """Queue a round's first job: ``pseudo-gt`` for a data round, ``fine-tune`` for an idle one."""
         last = self.last_round()
-        number = int(last.payload.get("round", 0)) + 1 if last is not None else 1
-        payload: dict[str, Any] = {"round": number, "since_seq": since_seq, "until_seq": until_seq, "reason": reason}
-        if idle:
-            payload["idle"] = True
+        number = (_round_of(last) or 0) + 1 if last is not None else 1
+        opener = FineTunePayload if idle else PseudoGtPayload
+        payload = opener(round=number, since_seq=since_seq, until_seq=until_seq, reason=reason, idle=idle)
         job = self._queue.enqueue(
             "fine-tune" if idle else "pseudo-gt",
-            payload,
+            payload.dump(),
             unique_on="round",
             unique_among=("queued", "running", "done", "failed"),
         )
@@ -270,9 +227,20 @@ class ContinualPolicy:
         last = self.last_round()
         if last is not None and self.round_running():
             return last  # one round at a time: a trigger during a round is that round
-        since = int(last.payload.get("until_seq", BEFORE_FIRST_SEQ)) if last is not None else BEFORE_FIRST_SEQ
+        since = _until_seq(last, BEFORE_FIRST_SEQ)
         until = newest_seq(self._factory)
         return self.start_round(since, until, reason=reason)
+
+
+def _round_of(job: Job) -> int | None:
+    """The round number a job carries, None for a job outside any round (queued by hand)."""
+    return RoundPayload.model_validate(job.payload).round
+
+
+def _until_seq(job: Job | None, default: int) -> int:
+    """Where a round's data window ended (``default`` when there was no round or it named no end)."""
+    until = RoundPayload.model_validate(job.payload).until_seq if job is not None else None
+    return until if until is not None else default
 
 
 def _counts(decision: RoundDecision) -> tuple[int, int, int]:

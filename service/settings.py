@@ -22,14 +22,12 @@ from pydantic_settings import (
 
 from perception.augment import AugmentParams
 from perception.geometry import DEFAULT_GEOMETRY
+from perception.ingest import IngestConfig
 from worldmodel.recipe import DEFAULT_RECIPE
 
-# SemanticKITTI ids (https://www.semantic-kitti.org/dataset.html). Road-like surfaces a car may drive on.
-DEFAULT_ROAD_LABELS: list[int] = [40, 44, 60]
-# Vehicles, parked or moving: not-road, and the "dynamic" channel.
-DEFAULT_DYNAMIC_LABELS: list[int] = [10, 13, 18, 20, 252, 253, 254, 255, 256, 257, 258, 259]
-# People and riders are dropped: they say nothing about the static road.
-DEFAULT_DROPPED_LABELS: list[int] = [0, 1, 11, 15, 30, 31, 32]
+# Defaults are defined once, in the library configs; the settings reference them (service.ingestion and
+# service.training turn settings back into those configs).
+_INGEST = IngestConfig()
 _AUGMENT = AugmentParams()
 
 
@@ -49,23 +47,29 @@ class PerceptionSettings(BaseModel):
     past_m: float = Field(DEFAULT_GEOMETRY.past_m, gt=0, description="path length of past frames in a sample (m)")
     future_m: float = Field(DEFAULT_GEOMETRY.future_m, gt=0, description="path length of future frames in a sample (m)")
     memory_m: float = Field(
-        200.0,
+        _INGEST.memory_m,
         gt=0,
         description="cap on the past window (m of path): a sample's past spans min(past_m, memory_m); frames are "
         "kept in memory only as long as a pending sample's past or future can reach them",
     )
-    stride_m: float = Field(1.0, gt=0, description="minimum path between consecutive samples (m)")
-    min_observed_fraction: float = Field(0.01, ge=0, le=1, description="samples below this are dropped")
-    max_range_m: float = Field(100.0, gt=0, description="KISS-ICP maximum range (m)")
-    min_range_m: float = Field(2.0, ge=0, description="KISS-ICP minimum range (m); removes the ego car")
-    voxel_size_m: float | None = Field(None, gt=0, description="KISS-ICP voxel size; None = max_range / 100")
-    deskew: bool = Field(False, description="KISS-ICP motion compensation (needs per-point timestamps)")
-    poses: Literal["kiss-icp", "log"] = Field("kiss-icp", description="where the ego poses come from")
-    max_chunk_bytes: int = Field(512 * 2**20, gt=0, description="refuse MCAP chunks inflating beyond this")
-    max_compression_ratio: float = Field(1000.0, gt=1, description="refuse chunks with a larger ratio")
-    road_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_ROAD_LABELS))
-    dynamic_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_DYNAMIC_LABELS))
-    dropped_labels: list[int] = Field(default_factory=lambda: list(DEFAULT_DROPPED_LABELS))
+    stride_m: float = Field(_INGEST.stride_m, gt=0, description="minimum path between consecutive samples (m)")
+    min_observed_fraction: float = Field(
+        _INGEST.min_observed_fraction, ge=0, le=1, description="samples below this are dropped"
+    )
+    max_range_m: float = Field(_INGEST.max_range_m, gt=0, description="KISS-ICP maximum range (m)")
+    min_range_m: float = Field(_INGEST.min_range_m, ge=0, description="KISS-ICP minimum range (m); removes the ego car")
+    voxel_size_m: float | None = Field(
+        _INGEST.voxel_size_m, gt=0, description="KISS-ICP voxel size; None = max_range / 100"
+    )
+    deskew: bool = Field(_INGEST.deskew, description="KISS-ICP motion compensation (needs per-point timestamps)")
+    poses: Literal["kiss-icp", "log"] = Field(_INGEST.odometry, description="where the ego poses come from")
+    max_chunk_bytes: int = Field(_INGEST.max_chunk_bytes, gt=0, description="refuse MCAP chunks inflating beyond this")
+    max_compression_ratio: float = Field(_INGEST.max_ratio, gt=1, description="refuse chunks with a larger ratio")
+    # SemanticKITTI ids (perception.labels): road-like surfaces; vehicles (not-road, the "dynamic" channel);
+    # people and riders, dropped because they say nothing about the static road.
+    road_labels: list[int] = Field(default_factory=lambda: list(_INGEST.label_map.road))
+    dynamic_labels: list[int] = Field(default_factory=lambda: list(_INGEST.label_map.dynamic))
+    dropped_labels: list[int] = Field(default_factory=lambda: list(_INGEST.label_map.dropped))
 
 
 class RoadLabellerSettings(BaseModel):
@@ -76,13 +80,16 @@ class RoadLabellerSettings(BaseModel):
         description="auto: unlabelled logs use the promoted learned labeller, the geometric classifier when none "
         "is promoted yet; geometric: always the geometric classifier",
     )
-    steps: int = Field(300, gt=0, description="optimiser steps per labeller training run")
+    steps: int = Field(400, gt=0, description="optimiser steps per labeller training run")
     batch: int = Field(8, gt=0, description="sweeps per step")
     crop: int = Field(80, ge=16, description="side of the random training crop in feature cells (0.5 m)")
     lr: float = Field(3e-3, gt=0, description="peak learning rate (one-cycle)")
     every: int = Field(4, ge=1, description="use every N-th sweep of a labelled log (neighbours see the same cells)")
     min_gain: float = Field(
         0.5, ge=0, description="road-cell IoU points a new version must beat geometric and the promoted one by"
+    )
+    check_every_s: float = Field(
+        60.0, ge=0, description="how often the idle worker looks whether labeller training or re-labelling is due"
     )
     seed: int = 0
 
@@ -154,8 +161,8 @@ class PseudoGtSettings(BaseModel):
 
     structure_steps: int = Field(400, ge=0, description="structure-model optimiser steps per training run")
     texture_steps: int = Field(300, ge=0, description="texture-GAN optimiser steps per training run")
-    # Half the reference code's batches: on two CPU cores a 64² structure step at 32 took ~3 s, which would have
-    # put the first model of `pwm run` past its 15-minute budget.
+    # Half the reference code's batches: at its batch of 32 a CPU-only machine could not finish the first model of
+    # `pwm run` within its 15-minute budget (docs/measurements.md).
     structure_batch: int = Field(16, gt=0)
     texture_batch: int = Field(8, gt=0)
     regenerate_batch: int = Field(16, gt=0, description="x_full states filled per forward pass")

@@ -2,8 +2,8 @@
 
 Training, serving and ingestion share a few cores. torch's CPU kernels run on libgomp (the OpenMP runtime bundled
 with the torch 2.13 CPU wheel on Linux; MKL uses it too), whose idle threads by default spin in a barrier before
-they sleep: a spinning thread holds a core the other process needs (measured: training beside one CPU-heavy
-process fell from 0.38 to 0.11 steps/s, most native stack samples inside libgomp's barrier spin). libgomp reads
+they sleep: a spinning thread holds a core the other process needs, so a trainer beside a busy process slows to
+a fraction of its pace (``benchmarks/bench_contention.py``; figures in ``docs/measurements.md``). libgomp reads
 its wait policy once, when it loads, so the variables must be in the environment before ``import torch``:
 :func:`prepare_process` runs first thing in every ``pwm`` command, and processes pwm spawns inherit them.
 """

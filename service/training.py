@@ -18,26 +18,27 @@ import datetime as dt
 import logging
 import os
 import shutil
-import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from durable.atomic import atomic_folder
 from perception.augment import AugmentParams
 from perception.geometry import SampleGeometry
-from replay.db import make_engine, session_factory
 from service.continual import ReplayMixSource
 from service.errors import ConflictError, NoModelError, NotFoundError
 from service.registry import ModelRegistry
-from service.runtime import open_buffer
+from service.runtime import open_registry, open_runtime
 from service.settings import Settings
 from worldmodel.recipe import LrSchedule, TrainRecipe, check_geometries
 
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
+    from worldmodel.model import WorldModel
     from worldmodel.train import TrainConfig, TrainProgress
 
 log = logging.getLogger(__name__)
@@ -110,10 +111,6 @@ def check_buffer_geometry(buffer: object, expected: SampleGeometry) -> None:
     check_geometries(expected, found)
 
 
-def _registry(settings: Settings) -> ModelRegistry:
-    return ModelRegistry(session_factory(make_engine(settings.resolved_database_url)))
-
-
 def _new_run_dir(root: Path, preset: str) -> Path:
     run_id = os.environ.get("TORCHELASTIC_RUN_ID")
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and run_id:
@@ -130,18 +127,12 @@ def _resumable_run(root: Path, preset: str) -> Path | None:
 
 
 def publish_checkpoint(checkpoint: Path, root: Path, version: str) -> Path:
-    """Copy a run's checkpoint to ``root/<version>`` (atomically: copy under a temporary name, then rename)."""
+    """Copy a run's checkpoint to ``root/<version>``, whole or not at all (``durable.atomic_folder``)."""
     final = root / version
     if final.is_dir():
         return final  # versions name their weights' digest: the same version is the same checkpoint
-    tmp = root / f".tmp-{version}-{uuid.uuid4().hex[:8]}"
-    shutil.copytree(checkpoint, tmp)
-    try:
-        os.replace(tmp, final)
-    except OSError:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if not final.is_dir():
-            raise
+    with atomic_folder(final) as tmp:
+        shutil.copytree(checkpoint, tmp, dirs_exist_ok=True)
     return final
 
 
@@ -155,13 +146,36 @@ def _is_worker_rank() -> bool:
     return torch_rank() != 0
 
 
-def _parent_checkpoint(settings: Settings, init_from: str | Path | None) -> Path | None:
+@contextmanager
+def _registry_for(settings: Settings, registry: ModelRegistry | None) -> Iterator[ModelRegistry]:
+    """The caller's registry as is, or one on a short-lived engine of its own, disposed afterwards."""
+    if registry is not None:
+        yield registry
+        return
+    with open_registry(settings) as opened:
+        yield opened
+
+
+@contextmanager
+def _stores(
+    settings: Settings, buffer: ReplayBuffer | None, registry: ModelRegistry | None
+) -> Iterator[tuple[ReplayBuffer, ModelRegistry]]:
+    """The caller's buffer and registry as they are; what is missing is opened for the call (both over one engine
+    when neither is given) and closed afterwards."""
+    if buffer is None:
+        with open_runtime(settings) as rt:
+            yield rt.buffer, registry if registry is not None else rt.registry
+    else:
+        with _registry_for(settings, registry) as reg:
+            yield buffer, reg
+
+
+def _parent_checkpoint(registry: ModelRegistry, init_from: str | Path | None) -> Path | None:
     """``init_from`` as a folder, a registered version, or ``"current"`` (the promoted model)."""
     if init_from is None:
         return None
     if Path(init_from).exists():
         return Path(init_from)
-    registry = _registry(settings)
     if str(init_from) == "current":
         current = registry.current(KIND)
         if current is None:
@@ -178,6 +192,7 @@ def train_stage2(
     resume: bool = False,
     init_from: str | Path | None = None,
     buffer: ReplayBuffer | None = None,
+    registry: ModelRegistry | None = None,
     on_progress: Callable[[TrainProgress], None] | None = None,
     register: bool = True,
 ) -> dict[str, Any]:
@@ -185,8 +200,24 @@ def train_stage2(
 
     ``steps`` and ``preset`` default to ``settings.worldmodel``; ``resume`` continues the newest run of the preset;
     ``init_from`` fine-tunes from a checkpoint folder, a registered version or ``"current"``. The first world model
-    registered is promoted by the registry. Returns a JSON-able summary.
+    registered is promoted by the registry. ``buffer`` and ``registry``: the caller's runtime's; without them
+    they are opened from the settings for the call. Returns a JSON-able summary.
     """
+    with _stores(settings, buffer, registry) as (buf, reg):
+        return _train_stage2(settings, buf, reg, steps, preset, resume, init_from, on_progress, register)
+
+
+def _train_stage2(
+    settings: Settings,
+    buf: ReplayBuffer,
+    registry: ModelRegistry,
+    steps: int | None,
+    preset: str | None,
+    resume: bool,
+    init_from: str | Path | None,
+    on_progress: Callable[[TrainProgress], None] | None,
+    register: bool,
+) -> dict[str, Any]:
     from worldmodel.train import train_world_model  # lazy: torch only when training
 
     wm = settings.worldmodel
@@ -195,7 +226,6 @@ def train_stage2(
     config = build_train_config(settings, steps=total, seed=wm.seed, preset=preset_name)
     root = world_model_root(settings)
     run_dir = (_resumable_run(root, preset_name) if resume else None) or _new_run_dir(root, preset_name)
-    buf = buffer if buffer is not None else open_buffer(settings)
     check_buffer_geometry(buf, sample_geometry(settings))
     source = ReplayMixSource(
         buf,
@@ -206,7 +236,7 @@ def train_stage2(
         augment=augmentation(settings),
         source_weights=wm.label_source_weights,
     )
-    parent_dir = _parent_checkpoint(settings, init_from)
+    parent_dir = _parent_checkpoint(registry, init_from)
     log.info("training %s for %d steps in %s", preset_name, total, run_dir)
     result = train_world_model(source, config, run_dir, resume=resume, init_from=parent_dir, on_progress=on_progress)
     if result.checkpoint is None or result.version is None:
@@ -234,7 +264,7 @@ def train_stage2(
     if register:
         train_metrics = {k: summary[k] for k in ("steps", "final_loss", "skipped_updates", "steps_per_s")}
         try:
-            row = _registry(settings).register(
+            row = registry.register(
                 KIND, result.version, published, preset_name, {"train": train_metrics}, parent=result.parent
             )
             summary["registered"] = True
@@ -244,18 +274,20 @@ def train_stage2(
     return summary
 
 
-def resolve_model_path(settings: Settings, version_or_path: str | Path | None) -> tuple[Path, str | None]:
+def resolve_model_path(
+    settings: Settings, version_or_path: str | Path | None, registry: ModelRegistry | None = None
+) -> tuple[Path, str | None]:
     """A checkpoint folder as given, a registered version's folder, or (None) the promoted model's folder."""
     if version_or_path is not None and Path(version_or_path).exists():
         return Path(version_or_path), None
-    registry = _registry(settings)
-    if version_or_path is None:
-        current = registry.current(KIND)
-        if current is None:
-            raise NoModelError("no promoted world model: train one with `pwm train --stage world-model`")
-        return Path(current.path), current.version
-    row = registry.get(str(version_or_path), KIND)
-    return Path(row.path), row.version
+    with _registry_for(settings, registry) as reg:
+        if version_or_path is None:
+            current = reg.current(KIND)
+            if current is None:
+                raise NoModelError("no promoted world model: train one with `pwm train --stage world-model`")
+            return Path(current.path), current.version
+        row = reg.get(str(version_or_path), KIND)
+        return Path(row.path), row.version
 
 
 def evaluate_model(
@@ -267,6 +299,7 @@ def evaluate_model(
     max_states: int = 64,
     seed: int = 0,
     buffer: ReplayBuffer | None = None,
+    registry: ModelRegistry | None = None,
     on_progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Table 3 of a world model on up to ``max_states`` evenly spaced states of a buffer split.
@@ -274,13 +307,30 @@ def evaluate_model(
     ``version_or_path`` is a checkpoint folder, a registered version, or None for the promoted model. State i is
     sampled with seed ``seed + i``, so two models are compared on identical noise.
     """
-    from service.continual import score_by_label_source, validation_ids
-    from worldmodel.metrics import sample_counts_up_to
     from worldmodel.model import WorldModel
 
-    path, version = resolve_model_path(settings, version_or_path)
+    path, version = resolve_model_path(settings, version_or_path, registry)
     model = WorldModel.load(path, device=settings.worldmodel.device)
-    buf = buffer if buffer is not None else open_buffer(settings)
+    if buffer is not None:
+        return _evaluate(model, buffer, version, path, n_samples, split, max_states, seed, on_progress)
+    with open_runtime(settings) as rt:
+        return _evaluate(model, rt.buffer, version, path, n_samples, split, max_states, seed, on_progress)
+
+
+def _evaluate(
+    model: WorldModel,
+    buf: ReplayBuffer,
+    version: str | None,
+    path: Path,
+    n_samples: int,
+    split: str,
+    max_states: int,
+    seed: int,
+    on_progress: Callable[[int, int], None] | None,
+) -> dict[str, Any]:
+    from service.continual import score_by_label_source, validation_ids
+    from worldmodel.metrics import sample_counts_up_to
+
     ids = validation_ids(buf.ids(split=split), max_states)
     if not ids:
         raise NotFoundError(f"the replay buffer has no {split!r} samples to evaluate on")

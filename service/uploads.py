@@ -2,9 +2,9 @@
 server-generated name, deduplicated by sha256, registered in the replay buffer and queued for ingestion.
 
 Nothing half-written survives a refusal: bytes stream into a private ``.incoming`` file that is removed on any
-error and renamed into place (``<sha256>.mcap``) only after every check passed. The checks read record headers
-only (never decompress): the MCAP magic at both ends, every record inside the file, and every chunk's declared
-uncompressed size and compression ratio against the caps, so a decompression bomb is refused at the door.
+error and renamed into place (``<sha256>.mcap``) only after every check passed. The checks are
+``perception.logscan.check_whole_log``'s: record headers only (never decompressing), so a decompression bomb is
+refused at the door.
 """
 
 from __future__ import annotations
@@ -15,29 +15,24 @@ import datetime as dt
 import hashlib
 import logging
 import os
-import struct
 import uuid
 from collections.abc import AsyncIterable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from perception.errors import DecompressionBombError, InvalidLogError
+from perception.logscan import MAGIC, check_whole_log
+from replay import queries
 from replay.db import as_utc
-from replay.schema import LogRow
+from replay.records import LogRecord
 from service.errors import NotFoundError, UploadError, UploadTooLargeError
+from service.job_payloads import IngestPayload
 from service.jobs import Job, JobQueue
 
 log = logging.getLogger(__name__)
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OP_FOOTER = 0x02
-_OP_CHUNK = 0x06
-_KNOWN_COMPRESSIONS = ("", "zstd", "lz4")
-_RECORD_HEADER = struct.Struct("<BQ")  # opcode, content length
-_CHUNK_FIXED = struct.Struct("<QQQII")  # start time, end time, uncompressed size, crc, compression length
 
 
 @dataclass(frozen=True)
@@ -128,10 +123,10 @@ class UploadStore:
                     size += len(chunk)
                     if size > self.max_bytes:
                         raise UploadTooLargeError(f"upload exceeds the {self.max_bytes}-byte limit")
-                    if len(head) < len(MCAP_MAGIC):
-                        head += chunk[: len(MCAP_MAGIC) - len(head)]
+                    if len(head) < len(MAGIC):
+                        head += chunk[: len(MAGIC) - len(head)]
                         # Refuse early: a wrong start means no amount of further bytes makes it a log.
-                        if not MCAP_MAGIC.startswith(head):
+                        if not MAGIC.startswith(head):
                             raise UploadError("not an MCAP file: it does not start with the MCAP magic")
                     digest.update(chunk)
                     sink.write(chunk)
@@ -153,59 +148,14 @@ class UploadStore:
 
 
 def check_mcap_file(path: Path, max_chunk_bytes: int, max_compression_ratio: float) -> None:
-    """Walk the record headers of an MCAP file; raise ``UploadError`` unless it is complete and within the caps.
-
-    Reads only headers (seeking over record bodies), so it costs microseconds per record and never inflates."""
-    size = path.stat().st_size
-    magic_len = len(MCAP_MAGIC)
-    if size < 2 * magic_len + _RECORD_HEADER.size:
-        raise UploadError(f"not an MCAP file: {size} bytes is too short")
-    with path.open("rb") as stream:
-        if stream.read(magic_len) != MCAP_MAGIC:
-            raise UploadError("not an MCAP file: it does not start with the MCAP magic")
-        offset = magic_len
-        while True:
-            if offset + _RECORD_HEADER.size > size:
-                raise UploadError(f"truncated MCAP file: it ends inside a record header at byte {offset}")
-            stream.seek(offset)
-            opcode, length = _RECORD_HEADER.unpack(stream.read(_RECORD_HEADER.size))
-            body_start = offset + _RECORD_HEADER.size
-            if body_start + length > size:
-                raise UploadError(f"truncated MCAP file: a record at byte {offset} runs past the end")
-            if opcode == _OP_CHUNK:
-                _check_chunk(stream, body_start, length, max_chunk_bytes, max_compression_ratio)
-            offset = body_start + length
-            if opcode == _OP_FOOTER:
-                break
-        stream.seek(offset)
-        if stream.read(magic_len) != MCAP_MAGIC or offset + magic_len != size:
-            raise UploadError("truncated or padded MCAP file: the closing magic is not at the end")
-
-
-def _check_chunk(stream: Any, start: int, length: int, max_bytes: int, max_ratio: float) -> None:
-    if length < _CHUNK_FIXED.size + 8:
-        raise UploadError(f"corrupt MCAP chunk at byte {start}: {length} bytes is too short")
-    stream.seek(start)
-    _, _, uncompressed, _, name_len = _CHUNK_FIXED.unpack(stream.read(_CHUNK_FIXED.size))
-    if name_len > 64 or _CHUNK_FIXED.size + name_len + 8 > length:
-        raise UploadError(f"corrupt MCAP chunk at byte {start}: bad compression name length")
-    compression = stream.read(name_len).decode("utf-8", errors="replace")
-    (records_len,) = struct.unpack("<Q", stream.read(8))
-    if _CHUNK_FIXED.size + name_len + 8 + records_len != length:
-        raise UploadError(f"corrupt MCAP chunk at byte {start}: its lengths disagree")
-    if compression not in _KNOWN_COMPRESSIONS:
-        raise UploadError(f"MCAP chunk at byte {start} uses unsupported compression {compression!r}")
-    if uncompressed > max_bytes:
-        raise UploadError(
-            f"decompression bomb refused: a chunk declares {uncompressed} uncompressed bytes (limit {max_bytes})"
-        )
-    if compression == "" and uncompressed != records_len:
-        raise UploadError(f"corrupt MCAP chunk at byte {start}: uncompressed size disagrees with its length")
-    if compression and uncompressed > max_ratio * max(records_len, 1):
-        raise UploadError(
-            f"decompression bomb refused: a chunk inflates {uncompressed / max(records_len, 1):.0f}x "
-            f"(limit {max_ratio:.0f}x)"
-        )
+    """Raise ``UploadError`` unless ``path`` is one whole MCAP log within the caps (``check_whole_log``)."""
+    try:
+        with path.open("rb") as stream:
+            check_whole_log(stream, max_chunk_bytes, max_compression_ratio)
+    except DecompressionBombError as exc:
+        raise UploadError(f"decompression bomb refused: {exc}") from None
+    except InvalidLogError as exc:
+        raise UploadError(str(exc)) from None
 
 
 class LogIntake:
@@ -232,7 +182,9 @@ class LogIntake:
         log_id = int(record.id)
         existing = self._jobs.find("ingest", "log_id", log_id)
         job = self._jobs.enqueue(
-            "ingest", {"log_id": log_id, "path": str(stored.path), "sha256": stored.sha256}, unique_on="log_id"
+            "ingest",
+            IngestPayload(log_id=log_id, path=str(stored.path), sha256=stored.sha256).dump(),
+            unique_on="log_id",
         )
         duplicate = known is not None and existing is not None and existing.id == job.id
         if duplicate:
@@ -240,28 +192,24 @@ class LogIntake:
         return UploadReceipt(log_id, job.id, stored.sha256, stored.size_bytes, duplicate)
 
     def _log_id_for(self, sha256: str) -> int | None:
-        with self._factory() as session:
-            return session.scalars(select(LogRow.id).where(LogRow.sha256 == sha256)).first()
+        return queries.log_id_for(self._factory, sha256)
 
     def get(self, log_id: int) -> LogStatus:
-        with self._factory() as session:
-            row = session.get(LogRow, log_id)
-            if row is None:
-                raise NotFoundError(f"log {log_id} does not exist")
-            return self._status(row, self._jobs.find("ingest", "log_id", log_id))
+        record = queries.log_record(self._factory, log_id)
+        if record is None:
+            raise NotFoundError(f"log {log_id} does not exist")
+        return self._status(record, self._jobs.find("ingest", "log_id", log_id))
 
     def list(self, limit: int = 100, offset: int = 0) -> builtins.list[LogStatus]:
         """Logs, newest first."""
-        with self._factory() as session:
-            rows = session.scalars(select(LogRow).order_by(LogRow.id.desc()).limit(limit).offset(offset)).all()
-            return [self._status(row, self._jobs.find("ingest", "log_id", row.id)) for row in rows]
+        records = queries.recent_logs(self._factory, limit, offset)
+        return [self._status(record, self._jobs.find("ingest", "log_id", record.id)) for record in records]
 
     def count(self) -> int:
-        with self._factory() as session:
-            return int(session.scalar(select(func.count()).select_from(LogRow)) or 0)
+        return queries.count_logs(self._factory)
 
     @staticmethod
-    def _status(row: LogRow, job: Job | None) -> LogStatus:
+    def _status(row: LogRecord, job: Job | None) -> LogStatus:
         return LogStatus(
             id=row.id,
             sha256=row.sha256,

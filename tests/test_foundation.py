@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli import main
 from perception.grid import Channel, GridSpec, empty_state
 from replay.db import make_engine, redact_url
 from replay.errors import DatabaseUnavailableError
-from service.cli import main
 from service.settings import load_settings
 
 

@@ -1,36 +1,44 @@
-"""Checkpoint folders: safetensors weights plus JSON, written atomically, never pickled.
+"""World-model checkpoints: one immutable folder per step of a training run, a ``latest`` file naming the newest.
 
-A training run folder holds one immutable folder per checkpoint (``step-00000300/``) and a ``latest`` file
-naming the newest. A checkpoint folder holds ``config.json`` (model and training config), ``model.safetensors``
-(raw weights), ``ema.safetensors`` (the EMA weights, which serve), ``optimizer.safetensors`` (AdamW state as
-tensors; the rest of the optimizer state as JSON in its metadata) and ``state.json`` (step, version, RNG
-states, skipped updates, loss history). Each folder is written under a temporary name, fsynced, then renamed
-into place; ``latest`` is replaced the same way, so a crash leaves either the old or the new checkpoint.
+A checkpoint folder holds ``config.json`` (model and training config), ``model.safetensors`` (raw weights),
+``ema.safetensors`` (the EMA weights, which serve), ``optimizer.safetensors`` (AdamW state as tensors; the rest
+of the optimizer state as JSON in its metadata) and ``state.json`` (step, version, RNG states, skipped updates,
+loss history). How the folder and ``latest`` are written and read back (atomically, pickle-free, damage a
+``CheckpointError``) is ``worldmodel.checkpoint_folder``'s; this module decides the files and the version.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from pydantic import ValidationError
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 
+from worldmodel.checkpoint_folder import (
+    join_optimizer_state,
+    new_checkpoint_folder,
+    read_json,
+    read_pointer,
+    read_tensor_metadata,
+    read_tensors,
+    require_files,
+    split_optimizer_state,
+    write_json,
+    write_pointer,
+    write_tensors,
+)
 from worldmodel.errors import CheckpointError
 from worldmodel.presets import ModelConfig
 
 FORMAT = "pwm-worldmodel/1"
 FILES = ("config.json", "model.safetensors", "ema.safetensors", "optimizer.safetensors", "state.json")
-_STEP_DIR = re.compile(r"^step-\d{8}$")
+LATEST = "latest"
+_STEP_DIR = re.compile(r"step-\d{8}")
 
 
 @dataclass(frozen=True)
@@ -60,51 +68,21 @@ class LoadedCheckpoint:
         return int(self.state["step"])
 
 
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as fh:
-        os.fsync(fh.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_json(path: Path, data: dict[str, Any], compact: bool = False) -> None:
-    path.write_text(json.dumps(data, sort_keys=True, indent=None if compact else 2))
-
-
-def _cpu_tensors(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {k: v.detach().to("cpu").contiguous().clone() for k, v in state.items()}
-
-
 def optimizer_to_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Flatten an optimizer state dict to ``state.<param>.<key>`` tensors plus JSON for everything else."""
+    """An optimizer's state as ``state.<param>.<key>`` tensors plus JSON (param groups, ``<param>.<key>`` scalars)."""
     sd = optimizer.state_dict()
-    tensors: dict[str, torch.Tensor] = {}
-    scalars: dict[str, Any] = {}
-    for pid, entry in sd["state"].items():
-        for key, value in entry.items():
-            if torch.is_tensor(value):
-                tensors[f"state.{pid}.{key}"] = value
-            else:
-                scalars[f"{pid}.{key}"] = value
-    return _cpu_tensors(tensors), {"param_groups": sd["param_groups"], "scalars": scalars}
+    tensors, scalars = split_optimizer_state(sd, "state")
+    flat = {f"{pid}.{key}": value for pid, values in scalars.items() for key, value in values.items()}
+    return tensors, {"param_groups": sd["param_groups"], "scalars": flat}
 
 
 def optimizer_from_tensors(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
     """Inverse of :func:`optimizer_to_tensors`: a state dict for ``optimizer.load_state_dict``."""
-    state: dict[int, dict[str, Any]] = {}
-    for name, value in tensors.items():
-        _, pid, key = name.split(".", 2)
-        state.setdefault(int(pid), {})[key] = value
+    scalars: dict[int, dict[str, Any]] = {}
     for name, value in meta.get("scalars", {}).items():
         pid, key = name.split(".", 1)
-        state.setdefault(int(pid), {})[key] = value
-    return {"state": state, "param_groups": meta["param_groups"]}
+        scalars.setdefault(int(pid), {})[key] = value
+    return join_optimizer_state(tensors, "state", scalars, meta["param_groups"])
 
 
 def weights_digest(path: Path) -> str:
@@ -132,41 +110,20 @@ def write_checkpoint(
     state: dict[str, Any],
 ) -> CheckpointInfo:
     """Write ``run_dir/step-XXXXXXXX`` atomically and point ``run_dir/latest`` at it."""
-    run_dir.mkdir(parents=True, exist_ok=True)
     name = f"step-{step:08d}"
     final = run_dir / name
-    tmp = run_dir / f".tmp-{name}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
+    # The same step may be written again (a resumed run that stopped on a checkpoint step): replace it.
+    with new_checkpoint_folder(final, replace=True) as tmp:
         meta = {"format": FORMAT}
-        save_file(_cpu_tensors(model_state), tmp / "model.safetensors", metadata=meta)
-        save_file(_cpu_tensors(ema_state), tmp / "ema.safetensors", metadata=meta)
+        write_tensors(tmp / "model.safetensors", model_state, metadata=meta)
+        write_tensors(tmp / "ema.safetensors", ema_state, metadata=meta)
         opt_tensors, opt_meta = optimizer_to_tensors(optimizer)
-        save_file(opt_tensors, tmp / "optimizer.safetensors", metadata={**meta, "optimizer": json.dumps(opt_meta)})
+        write_tensors(tmp / "optimizer.safetensors", opt_tensors, metadata={**meta, "optimizer": json.dumps(opt_meta)})
         version = make_version(model_config.name, step, weights_digest(tmp / "ema.safetensors"))
-        _write_json(tmp / "config.json", {"format": FORMAT, "model": model_config.model_dump(), "train": train_config})
-        _write_json(tmp / "state.json", {**state, "step": step, "version": version, "format": FORMAT}, compact=True)
-        for fname in FILES:
-            _fsync_file(tmp / fname)
-        _fsync_dir(tmp)
-        if final.exists():  # the same step written again (a resumed run that stopped on a checkpoint step)
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    _replace_text(run_dir / "latest", name + "\n")
-    _fsync_dir(run_dir)
+        write_json(tmp / "config.json", {"format": FORMAT, "model": model_config.model_dump(), "train": train_config})
+        write_json(tmp / "state.json", {**state, "step": step, "version": version, "format": FORMAT}, compact=True)
+    write_pointer(run_dir / LATEST, name)
     return CheckpointInfo(path=final, version=version, step=step)
-
-
-def _replace_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def resolve_checkpoint(path: Path) -> Path:
@@ -174,15 +131,11 @@ def resolve_checkpoint(path: Path) -> Path:
     path = Path(path)
     if (path / "config.json").is_file():
         return path
-    latest = path / "latest"
-    if latest.is_file():
-        name = latest.read_text().strip()
-        if not _STEP_DIR.match(name):  # never follow a path out of the run folder
-            raise CheckpointError(f"{latest} names {name!r}, not a checkpoint folder")
-        target = path / name
+    target = read_pointer(path / LATEST, _STEP_DIR)
+    if target is not None:
         if (target / "config.json").is_file():
             return target
-        raise CheckpointError(f"{latest} names {name}, which is missing or incomplete")
+        raise CheckpointError(f"{path / LATEST} names {target.name}, which is incomplete")
     if not path.exists():
         raise CheckpointError(f"no checkpoint at {path}")
     raise CheckpointError(f"{path} is neither a checkpoint folder (config.json) nor a run folder (latest)")
@@ -190,7 +143,7 @@ def resolve_checkpoint(path: Path) -> Path:
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
     """The newest checkpoint of a run folder, or None when the run has none yet."""
-    if not (Path(run_dir) / "latest").is_file():
+    if not (Path(run_dir) / LATEST).is_file():
         return None
     return resolve_checkpoint(run_dir)
 
@@ -198,15 +151,10 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 def read_checkpoint(path: Path) -> LoadedCheckpoint:
     """Read and check a checkpoint's JSON parts and that every weight file is present."""
     folder = resolve_checkpoint(path)
-    for fname in FILES:
-        if not (folder / fname).is_file():
-            raise CheckpointError(f"checkpoint {folder} lacks {fname}")
-    try:
-        config = json.loads((folder / "config.json").read_text())
-        state = json.loads((folder / "state.json").read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"checkpoint {folder} has unreadable JSON: {exc}") from None
-    if not isinstance(config, dict) or config.get("format") != FORMAT or not isinstance(state, dict):
+    require_files(folder, FILES)
+    config = read_json(folder / "config.json")
+    state = read_json(folder / "state.json")
+    if config.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {folder} is not a {FORMAT} checkpoint")
     try:
         model = ModelConfig.model_validate(config.get("model"))
@@ -218,23 +166,16 @@ def read_checkpoint(path: Path) -> LoadedCheckpoint:
 
 
 def load_tensors(folder: Path, fname: str, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-    """Load one safetensors file, mapping every failure (torn file, bad header) to :class:`CheckpointError`."""
-    path = Path(folder) / fname
-    try:
-        return load_file(path, device=str(device))
-    except (SafetensorError, OSError, RuntimeError, ValueError) as exc:
-        raise CheckpointError(f"cannot read {path}: {exc}") from None
+    """One weights file of a checkpoint folder, on ``device``."""
+    return read_tensors(Path(folder) / fname, device)
 
 
 def load_optimizer_meta(folder: Path) -> dict[str, Any]:
-    from safetensors import safe_open
-
+    """The optimizer's JSON part, kept in ``optimizer.safetensors``' metadata."""
     path = Path(folder) / "optimizer.safetensors"
     try:
-        with safe_open(str(path), "pt") as fh:
-            meta = fh.metadata() or {}
-        return dict(json.loads(meta["optimizer"]))
-    except (SafetensorError, OSError, KeyError, json.JSONDecodeError) as exc:
+        return dict(json.loads(read_tensor_metadata(path)["optimizer"]))
+    except (KeyError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"cannot read optimizer metadata in {path}: {exc}") from None
 
 

@@ -110,8 +110,8 @@ class DecoderBlock(nn.Module):
         Equal to the training path's blocks, regrouped so that no work is repeated per sample: the q_ψ head's
         first 1×1 convolution is linear, so its half over the encoder activations is computed once per state
         and broadcast; GELU(x) is shared by the q_ψ and prior heads; the prior's mean and scale, unused here,
-        are not computed. Measured on bev64-cpu (2 cores, N = 32): 102 -> 157 and 107 -> 166 samples/s in two
-        paired runs against the plain blocks (which ``tests/worldmodel/test_architecture.py`` checks it equals).
+        are not computed. It equals the plain blocks (``tests/worldmodel/test_architecture.py`` checks it) and
+        samples markedly faster on the CPU (``docs/measurements.md``).
         """
         batch = eps.shape[0]
         x = self._inputs(states, batch, eps)

@@ -34,10 +34,9 @@ log = logging.getLogger(__name__)
 
 MAX_TEMPERATURE = 10.0
 
-# Decoder state per group of samples on the CPU (see Decoder.forward_sample): about the two cores' L2 caches
-# (2 MiB each here). Against one group, N = 32, interleaved rounds on 2 cores: bev64-cpu 143 -> 159 samples/s
-# best and 103 -> 110 median (faster in 25 of 40 rounds), bev128 4.7 -> 5.0 best and 4.3 -> 4.7 median (7 of 8).
-# benchmarks/bench_worldmodel.py sweeps it.
+# Decoder state per group of samples on the CPU (see Decoder.forward_sample): sized to stay in the cores' L2
+# caches, so a group's activations are reused from cache instead of memory. benchmarks/bench_worldmodel.py
+# sweeps it; the figures that chose it are in docs/measurements.md.
 CPU_GROUP_BYTES = 4 * 1024 * 1024
 
 
@@ -57,8 +56,8 @@ class WorldModel:
         wants the widest batch."""
         # Frozen: serving never needs gradients (and autograd hooks, e.g. FLOP counters, then stay out of the way).
         self.network = network.to(device).eval().requires_grad_(False)
-        # NHWC weights let oneDNN pick faster convolution kernels on the CPU: measured +11 % samples/s for N = 32
-        # and +20 % for a batch-1 loop on bev64-cpu (2 cores). Values agree up to float rounding.
+        # NHWC weights let oneDNN pick faster convolution kernels on the CPU (docs/measurements.md). Values agree
+        # up to float rounding.
         if device.type == "cpu":
             self.network.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # untyped overload
         self.version = version

@@ -2,7 +2,7 @@
 
 ``bev256-paper`` is the paper-era configuration (widths 64 up to 32², 256 at 16² and 8², 512 at 4² and 1²;
 about 32 M parameters) for GPUs; ``bev128`` the same family at 128²; ``bev64-cpu`` is sized to train usefully on
-two CPU cores in half an hour; ``tiny`` builds and trains in seconds, for tests.
+a small CPU-only machine in half an hour; ``tiny`` builds and trains quickly, for tests.
 
 Learning rate: the paper's 1.5e-4 suits long GPU runs. For ``bev64-cpu`` on a CPU budget use about 2e-3
 (measured in benchmarks/bench_quality.py: mean road IoU 86 % on simulated logs after 200 steps at 2e-3, while
@@ -107,14 +107,13 @@ PRESETS: dict[str, ModelConfig] = {
         zdim=16,
         no_bias_above=128,
         max_samples=64,
-        # Measured on 2 CPU cores, N = 32: 6.4 samples/s at chunks of 4, 5.5 at 8, 5.4 at 16 (128² maps of a
-        # bigger chunk fall out of cache).
+        # Small chunks: the 128² maps of a bigger chunk fall out of the CPU's cache (docs/measurements.md).
         sample_chunk=4,
         grad_clip=175.0,
         skip_threshold=280.0,
     ),
-    # Shallow and narrow enough for two CPU cores: about 1.6 M parameters, 30 min of training is a few
-    # thousand steps at batch 8. The widest layers sit at the coarse resolutions, where they are cheap.
+    # Shallow and narrow (about 1.6 M parameters) so that half an hour on a CPU is a few thousand steps at
+    # batch 8 (docs/measurements.md). The widest layers sit at the coarse resolutions, where they are cheap.
     "bev64-cpu": ModelConfig(
         name="bev64-cpu",
         grid_size=64,

@@ -18,7 +18,6 @@ from pydantic import BaseModel, ValidationError
 
 from api.deps import ApiKeyDep, ServicesDep
 from api.npy import NPY_MEDIA_TYPE, decode_b64_npy, decode_npy, encode_b64_npy, encode_npy
-from api.preview import PNG_MEDIA_TYPE, contact_sheet
 from api.problems import ApiProblem, problem_responses
 from api.schemas import (
     SEED_MAX,
@@ -28,8 +27,11 @@ from api.schemas import (
     SampleResponse,
     sample_request_model,
 )
-from service.serving import SampleResult, partial_state, stacked_state
+from perception.render import contact_sheet, png_bytes
+from service.serving import SampleResult
+from service.wire_state import partial_state, stacked_state
 
+PNG_MEDIA_TYPE = "image/png"
 _MAX_STATE_ELEMENTS = 6 * 512 * 512  # above any preset's grid; the model checks the exact size
 _MAX_JSON_BYTES = 64 * 2**20
 _request_models: dict[int, type[SampleRequestBase]] = {}
@@ -176,7 +178,7 @@ def build_router(max_samples: int) -> APIRouter:
             payload = await asyncio.to_thread(encode_npy, samples16)
             return Response(payload, media_type=NPY_MEDIA_TYPE, headers=headers)
         if wants == PNG_MEDIA_TYPE:
-            picture = await asyncio.to_thread(contact_sheet, state, samples16)
+            picture = await asyncio.to_thread(lambda: png_bytes(contact_sheet(state, samples16)))
             return Response(picture, media_type=PNG_MEDIA_TYPE, headers=headers)
         answer = SampleResponse(
             model_version=result.model_version,

@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 from api.deps import ApiKeyDep, Services, ServicesDep
 from api.problems import problem_responses
 from api.schemas import PolicyDecision, TrainingJob, TrainingState, TrainingTriggered
+from service.job_payloads import JobProgress, RoundPayload
 from service.jobs import Job
 from service.registry import WORLD_MODEL
 from service.scheduler import ROUND_KINDS, ContinualPolicy
@@ -20,29 +21,20 @@ router = APIRouter(tags=["training"])
 _HISTORY = 10
 
 
-def _number(value: Any, cast: type[int] | type[float]) -> Any:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    number = cast(value)
-    return number if number >= 0 else None
-
-
 def _job_out(job: Job, last_evaluation: dict[str, Any] | None) -> TrainingJob:
-    progress, payload = job.progress, job.payload
-    losses = progress.get("losses")
+    progress = JobProgress.model_validate(job.progress)
+    payload = RoundPayload.model_validate(job.payload)
     return TrainingJob(
         job_id=job.id,
         kind=job.kind,
-        stage=str(progress["stage"]) if isinstance(progress.get("stage"), str) else None,
+        stage=progress.stage,
         status=job.status,
-        reason=str(payload["reason"]) if payload.get("reason") is not None else None,
-        round=_number(progress.get("round", payload.get("round")), int),
-        step=_number(progress.get("step"), int),
-        steps=_number(progress.get("steps", payload.get("steps")), int),
-        losses={str(k): float(v) for k, v in losses.items() if isinstance(v, int | float)}
-        if isinstance(losses, dict)
-        else {},
-        eta_s=_number(progress.get("eta_s"), float),
+        reason=payload.reason,
+        round=progress.round if "round" in job.progress else _non_negative(payload.round),
+        step=progress.step,
+        steps=progress.steps if "steps" in job.progress else _non_negative(job.payload.get("steps")),
+        losses=progress.losses,
+        eta_s=progress.eta_s,
         last_evaluation=last_evaluation,
         error=job.error,
         worker=job.worker,
@@ -50,6 +42,11 @@ def _job_out(job: Job, last_evaluation: dict[str, Any] | None) -> TrainingJob:
         updated_at=job.updated_at,
         result=job.result,
     )
+
+
+def _non_negative(value: Any) -> int | None:
+    """A payload's count as the progress model reads counts (an absent or negative one is None)."""
+    return JobProgress.model_validate({"step": value}).step
 
 
 @router.get("/v1/training", summary="Continual-learning state and recent rounds", response_model=TrainingState)

@@ -13,7 +13,7 @@ import httpx
 
 from tests.api.conftest import free_port
 
-PWM = [sys.executable, "-c", "from service.cli import entry_point; entry_point()"]
+PWM = [sys.executable, "-c", "from cli import entry_point; entry_point()"]
 
 
 def test_pwm_serve_answers_probes_on_the_given_port(data_dir: Path, tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 import yaml
 
-from service.cli import build_parser
+from cli import build_parser
 from service.settings import load_settings
 
 DOCKER = Path(__file__).resolve().parents[2] / "docker"

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from cli import main
 from perception.convert import convert_folder, read_pcd
 from perception.errors import ConversionError
 from perception.reader import open_log
-from service.cli import main
 from tests.perception.mcap_fixtures import cloud_columns
 from tests.perception.test_decompress import lzf_compress
 

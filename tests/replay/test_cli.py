@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
+from cli import main
 from replay.buffer import ReplayBuffer
 from replay.migrate import head_revision
 from replay.schema import SampleRow
-from service.cli import main
 from tests.replay.helpers import fake_sha, make_sample
 
 

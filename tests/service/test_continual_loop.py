@@ -10,8 +10,8 @@ from pathlib import Path
 from sqlalchemy import func, select
 
 from replay.schema import JobRow, ModelRow, SampleRow
-from service.embedded import build_worker, queue_local_log
-from service.runtime import Runtime, open_runtime
+from service.embedded import queue_local_log
+from service.runtime import Runtime, build_worker, open_runtime
 from service.scheduler import ContinualPolicy
 from tests.service.conftest import SimLogs, loop_settings, start_worker, wait_for, write_config
 from worldmodel.model import WorldModel

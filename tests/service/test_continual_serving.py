@@ -11,7 +11,8 @@ from pathlib import Path
 import httpx
 
 from api.npy import encode_b64_npy
-from service.embedded import build_worker, queue_local_log
+from service.embedded import queue_local_log
+from service.runtime import build_worker
 from tests.api.conftest import LiveServer, partial_road
 from tests.service.conftest import SimLogs, loop_settings, wait_for
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.cli import main
+from cli import main
 from service.embedded import bootstrap_logs, queue_local_log
 from service.runtime import open_runtime
 from service.settings import load_settings

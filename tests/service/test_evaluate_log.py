@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import yaml
 
+from cli import main
 from perception.sample import BevSample, SampleMeta
 from replay.db import make_engine, session_factory
-from service.cli import main
 from service.evaluation import evaluate_log, held_out_states, log_ingest_config, score_held_out
 from service.registry import ModelRegistry
 from service.settings import Settings, load_settings

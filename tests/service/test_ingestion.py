@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli import main
 from replay.buffer import ReplayBuffer
-from service.cli import main
 from service.ingestion import ingest_into_buffer
 from service.settings import Settings, load_settings
 from tests.perception.test_ingest import write_drive

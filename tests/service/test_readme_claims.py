@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from service.cli import build_parser, main
+from cli import build_parser, main
 
 README = Path(__file__).resolve().parents[2] / "README.md"
 

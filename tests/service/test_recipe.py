@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli import main
 from perception.geometry import DEFAULT_GEOMETRY, SampleGeometry
 from perception.ingest import IngestConfig
 from replay.buffer import ReplayBuffer
-from service.cli import main
 from service.ingestion import get_ingest_config, ingest_into_buffer
 from service.settings import Settings, load_settings
 from service.training import augmentation, build_train_config, check_buffer_geometry, get_train_recipe

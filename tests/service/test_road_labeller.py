@@ -177,7 +177,7 @@ def test_ingestion_uses_the_promoted_labeller_and_records_its_version(tmp_path: 
 def test_cli_trains_the_labeller_and_refuses_world_model_flags(
     tmp_path: Path, drives: Drives, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from service.cli import main
+    from cli import main
 
     settings = _settings(tmp_path)
     with open_buffer(settings) as buffer:
@@ -201,3 +201,37 @@ def test_cli_trains_the_labeller_and_refuses_world_model_flags(
     assert "--preset do not apply to --stage road-labeller" in capsys.readouterr().err
     assert main([*args, "--log", str(drives.unlabelled)]) == 2
     assert "has no per-point labels" in capsys.readouterr().err
+
+
+def test_the_idle_trigger_looks_at_most_once_per_interval(tmp_path: Path, drives: Drives) -> None:
+    from service.jobs import JobQueue
+    from service.road_labeller import LabellerTrigger
+
+    settings = _settings(tmp_path, check_every_s=60.0)
+    now = [0.0]
+    with open_buffer(settings) as buffer:
+        for path in drives.labelled:
+            ingest_into_buffer(path, buffer, settings)
+        registry = _registry(buffer)
+        queue = JobQueue(session_factory(buffer.engine))
+        trigger = LabellerTrigger(buffer, registry, queue, settings, clock=lambda: now[0])
+        assert trigger.tick() is None  # labeller training waits for a first world model
+        # A world model is promoted (a registry row is all the trigger reads of it).
+        registry.register("world-model", "bev64-test", tmp_path, "bev64-cpu")
+        now[0] = 30.0
+        assert trigger.tick() is None  # due now, but the last look was 30 s ago
+        assert queue.list(kind=ROAD_LABELLER) == []
+        now[0] = 61.0
+        job = trigger.tick()
+        assert job is not None and job.kind == ROAD_LABELLER and job.payload["key"] == "train:2"
+
+
+def test_label_source_weights_reject_unknown_sources_and_negative_weights(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="unknown label source"):
+        loop_settings(tmp_path, "sqlite://", worldmodel={"label_source_weights": {"lidar": 1.0}})
+    with pytest.raises(ValidationError, match="non-negative"):
+        loop_settings(tmp_path, "sqlite://", worldmodel={"label_source_weights": {"geometric": -0.5}})
+    ok = loop_settings(tmp_path, "sqlite://", worldmodel={"label_source_weights": {"geometric": 0.0}})
+    assert ok.worldmodel.label_source_weights == {"geometric": 0.0}

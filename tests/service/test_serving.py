@@ -13,7 +13,8 @@ from replay.db import make_engine, session_factory
 from replay.schema import Base
 from service.errors import NoModelError
 from service.registry import ModelRegistry
-from service.serving import SampleResult, SamplingService, partial_state, stacked_state
+from service.serving import SampleResult, SamplingService
+from service.wire_state import partial_state, stacked_state
 from tests.api.conftest import Checkpoint, partial_road, train_tiny
 from worldmodel.errors import InvalidRequestError, InvalidStateError
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from service.cli import main
+from cli import main
 
 FAST = ["--duration", "0.5", "--size", "300", "--columns", "360", "--beams", "16", "--moving-cars", "2"]
 

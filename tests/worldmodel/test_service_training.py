@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import yaml
 
+from cli import main
 from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
-from service.cli import main
 from service.settings import Settings, load_settings
 from service.training import augmentation, evaluate_model, train_stage2, world_model_root
 from tests.worldmodel.roads import road_dataset

@@ -1,25 +1,21 @@
 """Road-labeller checkpoints: ``<root>/<version>/`` with ``weights.safetensors``, ``config.json`` (net, feature
 grid, feature names, decision threshold) and ``state.json`` (training steps, held-out metrics, the logs it learned
-from), assembled under a temporary name and renamed into place. The version hashes config and weights, so the
-same weights always carry the same version and a swapped or torn file is caught on load."""
+from). The version hashes config and weights, so the same weights always carry the same version and a swapped or
+torn file is caught on load. Writing and reading the folder is ``worldmodel.checkpoint_folder``'s."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
-import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from safetensors.torch import save as save_tensors
 from torch import Tensor
 
 from perception.road_features import FEATURES, FeatureSpec
+from worldmodel.checkpoint_folder import new_checkpoint_folder, read_json, read_tensors, write_json, write_tensors
 from worldmodel.errors import CheckpointError
-from worldmodel.pseudo_gt.checkpoint import _fsync_dir, _read_json, _read_tensors, _write_bytes
 from worldmodel.road_labeller.network import RoadNetConfig
 
 FORMAT = "pwm-road-labeller/1"
@@ -59,23 +55,13 @@ def save_labeller(root: Path, ckpt: LabellerCheckpoint) -> tuple[str, Path]:
     config = ckpt.config_json()
     weights = {k: v.detach().cpu().contiguous() for k, v in ckpt.weights.items()}
     version = labeller_version(config, weights)
-    root.mkdir(parents=True, exist_ok=True)
     final = root / version
     if final.exists():
         return version, final
-    tmp = root / f".tmp-{version}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        _write_bytes(tmp / "config.json", json.dumps(config, indent=2, sort_keys=True).encode())
-        _write_bytes(tmp / "weights.safetensors", save_tensors(weights))
-        state = {**ckpt.state, "version": version}
-        _write_bytes(tmp / "state.json", json.dumps(state, indent=2, sort_keys=True, default=str).encode())
-        _fsync_dir(tmp)
-        os.replace(tmp, final)
-        _fsync_dir(root)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with new_checkpoint_folder(final) as tmp:
+        write_json(tmp / "config.json", config)
+        write_tensors(tmp / "weights.safetensors", weights)
+        write_json(tmp / "state.json", {**ckpt.state, "version": version})
     return version, final
 
 
@@ -84,7 +70,7 @@ def load_labeller_checkpoint(folder: Path) -> LabellerCheckpoint:
     folder = Path(folder)
     if not folder.is_dir():
         raise CheckpointError(f"no road-labeller checkpoint at {folder}")
-    config = _read_json(folder / "config.json")
+    config = read_json(folder / "config.json")
     if config.get("format") != FORMAT:
         raise CheckpointError(f"{folder} is not a {FORMAT} checkpoint")
     if list(config.get("features", [])) != list(FEATURES):
@@ -95,8 +81,8 @@ def load_labeller_checkpoint(folder: Path) -> LabellerCheckpoint:
         threshold = float(config["threshold"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder} has an invalid config: {exc}") from None
-    weights = _read_tensors(folder / "weights.safetensors")
-    state = _read_json(folder / "state.json")
+    weights = read_tensors(folder / "weights.safetensors")
+    state = read_json(folder / "state.json")
     version = labeller_version(config, weights)
     if state.get("version") != version:
         raise CheckpointError(f"{folder} claims version {state.get('version')!r}, its weights hash to {version}")

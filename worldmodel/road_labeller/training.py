@@ -125,6 +125,22 @@ def predict(net: RoadNet, data: LabelledCells, threshold: float = 0.5, batch: in
     return out & (data.features[:, OCCUPIED_CHANNEL] > 0)
 
 
+def training_batch(
+    data: LabelledCells, batch: int, crop: int, rng: np.random.Generator
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """(features, targets, mask) of ``batch`` random sweeps, one random ``crop``-cell window for the batch."""
+    side = data.features.shape[-1]
+    crop = min(crop, side)
+    idx = rng.integers(0, len(data), batch)
+    r0, c0 = rng.integers(0, side - crop + 1, 2)
+    rows, cols = slice(r0, r0 + crop), slice(c0, c0 + crop)
+    return (
+        data.features[idx][..., rows, cols].astype(np.float32),
+        data.target[idx][..., rows, cols].astype(np.float32),
+        data.mask[idx][..., rows, cols].astype(np.float32),
+    )
+
+
 def train_road_net(
     data: LabelledCells,
     config: LabellerTrainConfig = LabellerTrainConfig(),
@@ -143,15 +159,9 @@ def train_road_net(
     net.train()
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.lr, total_steps=config.steps)
-    side = data.features.shape[-1]
-    crop = min(config.crop, side)
     for step in range(config.steps):
-        idx = rng.integers(0, len(data), config.batch)
-        r0, c0 = rng.integers(0, side - crop + 1, 2)
-        window = (slice(r0, r0 + crop), slice(c0, c0 + crop))
-        x = torch.from_numpy(data.features[idx][..., window[0], window[1]].astype(np.float32))
-        y = torch.from_numpy(data.target[idx][..., window[0], window[1]].astype(np.float32))
-        m = torch.from_numpy(data.mask[idx][..., window[0], window[1]].astype(np.float32))
+        xs, ys, ms = training_batch(data, config.batch, config.crop, rng)
+        x, y, m = (torch.from_numpy(a) for a in (xs, ys, ms))
         loss_map = F.binary_cross_entropy_with_logits(net(x), y, reduction="none")
         loss = (loss_map * m).sum() / m.sum().clamp(min=1.0)
         optimiser.zero_grad(set_to_none=True)

@@ -166,7 +166,7 @@ def test_service_training_registers_promotes_and_fine_tunes_from_a_version(data_
 def test_cli_regenerate_prints_one_json_report(
     data_dir: Path, sqlite_url: str, stage1_folder: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from service.cli import main
+    from cli import main
 
     settings = _settings(data_dir, sqlite_url)
     buffer, ids = _filled_buffer(settings)

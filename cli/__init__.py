@@ -1,4 +1,4 @@
-"""The ``pwm`` command line. Each subcommand lives in its own module under ``service.cli.commands`` and exposes
+"""The ``pwm`` command line. Each subcommand lives in its own module under ``cli.commands`` and exposes
 ``register(subparsers)``; this module discovers them, sets up logging once and maps typed errors to a one-line
 message with exit code 2. It is the only place in pwm that exits the process.
 """
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", help="DEBUG, INFO, WARNING or ERROR (PWM_LOG_LEVEL)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
-    from service.cli import commands
+    from cli import commands
 
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"{commands.__name__}.{info.name}")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from service.cli.output import Subparsers, emit, progress_bar
+from cli.output import Subparsers, emit, progress_bar
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
 
@@ -62,6 +62,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
+    from service.runtime import open_runtime
     from service.training import evaluate_model
 
     bar = progress_bar(None, "evaluate", unit="state")
@@ -72,15 +73,18 @@ def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
         bar.refresh()
 
     try:
-        return evaluate_model(
-            settings,
-            args.model,
-            args.samples,
-            args.split,
-            max_states=args.max_states,
-            seed=args.seed,
-            on_progress=on_progress,
-        )
+        with open_runtime(settings) as rt:
+            return evaluate_model(
+                settings,
+                args.model,
+                args.samples,
+                args.split,
+                max_states=args.max_states,
+                seed=args.seed,
+                buffer=rt.buffer,
+                registry=rt.registry,
+                on_progress=on_progress,
+            )
     finally:
         bar.close()
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cli.output import Subparsers, emit, progress_bar
 from perception.grid import SUPPORTED_SIZES, GridSpec
 from perception.ingest import IngestConfig, IngestReport, ingest_log
 from perception.sample import BevSample
-from service.cli.output import Subparsers, emit, progress_bar
-from service.ingestion import ingest_config, ingest_into_buffer
+from service.ingestion import get_ingest_config, ingest_into_buffer
 from service.settings import Settings
 
 
@@ -47,7 +47,7 @@ def register(sub: Subparsers) -> None:
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     grid = GridSpec(args.grid, settings.perception.extent_m) if args.grid else None
-    config = ingest_config(
+    config = get_ingest_config(
         settings,
         grid=grid,
         past_m=args.past_m,
@@ -67,16 +67,14 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             report = _ingest_to_folder(args.log, args.out_dir, config, on_progress)
             where = str(args.out_dir)
         else:
-            from replay.db import session_factory
-            from service.registry import ModelRegistry
             from service.road_labeller import promoted_labeller
-            from service.runtime import open_buffer  # lazy: opening runs migrations
+            from service.runtime import open_runtime  # lazy: opening runs migrations
 
-            with open_buffer(settings) as buffer:
-                labeller = promoted_labeller(ModelRegistry(session_factory(buffer.engine)), settings)
+            with open_runtime(settings) as rt:
+                labeller = promoted_labeller(rt.registry, settings)
                 report = ingest_into_buffer(
                     args.log,
-                    buffer,
+                    rt.buffer,
                     settings,
                     on_progress=on_progress,
                     skip_existing=not args.no_skip_existing,

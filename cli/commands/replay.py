@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from service.cli.output import Subparsers, emit
+from cli.output import Subparsers, emit
 from service.runtime import open_buffer  # keeps replay.buffer itself lazy
 from service.settings import Settings
 

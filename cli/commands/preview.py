@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cli.output import Subparsers, emit
 from perception.render import side_by_side, state_rgb, write_png
-from service.cli.output import Subparsers, emit
 from service.errors import NotFoundError
 from service.settings import Settings
 

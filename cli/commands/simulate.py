@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from service.cli.output import Subparsers, emit, progress_bar
+from cli.output import Subparsers, emit, progress_bar
 from service.settings import Settings
 
 

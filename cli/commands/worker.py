@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from service.cli.output import Subparsers, emit
+from cli.output import Subparsers, emit
 from service.jobs import JOB_KINDS
 from service.settings import Settings
 
@@ -47,7 +47,8 @@ def register(sub: Subparsers) -> None:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
-    from service.embedded import build_worker, stop_on_signals
+    from service.embedded import stop_on_signals
+    from service.runtime import build_worker
 
     worker, runtime = build_worker(settings, name=args.name, kinds=args.kinds, policy=not args.no_policy)
     stop = stop_on_signals()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from service.cli.output import Subparsers
+from cli.output import Subparsers
 from service.settings import Settings
 
 

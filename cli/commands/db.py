@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from cli.output import Subparsers, emit
 from replay.db import make_engine, redact_url
-from service.cli.output import Subparsers, emit
 from service.settings import Settings
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cli.output import Subparsers, emit, progress_bar
 from perception.convert import DEFAULT_TOPIC, FORMATS, convert_folder
-from service.cli.output import Subparsers, emit, progress_bar
 from service.settings import Settings
 
 

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from service.cli.output import Subparsers, emit
+from cli.output import Subparsers, emit
 from service.settings import Settings
 
 
@@ -42,28 +42,8 @@ def _load_state(path: Path) -> NDArray[Any]:
         raise InvalidStateError(f"{path} is not a readable .npy array: {exc}") from None
 
 
-def contact_sheet(state: NDArray[np.floating], worlds: NDArray[np.floating], columns: int = 8) -> NDArray[np.uint8]:
-    """Greyscale tiles: road probability, with intensity brightening road cells; unseen input cells mid-grey."""
-    from perception.grid import Channel
-
-    def tile(road: NDArray[np.floating], intensity: NDArray[np.floating]) -> NDArray[np.float32]:
-        return np.clip(0.15 + 0.55 * road + 0.3 * intensity * (road > 0.5), 0, 1).astype(np.float32)
-
-    seen = state[Channel.OBSERVED] > 0.5
-    first = np.where(seen, tile(state[Channel.ROAD], state[Channel.INTENSITY]), 0.5)
-    tiles = [first] + [tile(w[0], w[1]) for w in worlds]
-    size = first.shape[-1]
-    rows = -(-len(tiles) // columns)
-    sheet = np.ones((rows * (size + 2), columns * (size + 2)), dtype=np.float32)
-    for k, t in enumerate(tiles):
-        r, c = divmod(k, columns)
-        sheet[r * (size + 2) + 1 : r * (size + 2) + 1 + size, c * (size + 2) + 1 : c * (size + 2) + 1 + size] = t
-    return (sheet * 255).round().astype(np.uint8)
-
-
 def run(args: argparse.Namespace, settings: Settings) -> int:
-    from PIL import Image
-
+    from perception.render import contact_sheet, write_png
     from service.training import resolve_model_path
     from worldmodel.model import WorldModel
 
@@ -80,8 +60,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     np.save(args.out, worlds)
     if args.png is not None:
-        args.png.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(contact_sheet(np.asarray(state, np.float32), worlds)).save(args.png)
+        write_png(args.png, contact_sheet(np.asarray(state, np.float32), worlds, columns=8))
     result = {
         "version": model.version,
         "n": int(worlds.shape[0]),

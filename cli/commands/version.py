@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from importlib.metadata import PackageNotFoundError, version
 
+from cli.output import Subparsers, emit
 from replay.db import redact_url
-from service.cli.output import Subparsers, emit
 from service.settings import Settings
 
 

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from service.cli.output import Subparsers, emit, progress_bar
+from cli.output import Subparsers, emit, progress_bar
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
 
@@ -81,6 +81,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         emit(summary, args.json, f"stage 1 trained: version {summary['version']}  ({summary['seconds']:.1f} s)")
         return 0
 
+    from service.runtime import open_runtime
     from service.training import train_stage2
 
     bar = progress_bar(args.steps or settings.worldmodel.steps, "train", unit="step")
@@ -91,15 +92,18 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         bar.refresh()
 
     try:
-        summary = train_stage2(
-            settings,
-            steps=args.steps,
-            preset=args.preset,
-            resume=args.resume,
-            init_from=args.init_from,
-            on_progress=on_progress,
-            register=not args.no_register,
-        )
+        with open_runtime(settings) as rt:
+            summary = train_stage2(
+                settings,
+                steps=args.steps,
+                preset=args.preset,
+                resume=args.resume,
+                init_from=args.init_from,
+                buffer=rt.buffer,
+                registry=rt.registry,
+                on_progress=on_progress,
+                register=not args.no_register,
+            )
     finally:
         bar.close()
     if "version" not in summary:  # a torchrun worker rank: rank 0 publishes and reports the result
@@ -119,10 +123,8 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _train_road_labeller(args: argparse.Namespace, settings: Settings) -> int:
-    from replay.db import session_factory
-    from service.registry import ModelRegistry
     from service.road_labeller import relabel_buffer, train_road_labeller
-    from service.runtime import open_buffer
+    from service.runtime import open_runtime
 
     flags = (
         ("--preset", args.preset),
@@ -144,13 +146,12 @@ def _train_road_labeller(args: argparse.Namespace, settings: Settings) -> int:
         bar.refresh()
 
     try:
-        with open_buffer(settings) as buffer:
-            registry = ModelRegistry(session_factory(buffer.engine))
+        with open_runtime(settings) as rt:
             summary = train_road_labeller(
-                settings, buffer, registry, extra_logs=args.log, steps=args.steps, on_progress=on_progress
+                settings, rt.buffer, rt.registry, extra_logs=args.log, steps=args.steps, on_progress=on_progress
             )
             if summary["promoted"]:
-                summary["relabelled"] = relabel_buffer(settings, buffer, registry)
+                summary["relabelled"] = relabel_buffer(settings, rt.buffer, rt.registry)
     finally:
         bar.close()
     held = summary["held_out"]

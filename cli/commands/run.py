@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from service.cli.output import Subparsers
+from cli.output import Subparsers
 from service.settings import Settings
 
 
@@ -35,6 +35,7 @@ def register(sub: Subparsers) -> None:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
+    from api.app import create_app
     from service.embedded import run_embedded
 
-    return run_embedded(settings, host=args.host, port=args.port)
+    return run_embedded(settings, create_app, host=args.host, port=args.port)

@@ -1,0 +1,9 @@
+"""Durable writes: files and folders that appear whole or not at all, and survive a crash once written.
+
+The bottom of the package graph: it imports only the standard library, so every layer (replay's blob store,
+every checkpoint, the upload store) can use it.
+"""
+
+from durable.atomic import TMP_PREFIX, atomic_folder, fsync_dir, fsync_file, temp_sibling, write_file_atomically
+
+__all__ = ["TMP_PREFIX", "atomic_folder", "fsync_dir", "fsync_file", "temp_sibling", "write_file_atomically"]

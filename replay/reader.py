@@ -1,0 +1,207 @@
+"""Reading samples: draw a batch by a strategy (``replay.sampling``) inside one snapshot, or fetch ids; decode
+their blobs into stacked arrays; count the draw in ``times_sampled`` and the counters."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections import Counter
+from collections.abc import Sequence
+from typing import Any, cast
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy import Connection, Table, select, update
+from sqlalchemy.exc import DBAPIError
+
+from perception.sample import SampleMeta
+from replay import sampling
+from replay import state as st
+from replay.errors import BlobError, EmptyBufferError, InvalidFieldError, UnknownSampleError
+from replay.parallel import parallel_map
+from replay.records import SPLITS, SampleBatch
+from replay.schema import LogRow, SampleRow
+from replay.store import Store, chunks
+
+log = logging.getLogger(__name__)
+
+_S = cast(Table, SampleRow.__table__)
+_L = cast(Table, LogRow.__table__)
+_SAMPLE_ATTEMPTS = 5
+_ROW_COLUMNS = (
+    _S.c.id,
+    _S.c.log_id,
+    _S.c.frame_index,
+    _S.c.timestamp_ns,
+    _S.c.pose_x,
+    _S.c.pose_y,
+    _S.c.pose_yaw,
+    _S.c.grid_size,
+    _S.c.labels_source,
+    _S.c.labeller_version,
+    _S.c.odometry,
+    _S.c.blob_key,
+    _S.c.x_star_key,
+    _L.c.original_name,
+)
+
+
+class SampleReader:
+    """Draws and fetches samples; ``rng`` is the default generator of draws that bring none."""
+
+    def __init__(self, store: Store, config: sampling.SamplerConfig, rng: np.random.Generator) -> None:
+        self._store = store
+        self.config = config
+        self._rng = rng
+
+    def sample(
+        self,
+        batch_size: int,
+        strategy: str = "uniform",
+        split: str = "train",
+        rng: np.random.Generator | None = None,
+        record: bool = True,
+        priority_beta: float | None = None,
+    ) -> SampleBatch:
+        """Draw a batch (with replacement) from a split; see ``ReplayBuffer.sample``."""
+        draw_fn = sampling.strategy(strategy)
+        if batch_size < 1:
+            raise InvalidFieldError(f"batch_size must be at least 1, got {batch_size}")
+        if split not in SPLITS:
+            raise InvalidFieldError(f"split must be one of {SPLITS}, got {split!r}")
+        generator = rng if rng is not None else self._rng
+        config = self.config
+        if priority_beta is not None:
+            if not 0.0 <= priority_beta <= 1.0:
+                raise InvalidFieldError(f"priority_beta must be in [0, 1], got {priority_beta}")
+            config = dataclasses.replace(config, priority_beta=priority_beta)
+        for attempt in range(_SAMPLE_ATTEMPTS):
+            with self._store.snapshot() as conn:
+                n = st.load(conn)[st.size_key(split)]
+                if n == 0:
+                    raise EmptyBufferError(f"the {split} split of the buffer is empty")
+                draw = draw_fn(conn, split, n, batch_size, generator, config)
+                rows = self._rows(conn, draw.ids)
+            try:
+                batch = self._assemble(draw.ids, rows, draw.weights)
+            except BlobError:
+                # A concurrent eviction removed a drawn sample after our snapshot: draw again.
+                if attempt == _SAMPLE_ATTEMPTS - 1:
+                    raise
+                continue
+            if record:
+                self._record_sampling(draw.ids)
+            return batch
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def get(self, ids: Sequence[int]) -> SampleBatch:
+        """The samples with these ids, in this order (``UnknownSampleError`` for any not in the buffer)."""
+        wanted = [int(i) for i in ids]
+        if not wanted:
+            raise InvalidFieldError("get needs at least one id")
+        with self._store.snapshot() as conn:
+            rows = self._rows(conn, wanted)
+        missing = sorted(set(wanted) - rows.keys())
+        if missing:
+            raise UnknownSampleError(f"samples not in the buffer: {missing[:10]}")
+        return self._assemble(wanted, rows, np.ones(len(wanted), dtype=np.float32))
+
+    def ids(self, split: str | None = None, log_id: int | None = None) -> list[int]:
+        stmt = select(_S.c.id).order_by(_S.c.id)
+        if split is not None:
+            stmt = stmt.where(_S.c.split == split)
+        if log_id is not None:
+            stmt = stmt.where(_S.c.log_id == log_id)
+        with self._store.engine.connect() as conn:
+            return [int(i) for i in conn.execute(stmt).scalars()]
+
+    def _rows(self, conn: Connection, ids: Sequence[int]) -> dict[int, Any]:
+        rows: dict[int, Any] = {}
+        unique = sorted(set(ids))
+        for chunk in chunks(unique):
+            stmt = select(*_ROW_COLUMNS).join(_L, _L.c.id == _S.c.log_id).where(_S.c.id.in_(chunk))
+            rows.update({int(r.id): r for r in conn.execute(stmt)})
+        return rows
+
+    def _assemble(self, ids: list[int], rows: dict[int, Any], weights: NDArray[np.float32]) -> SampleBatch:
+        size = int(rows[ids[0]].grid_size)
+        shape = (len(ids), 6, size, size)
+        x_past = np.empty(shape, dtype=np.float32)
+        x_full = np.empty(shape, dtype=np.float32)
+        x_target = np.empty(shape, dtype=np.float32)
+        has_star = np.zeros(len(ids), dtype=bool)
+        trajectories: list[NDArray[np.float32]] = []
+        metas: list[SampleMeta] = []
+        first: dict[int, int] = {}
+        for b, sample_id in enumerate(ids):
+            first.setdefault(sample_id, b)
+        blobs = self._store.blobs
+
+        def decode(b: int) -> NDArray[np.float32]:
+            row = rows[ids[b]]
+            arrays = blobs.load(row.blob_key, {"x_past": x_past[b], "x_full": x_full[b]})
+            if row.x_star_key is not None:
+                blobs.load(row.x_star_key, {"x_star": x_target[b]})
+                has_star[b] = True
+            else:
+                x_target[b] = x_full[b]
+            return arrays["trajectory"]
+
+        decoded = dict(zip(first.values(), parallel_map(decode, list(first.values())), strict=True))
+        for b, sample_id in enumerate(ids):
+            a = first[sample_id]
+            if a != b:  # drawn twice: copy instead of decoding again
+                x_past[b], x_full[b], x_target[b] = x_past[a], x_full[a], x_target[a]
+                has_star[b] = has_star[a]
+            trajectories.append(decoded[a])
+            row = rows[sample_id]
+            metas.append(
+                SampleMeta(
+                    log_name=row.original_name,
+                    frame_index=int(row.frame_index),
+                    timestamp_ns=int(row.timestamp_ns),
+                    pose_xy_yaw=(float(row.pose_x), float(row.pose_y), float(row.pose_yaw)),
+                    labels_source=row.labels_source,
+                    odometry=row.odometry,
+                    labeller_version=row.labeller_version,
+                )
+            )
+        return SampleBatch(
+            ids=list(ids),
+            x_past=x_past,
+            x_full=x_full,
+            x_target=x_target,
+            weights=np.asarray(weights, dtype=np.float32),
+            log_ids=[int(rows[i].log_id) for i in ids],
+            trajectories=trajectories,
+            metas=metas,
+            has_x_star=has_star,
+        )
+
+    def _record_sampling(self, ids: Sequence[int]) -> None:
+        """Bump times_sampled and the counters. PostgreSQL may pick this as a deadlock victim against a writer
+        touching the same rows; the whole transaction is then rolled back, so retrying counts exactly once."""
+        by_count: dict[int, list[int]] = {}
+        for sample_id, count in Counter(ids).items():
+            by_count.setdefault(count, []).append(sample_id)
+        engine = self._store.engine
+        for attempt in range(10):
+            try:
+                with engine.connect() as conn, self._store.write_txn(conn):
+                    if conn.dialect.name == "postgresql":
+                        # Counters only: not waiting for the WAL flush halves a batch's cost; a crash can lose
+                        # the last few milliseconds of counts, never consistency.
+                        conn.exec_driver_sql("SET LOCAL synchronous_commit = off")
+                    for count, group in by_count.items():
+                        for chunk in chunks(sorted(group)):
+                            conn.execute(
+                                update(_S).where(_S.c.id.in_(chunk)).values(times_sampled=_S.c.times_sampled + count)
+                            )
+                    st.bump(conn, {"sampled": len(ids), "sample_calls": 1})
+                return
+            except DBAPIError as exc:
+                if attempt == 9 or engine.dialect.name == "sqlite":
+                    raise
+                log.debug("sampling bookkeeping retried after %s", type(exc.orig).__name__)
+                time.sleep(0.01 * (attempt + 1))

@@ -1,0 +1,142 @@
+"""What every checkpoint folder shares, whichever model it holds.
+
+A checkpoint is one folder of JSON parts and safetensors weights (never pickles), assembled under a temporary
+name and renamed into place (``durable.atomic_folder``), so a reader or a crash sees the whole folder or none.
+A pointer file in the parent folder names the newest one and is replaced atomically too. Every read turns a
+missing, torn or foreign file into ``CheckpointError``, never into wrong weights.
+
+The model-specific modules keep only what is theirs: which files a folder holds, how its version is derived
+from the weights, and what a loaded config must satisfy (``worldmodel.checkpoint`` for world models,
+``worldmodel.pseudo_gt.checkpoint`` for stage 1, ``worldmodel.road_labeller.checkpoint`` for the labeller).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping
+from contextlib import AbstractContextManager
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+
+from durable import atomic_folder, write_file_atomically
+from worldmodel.errors import CheckpointError
+
+
+def new_checkpoint_folder(final: Path, *, replace: bool = False) -> AbstractContextManager[Path]:
+    """A temporary folder to write the parts into; it becomes ``final`` whole on a clean exit.
+
+    ``replace`` overwrites an existing ``final`` (the same step written again); without it an existing folder
+    wins (its name is a content hash, so it holds the same weights)."""
+    return atomic_folder(final, replace=replace)
+
+
+def cpu_tensors(tensors: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Detached, contiguous CPU copies: what safetensors can write, unaffected by later training steps."""
+    return {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
+
+
+def write_json(path: Path, data: Mapping[str, Any], *, compact: bool = False) -> None:
+    """A JSON part, keys sorted so the same content gives the same bytes."""
+    path.write_text(json.dumps(data, sort_keys=True, indent=None if compact else 2, default=str))
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """A JSON part that must hold an object."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"checkpoint file missing: {path}") from exc
+    except (OSError, ValueError, UnicodeDecodeError) as exc:  # json.JSONDecodeError is a ValueError
+        raise CheckpointError(f"checkpoint file {path} has unreadable JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"checkpoint file {path} must hold a JSON object")
+    return data
+
+
+def write_tensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
+    """A weights part (safetensors; ``metadata`` goes into its header as strings)."""
+    save_file({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}, path, metadata=metadata)
+
+
+def read_tensors(path: Path, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """A weights part, every failure (missing, torn, not safetensors) a ``CheckpointError``."""
+    try:
+        return load_file(path, device=str(device))
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"checkpoint file missing: {path}") from exc
+    except (SafetensorError, OSError, RuntimeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint file {path} is corrupt: {exc}") from None
+
+
+def read_tensor_metadata(path: Path) -> dict[str, str]:
+    """The string metadata in a weights part's header."""
+    try:
+        with safe_open(str(path), "pt") as fh:
+            return dict(fh.metadata() or {})
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"checkpoint file missing: {path}") from exc
+    except (SafetensorError, OSError) as exc:
+        raise CheckpointError(f"checkpoint file {path} is corrupt: {exc}") from None
+
+
+def split_optimizer_state(
+    state_dict: Mapping[str, Any], prefix: str
+) -> tuple[dict[str, torch.Tensor], dict[int, dict[str, Any]]]:
+    """An optimizer state dict's per-parameter state as ``<prefix>.<param>.<key>`` tensors plus the non-tensor
+    values per parameter (JSON); its ``param_groups`` are plain JSON already."""
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[int, dict[str, Any]] = {}
+    for pid, entry in state_dict.get("state", {}).items():
+        for key, value in entry.items():
+            if torch.is_tensor(value):
+                tensors[f"{prefix}.{pid}.{key}"] = value
+            else:
+                scalars.setdefault(int(pid), {})[key] = value
+    return cpu_tensors(tensors), scalars
+
+
+def join_optimizer_state(
+    tensors: Mapping[str, torch.Tensor],
+    prefix: str,
+    scalars: Mapping[int, Mapping[str, Any]],
+    param_groups: list[Any],
+) -> dict[str, Any]:
+    """Inverse of :func:`split_optimizer_state`: a state dict for ``optimizer.load_state_dict``."""
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in tensors.items():
+        owner, pid, key = name.split(".", 2)
+        if owner == prefix:
+            state.setdefault(int(pid), {})[key] = value
+    for index, values in scalars.items():
+        state.setdefault(int(index), {}).update(values)
+    return {"state": state, "param_groups": param_groups}
+
+
+def write_pointer(pointer: Path, name: str) -> None:
+    """Point ``pointer`` (a file beside the checkpoint folders) at folder ``name``, atomically."""
+    write_file_atomically(pointer, name + "\n")
+
+
+def read_pointer(pointer: Path, names: re.Pattern[str]) -> Path | None:
+    """The checkpoint folder ``pointer`` names, or None when there is no pointer yet.
+
+    The name must match ``names`` (so a pointer never leads out of its folder) and the folder must exist."""
+    if not pointer.is_file():
+        return None
+    name = pointer.read_text().strip()
+    folder = pointer.parent / name
+    if not names.fullmatch(name) or not folder.is_dir():
+        raise CheckpointError(f"{pointer} names {name!r}, which is not a checkpoint folder")
+    return folder
+
+
+def require_files(folder: Path, names: tuple[str, ...]) -> None:
+    """Every part ``names`` lists is present in ``folder``."""
+    for name in names:
+        if not (folder / name).is_file():
+            raise CheckpointError(f"checkpoint {folder} lacks {name}")
