@@ -17,7 +17,8 @@ from pydantic import BaseModel
 
 from api.deps import Services
 from api.metrics import ApiMetrics, RequestTimer
-from api.problems import Problem, install_problem_handlers
+from api.middleware import HeadAsGet, ReadGuard
+from api.problems import PROBLEM_JSON, Problem, install_problem_handlers
 from api.routes import health, logs, models, replay, sample, training
 from service.runtime import build_log_intake, build_sampling_service, open_runtime
 from service.serving import SamplingService
@@ -32,7 +33,9 @@ N sampled complete worlds back; upload MCAP drive logs that the service learns f
 States are in probability space: road probability in [0, 1] (0.5 or NaN where nothing was seen), squashed lidar
 intensity in [0, 1]. Arrays travel as `.npy` (base64 in JSON, or raw with `application/x-npy`). Errors are RFC 9457
 `application/problem+json`. When `PWM_API_KEY` is set, mutating calls need `Authorization: Bearer <key>` or
-`X-API-Key: <key>`; probes and metrics stay open.
+`X-API-Key: <key>`; probes and metrics stay open, and so do reads unless `api.protect_reads` is set (then
+every route but `/healthz` and `/readyz` needs the key). Sampling is bounded: a full queue answers 503 with
+`Retry-After`, a request past its deadline 504, a body above the size limit 413.
 """
 
 
@@ -50,6 +53,7 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
             sampling.observe(
                 on_batch=metrics.observe_batch, on_swap=lambda v: metrics.observe_swap(v.version, v.preset)
             )
+            metrics.watch_sampling(sampling.counters)
             app.state.services = Services(
                 settings=settings,
                 engine=runtime.engine,
@@ -81,7 +85,10 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
         lifespan=lifespan,
     )
     app.state.services = None
-    install_problem_handlers(app)
+    install_problem_handlers(app, on_disconnect=metrics.observe_disconnect)
+    # Last added runs first: the timer sees every answer, HEAD becomes GET before the key guard and the routes.
+    app.add_middleware(ReadGuard, api_key=settings.api.api_key, protect_reads=settings.api.protect_reads)
+    app.add_middleware(HeadAsGet)
     app.add_middleware(RequestTimer, metrics=metrics)
     app.include_router(health.router)
     app.include_router(sample.build_router(settings.api.max_samples_per_request))
@@ -113,7 +120,23 @@ def _document(app: FastAPI, max_samples: int) -> None:
             for name, definition in body.pop("$defs", {}).items():
                 components.setdefault(name, definition)
             components[model.__name__] = body
+        _validation_errors_are_problems(schema)
         app.openapi_schema = schema
         return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _validation_errors_are_problems(schema: dict[str, Any]) -> None:
+    """FastAPI documents its 422 as ``application/json`` HTTPValidationError; the answer actually sent is an
+    ``application/problem+json`` Problem (``api.problems``), so say that."""
+    problem = {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for operations in schema.get("paths", {}).values():
+        for operation in operations.values():
+            invalid = operation.get("responses", {}).get("422") if isinstance(operation, dict) else None
+            if invalid is not None:
+                invalid["content"] = problem
+                invalid["description"] = "Request validation failed (RFC 9457 problem)"
+    components = schema.get("components", {}).get("schemas", {})
+    for unused in ("HTTPValidationError", "ValidationError"):
+        components.pop(unused, None)

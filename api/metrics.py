@@ -1,22 +1,27 @@
 """Prometheus metrics of one app, in a registry of its own (two apps in one process never collide).
 
 Request latency is labelled by route template (``/v1/logs/{log_id}``), never by raw path, so label cardinality
-stays bounded. Sampling reports every forward pass; buffer and training figures are read at scrape time.
+stays bounded. Sampling reports every forward pass; buffer and training figures, and the sampling queue's depth
+and admission outcomes (shed, expired, abandoned), are read at scrape time.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.job_payloads import JobProgress
 from service.jobs import JobQueue
 from service.scheduler import ROUND_KINDS
+from service.serving import AdmissionCounters
 
 METRICS_MEDIA_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -58,6 +63,30 @@ def read_snapshot(jobs: JobQueue, buffer: Any | None) -> StateSnapshot:
     )
 
 
+class _AdmissionCollector(Collector):
+    """The sampling service's queue and admission counters, read when scraped (the service owns the counts)."""
+
+    def __init__(self) -> None:
+        self.read: Callable[[], AdmissionCounters] | None = None
+
+    def collect(self) -> Iterator[Metric]:
+        if self.read is None:
+            return
+        c = self.read()
+        yield GaugeMetricFamily("pwm_sample_queue_samples", "samples waiting for the model", value=c.queued_samples)
+        yield GaugeMetricFamily(
+            "pwm_sample_queue_requests", "sampling requests waiting for the model", value=c.queued_requests
+        )
+        for name, help_text, value in (
+            ("pwm_sample_admitted", "sampling requests admitted to the queue", c.admitted),
+            ("pwm_sample_shed", "sampling requests refused because the queue was full (503)", c.shed),
+            ("pwm_sample_expired", "sampling requests past their deadline (504, work dropped)", c.expired),
+            ("pwm_sample_abandoned", "sampling requests whose client went away before their samples", c.abandoned),
+            ("pwm_sample_model_requests", "sampling requests that reached the model", c.computed_requests),
+        ):
+            yield CounterMetricFamily(name, help_text, value=value)
+
+
 class ApiMetrics:
     """The app's collectors; ``RequestTimer`` times every request into ``request_seconds``."""
 
@@ -97,7 +126,19 @@ class ApiMetrics:
         )
         self.training_round = Gauge("pwm_training_round", "continual-learning round of the newest job", registry=r)
         self.training_step = Gauge("pwm_training_step", "step of the running round job", registry=r)
+        self.client_disconnects = Counter(
+            "pwm_client_disconnects", "requests whose client went away before the answer", ["route"], registry=r
+        )
+        self._admission = _AdmissionCollector()
+        r.register(self._admission)
         self.model_info.info({"version": "none"})
+
+    def watch_sampling(self, read: Callable[[], AdmissionCounters]) -> None:
+        """Export the sampling service's queue depth and admission counters from now on."""
+        self._admission.read = read
+
+    def observe_disconnect(self, route: str) -> None:
+        self.client_disconnects.labels(route=route).inc()
 
     def observe_batch(self, samples: int, requests: int, seconds: float) -> None:
         self.batch_samples.observe(samples)

@@ -7,6 +7,7 @@ Every error answer is ``application/problem+json`` with ``type``, ``title``, ``s
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -14,6 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from perception.errors import DecompressionBombError, PerceptionError
 from replay.errors import (
@@ -27,8 +29,10 @@ from replay.errors import (
 )
 from service.errors import (
     ConflictError,
+    DeadlineExceededError,
     NoModelError,
     NotFoundError,
+    OverloadedError,
     ServiceError,
     UploadError,
     UploadTooLargeError,
@@ -80,6 +84,8 @@ ERROR_MAP: list[tuple[type[BaseException], int, str, str]] = [
     (NotFoundError, 404, "not-found", "Not found"),
     (ConflictError, 409, "conflict", "Conflict"),
     (NoModelError, 503, "no-model", "No model loaded"),
+    (OverloadedError, 503, "overloaded", "Sampling queue full"),
+    (DeadlineExceededError, 504, "deadline-exceeded", "Deadline exceeded"),
     (ServiceError, 400, "service-error", "Request refused"),
     (InvalidStateError, 422, "invalid-state", "Invalid state"),
     (InvalidRequestError, 422, "invalid-request", "Invalid sampling request"),
@@ -111,8 +117,12 @@ _STATUS_TITLES = {
     422: "Unprocessable content",
     429: "Too many requests",
     500: "Internal server error",
+    499: "Client closed request",
     503: "Service unavailable",
+    504: "Gateway timeout",
 }
+
+DisconnectObserver = Callable[[str], None]  # called with the route template of a request whose client went away
 
 
 def problem_response(
@@ -144,11 +154,11 @@ def _classify(exc: BaseException) -> tuple[int, str, str]:
 
 async def _typed_error(request: Request, exc: Exception) -> JSONResponse:
     status, slug, title = _classify(exc)
-    if status >= 500 and status != 503:
+    if status >= 500 and status not in (503, 504):
         log.exception("unhandled error on %s", request.url.path, exc_info=exc)
         return problem_response(request, 500, slug, title, "the server failed; the error was logged")
     detail = str(exc).strip().splitlines()[0] if str(exc).strip() else title
-    headers = {"Retry-After": "5"} if status == 503 else None
+    headers = {"Retry-After": str(getattr(exc, "retry_after_s", 5))} if status == 503 else None
     return problem_response(request, status, slug, title, detail, headers=headers)
 
 
@@ -183,8 +193,23 @@ async def _unhandled(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(request, 500, "internal", "Internal server error", "the server failed; it was logged")
 
 
-def install_problem_handlers(app: FastAPI) -> None:
-    """Register the handlers; every package's base error is mapped, anything else is a logged 500."""
+def _disconnect_handler(on_disconnect: DisconnectObserver | None) -> Callable[..., Any]:
+    async def client_gone(request: Request, exc: Exception) -> JSONResponse:
+        # Not a server failure: one info line, no traceback. The answer goes nowhere; 499 (nginx's code) is
+        # what the request timer records.
+        route = getattr(request.scope.get("route"), "path", None) or "unmatched"
+        log.info("client went away during %s %s", request.method, request.url.path)
+        if on_disconnect is not None:
+            on_disconnect(route)
+        return problem_response(request, 499, "client-closed", "Client closed request", "the client disconnected")
+
+    return client_gone
+
+
+def install_problem_handlers(app: FastAPI, on_disconnect: DisconnectObserver | None = None) -> None:
+    """Register the handlers; every package's base error is mapped, anything else is a logged 500. A client
+    that disconnects is logged at info and reported to ``on_disconnect``."""
+    app.add_exception_handler(ClientDisconnect, _disconnect_handler(on_disconnect))
     app.add_exception_handler(ApiProblem, _api_problem)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)

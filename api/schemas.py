@@ -1,5 +1,6 @@
 """Request and response bodies of the v1 API. Every field says its unit and range; requests forbid unknown
-fields, so a typo is a 422 rather than a silently ignored option."""
+fields, so a typo is a 422 rather than a silently ignored option, and are strict: no coercion (``"n": "3"``,
+``"n": true`` or ``"keep_observed": "yes"`` is a 422, not 3 samples, 1 sample or true)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ _B64_CHANNEL_EXAMPLE = encode_b64_npy(np.full((4, 4), 0.5, dtype=np.float16))
 
 
 class RequestBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 # -- sampling ---------------------------------------------------------------------------------------------------
@@ -133,7 +134,7 @@ class LogOut(BaseModel):
     size_bytes: int = Field(description="size in bytes", ge=0)
     status: str = Field(
         description="queued | ingesting | ok | partial | too_short (read, but its path is shorter than one sample "
-        "needs; error says by how much) | failed",
+        "needs; error says by how much) | refused (no usable point cloud; error says why) | failed",
         examples=["queued"],
     )
     split: str = Field(description="train | val: the split every sample of this log belongs to")

@@ -37,7 +37,14 @@ from perception.grid import Channel, GridSpec
 from perception.ground import GroundRules, classify_geometric
 from perception.labels import LabelMap
 from perception.odometry import OdometryFailure, OdometryName, make_odometry, pose_xy_yaw
-from perception.reader import DEFAULT_MAX_CHUNK_BYTES, DEFAULT_MAX_RATIO, Frame, LogReader, open_log
+from perception.reader import (
+    DEFAULT_MAX_CHUNK_BYTES,
+    DEFAULT_MAX_LOG_RATIO,
+    DEFAULT_MAX_RATIO,
+    Frame,
+    LogReader,
+    open_log,
+)
 from perception.road_features import RoadLabeller
 from perception.sample import BevSample, SampleMeta
 from perception.sweeps import PathMemory
@@ -64,7 +71,9 @@ class IngestConfig:
     min_range_m: float = 2.0  # also removes ego-vehicle returns from the BEV
     voxel_size_m: float | None = None
     deskew: bool = False
-    icp_threads: int = 0  # 0 = KISS-ICP's automatic choice
+    # KISS-ICP's threads; 0 = its automatic choice. Only 1 gives byte-identical samples run after run: with more,
+    # its parallel reductions sum in a varying order, the poses differ in their last bits and so do the states.
+    icp_threads: int = 1
     label_map: LabelMap = field(default_factory=LabelMap)
     ground_rules: GroundRules = field(default_factory=GroundRules)
     # Labels clouds that carry none (a learned labeller); None: the geometric classifier, the last resort.
@@ -73,6 +82,7 @@ class IngestConfig:
     topic: str | None = None
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
     max_ratio: float = DEFAULT_MAX_RATIO
+    max_log_ratio: float = DEFAULT_MAX_LOG_RATIO  # all chunks' declared bytes over the file size
     min_points: int = 50  # frames with fewer usable points are skipped
     # A frame closer than this to the last accumulated one adds nothing new (the car stands still): it is not
     # accumulated, so a long stop neither inflates the counts nor grows the memory (windows are by path).
@@ -95,8 +105,10 @@ class IngestConfig:
 
 
 class IngestReport(BaseModel):
-    """What an ingestion did. ``status`` is ``partial`` when the log was truncated or broke off mid-way, and
-    ``too_short`` when its path never covered one sample's past + future (``min_path_m``; ``error`` says so)."""
+    """What an ingestion did. ``status`` is ``partial`` when the log was truncated or broke off mid-way or some
+    frames were skipped for a defect (``frames_skipped`` counts them per reason; a standing car's frames are not a
+    defect), ``too_short`` when its path never covered one sample's past + future (``min_path_m``), and
+    ``refused`` when not one frame was usable (no valid point cloud). ``error`` says why whenever it is not ok."""
 
     log_name: str
     topic: str | None = None
@@ -118,7 +130,7 @@ class IngestReport(BaseModel):
     labeller_version: str | None = None  # the learned labeller's version when labels == "learned"
     seconds: float = 0.0
     frames_per_s: float = 0.0
-    status: Literal["ok", "partial", "too_short"] = "ok"
+    status: Literal["ok", "partial", "too_short", "refused"] = "ok"
     error: str | None = None
 
     def skip(self, reason: str, n: int = 1) -> None:
@@ -162,6 +174,7 @@ class IngestRun(Iterator[BevSample]):
             config.max_ratio,
             max_abs_coordinate_m=config.max_abs_coord_m,
             skip_invalid_frames=True,
+            max_log_ratio=config.max_log_ratio,
         )
         self.report = IngestReport(
             log_name=config.log_name or path.name, topic=self._reader.topic, odometry=config.odometry
@@ -281,7 +294,11 @@ class IngestRun(Iterator[BevSample]):
         if self._reader.status == "partial" and report.status == "ok":
             report.status, report.error = "partial", self._reader.error
         report.min_path_m = cfg.min_path_m
-        if report.status == "ok" and s_total < cfg.min_path_m:
+        if report.frames_used == 0:
+            # Nothing in the log could be used: refuse it with the reasons instead of "ok, 0 samples".
+            report.status = "refused"
+            report.error = _refusal(report, self._reader.skip_details, report.error)
+        elif report.status == "ok" and s_total < cfg.min_path_m:
             # Not an error of the log, but it taught nothing: say why instead of a silent "ok, 0 samples".
             report.status = "too_short"
             report.error = (
@@ -289,6 +306,9 @@ class IngestRun(Iterator[BevSample]):
                 f"past {min(cfg.past_m, cfg.memory_m):g} m + future {cfg.future_m:g} m); ingest it with shorter "
                 "past/future windows"
             )
+        defects = _defects(report.frames_skipped)
+        if defects and report.status == "ok":
+            report.status, report.error = "partial", f"frames skipped: {defects}"
         report.seconds = time.perf_counter() - started
         report.frames_per_s = report.frames_read / report.seconds if report.seconds > 0 else 0.0
 
@@ -385,6 +405,28 @@ class IngestRun(Iterator[BevSample]):
         )
         extras = {"past_frames": float(n_past), "full_frames": float(len(full_keys)), "path_s_m": present.s}
         return BevSample(x_past=x_past, x_full=x_full, trajectory=trajectory, meta=meta, extras=extras)
+
+
+# Skip reasons that are no defect of the log: a standing car's frames add nothing, by design.
+_BENIGN_SKIPS = frozenset({"stationary"})
+
+
+def _defects(skipped: dict[str, int]) -> str:
+    """The skip counts that make a log partial, as ``reason n, ...`` (empty when none)."""
+    return ", ".join(f"{reason} {n}" for reason, n in sorted(skipped.items()) if reason not in _BENIGN_SKIPS and n)
+
+
+def _refusal(report: IngestReport, details: dict[str, str], error: str | None) -> str:
+    """Why a log without one usable frame is refused: the skip counts and the last detail of each reason."""
+    if report.frames_read == 0:
+        reason = f"no point cloud on {report.topic or 'the cloud topic'}"
+    else:
+        counts = ", ".join(f"{r} {n}" for r, n in sorted(report.frames_skipped.items())) or "none usable"
+        reason = f"no valid point cloud in {report.frames_read} frames (skipped: {counts})"
+        shown = [f"{r}: {d}" for r, d in sorted(details.items())]
+        if shown:
+            reason += "; last " + "; ".join(shown)
+    return reason + (f"; {error}" if error else "")
 
 
 def _ego_trajectory(poses: list[NDArray[np.float64]], present: NDArray[np.float64]) -> NDArray[np.float32]:

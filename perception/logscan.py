@@ -2,9 +2,11 @@
 it is complete.
 
 The scan walks the top-level records by seeking over their payloads, so it costs a few bytes per record. It refuses
-decompression bombs from the chunk headers alone (declared size over the cap, or an absurd ratio), finds where a
-truncated file stops being readable, and collects schemas and channels from the summary (or, for a file without
-one, from inside the chunks, decompressed one at a time under the same caps).
+decompression bombs from the chunk headers alone (declared size over the cap, or an absurd ratio), and also judges
+the whole log: the chunks' declared sizes together may not exceed ``log_budget`` (``max_log_ratio`` times the
+file's size, and never less than one chunk's cap), so a bomb split into many chunks, each under the per-chunk caps,
+is refused as well. It finds where a truncated file stops being readable, and collects schemas and channels from
+the summary (or, for a file without one, from inside the chunks, decompressed one at a time under the same caps).
 """
 
 from __future__ import annotations
@@ -30,7 +32,10 @@ MAGIC = b"\x89MCAP0\r\n"
 RECORD_PREFIX = 9  # opcode (1 byte) + length (8 bytes)
 # Schema, channel and statistics records are small; anything larger is corruption, not data.
 MAX_META_RECORD_BYTES = 64 * 2**20
-_CHUNK_FIXED = struct.Struct("<QQQII")  # start, end, uncompressed size, uncompressed crc, compression length
+_CHUNK_FIXED = struct.Struct("<QQQII")
+# The whole log's declared uncompressed bytes over its file size. Lidar clouds compress a few times at most; a log
+# inflating hundreds of times over is padding or a bomb, whatever its chunks declare one by one.
+DEFAULT_MAX_LOG_RATIO = 200.0  # start, end, uncompressed size, uncompressed crc, compression length
 
 
 @dataclass(frozen=True)
@@ -131,6 +136,30 @@ def check_chunk(chunk: ChunkInfo, max_chunk_bytes: int, max_ratio: float) -> Non
         )
 
 
+def log_budget(file_size: int, max_chunk_bytes: int, max_log_ratio: float) -> int:
+    """The most uncompressed bytes all chunks of a ``file_size``-byte log may declare together: ``max_log_ratio``
+    times its size, but at least one full chunk (a small log of one big chunk is judged by the chunk caps)."""
+    return max(max_chunk_bytes, int(max_log_ratio * file_size))
+
+
+class _LogBudget:
+    """Sums the declared chunk sizes of one log and refuses it once they pass its budget."""
+
+    def __init__(self, file_size: int, max_chunk_bytes: int, max_log_ratio: float) -> None:
+        self.file_size, self.max_log_ratio = file_size, max_log_ratio
+        self.limit = log_budget(file_size, max_chunk_bytes, max_log_ratio)
+        self.declared = 0
+
+    def add(self, chunk: ChunkInfo) -> None:
+        self.declared += chunk.uncompressed_size
+        if self.declared > self.limit:
+            raise DecompressionBombError(
+                f"the log's chunks declare {self.declared} uncompressed bytes by byte {chunk.offset}, over its budget "
+                f"of {self.limit} ({self.max_log_ratio:.0f} times its {self.file_size} bytes); refused before "
+                "decompressing"
+            )
+
+
 def parse_meta_record(opcode: int, payload: bytes) -> Schema | Channel | Statistics:
     """Parse a schema, channel or statistics record payload with the mcap library's own readers."""
     stream = ReadDataStream(io.BytesIO(payload))
@@ -144,10 +173,12 @@ def parse_meta_record(opcode: int, payload: bytes) -> Schema | Channel | Statist
         raise InvalidLogError(f"unreadable {Opcode(opcode).name.lower()} record: {exc}") from exc
 
 
-def scan_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) -> LogLayout:
+def scan_log(
+    stream: BinaryIO, max_chunk_bytes: int, max_ratio: float, max_log_ratio: float = DEFAULT_MAX_LOG_RATIO
+) -> LogLayout:
     """Scan an open MCAP file. Raises ``InvalidLogError`` for non-MCAP input, ``DecompressionBombError`` for a chunk
-    over the caps; a truncated file comes back with ``truncated`` set and ``readable_end`` at the last complete
-    record."""
+    over the caps or chunks over the log's budget (``log_budget``); a truncated file comes back with ``truncated``
+    set and ``readable_end`` at the last complete record."""
     stream.seek(0, io.SEEK_END)
     size = stream.tell()
     if size == 0:
@@ -156,6 +187,7 @@ def scan_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) -> LogLay
     if stream.read(len(MAGIC)) != MAGIC:
         raise InvalidLogError("not an MCAP file (bad magic bytes)")
     layout = LogLayout(size=size, readable_end=len(MAGIC))
+    budget = _LogBudget(size, max_chunk_bytes, max_log_ratio)
     saw_header = saw_footer = False
     in_summary = False
     for opcode, offset, length in iter_records(stream, len(MAGIC), size):
@@ -167,6 +199,7 @@ def scan_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) -> LogLay
         elif opcode == Opcode.CHUNK:
             chunk = read_chunk_header(stream, offset, length)
             check_chunk(chunk, max_chunk_bytes, max_ratio)
+            budget.add(chunk)
             layout.chunks.append(chunk)
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS):
             if length > MAX_META_RECORD_BYTES:
@@ -195,12 +228,15 @@ def scan_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) -> LogLay
     return layout
 
 
-def check_whole_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) -> None:
+def check_whole_log(
+    stream: BinaryIO, max_chunk_bytes: int, max_ratio: float, max_log_ratio: float = DEFAULT_MAX_LOG_RATIO
+) -> None:
     """Refuse, from record headers alone, a file that is not one whole MCAP log within the caps.
 
     Stricter than ``scan_log`` and cheaper: nothing is parsed or inflated, but a file must hold its footer and
     end with the closing magic (no truncation, no trailing bytes), and every chunk's lengths must agree exactly.
-    Raises ``InvalidLogError`` (``DecompressionBombError`` for a chunk over the caps). The gate an upload passes
+    Raises ``InvalidLogError`` (``DecompressionBombError`` for a chunk over the caps or chunks over the log's budget,
+    ``log_budget``). The gate an upload passes
     before it is kept."""
     stream.seek(0, io.SEEK_END)
     size = stream.tell()
@@ -210,6 +246,7 @@ def check_whole_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) ->
     if stream.read(len(MAGIC)) != MAGIC:
         raise InvalidLogError("not an MCAP file: it does not start with the MCAP magic")
     end = len(MAGIC)
+    budget = _LogBudget(size, max_chunk_bytes, max_log_ratio)
     saw_footer = False
     for opcode, offset, length in iter_records(stream, len(MAGIC), size):
         end = offset + RECORD_PREFIX + length
@@ -218,6 +255,7 @@ def check_whole_log(stream: BinaryIO, max_chunk_bytes: int, max_ratio: float) ->
             if chunk.payload_offset + chunk.compressed_size != end:
                 raise InvalidLogError(f"corrupt MCAP chunk at byte {offset}: its lengths disagree")
             check_chunk(chunk, max_chunk_bytes, max_ratio)
+            budget.add(chunk)
             if not chunk.compression and chunk.uncompressed_size != chunk.compressed_size:
                 raise InvalidLogError(f"corrupt MCAP chunk at byte {offset}: stored uncompressed, yet its sizes differ")
         elif opcode == Opcode.FOOTER:

@@ -39,6 +39,7 @@ from perception.errors import (
     NoPointCloudTopicError,
 )
 from perception.logscan import (
+    DEFAULT_MAX_LOG_RATIO,
     MAGIC,
     RECORD_PREFIX,
     LogLayout,
@@ -60,7 +61,9 @@ from perception.rosmsg import quaternion_to_rotation, rotation_to_quaternion
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MAX_CHUNK_BYTES = 512 * 2**20
+# The memory one inflated chunk may take: the reader holds one chunk at a time, so this bounds a log's
+# decompression memory; writers chunk at 1-4 MiB, and one chunk holds at least one (large) cloud message.
+DEFAULT_MAX_CHUNK_BYTES = 64 * 2**20
 DEFAULT_MAX_RATIO = 1000.0
 
 # (schema name, message encoding) pairs read as point clouds and as poses.
@@ -332,19 +335,22 @@ def open_log(
     max_points: int = 10_000_000,
     max_abs_coordinate_m: float = DEFAULT_MAX_ABS_COORDINATE_M,
     skip_invalid_frames: bool = False,
+    max_log_ratio: float = DEFAULT_MAX_LOG_RATIO,
 ) -> LogReader:
     """Open an MCAP log on its point-cloud topic (picked automatically when there is exactly one).
 
-    Raises ``InvalidLogError`` (not an MCAP / corrupt), ``DecompressionBombError``, ``NoPointCloudTopicError`` (the
-    message lists the topics found), ``AmbiguousTopicError`` (several candidates, none chosen; lists them), and
-    ``FileNotFoundError`` / ``IsADirectoryError`` for a bad path. While iterating: ``InvalidPointCloudError`` for
-    an inconsistent cloud message, unless ``skip_invalid_frames`` (then it is counted in ``frames_skipped``);
-    points with NaN/inf/absurd coordinates (beyond ``max_abs_coordinate_m``) are dropped and counted.
+    Raises ``InvalidLogError`` (not an MCAP / corrupt), ``DecompressionBombError`` (a chunk over
+    ``max_chunk_bytes`` or ``max_ratio``, or all chunks together over ``max_log_ratio`` times the file size),
+    ``NoPointCloudTopicError`` (the message lists the topics found), ``AmbiguousTopicError`` (several candidates,
+    none chosen; lists them), and ``FileNotFoundError`` / ``IsADirectoryError`` for a bad path. While iterating:
+    ``InvalidPointCloudError`` for an inconsistent cloud message, unless ``skip_invalid_frames`` (then it is counted
+    in ``frames_skipped``); points with NaN/inf/absurd coordinates (beyond ``max_abs_coordinate_m``) are dropped
+    and counted.
     """
     path = Path(path)
     stream = path.open("rb")
     try:
-        layout = scan_log(stream, max_chunk_bytes, max_ratio)
+        layout = scan_log(stream, max_chunk_bytes, max_ratio, max_log_ratio)
         cloud_topics = _topics_of_kind(layout, set(POINTCLOUD_SCHEMAS))
         chosen = _choose_topic(layout, cloud_topics, topic)
         cloud_format = POINTCLOUD_SCHEMAS[cloud_topics[chosen]]

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict
 from perception.sample import SampleMeta
 
 SPLITS = ("train", "val")
-LOG_STATUSES = ("queued", "ingesting", "ok", "partial", "too_short", "failed")
+LOG_STATUSES = ("queued", "ingesting", "ok", "partial", "too_short", "refused", "failed")
 
 
 class LogRecord(BaseModel):

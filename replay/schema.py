@@ -45,7 +45,7 @@ class LogRow(Base):
     original_name: Mapped[str] = mapped_column(String(512))  # metadata only, never a path
     path: Mapped[str | None] = mapped_column(Text)  # server-side location of the stored log
     size_bytes: Mapped[int] = mapped_column(BigInteger)
-    status: Mapped[str] = mapped_column(String(16), index=True)  # queued|ingesting|ok|partial|too_short|failed
+    status: Mapped[str] = mapped_column(String(16), index=True)  # queued|ingesting|ok|partial|too_short|refused|failed
     split: Mapped[str] = mapped_column(String(8), index=True)  # train|val, fixed per log
     world: Mapped[str | None] = mapped_column(String(32))  # simulator world style, when known
     frames: Mapped[int] = mapped_column(Integer, default=0)

@@ -27,3 +27,15 @@ class ConflictError(ServiceError, ValueError):
 
 class InvalidArgumentsError(ServiceError, ValueError):
     """Command-line options that do not go together (the CLI's one-line message, exit code 2)."""
+
+
+class OverloadedError(ServiceError, RuntimeError):
+    """Sampling work refused at admission: the queue already holds its bound of samples (a 503 with Retry-After)."""
+
+    def __init__(self, message: str, retry_after_s: int) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+class DeadlineExceededError(ServiceError, TimeoutError):
+    """A sampling request whose deadline passed before its samples came; its queued work was dropped."""

@@ -55,8 +55,13 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     if not path.is_file():
         raise NotFoundError(f"log file {path} of job {ctx.job.id} is missing")
     started = time.monotonic()
+    # A re-claimed job re-reads the frames its earlier attempt covered: its progress must not fall back below them
+    # (ingest_into_buffer already floors at what that attempt committed; this floors at what it reported).
+    before = ctx.job.progress.get("frames") if ctx.job.attempts > 1 else None
+    floor = before if isinstance(before, int) else 0
 
     def on_progress(frames: int, total: int | None) -> None:
+        frames = max(frames, floor)
         elapsed = time.monotonic() - started
         eta = round(elapsed * (total - frames) / frames, 1) if total and frames else None
         progress = JobProgress(

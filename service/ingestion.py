@@ -21,6 +21,7 @@ from perception.labels import LabelMap
 from perception.road_features import RoadLabeller
 from perception.sample import BevSample
 from replay.records import LogRecord
+from service.ingest_progress import MonotonicProgress
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -92,8 +93,9 @@ def ingest_into_buffer(
     config: IngestConfig | None = None,
     road_labeller: RoadLabeller | None = None,
 ) -> IngestReport:
-    """Ingest one MCAP log into ``buffer``; the log row ends ``ok``, ``partial``, ``too_short`` or ``failed``
-    (then re-raised). ``road_labeller`` labels clouds without labels (else the geometric fallback does)."""
+    """Ingest one MCAP log into ``buffer``; the log row ends ``ok``, ``partial``, ``too_short``, ``refused`` (not
+    one usable point cloud; ``error`` says why) or ``failed`` (then re-raised). ``road_labeller`` labels clouds
+    without labels (else the geometric fallback does)."""
     path = Path(path)
     size = path.stat().st_size
     record = buffer.register_log(file_sha256(path), path.name, size, path=str(path.resolve()))
@@ -104,16 +106,25 @@ def ingest_into_buffer(
         log_name=cfg.log_name or path.name,
         road_labeller=road_labeller or cfg.road_labeller,
     )
+    done: set[int] = set()
     if skip_existing:
         done = buffer.frame_indices(record.id)
         if done:
             log.info("%s: %d samples already stored; skipping those frames", path.name, len(done))
         cfg = cfg.with_skips(frozenset(done))
-    buffer.update_log(record.id, status="ingesting", error=None, progress=0.0)
+    # A resumed ingestion re-reads the frames an earlier attempt covered: its progress starts where that one was.
+    tracker = MonotonicProgress(
+        buffer,
+        record.id,
+        on_progress,
+        floor_frames=(record.frames or 0) if done else 0,
+        floor_progress=float(record.progress or 0.0) if done else 0.0,
+    )
+    buffer.update_log(record.id, status="ingesting", error=None, progress=tracker.progress)
     batch: list[BevSample] = []
     stored = 0
     try:
-        run = ingest_log(path, cfg, on_progress=on_progress)
+        run = ingest_log(path, cfg, on_progress=tracker)
         expected = run.expected_frames
         with run:
             for sample in run:
@@ -121,8 +132,8 @@ def ingest_into_buffer(
                 if len(batch) >= settings.replay.insert_batch:
                     stored += len(buffer.add(record.id, batch))
                     batch = []
-                    progress = min(1.0, run.report.frames_read / expected) if expected else 0.0
-                    buffer.update_log(record.id, frames=run.report.frames_read, progress=progress)
+                    frames = max(run.report.frames_read, tracker.frames)
+                    buffer.update_log(record.id, frames=frames, progress=tracker.fraction(frames, expected))
             if batch:
                 stored += len(buffer.add(record.id, batch))
         report = run.report

@@ -2,7 +2,8 @@
 
 Every process (the API server, a worker, a CLI command) builds its objects here, so the wiring is the same
 everywhere: one SQLAlchemy engine per process, the migrations applied once when it starts, the replay buffer, job
-queue and model registry over that engine, and one ``close`` that releases it all.
+queue and model registry over that engine, and one ``close`` that releases it all. Opening also removes the
+``.part`` files killed uploads left (``service.upload_parts``, older than ``upload_part_grace_s`` only).
 
 >>> with open_runtime(load_settings()) as rt:            # doctest: +SKIP
 ...     print(rt.buffer.stats().samples, rt.registry.current("world-model"))
@@ -131,6 +132,7 @@ def open_runtime(settings: Settings, *, buffer_optional: bool = False) -> Runtim
     except BaseException:
         engine.dispose()
         raise
+    _sweep_uploads(settings)
     return Runtime(
         settings=settings,
         engine=engine,
@@ -140,6 +142,17 @@ def open_runtime(settings: Settings, *, buffer_optional: bool = False) -> Runtim
         replay=replay,
         replay_error=replay_error,
     )
+
+
+def _sweep_uploads(settings: Settings) -> None:
+    """Remove what killed uploads left behind, by age only (a concurrent upload's file is younger than the grace
+    period). A failure here must not keep the process from starting."""
+    from service.upload_parts import sweep_stale_parts
+
+    try:
+        sweep_stale_parts(settings.upload_dir, settings.upload_part_grace_s)
+    except OSError as exc:
+        log.warning("could not sweep stale uploads in %s: %s", settings.upload_dir, exc)
 
 
 def build_sampling_service(runtime: Runtime) -> SamplingService:
@@ -155,6 +168,8 @@ def build_sampling_service(runtime: Runtime) -> SamplingService:
         max_wait_s=api.max_batch_wait_ms / 1000.0,
         poll_s=api.model_poll_s,
         num_threads=settings.threads.api,
+        max_queued_samples=api.max_queued_samples,
+        deadline_s=api.sample_deadline_s,
     )
 
 
@@ -170,6 +185,7 @@ def build_log_intake(runtime: Runtime) -> LogIntake | None:
         settings.api.max_upload_bytes,
         max_chunk_bytes=settings.perception.max_chunk_bytes,
         max_compression_ratio=settings.perception.max_compression_ratio,
+        max_log_ratio=settings.perception.max_log_ratio,
     )
     return LogIntake(store, runtime.replay, runtime.queue, runtime.factory)
 

@@ -12,6 +12,14 @@ Hot swap: a watcher polls the registry; when another version is promoted it is l
 thread, smoke-tested (one sample of an empty state: right shape, finite, in range) and only then swapped in by
 replacing one reference. A pass takes the reference when it starts, so requests in flight finish on the old
 model; a failed load or smoke test keeps the old model and is reported in ``status()``.
+
+Admission: the queue is bounded in samples, not requests (one ``n=64`` request weighs as much as 64 ``n=1``
+ones): a request that would take the queued samples past ``max_queued_samples`` is refused at once
+(``OverloadedError``, with a retry delay estimated from recent passes) instead of making everyone wait. Each
+request has a deadline (``deadline_s``, which a caller may only lower); when it passes, the caller gets
+``DeadlineExceededError`` and its queued work is dropped. A caller that goes away (its task is cancelled: the
+API cancels it when the client disconnects) has its entry removed from the queue, so abandoned work never
+reaches the model. ``counters()`` reports the queue depth and what was shed, expired, abandoned and computed.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import secrets
 import time
 from collections import deque
@@ -31,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
-from service.errors import NoModelError
+from service.errors import DeadlineExceededError, NoModelError, OverloadedError
 from service.registry import WORLD_MODEL, ModelRegistry, ModelVersion
 from worldmodel.errors import InvalidRequestError, InvalidStateError
 
@@ -117,7 +126,35 @@ class BatchObserver(Protocol):
     def __call__(self, samples: int, requests: int, seconds: float) -> None: ...
 
 
+@dataclass(frozen=True)
+class AdmissionCounters:
+    """The queue now and what happened to requests since start. A request reaches the model only in
+    ``computed_requests``; shed ones never queued, expired and abandoned ones left before their pass (or, rarely,
+    during it: a pass already running cannot be interrupted)."""
+
+    queued_samples: int
+    queued_requests: int
+    admitted: int
+    shed: int
+    expired: int
+    abandoned: int
+    passes: int
+    computed_requests: int
+    computed_samples: int
+
+
 @dataclass
+class _Counts:
+    admitted: int = 0
+    shed: int = 0
+    expired: int = 0
+    abandoned: int = 0
+    passes: int = 0
+    computed_requests: int = 0
+    computed_samples: int = 0
+
+
+@dataclass(eq=False)  # identity, not field equality (fields hold arrays): the queue removes entries by identity
 class _Pending:
     request: SampleRequest
     future: asyncio.Future[SampleResult]
@@ -139,11 +176,20 @@ class SamplingService:
         batching: bool = True,
         num_threads: int | None = None,
         retry_failed_s: float = 60.0,
+        max_queued_samples: int | None = None,
+        deadline_s: float | None = None,
         on_batch: BatchObserver | None = None,
         on_swap: Callable[[ModelVersion], None] | None = None,
     ) -> None:
         if max_samples < 1 or max_batch_samples < 1:
             raise ValueError("max_samples and max_batch_samples must be at least 1")
+        if max_queued_samples is not None and max_queued_samples < max_samples:
+            # Otherwise a request of the largest allowed n could never be admitted.
+            raise ValueError(f"max_queued_samples ({max_queued_samples}) must be at least max_samples ({max_samples})")
+        if deadline_s is not None and deadline_s <= 0:
+            raise ValueError("deadline_s must be positive")
+        self.max_queued_samples = max_queued_samples
+        self.deadline_s = deadline_s
         self._registry = registry
         self._loader = loader
         self.max_samples = max_samples
@@ -160,6 +206,9 @@ class SamplingService:
         self._last_error: str | None = None
         self._failed: dict[str, tuple[str, float]] = {}  # version -> (error, when)
         self._pending: deque[_Pending] = deque()
+        self._queued = 0  # samples of the entries in _pending
+        self._counts = _Counts()
+        self._seconds_per_sample: float | None = None  # smoothed over recent passes, for Retry-After
         self._wakeup: asyncio.Event | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._background: set[asyncio.Task[bool]] = set()
@@ -205,6 +254,7 @@ class SamplingService:
         self._tasks.clear()
         while self._pending:
             pending = self._pending.popleft()
+            self._queued -= pending.request.n
             if not pending.future.done():
                 pending.future.set_exception(NoModelError("the server is shutting down"))
         for pool in (self._sampler, self._loader_pool):
@@ -231,6 +281,21 @@ class SamplingService:
     @property
     def grid_size(self) -> int | None:
         return int(self._loaded.model.grid_size) if self._loaded is not None else None
+
+    def counters(self) -> AdmissionCounters:
+        """Queue depth and request outcomes since start (the API exports them as metrics)."""
+        c = self._counts
+        return AdmissionCounters(
+            queued_samples=self._queued,
+            queued_requests=len(self._pending),
+            admitted=c.admitted,
+            shed=c.shed,
+            expired=c.expired,
+            abandoned=c.abandoned,
+            passes=c.passes,
+            computed_requests=c.computed_requests,
+            computed_samples=c.computed_samples,
+        )
 
     def status(self) -> ServingStatus:
         loaded = self._loaded
@@ -325,8 +390,12 @@ class SamplingService:
         temperature: float = 1.0,
         seed: int | None = None,
         keep_observed: bool = False,
+        deadline_s: float | None = None,
     ) -> SampleResult:
-        """Queue one request and wait for its samples. ``seed`` None draws a fresh one (reported back)."""
+        """Queue one request and wait for its samples. ``seed`` None draws a fresh one (reported back).
+
+        ``deadline_s`` lowers the service's deadline for this request (it never raises it). Raises
+        ``OverloadedError`` when the queue is full and ``DeadlineExceededError`` when the deadline passes."""
         self.check(n, temperature)
         loaded = self._loaded
         if loaded is None:
@@ -346,10 +415,52 @@ class SamplingService:
             seed=int(seed) if seed is not None else secrets.randbits(31),
             keep_observed=bool(keep_observed),
         )
+        if self.max_queued_samples is not None and self._queued + n > self.max_queued_samples:
+            self._counts.shed += 1
+            raise OverloadedError(
+                f"the sampling queue is full ({self._queued} of {self.max_queued_samples} samples waiting); "
+                "retry later",
+                retry_after_s=self._retry_after_s(),
+            )
+        timeout = self.deadline_s
+        if deadline_s is not None:
+            timeout = deadline_s if timeout is None else min(timeout, deadline_s)
         future: asyncio.Future[SampleResult] = asyncio.get_running_loop().create_future()
-        self._pending.append(_Pending(request, future, time.perf_counter()))
+        pending = _Pending(request, future, time.perf_counter())
+        future.add_done_callback(lambda _: self._forget(pending))
+        self._pending.append(pending)
+        self._queued += n
+        self._counts.admitted += 1
         self._wakeup.set()
-        return await future
+        try:
+            if timeout is None:
+                return await future
+            # On time-out wait_for cancels the future: _forget takes the entry out of the queue.
+            return await asyncio.wait_for(future, timeout)
+        except TimeoutError:
+            self._counts.expired += 1
+            raise DeadlineExceededError(
+                f"no samples within the {timeout:.3g} s deadline; the request was dropped"
+            ) from None
+        except asyncio.CancelledError:
+            self._counts.abandoned += 1  # the caller went away; its future is cancelled with it
+            raise
+
+    def _forget(self, pending: _Pending) -> None:
+        """Take a cancelled request out of the queue at once (it no longer counts against the bound)."""
+        if not pending.future.cancelled():
+            return
+        try:
+            self._pending.remove(pending)
+        except ValueError:
+            return  # the batcher took it already (and skips it: its future is done)
+        self._queued -= pending.request.n
+
+    def _retry_after_s(self) -> int:
+        """Seconds until the queue has likely drained, from recent pass times (at least 1, at most 60)."""
+        if self._seconds_per_sample is None:
+            return 1
+        return max(1, min(60, math.ceil(self._queued * self._seconds_per_sample)))
 
     async def _batch_loop(self) -> None:
         assert self._wakeup is not None
@@ -361,7 +472,7 @@ class SamplingService:
             # The deadline counts from the oldest request's arrival: requests that queued during the last
             # pass have waited already and go now.
             deadline = self._pending[0].enqueued + self.max_wait_s
-            while self.batching and self._queued_samples() < self.max_batch_samples:
+            while self.batching and self._queued < self.max_batch_samples:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     break
@@ -370,6 +481,8 @@ class SamplingService:
                     await asyncio.wait_for(self._wakeup.wait(), remaining)
                 except TimeoutError:
                     break
+            if not self._pending:
+                continue  # every waiting request was cancelled or expired meanwhile
             batch = self._take_batch()
             batch = [p for p in batch if not p.future.done()]  # a client that went away cancelled its future
             if not batch:
@@ -380,6 +493,10 @@ class SamplingService:
                     p.future.set_exception(NoModelError("no world model is loaded"))
                 continue
             started = time.perf_counter()
+            total = sum(p.request.n for p in batch)
+            self._counts.passes += 1
+            self._counts.computed_requests += len(batch)
+            self._counts.computed_samples += total
             try:
                 outputs = await loop.run_in_executor(self._sampler, _forward, loaded.model, [p.request for p in batch])
             except Exception as exc:
@@ -388,7 +505,9 @@ class SamplingService:
                         p.future.set_exception(exc)
                 continue
             seconds = time.perf_counter() - started
-            total = sum(p.request.n for p in batch)
+            per_sample = seconds / total
+            previous = self._seconds_per_sample
+            self._seconds_per_sample = per_sample if previous is None else 0.8 * previous + 0.2 * per_sample
             if self._on_batch is not None:
                 self._on_batch(total, len(batch), seconds)
             for p, samples in zip(batch, outputs, strict=True):
@@ -405,18 +524,15 @@ class SamplingService:
                         )
                     )
 
-    def _queued_samples(self) -> int:
-        return sum(p.request.n for p in self._pending)
-
     def _take_batch(self) -> list[_Pending]:
         batch = [self._pending.popleft()]
         total = batch[0].request.n
-        if not self.batching:
-            return batch
-        while self._pending and total + self._pending[0].request.n <= self.max_batch_samples:
-            nxt = self._pending.popleft()
-            batch.append(nxt)
-            total += nxt.request.n
+        if self.batching:
+            while self._pending and total + self._pending[0].request.n <= self.max_batch_samples:
+                nxt = self._pending.popleft()
+                batch.append(nxt)
+                total += nxt.request.n
+        self._queued -= total
         return batch
 
 

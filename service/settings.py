@@ -65,6 +65,12 @@ class PerceptionSettings(BaseModel):
     poses: Literal["kiss-icp", "log"] = Field(_INGEST.odometry, description="where the ego poses come from")
     max_chunk_bytes: int = Field(_INGEST.max_chunk_bytes, gt=0, description="refuse MCAP chunks inflating beyond this")
     max_compression_ratio: float = Field(_INGEST.max_ratio, gt=1, description="refuse chunks with a larger ratio")
+    max_log_ratio: float = Field(
+        _INGEST.max_log_ratio,
+        gt=1,
+        description="refuse logs whose chunks together declare more than this many "
+        "times the file's size (never less than one max_chunk_bytes chunk)",
+    )
     # SemanticKITTI ids (perception.labels): road-like surfaces; vehicles (not-road, the "dynamic" channel);
     # people and riders, dropped because they say nothing about the static road.
     road_labels: list[int] = Field(default_factory=lambda: list(_INGEST.label_map.road))
@@ -188,7 +194,9 @@ class ThreadSettings(BaseModel):
 
     api: int | None = Field(1, gt=0, description="torch threads of the API's sampling thread")
     worker: int | None = Field(None, gt=0, description="torch threads of a worker's training and evaluation")
-    ingestion: int | None = Field(1, gt=0, description="KISS-ICP threads of an ingestion (IngestConfig.icp_threads)")
+    ingestion: int | None = Field(
+        1, gt=0, description="KISS-ICP threads of an ingestion (IngestConfig.icp_threads); only 1 is reproducible"
+    )
     passive_wait: bool = Field(
         True,
         description="OpenMP threads sleep instead of spinning when idle (OMP_WAIT_POLICY=PASSIVE, GOMP_SPINCOUNT=0)"
@@ -207,6 +215,38 @@ class ApiSettings(BaseModel):
     max_batch_size: int = Field(64, gt=0, description="samples merged into one forward pass")
     max_batch_wait_ms: float = Field(5.0, ge=0, description="how long a request waits for others to merge")
     model_poll_s: float = Field(2.0, gt=0, description="how often the server looks for a promoted model")
+    max_queued_samples: int = Field(
+        256,
+        gt=0,
+        description="samples (not requests) that may wait for the model; a request past it gets 503 with "
+        "Retry-After. At least max_samples_per_request",
+    )
+    sample_deadline_s: float = Field(
+        30.0,
+        gt=0,
+        description="seconds a sampling request may take, queue included; past it: 504 and its work dropped. A "
+        "client may lower it (query deadline_s or header X-Deadline-S)",
+    )
+    max_sample_body_bytes: int = Field(
+        64 * 2**20,
+        gt=0,
+        description="413 for a POST /v1/sample body above this, judged by Content-Length before reading and by "
+        "counting a streamed body as it arrives",
+    )
+    protect_reads: bool = Field(
+        False,
+        description="with api_key set, every route but /healthz and /readyz needs the key (reads, /metrics, the "
+        "docs); off for the embedded demo, on for deployments",
+    )
+
+    @model_validator(mode="after")
+    def _queue_holds_one_request(self) -> ApiSettings:
+        if self.max_queued_samples < self.max_samples_per_request:
+            raise ValueError(
+                f"max_queued_samples ({self.max_queued_samples}) must be at least max_samples_per_request "
+                f"({self.max_samples_per_request}): a largest request could never be admitted"
+            )
+        return self
 
 
 class SchedulerSettings(BaseModel):
@@ -281,6 +321,12 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("./var"), description="database file, blobs, uploads and checkpoints")
     database_url: str | None = Field(None, description="SQLAlchemy URL; default SQLite in data_dir")
     log_level: str = "INFO"
+    upload_part_grace_s: float = Field(
+        3600.0,
+        gt=0,
+        description="an upload's .part file untouched this long is abandoned: removed on start and by "
+        "`pwm replay vacuum` (younger ones may belong to an upload in progress)",
+    )
     perception: PerceptionSettings = Field(default_factory=PerceptionSettings)
     replay: ReplaySettings = Field(default_factory=ReplaySettings)
     road_labeller: RoadLabellerSettings = Field(default_factory=RoadLabellerSettings)

@@ -24,7 +24,8 @@ from typing import Any, Protocol
 from sqlalchemy.orm import Session, sessionmaker
 
 from perception.errors import DecompressionBombError, InvalidLogError
-from perception.logscan import MAGIC, check_whole_log
+from perception.logscan import DEFAULT_MAX_LOG_RATIO, MAGIC, check_whole_log
+from perception.reader import DEFAULT_MAX_CHUNK_BYTES, DEFAULT_MAX_RATIO
 from replay import queries
 from replay.db import as_utc
 from replay.records import LogRecord
@@ -94,13 +95,15 @@ class UploadStore:
         self,
         upload_dir: Path,
         max_bytes: int,
-        max_chunk_bytes: int = 512 * 2**20,
-        max_compression_ratio: float = 1000.0,
+        max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+        max_compression_ratio: float = DEFAULT_MAX_RATIO,
+        max_log_ratio: float = DEFAULT_MAX_LOG_RATIO,
     ) -> None:
         self.upload_dir = Path(upload_dir)
         self.max_bytes = max_bytes
         self.max_chunk_bytes = max_chunk_bytes
         self.max_compression_ratio = max_compression_ratio
+        self.max_log_ratio = max_log_ratio
 
     async def receive(self, chunks: AsyncIterable[bytes], original_name: str | Callable[[], str]) -> StoredUpload:
         """Stream ``chunks`` to disk, hashing as they come; check the result; move it into place.
@@ -134,7 +137,9 @@ class UploadStore:
                 os.fsync(sink.fileno())
             if size == 0:
                 raise UploadError("empty upload: an MCAP drive log was expected")
-            await asyncio.to_thread(check_mcap_file, part, self.max_chunk_bytes, self.max_compression_ratio)
+            await asyncio.to_thread(
+                check_mcap_file, part, self.max_chunk_bytes, self.max_compression_ratio, self.max_log_ratio
+            )
             sha = digest.hexdigest()
             final = self.upload_dir / f"{sha}.mcap"
             # Same bytes, same name: a re-upload replaces the file with identical content.
@@ -147,11 +152,13 @@ class UploadStore:
         return StoredUpload(path=final, sha256=sha, size_bytes=size, original_name=name)
 
 
-def check_mcap_file(path: Path, max_chunk_bytes: int, max_compression_ratio: float) -> None:
+def check_mcap_file(
+    path: Path, max_chunk_bytes: int, max_compression_ratio: float, max_log_ratio: float = DEFAULT_MAX_LOG_RATIO
+) -> None:
     """Raise ``UploadError`` unless ``path`` is one whole MCAP log within the caps (``check_whole_log``)."""
     try:
         with path.open("rb") as stream:
-            check_whole_log(stream, max_chunk_bytes, max_compression_ratio)
+            check_whole_log(stream, max_chunk_bytes, max_compression_ratio, max_log_ratio)
     except DecompressionBombError as exc:
         raise UploadError(f"decompression bomb refused: {exc}") from None
     except InvalidLogError as exc:

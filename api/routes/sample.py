@@ -1,11 +1,17 @@
 """``POST /v1/sample``: a partial BEV in, N sampled complete worlds out, as JSON, raw ``.npy`` or a PNG sheet.
 
 The body is parsed by hand because one path accepts two media types: JSON (validated by the same pydantic
-model that documents it) and ``application/x-npy`` (the options then come as query parameters).
+model that documents it) and ``application/x-npy`` (the options then come as query parameters). It is read
+under ``api.max_sample_body_bytes`` (``api.limits``), and JSON nesting is bounded before parsing.
+
+Each request has a deadline (``api.sample_deadline_s``, lowered by the ``deadline_s`` query parameter or the
+``X-Deadline-S`` header): past it a 504. While a request waits for its samples the route watches the
+connection; when the client goes away its queued work is cancelled before it reaches the model.
 """
 
 import asyncio
 import json
+import math
 import time
 from typing import Annotated, Any
 
@@ -15,8 +21,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from numpy.typing import NDArray
 from pydantic import BaseModel, ValidationError
+from starlette.requests import ClientDisconnect
 
-from api.deps import ApiKeyDep, ServicesDep
+from api.deps import ApiKeyDep, Services, ServicesDep
+from api.limits import check_json_depth, read_body
 from api.npy import NPY_MEDIA_TYPE, decode_b64_npy, decode_npy, encode_b64_npy, encode_npy
 from api.problems import ApiProblem, problem_responses
 from api.schemas import (
@@ -28,12 +36,13 @@ from api.schemas import (
     sample_request_model,
 )
 from perception.render import contact_sheet, png_bytes
+from service.errors import DeadlineExceededError
 from service.serving import SampleResult
 from service.wire_state import partial_state, stacked_state
 
 PNG_MEDIA_TYPE = "image/png"
+DEADLINE_HEADER = "X-Deadline-S"
 _MAX_STATE_ELEMENTS = 6 * 512 * 512  # above any preset's grid; the model checks the exact size
-_MAX_JSON_BYTES = 64 * 2**20
 _request_models: dict[int, type[SampleRequestBase]] = {}
 
 
@@ -53,6 +62,75 @@ def _decode_state(state: str | NamedChannels) -> NDArray[np.float32]:
 
 def _decode_stack(data: bytes) -> NDArray[np.float32]:
     return stacked_state(decode_npy(data, _MAX_STATE_ELEMENTS, 3, "state"))
+
+
+def _parse_json(model: type[SampleRequestBase], body: bytes) -> SampleRequestBase:
+    """Depth check, parse and strict validation of a JSON body (CPU work: called off the event loop)."""
+    check_json_depth(body)
+    try:
+        data = json.loads(body)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ApiProblem(422, "invalid-json", "Invalid JSON", f"the body is not JSON: {exc}") from None
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors(include_url=False)]
+        for e in errors:
+            e.pop("ctx", None)
+        raise RequestValidationError(errors) from None
+
+
+def _deadline_s(request: Request, configured: float, query: float | None) -> float:
+    """The request's deadline: the configured one, lowered by the query parameter or the header (never raised)."""
+    deadline = configured if query is None else min(configured, query)
+    raw = request.headers.get(DEADLINE_HEADER)
+    if raw is not None:
+        try:
+            header = float(raw)
+        except ValueError:
+            header = math.nan
+        if not (math.isfinite(header) and header > 0):
+            raise ApiProblem(
+                422, "invalid-deadline", "Invalid deadline", f"{DEADLINE_HEADER} must be positive seconds, not {raw!r}"
+            )
+        deadline = min(deadline, header)
+    return deadline
+
+
+async def _until_disconnected(request: Request) -> None:
+    """Returns when the client closes the connection (the body was read already, so only that can arrive)."""
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+async def _sample_unless_gone(
+    request: Request, services: Services, state: NDArray[np.float32], options: SampleRequestBase, deadline_s: float
+) -> SampleResult:
+    """Wait for the samples, racing the connection: a client that disconnects has its queued work cancelled
+    (the batcher never passes it to the model) and the request ends as a ``ClientDisconnect``."""
+    count = int(getattr(options, "n"))  # noqa: B009 - n is added by the factory-built model
+    work = asyncio.ensure_future(
+        services.sampling.sample(
+            state,
+            count,
+            temperature=options.temperature,
+            seed=options.seed,
+            keep_observed=options.keep_observed,
+            deadline_s=deadline_s,
+        )
+    )
+    gone = asyncio.ensure_future(_until_disconnected(request))
+    try:
+        await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in (work, gone):
+            if not task.done():
+                task.cancel()
+    if work.cancelled() or not work.done():
+        raise ClientDisconnect()
+    return work.result()
 
 
 def _wants(request: Request) -> str:
@@ -76,11 +154,18 @@ def build_router(max_samples: int) -> APIRouter:
     router = APIRouter(tags=["sampling"])
 
     async def _parse(
-        request: Request, n: int | None, temperature: float, seed: int | None
+        request: Request, n: int | None, temperature: float, seed: int | None, limit: int
     ) -> tuple[SampleRequestBase, NDArray[np.float32]]:
         """The validated options and the (6, H, W) state, from either media type."""
         media = request.headers.get("content-type", "").split(";")[0].strip().lower()
-        body = await request.body()
+        if media not in (NPY_MEDIA_TYPE, "application/json", ""):
+            raise ApiProblem(
+                415,
+                "unsupported-media-type",
+                "Unsupported media type",
+                f"send application/json or {NPY_MEDIA_TYPE}, not {media!r}",
+            )
+        body = await read_body(request, limit)
         if media == NPY_MEDIA_TYPE:
             # The options come from the query; the state is the body itself (no detour through base64).
             fields: dict[str, Any] = {"state": "", "temperature": temperature}
@@ -93,26 +178,7 @@ def build_router(max_samples: int) -> APIRouter:
             except ValidationError as exc:
                 raise RequestValidationError(exc.errors(include_url=False, include_context=False)) from None
             return options, await asyncio.to_thread(_decode_stack, body)
-        if media not in ("application/json", ""):
-            raise ApiProblem(
-                415,
-                "unsupported-media-type",
-                "Unsupported media type",
-                f"send application/json or {NPY_MEDIA_TYPE}, not {media!r}",
-            )
-        if len(body) > _MAX_JSON_BYTES:
-            raise ApiProblem(413, "body-too-large", "Content too large", f"JSON body above {_MAX_JSON_BYTES} bytes")
-        try:
-            data = json.loads(body)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ApiProblem(422, "invalid-json", "Invalid JSON", f"the body is not JSON: {exc}") from None
-        try:
-            options = request_model.model_validate(data)
-        except ValidationError as exc:
-            errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors(include_url=False)]
-            for e in errors:
-                e.pop("ctx", None)
-            raise RequestValidationError(errors) from None
+        options = await asyncio.to_thread(_parse_json, request_model, body)
         # Decoding and validating arrays is CPU work: off the event loop, so probes stay fast under load.
         return options, await asyncio.to_thread(_decode_state, options.state)
 
@@ -123,7 +189,9 @@ def build_router(max_samples: int) -> APIRouter:
             "JSON in (base64 .npy state) or `application/x-npy` in (options as query parameters). "
             "JSON out by default; `Accept: application/x-npy` returns the float16 samples array (n, 2, H, W) raw "
             "with the model version in `X-Model-Version`; `Accept: image/png` returns a picture of the input "
-            "and the samples. Concurrent requests are merged into batched forward passes."
+            "and the samples. Concurrent requests are merged into batched forward passes. The queue is bounded "
+            "in samples (503 with `Retry-After` when full); a request past its deadline gets 504 and its work "
+            "is dropped; bodies above the size limit get 413 before they are read."
         ),
         response_model=SampleResponse,
         responses={
@@ -133,7 +201,7 @@ def build_router(max_samples: int) -> APIRouter:
                     PNG_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
                 }
             },
-            **problem_responses(401, 406, 413, 415, 422, 503),
+            **problem_responses(400, 401, 406, 413, 415, 422, 503, 504),
         },
         openapi_extra={
             "requestBody": {
@@ -156,14 +224,25 @@ def build_router(max_samples: int) -> APIRouter:
             float, Query(gt=0, le=TEMPERATURE_MAX, description="x-npy bodies only: sampling temperature")
         ] = 1.0,
         seed: Annotated[int | None, Query(ge=0, le=SEED_MAX, description="x-npy bodies only: random seed")] = None,
+        deadline_s: Annotated[
+            float | None,
+            Query(
+                gt=0,
+                le=3600,
+                description=f"seconds this request may take, queue included (lowers the server's deadline; also "
+                f"the {DEADLINE_HEADER} header); past it: 504",
+            ),
+        ] = None,
     ) -> Response:
         started = time.perf_counter()
         wants = _wants(request)
-        body, state = await _parse(request, n, temperature, seed)
+        deadline = _deadline_s(request, services.settings.api.sample_deadline_s, deadline_s)
+        body, state = await _parse(request, n, temperature, seed, services.settings.api.max_sample_body_bytes)
         count = int(getattr(body, "n"))  # noqa: B009 - n is added by the factory-built model
-        result: SampleResult = await services.sampling.sample(
-            state, count, temperature=body.temperature, seed=body.seed, keep_observed=body.keep_observed
-        )
+        remaining = deadline - (time.perf_counter() - started)
+        if remaining <= 0:
+            raise DeadlineExceededError(f"the {deadline:.3g} s deadline passed while the body was read")
+        result = await _sample_unless_gone(request, services, state, body, remaining)
         services.metrics.samples_served.inc(count)
         services.metrics.sample_requests.labels(format=wants.split("/")[-1]).inc()
         samples16 = np.clip(result.samples, 0.0, 1.0).astype(np.float16)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -90,6 +91,13 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         f"{labels}, {report.seconds:.1f} s ({report.frames_per_s:.1f} frames/s)"
         + (f"; {report.error}" if report.error else "")
     )
+    if report.status == "refused":
+        # Nothing usable: a user error of the input, so one line on stderr and exit code 2 (the JSON report still
+        # goes to stdout for scripts).
+        if args.json:
+            emit(report, True, line)
+        print(f"pwm ingest: error: {report.log_name} refused: {report.error}", file=sys.stderr)
+        return 2
     emit(report, args.json, line)
     return 0
 

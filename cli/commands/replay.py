@@ -7,6 +7,7 @@ import argparse
 from cli.output import Subparsers, emit
 from service.runtime import open_buffer  # keeps replay.buffer itself lazy
 from service.settings import Settings
+from service.upload_parts import stale_parts, sweep_stale_parts
 
 
 def register(sub: Subparsers) -> None:
@@ -31,13 +32,16 @@ def register(sub: Subparsers) -> None:
         help="verify every row's blobs exist and hash right; exit 1 with a list when not",
         description="Reads every blob a row names, checks its sha256 and decodes it, and checks that the "
         "counters, slots and priority trees add up. Orphan blobs (no row names them) are reported, not errors: "
-        "`pwm replay vacuum` removes them.",
+        "`pwm replay vacuum` removes them. So are stale upload files (.part files a killed upload left under "
+        "uploads/.incoming, older than upload_part_grace_s).",
     )
     check.add_argument("--json", action="store_true", help="print the report as one JSON object")
     check.set_defaults(handler=run_check)
     vacuum = actions.add_parser(
         "vacuum",
         help="remove orphan blobs and temporary files, rebuild priority trees, VACUUM the database",
+        description="Also removes stale upload files (.part files older than upload_part_grace_s; younger ones may "
+        "belong to an upload in progress).",
     )
     vacuum.add_argument("--json", action="store_true", help="print the report as one JSON object")
     vacuum.set_defaults(handler=run_vacuum)
@@ -71,21 +75,32 @@ def run_stats(args: argparse.Namespace, settings: Settings) -> int:
 def run_check(args: argparse.Namespace, settings: Settings) -> int:
     with open_buffer(settings) as buffer:
         report = buffer.check()
+    parts = stale_parts(settings.upload_dir, settings.upload_part_grace_s)
     summary = (
         f"{'ok' if report.ok else 'PROBLEMS'}: {report.rows_checked} rows, {report.blobs_checked} blobs checked, "
-        f"{len(report.problems)} problems, {report.orphan_blobs} orphan blobs ({report.seconds:.1f} s)"
+        f"{len(report.problems)} problems, {report.orphan_blobs} orphan blobs, {len(parts.parts)} stale upload "
+        f"files ({_mib(parts.stale_bytes)}) ({report.seconds:.1f} s)"
     )
-    emit(report, args.json, "\n".join([summary, *report.problems]))
+    # Stale uploads, like orphan blobs, are reported but are no error: vacuum removes them.
+    result = {**report.model_dump(mode="json"), "stale_uploads": [p.model_dump() for p in parts.parts]}
+    emit(result, args.json, "\n".join([summary, *report.problems]))
     return 0 if report.ok else 1
 
 
 def run_vacuum(args: argparse.Namespace, settings: Settings) -> int:
     with open_buffer(settings) as buffer:
         report = buffer.vacuum()
+    parts = sweep_stale_parts(settings.upload_dir, settings.upload_part_grace_s)
+    result = {
+        **report.model_dump(mode="json"),
+        "stale_uploads_removed": parts.removed,
+        "stale_upload_bytes": parts.removed_bytes,
+    }
     emit(
-        report,
+        result,
         args.json,
-        f"removed {report.orphans_removed} orphan blobs ({_mib(report.orphan_bytes)}) and "
-        f"{report.temp_files_removed} temporary files; kept {report.blobs_kept}; {report.database} done",
+        f"removed {report.orphans_removed} orphan blobs ({_mib(report.orphan_bytes)}), "
+        f"{report.temp_files_removed} temporary files and {parts.removed} stale upload files "
+        f"({_mib(parts.removed_bytes)}); kept {report.blobs_kept}; {report.database} done",
     )
     return 0

@@ -189,3 +189,21 @@ def lying_chunk_bytes(real: int = 1 << 20, declared: int = 4096) -> bytes:
     inflating, after at most ``declared + 1`` bytes of output."""
     payload = zstandard.ZstdCompressor(write_content_size=False).compress(b"\1" * real)
     return _wrap(_chunk(payload, declared, "zstd"))
+
+
+def write_padded_log(path: Path, chunks: int = 2, chunk_bytes: int = 40 * 2**20, every: int = 1024) -> Path:
+    """A log written by the official writer whose ``chunks`` zstd chunks each inflate ``chunk_bytes`` from a few
+    hundred times fewer: one random byte in ``every`` zeros keeps each chunk's ratio under 1000:1 and its size
+    under the per-chunk cap, so only the whole-log budget can tell it from a log."""
+    rng = np.random.default_rng(7)
+    with path.open("wb") as stream:
+        writer = RawWriter(stream, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="pwm-tests")
+        channel = writer.register_channel(topic="/pad", message_encoding="application/octet-stream", schema_id=0)
+        for i in range(chunks):
+            data = np.zeros(chunk_bytes, dtype=np.uint8)
+            data[::every] = rng.integers(1, 255, len(data[::every]), dtype=np.uint8)
+            writer.add_message(channel, log_time=T0_NS + i, publish_time=T0_NS + i, data=data.tobytes())
+            del data
+        writer.finish()
+    return path

@@ -11,7 +11,7 @@ import pytest
 from perception.grid import UNSEEN_ROAD, Channel
 from replay.db import make_engine, session_factory
 from replay.schema import Base
-from service.errors import NoModelError
+from service.errors import DeadlineExceededError, NoModelError, OverloadedError
 from service.registry import ModelRegistry
 from service.serving import SampleResult, SamplingService
 from service.wire_state import partial_state, stacked_state
@@ -141,6 +141,76 @@ def test_a_promotion_is_loaded_and_swapped_and_a_broken_one_keeps_the_old(
 
     asyncio.run(scenario())
     assert swaps == [first.version, second.version, first.version]
+
+
+async def _queued(service: SamplingService, requests: int) -> None:
+    """Let the event loop run until ``requests`` entries wait in the queue (the tasks have started)."""
+    for _ in range(1000):
+        if service.counters().queued_requests == requests:
+            return
+        await asyncio.sleep(0.001)
+    raise AssertionError(f"queue never held {requests} requests: {service.counters()}")
+
+
+def test_a_full_queue_sheds_at_once_counted_in_samples(
+    sqlite_url: str, tiny_pair: tuple[Checkpoint, Checkpoint]
+) -> None:
+    async def scenario() -> None:
+        # The batcher waits up to 1 s for more work, so the first two requests sit in the queue meanwhile.
+        service = SamplingService(
+            _registry(sqlite_url, tiny_pair[0]), max_samples=4, max_queued_samples=8, max_wait_s=1.0
+        )
+        await service.start(watch=False)
+        state = stacked_state(partial_road())
+        try:
+            waiting = [asyncio.ensure_future(service.sample(state, 4, seed=i)) for i in range(2)]
+            await _queued(service, 2)
+            assert service.counters().queued_samples == 8
+            with pytest.raises(OverloadedError, match="8 of 8 samples") as refused:
+                await service.sample(state, 1)
+            assert refused.value.retry_after_s >= 1
+            results = await asyncio.gather(*waiting)
+            assert [r.samples.shape[0] for r in results] == [4, 4]
+            after = service.counters()
+            assert (after.shed, after.admitted, after.computed_requests, after.queued_samples) == (1, 2, 2, 0)
+            assert (await service.sample(state, 4)).samples.shape[0] == 4  # room again once the queue drained
+        finally:
+            await service.stop()
+
+    asyncio.run(scenario())
+    with pytest.raises(ValueError, match="at least max_samples"):
+        SamplingService(None, max_samples=16, max_queued_samples=8)
+
+
+def test_cancelled_and_expired_requests_leave_the_queue_and_never_reach_the_model(
+    sqlite_url: str, tiny_pair: tuple[Checkpoint, Checkpoint]
+) -> None:
+    async def scenario() -> None:
+        service = SamplingService(_registry(sqlite_url, tiny_pair[0]), max_wait_s=0.5, max_queued_samples=64)
+        await service.start(watch=False)
+        state = stacked_state(partial_road())
+        try:
+            gone = asyncio.ensure_future(service.sample(state, 8))
+            await _queued(service, 1)
+            gone.cancel()  # what the API does when the client disconnects
+            with pytest.raises(asyncio.CancelledError):
+                await gone
+            await asyncio.sleep(0)  # the future's done callback runs
+            assert (service.counters().queued_samples, service.counters().abandoned) == (0, 1)
+            with pytest.raises(DeadlineExceededError, match="0.05 s deadline"):
+                await service.sample(state, 8, deadline_s=0.05)  # the batcher waits 0.5 s: too late
+            await asyncio.sleep(0)
+            assert (service.counters().queued_samples, service.counters().expired) == (0, 1)
+            await asyncio.sleep(0.6)  # past the batcher's wait: it found nothing left to run
+            assert service.counters().passes == 0 and service.counters().computed_requests == 0
+            served = await service.sample(state, 2, seed=3)
+            assert served.batch_requests == 1 and served.batch_samples == 2
+            final = service.counters()
+            assert (final.admitted, final.computed_requests, final.computed_samples) == (3, 1, 2)
+        finally:
+            await service.stop()
+
+    asyncio.run(scenario())
 
 
 def test_wire_channels_become_a_perception_state() -> None:

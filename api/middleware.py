@@ -1,0 +1,80 @@
+"""Two pure ASGI middlewares: HEAD answered wherever GET is, and the API key on every route but the probes when
+``api.protect_reads`` is set. Pure ASGI (no body buffering), so streamed uploads stay streamed."""
+
+from __future__ import annotations
+
+import secrets
+
+from starlette.requests import Request
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from api.problems import problem_response
+
+PROBES = frozenset({"/healthz", "/readyz"})
+
+
+class HeadAsGet:
+    """HEAD runs the GET route and sends its status and headers (Content-Length included) without the body.
+
+    FastAPI's routes answer only the methods they declare (HEAD is 405 on a GET route); doing it here covers every
+    GET route and leaves the OpenAPI document one operation per route."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            await self.app(scope, receive, send)
+            return
+        # A copy: the server's own scope must keep saying HEAD.
+        inner = {**scope, "method": "GET"}
+
+        async def send_headers_only(message: Message) -> None:
+            if message["type"] == "http.response.body":
+                if message.get("more_body", False):
+                    return
+                message = {"type": "http.response.body", "body": b"", "more_body": False}
+            await send(message)
+
+        try:
+            await self.app(inner, receive, send_headers_only)
+        finally:
+            if "route" in inner:  # the request timer labels by the route the router matched
+                scope["route"] = inner["route"]
+
+
+def offered_key(request: Request) -> str | None:
+    """The key a request carries: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``."""
+    authorization = request.headers.get("authorization", "")
+    scheme, _, credentials = authorization.partition(" ")
+    if scheme.lower() == "bearer" and credentials.strip():
+        return credentials.strip()
+    return request.headers.get("x-api-key")
+
+
+class ReadGuard:
+    """With a key set and ``protect_reads`` on, every request but the probes needs the key (401 problem)."""
+
+    def __init__(self, app: ASGIApp, api_key: str | None, protect_reads: bool) -> None:
+        self.app = app
+        self.expected = api_key.encode("utf-8") if api_key and protect_reads else None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if self.expected is None or scope["type"] != "http" or scope["path"] in PROBES:
+            await self.app(scope, receive, send)
+            return
+        request = Request(scope)
+        offered = offered_key(request)
+        if offered is not None and secrets.compare_digest(offered.encode("utf-8"), self.expected):
+            await self.app(scope, receive, send)
+            return
+        response = problem_response(
+            request,
+            401,
+            "unauthorized",
+            "Unauthorized",
+            "this server requires the API key on every route but the probes: "
+            "'Authorization: Bearer <key>' or 'X-API-Key: <key>'",
+            headers={"WWW-Authenticate": 'Bearer realm="pwm"'},
+        )
+        await response(scope, receive, send)
