@@ -84,6 +84,14 @@ def _free_port() -> int:
 @contextmanager
 def _server(data_dir: Path, **api: str) -> Iterator[str]:
     """``pwm serve`` in its own process (clients here never share its GIL), ready once a model is loaded."""
+    with serve_process(data_dir, **api) as (url, _):
+        yield url
+
+
+@contextmanager
+def serve_process(data_dir: Path, **api: str) -> Iterator[tuple[str, int]]:
+    """``pwm serve`` with ``api`` settings (``PWM_API__*``) in its own process; yields its URL and pid once a
+    model is loaded, and stops it (SIGINT, then kill) afterwards."""
     port = _free_port()
     env = {**os.environ, **{f"PWM_API__{key.upper()}": value for key, value in api.items()}}
     command = [sys.executable, "-c", "from cli import entry_point; entry_point()"]
@@ -103,7 +111,7 @@ def _server(data_dir: Path, **api: str) -> Iterator[str]:
             if time.monotonic() > deadline:
                 raise RuntimeError("pwm serve did not become ready")
             time.sleep(0.1)
-        yield url
+        yield url, proc.pid
     finally:
         proc.send_signal(signal.SIGINT)
         try:

@@ -12,16 +12,10 @@ from __future__ import annotations
 
 import asyncio
 import multiprocessing as mp
-import os
-import signal
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +23,7 @@ import httpx
 import numpy as np
 
 from api.npy import encode_npy
-from benchmarks.bench_api import _free_port, _state, _train
+from benchmarks.bench_api import _state, _train, serve_process
 from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.registry import ModelRegistry
@@ -39,39 +33,6 @@ N = 8
 DEADLINE_S = 10.0
 QUEUE_SAMPLES = 64
 HEADERS = {"Content-Type": "application/x-npy", "Accept": "application/x-npy"}
-
-
-@contextmanager
-def _serve(data_dir: Path) -> Iterator[tuple[str, int]]:
-    """``pwm serve`` in its own process with a bounded queue; yields its URL and pid once a model is loaded."""
-    port = _free_port()
-    api = {"max_samples_per_request": "64", "max_queued_samples": str(QUEUE_SAMPLES), "sample_deadline_s": "10"}
-    env = {**os.environ, **{f"PWM_API__{key.upper()}": value for key, value in api.items()}}
-    command = [sys.executable, "-c", "from cli import entry_point; entry_point()"]
-    command += ["--data-dir", str(data_dir), "--log-level", "WARNING", "serve", "--port", str(port)]
-    proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"pwm serve exited with {proc.returncode}")
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("pwm serve did not become ready")
-            time.sleep(0.1)
-        yield url, proc.pid
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def _rss_mb(pid: int, field: str) -> float:
@@ -153,7 +114,11 @@ def main(quick: bool) -> None:
         engine.dispose()
         grid = 64
         body = encode_npy(_state(grid).astype(np.float16))
-        with _serve(root / "var") as (url, pid), httpx.Client(base_url=url, timeout=DEADLINE_S + 20) as http:
+        api = {"max_samples_per_request": "64", "max_queued_samples": str(QUEUE_SAMPLES), "sample_deadline_s": "10"}
+        with (
+            serve_process(root / "var", **api) as (url, pid),
+            httpx.Client(base_url=url, timeout=DEADLINE_S + 20) as http,
+        ):
             idle_ms = _one_ms(http, body, 5)
             idle_rss = _rss_mb(pid, "VmRSS")
             rps, capacity_statuses = asyncio.run(_capacity(url, body, clients, capacity_s))
