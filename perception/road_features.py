@@ -72,9 +72,12 @@ def sweep_cells(
     path_xy: NDArray[np.float64] | None = None,
     spec: FeatureSpec = FeatureSpec(),
     rules: GroundRules = GroundRules(),
+    geometric: bool = True,
 ) -> SweepCells:
     """Bin ``points`` (N, 3, sensor frame) and compute the feature channels. ``path_xy`` (M, 2) is the path driven
-    so far in the same frame (the sensor's own position is always part of it)."""
+    so far in the same frame (the sensor's own position is always part of it). ``geometric=False`` leaves the
+    ``geometric_road`` channel at zero instead of running the geometric classifier, the costliest channel, for a
+    consumer that does not read it."""
     side, n = spec.side, len(points)
     half = side // 2
     ix = np.floor(points[:, 0] / spec.cell_m).astype(np.int64) + half
@@ -125,8 +128,12 @@ def sweep_cells(
     ground_height = np.where(occupied, np.clip(lowest - level, -1.0, 2.0), 0.0)
     span = np.where(occupied, np.clip(highest - lowest, 0.0, 3.0) / 3.0, 0.0)
 
-    geo_classes, _ = classify_geometric(points, intensity, rules)
-    geo_road = np.bincount(c, weights=geo_classes[idx] == PointClass.ROAD, minlength=cells) / np.maximum(total, 1.0)
+    if geometric:
+        geo_classes, _ = classify_geometric(points, intensity, rules)
+        on_road = geo_classes[idx] == PointClass.ROAD
+        geo_road = np.bincount(c, weights=on_road, minlength=cells) / np.maximum(total, 1.0)
+    else:
+        geo_road = np.zeros(cells)
 
     path = np.zeros((side, side), dtype=bool)
     path[half, half] = True

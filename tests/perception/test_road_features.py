@@ -73,3 +73,16 @@ def test_path_memory_keeps_the_recent_path_in_the_sensor_frame() -> None:
     assert len(local) <= 7  # about 5 m of 1 m steps
     np.testing.assert_allclose(local[-1], [0.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(local[-2], [0.0, 1.0], atol=1e-9)  # one metre back along world x: sensor +y
+
+
+def test_without_the_geometric_vote_only_that_channel_changes() -> None:
+    pts, intensity, _ = _street()
+    spec = FeatureSpec(range_m=20.0)
+    full = sweep_cells(pts, intensity, None, spec)
+    lean = sweep_cells(pts, intensity, None, spec, geometric=False)
+    vote = FEATURES.index("geometric_road")
+    assert full.features[vote].max() > 0 and not lean.features[vote].any()
+    others = [i for i in range(len(FEATURES)) if i != vote]
+    assert np.array_equal(full.features[others], lean.features[others])
+    assert np.array_equal(full.cell, lean.cell) and np.array_equal(full.in_band, lean.in_band)
+    assert np.array_equal(full.flat, lean.flat)

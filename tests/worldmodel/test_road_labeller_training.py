@@ -80,3 +80,21 @@ def test_training_learns_the_rule() -> None:
     held = _cells(n=2, seed=9)
     scores = score_cells(predict(net, held), held.target, held.mask)
     assert scores.iou > 90.0
+
+
+def test_labeller_skips_the_vote_it_does_not_read_with_the_same_result() -> None:
+    from perception.road_features import FeatureSpec, point_classes, sweep_cells
+    from worldmodel.road_labeller.labeller import LearnedRoadLabeller
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-15, 15, 4000), rng.uniform(-15, 15, 4000), rng.normal(-1.7, 0.05, 4000)])
+    intensity = rng.random(4000).astype(np.float32)
+    spec = FeatureSpec(range_m=20.0)
+    labeller = LearnedRoadLabeller(RoadNet(), spec, threshold=0.5)
+    classes, ground = labeller.classify(pts, intensity, np.zeros((1, 2)))
+    # The same net over the full feature grid, geometric vote computed: the same per-point answer.
+    cells = sweep_cells(pts, intensity, np.zeros((1, 2)), spec)
+    road = labeller.road_probability(cells.features) > 0.5
+    expected = point_classes(cells, road & (cells.features[0] > 0), len(pts))
+    assert np.array_equal(classes, expected[0]) and np.array_equal(ground, expected[1])

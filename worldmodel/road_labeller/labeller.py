@@ -60,6 +60,7 @@ class LearnedRoadLabeller:
     def classify(
         self, points: NDArray[np.float64], intensity: NDArray[np.float32] | None, path_xy: NDArray[np.float64]
     ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-        cells = sweep_cells(points, intensity, path_xy, self.spec, self.rules)
+        reads_vote = "geometric_road" in self.net.config.inputs
+        cells = sweep_cells(points, intensity, path_xy, self.spec, self.rules, geometric=reads_vote)
         road = self.road_probability(cells.features) > self.threshold
         return point_classes(cells, road & (cells.features[0] > 0), len(points))
