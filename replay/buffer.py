@@ -74,6 +74,7 @@ class ReplayBuffer:
         priority_beta: float = 0.4,
         priority_eps: float = 1e-3,
         recency_half_life: float = 0.25,
+        migrate: bool = True,
     ) -> None:
         if capacity_samples is not None and capacity_samples < 1:
             raise CapacityError(f"capacity_samples must be at least 1, got {capacity_samples}")
@@ -93,7 +94,8 @@ class ReplayBuffer:
         self._owns_engine = isinstance(url, str)
         self.engine = make_engine(url) if isinstance(url, str) else url
         try:
-            upgrade(self.engine)
+            if migrate:  # False: the caller (a process's composition root) already brought the schema to head
+                upgrade(self.engine)
             self.blobs = BlobStore(Path(blob_dir))
             self._store = Store(self.engine, self.blobs, Path(blob_dir) / ".writer.lock")
             with self.engine.connect() as conn:

@@ -111,9 +111,16 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         resume=resume,
         init_from=current.version if current is not None and not resume else None,
         buffer=rt.buffer,
+        registry=rt.registry,
         on_progress=reporter("training stage 1"),
     )
-    regenerated = regenerate(rt.settings, mode="stale", buffer=rt.buffer, on_progress=reporter("regenerating x_star"))
+    regenerated = regenerate(
+        rt.settings,
+        mode="stale",
+        buffer=rt.buffer,
+        registry=rt.registry,
+        on_progress=reporter("regenerating x_star"),
+    )
     follow = rt.queue.enqueue("fine-tune", FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
 

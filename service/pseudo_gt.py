@@ -29,6 +29,7 @@ from worldmodel.pseudo_gt import train_stage1 as train_stage1_models
 
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
+    from service.registry import ModelRegistry
 
 log = logging.getLogger(__name__)
 
@@ -125,15 +126,17 @@ def _buffer_for(settings: Settings, buffer: ReplayBuffer | None) -> Iterator[Rep
             close()
 
 
-def resolve_checkpoint(settings: Settings, ref: str | Path) -> Path:
-    """A stage-1 checkpoint folder from a folder path, a registered version or a version under the root."""
+def resolve_checkpoint(settings: Settings, ref: str | Path, registry: ModelRegistry | None = None) -> Path:
+    """A stage-1 checkpoint folder from a folder path, a registered version or a version under the root.
+
+    ``registry``: the caller's runtime's (none: one is opened for the lookup)."""
     path = Path(ref)
     if path.is_dir():
         return path
     name = str(ref)
     try:
-        with open_registry(settings) as registry:
-            return Path(registry.get(name, kind=KIND).path)
+        with open_registry(settings, registry) as reg:
+            return Path(reg.get(name, kind=KIND).path)
     except NotFoundError:
         pass
     folder = stage1_root(settings) / name
@@ -149,6 +152,7 @@ def train_stage1(
     resume: bool = False,
     init_from: str | Path | None = None,
     buffer: ReplayBuffer | None = None,
+    registry: ModelRegistry | None = None,
     on_progress: ProgressFn | None = None,
 ) -> dict[str, Any]:
     """Train stage 1 on the buffer's (x_past, x_full) training pairs; register and promote the new version.
@@ -156,7 +160,8 @@ def train_stage1(
     ``steps`` is the number of optimiser steps for each of the two models (structure, then texture); None takes
     ``settings.pseudo_gt``'s. ``resume`` continues the newest stage-1 checkpoint (optimiser state included);
     otherwise ``init_from`` (a registered version or a checkpoint folder) seeds the weights. ``buffer`` defaults
-    to the settings' buffer. ``on_progress`` gets ``{"stage", "phase", "step", "steps", "losses"}`` dicts.
+    to the settings' buffer, ``registry`` to one opened for the call. ``on_progress`` gets ``{"stage", "phase",
+    "step", "steps", "losses"}`` dicts.
     Returns a JSON-able summary with at least ``version``, ``path`` and ``losses``.
     """
     _configure_threads(settings)
@@ -167,7 +172,7 @@ def train_stage1(
         progress(update, final=step == total)
 
     with _buffer_for(settings, buffer) as source_buffer:  # opening it first also migrates the database
-        init_path = resolve_checkpoint(settings, init_from) if init_from is not None else None
+        init_path = resolve_checkpoint(settings, init_from, registry) if init_from is not None else None
         source = BufferPairSource(source_buffer, seed=settings.worldmodel.seed)
         # The grid comes from the data, not the settings: the buffer may hold samples of an earlier grid setting.
         grid_size = int(source.next_batch(1).x_full.shape[-1])
@@ -212,14 +217,14 @@ def train_stage1(
         "seconds": round(result.seconds, 3),
         "mode": result.mode,
     }
-    with open_registry(settings) as registry:
+    with open_registry(settings, registry) as reg:
         preset = f"stage1-{grid_size}"
         try:
-            registry.register(KIND, result.version, result.path, preset, metrics, parent=result.parent)
+            reg.register(KIND, result.version, result.path, preset, metrics, parent=result.parent)
         except ConflictError:
             log.info("stage-1 version %s was already registered (identical weights)", result.version)
         # A newer stage 1 has seen more data; no evaluation gate applies to it, so it is promoted at once.
-        registry.promote(result.version, kind=KIND)
+        reg.promote(result.version, kind=KIND)
     return {
         "stage": KIND,
         "version": result.version,
@@ -242,13 +247,18 @@ def _tail(values: list[float]) -> float | None:
     return float(np.mean(values[-max(1, len(values) // 10) :]))
 
 
-def current_pseudo_gt(settings: Settings, version: str | None = None, device: str | None = None) -> PseudoGroundTruth:
+def current_pseudo_gt(
+    settings: Settings,
+    version: str | None = None,
+    device: str | None = None,
+    registry: ModelRegistry | None = None,
+) -> PseudoGroundTruth:
     """The named (or else the promoted, or else the newest) stage-1 model; ``NoModelError`` when none exists."""
     device = device or settings.worldmodel.device
     if version is not None:
-        return PseudoGroundTruth.load(resolve_checkpoint(settings, version), device=device)
-    with open_registry(settings) as registry:
-        promoted = registry.current(KIND)
+        return PseudoGroundTruth.load(resolve_checkpoint(settings, version, registry), device=device)
+    with open_registry(settings, registry) as reg:
+        promoted = reg.current(KIND)
     if promoted is not None:
         return PseudoGroundTruth.load(Path(promoted.path), device=device)
     folder = latest_checkpoint(stage1_root(settings))
@@ -344,6 +354,7 @@ def regenerate(
     mode: RegenerationMode = "stale",
     version: str | None = None,
     buffer: ReplayBuffer | None = None,
+    registry: ModelRegistry | None = None,
     on_progress: ProgressFn | None = None,
 ) -> dict[str, Any]:
     """Regenerate x_star in the buffer with stage-1 ``version`` (default: the promoted one); a JSON-able report.
@@ -352,7 +363,7 @@ def regenerate(
     """
     _configure_threads(settings)
     with _buffer_for(settings, buffer) as target:  # opening it first also migrates the database
-        model = current_pseudo_gt(settings, version)
+        model = current_pseudo_gt(settings, version, registry=registry)
         report = regenerate_buffer(
             target, model, mode, batch_size=settings.pseudo_gt.regenerate_batch, on_progress=on_progress
         )

@@ -49,9 +49,10 @@ def open_engine(settings: Settings) -> Engine:
     return make_engine(settings.resolved_database_url)
 
 
-def open_buffer(settings: Settings, engine: Engine | None = None) -> ReplayBuffer:
+def open_buffer(settings: Settings, engine: Engine | None = None, *, migrate: bool = True) -> ReplayBuffer:
     """The replay buffer the settings describe, over ``engine`` (or an engine of its own, which it disposes on
-    close: for a one-shot command that needs nothing else). Opening it applies pending migrations."""
+    close: for a one-shot command that needs nothing else). Opening it applies pending migrations unless
+    ``migrate`` is False (the caller has already run them on ``engine``)."""
     from replay.buffer import ReplayBuffer
 
     r = settings.replay
@@ -64,13 +65,17 @@ def open_buffer(settings: Settings, engine: Engine | None = None) -> ReplayBuffe
         eviction=r.eviction,
         val_fraction=r.val_fraction,
         seed=r.seed,
+        migrate=migrate,
     )
 
 
 @contextmanager
-def open_registry(settings: Settings) -> Iterator[ModelRegistry]:
-    """A model registry on an engine of its own, disposed afterwards: for a library-style call made without a
-    runtime (a process that has one passes ``runtime.registry`` instead)."""
+def open_registry(settings: Settings, registry: ModelRegistry | None = None) -> Iterator[ModelRegistry]:
+    """``registry`` as it is when the caller has one (a process's ``runtime.registry``); otherwise a registry on
+    an engine of its own, disposed afterwards, for a library-style call made without a runtime."""
+    if registry is not None:
+        yield registry
+        return
     engine = make_engine(settings.resolved_database_url)
     try:
         yield ModelRegistry(session_factory(engine))
@@ -118,12 +123,12 @@ def open_runtime(settings: Settings, *, buffer_optional: bool = False) -> Runtim
     """
     engine = open_engine(settings)
     try:
-        upgrade(engine)  # before anything touches a table; the buffer then finds the schema current
+        upgrade(engine)  # once, before anything touches a table; the buffer opened below does not check again
         factory = session_factory(engine)
         replay: ReplayBuffer | None = None
         replay_error: str | None = None
         try:
-            replay = open_buffer(settings, engine)
+            replay = open_buffer(settings, engine, migrate=False)
         except Exception as exc:
             if not buffer_optional:
                 raise

@@ -147,16 +147,6 @@ def _is_worker_rank() -> bool:
 
 
 @contextmanager
-def _registry_for(settings: Settings, registry: ModelRegistry | None) -> Iterator[ModelRegistry]:
-    """The caller's registry as is, or one on a short-lived engine of its own, disposed afterwards."""
-    if registry is not None:
-        yield registry
-        return
-    with open_registry(settings) as opened:
-        yield opened
-
-
-@contextmanager
 def _stores(
     settings: Settings, buffer: ReplayBuffer | None, registry: ModelRegistry | None
 ) -> Iterator[tuple[ReplayBuffer, ModelRegistry]]:
@@ -166,7 +156,7 @@ def _stores(
         with open_runtime(settings) as rt:
             yield rt.buffer, registry if registry is not None else rt.registry
     else:
-        with _registry_for(settings, registry) as reg:
+        with open_registry(settings, registry) as reg:
             yield buffer, reg
 
 
@@ -280,7 +270,7 @@ def resolve_model_path(
     """A checkpoint folder as given, a registered version's folder, or (None) the promoted model's folder."""
     if version_or_path is not None and Path(version_or_path).exists():
         return Path(version_or_path), None
-    with _registry_for(settings, registry) as reg:
+    with open_registry(settings, registry) as reg:
         if version_or_path is None:
             current = reg.current(KIND)
             if current is None:

@@ -15,12 +15,15 @@ from alembic import command
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine, event
 
+import replay.buffer
 import replay.db
 import service.runtime
 from api.app import create_app
 from cli import main
+from service.embedded import queue_local_log
 from service.runtime import build_worker, open_runtime
 from service.settings import Settings, load_settings
+from tests.service.conftest import SimLogs, loop_settings
 
 pytestmark = pytest.mark.filterwarnings("error")  # an unclosed connection's ResourceWarning fails the test
 
@@ -34,6 +37,7 @@ class Census:
     connects: int = 0
     closes: int = 0
     root_migrations: int = 0
+    buffer_migrations: int = 0  # the buffer's own migration check, which a runtime's buffer must not repeat
     alembic_runs: int = 0
 
     @property
@@ -75,6 +79,7 @@ def census(monkeypatch: pytest.MonkeyPatch) -> Census:
     monkeypatch.setattr(replay.db, "create_engine", counting_create_engine)
     monkeypatch.setattr(service.runtime, "upgrade", counting(service.runtime.upgrade, "root_migrations"))
     monkeypatch.setattr(command, "upgrade", counting(command.upgrade, "alembic_runs"))
+    monkeypatch.setattr(replay.buffer, "upgrade", counting(replay.buffer.upgrade, "buffer_migrations"))
     return counts
 
 
@@ -92,6 +97,7 @@ def test_the_api_builds_one_engine_migrates_once_and_closes_everything(data_dir:
     assert app.state.services is None
     assert len(census.engines) == 1
     assert census.root_migrations == 1
+    assert census.buffer_migrations == 0
     assert census.alembic_runs == 1
     assert census.connects >= 1
     assert census.open_connections == 0
@@ -106,6 +112,7 @@ def test_the_worker_builds_one_engine_migrates_once_and_closes_everything(data_d
         runtime.close()
     assert len(census.engines) == 1
     assert census.root_migrations == 1
+    assert census.buffer_migrations == 0
     assert census.alembic_runs == 1
     assert census.open_connections == 0
 
@@ -143,4 +150,26 @@ def test_a_broken_buffer_leaves_the_api_serving_on_its_one_engine(data_dir: Path
         assert response.status_code == 503
         assert "replay buffer could not be opened" in response.json()["detail"]
     assert len(census.engines) == 1
+    assert census.open_connections == 0
+
+
+def test_a_whole_training_round_runs_on_the_workers_one_engine(
+    sim_logs: SimLogs, data_dir: Path, sqlite_url: str, census: Census
+) -> None:
+    # Stage-1 training, x_star regeneration, fine-tuning and the gate each look models up in the registry; all of
+    # them must use the worker's runtime rather than open engines of their own.
+    worker, runtime = build_worker(loop_settings(data_dir, sqlite_url), name="census-round")
+    try:
+        queue_local_log(runtime, sim_logs.train[0])
+        queue_local_log(runtime, sim_logs.val[0])
+        worker.run(until_idle=True)
+        kinds = [(j.kind, j.status) for j in runtime.queue.recent(newest_first=False)]
+        assert [k for k, _ in kinds] == ["ingest", "ingest", "pseudo-gt", "fine-tune", "evaluate"]
+        assert {s for _, s in kinds} == {"done"}
+        assert runtime.registry.current("pseudo-gt") is not None
+    finally:
+        runtime.close()
+    assert len(census.engines) == 1
+    assert census.root_migrations == 1
+    assert census.buffer_migrations == 0
     assert census.open_connections == 0
