@@ -15,6 +15,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel
 
+from api.dashboard import router as dashboard
 from api.deps import Services
 from api.metrics import ApiMetrics, RequestTimer
 from api.middleware import HeadAsGet, ReadGuard
@@ -87,7 +88,14 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
     app.state.services = None
     install_problem_handlers(app, on_disconnect=metrics.observe_disconnect)
     # Last added runs first: the timer sees every answer, HEAD becomes GET before the key guard and the routes.
-    app.add_middleware(ReadGuard, api_key=settings.api.api_key, protect_reads=settings.api.protect_reads)
+    app.add_middleware(
+        ReadGuard,
+        api_key=settings.api.api_key,
+        protect_reads=settings.api.protect_reads,
+        # The dashboard's pages and assets hold no data: they stay open, their API calls carry the key.
+        open_paths=dashboard.PUBLIC_PATHS,
+        open_prefixes=(dashboard.STATIC_PREFIX,),
+    )
     app.add_middleware(HeadAsGet)
     app.add_middleware(RequestTimer, metrics=metrics)
     app.include_router(health.router)
@@ -96,6 +104,7 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
     app.include_router(replay.router)
     app.include_router(models.router)
     app.include_router(training.router)
+    dashboard.install(app)
     _document(app, settings.api.max_samples_per_request)
     return app
 

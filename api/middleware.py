@@ -53,14 +53,29 @@ def offered_key(request: Request) -> str | None:
 
 
 class ReadGuard:
-    """With a key set and ``protect_reads`` on, every request but the probes needs the key (401 problem)."""
+    """With a key set and ``protect_reads`` on, every request but the probes needs the key (401 problem).
 
-    def __init__(self, app: ASGIApp, api_key: str | None, protect_reads: bool) -> None:
+    ``open_paths`` and ``open_prefixes`` name further routes that stay open: the dashboard's pages and static
+    files, which hold no data (their data calls go to the guarded API)."""
+
+    def __init__(
+        self,
+        app: ASGIApp,
+        api_key: str | None,
+        protect_reads: bool,
+        open_paths: frozenset[str] = frozenset(),
+        open_prefixes: tuple[str, ...] = (),
+    ) -> None:
         self.app = app
         self.expected = api_key.encode("utf-8") if api_key and protect_reads else None
+        self.open_paths = PROBES | open_paths
+        self.open_prefixes = open_prefixes
+
+    def _open(self, path: str) -> bool:
+        return path in self.open_paths or (bool(self.open_prefixes) and path.startswith(self.open_prefixes))
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if self.expected is None or scope["type"] != "http" or scope["path"] in PROBES:
+        if self.expected is None or scope["type"] != "http" or self._open(scope["path"]):
             await self.app(scope, receive, send)
             return
         request = Request(scope)

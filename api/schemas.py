@@ -151,11 +151,56 @@ class LogOut(BaseModel):
     job_progress: JobProgress = Field(
         description="the ingestion worker's last progress report (stage, frames, frames_total, elapsed_s, eta_s)"
     )
+    world: str | None = Field(
+        None, description="source: the simulator's world style for a simulated drive, None for an uploaded log"
+    )
 
 
 class LogList(BaseModel):
-    items: list[LogOut] = Field(description="logs, newest first")
-    total: int = Field(description="number of logs in the buffer", ge=0)
+    items: list[LogOut] = Field(description="logs in the requested order (newest first by default)")
+    total: int = Field(description="number of logs in the buffer (with the requested status, if one was)", ge=0)
+
+
+# -- replay buffer browsing -------------------------------------------------------------------------------------
+
+
+class StoredStateOut(BaseModel):
+    id: int = Field(description="sample id (GET /v1/replay/states/{id} returns its arrays)")
+    log_id: int = Field(description="the drive log it was cut from")
+    log_name: str = Field(description="that log's client file name")
+    split: str = Field(description="train | val")
+    frame_index: int = Field(description="lidar frame of the log the sample is centred on", ge=0)
+    observed_past: float = Field(description="share of cells x_past observed, 0 to 1", ge=0, le=1)
+    observed_full: float = Field(description="share of cells x_full observed, 0 to 1", ge=0, le=1)
+    has_x_star: bool = Field(description="whether pseudo ground truth (x_star) is stored for it")
+
+
+class StoredStateList(BaseModel):
+    items: list[StoredStateOut] = Field(description="states in insertion order, oldest first")
+    total: int = Field(description="states of this split in the buffer", ge=0)
+
+
+class TimelinePointOut(BaseModel):
+    at: dt.datetime = Field(description="log registration time (UTC) this point is taken at")
+    logs: int = Field(description="logs registered up to then", ge=0)
+    samples: int = Field(description="samples those logs hold in the buffer now", ge=0)
+
+
+class Timeline(BaseModel):
+    points: list[TimelinePointOut] = Field(description="cumulative growth of the buffer, oldest first")
+
+
+# -- learning curves --------------------------------------------------------------------------------------------
+
+
+class LossCurve(BaseModel):
+    version: str = Field(description="world-model version", examples=["wm-3"])
+    steps: list[int] = Field(description="optimiser step of each point (the last step of its bucket)")
+    losses: list[float] = Field(
+        description="training loss in nats per cell at those steps: the mean over each bucket of steps, so a "
+        "long history is thinned to at most 'points' values"
+    )
+    total_steps: int = Field(description="steps in the checkpoint's history (lineage included)", ge=0)
 
 
 # -- models -----------------------------------------------------------------------------------------------------
@@ -244,6 +289,10 @@ class TrainingState(BaseModel):
     policy: PolicyDecision | None = Field(
         description="the continual-learning policy's view now (None when it is disabled in the settings)"
     )
+    heartbeat_at: dt.datetime | None = Field(
+        None, description="newest heartbeat of a worker on a running job, any kind (UTC); None when none runs"
+    )
+    heartbeat_age_s: float | None = Field(None, description="seconds since that heartbeat", ge=0)
 
 
 class TrainingTriggered(BaseModel):

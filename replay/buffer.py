@@ -234,9 +234,10 @@ class ReplayBuffer:
         return self._targets.relabel(log_id, samples)
 
     # ---- statistics and maintenance ------------------------------------------------------------------------
-    def stats(self) -> BufferStats:
+    def stats(self, per_log: bool = True) -> BufferStats:
+        """The buffer's statistics; ``per_log=False`` leaves ``per_log`` empty (totals only: cheap at many logs)."""
         with self._store.snapshot() as conn:
-            return statistics.compute(conn, self.capacity_samples, self.capacity_bytes, self.eviction)
+            return statistics.compute(conn, self.capacity_samples, self.capacity_bytes, self.eviction, per_log=per_log)
 
     def check(self) -> CheckReport:
         """Every row's blobs exist, hash right and decode; counters and slots add up (writer lock held)."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as dt
 import time
+from dataclasses import dataclass, field
 from typing import cast
 
 from sqlalchemy import Connection, Table, func, select
@@ -60,8 +61,21 @@ def _age(now: dt.datetime, when: dt.datetime | None) -> float | None:
     return max(0.0, (now - when).total_seconds())
 
 
-def compute(conn: Connection, capacity_samples: int | None, capacity_bytes: int | None, eviction: str) -> BufferStats:
-    started = time.perf_counter()
+@dataclass
+class _Totals:
+    logs: int = 0
+    samples: int = 0
+    sample_bytes: int = 0
+    x_star_bytes: int = 0
+    by_status: dict[str, int] = field(default_factory=dict)
+    per_split: dict[str, dict[str, int]] = field(
+        default_factory=lambda: {s: {"samples": 0, "logs": 0, "bytes": 0} for s in SPLITS}
+    )
+    per_log: list[LogStats] = field(default_factory=list)
+
+
+def _totals_per_log(conn: Connection) -> _Totals:
+    """The totals summed in Python from one aggregate row per log, keeping each log's figures."""
     # Every column here is in ix_samples_log_stats: the database aggregates the index, not the wide rows.
     per_log_query = select(
         _S.c.log_id,
@@ -69,28 +83,26 @@ def compute(conn: Connection, capacity_samples: int | None, capacity_bytes: int 
         func.sum(_S.c.blob_bytes).label("sample_bytes"),
         func.sum(_S.c.x_star_bytes).label("x_star_bytes"),
     ).group_by(_S.c.log_id)
-    per_log = {int(r.log_id): r for r in conn.execute(per_log_query)}
+    by_log = {int(r.log_id): r for r in conn.execute(per_log_query)}
     logs = conn.execute(select(_L.c.id, _L.c.sha256, _L.c.original_name, _L.c.split, _L.c.status).order_by(_L.c.id))
-    by_status: dict[str, int] = {}
-    split_acc = {s: {"samples": 0, "logs": 0, "bytes": 0} for s in SPLITS}
-    log_stats: list[LogStats] = []
-    n = sample_bytes = x_star_bytes = n_logs = 0
+    t = _Totals()
     for log in logs:
-        n_logs += 1
-        by_status[log.status] = by_status.get(log.status, 0) + 1
-        agg = per_log.get(int(log.id))
+        t.logs += 1
+        t.by_status[log.status] = t.by_status.get(log.status, 0) + 1
+        agg = by_log.get(int(log.id))
         count = int(agg.n) if agg is not None else 0
         log_sample_bytes = int(agg.sample_bytes or 0) if agg is not None else 0
         log_x_star_bytes = int(agg.x_star_bytes or 0) if agg is not None else 0
-        acc = split_acc.setdefault(log.split, {"samples": 0, "logs": 0, "bytes": 0})
+        acc = t.per_split.setdefault(log.split, {"samples": 0, "logs": 0, "bytes": 0})
         acc["logs"] += 1
         acc["samples"] += count
         acc["bytes"] += log_sample_bytes + log_x_star_bytes
-        n += count
-        sample_bytes += log_sample_bytes
-        x_star_bytes += log_x_star_bytes
-        log_stats.append(
-            LogStats(
+        t.samples += count
+        t.sample_bytes += log_sample_bytes
+        t.x_star_bytes += log_x_star_bytes
+        # Values straight from the database's own columns: constructed, not re-validated (10,000 logs add up).
+        t.per_log.append(
+            LogStats.model_construct(
                 log_id=int(log.id),
                 sha256=log.sha256,
                 original_name=log.original_name,
@@ -100,6 +112,42 @@ def compute(conn: Connection, capacity_samples: int | None, capacity_bytes: int 
                 bytes=log_sample_bytes + log_x_star_bytes,
             )
         )
+    return t
+
+
+def _totals(conn: Connection) -> _Totals:
+    """The same totals without the per-log list, grouped by the database: a sample's split is its log's."""
+    t = _Totals()
+    for split, status, count in conn.execute(
+        select(_L.c.split, _L.c.status, func.count()).group_by(_L.c.split, _L.c.status)
+    ):
+        t.logs += int(count)
+        t.by_status[str(status)] = t.by_status.get(str(status), 0) + int(count)
+        t.per_split.setdefault(str(split), {"samples": 0, "logs": 0, "bytes": 0})["logs"] += int(count)
+    sums = select(
+        _S.c.split,
+        func.count(),
+        func.coalesce(func.sum(_S.c.blob_bytes), 0),
+        func.coalesce(func.sum(_S.c.x_star_bytes), 0),
+    ).group_by(_S.c.split)
+    for split, count, blob_bytes, x_star_bytes in conn.execute(sums):
+        acc = t.per_split.setdefault(str(split), {"samples": 0, "logs": 0, "bytes": 0})
+        acc["samples"] += int(count)
+        acc["bytes"] += int(blob_bytes) + int(x_star_bytes)
+        t.samples += int(count)
+        t.sample_bytes += int(blob_bytes)
+        t.x_star_bytes += int(x_star_bytes)
+    return t
+
+
+def compute(
+    conn: Connection, capacity_samples: int | None, capacity_bytes: int | None, eviction: str, per_log: bool = True
+) -> BufferStats:
+    """Statistics of the whole buffer; without ``per_log`` the per-log list stays empty (the totals alone)."""
+    started = time.perf_counter()
+    totals = _totals_per_log(conn) if per_log else _totals(conn)
+    by_status, split_acc, log_stats = totals.by_status, totals.per_split, totals.per_log
+    n, sample_bytes, x_star_bytes, n_logs = totals.samples, totals.sample_bytes, totals.x_star_bytes, totals.logs
     # Every x_star carries a version (pseudo-GT model, or "input" when it came with the sample).
     versions = {
         str(v): int(c)

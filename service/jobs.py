@@ -251,6 +251,20 @@ class JobQueue:
             ).first()
             return Job.from_row(row) if row is not None else None
 
+    def find_each(self, kind: str, key: str, values: Sequence[int]) -> dict[int, Job]:
+        """The newest job of ``kind`` for each of ``values`` of the integer payload field ``key`` (one query, so a
+        page of logs costs one scan of the jobs, not one per log); values without a job are absent."""
+        wanted = sorted({int(v) for v in values})
+        if not wanted:
+            return {}
+        element = JobRow.payload[key].as_integer()
+        query = select(JobRow).where(JobRow.kind == kind, element.in_(wanted)).order_by(JobRow.id.desc())
+        found: dict[int, Job] = {}
+        with self._factory() as session:
+            for row in session.scalars(query):
+                found.setdefault(int(row.payload[key]), Job.from_row(row))
+        return found
+
     def count(self, kinds: Sequence[str], statuses: Sequence[str]) -> int:
         """How many jobs of one of ``kinds`` are in one of ``statuses``."""
         query = (

@@ -78,6 +78,7 @@ class LogStatus:
     job_id: int | None
     job_status: str | None
     job_progress: dict[str, Any]
+    world: str | None = None  # the simulator's world style for simulated drives; None for uploaded logs
 
 
 class LogRegistrar(Protocol):
@@ -207,13 +208,21 @@ class LogIntake:
             raise NotFoundError(f"log {log_id} does not exist")
         return self._status(record, self._jobs.find("ingest", "log_id", log_id))
 
-    def list(self, limit: int = 100, offset: int = 0) -> builtins.list[LogStatus]:
-        """Logs, newest first."""
-        records = queries.recent_logs(self._factory, limit, offset)
-        return [self._status(record, self._jobs.find("ingest", "log_id", record.id)) for record in records]
+    def list(
+        self,
+        limit: int = 100,
+        offset: int = 0,
+        sort: str = "id",
+        descending: bool = True,
+        status: str | None = None,
+    ) -> builtins.list[LogStatus]:
+        """One page of logs, newest first unless ``sort`` (a ``replay.queries.LOG_SORT_KEYS`` name) says."""
+        records = queries.recent_logs(self._factory, limit, offset, sort=sort, descending=descending, status=status)
+        jobs = self._jobs.find_each("ingest", "log_id", [record.id for record in records])
+        return [self._status(record, jobs.get(record.id)) for record in records]
 
-    def count(self) -> int:
-        return queries.count_logs(self._factory)
+    def count(self, status: str | None = None) -> int:
+        return queries.count_logs(self._factory, status)
 
     @staticmethod
     def _status(row: LogRecord, job: Job | None) -> LogStatus:
@@ -235,6 +244,7 @@ class LogIntake:
             job_id=job.id if job is not None else None,
             job_status=job.status if job is not None else None,
             job_progress=job.progress if job is not None else {},
+            world=row.world,
         )
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import JSONResponse
@@ -15,6 +15,10 @@ from api.problems import ApiProblem, problem_responses
 from api.schemas import LogList, LogOut, UploadAccepted
 
 router = APIRouter(tags=["logs"])
+
+# The same names as replay.queries.LOG_SORT_KEYS and replay.records.LOG_STATUSES (a test keeps them in step).
+LogSort = Literal["id", "name", "samples", "size", "created", "status", "split"]
+LogStatusName = Literal["queued", "ingesting", "ok", "partial", "too_short", "refused", "failed"]
 
 _RAW_TYPES = ("application/octet-stream", "application/x-mcap", "application/mcap", "")
 
@@ -90,10 +94,15 @@ def list_logs(
     services: ServicesDep,
     limit: Annotated[int, Query(ge=1, le=1000, description="logs per page")] = 100,
     offset: Annotated[int, Query(ge=0, le=2**31 - 1, description="logs to skip")] = 0,
+    sort: Annotated[
+        LogSort, Query(description="order by: id (registration), name, samples, size, created, status or split")
+    ] = "id",
+    order: Annotated[Literal["asc", "desc"], Query(description="ascending or descending")] = "desc",
+    status: Annotated[LogStatusName | None, Query(description="only logs with this status")] = None,
 ) -> LogList:
     intake = services.uploads()
-    items = [LogOut(**dataclasses.asdict(s)) for s in intake.list(limit=limit, offset=offset)]
-    return LogList(items=items, total=intake.count())
+    page = intake.list(limit=limit, offset=offset, sort=sort, descending=order == "desc", status=status)
+    return LogList(items=[LogOut(**dataclasses.asdict(s)) for s in page], total=intake.count(status))
 
 
 @router.get(

@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query
+import numpy as np
+from fastapi import APIRouter, Query
+from fastapi import Path as PathParam
 
 from api.deps import ApiKeyDep, ServicesDep
 from api.problems import problem_responses
-from api.schemas import CurrentModel, ModelList, ModelOut, ServedModel
+from api.schemas import CurrentModel, LossCurve, ModelList, ModelOut, ServedModel
 from service.registry import MODEL_KINDS, WORLD_MODEL, ModelVersion
+from worldmodel.checkpoint import read_checkpoint
 
 router = APIRouter(tags=["models"])
 
-VersionPath = Annotated[str, Path(min_length=1, max_length=64, description="version name", examples=["wm-3"])]
+VersionPath = Annotated[str, PathParam(min_length=1, max_length=64, description="version name", examples=["wm-3"])]
 
 
 def _out(version: ModelVersion) -> ModelOut:
@@ -58,6 +62,39 @@ def current_model(services: ServicesDep) -> CurrentModel:
         last_error=status.last_error,
     )
     return CurrentModel(promoted=_out(promoted) if promoted is not None else None, served=served)
+
+
+def _loss_curve(version: ModelVersion, points: int) -> LossCurve:
+    """The per-step losses the version's checkpoint keeps (``state.json``), bucket means of at most ``points``."""
+    loaded = read_checkpoint(Path(version.path))
+    losses = np.asarray([float(x) for x in loaded.state.get("losses", [])], dtype=np.float64)
+    last_step = int(loaded.state["step"])
+    first_step = last_step - len(losses) + 1
+    stride = max(1, -(-len(losses) // points))
+    steps: list[int] = []
+    means: list[float] = []
+    for start in range(0, len(losses), stride):
+        bucket = losses[start : start + stride]
+        finite = bucket[np.isfinite(bucket)]
+        if len(finite):
+            steps.append(first_step + start + len(bucket) - 1)
+            means.append(float(finite.mean()))
+    return LossCurve(version=version.version, steps=steps, losses=means, total_steps=len(losses))
+
+
+@router.get(
+    "/v1/models/{version}/losses",
+    summary="A world-model version's learning curve: training loss per optimiser step",
+    response_model=LossCurve,
+    responses=problem_responses(404, 503),
+)
+async def model_losses(
+    services: ServicesDep,
+    version: VersionPath,
+    points: Annotated[int, Query(ge=1, le=5000, description="at most this many points (bucket means)")] = 500,
+) -> LossCurve:
+    found = await asyncio.to_thread(services.registry.get, version, WORLD_MODEL)
+    return await asyncio.to_thread(_loss_curve, found, points)
 
 
 @router.post(

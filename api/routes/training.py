@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import datetime as dt
 from typing import Any
 
 from fastapi import APIRouter
@@ -70,7 +71,12 @@ def training_state(services: ServicesDep) -> TrainingState:
         policy = PolicyDecision(
             start=decision.start, idle=decision.idle, reason=decision.reason, new_samples=max(0, decision.new_samples)
         )
+    # Workers heartbeat only while they hold a job: the newest beat of any running job says one is alive.
+    beats = [job.heartbeat_at for job in jobs.recent(status="running", limit=50) if job.heartbeat_at is not None]
+    heartbeat = max(beats) if beats else None
     return TrainingState(
+        heartbeat_at=heartbeat,
+        heartbeat_age_s=max(0.0, (dt.datetime.now(dt.UTC) - heartbeat).total_seconds()) if heartbeat else None,
         state="running" if running else ("queued" if queued else "idle"),
         current_model=current.version if current is not None else None,
         active=_job_out(active, last_evaluation) if active is not None else None,

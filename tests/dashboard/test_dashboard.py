@@ -1,0 +1,202 @@
+"""The dashboard in a real browser against the real service: an upload through the page reaches the table, a
+corrupt one shows why it was refused, Explore's samples are the API's, promotion needs the key, and every page
+loads without a console error or a failed request (screenshots of each at the end)."""
+
+from __future__ import annotations
+
+import io
+import re
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from tests.api.conftest import register_model, train_tiny
+from tests.dashboard.conftest import (
+    API_KEY,
+    PageWatch,
+    Service,
+    dashboard_settings,
+    save_screenshot,
+)
+from tests.service.mcap_files import small_mcap_bytes
+
+PAGES = {
+    "overview": "/",
+    "buffer": "/buffer",
+    "training": "/training",
+    "models": "/models",
+    "explore": "/explore",
+    "upload": "/upload",
+}
+
+
+def use_key(page: Any, key: str = API_KEY) -> None:
+    page.fill("#api-key", key)
+    page.click("#key-form button[type=submit]")
+    page.wait_for_selector("#key-state:has-text('key in use')")
+
+
+def upload(page: Any, service: Service, name: str, data: bytes) -> str:
+    page.goto(service.url + "/upload")
+    use_key(page)
+    page.set_input_files("#log-file", {"name": name, "mimeType": "application/octet-stream", "buffer": data})
+    page.click("#upload-form button[type=submit]")
+    page.wait_for_function(
+        "() => /ingested|Refused/.test(document.getElementById('upload-status').textContent)", timeout=60_000
+    )
+    return str(page.inner_text("#upload-status"))
+
+
+def test_an_uploaded_log_appears_in_the_table_with_its_samples(
+    service: Service, sim_log: Path, page: tuple[Any, PageWatch]
+) -> None:
+    tab, watch = page
+    status = upload(tab, service, sim_log.name, sim_log.read_bytes())
+    match = re.search(r"Log (\d+) ingested \((ok|partial)\): (\d+) samples", status)
+    assert match, status
+    log_id, samples = int(match.group(1)), int(match.group(3))
+    assert float(tab.get_attribute("#upload-bar", "value") or 0) == 1.0
+    with httpx.Client(base_url=service.url) as client:
+        assert client.get(f"/v1/logs/{log_id}").json()["samples"] == samples > 0
+    tab.click("#log-link")
+    row = tab.wait_for_selector(f"#logs tr[data-log-id='{log_id}']")
+    assert row is not None
+    assert sim_log.name in row.inner_text()
+    assert int(tab.inner_text(f"#logs tr[data-log-id='{log_id}'] td.samples")) == samples
+    assert watch.errors == []
+
+
+def test_refused_uploads_show_their_reason(service: Service, page: tuple[Any, PageWatch]) -> None:
+    tab, watch = page
+    corrupt = upload(tab, service, "corrupt.mcap", b"this is not a drive log" * 100)
+    assert "Refused: 422 not an MCAP file" in corrupt
+    assert watch.besides(422) == []  # the 422 itself is the refusal shown
+    # A whole MCAP file without a point cloud is accepted, then refused by ingestion; the table says why.
+    no_lidar = upload(tab, service, "no-lidar.mcap", small_mcap_bytes(seed=99))
+    match = re.search(r"Log (\d+) not ingested \((refused|failed)\): (.+)", no_lidar)
+    assert match and "no point-cloud topic" in match.group(3), no_lidar
+    tab.goto(service.url + "/buffer")
+    cell = tab.wait_for_selector(f"#logs tr[data-log-id='{match.group(1)}'] td.status-{match.group(2)}")
+    assert cell is not None and match.group(3).strip() in cell.inner_text()
+
+
+def test_explore_shows_n_samples_and_downloads_the_apis_arrays(
+    service: Service, page: tuple[Any, PageWatch], tmp_path: Path
+) -> None:
+    tab, watch = page
+    with httpx.Client(base_url=service.url, timeout=60) as client:
+        split = next(
+            s for s in ("val", "train") if client.get("/v1/replay/states", params={"split": s}).json()["total"]
+        )
+        state_id = client.get("/v1/replay/states", params={"split": split}).json()["items"][0]["id"]
+        x_past = client.get(f"/v1/replay/states/{state_id}").content
+    tab.goto(service.url + "/explore")
+    use_key(tab)
+    tab.select_option("#split", split)
+    tab.wait_for_selector(f"#state-id option[value='{state_id}']", state="attached")
+    tab.select_option("#state-id", str(state_id))
+    tab.fill("#n", "3")
+    tab.fill("#seed", "21")
+    tab.fill("#temperature", "0.9")
+    tab.click("#run")
+    tab.wait_for_selector("#download:not([hidden])")
+    assert tab.locator("#samples canvas").count() == 3
+    assert tab.locator("#inputs canvas").count() == 2  # x_past and x_full
+    assert tab.locator("#summary canvas").count() == 2  # mean and per-cell std
+    with tab.expect_download() as download:
+        tab.click("#download")
+    downloaded = np.load(download.value.path())
+    with httpx.Client(base_url=service.url, timeout=60) as client:
+        answer = client.post(
+            "/v1/sample",
+            params={"n": 3, "seed": 21, "temperature": 0.9},
+            content=x_past,
+            headers={"Content-Type": "application/x-npy", "Accept": "application/x-npy", "X-API-Key": API_KEY},
+        )
+    expected = np.load(io.BytesIO(answer.content))
+    assert downloaded.shape == expected.shape == (3, 2, 64, 64)
+    np.testing.assert_allclose(downloaded.astype(np.float32), expected.astype(np.float32), atol=1e-3)
+    assert watch.errors == []
+
+
+def test_promotion_without_the_key_is_refused_in_the_page(
+    service: Service, page: tuple[Any, PageWatch], tmp_path: Path
+) -> None:
+    tab, watch = page
+    candidate = train_tiny(tmp_path / "b", seed=1)
+    register_model(service.settings, candidate)
+    tab.goto(service.url + "/models")
+    button = tab.wait_for_selector(f"#models tr[data-version='{candidate.version}'] button")
+    assert button is not None and button.inner_text() == "Promote"
+    button.click()
+    tab.wait_for_selector("#action.bad")
+    assert "refused: this server needs the API key" in tab.inner_text("#action")
+    with httpx.Client(base_url=service.url) as client:
+        assert client.get("/v1/models/current").json()["promoted"]["version"] == service.model.version
+    assert watch.besides(401) == []  # the 401 is the refusal shown
+    use_key(tab)
+    tab.click(f"#models tr[data-version='{candidate.version}'] button")
+    tab.wait_for_selector("#action.good")
+    with httpx.Client(base_url=service.url) as client:
+        assert client.get("/v1/models/current").json()["promoted"]["version"] == candidate.version
+        # Leave the first model promoted again for the page tour below (a rollback through the API).
+        client.post(f"/v1/models/{service.model.version}/promote", headers={"X-API-Key": API_KEY})
+
+
+def test_every_page_loads_cleanly_on_desktop_and_phone(service: Service, page: tuple[Any, PageWatch]) -> None:
+    tab, watch = page
+    ready = {
+        "overview": "#buffer dd:not(:has-text('loading'))",
+        "buffer": "#logs tbody tr",
+        "training": "#loss .main-svg",
+        "models": "#models tbody tr",
+        "explore": "#state-id option",
+        "upload": "#upload-form",
+    }
+    tab.goto(service.url + "/")
+    use_key(tab)  # kept in sessionStorage for the rest of the tab's life
+    for name, path in PAGES.items():
+        tab.goto(service.url + path)
+        tab.wait_for_selector(ready[name], state="attached")
+        tab.wait_for_load_state("networkidle")
+        assert tab.locator("h1").inner_text() == tab.title().split(" · ")[0]
+        # Keyboard: the first Tab stops on the skip link, the next one on the navigation's first link.
+        tab.keyboard.press("Tab")
+        assert tab.evaluate("document.activeElement.className") == "skip"
+        tab.keyboard.press("Tab")
+        assert tab.evaluate("document.activeElement.getAttribute('href')") == "/"
+        tab.evaluate("document.activeElement.blur()")
+        if name == "explore":  # the key entered on the first page is still in use here: sample with it
+            tab.click("#run")
+            tab.wait_for_selector("#download:not([hidden])")
+        assert watch.errors == [], (name, watch.errors)
+        save_screenshot(tab, name)
+    tab.set_viewport_size({"width": 390, "height": 844})
+    for name, path in PAGES.items():
+        tab.goto(service.url + path)
+        tab.wait_for_load_state("networkidle")
+        overflow = tab.evaluate("document.documentElement.scrollWidth - window.innerWidth")
+        assert overflow <= 0, f"{name} is wider than a phone screen by {overflow} px"
+        if name == "overview":
+            save_screenshot(tab, "overview-phone")
+    assert watch.errors == []
+
+
+def test_with_protected_reads_the_pages_open_and_the_data_needs_the_key(
+    tmp_path: Path, tiny_model: Any, page: tuple[Any, PageWatch]
+) -> None:
+    from tests.api.conftest import LiveServer
+
+    settings = dashboard_settings(tmp_path, api_key=API_KEY, protect_reads=True)
+    register_model(settings, tiny_model, promote=True)
+    tab, _ = page
+    with LiveServer(settings) as server:
+        response = tab.goto(server.url + "/models")
+        assert response is not None and response.status == 200
+        tab.wait_for_selector("#notice:not([hidden])")
+        assert "Enter the server's API key" in tab.inner_text("#notice")
+        use_key(tab)
+        tab.wait_for_selector(f"#models tr[data-version='{tiny_model.version}']")
+        assert tab.is_hidden("#notice")
