@@ -221,6 +221,11 @@ class ModelOut(BaseModel):
     )
     created_at: dt.datetime | None = Field(description="registration time (UTC)")
     promoted_at: dt.datetime | None = Field(description="last promotion time (UTC)")
+    backend_warning: str | None = Field(
+        None,
+        description="the version this server holds only: why it samples through PyTorch rather than the "
+        "configured inference backend (it serves all the same)",
+    )
 
 
 class ModelList(BaseModel):
@@ -234,6 +239,10 @@ class ServedModel(BaseModel):
     loaded_at: dt.datetime | None = Field(description="when it was loaded (UTC)")
     swaps: int = Field(description="models loaded since the server started", ge=0)
     last_error: str | None = Field(description="last failed load (the previous model kept serving)")
+    backend: str | None = Field(None, description="inference backend it samples with: pytorch | onnxruntime")
+    backend_warning: str | None = Field(
+        None, description="why that is not the configured backend (an export that failed); it serves all the same"
+    )
 
 
 class CurrentModel(BaseModel):

@@ -1,6 +1,10 @@
 """World-model speed: samples/s for N = 32, achieved FLOP/s against the fp32 GEMM rate measured in the same run,
 batched sampling against a batch-1 loop, and training steps/s.
 
+Sampling runs on each inference backend (``worldmodel.inference``: PyTorch and the ONNX Runtime graph, after its
+parity check against PyTorch), in the same interleaved rounds, and ``POST /v1/sample`` end to end against one
+``pwm serve`` per backend. ``--activations`` instead times GELU against its tanh approximation and SiLU.
+
 Weights are freshly initialised: speed does not depend on their values. FLOPs are counted by
 ``torch.utils.flop_counter`` on the real forward passes (convolutions and matrix products, 2 FLOPs per MAC).
 
@@ -14,19 +18,33 @@ budgets in interleaved rounds, so a drift of the machine's speed hits every budg
 
 from __future__ import annotations
 
+import os
+import statistics
+import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from worldmodel.device import resolve_device
 from worldmodel.hvae import HierarchicalVAE
+from worldmodel.inference import BACKENDS
 from worldmodel.model import CPU_GROUP_BYTES, WorldModel
+from worldmodel.onnx_runtime import (
+    PARITY_ATOL,
+    PARITY_OUTLIER_FRACTION,
+    ExportError,
+    OnnxWorldModel,
+    ParityError,
+    export_graphs,
+)
 from worldmodel.presets import PRESETS
 from worldmodel.sources import ArrayBatchSource
 from worldmodel.state import partial_input
@@ -127,30 +145,71 @@ def sweep_group_budgets(model: WorldModel, state: np.ndarray, n: int, rounds: in
     return dict(zip(GROUP_BUDGETS, times, strict=True))
 
 
+def runtime_model(model: WorldModel) -> OnnxWorldModel | None:
+    """``model`` on the ONNX Runtime backend (same thread count as torch), with its export time and parity check
+    printed; None (and why) when it cannot be exported."""
+    started = time.perf_counter()
+    try:
+        onnx_model = OnnxWorldModel.from_model(model, num_threads=torch.get_num_threads(), check=False)
+        built = time.perf_counter() - started
+        outliers, largest = onnx_model.check_parity(n=4)
+    except (ExportError, ParityError) as exc:
+        print(f"{model.preset:>12} onnxruntime: unavailable, PyTorch serves: {exc}")
+        return None
+    print(
+        f"{model.preset:>12} onnxruntime: export and compile {built:.1f} s; parity with PyTorch for the same noise: "
+        f"largest difference {largest:.2g}, {outliers:.2%} of values beyond {PARITY_ATOL:g} "
+        f"(allowed {PARITY_OUTLIER_FRACTION:.2%})"
+    )
+    return onnx_model
+
+
 def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm) -> None:
     torch.manual_seed(0)
     model = WorldModel(HierarchicalVAE(PRESETS[preset]), f"{preset}-bench", device)
     state = _state(model.grid_size)
     n = min(N, model.max_samples)
-    flops = sampling_flops(model, state, n)
+    flops = sampling_flops(model, state, n)  # the exported graph runs the same convolutions
+    backends: dict[str, WorldModel] = {"pytorch": model}
+    onnx_model = runtime_model(model)
+    if onnx_model is not None:
+        backends["onnxruntime"] = onnx_model
 
-    def loop() -> None:
-        for j in range(n):
-            model.sample(state, 1, seed=j)
+    def loop(m: WorldModel) -> Callable[[], object]:
+        def run() -> None:
+            for j in range(n):
+                m.sample(state, 1, seed=j)
 
-    # The anchor runs in the same rounds, so the FLOP share compares rates seen under the same conditions. The
-    # loop comes right after it: a call straight after a GEMM looked up to ~10 % slower (caches, AVX-512 clocks),
+        return run
+
+    def batched(m: WorldModel) -> Callable[[], object]:
+        return lambda: m.sample(state, n, seed=1)
+
+    # The anchor runs in the same rounds, so the FLOP share compares rates seen under the same conditions. A loop
+    # comes right after it: a call straight after a GEMM looked up to ~10 % slower (caches, AVX-512 clocks),
     # which the loop spreads over its n calls and the single batched call would take whole.
-    single, batched, gemm_s = _best_times_interleaved([loop, lambda: model.sample(state, n, seed=1), anchor], repeats)
-    gemm = anchor.flops / gemm_s
-    rate = flops / batched
-    budget = "none" if model.group_bytes is None else f"{model.group_bytes / MIB:g} MiB"
-    print(
-        f"{preset:>12}: N={n}: {n / batched:8.1f} samples/s ({1e3 * batched / n:.2f} ms/sample), "
-        f"{flops / n / 1e9:.3f} GFLOP/sample, {rate / 1e9:.1f} GFLOP/s = {rate / gemm:.2f} of fp32 GEMM; "
-        f"batch-1 loop {n / single:.1f} samples/s -> batched/loop = {single / batched:.2f}x (groups: {budget}; "
-        f"GEMM in the same rounds {gemm / 1e9:.1f} GFLOP/s)"
-    )
+    fns = [f for m in backends.values() for f in (loop(m), batched(m))]
+    times = _best_times_interleaved([*fns, anchor], repeats)
+    gemm = anchor.flops / times[-1]
+    for i, (name, m) in enumerate(backends.items()):
+        single, batch = times[2 * i], times[2 * i + 1]
+        rate = flops / batch
+        if isinstance(m, OnnxWorldModel):
+            budget = f"{m.chunk} samples per run"
+        else:
+            budget = "none" if m.group_bytes is None else f"{m.group_bytes / MIB:g} MiB"
+        print(
+            f"{preset:>12} {name:<11}: N={n}: {n / batch:8.1f} samples/s ({1e3 * batch / n:.2f} ms/sample), "
+            f"{flops / n / 1e9:.3f} GFLOP/sample, {rate / 1e9:.1f} GFLOP/s = {rate / gemm:.2f} of fp32 GEMM; "
+            f"batch-1 loop {n / single:.1f} samples/s -> batched/loop = {single / batch:.2f}x (groups: {budget}; "
+            f"GEMM in the same rounds {gemm / 1e9:.1f} GFLOP/s)"
+        )
+    if onnx_model is not None:
+        torch_loop, onnx_batched = times[0], times[3]
+        print(
+            f"{'':>12}  onnxruntime N={n} against the PyTorch batch-1 loop: {torch_loop / onnx_batched:.2f}x, "
+            f"against PyTorch N={n}: {times[1] / onnx_batched:.2f}x"
+        )
     if device.type != "cpu":
         return
     kinds = time_by_kind(model, state, n)
@@ -167,6 +226,115 @@ def bench_sampling(preset: str, device: torch.device, repeats: int, anchor: Gemm
         + ", ".join(f"{'none' if b is None else f'{b / MIB:g} MiB'} {n / t:.1f}" for b, t in sweep.items())
         + f" (default {CPU_GROUP_BYTES / MIB:g} MiB)"
     )
+
+
+def bench_parity(preset: str) -> None:
+    """Export and parity check alone, for a preset too big to time here (``bev256-paper`` on a CPU)."""
+    torch.manual_seed(0)
+    runtime_model(WorldModel(HierarchicalVAE(PRESETS[preset]), f"{preset}-bench", torch.device("cpu")))
+
+
+@contextmanager
+def _environ(**values: str) -> Iterator[None]:
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+def bench_api_backends(preset: str, reps: int) -> None:
+    """``POST /v1/sample`` (N = 32, binary in and out) end to end against one ``pwm serve`` per backend, side by
+    side on one registry, the requests alternating between them so both see the same machine load."""
+    import httpx
+
+    from api.npy import encode_npy
+    from benchmarks.bench_api import serve_process
+    from replay.db import make_engine, session_factory
+    from replay.migrate import upgrade
+    from service.registry import WORLD_MODEL, ModelRegistry
+    from service.settings import load_settings
+
+    with tempfile.TemporaryDirectory(prefix="pwm-bench-backends-") as tmp, ExitStack() as stack:
+        root = Path(tmp)
+        past = _state(PRESETS[preset].grid_size)[None]
+        cfg = TrainConfig(preset=preset, steps=1, batch_size=1, warmup_steps=1, checkpoint_every=0, device="cpu")
+        result = train_world_model(ArrayBatchSource(past, past, seed=0), cfg, root / "model")
+        assert result.checkpoint is not None and result.version is not None
+        settings = load_settings(data_dir=root / "var")
+        engine = make_engine(settings.resolved_database_url)
+        upgrade(engine)
+        ModelRegistry(session_factory(engine)).register(WORLD_MODEL, result.version, result.checkpoint, preset)
+        engine.dispose()
+        clients: dict[str, httpx.Client] = {}
+        for backend in BACKENDS:
+            with _environ(PWM_INFERENCE__BACKEND=backend):  # read when the server process starts
+                url, _ = stack.enter_context(serve_process(root / "var"))
+            clients[backend] = stack.enter_context(httpx.Client(base_url=url, timeout=120))
+            served = clients[backend].get("/v1/models/current").json()["served"]
+            if served.get("backend") != backend:
+                print(f"{preset:>12} API: the {backend} server samples with {served.get('backend')}: {served}")
+        body = encode_npy(_state(PRESETS[preset].grid_size)[:3].astype(np.float16))
+        headers = {"Content-Type": "application/x-npy", "Accept": "application/x-npy"}
+        times: dict[str, list[float]] = {backend: [] for backend in clients}
+        for i in range(reps + 1):
+            for backend, client in clients.items():
+                started = time.perf_counter()
+                client.post("/v1/sample", params={"n": N, "seed": 1}, content=body, headers=headers).raise_for_status()
+                if i > 0:  # the first round warms up
+                    times[backend].append(1e3 * (time.perf_counter() - started))
+    medians = {backend: statistics.median(values) for backend, values in times.items()}
+    print(
+        f"{preset:>12} API end to end, POST /v1/sample N={N} binary, median of {reps}: "
+        + ", ".join(f"{backend} {ms:.1f} ms" for backend, ms in medians.items())
+        + (f" ({medians['pytorch'] / medians['onnxruntime']:.2f}x)" if len(medians) == 2 else "")
+    )
+
+
+_GELU = F.gelu  # the original: the replacements below must not call a replacement
+ACTIVATIONS: dict[str, Callable[..., torch.Tensor]] = {
+    "gelu-exact": _GELU,
+    "gelu-tanh": lambda x: _GELU(x, approximate="tanh"),
+    "silu": F.silu,
+}
+
+
+@contextmanager
+def _activation(fn: Callable[..., torch.Tensor]) -> Iterator[None]:
+    """Every ``F.gelu`` of the network replaced by ``fn`` (measurement only: the models are trained with GELU)."""
+    torch.nn.functional.gelu = fn  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        torch.nn.functional.gelu = _GELU
+
+
+def bench_activations(preset: str, repeats: int, anchor: Gemm) -> None:
+    """Sampling speed per activation on both backends (an activation the runtime fuses may run faster); the
+    activation is swapped in untrained networks, so this says nothing of quality."""
+    torch.manual_seed(0)
+    model = WorldModel(HierarchicalVAE(PRESETS[preset]), f"{preset}-bench", torch.device("cpu"))
+    state = _state(model.grid_size)
+    n = min(N, model.max_samples)
+    for name, fn in ACTIVATIONS.items():
+        with _activation(fn):
+            onnx_model = OnnxWorldModel(model, *export_graphs(model.network), num_threads=torch.get_num_threads())
+            torch_s, onnx_s, gemm_s = _best_times_interleaved(
+                [lambda: model.sample(state, n, seed=1), lambda m=onnx_model: m.sample(state, n, seed=1), anchor],
+                repeats,
+            )
+        flops = sampling_flops(model, state, n)
+        gemm = anchor.flops / gemm_s
+        print(
+            f"{preset:>12} activation {name:<10}: N={n}: pytorch {n / torch_s:6.1f} samples/s "
+            f"({flops / torch_s / gemm:.2f} of GEMM), onnxruntime {n / onnx_s:6.1f} samples/s "
+            f"({flops / onnx_s / gemm:.2f} of GEMM)"
+        )
 
 
 def bench_training(preset: str, device: torch.device, steps: int, batch: int) -> None:
@@ -206,12 +374,16 @@ def main(quick: bool) -> None:
     presets = ["bev64-cpu"] if quick else ["tiny", "bev64-cpu", "bev128"]
     if device.type == "cuda":
         presets.append("bev256-paper")
+    if "--activations" in sys.argv:
+        bench_activations("bev64-cpu", 3 if quick else 5, anchor)
+        return
     for preset in presets:
         bench_sampling(preset, device, 3 if quick else 5, anchor)
+    if device.type == "cpu" and not quick:
+        bench_parity("bev256-paper")  # too slow to time here; its parity is checked all the same
+    bench_api_backends("bev64-cpu", 5 if quick else 20)
     bench_training("bev64-cpu", device, 6 if quick else 30, 8)
 
 
 if __name__ == "__main__":
-    import sys
-
     main(quick="--quick" in sys.argv)

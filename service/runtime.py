@@ -162,12 +162,13 @@ def _sweep_uploads(settings: Settings) -> None:
 
 def build_sampling_service(runtime: Runtime) -> SamplingService:
     """The API's dynamic-batching sampler over the runtime's registry."""
-    from service.serving import SamplingService
+    from service.serving import SamplingService, backend_loader, get_inference_config
 
     settings = runtime.settings
     api = settings.api
     return SamplingService(
         runtime.registry,
+        loader=backend_loader(get_inference_config(settings, num_threads=settings.threads.api)),
         max_samples=api.max_samples_per_request,
         max_batch_samples=api.max_batch_size,
         max_wait_s=api.max_batch_wait_ms / 1000.0,

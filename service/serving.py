@@ -9,7 +9,9 @@ off the event loop on a single sampler thread (as TorchServe's ``batchSize``/``m
 ``@serve.batch`` do). Requests that queued while a pass was running go at once in the next pass.
 
 Hot swap: a watcher polls the registry; when another version is promoted it is loaded on a separate loader
-thread, smoke-tested (one sample of an empty state: right shape, finite, in range) and only then swapped in by
+thread (on the configured inference backend, whose exported graph the loader has compared with PyTorch's samples
+for the same noise: ``worldmodel.inference``), smoke-tested (one sample of an empty state: right shape, finite,
+in range) and only then swapped in by
 replacing one reference. A pass takes the reference when it starts, so requests in flight finish on the old
 model; a failed load or smoke test keeps the old model and is reported in ``status()``.
 
@@ -34,7 +36,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,6 +45,10 @@ from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
 from service.errors import DeadlineExceededError, NoModelError, OverloadedError
 from service.registry import WORLD_MODEL, ModelRegistry, ModelVersion
 from worldmodel.errors import InvalidRequestError, InvalidStateError
+
+if TYPE_CHECKING:
+    from service.settings import Settings
+    from worldmodel.inference import InferenceConfig
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +78,31 @@ def load_world_model(version: ModelVersion) -> ServableModel:
 
     model: ServableModel = WorldModel.load(version.path, device="auto")
     return model
+
+
+def get_inference_config(settings: Settings, num_threads: int | None = None) -> InferenceConfig:
+    """The inference backend the settings choose; ``num_threads`` sizes its thread pool (the caller's budget)."""
+    from worldmodel.inference import InferenceConfig
+
+    return InferenceConfig(
+        backend=settings.inference.backend,
+        device=settings.worldmodel.device,
+        num_threads=num_threads,
+        spin=not settings.threads.passive_wait,
+    )
+
+
+def backend_loader(config: InferenceConfig) -> ModelLoader:
+    """A loader that puts each loaded version on ``config``'s backend (falling back to PyTorch, never failing
+    for the backend's sake: ``worldmodel.inference``)."""
+
+    def load(version: ModelVersion) -> ServableModel:
+        from worldmodel.inference import load_sampler
+
+        model: ServableModel = load_sampler(version.path, config)
+        return model
+
+    return load
 
 
 @dataclass(frozen=True)
@@ -118,6 +149,8 @@ class ServingStatus:
     swaps: int
     last_error: str | None
     failed_versions: dict[str, str] = field(default_factory=dict)
+    backend: str | None = None  # the inference backend the held model samples with
+    backend_warning: str | None = None  # why it is not the configured one (the model serves all the same)
 
 
 class BatchObserver(Protocol):
@@ -307,6 +340,8 @@ class SamplingService:
             swaps=self._swaps,
             last_error=self._last_error,
             failed_versions={v: err for v, (err, _) in self._failed.items()},
+            backend=str(getattr(loaded.model, "backend", "pytorch")) if loaded else None,
+            backend_warning=getattr(loaded.model, "backend_warning", None) if loaded else None,
         )
 
     def install(self, model: ServableModel, version: ModelVersion) -> None:
@@ -342,7 +377,8 @@ class SamplingService:
             self.install(model, wanted)
             self._failed.pop(wanted.version, None)
             self._last_error = None
-            log.info("now serving %s %s (was %s)", WORLD_MODEL, wanted.version, previous or "none")
+            backend = getattr(model, "backend", "pytorch")
+            log.info("now serving %s %s on %s (was %s)", WORLD_MODEL, wanted.version, backend, previous or "none")
             return True
 
     def _load_and_check(self, version: ModelVersion) -> ServableModel:

@@ -204,6 +204,17 @@ class ThreadSettings(BaseModel):
     )
 
 
+class InferenceSettings(BaseModel):
+    """How served and sampled world models run (the API's sampler, ``pwm sample``)."""
+
+    backend: Literal["pytorch", "onnxruntime"] = Field(
+        "pytorch",
+        description="pytorch: the network itself; onnxruntime: the sampling graph exported to ONNX (cached next "
+        "to the checkpoint) and run by ONNX Runtime, checked against PyTorch before it serves. A model that cannot "
+        "be exported serves through PyTorch, with a warning in the log and in GET /v1/models",
+    )
+
+
 class ApiSettings(BaseModel):
     """The HTTP front door."""
 
@@ -333,6 +344,7 @@ class Settings(BaseSettings):
     worldmodel: WorldModelSettings = Field(default_factory=WorldModelSettings)
     pseudo_gt: PseudoGtSettings = Field(default_factory=PseudoGtSettings)
     api: ApiSettings = Field(default_factory=ApiSettings)
+    inference: InferenceSettings = Field(default_factory=InferenceSettings)
     scheduler: SchedulerSettings = Field(default_factory=SchedulerSettings)
     threads: ThreadSettings = Field(default_factory=ThreadSettings)
 

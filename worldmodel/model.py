@@ -43,6 +43,10 @@ CPU_GROUP_BYTES = 4 * 1024 * 1024
 class WorldModel:
     """A loaded HVAE (EMA weights) in inference mode on one device."""
 
+    # Which inference backend samples, and why it is not the one asked for (see worldmodel.inference).
+    backend: str = "pytorch"
+    backend_warning: str | None = None
+
     def __init__(
         self,
         network: HierarchicalVAE,
@@ -83,6 +87,35 @@ class WorldModel:
             raise CheckpointError(f"{loaded.path}: weights do not fit config: {str(exc).splitlines()[0]}") from None
         log.info("loaded world model %s from %s on %s", loaded.version, loaded.path, torch_device)
         return cls(network, loaded.version, torch_device, loaded.path)
+
+    @property
+    def uniform_shape(self) -> tuple[int, int, int] | None:
+        """Shape of one sample's uniform noise (the mixture head's draws); None when the head needs none."""
+        n_uniforms = self.network.n_uniforms
+        return (n_uniforms, self.grid_size, self.grid_size) if n_uniforms else None
+
+    def decode_raw(
+        self,
+        partial: NDArray[np.float32],
+        owner: NDArray[np.int64],
+        sample_seeds: Sequence[int],
+        sample_temps: NDArray[np.float32],
+    ) -> NDArray[np.float32]:
+        """(n, 2, H, W) samples, before the storage convention: sample j conditioned on ``partial[owner[j]]``
+        ((S, 3, H, W) in [-1, 1]), its noise drawn from ``sample_seeds[j]``. The part an inference backend
+        replaces (``worldmodel.onnx_runtime``)."""
+        out = np.empty((len(owner), 2, self.grid_size, self.grid_size), dtype=np.float32)
+        chunk = self.config.sample_chunk
+        with torch.inference_mode():
+            acts = self.network.encode_partial(torch.from_numpy(partial).to(self.device))
+            for start in range(0, len(owner), chunk):
+                stop = min(start + chunk, len(owner))
+                index = torch.from_numpy(owner[start:stop]).to(self.device)
+                noise = draw_noise(sample_seeds[start:stop], self._latent_shapes, self.device, self.uniform_shape)
+                temp = torch.from_numpy(sample_temps[start:stop]).to(self.device).view(-1, 1, 1, 1)
+                decoded = self.network.decode_samples(acts, index, noise, temp, self.group_bytes)
+                out[start:stop] = decoded.float().cpu().numpy()
+        return out
 
     @property
     def config(self) -> ModelConfig:
@@ -158,21 +191,10 @@ class WorldModel:
         requests = [self._check_request(n, t, s) for n, t, s in zip(ns, temps, seed_list, strict=True)]
 
         stacked = np.stack([s[: Channel.OBSERVED + 1] for s in checked])
-        owner = np.concatenate([np.full(n, i) for i, (n, _, _) in enumerate(requests)])
+        owner = np.concatenate([np.full(n, i, dtype=np.int64) for i, (n, _, _) in enumerate(requests)])
         sample_seeds = [derive_seed(s, j) for n, _, s in requests for j in range(n)]
         sample_temps = np.concatenate([np.full(n, t, dtype=np.float32) for n, t, _ in requests])
-        out = np.empty((len(owner), 2, self.grid_size, self.grid_size), dtype=np.float32)
-        uniform_shape = (self.network.n_uniforms, self.grid_size, self.grid_size) if self.network.n_uniforms else None
-        chunk = self.config.sample_chunk
-        with torch.inference_mode():
-            acts = self.network.encode_partial(torch.from_numpy(partial_input(stacked)).to(self.device))
-            for start in range(0, len(owner), chunk):
-                stop = min(start + chunk, len(owner))
-                index = torch.from_numpy(owner[start:stop]).to(self.device)
-                noise = draw_noise(sample_seeds[start:stop], self._latent_shapes, self.device, uniform_shape)
-                temp = torch.from_numpy(sample_temps[start:stop]).to(self.device).view(-1, 1, 1, 1)
-                decoded = self.network.decode_samples(acts, index, noise, temp, self.group_bytes)
-                out[start:stop] = decoded.float().cpu().numpy()
+        out = self.decode_raw(partial_input(stacked), owner, sample_seeds, sample_temps)
         # Storage convention: intensity is 0 off road.
         out[:, 1] *= out[:, 0] >= 0.5
         results: list[NDArray[np.float32]] = []

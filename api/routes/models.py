@@ -42,7 +42,13 @@ def list_models(
 ) -> ModelList:
     if kind is not None and kind not in MODEL_KINDS:
         return ModelList(items=[])
-    return ModelList(items=[_out(v) for v in services.registry.list(kind)])
+    items = [_out(v) for v in services.registry.list(kind)]
+    status = services.sampling.status()
+    if status.backend_warning is not None:
+        for item in items:
+            if item.kind == WORLD_MODEL and item.version == status.version:
+                item.backend_warning = status.backend_warning
+    return ModelList(items=items)
 
 
 @router.get(
@@ -60,6 +66,8 @@ def current_model(services: ServicesDep) -> CurrentModel:
         loaded_at=dt.datetime.fromtimestamp(status.loaded_at, dt.UTC) if status.loaded_at else None,
         swaps=status.swaps,
         last_error=status.last_error,
+        backend=status.backend,
+        backend_warning=status.backend_warning,
     )
     return CurrentModel(promoted=_out(promoted) if promoted is not None else None, served=served)
 

@@ -19,7 +19,8 @@ def register(sub: Subparsers) -> None:
         help="sample complete worlds for one partial state (.npy)",
         description="Reads a (6, H, W) perception state or a (3, H, W) road/intensity/observed state in [0, 1], "
         "writes (n, 2, H, W) float32 worlds (road probability, intensity) to --out, optionally a PNG contact "
-        "sheet (input first, then the samples). Uses the promoted world model unless --model names another.",
+        "sheet (input first, then the samples). Uses the promoted world model unless --model names another, on the "
+        "inference backend the settings choose (inference.backend).",
     )
     parser.add_argument("--input", required=True, type=Path, help="partial state, .npy")
     parser.add_argument("-n", type=int, default=32, help="number of worlds (default 32)")
@@ -44,12 +45,13 @@ def _load_state(path: Path) -> NDArray[Any]:
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     from perception.render import contact_sheet, write_png
+    from service.serving import get_inference_config
     from service.training import resolve_model_path
-    from worldmodel.model import WorldModel
+    from worldmodel.inference import load_sampler
 
     state = _load_state(args.input)
     path, _ = resolve_model_path(settings, args.model)
-    model = WorldModel.load(path, device=settings.worldmodel.device)
+    model = load_sampler(path, get_inference_config(settings))
     worlds = model.sample(
         state,
         args.n,
@@ -63,6 +65,8 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         write_png(args.png, contact_sheet(np.asarray(state, np.float32), worlds, columns=8))
     result = {
         "version": model.version,
+        "backend": model.backend,
+        "backend_warning": model.backend_warning,
         "n": int(worlds.shape[0]),
         "shape": list(worlds.shape),
         "out": str(args.out),
