@@ -1,5 +1,10 @@
 """World-model speed: samples/s for N = 32, achieved FLOP/s against the fp32 GEMM rate measured in the same run,
-batched sampling against a batch-1 loop, and training steps/s.
+batched sampling against a batch-1 loop, and training throughput.
+
+Training: the real training loop (``train_world_model``) on the same number of samples per run for each
+throughput option the CPU can run (channels-last, a doubled batch at half the steps, bf16 autocast where the CPU
+has native bf16, ``torch.compile`` with ``--compile``), interleaved with the GEMM anchor; steps/s, samples/s,
+GFLOP/s as a share of GEMM and the ratio against today's fp32 batch-8 run. ``--training`` runs only that.
 
 Sampling runs on each inference backend (``worldmodel.inference``: PyTorch and the ONNX Runtime graph, after its
 parity check against PyTorch), in the same interleaved rounds, and ``POST /v1/sample`` end to end against one
@@ -25,6 +30,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -337,33 +343,94 @@ def bench_activations(preset: str, repeats: int, anchor: Gemm) -> None:
         )
 
 
-def bench_training(preset: str, device: torch.device, steps: int, batch: int) -> None:
-    config = PRESETS[preset]
-    g = config.grid_size
-    state = _state(g)
+@dataclass(frozen=True)
+class TrainVariant:
+    """One way of running the same training: the batch and ``TrainConfig``'s throughput options."""
+
+    name: str
+    batch: int
+    options: dict[str, object]
+
+
+def training_variants(device: torch.device, batch: int, with_compile: bool) -> list[TrainVariant]:
+    """The baseline first, then each option the issue asked about that this machine can run."""
+    variants = [
+        TrainVariant("fp32 (today)", batch, {}),
+        TrainVariant("channels-last", batch, {"channels_last": True}),
+        TrainVariant(f"batch {2 * batch}", 2 * batch, {}),
+        TrainVariant(f"batch {2 * batch}, channels-last", 2 * batch, {"channels_last": True}),
+    ]
+    if device.type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        variants.append(TrainVariant("bf16 autocast", batch, {"precision": "bf16"}))
+    else:
+        print(f"{'':>12}  bf16 autocast: not timed, this CPU has neither AVX512-BF16 nor AMX (it would be emulated)")
+    if with_compile:
+        variants.append(TrainVariant("torch.compile", batch, {"compile": True}))
+    return variants
+
+
+def _training_source(preset: str) -> ArrayBatchSource:
+    state = _state(PRESETS[preset].grid_size)
     past = np.stack([np.rot90(state, k, axes=(1, 2)) for k in range(4)]).astype(np.float32)
     full = past.copy()
     full[:, 2] = 1.0
     full[:, 0] = np.where(full[:, 0] == 0.5, 0.1, full[:, 0])
-    source = ArrayBatchSource(past, full, seed=0)
-    cfg = TrainConfig(
-        preset=preset, steps=steps, batch_size=batch, warmup_steps=1, checkpoint_every=0, device=str(device)
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        result = train_world_model(source, cfg, Path(tmp))
-    # FLOPs of one training step's forward pass; backward is about twice that.
-    net = HierarchicalVAE(config).to(device)
+    return ArrayBatchSource(past, full, seed=0)
+
+
+def training_step_flops(preset: str, device: torch.device, batch: int) -> float:
+    """FLOPs of one training step, forward and backward, counted by torch."""
+    net = HierarchicalVAE(PRESETS[preset]).to(device)
+    past = _training_source(preset).x_past
     x = torch.from_numpy(partial_input(past[:1].repeat(batch, axis=0))).to(device)
     eps = [torch.randn(batch, *s, device=device) for s in net.latent_shapes()]
     counter = FlopCounterMode(display=False)
     with counter:
         net(x, x, eps).loss.mean().backward()
-    step_flops = float(counter.get_total_flops())
+    return float(counter.get_total_flops())
+
+
+def bench_training(preset: str, device: torch.device, samples: int, batch: int, rounds: int, anchor: Gemm) -> None:
+    """Every variant trains on the same number of samples (fewer steps at a larger batch) through the real
+    training loop, in interleaved rounds with the GEMM anchor (this box drifts); medians are printed. A run's
+    wall time includes building the model and, for torch.compile, compiling it."""
+    variants = training_variants(device, batch, with_compile="--compile" in sys.argv)
+    flops = {v.batch: training_step_flops(preset, device, v.batch) for v in variants}
+    loop_rate: dict[str, list[float]] = {v.name: [] for v in variants}
+    wall: dict[str, list[float]] = {v.name: [] for v in variants}
+    gemm_rates: list[float] = []
+    for _ in range(rounds):
+        gemm_rates.append(anchor.flops / _best_time(anchor, 3))
+        for v in variants:
+            cfg = TrainConfig(
+                preset=preset,
+                steps=max(1, samples // v.batch),
+                batch_size=v.batch,
+                warmup_steps=1,
+                checkpoint_every=0,
+                device=str(device),
+                **v.options,  # type: ignore[arg-type]
+            )
+            with tempfile.TemporaryDirectory() as tmp:
+                started = time.perf_counter()
+                result = train_world_model(_training_source(preset), cfg, Path(tmp))
+                wall[v.name].append(time.perf_counter() - started)
+            loop_rate[v.name].append(result.steps_per_s)
+    gemm = float(np.median(gemm_rates))
+    base = variants[0]
+    base_samples = float(np.median(loop_rate[base.name])) * base.batch
     print(
-        f"{preset:>12}: training batch {batch}: {result.steps_per_s:.2f} steps/s "
-        f"({result.steps_per_s * batch:.1f} samples/s, {step_flops / 1e9:.1f} GFLOP/step, "
-        f"{step_flops * result.steps_per_s / 1e9:.1f} GFLOP/s)"
+        f"{preset:>12}: training, {samples} samples per run, {rounds} interleaved rounds; fp32 GEMM {gemm / 1e9:.1f}"
+        f" GFLOP/s; {flops[base.batch] / 1e9:.1f} GFLOP per step at batch {base.batch}"
     )
+    for v in variants:
+        steps_s = float(np.median(loop_rate[v.name]))
+        rate = steps_s * flops[v.batch]
+        print(
+            f"{'':>12}  {v.name:<28} {steps_s:6.3f} steps/s {steps_s * v.batch:6.2f} samples/s  "
+            f"{rate / 1e9:5.1f} GFLOP/s = {rate / gemm:.3f} of GEMM  samples/s {steps_s * v.batch / base_samples:.2f}x"
+            f" of today  run {float(np.median(wall[v.name])):5.1f} s wall"
+        )
 
 
 def main(quick: bool) -> None:
@@ -377,12 +444,15 @@ def main(quick: bool) -> None:
     if "--activations" in sys.argv:
         bench_activations("bev64-cpu", 3 if quick else 5, anchor)
         return
+    if "--training" in sys.argv:  # the training comparison alone (add --compile to include torch.compile)
+        bench_training("bev64-cpu", device, 48 if quick else 240, 8, 2 if quick else 3, anchor)
+        return
     for preset in presets:
         bench_sampling(preset, device, 3 if quick else 5, anchor)
     if device.type == "cpu" and not quick:
         bench_parity("bev256-paper")  # too slow to time here; its parity is checked all the same
     bench_api_backends("bev64-cpu", 5 if quick else 20)
-    bench_training("bev64-cpu", device, 6 if quick else 30, 8)
+    bench_training("bev64-cpu", device, 48 if quick else 240, 8, 2 if quick else 3, anchor)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from pydantic_settings import (
 from perception.augment import AugmentParams
 from perception.geometry import DEFAULT_GEOMETRY
 from perception.ingest import IngestConfig
+from worldmodel.inference import Backend, InferenceConfig
 from worldmodel.recipe import DEFAULT_RECIPE
 
 # Defaults are defined once, in the library configs; the settings reference them (service.ingestion and
@@ -207,11 +208,12 @@ class ThreadSettings(BaseModel):
 class InferenceSettings(BaseModel):
     """How served and sampled world models run (the API's sampler, ``pwm sample``)."""
 
-    backend: Literal["pytorch", "onnxruntime"] = Field(
-        "pytorch",
-        description="pytorch: the network itself; onnxruntime: the sampling graph exported to ONNX (cached next "
-        "to the checkpoint) and run by ONNX Runtime, checked against PyTorch before it serves. A model that cannot "
-        "be exported serves through PyTorch, with a warning in the log and in GET /v1/models",
+    backend: Backend = Field(
+        InferenceConfig.backend,
+        description="onnxruntime: the sampling graph exported to ONNX (cached next to the checkpoint) and run by "
+        "ONNX Runtime, checked against PyTorch before it serves (the default: it sampled faster in "
+        "benchmarks/bench_worldmodel.py, docs/inference-backend.md); pytorch: the network itself. A model that "
+        "cannot be exported serves through PyTorch, with a warning in the log and in GET /v1/models",
     )
 
 

@@ -15,9 +15,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-from worldmodel.model import WorldModel
+if TYPE_CHECKING:  # torch loads only when a model is loaded: the settings import this module for its defaults
+    from worldmodel.model import WorldModel
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +31,7 @@ class InferenceConfig:
     """How a served model samples. ``num_threads`` and ``spin`` size the runtime's own thread pool (torch's
     threads are set by the caller, as before)."""
 
-    backend: Backend = "pytorch"
+    backend: Backend = "onnxruntime"  # it sampled faster than PyTorch (docs/inference-backend.md)
     device: str = "auto"
     num_threads: int | None = None
     spin: bool = False
@@ -57,4 +58,6 @@ def _fall_back(model: WorldModel, backend: Backend, reason: str) -> WorldModel:
 
 def load_sampler(checkpoint_dir: Path | str, config: InferenceConfig) -> WorldModel:
     """Load a checkpoint (``WorldModel.load``) and put it on ``config``'s backend."""
+    from worldmodel.model import WorldModel
+
     return with_backend(WorldModel.load(checkpoint_dir, device=config.device), config)

@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -103,6 +103,14 @@ class TrainConfig(BaseModel):
     loss_history: int = Field(10000, ge=0, description="losses kept in state.json")
     geometry: SampleGeometry | None = Field(
         None, description="what the training states cover; recorded in the checkpoint so users ingest to match"
+    )
+    # Throughput options, off by default: on a two-core AVX2 CPU none of them raised training samples/s
+    # (benchmarks/bench_worldmodel.py prints the comparison, docs/measurements.md the figures); GPUs and CPUs with
+    # AMX or AVX512-BF16 are where they pay.
+    channels_last: bool = Field(False, description="weights and batches in channels-last memory format")
+    compile: bool = Field(False, description="torch.compile the training forward pass (compile time is paid once)")
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32", description="bf16: autocast the forward pass to bfloat16 (weights and optimiser stay fp32)"
     )
 
     def architecture(self) -> ModelConfig:
@@ -293,9 +301,16 @@ def train_world_model(
         parent = loaded.version
         log.info("fine-tuning from %s (%s)", loaded.path, parent)
 
+    layout = torch.channels_last if config.channels_last else torch.contiguous_format
+    if config.channels_last:
+        model.to(memory_format=layout)  # type: ignore[call-overload]  # untyped overload
+    if config.precision == "bf16" and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        log.warning("bf16 autocast on a CPU without native bf16 support (AVX512-BF16 or AMX) is emulated and slow")
     trained: torch.nn.Module = model
     if ctx.distributed:
         trained = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if config.compile:
+        trained = torch.compile(trained)  # type: ignore[assignment]
     prepare = getattr(source, "prepare", None)
     if callable(prepare):
         prepare(ctx.rank, ctx.world_size, step)
@@ -343,11 +358,13 @@ def train_world_model(
             group["lr"] = lr
         batch = source.next_batch(config.batch_size)
         x_part, x_targ, _ = _to_tensors(batch, arch.grid_size, device, config.batch_size)
+        x_part, x_targ = x_part.contiguous(memory_format=layout), x_targ.contiguous(memory_format=layout)
         offset = ctx.rank * config.batch_size
         seeds = [derive_seed(config.seed, step, offset + i) for i in range(config.batch_size)]
         noise = draw_noise(seeds, latent_shapes, device)
-        terms = trained(x_part, x_targ, noise.latents, config.match_weight, config.detach_oracle)
-        loss = _weighted_mean(terms.loss, batch.weights, device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+            terms = trained(x_part, x_targ, noise.latents, config.match_weight, config.detach_oracle)
+        loss = _weighted_mean(terms.loss.float(), batch.weights, device)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
@@ -361,7 +378,7 @@ def train_world_model(
             optimizer.step()
             update_ema(ema, model, ema_rate(config.ema_rate, updates))
             updates += 1
-        per_sample = terms.loss.detach().cpu().numpy().astype(float)
+        per_sample = terms.loss.detach().float().cpu().numpy().astype(float)
         if callable(report):
             report(list(batch.ids), per_sample.tolist())
         step_loss = mean_across(ctx, float(per_sample.mean()), device)

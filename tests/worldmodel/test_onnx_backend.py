@@ -192,7 +192,10 @@ def test_the_setting_selects_the_backend(
     from replay.migrate import upgrade
 
     default = load_settings(data_dir=data_dir)
-    assert default.inference.backend == "pytorch"
+    assert default.inference.backend == "onnxruntime"  # the default: it sampled faster
+    monkeypatch.setenv("PWM_INFERENCE__BACKEND", "pytorch")
+    plain = load_settings(data_dir=data_dir)
+    assert get_inference_config(plain).backend == "pytorch"
     monkeypatch.setenv("PWM_INFERENCE__BACKEND", "onnxruntime")
     chosen = load_settings(data_dir=data_dir)
     assert get_inference_config(chosen).backend == "onnxruntime"
@@ -217,7 +220,7 @@ def test_the_setting_selects_the_backend(
 
     try:
         assert asyncio.run(serve(chosen)) == ("onnxruntime", (2, 2, 64, 64))
-        assert asyncio.run(serve(default)) == ("pytorch", (2, 2, 64, 64))
+        assert asyncio.run(serve(plain)) == ("pytorch", (2, 2, 64, 64))
     finally:
         engine.dispose()
 

@@ -188,3 +188,25 @@ def test_two_process_ddp_step_matches_a_single_process_step(tmp_path: Path) -> N
     assert moved > len(initial) // 2  # the two steps really changed the weights the comparison is about
     state = json.loads((tmp_path / "ddp" / "step-00000002" / "state.json").read_text())
     assert state["world_size"] == 2
+
+
+def test_channels_last_and_bf16_train_the_same_model(tmp_path: Path) -> None:
+    # The throughput options change the memory layout and the forward pass's number format, not what is learned:
+    # same data and seed, same losses to rounding (bf16 to its 8-bit mantissa), and checkpoints that load.
+    plain = train_world_model(_source(), _config(), tmp_path / "plain")
+    layout = train_world_model(_source(), _config(channels_last=True), tmp_path / "layout")
+    half = train_world_model(_source(), _config(precision="bf16"), tmp_path / "bf16")
+    assert plain.final_loss is not None and layout.final_loss is not None and half.final_loss is not None
+    assert layout.final_loss == pytest.approx(plain.final_loss, rel=1e-4)
+    assert half.final_loss == pytest.approx(plain.final_loss, rel=0.05)
+    assert half.final_loss != plain.final_loss  # bf16 really ran
+    for result in (layout, half):
+        assert result.checkpoint is not None
+        weights = _weights(result)
+        assert all(t.is_contiguous() for t in weights.values())
+        assert WorldModel.load(result.checkpoint, device="cpu").sample(_source().x_past[0], 2, seed=1).shape[0] == 2
+
+
+def test_throughput_options_are_validated() -> None:
+    with pytest.raises(ValueError, match="precision"):
+        _config(precision="fp8")
