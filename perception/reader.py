@@ -1,6 +1,7 @@
 """Streaming point-cloud frames out of an MCAP drive log: ``open_log(path) -> LogReader``, iterable of ``Frame``.
 
-Reads ``sensor_msgs/msg/PointCloud2`` (ROS 2, CDR) and ``foxglove.PointCloud`` (protobuf). The file is scanned
+Reads ``sensor_msgs/msg/PointCloud2`` (ROS 2, CDR), ``sensor_msgs/PointCloud2`` (ROS 1, ``ros1msg``) and
+``foxglove.PointCloud`` (protobuf). The file is scanned
 first (``perception.logscan``: bombs refused, truncation found, topics known), then read linearly one chunk at a
 time, so memory is bounded by one chunk plus a few frames whatever the log's length. A truncated log yields what
 is readable and reports ``status == "partial"`` with the reason; so does a log with corrupt chunks, which are
@@ -28,6 +29,7 @@ import numpy as np
 from mcap.opcode import Opcode
 from mcap.records import Channel, Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from numpy.typing import NDArray
 
@@ -66,10 +68,12 @@ log = logging.getLogger(__name__)
 DEFAULT_MAX_CHUNK_BYTES = 64 * 2**20
 DEFAULT_MAX_RATIO = 1000.0
 
-# (schema name, message encoding) pairs read as point clouds and as poses.
+# (schema name, message encoding) pairs read as point clouds and as poses. A ROS 1 PointCloud2 has the ROS 2
+# message's fields, so it is unpacked the same way ("ros2").
 POINTCLOUD_SCHEMAS: dict[tuple[str, str], Literal["ros2", "foxglove"]] = {
     ("sensor_msgs/msg/PointCloud2", "cdr"): "ros2",
     ("sensor_msgs/PointCloud2", "cdr"): "ros2",
+    ("sensor_msgs/PointCloud2", "ros1"): "ros2",
     ("foxglove.PointCloud", "protobuf"): "foxglove",
 }
 POSE_SCHEMAS = {
@@ -77,6 +81,8 @@ POSE_SCHEMAS = {
     ("nav_msgs/Odometry", "cdr"),
     ("geometry_msgs/msg/PoseStamped", "cdr"),
     ("geometry_msgs/PoseStamped", "cdr"),
+    ("nav_msgs/Odometry", "ros1"),
+    ("geometry_msgs/PoseStamped", "ros1"),
     ("foxglove.PoseInFrame", "protobuf"),
 }
 _MESSAGE_FIXED = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -229,7 +235,7 @@ class LogReader:
         schemas: dict[int, Schema] = dict(self._layout.schemas)
         channels: dict[int, Channel] = dict(self._layout.channels)
         decoders: dict[int, Callable[[Any], Any] | None] = {}
-        factories = (Ros2DecoderFactory(), ProtobufDecoderFactory())
+        factories = (Ros2DecoderFactory(), Ros1DecoderFactory(), ProtobufDecoderFactory())
 
         def decode(channel_id: int, payload: memoryview, log_time: int) -> tuple[str, int, Any] | None:
             channel = channels.get(channel_id)
@@ -436,7 +442,9 @@ def _stamp_ns(message: Any) -> int | None:
     if isinstance(message, DecodedCloud):
         return message.stamp_ns
     try:
-        if hasattr(message, "header"):
+        if hasattr(message, "header") and hasattr(message.header.stamp, "secs"):  # ROS 1 (genpy) time
+            ns = int(message.header.stamp.secs) * 1_000_000_000 + int(message.header.stamp.nsecs)
+        elif hasattr(message, "header"):
             ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
         elif hasattr(message, "timestamp"):
             ns = int(message.timestamp.seconds) * 1_000_000_000 + int(message.timestamp.nanos)

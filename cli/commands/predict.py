@@ -1,0 +1,106 @@
+"""``pwm predict``: a world model's predictions along a drive, as an MCAP that Foxglove and ROS tools open."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from cli.output import Subparsers, emit, progress_bar
+from service.settings import Settings
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
+def _metres(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a distance in metres, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive distance in metres, got {text}")
+    return value
+
+
+def register(sub: Subparsers) -> None:
+    parser = sub.add_parser(
+        "predict",
+        help="run the world model along a drive log and write its predictions as an MCAP for Foxglove / ROS",
+        description="Ingests DRIVE.mcap with the model's geometry (as `pwm evaluate --log` does; nothing is stored "
+        "in the replay buffer), makes a state every --every-m metres of path, samples -n worlds per state on the "
+        "configured inference backend and writes --out: the ego pose as foxglove.FrameTransform (world -> "
+        "base_link) on /pwm/tf (and tf2_msgs/msg/TFMessage on /tf); x_past, the mean, the per-cell standard "
+        "deviation and --show sampled worlds as "
+        "foxglove.Grid on /pwm/grid/* and as nav_msgs/msg/OccupancyGrid (road probability 0-100, unseen -1) on "
+        "/pwm/map/*, all in the world frame at the state's pose. Open it in Foxglove with docs/foxglove-layout.json "
+        "(docs/foxglove.md).",
+        epilog="examples: pwm predict drive.mcap --out pred.mcap | pwm predict drive.mcap --out pred.mcap "
+        "--model VERSION --n 16 --every-m 2 --json",
+    )
+    parser.add_argument("log", metavar="DRIVE.mcap", type=Path, help="the drive log")
+    parser.add_argument("--out", required=True, type=Path, metavar="PRED.mcap", help="where to write the MCAP")
+    parser.add_argument("--model", help="checkpoint folder or registered version (default: the promoted model)")
+    parser.add_argument(
+        "-n", "--n", dest="n", metavar="N", type=_positive_int, default=8, help="worlds per state (default 8)"
+    )
+    parser.add_argument(
+        "--every-m", type=_metres, default=5.0, metavar="M", help="metres of path between states (default 5)"
+    )
+    parser.add_argument(
+        "--show", type=_count, default=3, metavar="K", help="sampled worlds with a topic of their own (default 3)"
+    )
+    parser.add_argument("--topic", help="point-cloud topic of the log (default: the only one in the log)")
+    parser.add_argument("--seed", type=int, default=0, help="state i is sampled with seed SEED + i")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, settings: Settings) -> int:
+    from service.predict_log import predict_log
+
+    bar = progress_bar(None, "predict", unit="frame")
+
+    def on_progress(done: int, total: int | None, states: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.set_postfix(states=states, refresh=False)
+        bar.refresh()
+
+    try:
+        result = predict_log(
+            settings,
+            args.log,
+            args.out,
+            args.model,
+            args.n,
+            every_m=args.every_m,
+            shown_samples=args.show,
+            seed=args.seed,
+            topic=args.topic,
+            on_progress=on_progress,
+        )
+    finally:
+        bar.close()
+    line = (
+        f"{result.states} states of {Path(result.log).name} ({result.n_samples} worlds each, {result.version}) -> "
+        f"{result.out} ({len(result.topics)} topics, {result.states_per_s:.2f} states/s)"
+    )
+    emit(result, args.json, line)
+    return 0

@@ -1,0 +1,271 @@
+"""``pwm predict``: a model's predictions along a simulated drive, written as an MCAP of Foxglove (protobuf) and
+ROS 2 (CDR) messages, read back with the official ``mcap`` reader and its decoders, and placed against the
+simulator's true road map."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+from numpy.typing import NDArray
+
+from cli import main
+from service.predict_log import topic_names
+from service.settings import Settings
+from sim.truth import WorldTruth, read_truth
+from tests.service.test_evaluate_log import _sim_log, trained  # noqa: F401  (the promoted tiny model fixture)
+
+N, SHOW = 4, 2
+LAYOUT = Path(__file__).resolve().parents[2] / "docs" / "foxglove-layout.json"
+
+
+@dataclass
+class Decoded:
+    schemas: dict[str, str]  # topic -> schema name
+    messages: dict[str, list[Any]]  # topic -> decoded messages in log order
+    counts: dict[str, int]  # topic -> the summary's message count
+
+
+def _read(path: Path) -> Decoded:
+    with path.open("rb") as stream:
+        reader = make_reader(
+            stream, validate_crcs=True, decoder_factories=[ProtobufDecoderFactory(), Ros2DecoderFactory()]
+        )
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        schemas = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+        counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+        messages: dict[str, list[Any]] = {topic: [] for topic in schemas}
+        for _, channel, _, decoded in reader.iter_decoded_messages(log_time_order=True):
+            messages[channel.topic].append(decoded)
+    return Decoded(schemas, messages, counts)
+
+
+def _yaw(q: Any) -> float:
+    return float(2.0 * np.arctan2(q.z, q.w))
+
+
+def _cell_world(x0: float, y0: float, yaw: float, cell: float, cols: NDArray[Any], rows: NDArray[Any]) -> Any:
+    """World (x, y) of cell centres (column i along the grid's x, row j along its y), as both message types define
+    them: origin pose, then (i + 0.5, j + 0.5) cells."""
+    gx, gy = (cols + 0.5) * cell, (rows + 0.5) * cell
+    c, s = np.cos(yaw), np.sin(yaw)
+    return x0 + c * gx - s * gy, y0 + s * gx + c * gy
+
+
+def _grid_fields(msg: Any) -> tuple[dict[str, NDArray[np.float32]], tuple[float, float, float, float]]:
+    """A foxglove.Grid's fields as (rows, cols) arrays, and its (x0, y0, yaw, cell)."""
+    assert msg.cell_size.x == msg.cell_size.y and msg.frame_id == "world"
+    cols = msg.column_count
+    rows = len(msg.data) // msg.row_stride
+    raw = np.frombuffer(msg.data, np.uint8).reshape(rows, msg.row_stride)
+    fields = {}
+    for field in msg.fields:
+        assert field.type == field.FLOAT32
+        at = np.arange(cols) * msg.cell_stride + field.offset
+        fields[field.name] = np.stack([raw[:, a : a + 4] for a in at], axis=1).copy().view("<f4")[..., 0]
+    p = msg.pose.position
+    return fields, (p.x, p.y, _yaw(msg.pose.orientation), msg.cell_size.x)
+
+
+def _road_agreement(truth: WorldTruth, mask: NDArray[np.bool_], place: tuple[float, float, float, float]) -> float:
+    rows, cols = np.nonzero(mask)
+    wx, wy = _cell_world(*place, cols, rows)
+    return float(truth.road_at(wx, wy).mean())
+
+
+@pytest.fixture(scope="module")
+def predicted(
+    trained: tuple[Path, Settings],  # noqa: F811
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[Path, Path]:
+    config_file, _ = trained
+    root = tmp_path_factory.mktemp("predict")
+    log = _sim_log(root / "drive.mcap", duration_s=7.0)
+    out = root / "pred.mcap"
+    args = ["--config", str(config_file), "predict", str(log), "--out", str(out), "--n", str(N), "--show", str(SHOW)]
+    assert main([*args, "--every-m", "4", "--json"]) == 0
+    return log, out
+
+
+def test_the_mcap_decodes_with_one_message_per_state_on_every_topic(
+    predicted: tuple[Path, Path],
+) -> None:
+    _, out = predicted
+    decoded = _read(out)
+    assert set(decoded.schemas) == set(topic_names(SHOW))
+    assert decoded.schemas["/pwm/tf"] == "foxglove.FrameTransform"
+    for name in ("x_past", "mean", "std", "sample_0", "sample_1"):
+        assert decoded.schemas[f"/pwm/grid/{name}"] == "foxglove.Grid"
+        assert decoded.schemas[f"/pwm/map/{name}"] == "nav_msgs/msg/OccupancyGrid"
+    states = len(decoded.messages["/pwm/tf"])
+    assert states >= 3
+    assert {len(m) for m in decoded.messages.values()} == {states}
+    assert decoded.counts == dict.fromkeys(decoded.schemas, states)
+    # One timestamp per state, shared by its transform and its grids.
+    tf_times = [m.timestamp.ToNanoseconds() for m in decoded.messages["/pwm/tf"]]
+    assert tf_times == sorted(tf_times) and len(set(tf_times)) == states
+    assert [m.timestamp.ToNanoseconds() for m in decoded.messages["/pwm/grid/mean"]] == tf_times
+    ros_times = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in decoded.messages["/pwm/map/std"]]
+    assert ros_times == tf_times
+    assert decoded.schemas["/tf"] == "tf2_msgs/msg/TFMessage"
+    for msg, ros in zip(decoded.messages["/pwm/tf"], decoded.messages["/tf"], strict=True):
+        assert (msg.parent_frame_id, msg.child_frame_id) == ("world", "base_link")
+        [stamped] = ros.transforms
+        assert (stamped.header.frame_id, stamped.child_frame_id) == ("world", "base_link")
+        assert stamped.header.stamp.sec * 10**9 + stamped.header.stamp.nanosec == msg.timestamp.ToNanoseconds()
+        t, r = stamped.transform.translation, stamped.transform.rotation
+        assert (t.x, t.y, t.z) == (msg.translation.x, msg.translation.y, msg.translation.z)
+        assert (r.x, r.y, r.z, r.w) == (msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w)
+
+
+def test_the_grids_put_the_road_where_the_true_road_map_has_it(predicted: tuple[Path, Path]) -> None:
+    log, out = predicted
+    truth = read_truth(log)
+    assert truth is not None
+    decoded = _read(out)
+    for tf, past, mean, occ in zip(
+        decoded.messages["/pwm/tf"],
+        decoded.messages["/pwm/grid/x_past"],
+        decoded.messages["/pwm/grid/mean"],
+        decoded.messages["/pwm/map/x_past"],
+        strict=True,
+    ):
+        fields, place = _grid_fields(past)
+        size = past.column_count
+        observed = fields["observed"] > 0.5
+        road = observed & (fields["road"] > 0.5)
+        assert road.sum() > 50 and (observed & ~road).sum() > 50
+        # The observed road lies on the true road; the observed non-road mostly off it. A mirrored or rotated
+        # placement fails both (the grid then shows the road on the other side of the drive).
+        assert _road_agreement(truth, road, place) > 0.9
+        assert _road_agreement(truth, observed & ~road, place) < 0.3
+        mirrored = (place[0], place[1], place[2] + np.pi / 2, place[3])
+        assert _road_agreement(truth, road, mirrored) < 0.8
+
+        # The mean grid's cell 4 m ahead of the grid centre is 4 m ahead of the ego transform, and on the road.
+        _, mplace = _grid_fields(mean)
+        assert mplace == place and mean.column_count == size
+        ahead = np.array([size // 2 + int(4.0 / mplace[3])]), np.array([size // 2])
+        wx, wy = _cell_world(*mplace, *ahead)
+        yaw = _yaw(tf.rotation)
+        ex = tf.translation.x + 4.0 * np.cos(yaw)
+        ey = tf.translation.y + 4.0 * np.sin(yaw)
+        assert np.hypot(wx[0] - ex, wy[0] - ey) < 1.5 * mplace[3]
+        assert bool(truth.road_at(wx, wy)[0])
+
+        # The ROS grid: same origin and resolution, 0-100 where observed, -1 where not.
+        info = occ.info
+        assert (info.width, info.height) == (size, size) and occ.header.frame_id == "world"
+        assert info.resolution == pytest.approx(place[3])
+        o = info.origin
+        assert (o.position.x, o.position.y) == pytest.approx(place[:2]) and _yaw(o.orientation) == pytest.approx(
+            place[2]
+        )
+        values = np.asarray(occ.data, np.int8).reshape(size, size)
+        assert np.array_equal(values == -1, ~observed)
+        assert values.max() <= 100 and values[observed].min() >= 0
+        assert _road_agreement(truth, values >= 50, place) > 0.9
+
+
+def test_mean_std_and_samples_are_probabilities_and_the_summary_counts_them(
+    trained: tuple[Path, Settings],  # noqa: F811
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    config_file, _ = trained
+    log = _sim_log(tmp_path / "short.mcap", duration_s=5.0, seed=4)
+    out = tmp_path / "p.mcap"
+    assert main(["--config", str(config_file), "predict", str(log), "--out", str(out), "-n", "3", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    decoded = _read(out)
+    assert result["states"] == len(decoded.messages["/pwm/tf"]) >= 1
+    assert result["shown_samples"] == 3 and result["n_samples"] == 3
+    assert result["topics"] == dict.fromkeys(topic_names(3), result["states"])
+    for mean, std, sample in zip(
+        decoded.messages["/pwm/grid/mean"],
+        decoded.messages["/pwm/grid/std"],
+        decoded.messages["/pwm/grid/sample_2"],
+        strict=True,
+    ):
+        m, s, k = _grid_fields(mean)[0], _grid_fields(std)[0], _grid_fields(sample)[0]
+        assert 0.0 <= m["road"].min() and m["road"].max() <= 1.0
+        assert 0.0 <= s["road_std"].min() and s["road_std"].max() <= 0.5 + 1e-6
+        assert 0.0 <= k["road"].min() and k["road"].max() <= 1.0
+    for occ in decoded.messages["/pwm/map/mean"]:
+        assert 0 <= min(occ.data) and max(occ.data) <= 100  # a prediction covers every cell: no -1
+
+    # The shipped Foxglove layout references only topics a default run writes, and each with its own schema's
+    # settings (grid colour fields that the grids carry).
+    layout = json.loads(LAYOUT.read_text())
+    panels = layout["configById"]
+    assert set(_layout_leaves(layout["layout"])) == set(panels)
+    for panel in panels.values():
+        assert panel["followTf"] == "base_link"
+        for topic, settings in panel["topics"].items():
+            assert topic in decoded.schemas, topic
+            if decoded.schemas[topic] == "foxglove.Grid":
+                names = {f.name for f in decoded.messages[topic][0].fields}
+                assert settings["colorField"] in names, (topic, settings["colorField"])
+
+
+def _layout_leaves(node: Any) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    return [*_layout_leaves(node["first"]), *_layout_leaves(node["second"])]
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_bad_input_is_one_line_and_exit_code_2(
+    trained: tuple[Path, Settings],  # noqa: F811
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    config_file, _ = trained
+    out = tmp_path / "never.mcap"
+    # WARNING: the model's INFO line on loading would be a second stderr line; the error must be the only one.
+    base = ["--config", str(config_file), "--log-level", "WARNING", "predict"]
+
+    assert main([*base, str(tmp_path / "missing.mcap"), "--out", str(out)]) == 2
+    assert "no such log file" in _one_line_error(capsys)
+
+    log = tmp_path / "drive.mcap"
+    log.write_bytes(b"not an mcap")
+    for bad in (["--n", "0"], ["--n", "many"], ["--every-m", "-1"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*base, str(log), "--out", str(out), *bad])
+        assert exit_info.value.code == 2
+        assert bad[0] in _one_line_error(capsys)
+
+    # Too many worlds for the model: refused before reading the log.
+    assert main([*base, str(log), "--out", str(out), "--n", "100000"]) == 2
+    assert "--n must be at most" in _one_line_error(capsys)
+
+    # No promoted model in an empty data folder.
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["--data-dir", str(empty), "--log-level", "WARNING", "predict", str(log), "--out", str(out)]) == 2
+    assert "no promoted world model" in _one_line_error(capsys)
+
+    # A file that is no MCAP: a perception error, one line; nothing written.
+    assert main([*base, str(log), "--out", str(out)]) == 2
+    _one_line_error(capsys)
+    assert not out.exists() and not list(tmp_path.glob(".never.mcap*"))
+
+    # A drive too short for one state (20 m past + 20 m future): one line naming why; nothing written.
+    short = _sim_log(tmp_path / "short.mcap", duration_s=2.0)
+    assert main([*base, str(short), "--out", str(out)]) == 2
+    assert "too short to make one state" in _one_line_error(capsys)
+    assert not out.exists() and not list(tmp_path.glob(".never.mcap*"))
