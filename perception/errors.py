@@ -27,3 +27,15 @@ class InvalidPointCloudError(PerceptionError, ValueError):
 
 class ConversionError(PerceptionError, ValueError):
     """A dataset folder cannot be converted (no frames, unreadable files, mismatched labels)."""
+
+
+class FrameError(PerceptionError, ValueError):
+    """The clouds cannot be put into the vehicle frame: the log's tf does not say where their sensor is."""
+
+
+class TransformNotFoundError(FrameError):
+    """No tf chain joins two frames (or not at the time asked); the message names both frames."""
+
+
+class TfCycleError(FrameError):
+    """The log's tf parents loop back on themselves; the message lists the loop."""

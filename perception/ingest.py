@@ -31,7 +31,8 @@ from pydantic import BaseModel, Field
 
 from perception.accumulate import FrameCounts, WindowSum, frame_counts, world_cell_m
 from perception.bev import BevParams, compose_state, paint_path
-from perception.errors import PerceptionError
+from perception.errors import FrameError, PerceptionError
+from perception.frames import DEFAULT_VEHICLE_FRAME
 from perception.geometry import DEFAULT_GEOMETRY
 from perception.grid import Channel, GridSpec
 from perception.ground import GroundRules, classify_geometric
@@ -80,6 +81,8 @@ class IngestConfig:
     road_labeller: RoadLabeller | None = None
     bev: BevParams = field(default_factory=BevParams)
     topic: str | None = None
+    # Clouds are moved from their header.frame_id into this frame through the log's /tf and /tf_static.
+    vehicle_frame: str = DEFAULT_VEHICLE_FRAME
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
     max_ratio: float = DEFAULT_MAX_RATIO
     max_log_ratio: float = DEFAULT_MAX_LOG_RATIO  # all chunks' declared bytes over the file size
@@ -175,6 +178,7 @@ class IngestRun(Iterator[BevSample]):
             max_abs_coordinate_m=config.max_abs_coord_m,
             skip_invalid_frames=True,
             max_log_ratio=config.max_log_ratio,
+            vehicle_frame=config.vehicle_frame,
         )
         self.report = IngestReport(
             log_name=config.log_name or path.name, topic=self._reader.topic, odometry=config.odometry
@@ -218,6 +222,7 @@ class IngestRun(Iterator[BevSample]):
         path = PathMemory()  # the recent path, for the learned labeller's distance-to-path feature
         gt_length, last_gt, gt_complete = 0.0, None, True
         seq = 0
+        frame_error: str | None = None  # clouds that cannot be put in the vehicle frame: the refusal's reason
         started = time.perf_counter()
         expected = self._reader.expected_frames
 
@@ -273,6 +278,12 @@ class IngestRun(Iterator[BevSample]):
                     report.peak_kept_frames = len(kept)
                     report.peak_kept_bytes = max(report.peak_kept_bytes, sum(k.counts.nbytes for k in kept.values()))
                 seq += 1
+        except FrameError as exc:
+            # The log's tf does not place the clouds: a defect of the log, refused (with this reason, no warning
+            # on top) when no frame was used yet, else partial.
+            if report.frames_used:
+                log.warning("%s: stopped at frame %d: %s", report.log_name, report.frames_read, exc)
+            report.status, report.error, frame_error = "partial", str(exc), str(exc)
         except PerceptionError as exc:
             # A log that breaks off mid-way keeps what was read; one that yields nothing is an error.
             if report.frames_read == 0:
@@ -297,7 +308,7 @@ class IngestRun(Iterator[BevSample]):
         if report.frames_used == 0:
             # Nothing in the log could be used: refuse it with the reasons instead of "ok, 0 samples".
             report.status = "refused"
-            report.error = _refusal(report, self._reader.skip_details, report.error)
+            report.error = frame_error or _refusal(report, self._reader.skip_details, report.error)
         elif report.status == "ok" and s_total < cfg.min_path_m:
             # Not an error of the log, but it taught nothing: say why instead of a silent "ok, 0 samples".
             report.status = "too_short"

@@ -6,6 +6,9 @@ first (``perception.logscan``: bombs refused, truncation found, topics known), t
 time, so memory is bounded by one chunk plus a few frames whatever the log's length. A truncated log yields what
 is readable and reports ``status == "partial"`` with the reason; so does a log with corrupt chunks, which are
 skipped. Ground-truth poses come from an odometry topic when the log has one, interpolated to each cloud's time.
+Clouds are put into the vehicle frame (``base_link`` by default) through the log's ``/tf`` and ``/tf_static``
+(``perception.frames``); a cloud already in that frame, or without a frame id, is used as is, and so is every cloud
+of a log that has no tf topic at all (there is nothing to place it with: the vehicle frame is assumed).
 
 Example::
 
@@ -21,7 +24,7 @@ import logging
 import struct
 from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
 
@@ -39,6 +42,17 @@ from perception.errors import (
     InvalidLogError,
     InvalidPointCloudError,
     NoPointCloudTopicError,
+    TransformNotFoundError,
+)
+from perception.frames import (
+    DEFAULT_VEHICLE_FRAME,
+    STATIC_TOPIC_SUFFIX,
+    TF_SCHEMAS,
+    TfTree,
+    Transform,
+    apply,
+    normalise_frame,
+    tf_transforms,
 )
 from perception.logscan import (
     DEFAULT_MAX_LOG_RATIO,
@@ -97,9 +111,10 @@ DEFAULT_MAX_ABS_COORDINATE_M = 10_000.0
 
 @dataclass
 class Frame:
-    """One lidar sweep. ``points`` in the sensor frame (metres); ``gt_pose`` the sensor pose (4x4) from the log's
-    odometry topic when present; ``point_times`` per-point time offsets when the cloud carries them;
-    ``dropped_points`` how many points of the message were dropped for NaN, inf or absurd coordinates."""
+    """One lidar sweep. ``points`` in the vehicle frame (metres; the sensor frame moved by the log's tf, see
+    ``open_log``); ``gt_pose`` the pose (4x4) from the log's odometry topic when present; ``point_times`` per-point
+    time offsets when the cloud carries them; ``dropped_points`` how many points of the message were dropped for
+    NaN, inf or absurd coordinates."""
 
     index: int
     timestamp_ns: int
@@ -130,6 +145,8 @@ class LogReader:
         max_points: int,
         max_abs_coordinate_m: float = DEFAULT_MAX_ABS_COORDINATE_M,
         skip_invalid_frames: bool = False,
+        tf_topics: dict[str, bool] | None = None,
+        vehicle_frame: str = DEFAULT_VEHICLE_FRAME,
     ) -> None:
         self.path = path
         self.topic = topic
@@ -143,6 +160,10 @@ class LogReader:
         self._max_points = max_points
         self._max_abs_coordinate_m = max_abs_coordinate_m
         self._skip_invalid_frames = skip_invalid_frames
+        # tf topic -> static (a /tf_static holds for the whole log); no tf topic: clouds are in the vehicle frame.
+        self._tf_topics = dict(tf_topics or {})
+        self.vehicle_frame = normalise_frame(vehicle_frame)
+        self._tf = TfTree()
         self.frames_read = 0
         self.dropped_points = 0
         # Cloud messages refused (only with skip_invalid_frames): reason -> count; the last message of each.
@@ -192,18 +213,25 @@ class LogReader:
             raise RuntimeError("a LogReader can be iterated once")
         self._iterated = True
         poses = _PoseTrack()
-        pending: deque[tuple[int, DecodedCloud]] = deque()
+        pending: deque[tuple[int, _CloudMessage]] = deque()
         index = 0
         for topic, log_time, decoded in self._decoded_messages():
             if topic == self.odometry_topic:
                 pose = decoded_pose(decoded)
                 if pose is not None:
                     poses.add(log_time if (stamp := _stamp_ns(decoded)) is None else stamp, pose)
+            elif topic in self._tf_topics:
+                self._add_tf(decoded, self._tf_topics[topic])
             else:
                 pending.append((log_time if (stamp := _stamp_ns(decoded)) is None else stamp, decoded))
-            # A cloud is released once a pose at or after its time arrived (or it waited long enough).
+            # A cloud is released once a pose at or after its time arrived and its sensor's transform is known (a
+            # /tf_static recorded just after the first clouds), or once it waited long enough.
             while pending and (
-                self.odometry_topic is None or poses.latest_ns >= pending[0][0] or len(pending) > _MAX_PENDING_FRAMES
+                len(pending) > _MAX_PENDING_FRAMES
+                or (
+                    (self.odometry_topic is None or poses.latest_ns >= pending[0][0])
+                    and self._placeable(pending[0][1].frame_id, pending[0][0])
+                )
             ):
                 yield self._frame(index, *pending.popleft(), poses)
                 index += 1
@@ -212,7 +240,33 @@ class LogReader:
             index += 1
 
     # -- internals ----------------------------------------------------------------------------------------------
-    def _frame(self, index: int, timestamp_ns: int, cloud: Any, poses: _PoseTrack) -> Frame:
+    def _add_tf(self, message: Any, static: bool) -> None:
+        try:
+            for parent, child, t, stamp_ns in tf_transforms(message):
+                self._tf.add(parent, child, t, stamp_ns, static)
+        except (AttributeError, TypeError, ValueError) as exc:  # a zero quaternion, NaN, an empty frame id
+            log.warning("%s: ignoring a tf message: %s", self.path.name, exc)
+
+    def _to_vehicle(self, frame_id: str, t_ns: int) -> Transform | None:
+        """The transform of a cloud in ``frame_id`` into the vehicle frame; None when it is there already.
+        Raises ``TransformNotFoundError`` / ``TfCycleError``."""
+        frame = normalise_frame(frame_id)
+        if not frame or frame == self.vehicle_frame or not self._tf_topics:
+            return None
+        return self._tf.lookup(self.vehicle_frame, frame, t_ns)
+
+    def _placeable(self, frame_id: str, t_ns: int) -> bool:
+        try:
+            self._to_vehicle(frame_id, t_ns)
+        except TransformNotFoundError:
+            return False
+        return True
+
+    def _frame(self, index: int, timestamp_ns: int, message: _CloudMessage, poses: _PoseTrack) -> Frame:
+        to_vehicle = self._to_vehicle(message.frame_id, timestamp_ns)
+        cloud = message.cloud
+        if to_vehicle is not None:
+            cloud = replace(cloud, points=apply(to_vehicle, cloud.points))
         decoded, dropped = drop_bad_points(cloud, self._max_abs_coordinate_m)
         if dropped:
             log.debug("%s: frame %d: dropped %d non-finite or absurd points", self.path.name, index, dropped)
@@ -231,7 +285,7 @@ class LogReader:
 
     def _decoded_messages(self) -> Iterator[tuple[str, int, Any]]:
         """(topic, log time, decoded message) for the cloud topic (already unpacked to numpy) and the pose topic."""
-        wanted = {self.topic} | ({self.odometry_topic} if self.odometry_topic else set())
+        wanted = {self.topic, *self._tf_topics} | ({self.odometry_topic} if self.odometry_topic else set())
         schemas: dict[int, Schema] = dict(self._layout.schemas)
         channels: dict[int, Channel] = dict(self._layout.channels)
         decoders: dict[int, Callable[[Any], Any] | None] = {}
@@ -250,8 +304,8 @@ class LogReader:
                 message = decoder(bytes(payload))
             except Exception as exc:  # decoders raise anything (struct.error, IndexError...) on bad bytes
                 error = InvalidPointCloudError(f"message on {channel.topic} cannot be decoded: {exc}")
-                if channel.topic != self.topic:  # a bad pose message costs one pose, not the log
-                    log.warning("%s: ignoring a pose message: %s", self.path.name, error)
+                if channel.topic != self.topic:  # a bad pose or tf message costs that message, not the log
+                    log.warning("%s: ignoring a message on %s: %s", self.path.name, channel.topic, error)
                     self.bad_pose_messages += 1
                     return None
                 if not self._skip_invalid_frames:
@@ -268,7 +322,7 @@ class LogReader:
                     raise
                 self._skip("invalid_point_cloud", str(exc))
                 return None
-            return channel.topic, log_time, _with_stamp(cloud, message)
+            return channel.topic, log_time, _CloudMessage(_with_stamp(cloud, message), _frame_id(message))
 
         stream = self._stream
         for opcode, offset, length in iter_records(stream, len(MAGIC), self._layout.readable_end):
@@ -342,6 +396,7 @@ def open_log(
     max_abs_coordinate_m: float = DEFAULT_MAX_ABS_COORDINATE_M,
     skip_invalid_frames: bool = False,
     max_log_ratio: float = DEFAULT_MAX_LOG_RATIO,
+    vehicle_frame: str = DEFAULT_VEHICLE_FRAME,
 ) -> LogReader:
     """Open an MCAP log on its point-cloud topic (picked automatically when there is exactly one).
 
@@ -351,7 +406,8 @@ def open_log(
     none chosen; lists them), and ``FileNotFoundError`` / ``IsADirectoryError`` for a bad path. While iterating:
     ``InvalidPointCloudError`` for an inconsistent cloud message, unless ``skip_invalid_frames`` (then it is counted
     in ``frames_skipped``); points with NaN/inf/absurd coordinates (beyond ``max_abs_coordinate_m``) are dropped
-    and counted.
+    and counted; ``TransformNotFoundError`` (naming the cloud's frame and ``vehicle_frame``) when the log has tf
+    but no chain from a cloud's frame to the vehicle frame, ``TfCycleError`` when its tf loops.
     """
     path = Path(path)
     stream = path.open("rb")
@@ -368,6 +424,7 @@ def open_log(
                 log.info("%s: several pose topics %s; using %s", path.name, candidates, pose_topic)
         elif pose_topic not in _topics_of_kind(layout, POSE_SCHEMAS):
             raise InvalidLogError(f"odometry topic {pose_topic!r} is not a pose topic of this log")
+        tf_topics = {t: t.endswith(STATIC_TOPIC_SUFFIX) for t in _topics_of_kind(layout, TF_SCHEMAS)}
         return LogReader(
             path,
             stream,
@@ -380,6 +437,8 @@ def open_log(
             max_points,
             max_abs_coordinate_m,
             skip_invalid_frames,
+            tf_topics,
+            vehicle_frame,
         )
     except BaseException:
         stream.close()
@@ -432,6 +491,25 @@ def _message(
 # -- time stamps and poses ----------------------------------------------------------------------------------------
 
 
+@dataclass
+class _CloudMessage:
+    """A decoded cloud and the frame its points are in."""
+
+    cloud: DecodedCloud
+    frame_id: str
+
+    @property
+    def stamp_ns(self) -> int | None:
+        return self.cloud.stamp_ns
+
+
+def _frame_id(message: Any) -> str:
+    """``header.frame_id`` of a ROS message, ``frame_id`` of a Foxglove one; "" when it has none."""
+    header = getattr(message, "header", None)
+    frame = getattr(header, "frame_id", None) if header is not None else getattr(message, "frame_id", None)
+    return frame if isinstance(frame, str) else ""
+
+
 def _with_stamp(cloud: DecodedCloud, message: Any) -> DecodedCloud:
     cloud.stamp_ns = _stamp_ns(message)
     return cloud
@@ -439,7 +517,7 @@ def _with_stamp(cloud: DecodedCloud, message: Any) -> DecodedCloud:
 
 def _stamp_ns(message: Any) -> int | None:
     """Header time of a ROS message or a Foxglove timestamp, None when unset (then the log time is used)."""
-    if isinstance(message, DecodedCloud):
+    if isinstance(message, DecodedCloud | _CloudMessage):
         return message.stamp_ns
     try:
         if hasattr(message, "header") and hasattr(message.header.stamp, "secs"):  # ROS 1 (genpy) time

@@ -64,6 +64,11 @@ class PerceptionSettings(BaseModel):
     )
     deskew: bool = Field(_INGEST.deskew, description="KISS-ICP motion compensation (needs per-point timestamps)")
     poses: Literal["kiss-icp", "log"] = Field(_INGEST.odometry, description="where the ego poses come from")
+    vehicle_frame: str = Field(
+        _INGEST.vehicle_frame,
+        min_length=1,
+        description="frame the clouds are moved into (through the log's /tf and /tf_static) before odometry",
+    )
     max_chunk_bytes: int = Field(_INGEST.max_chunk_bytes, gt=0, description="refuse MCAP chunks inflating beyond this")
     max_compression_ratio: float = Field(_INGEST.max_ratio, gt=1, description="refuse chunks with a larger ratio")
     max_log_ratio: float = Field(
