@@ -134,11 +134,14 @@ def _interleaved_ms(calls: dict[str, Callable[[], object]], reps: int) -> dict[s
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-def _probe(url: str, stop: Any, out: Any) -> None:
-    """/healthz latencies (ms) until ``stop`` is set. Runs in a process of its own: a prober thread beside the
-    eight client threads would mostly measure the benchmark's own GIL, not the server."""
+def _probe(url: str, ready: Any, stop: Any, out: Any) -> None:
+    """/healthz latencies (ms) until ``stop`` is set; ``ready`` once the first probe answered. Runs in a process
+    of its own: a prober thread beside the eight client threads would mostly measure the benchmark's own GIL, not
+    the server."""
     latencies: list[float] = []
     with httpx.Client(base_url=url, timeout=30) as http:
+        http.get("/healthz").raise_for_status()  # connected and warm: the load may start
+        ready.set()
         while not stop.is_set():
             started = time.perf_counter()
             http.get("/healthz").raise_for_status()
@@ -165,12 +168,15 @@ def _load(url: str, body: bytes, per_client: int, health: list[float] | None = N
                     errors.append(answer.text[:200])
 
     ctx = mp.get_context("spawn")
-    stop, out = ctx.Event(), ctx.Queue()
+    ready, stop, out = ctx.Event(), ctx.Event(), ctx.Queue()
     workers = [threading.Thread(target=client) for _ in range(CLIENTS)]
-    probe = ctx.Process(target=_probe, args=(url, stop, out)) if health is not None else None
+    probe = ctx.Process(target=_probe, args=(url, ready, stop, out)) if health is not None else None
     if probe is not None:
         probe.start()
-        time.sleep(1.0)  # let the prober's interpreter start before the load does
+        # A spawned interpreter imports this module (and torch) first: on a busy box that took longer than the
+        # whole load, which then ran unprobed ("0 probes").
+        if not ready.wait(timeout=120):
+            raise RuntimeError("the /healthz prober did not start")
     started = time.perf_counter()
     for worker in workers:
         worker.start()

@@ -17,13 +17,12 @@ import tempfile
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
 
 import httpx
 import numpy as np
 
 from api.npy import encode_npy
-from benchmarks.bench_api import _state, _train, serve_process
+from benchmarks.bench_api import _probe, _state, _train, serve_process
 from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.registry import ModelRegistry
@@ -41,21 +40,6 @@ def _rss_mb(pid: int, field: str) -> float:
         if line.startswith(field + ":"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
-
-
-def _probe(url: str, ready: Any, stop: Any, out: Any) -> None:
-    """/healthz latencies (ms) until ``stop`` is set, from a process of its own (not this one's GIL); ``ready``
-    is set after the first answer, so the burst starts only once probing does (a spawned interpreter is slow to
-    import on a busy box)."""
-    latencies: list[float] = []
-    with httpx.Client(base_url=url, timeout=30) as http:
-        while not stop.is_set():
-            started = time.perf_counter()
-            http.get("/healthz").raise_for_status()
-            latencies.append((time.perf_counter() - started) * 1000.0)
-            ready.set()
-            time.sleep(0.005)
-    out.put(latencies)
 
 
 def _one_ms(http: httpx.Client, body: bytes, reps: int) -> float:
