@@ -18,7 +18,7 @@ from pydantic import BaseModel
 from api.dashboard import router as dashboard
 from api.deps import Services
 from api.metrics import ApiMetrics, RequestTimer
-from api.middleware import HeadAsGet, ReadGuard
+from api.middleware import AllowedMethods, HeadAsGet, ReadGuard
 from api.problems import PROBLEM_JSON, Problem, install_problem_handlers
 from api.routes import health, logs, models, replay, sample, training
 from service.runtime import build_log_intake, build_sampling_service, open_runtime
@@ -87,7 +87,9 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
     )
     app.state.services = None
     install_problem_handlers(app, on_disconnect=metrics.observe_disconnect)
-    # Last added runs first: the timer sees every answer, HEAD becomes GET before the key guard and the routes.
+    # Last added runs first: the timer sees every answer, HEAD becomes GET before the key guard and the routes;
+    # behind the guard, OPTIONS and the Allow of a 405 list every method of the path.
+    app.add_middleware(AllowedMethods)
     app.add_middleware(
         ReadGuard,
         api_key=settings.api.api_key,

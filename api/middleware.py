@@ -1,16 +1,19 @@
-"""Two pure ASGI middlewares: HEAD answered wherever GET is, and the API key on every route but the probes when
-``api.protect_reads`` is set. Pure ASGI (no body buffering), so streamed uploads stay streamed."""
+"""Pure ASGI middlewares: HEAD answered wherever GET is, OPTIONS and the ``Allow`` of a 405 listing every method a
+path takes, and the API key on every route but the probes when ``api.protect_reads`` is set. Pure ASGI (no body
+buffering), so streamed uploads stay streamed."""
 
 from __future__ import annotations
 
 import secrets
 
 from starlette.requests import Request
+from starlette.routing import Match, Mount
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.problems import problem_response
 
 PROBES = frozenset({"/healthz", "/readyz"})
+METHOD_ORDER = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
 
 
 class HeadAsGet:
@@ -41,6 +44,62 @@ class HeadAsGet:
         finally:
             if "route" in inner:  # the request timer labels by the route the router matched
                 scope["route"] = inner["route"]
+
+
+def allowed_methods(scope: Scope) -> list[str]:
+    """The methods the app's routes take on this request's path, HEAD wherever GET (see :class:`HeadAsGet`) and
+    OPTIONS with any; empty where no route takes the path (a 404, or a mount that answers for itself).
+
+    Each method is tried against each route's public ``matches`` (FULL: this route takes it), which also looks
+    inside included routers without relying on how the framework nests them."""
+    routes = getattr(getattr(scope.get("app"), "router", None), "routes", ())
+    methods = [
+        method
+        for method in METHOD_ORDER
+        if any(
+            not isinstance(route, Mount) and route.matches({**scope, "method": method})[0] is Match.FULL
+            for route in routes
+        )
+    ]
+    if not methods:
+        return []
+    if "GET" in methods and "HEAD" not in methods:
+        methods.insert(methods.index("GET") + 1, "HEAD")
+    if "OPTIONS" not in methods:
+        methods.append("OPTIONS")
+    return methods
+
+
+class AllowedMethods:
+    """OPTIONS answers 204 with ``Allow`` listing the path's methods, and a 405 carries the same list.
+
+    Starlette's router stops at the first route whose path matches, so on a path with several routes (``/v1/logs``:
+    GET lists, POST uploads) its 405 named only that first route's method. The list is built from every route."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        if scope["method"] == "OPTIONS":
+            allowed = allowed_methods(scope)
+            if allowed:
+                headers = [(b"allow", ", ".join(allowed).encode("ascii")), (b"content-length", b"0")]
+                await send({"type": "http.response.start", "status": 204, "headers": headers})
+                await send({"type": "http.response.body", "body": b"", "more_body": False})
+                return
+
+        async def full_allow(message: Message) -> None:
+            if message["type"] == "http.response.start" and message["status"] == 405:
+                allowed = allowed_methods(scope)
+                if allowed:
+                    headers = [(k, v) for k, v in message.get("headers", []) if k.lower() != b"allow"]
+                    message = {**message, "headers": [*headers, (b"allow", ", ".join(allowed).encode("ascii"))]}
+            await send(message)
+
+        await self.app(scope, receive, full_allow)
 
 
 def offered_key(request: Request) -> str | None:

@@ -190,6 +190,8 @@ def run_embedded(settings: Settings, create_app: AppFactory, host: str | None = 
     meanwhile."""
     import uvicorn
 
+    from service.http_server import server_config
+
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
     prepare_process(settings.threads)  # before torch loads here; the worker child inherits it
     open_runtime(settings).close()  # migrates the database before any child touches it
@@ -204,7 +206,7 @@ def run_embedded(settings: Settings, create_app: AppFactory, host: str | None = 
     _bootstrap_in_background(settings)
     host = host or settings.api.host
     port = port if port is not None else settings.api.port
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="info"))
+    server = uvicorn.Server(server_config(create_app(settings), settings, host=host, port=port, access_log=True))
     log.info("serving on http://%s:%d (docs at /docs); Ctrl-C stops", host, port)
     # Uvicorn shuts down gracefully on SIGTERM/SIGINT, then restores the handlers it found and re-raises the
     # signal. With the default SIGTERM handler that killed this process on the spot, skipping the ``finally``

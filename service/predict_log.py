@@ -160,25 +160,6 @@ class PredictionWriter:
         self.ros.finish()
 
 
-def _resolve_model(settings: Settings, version_or_path: str | Path | None) -> tuple[Path, str | None]:
-    """``service.training.resolve_model_path`` over a migrated database: in a fresh data folder the registry's
-    tables do not exist yet, and "no promoted model" is the answer, not a database error."""
-    from replay.db import session_factory
-    from replay.migrate import upgrade
-    from service.registry import ModelRegistry
-    from service.runtime import open_engine
-    from service.training import resolve_model_path
-
-    if version_or_path is not None and Path(version_or_path).exists():
-        return resolve_model_path(settings, version_or_path)
-    engine = open_engine(settings)
-    try:
-        upgrade(engine)
-        return resolve_model_path(settings, version_or_path, ModelRegistry(session_factory(engine)))
-    finally:
-        engine.dispose()
-
-
 def predict_log(
     settings: Settings,
     log_path: str | Path,
@@ -201,6 +182,7 @@ def predict_log(
     from perception.ingest import ingest_log
     from service.evaluation import LogTooShortError, log_ingest_config, too_short_message, training_road_labeller
     from service.serving import get_inference_config
+    from service.training import resolve_model_path
     from worldmodel.inference import load_sampler
 
     log_path, out_path = Path(log_path), Path(out_path)
@@ -215,7 +197,7 @@ def predict_log(
     if out_path.resolve() == log_path.resolve():
         raise InvalidArgumentsError(f"--out would overwrite the input log {log_path}")
     # The model first: a bad version fails before a long ingestion, and its grid decides the states' geometry.
-    model_dir, version = _resolve_model(settings, version_or_path)
+    model_dir, version = resolve_model_path(settings, version_or_path)  # migrates a fresh data folder first
     model = load_sampler(model_dir, get_inference_config(settings))
     if n_samples > model.max_samples:
         raise InvalidArgumentsError(f"--n must be at most {model.max_samples} for {model.version}, got {n_samples}")

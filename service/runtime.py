@@ -72,12 +72,15 @@ def open_buffer(settings: Settings, engine: Engine | None = None, *, migrate: bo
 @contextmanager
 def open_registry(settings: Settings, registry: ModelRegistry | None = None) -> Iterator[ModelRegistry]:
     """``registry`` as it is when the caller has one (a process's ``runtime.registry``); otherwise a registry on
-    an engine of its own, disposed afterwards, for a library-style call made without a runtime."""
+    an engine of its own, disposed afterwards, for a library-style call made without a runtime. That engine is
+    migrated first, as ``open_runtime`` does: in a fresh data folder "no promoted model" is then the answer, not a
+    missing-table error."""
     if registry is not None:
         yield registry
         return
-    engine = make_engine(settings.resolved_database_url)
+    engine = open_engine(settings)
     try:
+        upgrade(engine)
         yield ModelRegistry(session_factory(engine))
     finally:
         engine.dispose()

@@ -256,6 +256,20 @@ class ApiSettings(BaseModel):
         description="with api_key set, every route but /healthz and /readyz needs the key (reads, /metrics, the "
         "docs); off for the embedded demo, on for deployments",
     )
+    max_connections: int = Field(
+        1000,
+        gt=0,
+        description="open connections (or requests in progress) past which a request gets uvicorn's plain-text "
+        "503 at once. Connections still sending their headers count too and are never timed out (uvicorn has no "
+        "header read timeout), and connections past it are still accepted: it bounds work, not sockets",
+    )
+    keep_alive_s: int = Field(5, gt=0, description="an idle keep-alive connection is closed after this many seconds")
+    max_header_bytes: int = Field(
+        16 * 2**10,
+        gt=0,
+        description="bytes buffered of a request head not yet complete; past it 400 and the connection closed "
+        "(h11's bound; a head that arrives whole in one read is parsed whatever its size)",
+    )
 
     @model_validator(mode="after")
     def _queue_holds_one_request(self) -> ApiSettings:

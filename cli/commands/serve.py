@@ -35,8 +35,10 @@ def register(sub: Subparsers) -> None:
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     import uvicorn
+    from uvicorn.config import STARTUP_FAILURE
 
     from api.app import create_app
+    from service.http_server import server_config
 
     updates: dict[str, object] = {}
     if args.host is not None:
@@ -50,14 +52,10 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     # The sampler thread runs Python-heavy forward passes; a shorter GIL switch interval (default 5 ms) lets the
     # event loop answer probes and small calls promptly while sampling keeps every core busy.
     sys.setswitchinterval(0.001)
-    app = create_app(settings)
-    uvicorn.run(
-        app,
-        host=settings.api.host,
-        port=settings.api.port,
-        log_level=settings.log_level.lower(),
-        access_log=args.access_log,
-        # Uvicorn's own loggers go through pwm's logging setup.
-        log_config=None,
-    )
-    return 0
+    server = uvicorn.Server(server_config(create_app(settings), settings, access_log=args.access_log))
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it has already shut down on: a clean stop
+        pass
+    # uvicorn exits by itself when binding or startup fails; stopped before it started is a failure, as in uvicorn.run.
+    return 0 if server.started else STARTUP_FAILURE

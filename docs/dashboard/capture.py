@@ -40,6 +40,13 @@ def main() -> None:
             if name == "explore":
                 tab.select_option("#split", "val")
                 tab.wait_for_selector("#state-id option", state="attached")
+                # The least-observed stored state: where the model has the most to imagine.
+                least = tab.evaluate(
+                    "() => [...document.querySelectorAll('#state-id option')]"
+                    ".map(o => [parseFloat((o.textContent.match(/\\((\\d+) % seen\\)/) || [0, 101])[1]), o.value])"
+                    ".sort((a, b) => a[0] - b[0])[0][1]"
+                )
+                tab.select_option("#state-id", least)
                 tab.fill("#n", str(args.n))
                 tab.click("#run")
                 tab.wait_for_selector("#download:not([hidden])", timeout=120_000)

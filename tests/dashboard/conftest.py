@@ -19,10 +19,9 @@ from tests.service.conftest import LOOP_SETTINGS
 
 CHROMIUM = Path(os.environ.get("PWM_TEST_CHROMIUM", "/usr/bin/chromium"))
 API_KEY = "dashboard-test-key"
-# Screenshots of every page land here (a test artefact, ignored by git); PWM_DASHBOARD_DOCS=1 also refreshes the
-# committed ones in docs/dashboard/.
+# Screenshots of every page land here (a test artefact, ignored by git). The committed ones in docs/dashboard/ show
+# a real `make run` model instead: docs/dashboard/capture.py takes them from a running service.
 ARTEFACTS = Path(os.environ.get("PWM_TEST_ARTEFACTS", Path(__file__).resolve().parents[2] / ".artefacts")) / "dashboard"
-DOCS_SHOTS = Path(__file__).resolve().parents[2] / "docs" / "dashboard"
 
 
 def dashboard_settings(data_dir: Path, **api: Any) -> Settings:
@@ -138,12 +137,8 @@ def page(browser: Any) -> Iterator[tuple[Any, PageWatch]]:
 
 
 def save_screenshot(page: Any, name: str) -> Path:
-    """A full-page screenshot into the artefact folder, and into docs/dashboard/ when PWM_DASHBOARD_DOCS is set."""
+    """A full-page screenshot into the artefact folder."""
     ARTEFACTS.mkdir(parents=True, exist_ok=True)
     path = ARTEFACTS / f"{name}.png"
     page.screenshot(path=str(path), full_page=True)
-    if os.environ.get("PWM_DASHBOARD_DOCS"):
-        DOCS_SHOTS.mkdir(parents=True, exist_ok=True)
-        # The viewport only (not the full page): small files that show what a visitor sees first.
-        page.screenshot(path=str(DOCS_SHOTS / f"{name}.png"))
     return path

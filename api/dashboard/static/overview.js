@@ -31,6 +31,7 @@ async function refresh() {
       ["Grid", served.grid_size ? `${served.grid_size} × ${served.grid_size}` : null],
       ["Gate", promoted ? pwm.gate(promoted.metrics) : null],
       ["Loaded", pwm.time(served.loaded_at)],
+      ["Backend", served.backend_warning ? `${served.backend} (${served.backend_warning})` : served.backend],
       ["Last load error", served.last_error],
     ]);
   }
