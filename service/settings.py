@@ -260,8 +260,8 @@ class ApiSettings(BaseModel):
         1000,
         gt=0,
         description="open connections (or requests in progress) past which a request gets uvicorn's plain-text "
-        "503 at once. Connections still sending their headers count too and are never timed out (uvicorn has no "
-        "header read timeout), and connections past it are still accepted: it bounds work, not sockets",
+        "503 at once. Connections still sending their headers count too (until header_timeout_s), and connections "
+        "past it are still accepted: it bounds work, not sockets",
     )
     keep_alive_s: int = Field(5, gt=0, description="an idle keep-alive connection is closed after this many seconds")
     max_header_bytes: int = Field(
@@ -269,6 +269,12 @@ class ApiSettings(BaseModel):
         gt=0,
         description="bytes buffered of a request head not yet complete; past it 400 and the connection closed "
         "(h11's bound; a head that arrives whole in one read is parsed whatever its size)",
+    )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="a connection must send each whole request head within this many seconds of opening (or of its "
+        "last response) or it is closed, so slow-header clients cannot hold max_connections",
     )
 
     @model_validator(mode="after")

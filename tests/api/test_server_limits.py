@@ -1,8 +1,9 @@
 """Connection-level limits of the uvicorn server ``service.http_server.server_config`` builds (the one ``pwm serve``
 and ``pwm run`` use), through a real uvicorn on 127.0.0.1 and raw sockets: past ``max_connections`` a request gets
 503 at once; an idle keep-alive connection is closed after ``keep_alive_s``; an unfinished request
-head above ``max_header_bytes`` is 400; and, uvicorn having no header read timeout, what slow-header connections do.
-Also OPTIONS and the ``Allow`` of a 405, which list every method of a path."""
+head above ``max_header_bytes`` is 400; a new connection that has not finished its first request head after
+``header_timeout_s`` is closed (uvicorn has no such timeout of its own), which frees the slots slow-header
+connections hold. Also OPTIONS and the ``Allow`` of a 405, which list every method of a path."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from collections.abc import Iterator
 
 import pytest
 import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from service.http_server import server_config
 from service.settings import Settings
@@ -20,6 +22,7 @@ from tests.api.conftest import LiveServer, make_settings, wait_for
 MAX_CONNECTIONS = 4
 KEEP_ALIVE_S = 1
 MAX_HEADER_BYTES = 4096
+HEADER_TIMEOUT_S = 3.0
 PARTIAL_HEAD = b"GET /healthz HTTP/1.1\r\nHost: slow\r\n"  # never finished: no blank line
 
 
@@ -40,7 +43,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FactoryServer]:
     data_dir = tmp_path_factory.mktemp("limits") / "var"
     data_dir.mkdir()
     settings = make_settings(
-        data_dir, max_connections=MAX_CONNECTIONS, keep_alive_s=KEEP_ALIVE_S, max_header_bytes=MAX_HEADER_BYTES
+        data_dir,
+        max_connections=MAX_CONNECTIONS,
+        keep_alive_s=KEEP_ALIVE_S,
+        max_header_bytes=MAX_HEADER_BYTES,
+        header_timeout_s=HEADER_TIMEOUT_S,
     )
     live = FactoryServer(settings).__enter__()
     yield live
@@ -90,7 +97,8 @@ def test_the_settings_reach_uvicorn(server: FactoryServer) -> None:
     assert config.limit_concurrency == MAX_CONNECTIONS
     assert config.timeout_keep_alive == KEEP_ALIVE_S
     assert config.h11_max_incomplete_event_size == MAX_HEADER_BYTES
-    assert config.http == "h11"  # the protocol max_header_bytes applies to
+    assert isinstance(config.http, type) and issubclass(config.http, H11Protocol)  # where max_header_bytes applies
+    assert config.http.header_timeout_s == HEADER_TIMEOUT_S
 
 
 def test_past_max_connections_a_request_gets_503_at_once_and_slow_headers_hold_their_slots(
@@ -114,15 +122,33 @@ def test_past_max_connections_a_request_gets_503_at_once_and_slow_headers_hold_t
         assert status == "HTTP/1.1 503 Service Unavailable" and body == b"Service Unavailable"
         assert headers["content-type"].startswith("text/plain")  # uvicorn's own answer, not a problem document
         assert time.monotonic() - started < 2.0
-        # No header read timeout: connections that never finish their headers outlive the keep-alive timeout and
-        # keep every later request refused until they go away.
+        # Connections that never finish their headers outlive the keep-alive timeout...
         assert all(_still_open(sock, KEEP_ALIVE_S + 0.5) for sock in slow[:1])
         assert all(_still_open(sock, 0.05) for sock in slow[1:])
         assert _get(server)[0] == "HTTP/1.1 503 Service Unavailable"
+        # ...but not the header deadline: the server closes them and serves again, the clients still connected.
+        for sock in slow:
+            assert not _still_open(sock, HEADER_TIMEOUT_S + 2.0)
+        wait_for(lambda: server.open_connections() == 0)
+        assert _get(server)[0] == "HTTP/1.1 200 OK"
     finally:
         for sock in slow:
             sock.close()
-    wait_for(lambda: server.open_connections() == 0)
+
+
+def test_a_connection_that_never_finishes_its_first_head_is_closed_after_header_timeout_s(
+    server: FactoryServer,
+) -> None:
+    with _connect(server) as sock:
+        opened = time.monotonic()
+        for _ in range(2):  # a byte now and then does not extend the deadline
+            sock.sendall(PARTIAL_HEAD[:8])
+            time.sleep(0.5)
+        sock.settimeout(HEADER_TIMEOUT_S + 5)
+        assert sock.recv(1) == b""  # EOF: the server closed it
+        held = time.monotonic() - opened
+    assert 0.9 * HEADER_TIMEOUT_S <= held < HEADER_TIMEOUT_S + 2, held
+    # A head finished in time is answered, whatever came before it on other connections.
     assert _get(server)[0] == "HTTP/1.1 200 OK"
 
 
