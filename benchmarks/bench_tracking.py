@@ -8,6 +8,11 @@ the 1.5 % acceptance line. Two worker processes (this box has two cores).
 
 The anchor is the first drive's KISS-ICP rate in scans/s, measured in the same run; the survey's wall time is
 printed against it so slow runs on a loaded box are recognisable.
+
+A second row simulates rolling-shutter drives (``SimConfig.rolling_shutter``: each column fired at its time in the
+sweep, a per-point ``t`` field) and tracks each twice, reading the sweeps as rigid clouds and with KISS-ICP's
+deskew fed the per-point times; both are measured from frame 2 on (the first sweeps cannot be deskewed) and the
+row prints each drive's end error, its share of the path, and the deskewed/raw ratio.
 """
 
 from __future__ import annotations
@@ -32,6 +37,42 @@ def _one(style: str, seed: int, duration_s: float) -> TrackingResult:
         path = Path(tmp) / "drive.mcap"
         simulate_log(path, SimConfig(seed=seed, world=style, duration_s=duration_s, beams=32, hz=10.0))
         return track_log(path)
+
+
+ROLLING_ANCHOR_FRAME = 2
+
+
+def _rolling(style: str, seed: int, duration_s: float) -> tuple[TrackingResult, TrackingResult]:
+    """KISS-ICP over one rolling-shutter drive, without and with deskew."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "drive.mcap"
+        config = SimConfig(seed=seed, world=style, duration_s=duration_s, beams=32, hz=10.0, rolling_shutter=True)
+        simulate_log(path, config)
+        raw = track_log(path, deskew=False, anchor_frame=ROLLING_ANCHOR_FRAME)
+        return raw, track_log(path, deskew=True, anchor_frame=ROLLING_ANCHOR_FRAME)
+
+
+def rolling_shutter_row(quick: bool) -> None:
+    seeds = range(2) if quick else range(4)
+    duration = 12.0 if quick else 30.0
+    jobs = [(style, seed) for style in ("grid", "suburban") for seed in seeds]
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(_rolling, *zip(*jobs, strict=True), [duration] * len(jobs)))
+    ratios = []
+    for (style, seed), (raw, deskewed) in zip(jobs, results, strict=True):
+        ratio = deskewed.end_error_m / max(raw.end_error_m, 1e-9)
+        ratios.append(ratio)
+        print(
+            f"rolling shutter {style:>8} seed {seed}: path {raw.path_length_m:6.1f} m, end error raw "
+            f"{raw.end_error_m:5.2f} m = {100 * raw.end_error_fraction:5.2f} %, deskewed {deskewed.end_error_m:5.2f} m "
+            f"= {100 * deskewed.end_error_fraction:5.2f} %, ratio {ratio:.2f}"
+        )
+    raw_total = sum(r.end_error_m for r, _ in results)
+    deskewed_total = sum(d.end_error_m for _, d in results)
+    print(
+        f"rolling shutter: {len(jobs)} drives of {duration:.0f} s, median ratio deskewed/raw {np.median(ratios):.2f}, "
+        f"summed end error {deskewed_total:.2f} m vs {raw_total:.2f} m = {deskewed_total / max(raw_total, 1e-9):.2f}x"
+    )
 
 
 def main(quick: bool) -> None:
@@ -61,3 +102,4 @@ def main(quick: bool) -> None:
         f"took {wall:.0f} s = {wall * anchor / (len(jobs) * duration * 10):.2f}x the KISS-ICP time of its scans "
         "(two processes)"
     )
+    rolling_shutter_row(quick)

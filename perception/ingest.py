@@ -71,7 +71,7 @@ class IngestConfig:
     max_range_m: float = 100.0
     min_range_m: float = 2.0  # also removes ego-vehicle returns from the BEV
     voxel_size_m: float | None = None
-    deskew: bool = False
+    deskew: bool = True  # KISS-ICP motion compensation; acts only on clouds with per-point times
     # KISS-ICP's threads; 0 = its automatic choice. Only 1 gives byte-identical samples run after run: with more,
     # its parallel reductions sum in a varying order, the poses differ in their last bits and so do the states.
     icp_threads: int = 1
@@ -256,6 +256,9 @@ class IngestRun(Iterator[BevSample]):
                 if last_pose is not None and step < cfg.min_step_m:
                     report.skip("stationary")
                     continue
+                if cleaned.point_times is not None:
+                    # Deskewed points go with KISS-ICP's end-of-sweep pose; without times they are the same.
+                    cleaned = replace(cleaned, points=odometry.compensated(cleaned))
                 path.add(pose)
                 classes, ground = self._classify(cleaned, path.in_frame(pose))
                 world = cleaned.points @ pose[:3, :3].T + pose[:3, 3]

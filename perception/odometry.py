@@ -13,6 +13,7 @@ from typing import Literal, Protocol
 import numpy as np
 from kiss_icp.config.parser import load_config
 from kiss_icp.kiss_icp import KissICP
+from kiss_icp.preprocess import Preprocessor
 from numpy.typing import NDArray
 
 from perception.errors import PerceptionError
@@ -36,6 +37,10 @@ class PoseSource(Protocol):
 
     def reset(self) -> None:
         """Forget the registration state after a failure (the next frame starts a new track)."""
+        ...
+
+    def compensated(self, frame: Frame) -> NDArray[np.float64]:
+        """``frame``'s points as seen at the time of the pose ``pose`` just gave for it (deskewed), same order."""
         ...
 
 
@@ -64,6 +69,9 @@ class KissIcpOdometry:
         self._origin = np.eye(4)  # where the current track starts in the world frame
         self._last_world: NDArray[np.float64] | None = None
         self._icp = self._make()
+        # Deskew only: a range window no point falls outside, so the output keeps every point in input order.
+        self._deskewer = Preprocessor(np.inf, -1.0, True, max_threads)
+        self._compensated: NDArray[np.float64] | None = None
 
     def _make(self) -> KissICP:
         config = load_config(None)
@@ -74,16 +82,26 @@ class KissIcpOdometry:
         config.registration.max_num_threads = self.max_threads
         return KissICP(config)
 
+    def _stamps(self, frame: Frame) -> NDArray[np.float64] | None:
+        """Per-point times for KISS-ICP's deskew, or None (deskew off, no times, or one time for all points)."""
+        times = frame.point_times
+        if not self.deskew or times is None or len(times) != len(frame.points) or len(times) == 0:
+            return None
+        stamps = np.asarray(times, dtype=np.float64)
+        return stamps if float(stamps.max() - stamps.min()) > 0 else None
+
     def pose(self, frame: Frame) -> NDArray[np.float64]:
+        """With per-point times (and ``deskew``) KISS-ICP moves every point to the sweep's latest time under the
+        last frame-to-frame motion, so the pose is the sensor's at the end of the sweep (``compensated``)."""
         points = np.ascontiguousarray(frame.points, dtype=np.float64)
-        if self.deskew and frame.point_times is not None and len(frame.point_times) == len(points):
-            times = np.asarray(frame.point_times, dtype=np.float64)
-            span = float(times.max() - times.min()) if len(times) else 0.0
-            stamps = (times - times.min()) / span if span > 0 else np.zeros(len(points))
-        else:
-            stamps = np.zeros(0)
+        stamps = self._stamps(frame)
+        self._compensated = None
+        if stamps is not None:
+            # The same motion compensation register_frame applies, kept (range filter off) for the caller's BEV:
+            # the deskewed points belong with the end-of-sweep pose, the raw ones do not.
+            self._compensated = self._deskewer.preprocess(points, stamps, self._icp.last_delta)
         try:
-            self._icp.register_frame(points, stamps)
+            self._icp.register_frame(points, stamps if stamps is not None else np.zeros(0))
         except Exception as exc:  # the pybind layer raises RuntimeError / ValueError on degenerate input
             raise OdometryFailure(f"KISS-ICP failed on frame {frame.index}: {exc}") from exc
         world = self._origin @ self._icp.last_pose
@@ -95,6 +113,11 @@ class KissIcpOdometry:
                 raise OdometryFailure(f"KISS-ICP jumped {step:.1f} m at frame {frame.index}")
         self._last_world = world
         return world
+
+    def compensated(self, frame: Frame) -> NDArray[np.float64]:
+        if self._compensated is not None and len(self._compensated) == len(frame.points):
+            return self._compensated
+        return frame.points
 
     def reset(self) -> None:
         self.resets += 1
@@ -118,6 +141,9 @@ class LogOdometry:
 
     def reset(self) -> None:
         self.resets += 1
+
+    def compensated(self, frame: Frame) -> NDArray[np.float64]:
+        return frame.points  # the log's pose is the one at the cloud's stamp: no deskew to match
 
 
 def make_odometry(

@@ -65,7 +65,8 @@ class FieldSpec:
 
 @dataclass
 class DecodedCloud:
-    """Points of one message. ``times`` are per-point time offsets as stored (unit depends on the driver)."""
+    """Points of one message. ``times`` are per-point times in seconds since the sweep's earliest point (see
+    ``sweep_times_s``), None when the cloud has no time field or all its points share one time."""
 
     points: NDArray[np.float64]
     intensity: NDArray[np.float32] | None
@@ -168,7 +169,46 @@ def decode_packed(
         points=points,
         intensity=None if intensity is None else column(intensity).astype(np.float32),
         labels=label_values,
-        times=None if times is None else column(times).astype(np.float64),
+        times=None if times is None else sweep_times_s(column(times), times),
+    )
+
+
+# A lidar sweep lasts well under this (10 Hz: 0.1 s, the slowest common spin 5 Hz: 0.2 s); a time field whose
+# spread fits no unit below it is not a per-point time.
+MAX_SWEEP_S = 1.0
+# Units tried, coarsest first: seconds (Velodyne, Hesai float times), milli- and microseconds, nanoseconds (Ouster
+# ``t``, Livox ``timestamp``). Integer fields are never seconds: a whole-second count cannot time one sweep's points.
+_TIME_UNITS_S = (1.0, 1e-3, 1e-6, 1e-9)
+
+
+def sweep_times_s(values: NDArray[Any], name: str = "t") -> NDArray[np.float64] | None:
+    """Per-point times (relative to anything: sweep start, first point, or absolute epoch time) in seconds since
+    the sweep's earliest point. The unit is the coarsest of s, ms, us, ns in which the values' spread is a plausible
+    sweep (at most ``MAX_SWEEP_S``); None when all points share one time (nothing to deskew with).
+
+    Raises ``InvalidPointCloudError`` for non-finite times or a spread that is no sweep in any unit.
+    """
+    if values.size == 0:
+        return None
+    if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
+        raise InvalidPointCloudError(f"per-point time field {name!r} holds NaN or infinite values")
+    earliest = values.min()
+    # Subtract in the field's own type first (exact for integers: absolute ns do not fit a float64's mantissa).
+    if values.dtype.kind in "iu":
+        offsets = (values.astype(np.int64) - np.int64(earliest)).astype(np.float64)
+    else:
+        offsets = values.astype(np.float64) - float(earliest)
+    spread = float(offsets.max())
+    if spread == 0.0:
+        return None
+    units = _TIME_UNITS_S[1:] if values.dtype.kind in "iu" else _TIME_UNITS_S
+    for unit in units:
+        if spread * unit <= MAX_SWEEP_S:
+            scaled: NDArray[np.float64] = offsets * unit
+            return scaled
+    raise InvalidPointCloudError(
+        f"per-point time field {name!r} spans {spread:g} (as stored), more than a {MAX_SWEEP_S:g} s sweep in "
+        "any unit from seconds to nanoseconds"
     )
 
 

@@ -1,7 +1,7 @@
 """Streaming point-cloud frames out of an MCAP drive log: ``open_log(path) -> LogReader``, iterable of ``Frame``.
 
 Reads ``sensor_msgs/msg/PointCloud2`` (ROS 2, CDR), ``sensor_msgs/PointCloud2`` (ROS 1, ``ros1msg``) and
-``foxglove.PointCloud`` (protobuf). The file is scanned
+``foxglove.PointCloud`` (protobuf or JSON). The file is scanned
 first (``perception.logscan``: bombs refused, truncation found, topics known), then read linearly one chunk at a
 time, so memory is bounded by one chunk plus a few frames whatever the log's length. A truncated log yields what
 is readable and reports ``status == "partial"`` with the reason; so does a log with corrupt chunks, which are
@@ -44,6 +44,7 @@ from perception.errors import (
     NoPointCloudTopicError,
     TransformNotFoundError,
 )
+from perception.foxglove_json import FoxgloveJsonDecoderFactory
 from perception.frames import (
     DEFAULT_VEHICLE_FRAME,
     STATIC_TOPIC_SUFFIX,
@@ -89,6 +90,7 @@ POINTCLOUD_SCHEMAS: dict[tuple[str, str], Literal["ros2", "foxglove"]] = {
     ("sensor_msgs/PointCloud2", "cdr"): "ros2",
     ("sensor_msgs/PointCloud2", "ros1"): "ros2",
     ("foxglove.PointCloud", "protobuf"): "foxglove",
+    ("foxglove.PointCloud", "json"): "foxglove",  # turned into the protobuf message by perception.foxglove_json
 }
 POSE_SCHEMAS = {
     ("nav_msgs/msg/Odometry", "cdr"),
@@ -289,7 +291,12 @@ class LogReader:
         schemas: dict[int, Schema] = dict(self._layout.schemas)
         channels: dict[int, Channel] = dict(self._layout.channels)
         decoders: dict[int, Callable[[Any], Any] | None] = {}
-        factories = (Ros2DecoderFactory(), Ros1DecoderFactory(), ProtobufDecoderFactory())
+        factories = (
+            Ros2DecoderFactory(),
+            Ros1DecoderFactory(),
+            ProtobufDecoderFactory(),
+            FoxgloveJsonDecoderFactory(),
+        )
 
         def decode(channel_id: int, payload: memoryview, log_time: int) -> tuple[str, int, Any] | None:
             channel = channels.get(channel_id)

@@ -62,7 +62,7 @@ class PerceptionSettings(BaseModel):
     voxel_size_m: float | None = Field(
         _INGEST.voxel_size_m, gt=0, description="KISS-ICP voxel size; None = max_range / 100"
     )
-    deskew: bool = Field(_INGEST.deskew, description="KISS-ICP motion compensation (needs per-point timestamps)")
+    deskew: bool = Field(_INGEST.deskew, description="KISS-ICP motion compensation of clouds with per-point times")
     poses: Literal["kiss-icp", "log"] = Field(_INGEST.odometry, description="where the ego poses come from")
     vehicle_frame: str = Field(
         _INGEST.vehicle_frame,
@@ -250,6 +250,13 @@ class ApiSettings(BaseModel):
         gt=0,
         description="413 for a POST /v1/sample body above this, judged by Content-Length before reading and by "
         "counting a streamed body as it arrives",
+    )
+    rate_limit_per_key: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="POST /v1/sample requests a second per client (its API key when api_key is set, else its "
+        "address), in bursts of up to one second's worth; past it 429 with Retry-After. None: off",
     )
     protect_reads: bool = Field(
         False,

@@ -82,6 +82,7 @@ class Scan:
     xyz: NDArray[np.float32]
     intensity: NDArray[np.float32]
     label: NDArray[np.uint32]
+    azimuth: NDArray[np.float64] | None = None  # each point's firing azimuth (radians, increasing over the turn)
 
 
 @dataclass
@@ -412,4 +413,4 @@ class LidarCaster:
         level = np.stack([horiz * np.cos(az), horiz * np.sin(az), horiz * tan], axis=1)  # yaw-aligned, level
         xyz = (level @ _tilt(pitch, roll)).astype(np.float32)  # row vectors: p @ R == R^T p, into the sensor frame
         intensity = refl * (1.0 - 0.25 * slant / m.max_range_m) + m.intensity_noise * rng.standard_normal(len(refl))
-        return Scan(xyz, np.clip(intensity, 0.0, 1.0).astype(np.float32), label.astype(np.uint32))
+        return Scan(xyz, np.clip(intensity, 0.0, 1.0).astype(np.float32), label.astype(np.uint32), az)

@@ -29,6 +29,7 @@ from sim.errors import InvalidSimConfigError, OutputPathError
 from sim.layouts import STYLES
 from sim.lidar import LidarCaster, LidarModel
 from sim.route import plan_route
+from sim.shutter import rolling_scan
 from sim.traffic import Traffic
 from sim.truth import TRUTH_ATTACHMENT, WORLD_METADATA
 from sim.world import DEFAULT_CELL_M, SENSOR_HEIGHT_M, World, generate_world
@@ -69,6 +70,11 @@ class SimConfig(BaseModel):
     tilt_sd_deg: float = Field(0.3, ge=0, le=5, description="pitch/roll sway of the sensor on its car")
     labels: bool = Field(
         True, description="write per-point SemanticKITTI labels (off: an unlabelled drive, as real logs are)"
+    )
+    rolling_shutter: bool = Field(
+        False,
+        description="fire the columns over the sweep period while the car moves, each point in the sensor frame "
+        "of its firing time, with a per-point time field t (float32 s since the sweep start)",
     )
 
     @field_validator("world")
@@ -257,10 +263,24 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
                     )
                     writer.write_message(ODOM_TOPIC, odom_schema, msg, log_time=ns, publish_time=ns, sequence=2 * i + k)
                     if k == 0:
-                        dynamic = traffic.boxes_at(t, (pose.x, pose.y))
-                        scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, dynamic, float(p_k), float(r_k))
+                        times = None
+                        if config.rolling_shutter:
+                            scan, times = rolling_scan(
+                                caster,
+                                route,
+                                world,
+                                t,
+                                1.0 / config.hz,
+                                noise,
+                                traffic.boxes_at,
+                                float(p_k),
+                                float(r_k),
+                            )
+                        else:
+                            dynamic = traffic.boxes_at(t, (pose.x, pose.y))
+                            scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, dynamic, float(p_k), float(r_k))
                         label = scan.label if config.labels else None
-                        cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, label)
+                        cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, label, times)
                         writer.write_message(
                             POINTS_TOPIC, cloud_schema, cloud, log_time=ns, publish_time=ns, sequence=i
                         )

@@ -6,6 +6,7 @@ tested against.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -82,25 +83,46 @@ UNLABELLED_DTYPE = np.dtype(
 )
 
 
+def _with_time(base: np.dtype[Any]) -> np.dtype[Any]:
+    """``base`` with a float32 ``t`` appended after its last field."""
+    names = list(base.names or ())
+    layout: Mapping[str, Any] = base.fields or {}
+    spec: dict[str, Any] = {
+        "names": [*names, "t"],
+        "formats": [*(layout[n][0] for n in names), "<f4"],
+        "offsets": [*(layout[n][1] for n in names), base.itemsize],
+        "itemsize": base.itemsize + 4,
+    }
+    return np.dtype(spec)  # type: ignore[call-overload]
+
+
 def pointcloud2(
     ns: int,
     frame_id: str,
     xyz: NDArray[np.float32],
     intensity: NDArray[np.float32],
     label: NDArray[np.uint32] | None,
+    times: NDArray[np.float32] | None = None,
 ) -> dict[str, Any]:
-    """An unorganised cloud (height 1) with the fields of ``POINT_DTYPE`` (no label field when ``label`` is None)."""
+    """An unorganised cloud (height 1) with the fields of ``POINT_DTYPE`` (no label field when ``label`` is None),
+    then, when ``times`` is given, ``t``: float32 seconds since the sweep start (the Velodyne/Ouster-driver name)."""
     dtype = POINT_DTYPE if label is not None else UNLABELLED_DTYPE
+    fields = POINT_FIELDS if label is not None else POINT_FIELDS[:4]
+    if times is not None:
+        dtype = _with_time(dtype)
+        fields = [*fields, {"name": "t", "offset": dtype.itemsize - 4, "datatype": FLOAT32, "count": 1}]
     packed = np.empty(len(xyz), dtype=dtype)
     packed["x"], packed["y"], packed["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     packed["intensity"] = intensity
     if label is not None:
         packed["label"] = label
+    if times is not None:
+        packed["t"] = times
     return {
         "header": {"stamp": stamp(ns), "frame_id": frame_id},
         "height": 1,
         "width": len(xyz),
-        "fields": POINT_FIELDS if label is not None else POINT_FIELDS[:4],
+        "fields": fields,
         "is_bigendian": False,
         "point_step": dtype.itemsize,
         "row_step": dtype.itemsize * len(xyz),

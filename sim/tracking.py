@@ -53,6 +53,14 @@ def _pose_matrix(msg: object) -> NDArray[np.float64]:
 
 def iter_scans(path: str | os.PathLike[str]) -> Iterator[tuple[int, NDArray[np.float64], NDArray[np.float64]]]:
     """(timestamp ns, points (N, 3) float64 in the sensor frame, true sensor pose 4x4) for every scan."""
+    for stamp, points, _, pose in iter_timed_scans(path):
+        yield stamp, points, pose
+
+
+def iter_timed_scans(
+    path: str | os.PathLike[str],
+) -> Iterator[tuple[int, NDArray[np.float64], NDArray[np.float64] | None, NDArray[np.float64]]]:
+    """As ``iter_scans``, with each point's time (s since the sweep start) when the cloud has a ``t`` field."""
     poses: dict[int, NDArray[np.float64]] = {}
     with open(path, "rb") as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
@@ -63,40 +71,56 @@ def iter_scans(path: str | os.PathLike[str]) -> Iterator[tuple[int, NDArray[np.f
             raw = np.frombuffer(decoded.data, dtype=np.float32).reshape(-1, decoded.point_step // 4)
             if message.log_time not in poses:
                 raise SimError(f"scan at {message.log_time} ns has no ground-truth pose")
-            yield message.log_time, raw[:, :3].astype(np.float64), poses[message.log_time]
+            t_field = next((f for f in decoded.fields if f.name == "t"), None)
+            times = None if t_field is None else raw[:, t_field.offset // 4].astype(np.float64)
+            yield message.log_time, raw[:, :3].astype(np.float64), times, poses[message.log_time]
 
 
-def track_log(path: str | os.PathLike[str], max_range_m: float = 100.0, voxel_size_m: float = 1.0) -> TrackingResult:
-    """Run KISS-ICP (single-threaded, no deskew: simulated scans are taken from one pose) over a log."""
+def track_log(
+    path: str | os.PathLike[str],
+    max_range_m: float = 100.0,
+    voxel_size_m: float = 1.0,
+    deskew: bool = False,
+    anchor_frame: int = 0,
+) -> TrackingResult:
+    """Run KISS-ICP (single-threaded) over a log and compare its motion from ``anchor_frame`` to the last frame
+    with the true motion, in the anchor's sensor frame.
+
+    ``deskew`` passes the clouds' per-point times (rolling-shutter logs) to KISS-ICP's motion compensation, which
+    moves each sweep to its end: estimate k is then compared with the true pose at the sweep's end, the start of
+    scan k + 1. Its first sweeps are not compensated (no motion known yet) and anchor the map half a sweep off, so
+    rolling-shutter comparisons anchor at a later frame, for both variants alike.
+    """
     from kiss_icp.config.parser import load_config
     from kiss_icp.kiss_icp import KissICP
 
     config = load_config(None)
     config.data.max_range = max_range_m
     config.data.min_range = 2.0
-    config.data.deskew = False
+    config.data.deskew = deskew
     config.mapping.voxel_size = voxel_size_m
     config.registration.max_num_threads = 1
     odometry = KissICP(config)
     started = time.perf_counter()
-    first: NDArray[np.float64] | None = None
-    last_true = np.eye(4)
-    positions: list[NDArray[np.float64]] = []
-    frames = 0
-    for _, points, true_pose in iter_scans(path):
-        odometry.register_frame(points, np.zeros(len(points)))
-        if first is None:
-            first = np.asarray(np.linalg.inv(true_pose), dtype=np.float64)
-        last_true = first @ true_pose
-        positions.append(last_true[:3, 3])
-        frames += 1
-    if frames < 2:
-        raise SimError(f"{path} has fewer than two scans to track")
-    estimate = np.asarray(odometry.last_pose)
-    steps = np.linalg.norm(np.diff(np.array(positions), axis=0), axis=1)
+    truth: list[NDArray[np.float64]] = []
+    estimates: list[NDArray[np.float64]] = []
+    for _, points, times, true_pose in iter_timed_scans(path):
+        stamps = times if deskew and times is not None else np.zeros(0)
+        odometry.register_frame(points, stamps)
+        truth.append(true_pose)
+        estimates.append(np.array(odometry.last_pose, dtype=np.float64))
+    frames = len(truth)
+    shift = 1 if deskew else 0  # which true pose an estimate is the pose of
+    if frames < anchor_frame + shift + 2:
+        raise SimError(f"{path} has too few scans ({frames}) to track from frame {anchor_frame}")
+    last = frames - 1 - shift
+    true_motion = np.linalg.inv(truth[anchor_frame + shift]) @ truth[last + shift]
+    estimated_motion = np.linalg.inv(estimates[anchor_frame]) @ estimates[last]
+    positions = np.array([pose[:3, 3] for pose in truth])
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
     return TrackingResult(
         frames=frames,
-        path_length_m=float(steps.sum()),
-        end_error_m=float(np.linalg.norm(estimate[:3, 3] - last_true[:3, 3])),
+        path_length_m=float(steps[anchor_frame + shift : last + shift].sum()),
+        end_error_m=float(np.linalg.norm(estimated_motion[:3, 3] - true_motion[:3, 3])),
         seconds=time.perf_counter() - started,
     )

@@ -6,7 +6,8 @@ under ``api.max_sample_body_bytes`` (``api.limits``), and JSON nesting is bounde
 
 Each request has a deadline (``api.sample_deadline_s``, lowered by the ``deadline_s`` query parameter or the
 ``X-Deadline-S`` header): past it a 504. While a request waits for its samples the route watches the
-connection; when the client goes away its queued work is cancelled before it reaches the model.
+connection; when the client goes away its queued work is cancelled before it reaches the model. With
+``api.rate_limit_per_key`` set, a client past its rate gets 429 before its body is read (``api.rate_limit``).
 """
 
 import asyncio
@@ -27,6 +28,7 @@ from api.deps import ApiKeyDep, Services, ServicesDep
 from api.limits import check_json_depth, read_body
 from api.npy import NPY_MEDIA_TYPE, decode_b64_npy, decode_npy, encode_b64_npy, encode_npy
 from api.problems import ApiProblem, problem_responses
+from api.rate_limit import TokenBucketLimiter, enforce, get_rate_limiter
 from api.schemas import (
     SEED_MAX,
     TEMPERATURE_MAX,
@@ -152,6 +154,13 @@ def build_router(max_samples: int) -> APIRouter:
     request_model = sample_request_model(max_samples)
     _request_models[max_samples] = request_model
     router = APIRouter(tags=["sampling"])
+    # Built on the first request from the app's settings (the router is built per app, before its services).
+    limiters: list[TokenBucketLimiter | None] = []
+
+    def _limiter(services: Services) -> TokenBucketLimiter | None:
+        if not limiters:
+            limiters.append(get_rate_limiter(services.settings.api))
+        return limiters[0]
 
     async def _parse(
         request: Request, n: int | None, temperature: float, seed: int | None, limit: int
@@ -191,7 +200,8 @@ def build_router(max_samples: int) -> APIRouter:
             "with the model version in `X-Model-Version`; `Accept: image/png` returns a picture of the input "
             "and the samples. Concurrent requests are merged into batched forward passes. The queue is bounded "
             "in samples (503 with `Retry-After` when full); a request past its deadline gets 504 and its work "
-            "is dropped; bodies above the size limit get 413 before they are read."
+            "is dropped; bodies above the size limit get 413 before they are read. With a per-client rate limit "
+            "set (`api.rate_limit_per_key`), a client past it gets 429 with `Retry-After`."
         ),
         response_model=SampleResponse,
         responses={
@@ -201,7 +211,7 @@ def build_router(max_samples: int) -> APIRouter:
                     PNG_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
                 }
             },
-            **problem_responses(400, 401, 406, 413, 415, 422, 503, 504),
+            **problem_responses(400, 401, 406, 413, 415, 422, 429, 503, 504),
         },
         openapi_extra={
             "requestBody": {
@@ -235,6 +245,7 @@ def build_router(max_samples: int) -> APIRouter:
         ] = None,
     ) -> Response:
         started = time.perf_counter()
+        enforce(_limiter(services), request, keyed=bool(services.settings.api.api_key))
         wants = _wants(request)
         deadline = _deadline_s(request, services.settings.api.sample_deadline_s, deadline_s)
         body, state = await _parse(request, n, temperature, seed, services.settings.api.max_sample_body_bytes)

@@ -1,4 +1,5 @@
-"""``pwm convert DIR --format kitti-bin|pcd --out LOG.mcap``: a folder of lidar scans into a ROS 2 MCAP log."""
+"""``pwm convert DIR --format kitti-bin|pcd --out LOG.mcap``: a folder of lidar scans into a ROS 2 MCAP log;
+``pwm convert DRIVE.bag|BAG_DIR --out LOG.mcap``: a ROS 1 bag or a ROS 2 bag folder into one."""
 
 from __future__ import annotations
 
@@ -6,22 +7,26 @@ import argparse
 from pathlib import Path
 
 from cli.output import Subparsers, emit, progress_bar
+from perception.bags import convert_bag, is_bag
 from perception.convert import DEFAULT_TOPIC, FORMATS, convert_folder
+from perception.errors import ConversionError
 from service.settings import Settings
 
 
 def register(sub: Subparsers) -> None:
     parser = sub.add_parser(
         "convert",
-        help="convert KITTI .bin or PCD scans into an MCAP drive log",
+        help="convert KITTI .bin or PCD scans, or a ROS 1/ROS 2 bag, into an MCAP drive log",
         description=(
             "Write one sensor_msgs/msg/PointCloud2 per scan (sorted by file name) into a ROS 2 MCAP log that "
             "`pwm ingest` reads. kitti-bin: KITTI velodyne .bin files (float32 x, y, z, reflectance), with "
-            "SemanticKITTI .label files from --labels. pcd: PCD files (ascii, binary or binary_compressed)."
+            "SemanticKITTI .label files from --labels. pcd: PCD files (ascii, binary or binary_compressed). A ROS 1 "
+            ".bag file or a ROS 2 bag folder (sqlite3 or mcap storage; no --format) has its PointCloud2, Odometry, "
+            "PoseStamped and tf messages rewritten as ROS 2 messages of the same topics."
         ),
     )
-    parser.add_argument("source", type=Path, metavar="DIR", help="folder holding the scans")
-    parser.add_argument("--format", required=True, choices=FORMATS, help="scan file format")
+    parser.add_argument("source", type=Path, metavar="DIR|BAG", help="folder holding the scans, or a ROS bag")
+    parser.add_argument("--format", choices=FORMATS, help="scan file format (not for a bag)")
     parser.add_argument("--out", required=True, type=Path, metavar="LOG.mcap", help="MCAP log to write")
     parser.add_argument("--labels", type=Path, metavar="DIR", help="folder of SemanticKITTI .label files (same stems)")
     parser.add_argument("--hz", type=float, default=10.0, help="scan rate used for the time stamps (default 10)")
@@ -32,6 +37,10 @@ def register(sub: Subparsers) -> None:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
+    if is_bag(args.source):
+        return _run_bag(args)
+    if args.format is None:
+        raise ConversionError(f"{args.source} is not a ROS bag: pass --format ({', '.join(FORMATS)}) for a scan folder")
     with progress_bar(None, "convert", unit="scan") as bar:
 
         def on_progress(done: int, total: int) -> None:
@@ -51,6 +60,24 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     line = (
         f"wrote {report.out}: {report.frames} scans, {report.points} points, "
         f"labels {'yes' if report.labels else 'no'}, {report.bytes / 2**20:.1f} MiB in {report.seconds:.1f} s"
+    )
+    emit(report, args.json, line)
+    return 0
+
+
+def _run_bag(args: argparse.Namespace) -> int:
+    if args.format is not None or args.labels is not None:
+        raise ConversionError("--format and --labels are for scan folders; a bag is converted as it is")
+    with progress_bar(None, "convert", unit="msg") as bar:
+
+        def on_progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        report = convert_bag(args.source, args.out, overwrite=args.force, on_progress=on_progress)
+    line = (
+        f"wrote {report.out}: {report.point_clouds} clouds, {report.messages} messages on {', '.join(report.topics)} "
+        f"from a {report.kind.upper()} bag, {report.bytes / 2**20:.1f} MiB in {report.seconds:.1f} s"
     )
     emit(report, args.json, line)
     return 0

@@ -92,9 +92,12 @@ def service(tmp_path_factory: pytest.TempPathFactory, tiny_model: Checkpoint) ->
         yield Service(server.url, settings, tiny_model)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    """Debian's Chromium under Playwright; the browser tests skip, saying why, when either is missing."""
+    """Debian's Chromium under Playwright; the browser tests skip, saying why, when either is missing.
+
+    Module-scoped: Playwright's sync API keeps an asyncio event loop running in the main thread while it is open,
+    and every later test that calls ``asyncio.run`` would fail ("cannot be called from a running event loop")."""
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is missing: apt-get install -y chromium (as .ci/run does)")
     playwright_api = pytest.importorskip("playwright.sync_api", reason="Playwright is missing: pip install -e .[dev]")
