@@ -23,7 +23,6 @@ budgets in interleaved rounds, so a drift of the machine's speed hits every budg
 
 from __future__ import annotations
 
-import os
 import statistics
 import sys
 import tempfile
@@ -39,6 +38,7 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
+from service.threads import child_environment
 from worldmodel.device import resolve_device
 from worldmodel.hvae import HierarchicalVAE
 from worldmodel.inference import BACKENDS
@@ -240,20 +240,6 @@ def bench_parity(preset: str) -> None:
     runtime_model(WorldModel(HierarchicalVAE(PRESETS[preset]), f"{preset}-bench", torch.device("cpu")))
 
 
-@contextmanager
-def _environ(**values: str) -> Iterator[None]:
-    saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-
-
 def bench_api_backends(preset: str, reps: int) -> None:
     """``POST /v1/sample`` (N = 32, binary in and out) end to end against one ``pwm serve`` per backend, side by
     side on one registry, the requests alternating between them so both see the same machine load."""
@@ -279,7 +265,7 @@ def bench_api_backends(preset: str, reps: int) -> None:
         engine.dispose()
         clients: dict[str, httpx.Client] = {}
         for backend in BACKENDS:
-            with _environ(PWM_INFERENCE__BACKEND=backend):  # read when the server process starts
+            with child_environment({"PWM_INFERENCE__BACKEND": backend}):  # read when the server process starts
                 url, _ = stack.enter_context(serve_process(root / "var"))
             clients[backend] = stack.enter_context(httpx.Client(base_url=url, timeout=120))
             served = clients[backend].get("/v1/models/current").json()["served"]

@@ -4,6 +4,22 @@ The bottom of the package graph: it imports only the standard library, so every 
 every checkpoint, the upload store) can use it.
 """
 
-from durable.atomic import TMP_PREFIX, atomic_folder, fsync_dir, fsync_file, temp_sibling, write_file_atomically
+from durable.atomic import (
+    TMP_PREFIX,
+    atomic_folder,
+    atomic_output,
+    fsync_dir,
+    fsync_file,
+    temp_sibling,
+    write_file_atomically,
+)
 
-__all__ = ["TMP_PREFIX", "atomic_folder", "fsync_dir", "fsync_file", "temp_sibling", "write_file_atomically"]
+__all__ = [
+    "TMP_PREFIX",
+    "atomic_folder",
+    "atomic_output",
+    "fsync_dir",
+    "fsync_file",
+    "temp_sibling",
+    "write_file_atomically",
+]

@@ -15,6 +15,7 @@ import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO
 
 TMP_PREFIX = ".tmp-"
 
@@ -62,6 +63,22 @@ def write_file_atomically(path: Path, data: bytes | str, *, sync_folder: bool = 
         raise
     if sync_folder:
         fsync_dir(path.parent)
+
+
+@contextmanager
+def atomic_output(path: Path) -> Iterator[BinaryIO]:
+    """A binary stream to write ``path`` through: a temporary sibling that replaces ``path`` whole, durably, when
+    the block ends cleanly; an exception inside the block removes it, and ``path`` is left as it was."""
+    tmp = temp_sibling(path)
+    try:
+        with open(tmp, "xb") as stream:
+            yield stream
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    fsync_dir(path.parent)
 
 
 @contextmanager

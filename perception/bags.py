@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -30,6 +29,8 @@ from pydantic import BaseModel
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
+from durable.atomic import atomic_output
+from perception.convert import check_output
 from perception.errors import ConversionError
 
 log = logging.getLogger(__name__)
@@ -87,41 +88,32 @@ def convert_bag(
         raise ConversionError(f"{source} does not exist")
     if not is_bag(source):
         raise ConversionError(f"{source} is neither a ROS 1 .bag file nor a ROS 2 bag folder (with {_ROS2_METADATA})")
-    if out.is_dir():
-        raise ConversionError(f"{out} is a folder, not a log file")
-    if out.exists() and not overwrite:
-        raise ConversionError(f"{out} already exists (pass overwrite / --force to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(f".{out.name}.{os.getpid()}.partial")
+    check_output(out, overwrite)
     ros2 = get_typestore(Stores.ROS2_HUMBLE)  # the definitions written, and the types of a bag that embeds none
-    try:
-        with _open_bag(source, ros2) as reader, partial.open("wb") as stream:
-            copied = [c for c in reader.connections if c.msgtype in COPIED_TYPES]
-            skipped = sorted({c.topic for c in reader.connections if c.msgtype not in COPIED_TYPES})
-            if not any(c.msgtype == _POINTCLOUD for c in copied):
-                found = ", ".join(sorted(f"{c.topic} ({c.msgtype})" for c in reader.connections)) or "none"
-                raise InvalidBagError(f"bag {source} holds no sensor_msgs/PointCloud2 topic; topics: {found}")
-            writer = Writer(stream)
-            schemas = {
-                name: writer.register_msgdef(name, ros2.generate_msgdef(name, ros_version=2)[0])
-                for name in {COPIED_TYPES[c.msgtype] for c in copied}
-            }
-            total = sum(c.msgcount for c in copied)
-            written = clouds = 0
-            for connection, timestamp, raw in _messages(reader, copied, source):
-                message = _plain(_deserialize(reader, raw, connection.msgtype, connection.topic))
-                schema = schemas[COPIED_TYPES[connection.msgtype]]
-                writer.write_message(
-                    connection.topic, schema, message, log_time=timestamp, publish_time=timestamp, sequence=written
-                )
-                written += 1
-                clouds += connection.msgtype == _POINTCLOUD
-                if on_progress is not None:
-                    on_progress(written, total)
-            writer.finish()
-        os.replace(partial, out)
-    finally:
-        partial.unlink(missing_ok=True)
+    with _open_bag(source, ros2) as reader, atomic_output(out) as stream:
+        copied = [c for c in reader.connections if c.msgtype in COPIED_TYPES]
+        skipped = sorted({c.topic for c in reader.connections if c.msgtype not in COPIED_TYPES})
+        if not any(c.msgtype == _POINTCLOUD for c in copied):
+            found = ", ".join(sorted(f"{c.topic} ({c.msgtype})" for c in reader.connections)) or "none"
+            raise InvalidBagError(f"bag {source} holds no sensor_msgs/PointCloud2 topic; topics: {found}")
+        writer = Writer(stream)
+        schemas = {
+            name: writer.register_msgdef(name, ros2.generate_msgdef(name, ros_version=2)[0])
+            for name in {COPIED_TYPES[c.msgtype] for c in copied}
+        }
+        total = sum(c.msgcount for c in copied)
+        written = clouds = 0
+        for connection, timestamp, raw in _messages(reader, copied, source):
+            message = _plain(_deserialize(reader, raw, connection.msgtype, connection.topic))
+            schema = schemas[COPIED_TYPES[connection.msgtype]]
+            writer.write_message(
+                connection.topic, schema, message, log_time=timestamp, publish_time=timestamp, sequence=written
+            )
+            written += 1
+            clouds += connection.msgtype == _POINTCLOUD
+            if on_progress is not None:
+                on_progress(written, total)
+        writer.finish()
     report = BagConvertReport(
         out=str(out),
         source=str(source),

@@ -15,7 +15,6 @@ Example::
 from __future__ import annotations
 
 import logging
-import os
 import re
 import time
 from collections.abc import Callable, Iterator
@@ -27,6 +26,7 @@ from mcap_ros2.writer import Writer
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
+from durable.atomic import atomic_output
 from perception.decompress import CorruptChunkError, lzf_decompress
 from perception.errors import ConversionError
 from perception.rosmsg import POINTCLOUD2, POINTCLOUD2_MSGDEF, pointcloud2_message
@@ -65,6 +65,15 @@ class ConvertReport(BaseModel):
     seconds: float
 
 
+def check_output(out: Path, overwrite: bool) -> None:
+    """Refuse an output path that is a folder, or an existing file unless ``overwrite``; create its folder."""
+    if out.is_dir():
+        raise ConversionError(f"{out} is a folder, not a log file")
+    if out.exists() and not overwrite:
+        raise ConversionError(f"{out} already exists (pass overwrite / --force to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+
 def convert_folder(
     source_dir: Path,
     out: Path,
@@ -89,33 +98,24 @@ def convert_folder(
     scans = list_scans(source_dir, fmt)
     if labels_dir is not None and not labels_dir.is_dir():
         raise ConversionError(f"label folder {labels_dir} does not exist")
-    if out.is_dir():
-        raise ConversionError(f"{out} is a folder, not a log file")
-    if out.exists() and not overwrite:
-        raise ConversionError(f"{out} already exists (pass overwrite / --force to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(f".{out.name}.{os.getpid()}.partial")
+    check_output(out, overwrite)
     total_points = 0
     has_labels = False
-    try:
-        with partial.open("wb") as stream:
-            writer = Writer(stream)
-            schema = writer.register_msgdef(POINTCLOUD2, POINTCLOUD2_MSGDEF)
-            for i, scan in enumerate(scans):
-                columns = read_scan(scan, fmt)
-                if labels_dir is not None:
-                    columns["label"] = read_semantic_labels(labels_dir / f"{scan.stem}.label", len(columns["x"]))
-                has_labels = has_labels or "label" in columns
-                t = start_ns + round(i * 1e9 / hz)
-                message = pointcloud2_message(columns, t)
-                writer.write_message(topic, schema, message, log_time=t, publish_time=t, sequence=i)
-                total_points += len(columns["x"])
-                if on_progress is not None:
-                    on_progress(i + 1, len(scans))
-            writer.finish()
-        os.replace(partial, out)
-    finally:
-        partial.unlink(missing_ok=True)
+    with atomic_output(out) as stream:
+        writer = Writer(stream)
+        schema = writer.register_msgdef(POINTCLOUD2, POINTCLOUD2_MSGDEF)
+        for i, scan in enumerate(scans):
+            columns = read_scan(scan, fmt)
+            if labels_dir is not None:
+                columns["label"] = read_semantic_labels(labels_dir / f"{scan.stem}.label", len(columns["x"]))
+            has_labels = has_labels or "label" in columns
+            t = start_ns + round(i * 1e9 / hz)
+            message = pointcloud2_message(columns, t)
+            writer.write_message(topic, schema, message, log_time=t, publish_time=t, sequence=i)
+            total_points += len(columns["x"])
+            if on_progress is not None:
+                on_progress(i + 1, len(scans))
+        writer.finish()
     report = ConvertReport(
         out=str(out),
         format=fmt,

@@ -19,7 +19,6 @@ Nothing is stored in the replay buffer.
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -30,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
+from durable.atomic import atomic_output
 from perception.grid import Channel, GridSpec
 from perception.sample import BevSample
 from service.errors import InvalidArgumentsError
@@ -211,7 +211,6 @@ def predict_log(
         road_labeller=training_road_labeller(settings) or config.road_labeller,
     )
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.partial")
     started = time.perf_counter()
     states = 0
     frames: list[int | None] = [0, None]
@@ -221,32 +220,28 @@ def predict_log(
         if on_progress is not None:
             on_progress(done, total, states)
 
-    try:
-        with open(tmp, "wb") as stream:
-            writer = PredictionWriter(stream, config.grid, shown)
-            with ingest_log(log_path, config, on_progress=ingest_progress) as run:
-                for sample in run:
-                    worlds = model.sample(sample.x_past, n_samples, seed=seed + states)
-                    writer.write_state(sample, worlds)
-                    states += 1
-                    if on_progress is not None:
-                        on_progress(int(frames[0] or 0), frames[1], states)
-            report = run.report
-            if states == 0:
-                raise LogTooShortError(too_short_message(log_path.name, report, config))
-            writer.finish(
-                {
-                    "log": log_path.name,
-                    "version": model.version,
-                    "n_samples": str(n_samples),
-                    "every_m": f"{every_m:g}",
-                    "seed": str(seed),
-                    "grid": json.dumps({"size": config.grid.size, "extent_m": config.grid.extent_m}),
-                }
-            )
-        os.replace(tmp, out_path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_output(out_path) as stream:
+        writer = PredictionWriter(stream, config.grid, shown)
+        with ingest_log(log_path, config, on_progress=ingest_progress) as run:
+            for sample in run:
+                worlds = model.sample(sample.x_past, n_samples, seed=seed + states)
+                writer.write_state(sample, worlds)
+                states += 1
+                if on_progress is not None:
+                    on_progress(int(frames[0] or 0), frames[1], states)
+        report = run.report
+        if states == 0:
+            raise LogTooShortError(too_short_message(log_path.name, report, config))
+        writer.finish(
+            {
+                "log": log_path.name,
+                "version": model.version,
+                "n_samples": str(n_samples),
+                "every_m": f"{every_m:g}",
+                "seed": str(seed),
+                "grid": json.dumps({"size": config.grid.size, "extent_m": config.grid.extent_m}),
+            }
+        )
     seconds = time.perf_counter() - started
     return PredictionSummary(
         log=str(log_path),

@@ -13,14 +13,10 @@ from pathlib import Path
 
 from playwright.sync_api import sync_playwright
 
-PAGES = {
-    "overview": "/",
-    "buffer": "/buffer",
-    "training": "/training",
-    "models": "/models",
-    "explore": "/explore",
-    "upload": "/upload",
-}
+from api.dashboard.router import PAGES as DASHBOARD_PAGES
+
+# Every page the dashboard serves, by its template's name.
+PAGES = {page.template.removesuffix(".html"): page.path for page in DASHBOARD_PAGES}
 
 
 def main() -> None:

@@ -12,6 +12,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from api.dashboard.router import PAGES as DASHBOARD_PAGES
 from tests.api.conftest import register_model, train_tiny
 from tests.dashboard.conftest import (
     API_KEY,
@@ -22,14 +23,8 @@ from tests.dashboard.conftest import (
 )
 from tests.service.mcap_files import small_mcap_bytes
 
-PAGES = {
-    "overview": "/",
-    "buffer": "/buffer",
-    "training": "/training",
-    "models": "/models",
-    "explore": "/explore",
-    "upload": "/upload",
-}
+# Every page the dashboard serves, by its template's name.
+PAGES = {page.template.removesuffix(".html"): page.path for page in DASHBOARD_PAGES}
 
 
 def use_key(page: Any, key: str = API_KEY) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from durable import TMP_PREFIX, atomic_folder, write_file_atomically
+from durable import TMP_PREFIX, atomic_folder, atomic_output, write_file_atomically
 
 
 def _names(folder: Path) -> list[str]:
@@ -58,3 +58,28 @@ def test_an_existing_folder_is_kept_or_replaced_as_asked(tmp_path: Path) -> None
     with atomic_folder(final, replace=True) as tmp:
         (tmp / "third").write_text("3")
     assert _names(final) == ["third"] and _names(tmp_path) == ["v1"]
+
+
+def test_a_streamed_file_replaces_the_old_one_whole(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    path.write_bytes(b"old")
+    with atomic_output(path) as stream:
+        stream.write(b"new ")
+        assert path.read_bytes() == b"old"  # nothing visible until the block ends
+        stream.write(b"content")
+    assert path.read_bytes() == b"new content"
+    assert [p.name for p in tmp_path.iterdir()] == ["log.mcap"]
+
+
+def test_an_error_while_streaming_keeps_the_old_file_and_no_temporary(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    path.write_bytes(b"old")
+    with pytest.raises(RuntimeError, match="half way"), atomic_output(path) as stream:
+        stream.write(b"partial")
+        raise RuntimeError("half way")
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["log.mcap"]
+    with pytest.raises(ValueError), atomic_output(tmp_path / "new.mcap") as stream:
+        raise ValueError
+    assert not (tmp_path / "new.mcap").exists()
+    assert not any(p.name.startswith(TMP_PREFIX) for p in tmp_path.iterdir())
