@@ -53,6 +53,9 @@ from perception.sweeps import PathMemory
 log = logging.getLogger(__name__)
 
 ProgressCallback = Callable[[int, int | None], None]  # (frames read, frames expected or None)
+# Each frame odometry placed, as used: points in the vehicle frame (deskewed when the cloud had times), and its pose
+# in the odometry frame. For callers that pass clouds on (pwm predict --clouds); ingestion itself keeps none.
+FrameObserver = Callable[["LocalisedFrame"], None]
 
 
 @dataclass(frozen=True)
@@ -144,6 +147,18 @@ class IngestReport(BaseModel):
             self.points_dropped[reason] = self.points_dropped.get(reason, 0) + n
 
 
+@dataclass(frozen=True)
+class LocalisedFrame:
+    """One sweep as ingestion used it: ``points`` (N, 3) in the vehicle frame after range cleaning and deskew,
+    ``intensity`` (N,) or None, ``pose`` (4x4) vehicle → odometry frame."""
+
+    index: int
+    timestamp_ns: int
+    points: NDArray[np.float64]
+    intensity: NDArray[np.float32] | None
+    pose: NDArray[np.float64]
+
+
 @dataclass
 class _Kept:
     """One localised frame kept while some window may still need it."""
@@ -156,19 +171,30 @@ class _Kept:
 
 
 def ingest_log(
-    path: str | Path, config: IngestConfig = IngestConfig(), on_progress: ProgressCallback | None = None
+    path: str | Path,
+    config: IngestConfig = IngestConfig(),
+    on_progress: ProgressCallback | None = None,
+    on_frame: FrameObserver | None = None,
 ) -> IngestRun:
-    """Open ``path`` (raising the reader's typed errors at once) and return the sample iterator."""
-    return IngestRun(Path(path), config, on_progress)
+    """Open ``path`` (raising the reader's typed errors at once) and return the sample iterator; ``on_frame`` sees
+    every frame odometry placed, before the samples that frame completes."""
+    return IngestRun(Path(path), config, on_progress, on_frame)
 
 
 class IngestRun(Iterator[BevSample]):
     """Iterator of samples of one log; ``report`` is final once exhausted. Use as a context manager or
     exhaust it so the file is closed."""
 
-    def __init__(self, path: Path, config: IngestConfig, on_progress: ProgressCallback | None) -> None:
+    def __init__(
+        self,
+        path: Path,
+        config: IngestConfig,
+        on_progress: ProgressCallback | None,
+        on_frame: FrameObserver | None = None,
+    ) -> None:
         self.config = config
         self._on_progress = on_progress
+        self._on_frame = on_frame
         # Inconsistent cloud messages skip their frame (counted) instead of ending the log.
         self._reader: LogReader = open_log(
             path,
@@ -259,6 +285,10 @@ class IngestRun(Iterator[BevSample]):
                 if cleaned.point_times is not None:
                     # Deskewed points go with KISS-ICP's end-of-sweep pose; without times they are the same.
                     cleaned = replace(cleaned, points=odometry.compensated(cleaned))
+                if self._on_frame is not None:
+                    self._on_frame(
+                        LocalisedFrame(frame.index, frame.timestamp_ns, cleaned.points, cleaned.intensity, pose)
+                    )
                 path.add(pose)
                 classes, ground = self._classify(cleaned, path.in_frame(pose))
                 world = cleaned.points @ pose[:3, :3].T + pose[:3, 3]

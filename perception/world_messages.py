@@ -1,7 +1,7 @@
-"""BEV rasters and ego poses as the messages robotics tools display: ``foxglove.Grid`` and
-``foxglove.FrameTransform`` (protobuf objects from ``foxglove-schemas-protobuf``), ``nav_msgs/msg/OccupancyGrid`` and
-``tf2_msgs/msg/TFMessage`` (dicts for ``mcap_ros2``'s writer, with their ``ros2msg`` definitions). Pure: no files,
-no writers.
+"""BEV rasters, ego poses and clouds as the messages robotics tools display: ``foxglove.Grid``,
+``foxglove.FrameTransform`` and ``foxglove.PointCloud`` (protobuf objects from ``foxglove-schemas-protobuf``),
+``nav_msgs/msg/OccupancyGrid`` and ``tf2_msgs/msg/TFMessage`` (dicts for ``mcap_ros2``'s serialiser, with their
+``ros2msg`` definitions). Pure: no files, no writers.
 
 Both grid messages place cell (column i, row j) at ``origin + (i, j) * cell`` in the grid's own frame and store
 row-major data, row j along the frame's y axis. Our raster has row 0 ahead and column 0 to the left
@@ -18,6 +18,7 @@ import numpy as np
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Grid_pb2 import Grid
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.Vector2_pb2 import Vector2
@@ -26,6 +27,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from numpy.typing import NDArray
 
 from perception.grid import GridSpec
+from perception.rosmsg import rotation_to_quaternion
 
 WORLD_FRAME = "world"
 BASE_FRAME = "base_link"
@@ -192,3 +194,30 @@ def occupancy_grid(ns: int, placement: GridPlacement, values: NDArray[np.int8]) 
         },
         "data": map_layout(np.asarray(values, np.int8)).ravel().tolist(),
     }
+
+
+def foxglove_point_cloud(
+    ns: int, pose: NDArray[np.float64], points: NDArray[np.floating], intensity: NDArray[np.floating] | None
+) -> PointCloud:
+    """A vehicle-frame cloud as a ``foxglove.PointCloud`` in the world frame, placed by its own (4x4) pose: x, y, z
+    and intensity as little-endian float32 per point. The pose travels in the message, so the cloud lands where
+    odometry put it whichever transform a viewer holds at that time (states, and so ``/pwm/tf``, come less often)."""
+    xyz = np.asarray(points, np.float32).reshape(-1, 3)
+    value = np.zeros(len(xyz), np.float32) if intensity is None else np.asarray(intensity, np.float32).reshape(-1)
+    packed = np.column_stack([xyz, value]).astype("<f4")
+    qx, qy, qz, qw = rotation_to_quaternion(np.asarray(pose, np.float64)[:3, :3])
+    t = np.asarray(pose, np.float64)[:3, 3]
+    return PointCloud(
+        timestamp=_timestamp(ns),
+        frame_id=WORLD_FRAME,
+        pose=Pose(
+            position=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+            orientation=Quaternion(x=qx, y=qy, z=qz, w=qw),
+        ),
+        point_stride=16,
+        fields=[
+            PackedElementField(name=n, offset=4 * k, type=PackedElementField.NumericType.FLOAT32)
+            for k, n in enumerate(("x", "y", "z", "intensity"))
+        ],
+        data=packed.tobytes(),
+    )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from cli.output import Subparsers, emit, progress_bar
@@ -39,6 +40,34 @@ def _metres(text: str) -> float:
     return value
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number 0-65535, got {value}")
+    return value
+
+
+def _non_negative(text: str, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be {what} (0 or more, finite), got {text}")
+    return value
+
+
+def _factor(text: str) -> float:
+    return _non_negative(text, "a speed factor")
+
+
+def _seconds(text: str) -> float:
+    return _non_negative(text, "a number of seconds")
+
+
 def register(sub: Subparsers) -> None:
     parser = sub.add_parser(
         "predict",
@@ -49,13 +78,17 @@ def register(sub: Subparsers) -> None:
         "base_link) on /pwm/tf (and tf2_msgs/msg/TFMessage on /tf); x_past, the mean, the per-cell standard "
         "deviation and --show sampled worlds as "
         "foxglove.Grid on /pwm/grid/* and as nav_msgs/msg/OccupancyGrid (road probability 0-100, unseen -1) on "
-        "/pwm/map/*, all in the world frame at the state's pose. Open it in Foxglove with docs/foxglove-layout.json "
-        "(docs/foxglove.md).",
+        "/pwm/map/*, all in the world frame at the state's pose; with --clouds also every localised sweep as "
+        "foxglove.PointCloud on /pwm/cloud. Open it in Foxglove with docs/foxglove-layout.json (docs/foxglove.md). "
+        "With --live the same topics are published over the Foxglove WebSocket protocol while the run goes: open "
+        "Foxglove, 'Open connection' -> Foxglove WebSocket -> the URL printed.",
         epilog="examples: pwm predict drive.mcap --out pred.mcap | pwm predict drive.mcap --out pred.mcap "
-        "--model VERSION --n 16 --every-m 2 --json",
+        "--model VERSION --n 16 --every-m 2 --json | pwm predict drive.mcap --live --clouds --hold 60",
     )
     parser.add_argument("log", metavar="DRIVE.mcap", type=Path, help="the drive log")
-    parser.add_argument("--out", required=True, type=Path, metavar="PRED.mcap", help="where to write the MCAP")
+    parser.add_argument(
+        "--out", type=Path, metavar="PRED.mcap", help="where to write the MCAP (required unless --live)"
+    )
     parser.add_argument("--model", help="checkpoint folder or registered version (default: the promoted model)")
     parser.add_argument(
         "-n", "--n", dest="n", metavar="N", type=_positive_int, default=8, help="worlds per state (default 8)"
@@ -68,12 +101,43 @@ def register(sub: Subparsers) -> None:
     )
     parser.add_argument("--topic", help="point-cloud topic of the log (default: the only one in the log)")
     parser.add_argument("--seed", type=int, default=0, help="state i is sampled with seed SEED + i")
+    parser.add_argument(
+        "--clouds", action="store_true", help="also pass every localised sweep through on /pwm/cloud (larger files)"
+    )
+    live = parser.add_argument_group("live view (Foxglove WebSocket)")
+    live.add_argument("--live", action="store_true", help="publish the topics over the Foxglove WebSocket protocol")
+    live.add_argument("--host", default="127.0.0.1", help="address the live server binds (default 127.0.0.1)")
+    live.add_argument("--port", type=_port, default=8765, help="its port (default 8765, Foxglove's; 0: any free)")
+    live.add_argument(
+        "--speed",
+        type=_factor,
+        default=1.0,
+        metavar="X",
+        help="publish at X times the drive's pace (default 1; 0: as fast as the model goes)",
+    )
+    live.add_argument(
+        "--wait",
+        type=_seconds,
+        default=None,
+        metavar="S",
+        help="wait at most S seconds for a viewer to subscribe before starting (default: until one does; 0: start "
+        "at once, a viewer that connects later sees the run from then on)",
+    )
+    live.add_argument(
+        "--hold", type=_seconds, default=0.0, metavar="S", help="keep serving S seconds after the drive (default 0)"
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
-    from service.predict_log import predict_log
+    from service.predict_log import LiveOptions, predict_log
+
+    live = (
+        LiveOptions(host=args.host, port=args.port, speed=args.speed, wait_s=args.wait, hold_s=args.hold)
+        if args.live
+        else None
+    )
 
     bar = progress_bar(None, "predict", unit="frame")
 
@@ -82,6 +146,12 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         bar.n = done
         bar.set_postfix(states=states, refresh=False)
         bar.refresh()
+
+    def on_live(url: str) -> None:
+        # On stderr, flushed: a viewer (or a script) needs the address before the run waits for it.
+        wait = "" if args.wait == 0 else " (waiting for a viewer to subscribe)"
+        bar.write(f"live view: {url}{wait}; in Foxglove: Open connection -> Foxglove WebSocket", file=sys.stderr)
+        sys.stderr.flush()
 
     try:
         result = predict_log(
@@ -94,13 +164,17 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             shown_samples=args.show,
             seed=args.seed,
             topic=args.topic,
+            clouds=args.clouds,
+            live=live,
             on_progress=on_progress,
+            on_live=on_live,
         )
     finally:
         bar.close()
+    where = " and ".join(str(x) for x in (result.out, result.live_url) if x)
     line = (
         f"{result.states} states of {Path(result.log).name} ({result.n_samples} worlds each, {result.version}) -> "
-        f"{result.out} ({len(result.topics)} topics, {result.states_per_s:.2f} states/s)"
+        f"{where} ({len(result.topics)} topics, {result.states_per_s:.2f} states/s)"
     )
     emit(result, args.json, line)
     return 0

@@ -269,3 +269,171 @@ def test_bad_input_is_one_line_and_exit_code_2(
     assert main([*base, str(short), "--out", str(out)]) == 2
     assert "too short to make one state" in _one_line_error(capsys)
     assert not out.exists() and not list(tmp_path.glob(".never.mcap*"))
+
+
+# -- the live view (Foxglove WebSocket) and the clouds passed through ------------------------------------------------
+
+
+@dataclass
+class LiveCapture:
+    advertised: dict[str, dict[str, Any]]  # topic -> the server's channel advertisement
+    payloads: dict[str, list[bytes]]  # topic -> message bytes in the order received
+    log_times: dict[str, list[int]]
+
+
+def _watch(url: str, capture: LiveCapture) -> None:
+    """A Foxglove WebSocket client (``foxglove.sdk.v1`` subprotocol): subscribe to every advertised channel, keep
+    each message until the server closes the connection at the end of the run."""
+    import struct
+
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+    from websockets.typing import Subprotocol
+
+    with connect(url, subprotocols=[Subprotocol("foxglove.sdk.v1")], open_timeout=10) as ws:
+        by_sub: dict[int, str] = {}
+        while True:
+            try:
+                frame = ws.recv(timeout=60)
+            except ConnectionClosed:
+                return
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op["op"] == "advertise":
+                    subs = []
+                    for channel in op["channels"]:
+                        sub_id = len(by_sub) + 1
+                        by_sub[sub_id] = channel["topic"]
+                        capture.advertised[channel["topic"]] = channel
+                        subs.append({"id": sub_id, "channelId": channel["id"]})
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                continue
+            assert frame[0] == 1  # opcode 1: a message on a subscription
+            sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+            topic = by_sub[sub_id]
+            capture.payloads.setdefault(topic, []).append(bytes(frame[13:]))
+            capture.log_times.setdefault(topic, []).append(log_time)
+
+
+def _raw_messages(path: Path) -> tuple[dict[str, list[bytes]], dict[str, list[int]]]:
+    payloads: dict[str, list[bytes]] = {}
+    times: dict[str, list[int]] = {}
+    with path.open("rb") as stream:
+        for _, channel, message in make_reader(stream, validate_crcs=True).iter_messages(log_time_order=False):
+            payloads.setdefault(channel.topic, []).append(bytes(message.data))
+            times.setdefault(channel.topic, []).append(message.log_time)
+    return payloads, times
+
+
+def test_the_live_view_publishes_the_files_messages_to_a_foxglove_websocket_client(
+    trained: tuple[Path, Settings],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """One run writes the MCAP and serves it live: a WebSocket client that subscribed before the start receives
+    every message of every topic, byte for byte and in the order the file has them, with the same schemas."""
+    import base64
+    import queue
+    import threading
+
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from google.protobuf.descriptor_pb2 import FileDescriptorSet
+
+    from service.predict_log import LiveOptions, PredictionSummary, predict_log
+
+    _, settings = trained
+    log = _sim_log(tmp_path / "drive.mcap", duration_s=6.0, seed=5)
+    out = tmp_path / "pred.mcap"
+    urls: queue.Queue[str] = queue.Queue()
+    result: list[PredictionSummary | BaseException] = []
+
+    def run() -> None:
+        try:
+            live = LiveOptions(port=0, speed=0.0, wait_s=60.0)
+            result.append(
+                predict_log(settings, log, out, None, N, shown_samples=SHOW, clouds=True, live=live, on_live=urls.put)
+            )
+        except BaseException as exc:  # noqa: BLE001 (handed to the test thread)
+            result.append(exc)
+            urls.put("")
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    url = urls.get(timeout=120)
+    assert url.startswith("ws://127.0.0.1:"), result
+    capture = LiveCapture({}, {}, {})
+    _watch(url, capture)
+    worker.join(timeout=120)
+    [summary] = result
+    assert isinstance(summary, PredictionSummary), summary
+    assert summary.live_url == url and summary.out == str(out)
+
+    file_payloads, file_times = _raw_messages(out)
+    names = topic_names(SHOW, clouds=True)
+    assert set(capture.advertised) == set(names) == set(file_payloads)
+    assert capture.payloads == file_payloads  # the same bytes, topic by topic, in order
+    assert capture.log_times == file_times
+    assert summary.topics == {t: len(p) for t, p in file_payloads.items()}
+    assert {summary.topics[t] for t in names if t != "/pwm/cloud"} == {summary.states}
+    assert summary.clouds == summary.topics["/pwm/cloud"] > summary.states
+
+    # The advertised schemas are the file's: the Grid channel's FileDescriptorSet names foxglove.Grid.
+    decoded = _read(out)
+    grid = capture.advertised["/pwm/grid/mean"]
+    assert (grid["encoding"], grid["schemaName"], grid["schemaEncoding"]) == ("protobuf", "foxglove.Grid", "protobuf")
+    fds = FileDescriptorSet.FromString(base64.b64decode(grid["schema"]))
+    assert any(m.name == "Grid" for f in fds.file for m in f.message_type)
+    occupancy = capture.advertised["/pwm/map/x_past"]
+    assert (occupancy["encoding"], occupancy["schemaEncoding"]) == ("cdr", "ros2msg")
+    assert occupancy["schemaName"] == decoded.schemas["/pwm/map/x_past"] == "nav_msgs/msg/OccupancyGrid"
+
+    # Each state's present sweep is among the clouds, placed at the state's own pose; points are x, y, z,
+    # intensity float32 in the vehicle frame (the simulated lidar sits above the ground, so z is mostly < 0).
+    clouds = {c.timestamp.ToNanoseconds(): c for c in (PointCloud.FromString(b) for b in file_payloads["/pwm/cloud"])}
+    for tf in decoded.messages["/pwm/tf"]:
+        cloud = clouds[tf.timestamp.ToNanoseconds()]
+        assert cloud.frame_id == "world" and cloud.point_stride == 16
+        assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity"]
+        p = cloud.pose.position
+        assert (p.x, p.y) == pytest.approx((tf.translation.x, tf.translation.y), abs=1e-9)
+        # The cloud's pose is the full 3D one (a little roll and pitch), the transform its planar yaw.
+        assert abs(np.angle(np.exp(1j * (_yaw(cloud.pose.orientation) - _yaw(tf.rotation))))) < 1e-3
+        points = np.frombuffer(cloud.data, "<f4").reshape(-1, 4)
+        assert len(points) > 1000 and np.isfinite(points).all()
+        assert np.median(np.hypot(points[:, 0], points[:, 1])) < 60.0
+
+
+def test_live_view_errors_are_one_line_and_a_run_without_a_viewer_still_ends(
+    trained: tuple[Path, Settings],  # noqa: F811
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import socket
+
+    config_file, _ = trained
+    base = ["--config", str(config_file), "--log-level", "WARNING", "predict"]
+    log = _sim_log(tmp_path / "drive.mcap", duration_s=5.0, seed=6)
+
+    # Neither --out nor --live: nothing to do.
+    assert main([*base, str(log)]) == 2
+    assert "--live" in _one_line_error(capsys)
+    for bad in (["--port", "70000"], ["--speed", "-1"], ["--wait", "nan"], ["--hold", "inf"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*base, str(log), "--live", *bad])
+        assert exit_info.value.code == 2
+        assert bad[0] in _one_line_error(capsys)
+
+    # The port is taken: one line naming it, and no file left behind.
+    out = tmp_path / "p.mcap"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main([*base, str(log), "--out", str(out), "--live", "--port", str(port)]) == 2
+        assert f"127.0.0.1:{port}" in _one_line_error(capsys)
+        assert not out.exists()
+
+    # --wait 0: the run does not wait for a viewer, publishes to nobody and ends with its summary.
+    assert main([*base, str(log), "--live", "--port", "0", "--wait", "0", "--speed", "0", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["out"] is None and summary["bytes"] is None and summary["states"] >= 1
+    assert summary["live_url"].startswith("ws://127.0.0.1:")
