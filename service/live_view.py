@@ -60,6 +60,8 @@ class LiveView:
                 name="pwm predict", host=host, port=port, context=self._context, server_listener=_Listener()
             )
         except Exception as exc:  # the SDK raises RuntimeError for a bind failure; anything else is as fatal here
+            for channel in self._channels.values():
+                channel.close()
             raise LiveViewError(f"cannot serve the live view on {host}:{port}: {exc}") from exc
         self.host = host
         self.port = int(self._server.port)
