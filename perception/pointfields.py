@@ -193,11 +193,14 @@ def sweep_times_s(values: NDArray[Any], name: str = "t") -> NDArray[np.float64] 
     if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
         raise InvalidPointCloudError(f"per-point time field {name!r} holds NaN or infinite values")
     earliest = values.min()
-    # Subtract in the field's own type first (exact for integers: absolute ns do not fit a float64's mantissa).
+    # Subtract as integers first (exact: absolute ns do not fit a float64's mantissa), in uint64: every difference
+    # from the earliest value fits there, where in int64 a spread past 2**63 wrapped round to a small or negative
+    # one and passed for a sweep (or for no times). A float spread past float64's range is inf, refused below.
     if values.dtype.kind in "iu":
-        offsets = (values.astype(np.int64) - np.int64(earliest)).astype(np.float64)
+        offsets = (values.astype(np.uint64) - np.asarray(earliest).astype(np.uint64)).astype(np.float64)
     else:
-        offsets = values.astype(np.float64) - float(earliest)
+        with np.errstate(over="ignore"):
+            offsets = values.astype(np.float64) - float(earliest)
     spread = float(offsets.max())
     if spread == 0.0:
         return None
