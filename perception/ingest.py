@@ -8,7 +8,8 @@
 3. per-point classes from the labels (``LabelMap``) or, without labels, the geometric road classifier;
 4. the frame's counts rasterised once in the world frame (``accumulate.frame_counts``);
 5. a frame becomes a sample candidate once ``past_m`` of path lies behind it and ``stride_m`` since the previous
-   candidate; it is emitted when the path has gone ``future_m`` beyond it: the sliding window sums are synced to
+   candidate; it is emitted when the path has gone ``future_m`` beyond it (with ``future_m`` 0: on the next frame,
+   for predictions that need no future): the sliding window sums are synced to
    its past and full windows, cropped into its ego frame, composed into states, the ego path painted as road.
 
 Memory holds only the frames of the windows still needed (about past + future metres of path), whatever the
@@ -98,8 +99,10 @@ class IngestConfig:
     log_name: str | None = None
 
     def __post_init__(self) -> None:
-        if not (self.past_m > 0 and self.future_m > 0 and self.memory_m > 0 and self.stride_m > 0):
-            raise ValueError("past_m, future_m, memory_m and stride_m must be positive")
+        # future_m 0 makes each state as soon as its past is driven (its x_full is then its x_past): for predicting
+        # along a drive, never for training samples (the settings require a positive future).
+        if not (self.past_m > 0 and self.future_m >= 0 and self.memory_m > 0 and self.stride_m > 0):
+            raise ValueError("past_m, memory_m and stride_m must be positive, future_m 0 or more")
 
     def with_skips(self, frames: frozenset[int]) -> IngestConfig:
         return replace(self, skip_sample_frames=frames)

@@ -163,8 +163,12 @@ def predict_log(
         raise InvalidArgumentsError(f"--n must be at most {model.max_samples} for {model.version}, got {n_samples}")
     shown = min(shown_samples, n_samples)
     config, _ = log_ingest_config(settings, model.path or model_dir, model.grid_size)
+    # No future window: a state goes out as soon as its past has been driven (one sweep later), which is when a
+    # robot would predict what lies ahead, and the drive's last stretch gets states too. x_past is the same as with
+    # a future window; x_full, which only evaluation needs, is not used here.
     config = replace(
         config,
+        future_m=0.0,
         stride_m=float(every_m),
         topic=topic or config.topic,
         log_name=log_path.name,

@@ -187,6 +187,9 @@ def test_mean_std_and_samples_are_probabilities_and_the_summary_counts_them(
     result = json.loads(capsys.readouterr().out)
     decoded = _read(out)
     assert result["states"] == len(decoded.messages["/pwm/tf"]) >= 1
+    # States need no future window: they run on to the drive's end, one every 5 m after the first 20 m of past
+    # (with a 20 m future window, as ingestion for training has, the last 20 m would have none).
+    assert result["states"] >= int((result["path_length_m"] - 20.0) / 5.0)
     assert result["shown_samples"] == 3 and result["n_samples"] == 3
     assert result["topics"] == dict.fromkeys(topic_names(3), result["states"])
     for mean, std, sample in zip(
@@ -264,8 +267,8 @@ def test_bad_input_is_one_line_and_exit_code_2(
     _one_line_error(capsys)
     assert not out.exists() and not list(tmp_path.glob(".never.mcap*"))
 
-    # A drive too short for one state (20 m past + 20 m future): one line naming why; nothing written.
-    short = _sim_log(tmp_path / "short.mcap", duration_s=2.0)
+    # A drive too short for one state (20 m of past): one line naming why; nothing written.
+    short = _sim_log(tmp_path / "short.mcap", duration_s=1.0)
     assert main([*base, str(short), "--out", str(out)]) == 2
     assert "too short to make one state" in _one_line_error(capsys)
     assert not out.exists() and not list(tmp_path.glob(".never.mcap*"))
