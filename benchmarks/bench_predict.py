@@ -7,8 +7,9 @@ sampling cost does not depend on what the weights learned) registered, hence pro
 Predict stores nothing in the buffer; every ingest gets a fresh, already migrated data folder of its own, so each
 repetition is a first ingestion of the log (not a re-run that skips the samples stored) and no migration is timed.
 
-The perception settings make both commands cut the same states: the model's 64-cell grid, and a stride equal to
-predict's ``--every-m``. The anchor is the ingest of the same log, measured in the same run: the two alternate
+The perception settings give both commands the same geometry: the model's 64-cell grid, and a stride equal to
+predict's ``--every-m``. Predict needs no future window, so it makes more states than ingest (the drive's last
+``future_m`` too); the ratio is of wall seconds for the same log, not per state. The anchor is the ingest of the same log, measured in the same run: the two alternate
 (A B A B, after one untimed warm-up of each, which also exports predict's ONNX graph), each repetition is printed
 and the medians give the ratio predict/ingest in wall seconds (interpreter start and imports included), besides
 states/s and frames/s of both and the seconds each command reports for its own loop. Full: a 30 s drive, N = 16,
