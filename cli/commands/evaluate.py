@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cli.drive_inputs import drive_log_arg
 from cli.output import Subparsers, emit, progress_bar
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
@@ -25,7 +26,8 @@ def register(sub: Subparsers) -> None:
         description="Samples N worlds for each of up to --max-states evenly spaced states and prints road IoU "
         "against x_full (cells observed in x_full; 'unob.' = not observed in x_past), mean and best of N for N in "
         "1, 2, 4, ... up to -n. Seeded per state, so two models compare on the same noise. Without --log the "
-        "states come from a split of the replay buffer. With --log DRIVE.mcap the drive is ingested into a "
+        "states come from a split of the replay buffer. With --log DRIVE.mcap (or a ROS 1 .bag file or ROS 2 bag "
+        "folder, converted once into <data-dir>/converted/) the drive is ingested into a "
         "temporary buffer (deleted afterwards; the training buffer is not touched) with the model's geometry (the "
         "BEV extent and past/future windows its checkpoint records; for older checkpoints the settings' perception "
         "values on the model's grid), using the log's semantic labels or, without them, "
@@ -34,7 +36,9 @@ def register(sub: Subparsers) -> None:
         epilog="examples: pwm evaluate --log drive.mcap -n 8 | pwm evaluate --log drive.mcap --model VERSION --json",
     )
     parser.add_argument("--model", help="checkpoint folder or registered version (default: the promoted model)")
-    parser.add_argument("--log", metavar="DRIVE.mcap", help="evaluate on this drive log instead of the buffer")
+    parser.add_argument(
+        "--log", metavar="DRIVE.mcap|BAG", help="evaluate on this drive log or ROS bag instead of the buffer"
+    )
     parser.add_argument("--topic", help="point-cloud topic of --log (default: the only one in the log)")
     parser.add_argument(
         "-n",
@@ -92,6 +96,7 @@ def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
 def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
     from service.evaluation import Phase, evaluate_log
 
+    log = drive_log_arg(args.log, settings)  # a bag is converted (once) before the ingest bar starts
     bars = {"ingest": progress_bar(None, "ingest", unit="frame"), "evaluate": progress_bar(None, "evaluate", "state")}
 
     def on_progress(phase: Phase, done: int, total: int | None) -> None:
@@ -105,7 +110,7 @@ def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
     try:
         result = evaluate_log(
             settings,
-            args.log,
+            log,
             args.model,
             args.samples,
             max_states=args.max_states,

@@ -1,4 +1,5 @@
-"""``pwm ingest LOG.mcap``: a drive log into BEV samples, stored in the replay buffer or as .npz files."""
+"""``pwm ingest LOG.mcap|BAG``: a drive log (or a ROS bag, converted once) into BEV samples, stored in the replay
+buffer or as .npz files."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cli.drive_inputs import HELP, METAVAR, drive_log_arg
 from cli.output import Subparsers, emit, progress_bar
 from perception.grid import SUPPORTED_SIZES, GridSpec
 from perception.ingest import IngestConfig, IngestReport, ingest_log
@@ -22,15 +24,17 @@ from service.settings import Settings
 def register(sub: Subparsers) -> None:
     parser = sub.add_parser(
         "ingest",
-        help="turn an MCAP drive log into partial BEV world states",
+        help="turn an MCAP drive log or a ROS bag into partial BEV world states",
         description=(
             "Read the log's point clouds (sensor_msgs/msg/PointCloud2 or foxglove.PointCloud), localise each frame "
             "(KISS-ICP or the log's poses), accumulate frames by path distance and write one sample per stride: "
             "into the replay buffer of the settings, or as .npz files into --out-dir. Re-running on the same log "
-            "skips the samples the buffer already holds. Defaults come from the perception settings."
+            "skips the samples the buffer already holds. A ROS 1 .bag file or a ROS 2 bag folder is first converted "
+            "into <data-dir>/converted/ (as `pwm convert` does; once per bag content, kept for re-reading). "
+            "Defaults come from the perception settings."
         ),
     )
-    parser.add_argument("log", type=Path, metavar="LOG.mcap", help="the drive log")
+    parser.add_argument("log", type=Path, metavar=METAVAR, help=HELP)
     parser.add_argument("--topic", help="point-cloud topic (needed when the log has several)")
     parser.add_argument("--grid", type=int, choices=SUPPORTED_SIZES, help="BEV cells per side")
     parser.add_argument("--past-m", type=float, help="path length of past frames per sample (m)")
@@ -58,6 +62,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         odometry=args.poses,
         topic=args.topic,
     )
+    log = drive_log_arg(args.log, settings)
     with progress_bar(None, "ingest", unit="frame") as bar:
 
         def on_progress(done: int, total: int | None) -> None:
@@ -65,7 +70,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             bar.update(done - bar.n)
 
         if args.out_dir is not None:
-            report = _ingest_to_folder(args.log, args.out_dir, config, on_progress)
+            report = _ingest_to_folder(log, args.out_dir, config, on_progress)
             where = str(args.out_dir)
         else:
             from service.road_labeller import promoted_labeller
@@ -74,7 +79,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             with open_runtime(settings) as rt:
                 labeller = promoted_labeller(rt.registry, settings)
                 report = ingest_into_buffer(
-                    args.log,
+                    log,
                     rt.buffer,
                     settings,
                     on_progress=on_progress,

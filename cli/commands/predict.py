@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from cli.drive_inputs import HELP, METAVAR, drive_log_arg
 from cli.output import Subparsers, emit, progress_bar
 from service.settings import Settings
 
@@ -85,7 +86,7 @@ def register(sub: Subparsers) -> None:
         epilog="examples: pwm predict drive.mcap --out pred.mcap | pwm predict drive.mcap --out pred.mcap "
         "--model VERSION --n 16 --every-m 2 --json | pwm predict drive.mcap --live --clouds --hold 60",
     )
-    parser.add_argument("log", metavar="DRIVE.mcap", type=Path, help="the drive log")
+    parser.add_argument("log", metavar=METAVAR, type=Path, help=HELP)
     parser.add_argument(
         "--out", type=Path, metavar="PRED.mcap", help="where to write the MCAP (required unless --live)"
     )
@@ -156,7 +157,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     try:
         result = predict_log(
             settings,
-            args.log,
+            drive_log_arg(args.log, settings),
             args.out,
             args.model,
             args.n,

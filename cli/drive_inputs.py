@@ -1,0 +1,24 @@
+"""The drive-log argument of ``pwm ingest``, ``pwm evaluate --log`` and ``pwm predict``: an MCAP log, or a ROS
+bag that ``service.drive_inputs`` converts once into the data folder (with a progress bar on a terminal)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cli.output import progress_bar
+from service.drive_inputs import drive_log
+from service.settings import Settings
+
+METAVAR = "LOG.mcap|BAG"
+HELP = "the drive log: an MCAP file, a ROS 1 .bag file or a ROS 2 bag folder (converted once into <data-dir>/converted)"
+
+
+def drive_log_arg(path: str | Path, settings: Settings) -> Path:
+    """The MCAP log to read for ``path``: itself, or the (cached) conversion of the ROS bag it names."""
+    with progress_bar(None, "convert bag", unit="msg") as bar:
+
+        def on_progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        return drive_log(Path(path), settings, on_progress)
