@@ -471,6 +471,18 @@ def _choose_topic(layout: LogLayout, cloud_topics: dict[str, tuple[str, str]], t
         return topic
     if not cloud_topics:
         extra = f" ({layout.truncation})" if layout.truncated else ""
+        # A cloud schema in an encoding no decoder reads is the likely mistake: name it and what is read.
+        cloud_names = {name for name, _ in POINTCLOUD_SCHEMAS}
+        unread = sorted(
+            f"{channel.topic} ({schema.name} in message encoding {channel.message_encoding!r})"
+            for channel in layout.channels.values()
+            if (schema := layout.schemas.get(channel.schema_id)) is not None and schema.name in cloud_names
+        )
+        if unread:
+            readable = ", ".join(sorted({f"{name} as {enc}" for name, enc in POINTCLOUD_SCHEMAS}))
+            raise NoPointCloudTopicError(
+                f"log holds no point-cloud topic pwm can decode{extra}: {'; '.join(unread)}; pwm reads {readable}"
+            )
         raise NoPointCloudTopicError(f"log holds no point-cloud topic{extra}; topics found: {listing}")
     if len(cloud_topics) > 1:
         raise AmbiguousTopicError(

@@ -98,6 +98,39 @@ def test_unknown_topic_lists_the_topics(tmp_path: Path) -> None:
         open_log(path, odometry_topic="/nope")
 
 
+def test_a_cloud_schema_in_an_unknown_encoding_is_refused_naming_it_and_nothing_is_stored(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A PointCloud2 channel whose message encoding no decoder reads (CBOR here): one line that names the topic,
+    the schema and the encoding (not "no point-cloud topic" beside a PointCloud2 topic), exit 2, an empty buffer."""
+    from cli import main
+    from service.runtime import open_runtime
+    from service.settings import load_settings
+
+    path = tmp_path / "cbor.mcap"
+    with path.open("wb") as stream:
+        writer = RawWriter(stream)
+        writer.start()
+        schema = writer.register_schema(POINTCLOUD2, "ros2msg", POINTCLOUD2_MSGDEF.encode())
+        channel = writer.register_channel(LIDAR_TOPIC, "cbor", schema)
+        for i in range(5):
+            writer.add_message(channel, log_time=T0_NS + i * 10**8, data=b"\xa1aab", publish_time=T0_NS + i * 10**8)
+        writer.finish()
+    with pytest.raises(NoPointCloudTopicError, match=rf"{LIDAR_TOPIC} \({POINTCLOUD2} in message encoding 'cbor'\)"):
+        open_log(path)
+
+    var = tmp_path / "var"
+    assert main(["--data-dir", str(var), "--log-level", "WARNING", "ingest", str(path)]) == 2
+    captured = capsys.readouterr()
+    [line] = captured.err.strip().splitlines()
+    assert line.startswith("pwm ingest: error:") and "'cbor'" in line and "as cdr" in line
+    assert captured.out == ""
+    with open_runtime(load_settings(data_dir=var)) as rt:
+        assert rt.buffer.ids() == []
+        [record] = rt.buffer.logs()  # the attempt is on record, with the reason
+        assert record.status == "failed" and "'cbor'" in (record.error or "")
+
+
 def test_pose_stamped_is_read_as_ground_truth(tmp_path: Path) -> None:
     pose_msgdef = (
         "std_msgs/Header header\ngeometry_msgs/Pose pose\n"
