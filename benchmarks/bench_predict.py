@@ -9,11 +9,11 @@ repetition is a first ingestion of the log (not a re-run that skips the samples 
 
 The perception settings give both commands the same geometry: the model's 64-cell grid, and a stride equal to
 predict's ``--every-m``. Predict needs no future window, so it makes more states than ingest (the drive's last
-``future_m`` too); the ratio is of wall seconds for the same log, not per state. The anchor is the ingest of the same log, measured in the same run: the two alternate
-(A B A B, after one untimed warm-up of each, which also exports predict's ONNX graph), each repetition is printed
-and the medians give the ratio predict/ingest in wall seconds (interpreter start and imports included), besides
-states/s and frames/s of both and the seconds each command reports for its own loop. Full: a 30 s drive, N = 16,
-five repetitions; quick: 10 s, N = 8, three.
+``future_m`` too); the ratio is of wall seconds for the same log, not per state. The anchor is the ingest of the
+same log, measured in the same run: the two alternate (A B A B, after one untimed warm-up of each, which also
+exports predict's ONNX graph), each repetition is printed and the medians give the ratio predict/ingest in wall
+seconds (interpreter start and imports included), besides states/s and frames/s of both and the seconds each
+command reports for its own loop. Full: a 30 s drive, N = 16, five repetitions; quick: 10 s, N = 8, three.
 """
 
 from __future__ import annotations
