@@ -36,7 +36,7 @@ def stop_on_signals() -> threading.Event:
     stop = threading.Event()
 
     def _handler(signum: int, _frame: Any) -> None:
-        log.info("signal %d: stopping after the current step", signum)
+        log.info("signal %d: stopping; a running job goes back to the queue at its next step", signum)
         stop.set()
 
     signal.signal(signal.SIGINT, _handler)

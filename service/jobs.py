@@ -217,6 +217,22 @@ class JobQueue:
             log.warning("job %d %s: %s", job_id, "requeued" if again else "failed", error)
             return self._get(session, job_id)
 
+    def release(self, job_id: int, worker: str) -> Job:
+        """Put a held job back in the queue, unfinished and not failed (its worker is stopping): the attempt it was
+        given is not counted, so stopping a worker again and again never exhausts a job."""
+        with transaction(self._factory) as session:
+            row = self._held(session, job_id, worker)
+            values: dict[str, Any] = {
+                "status": "queued",
+                "worker": None,
+                "lease_until": None,
+                "attempts": max((row.attempts or 0) - 1, 0),
+                "updated_at": _utcnow(),
+            }
+            self._guarded_update(session, job_id, worker, values)
+            log.info("job %d back in the queue: its worker is stopping", job_id)
+            return self._get(session, job_id)
+
     # -- readers --------------------------------------------------------------------------------------------
 
     def get(self, job_id: int) -> Job:

@@ -40,6 +40,11 @@ class LeaseLostError(ServiceError):
     """The worker no longer holds the job's lease: another worker took it over, so this one must stop."""
 
 
+class WorkerStoppingError(Exception):
+    """The worker was asked to stop (SIGINT / SIGTERM): the running job goes back to the queue at its next progress
+    report, so a stop takes a step, not the whole job, and the job resumes from what it committed."""
+
+
 def default_worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
@@ -55,9 +60,11 @@ class JobContext:
     _progress: dict[str, Any] = field(default_factory=dict)
     _lost: threading.Event = field(default_factory=threading.Event)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _stopping: threading.Event = field(default_factory=threading.Event)  # the worker's stop event
 
     def report(self, **progress: Any) -> None:
-        """Record progress (published by the next heartbeat); raises :class:`LeaseLostError` once the lease is gone."""
+        """Record progress (published by the next heartbeat); raises :class:`LeaseLostError` once the lease is gone
+        and :class:`WorkerStoppingError` once the worker is asked to stop."""
         with self._lock:
             self._progress.update(progress)
         self.check()
@@ -65,6 +72,8 @@ class JobContext:
     def check(self) -> None:
         if self._lost.is_set():
             raise LeaseLostError(f"job {self.job.id} was taken over by another worker")
+        if self._stopping.is_set():
+            raise WorkerStoppingError(f"job {self.job.id}: the worker is stopping")
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
@@ -137,14 +146,17 @@ class Worker:
         self._handlers = dict(handlers)
         self._policy = policy
 
-    def run_once(self) -> Job | None:
-        """Claim one job and run it to the end. Returns the finished (or failed) job, or None when idle."""
+    def run_once(self, stop: threading.Event | None = None) -> Job | None:
+        """Claim one job and run it to the end (or, once ``stop`` is set, to its next progress report: then it goes
+        back to the queue). Returns the finished, failed or released job, or None when idle."""
         sched = self.settings.scheduler
         job = self.queue.claim(self.name, self.kinds, lease_s=sched.lease_s)
         if job is None:
             return None
         log.info("worker %s took %s job %d (attempt %d)", self.name, job.kind, job.id, job.attempts)
         ctx = JobContext(job=job, settings=self.settings, queue=self.queue, worker=self.name)
+        if stop is not None:
+            ctx._stopping = stop
         beat = _Heartbeat(ctx, interval_s=sched.heartbeat_s, lease_s=sched.lease_s)
         beat.start()
         try:
@@ -152,6 +164,12 @@ class Worker:
         except LeaseLostError:
             log.warning("job %d abandoned: its lease passed to another worker", job.id)
             return self.queue.get(job.id)
+        except WorkerStoppingError:
+            beat.stop()
+            try:
+                return self.queue.release(job.id, self.name)
+            except ConflictError:
+                return self.queue.get(job.id)
         except PERMANENT_ERRORS as exc:
             beat.stop()
             return self._settle(ctx, error=f"{type(exc).__name__}: {exc}", retry=False)
@@ -193,7 +211,9 @@ class Worker:
                 except Exception:  # the policy must never take the worker down
                     log.exception("continual-learning policy failed")
             started = time.monotonic()
-            job = self.run_once()
+            job = self.run_once(stop)
+            if job is not None and stop.is_set():
+                break  # released back to the queue (or finished just as the stop came)
             if job is not None:
                 done += 1
                 if max_jobs is not None and done >= max_jobs:

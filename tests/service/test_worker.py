@@ -46,6 +46,44 @@ def test_a_job_runs_once_and_keeps_its_result(db_url: str, data_dir: Path) -> No
     assert Worker(settings, queue, {"evaluate": work}, name="w").run(until_idle=True) == 0
 
 
+def test_a_stopped_worker_puts_its_running_job_back_at_its_next_step(db_url: str, data_dir: Path) -> None:
+    """Ctrl-C on a worker mid-job: the job stops at its next progress report and goes back to the queue with the
+    attempt not counted (no waiting out the lease, no failure), and the next worker runs it to the end."""
+    import threading
+
+    settings, queue = _setup(db_url, data_dir, lease_s=600.0)
+    stop = threading.Event()
+    reported = threading.Event()
+    steps: list[int] = []
+
+    def long_job(ctx: JobContext) -> dict[str, Any]:
+        for step in range(200):
+            ctx.report(step=step)
+            steps.append(step)
+            reported.set()
+            time.sleep(0.01)
+        return {"steps": len(steps)}
+
+    job = queue.enqueue("fine-tune", {"round": 1})
+    worker = Worker(settings, queue, {"fine-tune": long_job}, name="stopping")
+    thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+    thread.start()
+    assert reported.wait(30)
+    stop.set()
+    started = time.monotonic()
+    thread.join(timeout=30)
+    assert not thread.is_alive() and time.monotonic() - started < 5.0
+    released = queue.get(job.id)
+    assert (released.status, released.worker, released.attempts, released.error) == ("queued", None, 0, None)
+    assert 1 <= len(steps) < 200
+
+    # The lease was 600 s: a job left "running" would not be claimable now. Released, it is, and it completes.
+    steps.clear()
+    assert Worker(settings, queue, {"fine-tune": long_job}, name="next").run(max_jobs=1) == 1
+    done = queue.get(job.id)
+    assert (done.status, done.worker, done.attempts, done.result) == ("done", "next", 1, {"steps": 200})
+
+
 def test_bad_input_fails_at_once_and_a_crash_is_retried(db_url: str, data_dir: Path) -> None:
     settings, queue = _setup(db_url, data_dir)
     calls = {"bad": 0, "flaky": 0}
