@@ -34,7 +34,6 @@ from perception.errors import InvalidPointCloudError
 from perception.grid import GridSpec
 from perception.ingest import IngestConfig, ingest_log
 from perception.reader import Frame, open_log
-from sim.log import SimConfig, simulate_log
 
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
 ROS2 = get_typestore(Stores.ROS2_HUMBLE)
@@ -182,10 +181,9 @@ def _write_json_mcap(drive: Path, out: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def drives(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def drives(tmp_path_factory: pytest.TempPathFactory, grid_drive: Path) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("bags")
-    drive = root / "drive.mcap"
-    simulate_log(drive, SimConfig(seed=5, world="grid", duration_s=4.0, beams=16, columns=720, moving_cars=1))
+    drive = grid_drive
     return {
         "mcap": drive,
         "ros1-bag": _write_ros1_bag(drive, root / "drive.bag"),

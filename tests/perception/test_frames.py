@@ -29,7 +29,6 @@ from replay.buffer import ReplayBuffer
 from service.ingestion import ingest_into_buffer
 from service.settings import load_settings
 from sim import messages
-from sim.log import SimConfig, simulate_log
 
 try:  # a ROS 1 installation's genpy when there is one, else the copy mcap_ros1 vendors (as its decoder does)
     from genpy import Time, dynamic
@@ -201,10 +200,9 @@ def _rewrite(src_log: Path, out: Path, frame_id: str, mount: np.ndarray | None, 
 
 
 @pytest.fixture(scope="module")
-def drives(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def drives(tmp_path_factory: pytest.TempPathFactory, grid_drive: Path) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("frames")
-    sim = root / "sim.mcap"
-    simulate_log(sim, SimConfig(seed=5, world="grid", duration_s=4.0, beams=16, columns=720, moving_cars=1))
+    sim = grid_drive
     return {
         "vehicle": _rewrite(sim, root / "vehicle.mcap", "base_link", None, []),
         "mounted": _rewrite(sim, root / "mounted.mcap", "lidar", MOUNT, [("base_link", "lidar")]),

@@ -20,7 +20,6 @@ from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from perception.grid import GridSpec
 from perception.ingest import IngestConfig, ingest_log
 from perception.reader import open_log
-from sim.log import SimConfig, simulate_log
 
 try:  # a ROS 1 installation's genpy when there is one, else the copy mcap_ros1 vendors (as its decoder does)
     from genpy import Time, dynamic
@@ -129,11 +128,9 @@ def _as_ros1(ros2_log: Path, out: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def drives(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def drives(tmp_path_factory: pytest.TempPathFactory, grid_drive: Path) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("ros1")
-    ros2 = root / "drive-ros2.mcap"
-    simulate_log(ros2, SimConfig(seed=5, world="grid", duration_s=4.0, beams=16, columns=720, moving_cars=1))
-    return ros2, _as_ros1(ros2, root / "drive-ros1.mcap")
+    return grid_drive, _as_ros1(grid_drive, root / "drive-ros1.mcap")
 
 
 def test_a_ros1_log_is_ros1_on_the_wire(drives: tuple[Path, Path]) -> None:
