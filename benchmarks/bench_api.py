@@ -24,7 +24,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -84,16 +84,20 @@ def _free_port() -> int:
 @contextmanager
 def _server(data_dir: Path, **api: str) -> Iterator[str]:
     """``pwm serve`` in its own process (clients here never share its GIL), ready once a model is loaded."""
-    with serve_process(data_dir, **api) as (url, _):
+    with serve_process(data_dir, api) as (url, _):
         yield url
 
 
 @contextmanager
-def serve_process(data_dir: Path, **api: str) -> Iterator[tuple[str, int]]:
-    """``pwm serve`` with ``api`` settings (``PWM_API__*``) in its own process; yields its URL and pid once a
-    model is loaded, and stops it (SIGINT, then kill) afterwards."""
+def serve_process(
+    data_dir: Path, api: Mapping[str, str] | None = None, extra_env: Mapping[str, str] | None = None
+) -> Iterator[tuple[str, int]]:
+    """``pwm serve`` with ``api`` settings (``PWM_API__*``) and ``extra_env`` in its own process; yields its URL and
+    pid once a model is loaded, and stops it (SIGINT, then kill) afterwards. Also the harness of
+    ``tests/api/test_body_limits_rss.py``."""
     port = _free_port()
-    env = {**os.environ, **{f"PWM_API__{key.upper()}": value for key, value in api.items()}}
+    settings = {f"PWM_API__{key.upper()}": value for key, value in (api or {}).items()}
+    env = {**os.environ, **(extra_env or {}), **settings}
     command = [sys.executable, "-c", "from cli import entry_point; entry_point()"]
     command += ["--data-dir", str(data_dir), "--log-level", "WARNING", "serve", "--port", str(port)]
     proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

@@ -100,7 +100,7 @@ def main(quick: bool) -> None:
         body = encode_npy(_state(grid).astype(np.float16))
         api = {"max_samples_per_request": "64", "max_queued_samples": str(QUEUE_SAMPLES), "sample_deadline_s": "10"}
         with (
-            serve_process(root / "var", **api) as (url, pid),
+            serve_process(root / "var", api) as (url, pid),
             httpx.Client(base_url=url, timeout=DEADLINE_S + 20) as http,
         ):
             idle_ms = _one_ms(http, body, 5)

@@ -7,30 +7,26 @@ generated lazily in 1 MiB chunks so this process stays small too."""
 
 from __future__ import annotations
 
-import os
 import select
-import signal
 import socket
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import pytest
 
 from api.npy import encode_b64_npy
+from benchmarks.bench_api import serve_process
 from perception.logscan import MAGIC
-from tests.api.conftest import Checkpoint, free_port, make_settings, partial_road, register_model
+from tests.api.conftest import Checkpoint, make_settings, partial_road, register_model
 
 BODY_BYTES = 300 * 10**6
 CHUNK = 2**20
 SAMPLE_LIMIT = 16 * 2**20  # a sampling body is buffered whole, so its limit is what it may cost in memory
 UPLOAD_LIMIT = 64 * 2**20  # below the 300 MB sent, so the limit (not the end of the body) stops it
 MAX_GROWTH = 64 * 2**20
-PWM = [sys.executable, "-c", "from cli import entry_point; entry_point()"]
 
 
 @dataclass(frozen=True)
@@ -57,38 +53,13 @@ def server(
     data_dir = root / "var"
     data_dir.mkdir()
     register_model(make_settings(data_dir), tiny_models[0], promote=True)
-    port = free_port()
-    env = {
-        **os.environ,
-        "OMP_NUM_THREADS": "1",
-        "PWM_API__MAX_SAMPLES_PER_REQUEST": "16",
-        "PWM_API__MAX_SAMPLE_BODY_BYTES": str(SAMPLE_LIMIT),
-        "PWM_API__MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT),
+    limits = {
+        "max_samples_per_request": "16",
+        "max_sample_body_bytes": str(SAMPLE_LIMIT),
+        "max_upload_bytes": str(UPLOAD_LIMIT),
     }
-    log_path = root / "serve.log"
-    with log_path.open("w") as log:
-        command = [*PWM, "--data-dir", str(data_dir), "--log-level", "WARNING", "serve", "--port", str(port)]
-        proc = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert proc.poll() is None, log_path.read_text()
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "pwm serve did not become ready: " + log_path.read_text()
-            time.sleep(0.1)
-        yield ServeProcess(url, port, proc.pid, data_dir)
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    with serve_process(data_dir, limits, extra_env={"OMP_NUM_THREADS": "1"}) as (url, pid):
+        yield ServeProcess(url, int(urlsplit(url).port or 0), pid, data_dir)
 
 
 def _chunks(total: int, start: bytes) -> Iterator[bytes]:
