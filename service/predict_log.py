@@ -233,7 +233,7 @@ def predict_log(
                 }
             )
         seconds = time.perf_counter() - started
-        if view is not None and live is not None and live.hold_s > 0:
+        if live is not None and live.hold_s > 0:
             time.sleep(live.hold_s)
     return PredictionSummary(
         log=str(log_path),

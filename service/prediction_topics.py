@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from perception.grid import Channel, GridSpec
 from perception.ingest import LocalisedFrame
 from perception.sample import BevSample
+from perception.world_messages import OCCUPANCY_GRID, TF_MESSAGE
 
 TF_TOPIC = "/pwm/tf"
 ROS_TF_TOPIC = "/tf"
@@ -68,17 +69,26 @@ def grid_names(shown_samples: int) -> list[str]:
     return ["x_past", "mean", "std", *(f"sample_{k}" for k in range(shown_samples))]
 
 
+TF_SPEC = TopicSpec(TF_TOPIC, FRAME_TRANSFORM, "protobuf")
+ROS_TF_SPEC = TopicSpec(ROS_TF_TOPIC, TF_MESSAGE, "ros2")
+CLOUD_SPEC = TopicSpec(CLOUD_TOPIC, POINT_CLOUD, "protobuf")
+
+
+def grid_spec(name: str) -> TopicSpec:
+    """``foxglove.Grid`` topic of the raster ``name``."""
+    return TopicSpec(GRID_PREFIX + name, GRID, "protobuf")
+
+
+def map_spec(name: str) -> TopicSpec:
+    """``nav_msgs/msg/OccupancyGrid`` topic of the raster ``name``."""
+    return TopicSpec(MAP_PREFIX + name, OCCUPANCY_GRID, "ros2")
+
+
 def topic_specs(shown_samples: int, clouds: bool = False) -> list[TopicSpec]:
     """Every topic of a run, in the order sinks register them."""
-    from perception.world_messages import OCCUPANCY_GRID, TF_MESSAGE
-
     names = grid_names(shown_samples)
-    specs = [TopicSpec(TF_TOPIC, FRAME_TRANSFORM, "protobuf"), TopicSpec(ROS_TF_TOPIC, TF_MESSAGE, "ros2")]
-    specs += [TopicSpec(GRID_PREFIX + n, GRID, "protobuf") for n in names]
-    specs += [TopicSpec(MAP_PREFIX + n, OCCUPANCY_GRID, "ros2") for n in names]
-    if clouds:
-        specs.append(TopicSpec(CLOUD_TOPIC, POINT_CLOUD, "protobuf"))
-    return specs
+    specs = [TF_SPEC, ROS_TF_SPEC, *map(grid_spec, names), *map(map_spec, names)]
+    return [*specs, CLOUD_SPEC] if clouds else specs
 
 
 def topic_names(shown_samples: int, clouds: bool = False) -> list[str]:
@@ -94,7 +104,7 @@ def _protobuf_class(schema_name: str) -> Any:
 
 
 def _ros2_definition(schema_name: str) -> str:
-    from perception.world_messages import OCCUPANCY_GRID, OCCUPANCY_GRID_DEF, TF_MESSAGE, TF_MESSAGE_DEF
+    from perception.world_messages import OCCUPANCY_GRID_DEF, TF_MESSAGE_DEF
 
     return {OCCUPANCY_GRID: OCCUPANCY_GRID_DEF, TF_MESSAGE: TF_MESSAGE_DEF}[schema_name]
 
@@ -140,7 +150,6 @@ def state_messages(
         tf_message,
     )
 
-    specs = {spec.topic: spec for spec in topic_specs(shown_samples)}
     ns = int(sample.meta.timestamp_ns)
     pose = sample.meta.pose_xy_yaw
     placement = grid_placement(pose, grid)
@@ -159,12 +168,9 @@ def state_messages(
     }
     for k in range(shown_samples):
         rasters[f"sample_{k}"] = ({"road": road[k], "intensity": intensity[k]}, occupancy_values(road[k]))
-    out = [
-        encode(specs[TF_TOPIC], ns, frame_transform(ns, pose)),
-        encode(specs[ROS_TF_TOPIC], ns, tf_message(ns, pose)),
-    ]
-    out += [encode(specs[GRID_PREFIX + n], ns, foxglove_grid(ns, placement, f)) for n, (f, _) in rasters.items()]
-    out += [encode(specs[MAP_PREFIX + n], ns, occupancy_grid(ns, placement, v)) for n, (_, v) in rasters.items()]
+    out = [encode(TF_SPEC, ns, frame_transform(ns, pose)), encode(ROS_TF_SPEC, ns, tf_message(ns, pose))]
+    out += [encode(grid_spec(n), ns, foxglove_grid(ns, placement, f)) for n, (f, _) in rasters.items()]
+    out += [encode(map_spec(n), ns, occupancy_grid(ns, placement, v)) for n, (_, v) in rasters.items()]
     return out
 
 
@@ -172,6 +178,5 @@ def cloud_message(frame: LocalisedFrame) -> EncodedMessage:
     """A localised sweep as ``foxglove.PointCloud`` on ``/pwm/cloud`` (world frame, placed by its pose)."""
     from perception.world_messages import foxglove_point_cloud
 
-    spec = TopicSpec(CLOUD_TOPIC, POINT_CLOUD, "protobuf")
     ns = int(frame.timestamp_ns)
-    return encode(spec, ns, foxglove_point_cloud(ns, frame.pose, frame.points, frame.intensity))
+    return encode(CLOUD_SPEC, ns, foxglove_point_cloud(ns, frame.pose, frame.points, frame.intensity))

@@ -154,9 +154,9 @@ class Worker:
         if job is None:
             return None
         log.info("worker %s took %s job %d (attempt %d)", self.name, job.kind, job.id, job.attempts)
-        ctx = JobContext(job=job, settings=self.settings, queue=self.queue, worker=self.name)
-        if stop is not None:
-            ctx._stopping = stop
+        ctx = JobContext(
+            job=job, settings=self.settings, queue=self.queue, worker=self.name, _stopping=stop or threading.Event()
+        )
         beat = _Heartbeat(ctx, interval_s=sched.heartbeat_s, lease_s=sched.lease_s)
         beat.start()
         try:
