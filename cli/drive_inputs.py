@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from cli.output import progress_bar
+from perception.bags import is_bag
 from service.drive_inputs import drive_log
 from service.settings import Settings
 
@@ -15,6 +16,8 @@ HELP = "the drive log: an MCAP file, a ROS 1 .bag file or a ROS 2 bag folder (co
 
 def drive_log_arg(path: str | Path, settings: Settings) -> Path:
     """The MCAP log to read for ``path``: itself, or the (cached) conversion of the ROS bag it names."""
+    if not is_bag(Path(path)):
+        return Path(path)  # no "convert bag" bar flashing on a terminal for an MCAP log
     with progress_bar(None, "convert bag", unit="msg") as bar:
 
         def on_progress(done: int, total: int) -> None:
