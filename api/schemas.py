@@ -221,6 +221,11 @@ class ModelOut(BaseModel):
     )
     created_at: dt.datetime | None = Field(description="registration time (UTC)")
     promoted_at: dt.datetime | None = Field(description="last promotion time (UTC)")
+    base: bool = Field(
+        False,
+        description="the pretrained base version shipped in the package (registered on an empty registry; its "
+        "held-out scores are in metrics.base)",
+    )
     backend_warning: str | None = Field(
         None,
         description="the version this server holds only: why it samples through PyTorch rather than the "

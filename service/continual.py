@@ -77,6 +77,7 @@ class ReplayMixSource:
         self.seed = seed
         self.augment = augment
         self.rng = np.random.default_rng(seed)
+        self.rank, self.world_size = 0, 1
         self.beta_start = beta_start
         self.anneal_steps = max(1, anneal_steps)
         self.step = 0
@@ -88,9 +89,13 @@ class ReplayMixSource:
             raise ValueError(f"label source weights must be non-negative, got {self.source_weights}")
 
     def prepare(self, rank: int, world_size: int, start_step: int) -> None:
-        # A resumed run draws a fresh stream keyed by where it resumes, so it does not replay the same batches.
-        self.rng = np.random.default_rng([self.seed, rank, world_size, start_step])
+        self.rank, self.world_size = rank, world_size
         self.step = start_step
+
+    def _rng_of_step(self) -> np.random.Generator:
+        # Every batch's draws and augmentation are keyed by (seed, rank, world size, step): a run resumed at any
+        # checkpoint draws exactly the batches the uninterrupted run draws, never a replay of earlier ones.
+        return np.random.default_rng([self.seed, self.rank, self.world_size, self.step])
 
     def priority_beta(self) -> float:
         """The importance-sampling exponent of the current step: linear from ``beta_start`` to 1 at the last step
@@ -106,6 +111,7 @@ class ReplayMixSource:
         return n_new, batch_size - n_new
 
     def next_batch(self, batch_size: int) -> TrainBatch:
+        self.rng = self._rng_of_step()
         n_new, n_old = self.split_counts(batch_size)
         ids: list[int] = []
         pasts: list[NDArray[np.float32]] = []

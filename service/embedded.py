@@ -190,11 +190,14 @@ def run_embedded(settings: Settings, create_app: AppFactory, host: str | None = 
     meanwhile."""
     import uvicorn
 
+    from service.base_models import register_base_models
     from service.http_server import server_config
 
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
     prepare_process(settings.threads)  # before torch loads here; the worker child inherits it
-    open_runtime(settings).close()  # migrates the database before any child touches it
+    with open_runtime(settings) as runtime:  # migrates the database before any child touches it
+        # Before the server starts: on an empty registry it then answers with the shipped base model at once.
+        register_base_models(settings, runtime.registry)
 
     ctx = mp.get_context("spawn")
     child = ctx.Process(target=_worker_process, args=(settings.model_dump(mode="json"), os.getpid()), name="pwm-worker")

@@ -204,6 +204,7 @@ def build_worker(
 ) -> tuple[Worker, Runtime]:
     """A worker with every job handler and (optionally) the continual-learning policy, over a fresh runtime that
     the caller closes."""
+    from service.base_models import register_base_models
     from service.handlers import build_handlers
     from service.road_labeller import LabellerTrigger
     from service.scheduler import ContinualPolicy
@@ -213,6 +214,7 @@ def build_worker(
     runtime = open_runtime(settings)
     try:
         limit_torch_threads(settings.threads.worker)
+        register_base_models(settings, runtime.registry)
         continual = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler)
         labeller = LabellerTrigger(runtime.buffer, runtime.registry, runtime.queue, settings)
 

@@ -194,6 +194,17 @@ class PseudoGtSettings(BaseModel):
     )
 
 
+class BaseModelSettings(BaseModel):
+    """The pretrained base models shipped in the package (``service/base_models.py``, ``docs/base-model.md``)."""
+
+    enabled: bool = Field(
+        True,
+        description="register the shipped base world model, stage 1 and road labeller on an empty registry, so "
+        "the service answers at once and rounds fine-tune them; off: every model trains from scratch",
+    )
+    path: Path | None = Field(None, description="a base-model folder instead of the one in the package")
+
+
 class ThreadSettings(BaseModel):
     """CPU thread budgets per process, so training, serving and ingestion sharing a few cores do not oversubscribe
     them (see ``service/threads.py``). None: the library's default (all cores)."""
@@ -381,6 +392,7 @@ class Settings(BaseSettings):
     inference: InferenceSettings = Field(default_factory=InferenceSettings)
     scheduler: SchedulerSettings = Field(default_factory=SchedulerSettings)
     threads: ThreadSettings = Field(default_factory=ThreadSettings)
+    base_models: BaseModelSettings = Field(default_factory=BaseModelSettings)
 
     @model_validator(mode="after")
     def _short_api_key(self) -> Settings:

@@ -94,6 +94,21 @@ def augmentation(settings: Settings) -> Augment | None:
     return get_train_recipe(settings).augmenter()
 
 
+def replay_source(settings: Settings, buffer: ReplayBuffer) -> ReplayMixSource:
+    """Batches from the whole training split with the settings' sampling strategy, augmentation and label-source
+    weights: what a plain training run (not a round, which mixes new and old samples) trains on."""
+    wm = settings.worldmodel
+    return ReplayMixSource(
+        buffer,
+        [],
+        new_fraction=0.0,
+        strategy=settings.scheduler.strategy,
+        seed=wm.seed,
+        augment=augmentation(settings),
+        source_weights=wm.label_source_weights,
+    )
+
+
 def check_buffer_geometry(buffer: object, expected: SampleGeometry) -> None:
     """Refuse to train on a buffer whose logs were ingested with another geometry than the recipe's.
 
@@ -217,15 +232,7 @@ def _train_stage2(
     root = world_model_root(settings)
     run_dir = (_resumable_run(root, preset_name) if resume else None) or _new_run_dir(root, preset_name)
     check_buffer_geometry(buf, sample_geometry(settings))
-    source = ReplayMixSource(
-        buf,
-        [],
-        new_fraction=0.0,
-        strategy=settings.scheduler.strategy,
-        seed=wm.seed,
-        augment=augmentation(settings),
-        source_weights=wm.label_source_weights,
-    )
+    source = replay_source(settings, buf)
     parent_dir = _parent_checkpoint(registry, init_from)
     log.info("training %s for %d steps in %s", preset_name, total, run_dir)
     result = train_world_model(source, config, run_dir, resume=resume, init_from=parent_dir, on_progress=on_progress)

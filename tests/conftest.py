@@ -14,6 +14,11 @@ from pathlib import Path
 import pytest
 from sqlalchemy import create_engine, text
 
+# The suite tests the service's own training paths, so it starts from an empty registry as a deployment with the
+# base models switched off would; tests/service/test_base_models.py switches them on where it tests them. Set in
+# the environment so that the pwm subprocesses tests start inherit it.
+os.environ.setdefault("PWM_BASE_MODELS__ENABLED", "false")
+
 PG_ADMIN_URL = os.environ.get("PWM_TEST_PG_ADMIN_URL", "postgresql+psycopg://root@127.0.0.1:5432/postgres")
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KITTI_DIR = Path(os.environ.get("PWM_TEST_KITTI_DIR", str(SHARED_DATA / "kitti-hdl64-22")))

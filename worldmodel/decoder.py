@@ -133,7 +133,7 @@ class Decoder(nn.Module):
         super().__init__()
         layers = config.decoder_layers
         widths = config.width_map
-        self.grid_size = config.grid_size
+        self.grid_size = config.network_grid  # the finest resolution; the head unfolds the stem
         self.zdim = config.zdim
         self.blocks = nn.ModuleList(DecoderBlock(config, layer, len(layers)) for layer in layers)
         # The same blocks, typed (ModuleList items are plain Modules to the type checker).
@@ -142,7 +142,7 @@ class Decoder(nn.Module):
         self.bias = nn.ParameterDict(
             {str(r): nn.Parameter(torch.zeros(1, widths[r], r, r)) for r in resolutions if r <= config.no_bias_above}
         )
-        self.out_width = widths[config.grid_size]
+        self.out_width = widths[config.network_grid]
 
     def latent_shapes(self) -> list[tuple[int, int, int]]:
         """Shape (zdim, res, res) of each block's latent, in decoding order."""

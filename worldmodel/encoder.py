@@ -7,6 +7,7 @@ posterior-matching encoder over the partial observation (road, intensity, observ
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from worldmodel.blocks import Block, conv, match_width, residual_scale
@@ -22,7 +23,8 @@ class Encoder(nn.Module):
         super().__init__()
         layers = config.encoder_layers
         self.widths = config.width_map
-        self.in_conv = conv(IN_CHANNELS, self.widths[config.grid_size], 3)
+        self.stem = config.stem
+        self.in_conv = conv(IN_CHANNELS * self.stem**2, self.widths[config.network_grid], 3)
         scale = residual_scale(len(layers))
         self.blocks = nn.ModuleList(
             Block(
@@ -37,8 +39,14 @@ class Encoder(nn.Module):
             for layer in layers
         )
 
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        """The first activation: the space-to-depth fold (when the stem is over 1), then the input convolution."""
+        if self.stem > 1:
+            x = F.pixel_unshuffle(x, self.stem)
+        return self.in_conv(x)
+
     def forward(self, x: torch.Tensor) -> dict[int, torch.Tensor]:
-        h = self.in_conv(x)
+        h = self.embed(x)
         activations = {h.shape[-1]: h}
         for block in self.blocks:
             h = block(h)

@@ -39,7 +39,7 @@ class HierarchicalVAE(nn.Module):
         self.oracle_encoder = Encoder(config)
         self.partial_encoder = Encoder(config)
         self.decoder = Decoder(config)
-        self.head = build_head(config.likelihood, self.decoder.out_width, config.n_mixtures)
+        self.head = build_head(config.likelihood, self.decoder.out_width, config.n_mixtures, config.stem)
 
     def latent_shapes(self) -> list[tuple[int, int, int]]:
         return self.decoder.latent_shapes()

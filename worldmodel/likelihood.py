@@ -53,12 +53,13 @@ class BernoulliLogisticHead(nn.Module):
 
     n_uniforms = 0  # sampling is deterministic given the latents
 
-    def __init__(self, width: int) -> None:
+    def __init__(self, width: int, stem: int = 1) -> None:
         super().__init__()
-        self.proj = conv(width, 3, 1)
+        self.stem = stem
+        self.proj = conv(width, 3 * stem**2, 1)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.proj(features)
+        return _unfold(self.proj(features), self.stem)
 
     def nll(self, params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Per-cell NLL (B, H, W) of ``target`` (B, 2, H, W) in [-1, 1]."""
@@ -80,13 +81,14 @@ class LogisticMixtureHead(nn.Module):
 
     n_uniforms = 3  # component choice, road draw, intensity draw
 
-    def __init__(self, width: int, k: int) -> None:
+    def __init__(self, width: int, k: int, stem: int = 1) -> None:
         super().__init__()
         self.k = k
-        self.proj = conv(width, 6 * k, 1)
+        self.stem = stem
+        self.proj = conv(width, 6 * k * stem**2, 1)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.proj(features)
+        return _unfold(self.proj(features), self.stem)
 
     def _split(self, params: torch.Tensor) -> tuple[torch.Tensor, ...]:
         b, _, h, w = params.shape
@@ -122,9 +124,14 @@ class LogisticMixtureHead(nn.Module):
 OutputHead = BernoulliLogisticHead | LogisticMixtureHead
 
 
-def build_head(likelihood: str, width: int, n_mixtures: int) -> OutputHead:
+def _unfold(params: torch.Tensor, stem: int) -> torch.Tensor:
+    """Per-cell parameters at the grid: the network's coarser map unfolded depth-to-space (pixel shuffle)."""
+    return F.pixel_shuffle(params, stem) if stem > 1 else params
+
+
+def build_head(likelihood: str, width: int, n_mixtures: int, stem: int = 1) -> OutputHead:
     if likelihood == "bernoulli-logistic":
-        return BernoulliLogisticHead(width)
+        return BernoulliLogisticHead(width, stem)
     if likelihood == "dmol":
-        return LogisticMixtureHead(width, n_mixtures)
+        return LogisticMixtureHead(width, n_mixtures, stem)
     raise ValueError(f"unknown likelihood {likelihood!r}")

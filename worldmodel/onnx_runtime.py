@@ -79,18 +79,19 @@ class _EncoderGraph(nn.Module):
         super().__init__()
         self.encoder = network.partial_encoder
         self.grid = network.config.grid_size
+        self.top = network.config.network_grid
         self.outputs = decoder_resolutions(network)
         self.resolutions: list[int] = []
         with torch.no_grad():
-            h = self.encoder.in_conv(torch.zeros(1, 3, self.grid, self.grid))
+            h = self.encoder.embed(torch.zeros(1, 3, self.grid, self.grid))
             for block in self.encoder.blocks:
                 h = block(h)
                 self.resolutions.append(int(h.shape[-1]))
                 h = match_width(h, self.encoder.widths[self.resolutions[-1]])
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        h = self.encoder.in_conv(x)
-        acts = {self.grid: h}
+        h = self.encoder.embed(x)
+        acts = {self.top: h}
         for block, res in zip(self.encoder.blocks, self.resolutions, strict=True):
             h = match_width(block(h), self.encoder.widths[res])
             acts[res] = h

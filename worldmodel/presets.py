@@ -34,7 +34,13 @@ class ModelConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     name: str
-    grid_size: int = Field(gt=0)
+    grid_size: int = Field(gt=0, description="cells per side of the BEV state the model reads and writes")
+    stem: int = Field(
+        1,
+        ge=1,
+        description="space-to-depth factor: the input is folded into stem x stem blocks (pixel unshuffle) and the "
+        "output unfolded back, so the network runs at grid_size / stem with stem² times the channels",
+    )
     encoder: str = Field(description="encoder layer string, e.g. '64x2,64d2,32x2,...,4d4,1x2'")
     decoder: str = Field(description="decoder layer string, e.g. '1x1,4m1,4x2,8m4,...'")
     widths: str = Field(description="resolution:width for every resolution, e.g. '64:32,32:64,...'")
@@ -53,10 +59,13 @@ class ModelConfig(BaseModel):
         enc = parse_encoder(self.encoder)
         dec = parse_decoder(self.decoder)
         widths = parse_widths(self.widths)
-        if enc[0].resolution != self.grid_size:
-            raise ValueError(f"encoder starts at {enc[0].resolution}, grid is {self.grid_size}")
-        if dec[-1].resolution != self.grid_size:
-            raise ValueError(f"decoder ends at {dec[-1].resolution}, grid is {self.grid_size}")
+        if self.grid_size % self.stem:
+            raise ValueError(f"grid {self.grid_size} is not a multiple of the stem {self.stem}")
+        top = self.network_grid
+        if enc[0].resolution != top:
+            raise ValueError(f"encoder starts at {enc[0].resolution}, the network's grid is {top}")
+        if dec[-1].resolution != top:
+            raise ValueError(f"decoder ends at {dec[-1].resolution}, the network's grid is {top}")
         produced = encoder_resolutions(enc)
         missing = sorted({layer.resolution for layer in dec} - produced)
         if missing:
@@ -68,6 +77,11 @@ class ModelConfig(BaseModel):
             if int(widths[res] * self.bottleneck) < 1:
                 raise ValueError(f"width {widths[res]} at {res} leaves no bottleneck channel")
         return self
+
+    @property
+    def network_grid(self) -> int:
+        """Cells per side the network's finest layers run at (after the space-to-depth stem)."""
+        return self.grid_size // self.stem
 
     @property
     def encoder_layers(self) -> list[EncoderLayer]:
@@ -122,6 +136,25 @@ PRESETS: dict[str, ModelConfig] = {
         widths="64:32,32:64,16:96,8:128,4:128,1:128",
         zdim=16,
         no_bias_above=64,
+        max_samples=64,
+        sample_chunk=32,
+        grad_clip=200.0,
+        skip_threshold=400.0,
+    ),
+    # bev64-cpu's grid with a 2x2 space-to-depth stem: the network runs at 32² and below with 4x the channels
+    # (bottleneck 0.5, so its 3x3 convolutions are 32-64 channels wide, not 8-24), which keeps a CPU's
+    # convolution kernels busy: about 3x the FLOPs of bev64-cpu per step at about the same step rate
+    # (benchmarks/bench_worldmodel.py --presets, docs/base-model.md). The shipped base model's preset.
+    "bev64-s2d": ModelConfig(
+        name="bev64-s2d",
+        grid_size=64,
+        stem=2,
+        encoder="32x2,32d2,16x3,16d2,8x3,8d2,4x2,4d4,1x2",
+        decoder="1x1,4m1,4x2,8m4,8x3,16m8,16x3,32m16,32x2",
+        widths="32:64,16:128,8:128,4:128,1:128",
+        zdim=16,
+        bottleneck=0.5,
+        no_bias_above=32,
         max_samples=64,
         sample_chunk=32,
         grad_clip=200.0,

@@ -239,8 +239,12 @@ def train_world_model(
     init_from: Path | None = None,
     on_progress: Callable[[TrainProgress], None] | None = None,
     on_checkpoint: Callable[[CheckpointInfo], None] | None = None,
+    stop_at: int | None = None,
 ) -> TrainResult:
     """Train up to ``config.steps`` total steps, writing checkpoints into the run folder ``out_dir``.
+
+    ``stop_at`` ends this call early, with a checkpoint, at that step: the learning-rate schedule is still the
+    whole run's, so a run trained in pieces (resumed after each) equals one uninterrupted run.
 
     ``resume`` continues from ``out_dir``'s latest checkpoint (weights, EMA, optimizer, step, RNG, counters);
     without one it starts fresh. ``init_from`` (a checkpoint or run folder) starts weights and EMA from a
@@ -352,7 +356,8 @@ def train_world_model(
         barrier(ctx)
 
     model.train()
-    while step < config.steps:
+    last_step = config.steps if stop_at is None else min(config.steps, stop_at)
+    while step < last_step:
         lr = config.lr * min(1.0, (step + 1) / config.warmup_steps) if config.warmup_steps else config.lr
         for group in optimizer.param_groups:
             group["lr"] = lr
@@ -392,7 +397,7 @@ def train_world_model(
             )
         )
         step += 1
-        if on_progress is not None and ctx.is_main and (step % config.log_every == 0 or step == config.steps):
+        if on_progress is not None and ctx.is_main and (step % config.log_every == 0 or step == last_step):
             elapsed = time.perf_counter() - loop_start
             means = np.mean(np.array(window), axis=0)
             on_progress(
@@ -411,7 +416,7 @@ def train_world_model(
                 )
             )
             window = []
-        if config.checkpoint_every and step % config.checkpoint_every == 0 and step < config.steps:
+        if config.checkpoint_every and step % config.checkpoint_every == 0 and step < last_step:
             save()
     if step > first_step or (resume_from is None and config.steps == 0):
         save()

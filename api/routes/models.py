@@ -14,6 +14,7 @@ from fastapi import Path as PathParam
 from api.deps import ApiKeyDep, ServicesDep
 from api.problems import problem_responses
 from api.schemas import CurrentModel, LossCurve, ModelList, ModelOut, ServedModel
+from service.base_models import is_base
 from service.registry import MODEL_KINDS, WORLD_MODEL, ModelVersion
 from worldmodel.checkpoint import read_checkpoint
 
@@ -32,6 +33,7 @@ def _out(version: ModelVersion) -> ModelOut:
         metrics=version.metrics,
         created_at=version.created_at,
         promoted_at=version.promoted_at,
+        base=is_base(version.metrics),
     )
 
 

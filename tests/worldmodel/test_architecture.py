@@ -96,7 +96,7 @@ def test_large_presets_give_grid_shaped_outputs_on_the_meta_device(name: str) ->
     assert worlds.shape == (3, 2, g, g)
 
 
-@pytest.mark.parametrize("name", ["bev64-cpu", "tiny"])
+@pytest.mark.parametrize("name", ["bev64-cpu", "bev64-s2d", "tiny"])
 def test_small_presets_run_forward_and_sample_for_real(name: str) -> None:
     config = PRESETS[name]
     g = config.grid_size
@@ -111,6 +111,37 @@ def test_small_presets_run_forward_and_sample_for_real(name: str) -> None:
         worlds = net.decode_samples(acts, torch.zeros(3, dtype=torch.long), noise, torch.ones(3, 1, 1, 1))
     assert worlds.shape == (3, 2, g, g)
     assert float(worlds.min()) >= 0.0 and float(worlds.max()) <= 1.0
+
+
+def test_the_stem_runs_the_network_at_a_coarser_grid_and_answers_per_cell() -> None:
+    config = PRESETS["bev64-s2d"]
+    assert config.stem == 2 and config.network_grid == 32
+    net = HierarchicalVAE(config)
+    x = torch.zeros(1, 3, 64, 64)
+    acts = net.encode_partial(x)
+    assert max(acts) == 32 and net.partial_encoder.in_conv.in_channels == 3 * 4
+    # The head unfolds 2x2 blocks: one output cell changes when only its own block's parameters change.
+    features = torch.zeros(1, net.decoder.out_width, 32, 32)
+    with torch.no_grad():
+        base = net.head(features)
+        features[0, :, 5, 7] = 1.0
+        moved = net.head(features)
+    changed = (moved != base).any(dim=1)[0].nonzero().tolist()
+    assert base.shape == (1, 3, 64, 64)
+    assert sorted({(r // 2, c // 2) for r, c in changed}) == [(5, 7)]
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"stem": 3}, "not a multiple of the stem"),
+        ({"stem": 4}, "encoder starts at 32, the network's grid is 16"),
+    ],
+)
+def test_a_stem_that_does_not_fit_the_layer_strings_is_refused(fields: dict[str, int], message: str) -> None:
+    values = {**PRESETS["bev64-s2d"].model_dump(), **fields}
+    with pytest.raises(ValueError, match=message):
+        ModelConfig.model_validate(values)
 
 
 def test_residual_outputs_are_scaled_by_sqrt_one_over_depth() -> None:

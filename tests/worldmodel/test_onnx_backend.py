@@ -64,7 +64,7 @@ def _states(grid: int) -> np.ndarray:
     return past
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny-dmol", "bev64-cpu"])
+@pytest.mark.parametrize("name", ["tiny", "tiny-dmol", "bev64-cpu", "bev64-s2d"])
 def test_exported_samples_match_pytorch_for_the_same_seeds(name: str) -> None:
     reference = _untrained(_config(name))
     onnx_model = OnnxWorldModel.from_model(reference, num_threads=1)

@@ -13,7 +13,7 @@ function modelRow(m) {
   return pwm.el(
     "tr",
     { "data-version": m.version },
-    pwm.el("th", { scope: "row", text: m.version }),
+    pwm.el("th", { scope: "row", text: m.base ? `${m.version} (shipped base)` : m.version }),
     pwm.el("td", { class: m.status === "promoted" ? "good" : "", text: m.status }),
     pwm.el("td", { text: m.parent || "–" }),
     pwm.el("td", { text: m.preset }),
