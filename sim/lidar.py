@@ -28,6 +28,7 @@ F = NDArray[np.float64]
 # but note: many beams above the horizon on large smooth facades make KISS-ICP drift in pitch (measured here:
 # about 2 degrees over 50 m with the HDL-32E field, 0.15 degrees with this one).
 DEFAULT_FOV_DEG = (2.0, -24.8)
+SENSOR_HEIGHT_M = 1.73  # KITTI's Velodyne above the road: the named styles' mount height
 GROUND_STEP_M = 4.0  # longest step of the ground march along a ray
 HEIGHT_TILE_M = 16.0
 
@@ -45,6 +46,7 @@ class LidarModel:
     range_noise_m: float = 0.02
     dropout: float = 0.02  # base share of rays returning nothing; far, dark targets drop more
     intensity_noise: float = 0.03
+    intensity_gain: float = 1.0  # the unit's calibration: reported intensity per unit of returned light
 
     def __post_init__(self) -> None:
         if not 4 <= self.beams <= 128:
@@ -58,6 +60,8 @@ class LidarModel:
             raise InvalidSimConfigError(f"vertical field of view must satisfy -60 <= down < up <= 60, got {down}..{up}")
         if not 0.0 <= self.dropout < 1.0:
             raise InvalidSimConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not 0.0 < self.intensity_gain <= 5.0:
+            raise InvalidSimConfigError(f"intensity gain must be in (0, 5], got {self.intensity_gain}")
 
     @property
     def fov_deg(self) -> tuple[float, float]:
@@ -412,5 +416,8 @@ class LidarCaster:
         horiz = slant / np.sqrt(1.0 + tan * tan)
         level = np.stack([horiz * np.cos(az), horiz * np.sin(az), horiz * tan], axis=1)  # yaw-aligned, level
         xyz = (level @ _tilt(pitch, roll)).astype(np.float32)  # row vectors: p @ R == R^T p, into the sensor frame
-        intensity = refl * (1.0 - 0.25 * slant / m.max_range_m) + m.intensity_noise * rng.standard_normal(len(refl))
+        returned = refl * (1.0 - 0.25 * slant / m.max_range_m)
+        if m.intensity_gain != 1.0:  # dropout above depends on the light returned, not on the unit's gain
+            returned = returned * m.intensity_gain
+        intensity = returned + m.intensity_noise * rng.standard_normal(len(refl))
         return Scan(xyz, np.clip(intensity, 0.0, 1.0).astype(np.float32), label.astype(np.uint32), az)

@@ -3,7 +3,12 @@
 Topics: ``/lidar/points`` (``sensor_msgs/msg/PointCloud2``, sensor frame ``lidar``: x, y, z, intensity float32
 and label uint32) and ``/odom/ground_truth`` (``nav_msgs/msg/Odometry``: the true sensor pose in frame ``map``,
 written at twice the scan rate). Attachment ``world_truth.npz`` holds the world's road, intensity and label
-rasters; the metadata record ``pwm.world`` holds their world-to-raster transform (see ``sim.truth``).
+rasters; the metadata record ``pwm.world`` holds their world-to-raster transform (see ``sim.truth``), the sensor
+and traffic values the drive used, and every parameter of the world as JSON (``params``, see ``sim.params``).
+
+Precedence of the sensor (beams, mount height, range noise, dropout, intensity gain) and of the number of moving
+cars: a value the caller sets in ``SimConfig`` wins; one left unset comes from the world's parameters, so a random
+world draws its sensor from its seed, and a named style uses ``sim.presets.DEFAULT_SENSOR`` (the config defaults).
 
 Scans are cast and written one at a time, so memory stays flat however long the drive. The same config gives a
 byte-identical file.
@@ -26,13 +31,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from sim import messages
 from sim.errors import InvalidSimConfigError, OutputPathError
-from sim.layouts import STYLES
 from sim.lidar import LidarCaster, LidarModel
+from sim.presets import DEFAULT_MOVING_CARS, DEFAULT_SENSOR
+from sim.randomise import WORLDS, draw_world_params
 from sim.route import plan_route
 from sim.shutter import rolling_scan
 from sim.traffic import Traffic
 from sim.truth import TRUTH_ATTACHMENT, WORLD_METADATA
-from sim.world import DEFAULT_CELL_M, SENSOR_HEIGHT_M, World, generate_world
+from sim.world import DEFAULT_CELL_M, World, generate_world
 
 log = logging.getLogger(__name__)
 
@@ -52,9 +58,9 @@ class SimConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     seed: int = Field(0, ge=0, le=2**32 - 1)
-    world: str = "grid"
+    world: str = Field("grid", description="a named style (grid, suburban, rural) or random, random-holdout")
     duration_s: float = Field(20.0, gt=0, le=3600)
-    beams: int = Field(32, ge=4, le=128)
+    beams: int = Field(DEFAULT_SENSOR.beams, ge=4, le=128)
     hz: float = Field(10.0, ge=1, le=30)
     columns: int = Field(1800, ge=90, le=8192, description="azimuth steps per revolution")
     fov_up_deg: float | None = None
@@ -62,11 +68,13 @@ class SimConfig(BaseModel):
     max_range_m: float = Field(100.0, ge=5, le=300)
     size_m: float = Field(600.0, ge=200, le=2000)
     cell_m: float = Field(DEFAULT_CELL_M, ge=0.1, le=1.0)
-    moving_cars: int = Field(12, ge=0, le=200)
+    moving_cars: int = Field(DEFAULT_MOVING_CARS, ge=0, le=200)
     v_min: float = Field(5.0, gt=0, le=40)
     v_max: float = Field(15.0, gt=0, le=40)
-    range_noise_m: float = Field(0.02, ge=0, le=1)
-    dropout: float = Field(0.02, ge=0, lt=1)
+    range_noise_m: float = Field(DEFAULT_SENSOR.range_noise_m, ge=0, le=1)
+    dropout: float = Field(DEFAULT_SENSOR.dropout, ge=0, lt=1)
+    sensor_height_m: float = Field(DEFAULT_SENSOR.mount_height_m, ge=0.3, le=5.0, description="lidar above the road")
+    intensity_gain: float = Field(DEFAULT_SENSOR.intensity_gain, gt=0, le=5.0)
     tilt_sd_deg: float = Field(0.3, ge=0, le=5, description="pitch/roll sway of the sensor on its car")
     labels: bool = Field(
         True, description="write per-point SemanticKITTI labels (off: an unlabelled drive, as real logs are)"
@@ -80,8 +88,8 @@ class SimConfig(BaseModel):
     @field_validator("world")
     @classmethod
     def _known_style(cls, value: str) -> str:
-        if value not in STYLES:
-            raise ValueError(f"unknown world style {value!r}; choose one of {', '.join(STYLES)}")
+        if value not in WORLDS:
+            raise ValueError(f"unknown world style {value!r}; choose one of {', '.join(WORLDS)}")
         return value
 
     @model_validator(mode="after")
@@ -100,6 +108,21 @@ class SimConfig(BaseModel):
             where = ".".join(str(p) for p in first["loc"]) or "config"
             raise InvalidSimConfigError(f"{where}: {first['msg']}") from None
 
+    def resolved(self) -> SimConfig:
+        """This config with each sensor and traffic value the caller left unset taken from the world's parameters
+        (see the module docstring); values the caller set stay as they are."""
+        params = draw_world_params(self.world, self.seed)
+        drawn: dict[str, object] = {
+            "beams": params.sensor.beams,
+            "sensor_height_m": params.sensor.mount_height_m,
+            "range_noise_m": params.sensor.range_noise_m,
+            "dropout": params.sensor.dropout,
+            "intensity_gain": params.sensor.intensity_gain,
+            "moving_cars": params.scene.moving_cars,
+        }
+        unset = {key: value for key, value in drawn.items() if key not in self.model_fields_set}
+        return self.model_copy(update=unset) if unset else self
+
     def lidar(self) -> LidarModel:
         return LidarModel(
             beams=self.beams,
@@ -109,6 +132,7 @@ class SimConfig(BaseModel):
             max_range_m=self.max_range_m,
             range_noise_m=self.range_noise_m,
             dropout=self.dropout,
+            intensity_gain=self.intensity_gain,
         )
 
     @property
@@ -167,6 +191,8 @@ def _truth_npz(style: str, seed: int, size_m: float, cell_m: float) -> bytes:
 
 
 def world_metadata(world: World, config: SimConfig) -> dict[str, str]:
+    """The ``pwm.world`` record: raster transform, the sensor and traffic used (``config`` resolved, see
+    ``SimConfig.resolved``) and the world's parameters as drawn."""
     ox, oy = world.raster_origin_xy
     rows, cols = world.surface.shape
     return {
@@ -181,7 +207,15 @@ def world_metadata(world: World, config: SimConfig) -> dict[str, str]:
         "convention": "col = floor((x - origin_x) / cell_m), row = floor((y - origin_y) / cell_m); frame map",
         "beams": str(config.beams),
         "hz": repr(float(config.hz)),
-        "sensor_height_m": repr(SENSOR_HEIGHT_M),
+        "sensor_height_m": repr(float(config.sensor_height_m)),
+        "range_noise_m": repr(float(config.range_noise_m)),
+        "dropout": repr(float(config.dropout)),
+        "intensity_gain": repr(float(config.intensity_gain)),
+        "moving_cars": str(config.moving_cars),
+        "family": world.params.family,
+        "setting": world.params.setting,
+        "layout": world.params.layout.kind,
+        "params": world.params.to_json(),
     }
 
 
@@ -205,6 +239,7 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
     """Simulate ``config`` and write it to ``path`` (written under a temporary name, then moved into place)."""
     out = Path(path)
     _check_output(out)
+    config = config.resolved()
     model = config.lidar()
     world = generate_world(config.world, config.seed, config.size_m, config.cell_m)
     started = time.perf_counter()
@@ -248,7 +283,7 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
                     r_k = roll[i] if k == 0 else 0.5 * (roll[i] + roll[i + 1])
                     ahead = route.pose(tk + 0.05)
                     yaw_rate = float(np.angle(np.exp(1j * (ahead.yaw - pose.yaw)))) / 0.05
-                    z = float(world.ground_height(np.array([pose.x]), np.array([pose.y]))[0]) + SENSOR_HEIGHT_M
+                    z = float(world.ground_height(np.array([pose.x]), np.array([pose.y]))[0]) + config.sensor_height_m
                     ns = START_NS + int(round(tk * 1e9))
                     msg = messages.odometry(
                         ns,
@@ -275,6 +310,7 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
                                 traffic.boxes_at,
                                 float(p_k),
                                 float(r_k),
+                                config.sensor_height_m,
                             )
                         else:
                             dynamic = traffic.boxes_at(t, (pose.x, pose.y))

@@ -1,7 +1,8 @@
 """The road network of a world: nodes, road edges with a cross-section profile, and the graph around them.
 
-Edges are polylines from node ``a`` to node ``b``. Right-hand traffic. One-way edges (roundabout rings) may only
-be driven from ``a`` to ``b``. Dead-end nodes carry a turning bulb (cul-de-sac) so a car can always turn round.
+Edges are polylines from node ``a`` to node ``b``. Right-hand traffic. One-way edges (roundabout rings, some grid
+streets) may only be driven from ``a`` to ``b``. Dead-end nodes carry a turning bulb (cul-de-sac) so a car can
+always turn round. Parking lots are paved rectangles beside a road, open to it.
 """
 
 from __future__ import annotations
@@ -14,11 +15,17 @@ from numpy.typing import NDArray
 from sim import polyline
 
 PARKING_STRIP_M = 2.3
+CURB_HEIGHT_M = 0.15  # a curb where the road has a sidewalk, unless the profile says otherwise
+EDGE_STEP_M = 0.03  # the lip between the asphalt and the ground beside a road without sidewalk
+VERGE_KINDS = ("none", "grass", "gravel", "dirt")
 
 
 @dataclass(frozen=True)
 class RoadProfile:
-    """Cross-section of a road, from the centreline outwards: lanes, optional parking strip, curb and sidewalk."""
+    """Cross-section of a road, from the centreline outwards: lanes, a parking strip or a paved shoulder, the
+    curb line, an unpaved verge, the sidewalk. Materials name entries of the world's material table
+    (``sim.params.SurfaceParams``); the defaults are the named styles' own.
+    """
 
     lanes: int
     lane_w: float
@@ -26,6 +33,24 @@ class RoadProfile:
     sidewalk_w: float = 0.0
     oneway: bool = False
     markings: bool = True
+    shoulder_w: float = 0.0  # paved and drivable, outside the edge line (roads without parking)
+    verge: str = "none"  # one of VERGE_KINDS: the strip just beyond the curb line, before any sidewalk
+    verge_w: float = 0.0
+    curb_m: float | None = None  # step up from the road to what is beside it; None: CURB_HEIGHT_M or EDGE_STEP_M
+    surface: str = "asphalt"
+    parking_surface: str = "parking"
+    sidewalk_surface: str = "paving"
+
+    @property
+    def curb_height(self) -> float:
+        if self.curb_m is not None:
+            return self.curb_m
+        return CURB_HEIGHT_M if self.sidewalk_w > 0 else EDGE_STEP_M
+
+    @property
+    def roadside_w(self) -> float:
+        """Verge plus sidewalk: how far beyond the curb line the road's own ground reaches."""
+        return (self.verge_w if self.verge != "none" else 0.0) + self.sidewalk_w
 
     @property
     def drive_half_w(self) -> float:
@@ -34,8 +59,10 @@ class RoadProfile:
 
     @property
     def half_w(self) -> float:
-        """Half the width of the whole carriageway (lanes plus parking strips): the curb line."""
-        return self.drive_half_w + (PARKING_STRIP_M if self.parking else 0.0)
+        """Half the width of the whole carriageway (lanes plus parking strips or shoulders): the curb line."""
+        if self.parking:
+            return self.drive_half_w + PARKING_STRIP_M
+        return self.drive_half_w + self.shoulder_w if self.shoulder_w > 0 else self.drive_half_w
 
     @property
     def lane_offset(self) -> float:
@@ -65,6 +92,30 @@ class Island:
     radius: float
 
 
+# A turning bulb of the named styles: plain asphalt with a 1.5 m sidewalk, whatever its street.
+DEFAULT_BULB = RoadProfile(lanes=1, lane_w=6.0, sidewalk_w=1.5, markings=False)
+
+
+@dataclass(frozen=True)
+class ParkingLot:
+    """A paved rectangle beside a road: centre, heading of its long side (along the road, turned so that the lot
+    lies on its left: local u along the road, w away from it), half sizes (m).
+
+    The side facing the road lies on that road's curb line, so the lot is open to the road. Bays are
+    ``BAY_W_M`` wide in a row of ``BAY_DEPTH_M`` along each long side, with the aisle between them.
+    """
+
+    centre: tuple[float, float]
+    yaw: float
+    half_len: float
+    half_depth: float
+    surface: str = "asphalt"
+    rows: int = 1  # rows of bays: along the far side, and along the road side too when 2
+
+
+BAY_W_M, BAY_DEPTH_M = 2.6, 5.0
+
+
 @dataclass
 class RoadNetwork:
     nodes: NDArray[np.float64]  # (N, 2)
@@ -72,6 +123,11 @@ class RoadNetwork:
     bulbs: dict[int, float] = field(default_factory=dict)  # dead-end node -> turning circle radius (m)
     islands: list[Island] = field(default_factory=list)
     style: str = ""
+    bulb_profiles: dict[int, RoadProfile] = field(default_factory=dict)  # missing: DEFAULT_BULB
+    lots: list[ParkingLot] = field(default_factory=list)
+
+    def bulb_profile(self, node: int) -> RoadProfile:
+        return self.bulb_profiles.get(node, DEFAULT_BULB)
 
     def incident(self) -> dict[int, list[tuple[int, bool]]]:
         """node -> [(edge index, leaving forward)] for every edge that may be driven away from the node."""

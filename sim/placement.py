@@ -1,5 +1,6 @@
 """Where the 3-D objects of a world stand: buildings set back from the road, street lights, signs, trees,
-hedges, fences and parked cars, placed along the road network and checked against the ground rasters.
+hedges, fences and parked cars, placed along the road network and in its parking lots, and checked against the
+ground rasters. How densely is ``SceneParams``.
 
 Everything is derived from one random generator, so a world is the same for the same seed. Candidates are laid
 out along every road side at once (vectorised); only buildings, which must not overlap each other, go through a
@@ -15,36 +16,12 @@ from numpy.typing import NDArray
 
 from sim import polyline
 from sim.labels import REFLECTIVITY, Label
-from sim.network import PARKING_STRIP_M, RoadNetwork
+from sim.network import BAY_DEPTH_M, BAY_W_M, PARKING_STRIP_M, RoadNetwork
+from sim.params import SceneParams
 from sim.scene import Scene, SceneBuilder
 from sim.surface import Surface
 
 F = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class StyleObjects:
-    """How densely a world style is furnished (spacings in metres along a road side)."""
-
-    building_spacing: tuple[float, float]
-    building_setback: tuple[float, float]
-    building_depth: tuple[float, float]
-    building_width: tuple[float, float]
-    building_height: tuple[float, float]
-    building_chance: float
-    tree_spacing: float
-    tree_chance: float
-    pole_spacing: float
-    parked_chance: float
-    fence_chance: float  # per road side: a fence or hedge line behind the verge
-    bush_per_ha: float  # free-standing bushes and trees on open terrain
-
-
-STYLE_OBJECTS: dict[str, StyleObjects] = {
-    "grid": StyleObjects((14, 26), (0.5, 3.0), (12, 24), (12, 28), (8, 30), 0.9, 14.0, 0.6, 30.0, 0.65, 0.0, 2.0),
-    "suburban": StyleObjects((16, 26), (4.0, 9.0), (9, 14), (9, 16), (4, 8), 0.8, 12.0, 0.7, 35.0, 0.5, 0.25, 6.0),
-    "rural": StyleObjects((40, 90), (8.0, 25.0), (8, 16), (10, 22), (4, 7), 0.45, 10.0, 0.55, 50.0, 0.0, 0.6, 14.0),
-}
 
 
 def _material(rng: np.random.Generator, label: int, count: int) -> F:
@@ -91,12 +68,12 @@ def _turnarounds(network: RoadNetwork) -> list[_Turnaround]:
     """
     out: list[_Turnaround] = []
     for node, radius in network.bulbs.items():
-        walk = max((e.profile.sidewalk_w for e in network.edges if node in (e.a, e.b)), default=0.0)
+        walk = max((e.profile.roadside_w for e in network.edges if node in (e.a, e.b)), default=0.0)
         out.append(_Turnaround(network.nodes[node], radius, walk))
     for island in network.islands:
         ring = next((e.profile for e in network.edges if e.profile.oneway), None)
         ring_w = 2 * ring.half_w if ring is not None else 7.0
-        walk = ring.sidewalk_w if ring is not None else 2.0
+        walk = ring.roadside_w if ring is not None else 2.0
         out.append(_Turnaround(np.asarray(island.centre, dtype=np.float64), island.radius + ring_w, walk))
     return out
 
@@ -120,7 +97,7 @@ def _ring_samples(turnarounds: list[_Turnaround], spacing: float, rng: np.random
 
 
 def _add_turnaround_furniture(
-    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: SceneParams
 ) -> None:
     """Street lights (or reflector posts where there is no sidewalk) and trees around bulbs and roundabouts."""
     turnarounds = _turnarounds(network)
@@ -174,9 +151,11 @@ def _inside(surface: Surface, xy: F, margin_m: float) -> NDArray[np.bool_]:
 
 
 def _half_widths(network: RoadNetwork, edges: NDArray[np.int64]) -> tuple[F, F, F]:
+    """Per side sample: half width to the curb line, half width of the lanes, and the roadside (verge plus
+    sidewalk) beyond the curb line."""
     half_w = np.array([e.profile.half_w for e in network.edges])[edges]
     drive = np.array([e.profile.drive_half_w for e in network.edges])[edges]
-    walk = np.array([e.profile.sidewalk_w for e in network.edges])[edges]
+    walk = np.array([e.profile.roadside_w for e in network.edges])[edges]
     return half_w, drive, walk
 
 
@@ -231,7 +210,7 @@ def _add_tree(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, z0:
 
 
 def _add_street_trees(
-    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: SceneParams
 ) -> None:
     """Trees on wide sidewalks, or on the verge just behind a narrow one."""
     base, normal, edges = _side_samples(network, style.tree_spacing, rng)
@@ -299,7 +278,7 @@ def _footprint_points(cx: float, cy: float, hx: float, hy: float, yaw: float, st
 
 
 def _add_buildings(
-    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: StyleObjects
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, style: SceneParams
 ) -> None:
     """Blocks facing the road behind the sidewalk; each footprint must clear every road, sidewalk and building."""
     spacing = float(np.mean(style.building_spacing))
@@ -372,9 +351,10 @@ def _add_delineators(b: SceneBuilder, network: RoadNetwork, surface: Surface, rn
     base, normal, edges = _side_samples(network, 25.0, rng)
     if not len(base):
         return
-    half_w, _, walk = _half_widths(network, edges)
+    half_w, _, _ = _half_widths(network, edges)
+    no_sidewalk = np.array([e.profile.sidewalk_w == 0 for e in network.edges])[edges]
     xy = base + normal * (half_w + 0.75)[:, None]
-    ok = (walk == 0) & _away_from_junctions(network, xy, 2.0) & (surface.margin_at(xy[:, 0], xy[:, 1]) > 0.3)
+    ok = no_sidewalk & _away_from_junctions(network, xy, 2.0) & (surface.margin_at(xy[:, 0], xy[:, 1]) > 0.3)
     z = surface.height_at(xy[ok, 0], xy[ok, 1]).astype(np.float64)
     for (x, y), z0 in zip(xy[ok], z, strict=True):
         b.cylinder(float(x), float(y), 0.06, float(z0), float(z0) + 1.0, Label.POLE, float(rng.uniform(0.7, 0.95)))
@@ -437,9 +417,36 @@ def _add_open_vegetation(
             )
 
 
-def furnish(network: RoadNetwork, surface: Surface, rng: np.random.Generator, size_m: float) -> Scene:
+def _add_lot_furniture(
+    b: SceneBuilder, network: RoadNetwork, surface: Surface, rng: np.random.Generator, chance: float
+) -> None:
+    """Cars nose-in in a share ``chance`` of each parking lot's bays, and a light at each far corner."""
+    for lot in network.lots:
+        c, s = np.cos(lot.yaw), np.sin(lot.yaw)
+        bays = int(2 * lot.half_len // BAY_W_M)
+        u = -lot.half_len + (np.arange(bays) + 0.5) * BAY_W_M
+        rows = [lot.half_depth - BAY_DEPTH_M / 2] + ([-lot.half_depth + BAY_DEPTH_M / 2] if lot.rows > 1 else [])
+        for w in rows:
+            taken = rng.random(bays) < chance
+            for uk in u[taken]:
+                x, y = lot.centre[0] + c * uk - s * w, lot.centre[1] + s * uk + c * w
+                yaw = lot.yaw + np.pi / 2 + (np.pi if rng.random() < 0.5 else 0.0)
+                z0 = float(surface.height_at(np.array([x]), np.array([y]))[0])
+                add_car(b, rng, float(x), float(y), float(yaw), z0, Label.CAR)
+        for side in (-1.0, 1.0):
+            uk, w = side * (lot.half_len + 0.6), lot.half_depth + 0.6
+            x, y = lot.centre[0] + c * uk - s * w, lot.centre[1] + s * uk + c * w
+            if surface.margin_at(np.array([x]), np.array([y]))[0] <= 0.3:
+                continue
+            z0 = float(surface.height_at(np.array([x]), np.array([y]))[0])
+            refl = float(_material(rng, Label.POLE, 1)[0])
+            b.cylinder(float(x), float(y), 0.12, z0, z0 + rng.uniform(6.0, 9.0), Label.POLE, refl)
+
+
+def furnish(
+    network: RoadNetwork, surface: Surface, rng: np.random.Generator, size_m: float, style: SceneParams
+) -> Scene:
     """All static objects of a world."""
-    style = STYLE_OBJECTS.get(network.style, STYLE_OBJECTS["suburban"])
     b = SceneBuilder()
     _add_buildings(b, network, surface, rng, style)
     _add_poles(b, network, surface, rng, style.pole_spacing)
@@ -458,4 +465,6 @@ def furnish(network: RoadNetwork, surface: Surface, rng: np.random.Generator, si
             float(surface.height_at(np.array([island.centre[0]]), np.array([island.centre[1]]))[0]),
             1.3,
         )
+    if network.lots:  # last: the named styles have none, and their objects stay as they were
+        _add_lot_furniture(b, network, surface, rng, style.parked_chance)
     return b.build()

@@ -1,10 +1,13 @@
-"""The ground of a world as rasters: SemanticKITTI surface label, height and mean lidar intensity per cell.
+"""The ground of a world as rasters: SemanticKITTI surface label, material, height and mean lidar intensity per
+cell.
 
 Raster convention (the one the truth attachment carries): ``row = floor((y - origin_y) / cell_m)``,
 ``col = floor((x - origin_x) / cell_m)``; x east, y north, so row 0 is the southern edge. Roads are rasterised
 by the exact distance to their centrelines (one Euclidean distance transform per road half-width, so a wide road
-and a narrow one meeting at a junction both keep their true width), then painted with parking strips, lane
-markings, curbs and sidewalks from each cell's lateral offset and arc length along its nearest road.
+and a narrow one meeting at a junction both keep their true width), then painted with parking strips, shoulders,
+lane markings, curbs, verges and sidewalks from each cell's lateral offset and arc length along its nearest road.
+Parking lots are boxes merged into the same signed distance. Every cell then gets a material of the world's table
+(``SurfaceParams``), which sets its intensity patches and its height roughness.
 """
 
 from __future__ import annotations
@@ -16,15 +19,13 @@ from numpy.typing import NDArray
 from scipy.ndimage import distance_transform_edt
 
 from sim import polyline
-from sim.labels import REFLECTIVITY, ROAD_LABELS, Label
-from sim.network import RoadNetwork
+from sim.labels import ROAD_LABELS, Label
+from sim.network import BAY_DEPTH_M, BAY_W_M, ParkingLot, RoadNetwork, RoadProfile
+from sim.params import SurfaceParams
 from sim.terrain import smooth_noise
 
-CURB_HEIGHT_M = 0.15
 MARK_HALF_W = 0.15  # slightly over half a 0.25 m cell: painted lines stay unbroken on the raster
 DASH_ON_M, DASH_PERIOD_M = 3.0, 9.0
-# Gentle relief per style: amplitude (m) of the off-road bumps; slopes stay a few per cent.
-TERRAIN_RELIEF_M = {"grid": 0.05, "suburban": 0.12, "rural": 0.25}
 
 
 @dataclass
@@ -37,6 +38,8 @@ class Surface:
     height: NDArray[np.float32]
     intensity: NDArray[np.float32]
     margin: NDArray[np.float32]  # signed distance (m) to the nearest curb line: negative on the carriageway
+    material: NDArray[np.uint8] | None = None  # index into ``material_names``
+    material_names: tuple[str, ...] = ()
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -73,8 +76,9 @@ class _Centrelines:
     ty: NDArray[np.float64]
     s: NDArray[np.float64]
     half_w: NDArray[np.float64]
-    edge: NDArray[np.int64]  # -1 for a turning bulb
-    cap: NDArray[np.float64]  # 0 for a round end; +1 / -1 for a flat end facing along / against the tangent
+    edge: NDArray[np.int64]  # the road's profile: edge index, or len(edges) + k for the k-th turning bulb
+    cap: NDArray[np.float64]  # 0 for a round end; +1 / -1 near a flat end facing along / against the tangent
+    to_end: NDArray[np.float64]  # for a capped sample: how far along the road its flat end still is
 
 
 def _flat_ends(network: RoadNetwork) -> set[tuple[int, int]]:
@@ -103,7 +107,7 @@ def _flat_ends(network: RoadNetwork) -> set[tuple[int, int]]:
     return flat
 
 
-def _centrelines(network: RoadNetwork, spacing: float) -> _Centrelines:
+def _centrelines(network: RoadNetwork, spacing: float, cap_reach_m: float) -> _Centrelines:
     flat = _flat_ends(network)
     parts: list[tuple[NDArray[np.float64], ...]] = []
     for k, edge in enumerate(network.edges):
@@ -112,19 +116,28 @@ def _centrelines(network: RoadNetwork, spacing: float) -> _Centrelines:
         pts = polyline.sample_at(edge.points, at)
         tan = polyline.tangents(pts)
         n = len(at)
-        cap = np.zeros(n)
+        cap, to_end = np.zeros(n), np.zeros(n)
+        # Not only the end sample: the distance transform may hand a cell just past the end to a sample a cell
+        # or two before it (a diagonal road's last samples lie in neighbouring cells), and that one must cut the
+        # road at the end too, or a round cap pokes out beyond the crossing road.
         if (k, edge.a) in flat:
-            cap[0] = -1.0
+            near = at < min(cap_reach_m, total / 2)
+            near[0] = True
+            cap[near], to_end[near] = -1.0, at[near]
         if (k, edge.b) in flat:
-            cap[-1] = 1.0
-        parts.append(
-            (pts[:, 0], pts[:, 1], tan[:, 0], tan[:, 1], at, np.full(n, edge.profile.half_w), np.full(n, k), cap)
-        )
-    for node, radius in network.bulbs.items():
+            near = at > max(total - cap_reach_m, total / 2)
+            near[-1] = True
+            cap[near], to_end[near] = 1.0, total - at[near]
+        half_w = np.full(n, edge.profile.half_w)
+        parts.append((pts[:, 0], pts[:, 1], tan[:, 0], tan[:, 1], at, half_w, np.full(n, k), cap, to_end))
+    for j, (node, radius) in enumerate(network.bulbs.items()):
         x, y = network.nodes[node]
-        parts.append(tuple(np.array([v]) for v in (x, y, 1.0, 0.0, 0.0, radius, -1, 0.0)))
-    cols = [np.concatenate([p[i] for p in parts]) for i in range(8)]
-    return _Centrelines(cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6].astype(np.int64), cols[7])
+        bulb = (x, y, 1.0, 0.0, 0.0, radius, len(network.edges) + j, 0.0, 0.0)
+        parts.append(tuple(np.array([v]) for v in bulb))
+    cols = [np.concatenate([p[i] for p in parts]) for i in range(9)]
+    return _Centrelines(
+        cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6].astype(np.int64), cols[7], cols[8]
+    )
 
 
 def _nearest_road(
@@ -149,11 +162,12 @@ def _nearest_road(
         dist2 = dx * dx + dy * dy
         margin = np.sqrt(dist2) - np.float32(hw)
         cap = lines.cap[nearest].astype(np.float32)
-        beyond = cap * (dx * lines.tx[nearest].astype(np.float32) + dy * lines.ty[nearest].astype(np.float32))
+        along = cap * (dx * lines.tx[nearest].astype(np.float32) + dy * lines.ty[nearest].astype(np.float32))
+        beyond = along - lines.to_end[nearest].astype(np.float32)
         square = beyond > 0  # past a square end: outside unless within the road's width and not past the end
-        lateral = np.sqrt(np.maximum(dist2[square] - beyond[square] ** 2, 0.0))
+        lateral = np.sqrt(np.maximum(dist2[square] - along[square] ** 2, 0.0))
         margin[square] = np.maximum(lateral - np.float32(hw), beyond[square])
-        del dist2, cap, beyond, square, lateral
+        del dist2, cap, along, beyond, square, lateral
         better = margin < best
         best[better] = margin[better]
         owner[better] = nearest[better]
@@ -184,13 +198,17 @@ def _markings(
     s: NDArray[np.float32],
     lanes: NDArray[np.int64],
     lane_w: NDArray[np.float32],
-    parking: NDArray[np.bool_],
+    outer_strip: NDArray[np.bool_],
     oneway: NDArray[np.bool_],
 ) -> NDArray[np.bool_]:
-    """Painted cells, from the lateral offset ``v`` (m, left positive) and arc length ``s`` along the road."""
+    """Painted cells, from the lateral offset ``v`` (m, left positive) and arc length ``s`` along the road.
+
+    The edge line sits on the lane edge where a parking strip or a shoulder lies beyond it (``outer_strip``),
+    otherwise 0.3 m inside the curb line.
+    """
     av = np.abs(v)
     drive_hw = lanes * lane_w / 2
-    edge_line = np.where(parking, drive_hw, drive_hw - 0.3)
+    edge_line = np.where(outer_strip, drive_hw, drive_hw - 0.3)
     paint = np.abs(av - edge_line) < MARK_HALF_W
     dashed = np.mod(s, DASH_PERIOD_M) < DASH_ON_M
     two_way = ~oneway
@@ -198,29 +216,98 @@ def _markings(
     paint |= two_way & (lanes == 3) & (np.abs(av - lane_w / 2) < MARK_HALF_W) & dashed
     paint |= two_way & (lanes == 4) & (av < MARK_HALF_W + 0.05)
     paint |= two_way & (lanes == 4) & (np.abs(av - lane_w) < MARK_HALF_W) & dashed
+    if (oneway & (lanes >= 2)).any():
+        # Dashed lines between the lanes of a one-way road.
+        across = np.mod(v + drive_hw, lane_w)
+        divider = np.minimum(across, lane_w - across) < MARK_HALF_W
+        paint |= oneway & (lanes >= 2) & divider & (av < drive_hw - 0.5) & dashed
     return paint
 
 
-def rasterise(network: RoadNetwork, size_m: float, cell_m: float, rng: np.random.Generator) -> Surface:
+def _lot_rasters(
+    lots: list[ParkingLot], shape: tuple[int, int], origin: tuple[float, float], cell: float
+) -> tuple[NDArray[np.float32], NDArray[np.int64], NDArray[np.bool_]]:
+    """Signed distance to the nearest parking lot (negative inside; inf far from any), the index of that lot, and
+    the cells of its bay lines."""
+    dist = np.full(shape, np.inf, dtype=np.float32)
+    which = np.full(shape, -1, dtype=np.int64)
+    bays = np.zeros(shape, dtype=bool)
+    for k, lot in enumerate(lots):
+        reach = float(np.hypot(lot.half_len, lot.half_depth)) + 12.0  # the lot and the roadside round it
+        cx, cy = lot.centre
+        r0, r1 = max(int((cy - reach - origin[1]) / cell), 0), min(int((cy + reach - origin[1]) / cell) + 1, shape[0])
+        c0, c1 = max(int((cx - reach - origin[0]) / cell), 0), min(int((cx + reach - origin[0]) / cell) + 1, shape[1])
+        if r0 >= r1 or c0 >= c1:
+            continue
+        yy = (origin[1] + (np.arange(r0, r1) + 0.5) * cell - cy)[:, None]
+        xx = (origin[0] + (np.arange(c0, c1) + 0.5) * cell - cx)[None, :]
+        c, s = np.cos(lot.yaw), np.sin(lot.yaw)
+        u, w = c * xx + s * yy, -s * xx + c * yy  # along the road, away from it
+        qu, qw = np.abs(u) - lot.half_len, np.abs(w) - lot.half_depth
+        sdf = np.hypot(np.maximum(qu, 0.0), np.maximum(qw, 0.0)) + np.minimum(np.maximum(qu, qw), 0.0)
+        window = (slice(r0, r1), slice(c0, c1))
+        nearer = sdf < dist[window]
+        dist[window] = np.where(nearer, sdf, dist[window])
+        which[window] = np.where(nearer, k, which[window])
+        # Bay lines across each row: every BAY_W_M along the lot, BAY_DEPTH_M deep.
+        along = np.mod(u + lot.half_len, BAY_W_M)
+        line = (np.minimum(along, BAY_W_M - along) < MARK_HALF_W) & (np.abs(u) <= lot.half_len)
+        far_row = (w > lot.half_depth - BAY_DEPTH_M) & (w < lot.half_depth)
+        near_row = (w < -lot.half_depth + BAY_DEPTH_M) & (w > -lot.half_depth) if lot.rows > 1 else False
+        bays[window] |= line & (far_row | near_row) & (sdf < 0)
+    return dist, which, bays
+
+
+def _material_ids(
+    params: SurfaceParams, profiles: list[RoadProfile], lots: list[ParkingLot]
+) -> tuple[dict[str, int], dict[str, NDArray[np.uint8]]]:
+    """Material index by name, and per road profile (and per lot) the index of each of its surfaces."""
+    index = {m.name: k for k, m in enumerate(params.materials)}
+    for name in (params.ground, params.paint):
+        if name not in index:
+            raise KeyError(f"no material {name!r} in this world's table")
+
+    def ids(names: list[str]) -> NDArray[np.uint8]:
+        missing = sorted(set(names) - set(index))
+        if missing:
+            raise KeyError(f"no material {missing[0]!r} in this world's table")
+        return np.array([index[n] for n in names], dtype=np.uint8)
+
+    per = {
+        "surface": ids([p.surface for p in profiles]),
+        "parking": ids([p.parking_surface for p in profiles]),
+        "sidewalk": ids([p.sidewalk_surface for p in profiles]),
+        "verge": ids([p.verge if p.verge != "none" else params.ground for p in profiles]),
+        "lot": ids([lot.surface for lot in lots]) if lots else np.zeros(0, dtype=np.uint8),
+    }
+    return index, per
+
+
+def rasterise(
+    network: RoadNetwork, size_m: float, cell_m: float, rng: np.random.Generator, params: SurfaceParams
+) -> Surface:
     """The ground rasters of a ``size_m`` square world whose south-west corner is the origin."""
     n = int(np.ceil(size_m / cell_m))
     shape = (n, n)
     origin = (0.0, 0.0)
-    lines = _centrelines(network, spacing=cell_m / 3)
-    margin, owner = _nearest_road(lines, shape, origin, cell_m)
+    lines = _centrelines(network, cell_m / 3, params.cap_reach_m)
+    road_margin, owner = _nearest_road(lines, shape, origin, cell_m)
 
-    # Per-cell attributes of the owning road (a bulb owns its disc: plain road, no paint).
-    edge = lines.edge[owner]
-    on_edge = edge >= 0
-    safe_edge = np.where(on_edge, edge, 0)
-    prof = [e.profile for e in network.edges]
-    lanes = np.array([p.lanes for p in prof], dtype=np.int64)[safe_edge]
-    lane_w = np.array([p.lane_w for p in prof], dtype=np.float32)[safe_edge]
-    parking = np.array([p.parking for p in prof])[safe_edge] & on_edge
-    oneway = np.array([p.oneway for p in prof])[safe_edge]
-    marked = np.array([p.markings for p in prof])[safe_edge] & on_edge
-    sidewalk_w = np.array([p.sidewalk_w for p in prof], dtype=np.float32)[safe_edge]
-    sidewalk_w = np.where(on_edge, sidewalk_w, np.float32(1.5))
+    # Per-cell attributes of the owning road: edges first, then one profile per turning bulb (no paint there).
+    prof = [e.profile for e in network.edges] + [network.bulb_profile(node) for node in network.bulbs]
+    idx = lines.edge[owner]
+    on_edge = idx < len(network.edges)
+    lanes = np.array([p.lanes for p in prof], dtype=np.int64)[idx]
+    lane_w = np.array([p.lane_w for p in prof], dtype=np.float32)[idx]
+    parking = np.array([p.parking for p in prof])[idx] & on_edge
+    shoulder = np.array([p.shoulder_w > 0 and not p.parking for p in prof])[idx] & on_edge
+    oneway = np.array([p.oneway for p in prof])[idx]
+    marked = np.array([p.markings for p in prof])[idx] & on_edge
+    sidewalk_w = np.array([p.sidewalk_w for p in prof], dtype=np.float32)[idx]
+    roadside_w = np.array([p.roadside_w for p in prof], dtype=np.float32)[idx]
+    verge_w = roadside_w - sidewalk_w
+    curb = np.array([p.curb_height for p in prof])[idx]
+    index, per = _material_ids(params, prof, network.lots)
 
     xc = (origin[0] + (np.arange(n) + 0.5) * cell_m).astype(np.float32)[None, :]
     yc = (origin[1] + (np.arange(n) + 0.5) * cell_m).astype(np.float32)[:, None]
@@ -231,40 +318,64 @@ def rasterise(network: RoadNetwork, size_m: float, cell_m: float, rng: np.random
     s = lines.s[owner].astype(np.float32) + dx * tx + dy * ty
     del dx, dy, tx, ty, owner
 
+    carriageway = road_margin < 0
+    margin = road_margin
+    lot_cells = np.zeros(shape, dtype=bool)
+    if network.lots:
+        lot_dist, lot_of, bays = _lot_rasters(network.lots, shape, origin, cell_m)
+        lot_cells = (lot_dist < 0) & ~carriageway
+        margin = np.minimum(road_margin, lot_dist)
     road = margin < 0
     labels = np.full(shape, Label.TERRAIN, dtype=np.uint8)
-    labels[(margin >= 0) & (margin < sidewalk_w)] = Label.SIDEWALK
+    labels[(margin >= verge_w) & (margin < roadside_w)] = Label.SIDEWALK
     labels[road] = Label.ROAD
     labels[road & parking & (np.abs(v) > lanes * lane_w / 2)] = Label.PARKING
+    labels[lot_cells] = Label.PARKING
     junction = _junction_mask(network, shape, origin, cell_m)
-    paint = road & marked & ~junction & _markings(v, s, lanes, lane_w, parking, oneway)
+    paint = carriageway & marked & ~junction & _markings(v, s, lanes, lane_w, parking | shoulder, oneway)
     labels[paint] = Label.LANE_MARKING
-    del v, s, lanes, lane_w, parking, oneway, marked, junction, paint
+    del v, s, lanes, lane_w, parking, shoulder, oneway, marked, junction, paint
+
+    material = np.full(shape, index[params.ground], dtype=np.uint8)
+    verge = (labels == Label.TERRAIN) & (margin >= 0) & (margin < verge_w)
+    material[verge] = per["verge"][idx[verge]]
+    for label, key in ((Label.SIDEWALK, "sidewalk"), (Label.ROAD, "surface"), (Label.PARKING, "parking")):
+        where = labels == label
+        material[where] = per[key][idx[where]]
+    if network.lots:
+        material[lot_cells] = per["lot"][lot_of[lot_cells]]
+        labels[bays & lot_cells] = Label.LANE_MARKING
+    material[labels == Label.LANE_MARKING] = index[params.paint]
+    del idx
 
     # Height: a gentle undulation shared by everything, curbs, and a little relief off the road.
-    relief = TERRAIN_RELIEF_M.get(network.style, 0.1)
-    base = 0.7 * smooth_noise(rng, shape, cell_m, 220.0) + 0.2 * smooth_noise(rng, shape, cell_m, 70.0)
-    has_curb = sidewalk_w > 0
-    bumps = relief * smooth_noise(rng, shape, cell_m, 30.0)
-    ramp = np.clip((margin - sidewalk_w) / 3.0, 0.0, 1.0)
-    height = base + np.where(road, 0.0, np.where(has_curb, CURB_HEIGHT_M, 0.03)) + np.where(road, 0.0, bumps * ramp)
-    del bumps, ramp, base
+    base = params.hill_m * smooth_noise(rng, shape, cell_m, 220.0) + params.undulation_m * smooth_noise(
+        rng, shape, cell_m, 70.0
+    )
+    if params.grade > 0:
+        c, s_ = np.cos(params.grade_dir_rad), np.sin(params.grade_dir_rad)
+        base = base + (params.grade * (c * (xc - size_m / 2) + s_ * (yc - size_m / 2))).astype(np.float32)
+    bumps = params.relief_m * smooth_noise(rng, shape, cell_m, 30.0)
+    ramp = np.clip((margin - roadside_w) / 3.0, 0.0, 1.0)
+    height = base + np.where(road, 0.0, curb) + np.where(road, 0.0, bumps * ramp)
+    del bumps, ramp, base, curb
+    if params.cross_fall > 0:
+        # Banking: the carriageway rises from its curb line towards the centreline. The signed distance to the
+        # curb line is continuous across junctions, so the crown has no steps where one road meets another.
+        height += np.where(carriageway, params.cross_fall * -road_margin, 0.0)
     # Surface roughness per cell (smooth asphalt, rougher grass): real ground is never a perfect plane, and a
     # perfect plane scanned by sensor-fixed rings gives scan matching a pull towards zero motion.
-    rough_sd = np.where(road, 0.006, np.where(labels == Label.TERRAIN, 0.03, 0.01)).astype(np.float32)
+    roughness = np.array([m.roughness_m for m in params.materials])
+    rough_sd = roughness[material].astype(np.float32)
     height += rough_sd * rng.standard_normal(shape, dtype=np.float32)
 
     intensity = np.empty(shape, dtype=np.float32)
-    for label, wavelength in (
-        (Label.ROAD, 15.0),
-        (Label.PARKING, 12.0),
-        (Label.LANE_MARKING, 6.0),
-        (Label.SIDEWALK, 10.0),
-        (Label.TERRAIN, 8.0),
-    ):
-        where = labels == label
-        refl = REFLECTIVITY[label]
-        patch = smooth_noise(rng, shape, cell_m, wavelength)
-        intensity[where] = refl.mean + refl.spread * patch[where]
+    for k, mat in enumerate(params.materials):
+        where = material == k
+        patch = smooth_noise(rng, shape, cell_m, mat.wavelength_m)
+        intensity[where] = mat.reflectivity + mat.spread * patch[where]
     np.clip(intensity, 0.02, 1.0, out=intensity)
-    return Surface(origin, cell_m, labels, height.astype(np.float32), intensity, margin.astype(np.float32))
+    names = tuple(m.name for m in params.materials)
+    return Surface(
+        origin, cell_m, labels, height.astype(np.float32), intensity, margin.astype(np.float32), material, names
+    )

@@ -16,9 +16,12 @@ from numpy.typing import NDArray
 from perception.grid import Channel, GridSpec, empty_state
 from sim.errors import InvalidSimConfigError
 from sim.labels import Label
-from sim.layouts import LAYOUTS, STYLES
+from sim.layouts import LAYOUTS
+from sim.lidar import SENSOR_HEIGHT_M
 from sim.network import RoadNetwork
+from sim.params import WorldParams
 from sim.placement import furnish
+from sim.randomise import WORLDS, draw_world_params
 from sim.scene import Scene
 from sim.surface import Surface, rasterise
 
@@ -27,13 +30,15 @@ log = logging.getLogger(__name__)
 DEFAULT_CELL_M = 0.25
 MIN_SIZE_M = 200.0
 MAX_SIZE_M = 2000.0
-SENSOR_HEIGHT_M = 1.73  # KITTI's Velodyne above the road
 ELEVATION_OFFSET_M, ELEVATION_SPAN_M = 5.0, 10.0  # perception's ELEVATION mapping: (z + 5) / 10
 
 
 @dataclass
 class World:
-    """One seeded world. Treat as read-only: worlds are cached and shared between logs."""
+    """One seeded world. Treat as read-only: worlds are cached and shared between logs.
+
+    ``style`` is a named style or a random family; ``params`` every value its generators used.
+    """
 
     style: str
     seed: int
@@ -41,6 +46,7 @@ class World:
     network: RoadNetwork
     surface: Surface
     scene: Scene
+    params: WorldParams
 
     @property
     def road_raster(self) -> NDArray[np.bool_]:
@@ -67,11 +73,13 @@ class World:
     def ground_height(self, x: NDArray[np.floating], y: NDArray[np.floating]) -> NDArray[np.float32]:
         return self.surface.height_at(x, y)
 
-    def true_state(self, pose_xy_yaw: tuple[float, float, float], grid: GridSpec) -> NDArray[np.float32]:
+    def true_state(
+        self, pose_xy_yaw: tuple[float, float, float], grid: GridSpec, sensor_height_m: float = SENSOR_HEIGHT_M
+    ) -> NDArray[np.float32]:
         """The complete true BEV state (6, H, W) around a pose, in the perception convention.
 
         ROAD is 1/0 from the road raster, INTENSITY the ground intensity where road (0 elsewhere), OBSERVED 1
-        everywhere, ELEVATION the ground height relative to the sensor (``SENSOR_HEIGHT_M`` above the ground at
+        everywhere, ELEVATION the ground height relative to the sensor (``sensor_height_m`` above the ground at
         the pose) mapped like perception does, DYNAMIC and INTENSITY_STD 0. Cells beyond the world are not road.
         """
         px, py, yaw = (float(v) for v in pose_xy_yaw)
@@ -92,7 +100,7 @@ class World:
         state[Channel.ROAD] = road
         state[Channel.INTENSITY] = np.where(road, self.intensity_raster[rows_c, cols_c], 0.0)
         state[Channel.OBSERVED] = 1.0
-        sensor_z = float(self.ground_height(np.array([px]), np.array([py]))[0]) + SENSOR_HEIGHT_M
+        sensor_z = float(self.ground_height(np.array([px]), np.array([py]))[0]) + sensor_height_m
         rel = self.surface.height[rows_c, cols_c] - sensor_z
         state[Channel.ELEVATION] = np.clip((rel + ELEVATION_OFFSET_M) / ELEVATION_SPAN_M, 0.0, 1.0)
         state[Channel.INTENSITY_STD] = 0.0
@@ -113,28 +121,41 @@ class World:
 
 
 def validate_world_args(style: str, size_m: float, cell_m: float) -> None:
-    if style not in STYLES:
-        raise InvalidSimConfigError(f"unknown world style {style!r}; choose one of {', '.join(STYLES)}")
+    if style not in WORLDS:
+        raise InvalidSimConfigError(f"unknown world style {style!r}; choose one of {', '.join(WORLDS)}")
+    _validate_extent(size_m, cell_m)
+
+
+def _validate_extent(size_m: float, cell_m: float) -> None:
     if not MIN_SIZE_M <= size_m <= MAX_SIZE_M:
         raise InvalidSimConfigError(f"world size must be {MIN_SIZE_M:g}..{MAX_SIZE_M:g} m, got {size_m:g}")
     if not 0.1 <= cell_m <= 1.0:
         raise InvalidSimConfigError(f"raster cell must be 0.1..1.0 m, got {cell_m:g}")
 
 
-@lru_cache(maxsize=4)
-def _generate(style: str, seed: int, size_m: float, cell_m: float) -> World:
-    # Independent streams per stage, so that changing how one stage draws does not reshuffle the others.
+def build_world(params: WorldParams, seed: int, size_m: float, cell_m: float = DEFAULT_CELL_M) -> World:
+    """A world from explicit parameters (not cached): ``generate_world`` with ``params`` instead of the ones its
+    style or family draws for ``seed``. The seed still drives the layout, surface and object generators."""
+    _validate_extent(float(size_m), float(cell_m))
+    # Independent streams per stage, so that changing how one stage draws does not reshuffle the others (the
+    # parameters themselves come from streams of their own, see sim.randomise).
     layout_rng, surface_rng, object_rng = (np.random.default_rng([seed, k]) for k in range(3))
-    network = LAYOUTS[style](layout_rng, size_m)
-    surface = rasterise(network, size_m, cell_m, surface_rng)
+    network = LAYOUTS[params.layout.kind](layout_rng, size_m, params.roads, params.layout)
+    surface = rasterise(network, size_m, cell_m, surface_rng, params.surface)
     # The truth attachment stores intensity as uint8; quantise here so the world and its attachment agree exactly.
     surface.intensity = (np.round(surface.intensity * 255) / 255).astype(np.float32)
-    scene = furnish(network, surface, object_rng, size_m)
-    log.info("world %s seed %d: %d roads, %d objects", style, seed, len(network.edges), scene.count)
-    return World(style, seed, size_m, network, surface, scene)
+    scene = furnish(network, surface, object_rng, size_m, params.scene)
+    log.info("world %s seed %d: %d roads, %d objects", params.family, seed, len(network.edges), scene.count)
+    return World(params.family, seed, size_m, network, surface, scene, params)
+
+
+@lru_cache(maxsize=4)
+def _generate(style: str, seed: int, size_m: float, cell_m: float) -> World:
+    return build_world(draw_world_params(style, seed), seed, size_m, cell_m)
 
 
 def generate_world(style: str, seed: int, size_m: float = 600.0, cell_m: float = DEFAULT_CELL_M) -> World:
-    """The world of ``style`` and ``seed`` (deterministic; the last few are cached)."""
+    """The world of ``style`` (a named style or a random family, see ``sim.randomise.WORLDS``) and ``seed``
+    (deterministic; the last few are cached)."""
     validate_world_args(style, float(size_m), float(cell_m))
     return _generate(style, int(seed), float(size_m), float(cell_m))

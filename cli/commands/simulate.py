@@ -8,26 +8,39 @@ from pathlib import Path
 from cli.output import Subparsers, emit, progress_bar
 from service.settings import Settings
 
+# The names sim.randomise.WORLDS accepts, spelled out so that registering the command does not import the simulator.
+WORLDS = ("grid", "suburban", "rural", "random", "random-holdout")
+
 
 def register(sub: Subparsers) -> None:
     parser = sub.add_parser(
         "simulate",
         help="simulate a lidar drive through a procedural world and write it as an MCAP log",
         description="Generate a seeded road world (grid: Manhattan blocks; suburban: curvy streets, cul-de-sacs "
-        "and roundabouts; rural: sparse roads), drive it at 5-15 m/s and write a ROS 2 MCAP log with "
-        "/lidar/points (PointCloud2: x, y, z, intensity, SemanticKITTI label), /odom/ground_truth (Odometry) "
-        "and the true road map as the attachment world_truth.npz. The same seed gives the same log.",
+        "and roundabouts; rural: sparse roads; random: every road, layout, material, object and sensor parameter "
+        "drawn from the seed, see docs/sim-worlds.md; random-holdout: an industrial family random never draws), "
+        "drive it at 5-15 m/s and write a ROS 2 MCAP log with /lidar/points (PointCloud2: x, y, z, intensity, "
+        "SemanticKITTI label), /odom/ground_truth (Odometry) and the true road map as the attachment "
+        "world_truth.npz. The same seed gives the same log.",
     )
     parser.add_argument("--out", type=Path, required=True, metavar="PATH.mcap", help="output log file")
     parser.add_argument("--seed", type=int, default=0, help="world, route and noise seed (default 0)")
-    parser.add_argument(
-        "--world", default="grid", choices=("grid", "suburban", "rural"), help="world style (default grid)"
-    )
+    parser.add_argument("--world", default="grid", choices=WORLDS, help="world style or family (default grid)")
     parser.add_argument("--duration", type=float, default=20.0, metavar="SECONDS", help="drive length (default 20)")
-    parser.add_argument("--beams", type=int, default=32, help="lidar beams, e.g. 16, 32 or 64 (default 32)")
+    parser.add_argument(
+        "--beams",
+        type=int,
+        default=None,
+        help="lidar beams, e.g. 16, 32 or 64 (default: 32; a random world draws its own unless this is given)",
+    )
     parser.add_argument("--hz", type=float, default=10.0, help="scan rate (default 10)")
     parser.add_argument("--columns", type=int, default=None, help="azimuth steps per revolution (default 1800)")
-    parser.add_argument("--moving-cars", type=int, default=None, help="other cars driving about (default 12)")
+    parser.add_argument(
+        "--moving-cars",
+        type=int,
+        default=None,
+        help="other cars driving about (default 12; a random world draws its own unless this is given)",
+    )
     parser.add_argument("--size", type=float, default=None, metavar="METRES", help="world side (default 600)")
     parser.add_argument(
         "--no-labels",
@@ -45,11 +58,17 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         "seed": args.seed,
         "world": args.world,
         "duration_s": args.duration,
-        "beams": args.beams,
         "hz": args.hz,
         "labels": not args.no_labels,
     }
-    for key, value in (("columns", args.columns), ("moving_cars", args.moving_cars), ("size_m", args.size)):
+    # Only what was given: a value left out is the world's own (sim.log: explicit values win over drawn ones).
+    optional = (
+        ("beams", args.beams),
+        ("columns", args.columns),
+        ("moving_cars", args.moving_cars),
+        ("size_m", args.size),
+    )
+    for key, value in optional:
         if value is not None:
             values[key] = value
     config = SimConfig.build(**values)
