@@ -8,7 +8,8 @@ GFLOP/s as a share of GEMM and the ratio against today's fp32 batch-8 run. ``--t
 
 Sampling runs on each inference backend (``worldmodel.inference``: PyTorch and the ONNX Runtime graph, after its
 parity check against PyTorch), in the same interleaved rounds, and ``POST /v1/sample`` end to end against one
-``pwm serve`` per backend. ``--activations`` instead times GELU against its tanh approximation and SiLU.
+``pwm serve`` per backend. ``--activations`` instead times GELU against its tanh approximation and SiLU; ``--presets`` puts the CPU presets
+(``bev64-cpu`` and ``bev64-s2d``, its space-to-depth variant) side by side, sampling and fp32 training each.
 
 Weights are freshly initialised: speed does not depend on their values. FLOPs are counted by
 ``torch.utils.flop_counter`` on the real forward passes (convolutions and matrix products, 2 FLOPs per MAC).
@@ -376,11 +377,21 @@ def training_step_flops(preset: str, device: torch.device, batch: int) -> float:
     return float(counter.get_total_flops())
 
 
-def bench_training(preset: str, device: torch.device, samples: int, batch: int, rounds: int, anchor: Gemm) -> None:
+def bench_training(
+    preset: str,
+    device: torch.device,
+    samples: int,
+    batch: int,
+    rounds: int,
+    anchor: Gemm,
+    baseline_only: bool = False,
+) -> None:
     """Every variant trains on the same number of samples (fewer steps at a larger batch) through the real
     training loop, in interleaved rounds with the GEMM anchor (this box drifts); medians are printed. A run's
-    wall time includes building the model and, for torch.compile, compiling it."""
+    wall time includes building the model and, for torch.compile, compiling it. ``baseline_only``: fp32 alone."""
     variants = training_variants(device, batch, with_compile="--compile" in sys.argv)
+    if baseline_only:
+        variants = variants[:1]
     flops = {v.batch: training_step_flops(preset, device, v.batch) for v in variants}
     loop_rate: dict[str, list[float]] = {v.name: [] for v in variants}
     wall: dict[str, list[float]] = {v.name: [] for v in variants}
@@ -429,6 +440,11 @@ def main(quick: bool) -> None:
         presets.append("bev256-paper")
     if "--activations" in sys.argv:
         bench_activations("bev64-cpu", 3 if quick else 5, anchor)
+        return
+    if "--presets" in sys.argv:  # the CPU presets side by side: training and sampling as shares of fp32 GEMM
+        for preset in ("bev64-cpu", "bev64-s2d"):
+            bench_sampling(preset, device, 3 if quick else 5, anchor)
+            bench_training(preset, device, 48 if quick else 160, 8, 2 if quick else 3, anchor, baseline_only=True)
         return
     if "--training" in sys.argv:  # the training comparison alone (add --compile to include torch.compile)
         bench_training("bev64-cpu", device, 48 if quick else 240, 8, 2 if quick else 3, anchor)
