@@ -8,8 +8,9 @@ GFLOP/s as a share of GEMM and the ratio against today's fp32 batch-8 run. ``--t
 
 Sampling runs on each inference backend (``worldmodel.inference``: PyTorch and the ONNX Runtime graph, after its
 parity check against PyTorch), in the same interleaved rounds, and ``POST /v1/sample`` end to end against one
-``pwm serve`` per backend. ``--activations`` instead times GELU against its tanh approximation and SiLU; ``--presets`` puts the CPU presets
-(``bev64-cpu`` and ``bev64-s2d``, its space-to-depth variant) side by side, sampling and fp32 training each.
+``pwm serve`` per backend. ``--activations`` instead times GELU against its tanh approximation and SiLU;
+``--presets`` puts the CPU presets (``bev64-cpu`` and ``bev64-s2d``, its space-to-depth variant) side by side,
+sampling and fp32 training.
 
 Weights are freshly initialised: speed does not depend on their values. FLOPs are counted by
 ``torch.utils.flop_counter`` on the real forward passes (convolutions and matrix products, 2 FLOPs per MAC).
