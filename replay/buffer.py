@@ -113,11 +113,6 @@ class ReplayBuffer:
         self._priorities = PriorityUpdater(self._store, priority_alpha, priority_eps)
         self._targets = TargetWriter(self._store)
 
-    @classmethod
-    def open(cls, url: str | Engine, blob_dir: str | Path, **kwargs: Any) -> ReplayBuffer:
-        """Same as the constructor (kept for callers that prefer a named opener)."""
-        return cls(url, blob_dir, **kwargs)
-
     def close(self) -> None:
         if self._owns_engine:
             self.engine.dispose()
@@ -127,11 +122,6 @@ class ReplayBuffer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    @property
-    def sampler_config(self) -> sampling.SamplerConfig:
-        """The draws' default priority exponent and recency half-life."""
-        return self._reader.config
 
     # ---- logs ----------------------------------------------------------------------------------------------
     def register_log(
@@ -148,9 +138,6 @@ class ReplayBuffer:
         ``split`` designates the log's split (an operator's fixed validation drive, say); by default it follows
         from the content hash. Either way it is fixed at registration, so a log's samples never change sides."""
         return self._logs.register(sha256, original_name, size_bytes, path=path, world=world, split=split)
-
-    def find_log(self, sha256: str) -> LogRecord | None:
-        return self._logs.find(sha256)
 
     def log(self, log_id: int) -> LogRecord:
         return self._logs.get(log_id)
