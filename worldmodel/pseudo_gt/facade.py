@@ -14,6 +14,7 @@ import torch
 from numpy.typing import NDArray
 
 from perception.grid import N_CHANNELS
+from worldmodel.device import resolve_device
 from worldmodel.errors import CheckpointError, InvalidStateError
 from worldmodel.pseudo_gt.checkpoint import Stage1Checkpoint, load_checkpoint, stage1_version
 from worldmodel.pseudo_gt.compose import completed_structure, compose_x_star
@@ -21,12 +22,6 @@ from worldmodel.pseudo_gt.config import Stage1Config
 from worldmodel.pseudo_gt.structure import StructureModel
 from worldmodel.pseudo_gt.targets import check_states
 from worldmodel.pseudo_gt.texture import TextureGenerator, seeded_noise
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 class PseudoGroundTruth:

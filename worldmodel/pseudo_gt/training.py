@@ -19,12 +19,13 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from worldmodel.device import resolve_device
 from worldmodel.ema import ema_rate, make_ema, update_ema
 from worldmodel.errors import CheckpointError, WorldModelError
 from worldmodel.pseudo_gt.checkpoint import Stage1Checkpoint, latest_checkpoint, load_checkpoint, save_checkpoint
 from worldmodel.pseudo_gt.compose import completed_structure
 from worldmodel.pseudo_gt.config import Stage1Config
-from worldmodel.pseudo_gt.facade import PseudoGroundTruth, resolve_device
+from worldmodel.pseudo_gt.facade import PseudoGroundTruth
 from worldmodel.pseudo_gt.selection import Snapshot, SnapshotSelector
 from worldmodel.pseudo_gt.structure import StructureModel
 from worldmodel.pseudo_gt.targets import check_states, future_half_state, random_dihedral
