@@ -4,18 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from cli.arguments import port
 from cli.output import Subparsers
 from service.settings import Settings
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"a port lies in 0..65535, got {value}")
-    return value
 
 
 def register(sub: Subparsers) -> None:
@@ -30,7 +21,7 @@ def register(sub: Subparsers) -> None:
         ),
     )
     parser.add_argument("--host", default=None, help="bind address (default: settings api.host, 127.0.0.1)")
-    parser.add_argument("--port", type=_port, default=None, help="TCP port (default: settings api.port, 8000)")
+    parser.add_argument("--port", type=port, default=None, help="TCP port (default: settings api.port, 8000)")
     parser.set_defaults(handler=run)
 
 

@@ -5,15 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cli.arguments import port
 from cli.output import Subparsers
 from service.settings import Settings
-
-
-def _port(text: str) -> int:
-    port = int(text) if text.isdigit() else -1
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"a port is 0 to 65535, got {text!r}")
-    return port
 
 
 def register(sub: Subparsers) -> None:
@@ -27,7 +21,7 @@ def register(sub: Subparsers) -> None:
         ),
     )
     parser.add_argument("--host", help="interface to bind (PWM_API__HOST, default 127.0.0.1)")
-    parser.add_argument("--port", type=_port, help="TCP port (PWM_API__PORT, default 8000; 0 picks a free one)")
+    parser.add_argument("--port", type=port, help="TCP port (PWM_API__PORT, default 8000; 0 picks a free one)")
     parser.add_argument("--api-key", help="require this key on mutating calls (PWM_API_KEY)")
     parser.add_argument("--access-log", action="store_true", help="log every request")
     parser.set_defaults(handler=run)
