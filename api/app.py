@@ -21,7 +21,9 @@ from api.metrics import ApiMetrics, RequestTimer
 from api.middleware import AllowedMethods, HeadAsGet, ReadGuard
 from api.problems import PROBLEM_JSON, Problem, install_problem_handlers
 from api.routes import health, logs, models, replay, sample, training
-from service.runtime import build_log_intake, build_sampling_service, open_runtime
+from service.assembly import build_log_intake, build_sampling_service
+from service.ingestion import sample_geometry
+from service.runtime import open_runtime
 from service.serving import SamplingService
 from service.settings import Settings
 
@@ -56,16 +58,7 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
             )
             metrics.watch_sampling(sampling.counters)
             app.state.services = Services(
-                settings=settings,
-                engine=runtime.engine,
-                factory=runtime.factory,
-                registry=runtime.registry,
-                jobs=runtime.queue,
-                buffer=runtime.replay,
-                intake=build_log_intake(runtime),
-                sampling=sampling,
-                metrics=metrics,
-                buffer_error=runtime.replay_error,
+                runtime=runtime, intake=build_log_intake(runtime), sampling=sampling, metrics=metrics
             )
             await sampling.start()
             where = settings.resolved_database_url.split("@")[-1]
@@ -101,7 +94,7 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
     app.add_middleware(HeadAsGet)
     app.add_middleware(RequestTimer, metrics=metrics)
     app.include_router(health.router)
-    app.include_router(sample.build_router(settings.api.max_samples_per_request))
+    app.include_router(sample.build_router(settings.api.max_samples_per_request, sample_geometry(settings)))
     app.include_router(logs.router)
     app.include_router(replay.router)
     app.include_router(models.router)

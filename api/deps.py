@@ -3,7 +3,6 @@ optional API key of mutating calls."""
 
 from __future__ import annotations
 
-import secrets
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated
 
@@ -12,6 +11,7 @@ from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBea
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
+from api.keys import key_matches, offered_key
 from api.metrics import ApiMetrics
 from api.problems import ApiProblem
 from service.jobs import JobQueue
@@ -22,34 +22,59 @@ from service.uploads import LogIntake
 
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
+    from service.runtime import Runtime
 
 
 @dataclass
 class Services:
-    """Everything the routes call, built once per app in its lifespan from the process's runtime
-    (``service.runtime.open_runtime``)."""
+    """What the routes call: the process's runtime (``service.runtime.open_runtime``, opened once in the app's
+    lifespan) seen through typed properties, plus what only the API builds on it (upload intake, sampler,
+    metrics). Nothing of the runtime is copied: the buffer a route sees is the runtime's."""
 
-    settings: Settings
-    engine: Engine
-    factory: sessionmaker[Session]
-    registry: ModelRegistry
-    jobs: JobQueue
-    buffer: ReplayBuffer | None  # None when it could not be opened (reason below)
+    runtime: Runtime
     intake: LogIntake | None
     sampling: SamplingService
     metrics: ApiMetrics
-    buffer_error: str | None = None
+
+    @property
+    def settings(self) -> Settings:
+        return self.runtime.settings
+
+    @property
+    def engine(self) -> Engine:
+        return self.runtime.engine
+
+    @property
+    def factory(self) -> sessionmaker[Session]:
+        return self.runtime.factory
+
+    @property
+    def registry(self) -> ModelRegistry:
+        return self.runtime.registry
+
+    @property
+    def jobs(self) -> JobQueue:
+        return self.runtime.queue
+
+    @property
+    def buffer(self) -> ReplayBuffer | None:
+        """The replay buffer; None when it could not be opened (``replay`` answers 503 with the reason)."""
+        return self.runtime.replay
 
     def replay(self) -> ReplayBuffer:
         """The replay buffer, or a 503 problem naming why there is none."""
-        if self.buffer is None:
-            raise ApiProblem(503, "buffer-unavailable", "Replay buffer unavailable", self.buffer_error or "no buffer")
-        return self.buffer
+        if self.runtime.replay is None:
+            raise self._unavailable()
+        return self.runtime.replay
 
     def uploads(self) -> LogIntake:
         if self.intake is None:
-            raise ApiProblem(503, "buffer-unavailable", "Replay buffer unavailable", self.buffer_error or "no buffer")
+            raise self._unavailable()
         return self.intake
+
+    def _unavailable(self) -> ApiProblem:
+        reason = self.runtime.replay_error or "no buffer"
+        return ApiProblem(503, "buffer-unavailable", "Replay buffer unavailable", reason)
 
 
 def get_services(request: Request) -> Services:
@@ -67,15 +92,17 @@ _key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="the 
 
 def require_api_key(
     services: ServicesDep,
-    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    header_key: Annotated[str | None, Depends(_key_header)],
+    request: Request,
+    _bearer_scheme: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    _header_scheme: Annotated[str | None, Depends(_key_header)],
 ) -> None:
-    """Mutating calls need the key when one is configured; compared in constant time."""
+    """Mutating calls need the key when one is configured; compared in constant time. The key is read by
+    ``api.keys.offered_key``, as the read guard and the rate limit read it; the two security schemes are
+    declared here so that the OpenAPI document names both ways of sending it."""
     expected = services.settings.api.api_key
     if not expected:
         return
-    offered = bearer.credentials if bearer is not None else header_key
-    if offered is None or not secrets.compare_digest(offered.encode("utf-8"), expected.encode("utf-8")):
+    if not key_matches(offered_key(request), expected):
         raise ApiProblem(
             401,
             "unauthorized",

@@ -4,12 +4,11 @@ buffering), so streamed uploads stay streamed."""
 
 from __future__ import annotations
 
-import secrets
-
 from starlette.requests import Request
 from starlette.routing import Match, Mount
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from api.keys import key_matches, offered_key
 from api.problems import problem_response
 
 PROBES = frozenset({"/healthz", "/readyz"})
@@ -102,15 +101,6 @@ class AllowedMethods:
         await self.app(scope, receive, full_allow)
 
 
-def offered_key(request: Request) -> str | None:
-    """The key a request carries: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``."""
-    authorization = request.headers.get("authorization", "")
-    scheme, _, credentials = authorization.partition(" ")
-    if scheme.lower() == "bearer" and credentials.strip():
-        return credentials.strip()
-    return request.headers.get("x-api-key")
-
-
 class ReadGuard:
     """With a key set and ``protect_reads`` on, every request but the probes needs the key (401 problem).
 
@@ -126,7 +116,7 @@ class ReadGuard:
         open_prefixes: tuple[str, ...] = (),
     ) -> None:
         self.app = app
-        self.expected = api_key.encode("utf-8") if api_key and protect_reads else None
+        self.expected = api_key if api_key and protect_reads else None
         self.open_paths = PROBES | open_paths
         self.open_prefixes = open_prefixes
 
@@ -138,8 +128,7 @@ class ReadGuard:
             await self.app(scope, receive, send)
             return
         request = Request(scope)
-        offered = offered_key(request)
-        if offered is not None and secrets.compare_digest(offered.encode("utf-8"), self.expected):
+        if key_matches(offered_key(request), self.expected):
             await self.app(scope, receive, send)
             return
         response = problem_response(

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from starlette.requests import Request
 
+from api.keys import offered_key
 from api.problems import ApiProblem
 from service.settings import ApiSettings
 
@@ -92,8 +93,7 @@ def get_rate_limiter(settings: ApiSettings) -> TokenBucketLimiter | None:
 def client_identity(request: Request, keyed: bool) -> str:
     """The bucket a request counts against: its (verified) key when ``keyed``, else its address."""
     if keyed:
-        auth = request.headers.get("authorization", "")
-        offered = auth[7:].strip() if auth[:7].lower() == "bearer " else request.headers.get("x-api-key", "")
+        offered = offered_key(request)
         if offered:
             # A digest, so the limiter never holds the secret itself.
             return "key:" + hashlib.sha256(offered.encode("utf-8")).hexdigest()[:32]

@@ -224,8 +224,9 @@ def _follow(
 ) -> tuple[tuple[str, Path] | None, Any]:
     """Poll until ``duration_min`` of service time; score each new promotion into ``rows`` (kept on Ctrl-C).
     Returns the last scored model's (version, model dir) and the held-out states."""
-    from service.evaluation import held_out_states, score_held_out
-    from service.training import resolve_model_path
+    from service.evaluation import held_out_states, score_held_out, training_road_labeller
+    from service.registry import WORLD_MODEL, resolve_checkpoint
+    from service.runtime import open_runtime
     from worldmodel.model import WorldModel
 
     held: Any = None
@@ -269,11 +270,15 @@ def _follow(
             if version in scored:
                 continue
             scored.add(version)
-            model_dir, _ = resolve_model_path(settings, version)
+            with open_runtime(settings, with_buffer=False) as rt:
+                model_dir, _ = resolve_checkpoint(rt.registry, WORLD_MODEL, version)
+                labeller = training_road_labeller(settings, rt.registry)
             world_model = WorldModel.load(model_dir, device="cpu")
             if held is None:
                 t0 = time.perf_counter()
-                held = stack.enter_context(held_out_states(settings, held_out, model_dir, world_model.grid_size))
+                held = stack.enter_context(
+                    held_out_states(settings, held_out, model_dir, world_model.grid_size, road_labeller=labeller)
+                )
                 print(
                     f"  held-out states: {len(held.ids)} of {len(held.all_ids)} ({held.config.grid.size} cells over "
                     f"{held.config.grid.extent_m:g} m, past {held.config.past_m:g} m / future "

@@ -34,7 +34,7 @@ from perception.accumulate import FrameCounts, WindowSum, frame_counts, world_ce
 from perception.bev import BevParams, compose_state, paint_path
 from perception.errors import FrameError, PerceptionError
 from perception.frames import DEFAULT_VEHICLE_FRAME
-from perception.geometry import DEFAULT_GEOMETRY
+from perception.geometry import DEFAULT_GEOMETRY, SampleGeometry
 from perception.grid import Channel, GridSpec
 from perception.ground import GroundRules, classify_geometric
 from perception.labels import LabelMap
@@ -108,9 +108,15 @@ class IngestConfig:
         return replace(self, skip_sample_frames=frames)
 
     @property
+    def geometry(self) -> SampleGeometry:
+        """The geometry of the samples this config makes: its grid, and a past window capped at ``memory_m``
+        (recorded with each ingested log; training checks it)."""
+        return SampleGeometry(self.grid.size, self.grid.extent_m, min(self.past_m, self.memory_m), self.future_m)
+
+    @property
     def min_path_m(self) -> float:
         """The path a log must cover to make one sample: its (memory-capped) past window, then its future."""
-        return min(self.past_m, self.memory_m) + self.future_m
+        return self.geometry.past_m + self.future_m
 
 
 class IngestReport(BaseModel):

@@ -22,7 +22,9 @@ from typing import Any
 
 from starlette.types import ASGIApp
 
-from service.runtime import Runtime, build_worker, open_runtime
+from service.assembly import build_worker
+from service.jobs import JobKind
+from service.runtime import Runtime, open_runtime
 from service.settings import Settings
 from service.threads import child_environment, openmp_env, prepare_process
 
@@ -71,7 +73,7 @@ def queue_local_log(
         sha, original_name or path.name, stored.stat().st_size, path=str(stored), split=split
     )
     job = runtime.queue.enqueue(
-        "ingest", {"log_id": int(record.id), "path": str(stored), "sha256": sha}, unique_on="log_id"
+        JobKind.INGEST, {"log_id": int(record.id), "path": str(stored), "sha256": sha}, unique_on="log_id"
     )
     return int(record.id), job.id, str(record.split)
 

@@ -24,6 +24,7 @@ from pydantic import BaseModel
 from perception.grid import GridSpec
 from perception.ingest import IngestConfig, IngestReport
 from service.errors import ServiceError
+from service.registry import WORLD_MODEL, ModelRegistry, resolve_checkpoint
 from service.settings import Settings
 
 if TYPE_CHECKING:
@@ -101,14 +102,12 @@ def log_ingest_config(settings: Settings, model_dir: Path, grid_size: int) -> tu
     return config, source
 
 
-def training_road_labeller(settings: Settings) -> Any | None:
+def training_road_labeller(settings: Settings, registry: ModelRegistry) -> Any | None:
     """What labels an unlabelled training log's road (the promoted learned labeller; None: the geometric one), so a
     held-out log is labelled as the model's training data was."""
     from service.road_labeller import promoted_labeller
-    from service.runtime import open_registry
 
-    with open_registry(settings) as registry:
-        return promoted_labeller(registry, settings)
+    return promoted_labeller(registry, settings)
 
 
 def too_short_message(log_name: str, report: IngestReport, config: IngestConfig) -> str:
@@ -156,16 +155,20 @@ def held_out_states(
     *,
     max_states: int = 64,
     topic: str | None = None,
+    road_labeller: Any | None = None,
     on_progress: PhaseProgress | None = None,
 ) -> Iterator[HeldOutStates]:
     """Ingest ``log_path`` with the geometry of the model in ``model_dir`` into a temporary buffer (deleted on exit;
     the training buffer is never touched) and pick up to ``max_states`` evenly spaced states of it.
 
+    ``road_labeller`` labels the road of a log without labels of its own (:func:`training_road_labeller`; None:
+    the geometric classifier); a labelled log keeps its labels.
+
     Raises :class:`LogTooShortError` when the log yields no state.
     """
-    from replay.buffer import ReplayBuffer  # lazy: keeps `pwm --help` light
     from service.continual import validation_ids
     from service.ingestion import ingest_into_buffer
+    from service.runtime import open_scratch_buffer
 
     log_path = Path(log_path)
     if not log_path.is_file():
@@ -178,7 +181,7 @@ def held_out_states(
 
     with tempfile.TemporaryDirectory(prefix="pwm-evaluate-") as tmp:
         # val_fraction 0: every state of the log lands in one split, all of them candidates for scoring.
-        with ReplayBuffer(f"sqlite:///{Path(tmp) / 'evaluate.db'}", Path(tmp) / "blobs", val_fraction=0.0) as buffer:
+        with open_scratch_buffer(Path(tmp)) as buffer:
             report = ingest_into_buffer(
                 log_path,
                 buffer,
@@ -186,7 +189,7 @@ def held_out_states(
                 topic=topic,
                 config=config,
                 on_progress=ingest_progress,
-                road_labeller=training_road_labeller(settings),
+                road_labeller=road_labeller,
             )
             all_ids = buffer.ids()
             if not all_ids:
@@ -298,6 +301,7 @@ def evaluate_log(
     version_or_path: str | Path | None = None,
     n_samples: int = 32,
     *,
+    registry: ModelRegistry,
     max_states: int = 64,
     seed: int = 0,
     topic: str | None = None,
@@ -308,13 +312,12 @@ def evaluate_log(
     ``version_or_path``: a checkpoint folder, a registered version or None (the promoted model). State i is sampled
     with seed ``seed + i``. Raises :class:`LogTooShortError` when the log yields no state.
     """
-    from service.training import resolve_model_path
     from worldmodel.model import WorldModel
 
     if not Path(log_path).is_file():
         raise FileNotFoundError(f"no such log file: {log_path}")
     # The model first: a bad version fails before a long ingestion, and its grid decides the states' size.
-    model_dir, version = resolve_model_path(settings, version_or_path)
+    model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
     model = WorldModel.load(model_dir, device=settings.worldmodel.device)
     with held_out_states(
         settings,
@@ -323,6 +326,7 @@ def evaluate_log(
         model.grid_size,
         max_states=max_states,
         topic=topic,
+        road_labeller=training_road_labeller(settings, registry),
         on_progress=on_progress,
     ) as held:
         return score_held_out(

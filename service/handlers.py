@@ -23,7 +23,7 @@ from service.continual import (
     score_buffer_states,
     validation_ids,
 )
-from service.errors import ConflictError, NotFoundError
+from service.errors import NotFoundError
 from service.job_payloads import (
     EvaluatePayload,
     FineTunePayload,
@@ -32,7 +32,8 @@ from service.job_payloads import (
     PseudoGtPayload,
     RoadLabellerPayload,
 )
-from service.registry import WORLD_MODEL, ModelVersion
+from service.jobs import JobKind
+from service.registry import PSEUDO_GT, WORLD_MODEL, ModelVersion
 from service.runtime import Runtime
 from service.worker import Handler, JobContext
 from worldmodel.metrics import EvalTable, sample_counts_up_to
@@ -104,7 +105,7 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     # First attempt: fine-tune from the promoted stage-1 version (fresh on the first round). A re-claimed job
     # (its worker died) continues the newest stage-1 checkpoint, which is this round's own partial one.
     resume = ctx.job.attempts > 1
-    current = rt.registry.current("pseudo-gt")
+    current = rt.registry.current(PSEUDO_GT)
     trained = train_stage1(
         rt.settings,
         steps=sched.stage1_steps_per_round,
@@ -121,7 +122,7 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         registry=rt.registry,
         on_progress=reporter("regenerating x_star"),
     )
-    follow = rt.queue.enqueue("fine-tune", FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
+    follow = rt.queue.enqueue(JobKind.FINE_TUNE, FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
 
 
@@ -130,16 +131,10 @@ def _jsonable(values: dict[str, Any]) -> dict[str, Any]:
 
 
 def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
-    """Round step 2: fine-tune the HVAE from the promoted checkpoint on the replay mix; register the candidate."""
-    from service.training import (
-        augmentation,
-        build_train_config,
-        check_buffer_geometry,
-        publish_checkpoint,
-        sample_geometry,
-        world_model_root,
-    )
-    from worldmodel.train import train_world_model
+    """Round step 2: fine-tune the HVAE from the promoted checkpoint on the replay mix; register the candidate
+    (through :func:`service.training.train_and_register`, the path ``pwm train`` takes too); the round's evaluate
+    job, queued next, decides on its promotion."""
+    from service.training import augmentation, build_train_config, train_and_register, world_model_root
 
     settings, sched, wm = rt.settings, rt.settings.scheduler, rt.settings.worldmodel
     payload = FineTunePayload.model_validate(ctx.job.payload)
@@ -168,7 +163,6 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         checkpoint_every=sched.checkpoint_every,
         preset=parent.preset if parent is not None else None,
     )
-    check_buffer_geometry(rt.buffer, sample_geometry(settings))
     run_dir = world_model_root(settings) / "rounds" / f"round-{round_no:04d}-job-{ctx.job.id}"
     ctx.report(**JobProgress(stage="fine-tune", round=round_no, step=0, steps=steps, new_samples=len(new_ids)).dump())
 
@@ -189,41 +183,26 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         )
         ctx.report(**progress.dump())
 
-    result = train_world_model(
+    round_metrics = {"new_samples": len(new_ids), "new_fraction": sched.new_fraction, "round": round_no}
+    trained = train_and_register(
+        settings,
+        rt.buffer,
+        rt.registry,
         source,
         config,
         run_dir,
         resume=True,  # a re-claimed job continues from its own last checkpoint
         init_from=Path(parent.path) if parent is not None else None,
+        parent=parent.version if parent is not None else None,
         on_progress=on_progress,
+        train_metrics=round_metrics,
     )
-    if result.version is None or result.checkpoint is None:
+    result = trained.result
+    if trained.published is None or result.version is None:
         raise RuntimeError(f"training in {run_dir} produced no checkpoint")
-    # The registry records an immutable published copy, not a run folder that later checkpoints may prune.
-    published = publish_checkpoint(result.checkpoint, world_model_root(settings), result.version)
-    train_summary = {
-        "steps": result.step,
-        "final_loss": result.final_loss,
-        "skipped_updates": result.skipped_updates,
-        "steps_per_s": round(result.steps_per_s, 3),
-        "new_samples": len(new_ids),
-        "new_fraction": sched.new_fraction,
-        "round": round_no,
-    }
-    try:
-        rt.registry.register(
-            WORLD_MODEL,
-            result.version,
-            published,
-            config.preset,
-            {"train": train_summary},
-            parent=parent.version if parent is not None else None,
-        )
-    except ConflictError:
-        log.info("version %s was registered by an earlier attempt of job %d", result.version, ctx.job.id)
     evaluate = EvaluatePayload(**payload.round_fields(), version=result.version)
-    follow = rt.queue.enqueue("evaluate", evaluate.dump(), unique_on="version")
-    return {"version": result.version, "train": train_summary, "next_job": follow.id, "path": str(published)}
+    follow = rt.queue.enqueue(JobKind.EVALUATE, evaluate.dump(), unique_on="version")
+    return {"version": result.version, "train": trained.metrics, "next_job": follow.id, "path": str(trained.published)}
 
 
 def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
@@ -368,9 +347,9 @@ def build_handlers(rt: Runtime) -> dict[str, Handler]:
         return lambda ctx: fn(ctx, rt)
 
     return {
-        "ingest": bind(handle_ingest),
-        "pseudo-gt": bind(handle_pseudo_gt),
-        "fine-tune": bind(handle_fine_tune),
-        "evaluate": bind(handle_evaluate),
-        "road-labeller": bind(handle_road_labeller),
+        JobKind.INGEST: bind(handle_ingest),
+        JobKind.PSEUDO_GT: bind(handle_pseudo_gt),
+        JobKind.FINE_TUNE: bind(handle_fine_tune),
+        JobKind.EVALUATE: bind(handle_evaluate),
+        JobKind.ROAD_LABELLER: bind(handle_road_labeller),
     }

@@ -77,9 +77,11 @@ def get_ingest_config(settings: Settings, **overrides: Any) -> IngestConfig:
     return IngestConfig(**values)
 
 
-def config_geometry(config: IngestConfig) -> SampleGeometry:
-    """The geometry of the samples ``config`` makes (recorded with each log; training checks it)."""
-    return SampleGeometry(config.grid.size, config.grid.extent_m, min(config.past_m, config.memory_m), config.future_m)
+def sample_geometry(settings: Settings) -> SampleGeometry:
+    """The BEV geometry the settings ingest with (``IngestConfig.geometry``: a past window is capped at
+    ``memory_m``): the one derivation of it from settings, which training, its buffer check and the API's state
+    size limit all use."""
+    return get_ingest_config(settings).geometry
 
 
 def ingest_into_buffer(
@@ -151,7 +153,7 @@ def ingest_into_buffer(
         path_length_m=float(report.path_length_m),
         progress=1.0,
         error=report.error,
-        info={**report.model_dump(mode="json"), "stored": stored, "geometry": asdict(config_geometry(cfg))},
+        info={**report.model_dump(mode="json"), "stored": stored, "geometry": asdict(cfg.geometry)},
     )
     log.info("%s: %d samples stored (%s)", path.name, stored, report.status)
     return report

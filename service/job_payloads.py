@@ -13,6 +13,8 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
+from service.jobs import JobKind
+
 
 class JobPayload(BaseModel):
     """The base of every payload: extra keys kept, ``dump`` gives the JSON the queue stores."""
@@ -66,11 +68,11 @@ class RoadLabellerPayload(JobPayload):
 
 
 PAYLOADS: dict[str, type[JobPayload]] = {
-    "ingest": IngestPayload,
-    "pseudo-gt": PseudoGtPayload,
-    "fine-tune": FineTunePayload,
-    "evaluate": EvaluatePayload,
-    "road-labeller": RoadLabellerPayload,
+    JobKind.INGEST: IngestPayload,
+    JobKind.PSEUDO_GT: PseudoGtPayload,
+    JobKind.FINE_TUNE: FineTunePayload,
+    JobKind.EVALUATE: EvaluatePayload,
+    JobKind.ROAD_LABELLER: RoadLabellerPayload,
 }
 
 

@@ -15,6 +15,7 @@ import datetime as dt
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, Literal, get_args
 
 from sqlalchemy import Engine, and_, func, or_, select, text, update
@@ -26,9 +27,20 @@ from service.errors import ConflictError, NotFoundError, ServiceError
 
 log = logging.getLogger(__name__)
 
-JobKind = Literal["ingest", "pseudo-gt", "fine-tune", "evaluate", "road-labeller"]
+
+class JobKind(StrEnum):
+    """Every kind of job the queue holds: the one definition the handlers, payloads, scheduler, API and CLI use.
+    A member is its string (``JobKind.INGEST == "ingest"``), which is what the ``jobs`` table stores."""
+
+    INGEST = "ingest"
+    PSEUDO_GT = "pseudo-gt"  # a round's step 1: stage 1, then x_star
+    FINE_TUNE = "fine-tune"  # a round's step 2: the world model on the replay mix
+    EVALUATE = "evaluate"  # a round's step 3: the promotion gate
+    ROAD_LABELLER = "road-labeller"
+
+
 JobStatus = Literal["queued", "running", "done", "failed"]
-JOB_KINDS: tuple[str, ...] = get_args(JobKind)
+JOB_KINDS: tuple[str, ...] = tuple(kind.value for kind in JobKind)
 JOB_STATUSES: tuple[str, ...] = get_args(JobStatus)
 
 
@@ -128,26 +140,6 @@ class JobQueue:
             session.flush()
             log.info("queued %s job %d", kind, row.id)
             return Job.from_row(row)
-
-    def enqueue_unless_pending(self, kind: str, payload: dict[str, Any] | None = None) -> tuple[Job, bool]:
-        """Queue a job of ``kind`` unless one is already waiting (queued); returns (job, created).
-
-        A running job does not count: work asked for while a round runs gets its own, later round."""
-        _check_kind(kind)
-        with transaction(self._factory) as session:
-            self._serialise_writers(session, f"jobs:{kind}:pending")
-            waiting = session.scalars(
-                select(JobRow).where(JobRow.kind == kind, JobRow.status == "queued").order_by(JobRow.id).limit(1)
-            ).first()
-            if waiting is not None:
-                return Job.from_row(waiting), False
-            row = JobRow(kind=kind, status="queued", payload=dict(payload or {}), progress={}, result={}, attempts=0)
-            session.add(row)
-            session.flush()
-            log.info("queued %s job %d", kind, row.id)
-            return Job.from_row(row), True
-
-    # -- workers --------------------------------------------------------------------------------------------
 
     def claim(self, worker: str, kinds: Sequence[str], lease_s: float) -> Job | None:
         """Take the oldest claimable job of one of ``kinds`` for ``worker``, or None when there is none.

@@ -36,6 +36,7 @@ from service.prediction_topics import (
     topic_names,
     topic_specs,
 )
+from service.registry import WORLD_MODEL, ModelRegistry, resolve_checkpoint
 from service.settings import Settings
 
 __all__ = ["LiveOptions", "McapSink", "PredictionSummary", "predict_log", "topic_names"]
@@ -119,6 +120,7 @@ def predict_log(
     version_or_path: str | Path | None = None,
     n_samples: int = 8,
     *,
+    registry: ModelRegistry,
     every_m: float = 5.0,
     shown_samples: int = 3,
     seed: int = 0,
@@ -138,8 +140,7 @@ def predict_log(
     """
     from perception.ingest import LocalisedFrame, ingest_log
     from service.evaluation import LogTooShortError, log_ingest_config, too_short_message, training_road_labeller
-    from service.serving import get_inference_config
-    from service.training import resolve_model_path
+    from service.model_loading import get_inference_config
     from worldmodel.inference import load_sampler
 
     log_path = Path(log_path)
@@ -157,7 +158,7 @@ def predict_log(
     if out is not None and out.resolve() == log_path.resolve():
         raise InvalidArgumentsError(f"--out would overwrite the input log {log_path}")
     # The model first: a bad version fails before a long ingestion, and its grid decides the states' geometry.
-    model_dir, version = resolve_model_path(settings, version_or_path)  # migrates a fresh data folder first
+    model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
     model = load_sampler(model_dir, get_inference_config(settings))
     if n_samples > model.max_samples:
         raise InvalidArgumentsError(f"--n must be at most {model.max_samples} for {model.version}, got {n_samples}")
@@ -172,7 +173,7 @@ def predict_log(
         stride_m=float(every_m),
         topic=topic or config.topic,
         log_name=log_path.name,
-        road_labeller=training_road_labeller(settings) or config.road_labeller,
+        road_labeller=training_road_labeller(settings, registry) or config.road_labeller,
     )
     specs = topic_specs(shown, clouds)
     counts: dict[str, int] = dict.fromkeys((spec.topic for spec in specs), 0)

@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -20,8 +19,8 @@ import torch
 from pydantic import BaseModel
 
 from replay.errors import BlobError, ReplayError
-from service.errors import ConflictError, NoModelError, NotFoundError, ServiceError
-from service.runtime import open_buffer, open_registry
+from service.errors import ConflictError, NoModelError, ServiceError
+from service.registry import NO_PROMOTED, PSEUDO_GT, resolve_checkpoint
 from service.settings import Settings
 from worldmodel.errors import WorldModelError
 from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Batch, Stage1Config, latest_checkpoint
@@ -33,7 +32,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-KIND = "pseudo-gt"
+KIND = PSEUDO_GT
 RegenerationMode = Literal["stale", "all"]
 
 
@@ -111,57 +110,23 @@ class _Throttled:
             self.sink(update)
 
 
-@contextmanager
-def _buffer_for(settings: Settings, buffer: ReplayBuffer | None) -> Iterator[ReplayBuffer]:
-    """The caller's buffer as is, or one opened from the settings and closed afterwards."""
-    if buffer is not None:
-        yield buffer
-        return
-    opened = open_buffer(settings)
-    try:
-        yield opened
-    finally:
-        close = getattr(opened, "close", None)
-        if callable(close):
-            close()
-
-
-def resolve_checkpoint(settings: Settings, ref: str | Path, registry: ModelRegistry | None = None) -> Path:
-    """A stage-1 checkpoint folder from a folder path, a registered version or a version under the root.
-
-    ``registry``: the caller's runtime's (none: one is opened for the lookup)."""
-    path = Path(ref)
-    if path.is_dir():
-        return path
-    name = str(ref)
-    try:
-        with open_registry(settings, registry) as reg:
-            return Path(reg.get(name, kind=KIND).path)
-    except NotFoundError:
-        pass
-    folder = stage1_root(settings) / name
-    if folder.is_dir():
-        return folder
-    raise NotFoundError(f"no pseudo-gt model {name!r}: neither a checkpoint folder nor a known version")
-
-
 def train_stage1(
     settings: Settings,
     *,
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
     steps: int | None = None,
     resume: bool = False,
     init_from: str | Path | None = None,
-    buffer: ReplayBuffer | None = None,
-    registry: ModelRegistry | None = None,
     on_progress: ProgressFn | None = None,
 ) -> dict[str, Any]:
     """Train stage 1 on the buffer's (x_past, x_full) training pairs; register and promote the new version.
 
     ``steps`` is the number of optimiser steps for each of the two models (structure, then texture); None takes
     ``settings.pseudo_gt``'s. ``resume`` continues the newest stage-1 checkpoint (optimiser state included);
-    otherwise ``init_from`` (a registered version or a checkpoint folder) seeds the weights. ``buffer`` defaults
-    to the settings' buffer, ``registry`` to one opened for the call. ``on_progress`` gets ``{"stage", "phase",
-    "step", "steps", "losses"}`` dicts.
+    otherwise ``init_from`` (a registered version or a checkpoint folder) seeds the weights. ``buffer`` and
+    ``registry`` are the caller's runtime's. ``on_progress`` gets ``{"stage", "phase", "step", "steps", "losses"}``
+    dicts.
     Returns a JSON-able summary with at least ``version``, ``path`` and ``losses``.
     """
     _configure_threads(settings)
@@ -171,39 +136,38 @@ def train_stage1(
         update = {"stage": KIND, "phase": phase, "step": step, "steps": total, "losses": _finite(losses)}
         progress(update, final=step == total)
 
-    with _buffer_for(settings, buffer) as source_buffer:  # opening it first also migrates the database
-        init_path = resolve_checkpoint(settings, init_from, registry) if init_from is not None else None
-        source = BufferPairSource(source_buffer, seed=settings.worldmodel.seed)
-        # The grid comes from the data, not the settings: the buffer may hold samples of an earlier grid setting.
-        grid_size = int(source.next_batch(1).x_full.shape[-1])
-        pg = settings.pseudo_gt
-        config = Stage1Config.for_grid(
-            grid_size,
-            seed=settings.worldmodel.seed,
-            structure_steps=pg.structure_steps if steps is None else steps,
-            texture_steps=pg.texture_steps if steps is None else steps,
-            structure_batch=pg.structure_batch,
-            texture_batch=pg.texture_batch,
-            skips=pg.skips,
-            structure_lr=pg.structure_lr,
-            texture_lr=pg.texture_lr,
-            structure_restarts=pg.structure_restarts,
-            texture_ema=pg.texture_ema,
-            texture_select_every=pg.texture_select_every,
-        )
-        # The prior modes are scored on the validation split when it has pairs (logs training never saw).
-        holdout = BufferPairSource(source_buffer, split="val", seed=settings.worldmodel.seed + 1, record=False)
-        has_holdout = bool(source_buffer.ids(split="val"))
-        result = train_stage1_models(
-            source,
-            config,
-            stage1_root(settings),
-            resume=resume,
-            init_from=init_path,
-            device=settings.worldmodel.device,
-            on_progress=report,
-            holdout=holdout if has_holdout else None,
-        )
+    init_path = _checkpoint(settings, registry, init_from) if init_from is not None else None
+    source = BufferPairSource(buffer, seed=settings.worldmodel.seed)
+    # The grid comes from the data, not the settings: the buffer may hold samples of an earlier grid setting.
+    grid_size = int(source.next_batch(1).x_full.shape[-1])
+    pg = settings.pseudo_gt
+    config = Stage1Config.for_grid(
+        grid_size,
+        seed=settings.worldmodel.seed,
+        structure_steps=pg.structure_steps if steps is None else steps,
+        texture_steps=pg.texture_steps if steps is None else steps,
+        structure_batch=pg.structure_batch,
+        texture_batch=pg.texture_batch,
+        skips=pg.skips,
+        structure_lr=pg.structure_lr,
+        texture_lr=pg.texture_lr,
+        structure_restarts=pg.structure_restarts,
+        texture_ema=pg.texture_ema,
+        texture_select_every=pg.texture_select_every,
+    )
+    # The prior modes are scored on the validation split when it has pairs (logs training never saw).
+    holdout = BufferPairSource(buffer, split="val", seed=settings.worldmodel.seed + 1, record=False)
+    has_holdout = bool(buffer.ids(split="val"))
+    result = train_stage1_models(
+        source,
+        config,
+        stage1_root(settings),
+        resume=resume,
+        init_from=init_path,
+        device=settings.worldmodel.device,
+        on_progress=report,
+        holdout=holdout if has_holdout else None,
+    )
     losses = {
         "structure": result.structure_loss,
         "texture_mse": result.texture_mse,
@@ -217,14 +181,13 @@ def train_stage1(
         "seconds": round(result.seconds, 3),
         "mode": result.mode,
     }
-    with open_registry(settings, registry) as reg:
-        preset = f"stage1-{grid_size}"
-        try:
-            reg.register(KIND, result.version, result.path, preset, metrics, parent=result.parent)
-        except ConflictError:
-            log.info("stage-1 version %s was already registered (identical weights)", result.version)
-        # A newer stage 1 has seen more data; no evaluation gate applies to it, so it is promoted at once.
-        reg.promote(result.version, kind=KIND)
+    preset = f"stage1-{grid_size}"
+    try:
+        registry.register(KIND, result.version, result.path, preset, metrics, parent=result.parent)
+    except ConflictError:
+        log.info("stage-1 version %s was already registered (identical weights)", result.version)
+    # A newer stage 1 has seen more data; no evaluation gate applies to it, so it is promoted at once.
+    registry.promote(result.version, kind=KIND)
     return {
         "stage": KIND,
         "version": result.version,
@@ -247,23 +210,27 @@ def _tail(values: list[float]) -> float | None:
     return float(np.mean(values[-max(1, len(values) // 10) :]))
 
 
+def _checkpoint(settings: Settings, registry: ModelRegistry, ref: str | Path) -> Path:
+    """A stage-1 checkpoint folder: a folder path, a registered version or a version folder under the root."""
+    return resolve_checkpoint(registry, KIND, ref, root=stage1_root(settings))[0]
+
+
 def current_pseudo_gt(
     settings: Settings,
+    registry: ModelRegistry,
     version: str | None = None,
     device: str | None = None,
-    registry: ModelRegistry | None = None,
 ) -> PseudoGroundTruth:
     """The named (or else the promoted, or else the newest) stage-1 model; ``NoModelError`` when none exists."""
     device = device or settings.worldmodel.device
     if version is not None:
-        return PseudoGroundTruth.load(resolve_checkpoint(settings, version, registry), device=device)
-    with open_registry(settings, registry) as reg:
-        promoted = reg.current(KIND)
+        return PseudoGroundTruth.load(_checkpoint(settings, registry, version), device=device)
+    promoted = registry.current(KIND)
     if promoted is not None:
         return PseudoGroundTruth.load(Path(promoted.path), device=device)
     folder = latest_checkpoint(stage1_root(settings))
     if folder is None:
-        raise NoModelError("no pseudo-ground-truth model yet: run `pwm train --stage pseudo-gt` first")
+        raise NoModelError(NO_PROMOTED[KIND])
     return PseudoGroundTruth.load(folder, device=device)
 
 
@@ -351,10 +318,10 @@ def _reason(exc: BaseException) -> str:
 def regenerate(
     settings: Settings,
     *,
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
     mode: RegenerationMode = "stale",
     version: str | None = None,
-    buffer: ReplayBuffer | None = None,
-    registry: ModelRegistry | None = None,
     on_progress: ProgressFn | None = None,
 ) -> dict[str, Any]:
     """Regenerate x_star in the buffer with stage-1 ``version`` (default: the promoted one); a JSON-able report.
@@ -362,9 +329,8 @@ def regenerate(
     Entries with a missing or corrupt blob are listed under ``skipped`` and stay stale; they are not fatal.
     """
     _configure_threads(settings)
-    with _buffer_for(settings, buffer) as target:  # opening it first also migrates the database
-        model = current_pseudo_gt(settings, version, registry=registry)
-        report = regenerate_buffer(
-            target, model, mode, batch_size=settings.pseudo_gt.regenerate_batch, on_progress=on_progress
-        )
+    model = current_pseudo_gt(settings, registry, version)
+    report = regenerate_buffer(
+        buffer, model, mode, batch_size=settings.pseudo_gt.regenerate_batch, on_progress=on_progress
+    )
     return report.model_dump(mode="json")

@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from replay.db import as_utc, transaction
 from replay.schema import ModelRow
-from service.errors import ConflictError, NotFoundError
+from service.errors import ConflictError, NoModelError, NotFoundError
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +31,15 @@ ModelStatus = Literal["candidate", "promoted", "rejected", "retired"]
 MODEL_KINDS: tuple[str, ...] = get_args(ModelKind)
 MODEL_STATUSES: tuple[str, ...] = get_args(ModelStatus)
 WORLD_MODEL = "world-model"
+PSEUDO_GT = "pseudo-gt"
+ROAD_LABELLER = "road-labeller"
+
+# What "nothing promoted" tells the user, per kind.
+NO_PROMOTED: dict[str, str] = {
+    WORLD_MODEL: "no promoted world model: train one with `pwm train --stage world-model`",
+    PSEUDO_GT: "no pseudo-ground-truth model yet: run `pwm train --stage pseudo-gt` first",
+    ROAD_LABELLER: "no promoted road labeller: run `pwm train --stage road-labeller` first",
+}
 
 
 @dataclass(frozen=True)
@@ -230,3 +239,32 @@ class ModelRegistry:
 def _check_kind(kind: str) -> None:
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; known: {', '.join(MODEL_KINDS)}")
+
+
+def resolve_checkpoint(
+    registry: ModelRegistry, kind: str, ref: str | Path | None, *, root: Path | None = None
+) -> tuple[Path, str | None]:
+    """The one reading of a checkpoint reference, for every model kind: (folder, registered version or None).
+
+    ``ref`` is a folder that exists (taken as is; no version), None or ``"current"`` (the promoted version), a
+    registered version, or, with ``root``, the name of a folder under ``root`` (a checkpoint written but not
+    registered). Raises :class:`NoModelError` when nothing of ``kind`` is promoted and :class:`NotFoundError` for
+    a version that is neither registered nor (with ``root``) a folder.
+    """
+    if ref is not None and Path(ref).exists():
+        return Path(ref), None
+    if ref is None or str(ref) == "current":
+        current = registry.current(kind)
+        if current is None:
+            raise NoModelError(NO_PROMOTED[kind])
+        return Path(current.path), current.version
+    name = str(ref)
+    try:
+        row = registry.get(name, kind)
+    except NotFoundError:
+        if root is None:
+            raise
+        if (root / name).is_dir():
+            return root / name, name
+        raise NotFoundError(f"no {kind} model {name!r}: neither a checkpoint folder nor a known version") from None
+    return Path(row.path), row.version

@@ -1,9 +1,13 @@
-"""The composition root: the one place that turns settings into the long-lived objects of a process.
+"""The one place that opens things: the engine, the replay buffer (and its blob store), the job queue and the
+model registry of a process.
 
-Every process (the API server, a worker, a CLI command) builds its objects here, so the wiring is the same
+Every process (the API server, a worker, a CLI command) opens its objects here, so the wiring is the same
 everywhere: one SQLAlchemy engine per process, the migrations applied once when it starts, the replay buffer, job
 queue and model registry over that engine, and one ``close`` that releases it all. Opening also removes the
-``.part`` files killed uploads left (``service.upload_parts``, older than ``upload_part_grace_s`` only).
+``.part`` files killed uploads left (``service.upload_parts``, older than ``upload_part_grace_s`` only). Every
+other function takes what it needs as an argument; nothing else opens a buffer or a registry "if not given".
+What a process builds on top of a runtime (the worker, the API's sampler and upload intake) is assembled in
+``service.assembly``.
 
 >>> with open_runtime(load_settings()) as rt:            # doctest: +SKIP
 ...     print(rt.buffer.stats().samples, rt.registry.current("world-model"))
@@ -15,9 +19,8 @@ Library objects keep their own configs; the ``get_X(settings)`` factories next t
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine
@@ -32,9 +35,6 @@ from service.settings import Settings
 
 if TYPE_CHECKING:  # lazy at run time: keeps `pwm --help` from importing the whole stack
     from replay.buffer import ReplayBuffer
-    from service.serving import SamplingService
-    from service.uploads import LogIntake
-    from service.worker import Worker
 
 log = logging.getLogger(__name__)
 
@@ -69,21 +69,12 @@ def open_buffer(settings: Settings, engine: Engine | None = None, *, migrate: bo
     )
 
 
-@contextmanager
-def open_registry(settings: Settings, registry: ModelRegistry | None = None) -> Iterator[ModelRegistry]:
-    """``registry`` as it is when the caller has one (a process's ``runtime.registry``); otherwise a registry on
-    an engine of its own, disposed afterwards, for a library-style call made without a runtime. That engine is
-    migrated first, as ``open_runtime`` does: in a fresh data folder "no promoted model" is then the answer, not a
-    missing-table error."""
-    if registry is not None:
-        yield registry
-        return
-    engine = open_engine(settings)
-    try:
-        upgrade(engine)
-        yield ModelRegistry(session_factory(engine))
-    finally:
-        engine.dispose()
+def open_scratch_buffer(folder: Path) -> ReplayBuffer:
+    """A throw-away buffer in ``folder`` (a SQLite file and a blob folder of its own; every state in one split,
+    ``val_fraction`` 0), for a held-out log scored outside the training buffer. The caller closes it."""
+    from replay.buffer import ReplayBuffer
+
+    return ReplayBuffer(f"sqlite:///{folder / 'evaluate.db'}", folder / "blobs", val_fraction=0.0)
 
 
 @dataclass
@@ -118,11 +109,12 @@ class Runtime:
         self.close()
 
 
-def open_runtime(settings: Settings, *, buffer_optional: bool = False) -> Runtime:
+def open_runtime(settings: Settings, *, buffer_optional: bool = False, with_buffer: bool = True) -> Runtime:
     """Build a process's runtime: one engine, the migrations run once, then the buffer, queue and registry over it.
 
     ``buffer_optional``: a buffer that cannot be opened (a broken blob folder) is logged and recorded in
-    ``replay_error`` instead of raised, so the API keeps serving what needs no buffer.
+    ``replay_error`` instead of raised, so the API keeps serving what needs no buffer. ``with_buffer`` False: a
+    command that needs only the registry (``pwm sample``, ``pwm predict``) opens no buffer and sweeps no uploads.
     """
     engine = open_engine(settings)
     try:
@@ -131,7 +123,10 @@ def open_runtime(settings: Settings, *, buffer_optional: bool = False) -> Runtim
         replay: ReplayBuffer | None = None
         replay_error: str | None = None
         try:
-            replay = open_buffer(settings, engine, migrate=False)
+            if with_buffer:
+                replay = open_buffer(settings, engine, migrate=False)
+            else:
+                replay_error = "this command opened no replay buffer"
         except Exception as exc:
             if not buffer_optional:
                 raise
@@ -140,7 +135,8 @@ def open_runtime(settings: Settings, *, buffer_optional: bool = False) -> Runtim
     except BaseException:
         engine.dispose()
         raise
-    _sweep_uploads(settings)
+    if with_buffer:
+        _sweep_uploads(settings)
     return Runtime(
         settings=settings,
         engine=engine,
@@ -161,72 +157,3 @@ def _sweep_uploads(settings: Settings) -> None:
         sweep_stale_parts(settings.upload_dir, settings.upload_part_grace_s)
     except OSError as exc:
         log.warning("could not sweep stale uploads in %s: %s", settings.upload_dir, exc)
-
-
-def build_sampling_service(runtime: Runtime) -> SamplingService:
-    """The API's dynamic-batching sampler over the runtime's registry."""
-    from service.serving import SamplingService, backend_loader, get_inference_config
-
-    settings = runtime.settings
-    api = settings.api
-    return SamplingService(
-        runtime.registry,
-        loader=backend_loader(get_inference_config(settings, num_threads=settings.threads.api)),
-        max_samples=api.max_samples_per_request,
-        max_batch_samples=api.max_batch_size,
-        max_wait_s=api.max_batch_wait_ms / 1000.0,
-        poll_s=api.model_poll_s,
-        num_threads=settings.threads.api,
-        max_queued_samples=api.max_queued_samples,
-        deadline_s=api.sample_deadline_s,
-    )
-
-
-def build_log_intake(runtime: Runtime) -> LogIntake | None:
-    """Where uploaded logs go (stored, registered in the buffer, queued); None without a buffer."""
-    from service.uploads import LogIntake, UploadStore
-
-    if runtime.replay is None:
-        return None
-    settings = runtime.settings
-    store = UploadStore(
-        settings.upload_dir,
-        settings.api.max_upload_bytes,
-        max_chunk_bytes=settings.perception.max_chunk_bytes,
-        max_compression_ratio=settings.perception.max_compression_ratio,
-        max_log_ratio=settings.perception.max_log_ratio,
-    )
-    return LogIntake(store, runtime.replay, runtime.queue, runtime.factory)
-
-
-def build_worker(
-    settings: Settings, name: str | None = None, kinds: Sequence[str] | None = None, policy: bool = True
-) -> tuple[Worker, Runtime]:
-    """A worker with every job handler and (optionally) the continual-learning policy, over a fresh runtime that
-    the caller closes."""
-    from service.base_models import register_base_models
-    from service.handlers import build_handlers
-    from service.road_labeller import LabellerTrigger
-    from service.scheduler import ContinualPolicy
-    from service.threads import limit_torch_threads
-    from service.worker import Worker
-
-    runtime = open_runtime(settings)
-    try:
-        limit_torch_threads(settings.threads.worker)
-        register_base_models(settings, runtime.registry)
-        continual = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler)
-        labeller = LabellerTrigger(runtime.buffer, runtime.registry, runtime.queue, settings)
-
-        def tick() -> None:
-            continual.tick()
-            # The road labeller trains on labelled logs and re-labels after a promotion, as the data calls for it.
-            labeller.tick()
-
-        worker = Worker(
-            settings, runtime.queue, build_handlers(runtime), name=name, kinds=kinds, policy=tick if policy else None
-        )
-    except BaseException:
-        runtime.close()
-        raise
-    return worker, runtime

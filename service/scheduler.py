@@ -29,13 +29,13 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from replay.queries import BEFORE_FIRST_SEQ, count_new, count_samples, newest_seq
 from service.job_payloads import FineTunePayload, PseudoGtPayload, RoundPayload
-from service.jobs import Job, JobQueue
+from service.jobs import Job, JobKind, JobQueue
 from service.registry import WORLD_MODEL, ModelRegistry
 from service.settings import SchedulerSettings
 
 log = logging.getLogger(__name__)
 
-ROUND_KINDS = ("pseudo-gt", "fine-tune", "evaluate")
+ROUND_KINDS = (JobKind.PSEUDO_GT, JobKind.FINE_TUNE, JobKind.EVALUATE)
 LIVE = ("queued", "running")
 
 
@@ -96,7 +96,7 @@ class ContinualPolicy:
         ``fine-tune`` for an idle one (both carry the round number)."""
         openers = [
             (job, number)
-            for kind in ("pseudo-gt", "fine-tune")
+            for kind in (JobKind.PSEUDO_GT, JobKind.FINE_TUNE)
             for job in self._queue.recent(kind=kind, limit=20)
             if (number := _round_of(job)) is not None
         ]
@@ -117,7 +117,7 @@ class ContinualPolicy:
                 number = payload.round
                 idle, gain = rounds.get(number, (False, 0.0))
                 idle = idle or payload.idle
-                if kind == "evaluate" and job.status == "done":
+                if kind == JobKind.EVALUATE and job.status == "done":
                     gain = float(job.result.get("best_gain") or 0.0)
                 rounds[number] = (idle, gain)
         gains: list[float] = []
@@ -130,7 +130,7 @@ class ContinualPolicy:
 
     def _idle(self, waiting: RoundDecision, last: Job | None) -> RoundDecision:
         """An idle round instead of ``waiting`` (no data round due), when one is worth training."""
-        if last is None or self._live(("ingest",)):
+        if last is None or self._live((JobKind.INGEST,)):
             return waiting
         if not self._has_model() or self._count_val() == 0:
             needs = "a promoted model" if not self._has_model() else "validation states to measure progress"
@@ -175,7 +175,7 @@ class ContinualPolicy:
             return RoundDecision(False, "a round is running", new, since, until)
         if new == 0:
             return RoundDecision(False, "no new samples", new, since, until)
-        if self._live(("ingest",)):
+        if self._live((JobKind.INGEST,)):
             # Logs still being ingested: wait, so one round covers a whole batch of uploads instead of
             # starting on the first log's samples and immediately needing another.
             return RoundDecision(False, f"{new} new samples, waiting for ingestion to finish", new, since, until)
@@ -184,7 +184,9 @@ class ContinualPolicy:
                 True, f"{new} new samples (threshold {self._settings.min_new_samples})", new, since, until
             )
         # The wait counts from the last data round: idle rounds in between do not postpone new data.
-        data_round = next((j for j in self._queue.recent(kind="pseudo-gt", limit=20) if _round_of(j) is not None), None)
+        data_round = next(
+            (j for j in self._queue.recent(kind=JobKind.PSEUDO_GT, limit=20) if _round_of(j) is not None), None
+        )
         started = data_round.created_at if data_round is not None else None
         waited_min = (now - started).total_seconds() / 60 if started is not None else None
         if waited_min is not None and waited_min >= self._settings.max_wait_minutes:
@@ -214,7 +216,7 @@ class ContinualPolicy:
         opener = FineTunePayload if idle else PseudoGtPayload
         payload = opener(round=number, since_seq=since_seq, until_seq=until_seq, reason=reason, idle=idle)
         job = self._queue.enqueue(
-            "fine-tune" if idle else "pseudo-gt",
+            JobKind.FINE_TUNE if idle else JobKind.PSEUDO_GT,
             payload.dump(),
             unique_on="round",
             unique_among=("queued", "running", "done", "failed"),

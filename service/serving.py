@@ -1,4 +1,5 @@
-"""Serving sampled worlds: the current model reference, request batching and hot swap.
+"""Serving sampled worlds: the current model reference, request batching and hot swap (loading a version and
+its smoke test are ``service.model_loading``'s).
 
 The service takes and returns arrays only: a (6, H, W) state in, (n, 2, H, W) samples out. Turning a request
 body into a state is the caller's job (``service.wire_state`` builds states from the wire channels).
@@ -36,73 +37,18 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
+from perception.grid import N_CHANNELS
 from service.errors import DeadlineExceededError, NoModelError, OverloadedError
+from service.model_loading import LoadedModel, ModelLoader, ServableModel, load_and_check, load_world_model
 from service.registry import WORLD_MODEL, ModelRegistry, ModelVersion
 from worldmodel.errors import InvalidRequestError, InvalidStateError
 
-if TYPE_CHECKING:
-    from service.settings import Settings
-    from worldmodel.inference import InferenceConfig
-
 log = logging.getLogger(__name__)
-
-
-class ServableModel(Protocol):
-    """What serving needs of ``worldmodel.model.WorldModel``."""
-
-    @property
-    def grid_size(self) -> int: ...
-
-    def sample(
-        self,
-        state: NDArray[np.float32],
-        n: int,
-        temperature: float = 1.0,
-        seed: int | None = None,
-        keep_observed: bool = False,
-    ) -> NDArray[np.float32]: ...
-
-
-ModelLoader = Callable[[ModelVersion], ServableModel]
-
-
-def load_world_model(version: ModelVersion) -> ServableModel:
-    """Load a registered world-model checkpoint folder (the default loader)."""
-    from worldmodel.model import WorldModel  # torch and the networks load only when a model is needed
-
-    model: ServableModel = WorldModel.load(version.path, device="auto")
-    return model
-
-
-def get_inference_config(settings: Settings, num_threads: int | None = None) -> InferenceConfig:
-    """The inference backend the settings choose; ``num_threads`` sizes its thread pool (the caller's budget)."""
-    from worldmodel.inference import InferenceConfig
-
-    return InferenceConfig(
-        backend=settings.inference.backend,
-        device=settings.worldmodel.device,
-        num_threads=num_threads,
-        spin=not settings.threads.passive_wait,
-    )
-
-
-def backend_loader(config: InferenceConfig) -> ModelLoader:
-    """A loader that puts each loaded version on ``config``'s backend (falling back to PyTorch, never failing
-    for the backend's sake: ``worldmodel.inference``)."""
-
-    def load(version: ModelVersion) -> ServableModel:
-        from worldmodel.inference import load_sampler
-
-        model: ServableModel = load_sampler(version.path, config)
-        return model
-
-    return load
 
 
 @dataclass(frozen=True)
@@ -127,15 +73,6 @@ class SampleResult:
     batch_requests: int
     queue_ms: float
     compute_ms: float
-
-
-@dataclass
-class LoadedModel:
-    """The served model and its registry entry; replaced whole on a swap, never mutated."""
-
-    model: ServableModel
-    version: ModelVersion
-    loaded_at: float
 
 
 @dataclass(frozen=True)
@@ -382,17 +319,7 @@ class SamplingService:
             return True
 
     def _load_and_check(self, version: ModelVersion) -> ServableModel:
-        model = self._loader(version)
-        size = int(model.grid_size)
-        # Nothing observed: road at its unseen value, every other channel zero.
-        empty = np.zeros((N_CHANNELS, size, size), dtype=np.float32)
-        empty[Channel.ROAD] = UNSEEN_ROAD
-        out = np.asarray(model.sample(empty, 1, temperature=1.0, seed=0))
-        if out.shape != (1, 2, size, size):
-            raise ValueError(f"smoke test: sample shape {out.shape}, expected (1, 2, {size}, {size})")
-        if not np.isfinite(out).all() or out.min() < 0 or out.max() > 1:
-            raise ValueError("smoke test: samples are not finite values in [0, 1]")
-        return model
+        return load_and_check(self._loader, version)
 
     def refresh_soon(self) -> None:
         """Look at the registry now rather than at the next poll (after a promotion through this server)."""

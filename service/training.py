@@ -18,8 +18,8 @@ import datetime as dt
 import logging
 import os
 import shutil
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,20 +30,20 @@ from durable.atomic import atomic_folder
 from perception.augment import AugmentParams
 from perception.geometry import SampleGeometry
 from service.continual import ReplayMixSource
-from service.errors import ConflictError, NoModelError, NotFoundError
-from service.registry import ModelRegistry
-from service.runtime import open_registry, open_runtime
+from service.errors import ConflictError, NotFoundError
+from service.ingestion import sample_geometry
+from service.registry import WORLD_MODEL, ModelRegistry, resolve_checkpoint
 from service.settings import Settings
 from worldmodel.recipe import LrSchedule, TrainRecipe, check_geometries
 
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
     from worldmodel.model import WorldModel
-    from worldmodel.train import TrainConfig, TrainProgress
+    from worldmodel.train import BatchSource, TrainConfig, TrainProgress, TrainResult
 
 log = logging.getLogger(__name__)
 
-KIND = "world-model"
+KIND = WORLD_MODEL
 RUNS = "runs"
 EVAL_CHUNK = 16  # states loaded from the buffer at a time during evaluation
 
@@ -71,12 +71,6 @@ def get_train_recipe(settings: Settings, preset: str | None = None) -> TrainReci
         likelihood=wm.likelihood,
         steps=wm.steps,
     )
-
-
-def sample_geometry(settings: Settings) -> SampleGeometry:
-    """The BEV geometry the perception settings ingest with (a past window is capped at ``memory_m``)."""
-    p = settings.perception
-    return SampleGeometry(p.grid_size, p.extent_m, min(p.past_m, p.memory_m), p.future_m)
 
 
 def build_train_config(
@@ -161,93 +155,125 @@ def _is_worker_rank() -> bool:
     return torch_rank() != 0
 
 
-@contextmanager
-def _stores(
-    settings: Settings, buffer: ReplayBuffer | None, registry: ModelRegistry | None
-) -> Iterator[tuple[ReplayBuffer, ModelRegistry]]:
-    """The caller's buffer and registry as they are; what is missing is opened for the call (both over one engine
-    when neither is given) and closed afterwards."""
-    if buffer is None:
-        with open_runtime(settings) as rt:
-            yield rt.buffer, registry if registry is not None else rt.registry
-    else:
-        with open_registry(settings, registry) as reg:
-            yield buffer, reg
+@dataclass(frozen=True)
+class TrainedVersion:
+    """What :func:`train_and_register` made: the run's result, the published folder, and what the registry did."""
+
+    result: TrainResult
+    published: Path | None  # None: the run produced no checkpoint (a torchrun rank other than 0 writes none)
+    metrics: dict[str, Any] = field(default_factory=dict)  # what the registry records under ``metrics["train"]``
+    registered: bool = False
+    promoted: bool = False
 
 
-def _parent_checkpoint(registry: ModelRegistry, init_from: str | Path | None) -> Path | None:
-    """``init_from`` as a folder, a registered version, or ``"current"`` (the promoted model)."""
-    if init_from is None:
-        return None
-    if Path(init_from).exists():
-        return Path(init_from)
-    if str(init_from) == "current":
-        current = registry.current(KIND)
-        if current is None:
-            raise NoModelError("no promoted world model to fine-tune from")
-        return Path(current.path)
-    return Path(registry.get(str(init_from), KIND).path)
+def train_and_register(
+    settings: Settings,
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
+    source: BatchSource,
+    config: TrainConfig,
+    run_dir: Path,
+    *,
+    resume: bool,
+    init_from: Path | None = None,
+    parent: str | None = None,
+    on_progress: Callable[[TrainProgress], None] | None = None,
+    register: bool = True,
+    train_metrics: dict[str, Any] | None = None,
+) -> TrainedVersion:
+    """The one path from training to a registered world-model version (``pwm train`` and a round's fine-tune job).
+
+    Trains ``config`` on batches from ``source`` in ``run_dir`` (``resume``: continue its newest checkpoint, else a
+    fresh run), starting from the checkpoint ``init_from`` when given; publishes the final checkpoint as an
+    immutable ``<root>/<version>`` folder and, with ``register``, records it in the registry (the first world model
+    of a registry is promoted by it; every later one waits for a round's evaluate job). ``parent``: the version the
+    registry records as the parent (default: the one the checkpoint names). ``train_metrics``: extra figures stored
+    beside the run's under ``metrics["train"]``. Refuses a buffer ingested with another geometry than the recipe's.
+    """
+    from worldmodel.train import train_world_model  # lazy: torch only when training
+
+    check_buffer_geometry(buffer, sample_geometry(settings))
+    result = train_world_model(source, config, run_dir, resume=resume, init_from=init_from, on_progress=on_progress)
+    if result.checkpoint is None or result.version is None:
+        return TrainedVersion(result, None)
+    # The registry records an immutable published copy, not a run folder that later checkpoints may prune.
+    published = publish_checkpoint(result.checkpoint, world_model_root(settings), result.version)
+    metrics = {
+        "steps": result.step,
+        "final_loss": result.final_loss,
+        "skipped_updates": result.skipped_updates,
+        "steps_per_s": round(result.steps_per_s, 3),
+        **(train_metrics or {}),
+    }
+    registered = promoted = False
+    if register:
+        try:
+            row = registry.register(
+                WORLD_MODEL,
+                result.version,
+                published,
+                config.preset,
+                {"train": metrics},
+                parent=parent if parent is not None else result.parent,
+            )
+            registered, promoted = True, row.status == "promoted"
+        except ConflictError:
+            log.info("world model %s was already registered (same weights)", result.version)
+    return TrainedVersion(result, published, metrics, registered, promoted)
 
 
 def train_stage2(
     settings: Settings,
     *,
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
     steps: int | None = None,
     preset: str | None = None,
     resume: bool = False,
     init_from: str | Path | None = None,
-    buffer: ReplayBuffer | None = None,
-    registry: ModelRegistry | None = None,
     on_progress: Callable[[TrainProgress], None] | None = None,
     register: bool = True,
 ) -> dict[str, Any]:
-    """Train the world model on the buffer's training split; publish and (optionally) register the checkpoint.
+    """``pwm train``: train the world model on the buffer's whole training split (plain replay); publish and
+    (optionally) register the checkpoint, through :func:`train_and_register`.
 
     ``steps`` and ``preset`` default to ``settings.worldmodel``; ``resume`` continues the newest run of the preset;
-    ``init_from`` fine-tunes from a checkpoint folder, a registered version or ``"current"``. The first world model
-    registered is promoted by the registry. ``buffer`` and ``registry``: the caller's runtime's; without them
-    they are opened from the settings for the call. Returns a JSON-able summary.
+    ``init_from`` fine-tunes from a checkpoint folder, a registered version or ``"current"``. Returns a JSON-able
+    summary.
     """
-    with _stores(settings, buffer, registry) as (buf, reg):
-        return _train_stage2(settings, buf, reg, steps, preset, resume, init_from, on_progress, register)
-
-
-def _train_stage2(
-    settings: Settings,
-    buf: ReplayBuffer,
-    registry: ModelRegistry,
-    steps: int | None,
-    preset: str | None,
-    resume: bool,
-    init_from: str | Path | None,
-    on_progress: Callable[[TrainProgress], None] | None,
-    register: bool,
-) -> dict[str, Any]:
-    from worldmodel.train import train_world_model  # lazy: torch only when training
-
     wm = settings.worldmodel
     preset_name = preset or wm.preset
     total = steps if steps is not None else wm.steps
     config = build_train_config(settings, steps=total, seed=wm.seed, preset=preset_name)
     root = world_model_root(settings)
     run_dir = (_resumable_run(root, preset_name) if resume else None) or _new_run_dir(root, preset_name)
-    check_buffer_geometry(buf, sample_geometry(settings))
-    source = replay_source(settings, buf)
-    parent_dir = _parent_checkpoint(registry, init_from)
+    source = replay_source(settings, buffer)
+    parent_dir = resolve_checkpoint(registry, WORLD_MODEL, init_from)[0] if init_from is not None else None
     log.info("training %s for %d steps in %s", preset_name, total, run_dir)
-    result = train_world_model(source, config, run_dir, resume=resume, init_from=parent_dir, on_progress=on_progress)
-    if result.checkpoint is None or result.version is None:
+    trained = train_and_register(
+        settings,
+        buffer,
+        registry,
+        source,
+        config,
+        run_dir,
+        resume=resume,
+        init_from=parent_dir,
+        on_progress=on_progress,
+        register=register,
+    )
+    result = trained.result
+    if trained.published is None:
         if _is_worker_rank():
             # Under torchrun only rank 0 writes, publishes and registers; the other ranks just report.
             return {"stage": KIND, "rank": torch_rank(), "steps": result.step, "run_dir": str(run_dir)}
         raise NotFoundError(f"training in {run_dir} produced no checkpoint")
-    published = publish_checkpoint(result.checkpoint, root, result.version)
-    summary: dict[str, Any] = {
+    return {
         "stage": KIND,
         "version": result.version,
         "parent": result.parent,
         "preset": preset_name,
-        "path": str(published),
+        "path": str(trained.published),
         "run_dir": str(run_dir),
         "steps": result.step,
         "steps_run": result.steps_run,
@@ -255,36 +281,9 @@ def _train_stage2(
         "skipped_updates": result.skipped_updates,
         "steps_per_s": round(result.steps_per_s, 3),
         "seconds": round(result.seconds, 3),
-        "registered": False,
-        "promoted": False,
+        "registered": trained.registered,
+        "promoted": trained.promoted,
     }
-    if register:
-        train_metrics = {k: summary[k] for k in ("steps", "final_loss", "skipped_updates", "steps_per_s")}
-        try:
-            row = registry.register(
-                KIND, result.version, published, preset_name, {"train": train_metrics}, parent=result.parent
-            )
-            summary["registered"] = True
-            summary["promoted"] = row.status == "promoted"
-        except ConflictError:
-            log.info("world model %s was already registered (same weights)", result.version)
-    return summary
-
-
-def resolve_model_path(
-    settings: Settings, version_or_path: str | Path | None, registry: ModelRegistry | None = None
-) -> tuple[Path, str | None]:
-    """A checkpoint folder as given, a registered version's folder, or (None) the promoted model's folder."""
-    if version_or_path is not None and Path(version_or_path).exists():
-        return Path(version_or_path), None
-    with open_registry(settings, registry) as reg:
-        if version_or_path is None:
-            current = reg.current(KIND)
-            if current is None:
-                raise NoModelError("no promoted world model: train one with `pwm train --stage world-model`")
-            return Path(current.path), current.version
-        row = reg.get(str(version_or_path), KIND)
-        return Path(row.path), row.version
 
 
 def evaluate_model(
@@ -293,10 +292,10 @@ def evaluate_model(
     n_samples: int = 32,
     split: str = "val",
     *,
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
     max_states: int = 64,
     seed: int = 0,
-    buffer: ReplayBuffer | None = None,
-    registry: ModelRegistry | None = None,
     on_progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Table 3 of a world model on up to ``max_states`` evenly spaced states of a buffer split.
@@ -306,12 +305,9 @@ def evaluate_model(
     """
     from worldmodel.model import WorldModel
 
-    path, version = resolve_model_path(settings, version_or_path, registry)
+    path, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
     model = WorldModel.load(path, device=settings.worldmodel.device)
-    if buffer is not None:
-        return _evaluate(model, buffer, version, path, n_samples, split, max_states, seed, on_progress)
-    with open_runtime(settings) as rt:
-        return _evaluate(model, rt.buffer, version, path, n_samples, split, max_states, seed, on_progress)
+    return _evaluate(model, buffer, version, path, n_samples, split, max_states, seed, on_progress)
 
 
 def _evaluate(

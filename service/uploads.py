@@ -31,7 +31,7 @@ from replay.db import as_utc
 from replay.records import LogRecord
 from service.errors import NotFoundError, UploadError, UploadTooLargeError
 from service.job_payloads import IngestPayload
-from service.jobs import Job, JobQueue
+from service.jobs import Job, JobKind, JobQueue
 
 log = logging.getLogger(__name__)
 
@@ -188,9 +188,9 @@ class LogIntake:
             stored.sha256, stored.original_name, stored.size_bytes, path=str(stored.path)
         )
         log_id = int(record.id)
-        existing = self._jobs.find("ingest", "log_id", log_id)
+        existing = self._jobs.find(JobKind.INGEST, "log_id", log_id)
         job = self._jobs.enqueue(
-            "ingest",
+            JobKind.INGEST,
             IngestPayload(log_id=log_id, path=str(stored.path), sha256=stored.sha256).dump(),
             unique_on="log_id",
         )
@@ -206,7 +206,7 @@ class LogIntake:
         record = queries.log_record(self._factory, log_id)
         if record is None:
             raise NotFoundError(f"log {log_id} does not exist")
-        return self._status(record, self._jobs.find("ingest", "log_id", log_id))
+        return self._status(record, self._jobs.find(JobKind.INGEST, "log_id", log_id))
 
     def list(
         self,
@@ -218,7 +218,7 @@ class LogIntake:
     ) -> builtins.list[LogStatus]:
         """One page of logs, newest first unless ``sort`` (a ``replay.queries.LOG_SORT_KEYS`` name) says."""
         records = queries.recent_logs(self._factory, limit, offset, sort=sort, descending=descending, status=status)
-        jobs = self._jobs.find_each("ingest", "log_id", [record.id for record in records])
+        jobs = self._jobs.find_each(JobKind.INGEST, "log_id", [record.id for record in records])
         return [self._status(record, jobs.get(record.id)) for record in records]
 
     def count(self, status: str | None = None) -> int:

@@ -37,6 +37,8 @@ from api.schemas import (
     SampleResponse,
     sample_request_model,
 )
+from perception.geometry import SampleGeometry
+from perception.grid import N_CHANNELS
 from perception.render import contact_sheet, png_bytes
 from service.errors import DeadlineExceededError
 from service.serving import SampleResult
@@ -44,7 +46,6 @@ from service.wire_state import partial_state, stacked_state
 
 PNG_MEDIA_TYPE = "image/png"
 DEADLINE_HEADER = "X-Deadline-S"
-_MAX_STATE_ELEMENTS = 6 * 512 * 512  # above any preset's grid; the model checks the exact size
 _request_models: dict[int, type[SampleRequestBase]] = {}
 
 
@@ -53,17 +54,23 @@ def documented_models(max_samples: int) -> tuple[type[BaseModel], ...]:
     return (_request_models[max_samples], NamedChannels)
 
 
-def _decode_state(state: str | NamedChannels) -> NDArray[np.float32]:
+def max_state_elements(geometry: SampleGeometry) -> int:
+    """The most array elements a posted state may hold: a full (6, H, W) state of the configured geometry's grid
+    (decoding refuses anything larger before allocating it; the model checks the exact shape)."""
+    return N_CHANNELS * geometry.grid_size * geometry.grid_size
+
+
+def _decode_state(state: str | NamedChannels, limit: int) -> NDArray[np.float32]:
     if isinstance(state, str):
-        return stacked_state(decode_b64_npy(state, _MAX_STATE_ELEMENTS, 3, "state"))
-    road = decode_b64_npy(state.road, _MAX_STATE_ELEMENTS, 2, "road")
-    intensity = decode_b64_npy(state.intensity, _MAX_STATE_ELEMENTS, 2, "intensity") if state.intensity else None
-    observed = decode_b64_npy(state.observed, _MAX_STATE_ELEMENTS, 2, "observed") if state.observed else None
+        return stacked_state(decode_b64_npy(state, limit, 3, "state"))
+    road = decode_b64_npy(state.road, limit, 2, "road")
+    intensity = decode_b64_npy(state.intensity, limit, 2, "intensity") if state.intensity else None
+    observed = decode_b64_npy(state.observed, limit, 2, "observed") if state.observed else None
     return partial_state(road, intensity, observed)
 
 
-def _decode_stack(data: bytes) -> NDArray[np.float32]:
-    return stacked_state(decode_npy(data, _MAX_STATE_ELEMENTS, 3, "state"))
+def _decode_stack(data: bytes, limit: int) -> NDArray[np.float32]:
+    return stacked_state(decode_npy(data, limit, 3, "state"))
 
 
 def _parse_json(model: type[SampleRequestBase], body: bytes) -> SampleRequestBase:
@@ -149,8 +156,10 @@ def _wants(request: Request) -> str:
     return "application/json"
 
 
-def build_router(max_samples: int) -> APIRouter:
-    """The sampling route with ``n`` bounded by the configured cap (so OpenAPI documents the real range)."""
+def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
+    """The sampling route with ``n`` bounded by the configured cap (so OpenAPI documents the real range) and
+    states bounded by the configured geometry (:func:`max_state_elements`)."""
+    state_limit = max_state_elements(geometry)
     request_model = sample_request_model(max_samples)
     _request_models[max_samples] = request_model
     router = APIRouter(tags=["sampling"])
@@ -186,10 +195,10 @@ def build_router(max_samples: int) -> APIRouter:
                 options = request_model.model_validate(fields)
             except ValidationError as exc:
                 raise RequestValidationError(exc.errors(include_url=False, include_context=False)) from None
-            return options, await asyncio.to_thread(_decode_stack, body)
+            return options, await asyncio.to_thread(_decode_stack, body, state_limit)
         options = await asyncio.to_thread(_parse_json, request_model, body)
         # Decoding and validating arrays is CPU work: off the event loop, so probes stay fast under load.
-        return options, await asyncio.to_thread(_decode_state, options.state)
+        return options, await asyncio.to_thread(_decode_state, options.state, state_limit)
 
     @router.post(
         "/v1/sample",

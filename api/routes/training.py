@@ -13,7 +13,7 @@ from api.deps import ApiKeyDep, Services, ServicesDep
 from api.problems import problem_responses
 from api.schemas import PolicyDecision, TrainingJob, TrainingState, TrainingTriggered
 from service.job_payloads import JobProgress, RoundPayload
-from service.jobs import Job
+from service.jobs import Job, JobKind
 from service.registry import WORLD_MODEL
 from service.scheduler import ROUND_KINDS, ContinualPolicy
 
@@ -55,7 +55,7 @@ def training_state(services: ServicesDep) -> TrainingState:
     jobs = services.jobs
     rounds = [job for kind in ROUND_KINDS for job in jobs.recent(kind=kind, limit=_HISTORY)]
     history = sorted(rounds, key=lambda job: job.id, reverse=True)[:_HISTORY]
-    evaluations = jobs.recent(kind="evaluate", status="done", limit=1)
+    evaluations = jobs.recent(kind=JobKind.EVALUATE, status="done", limit=1)
     last_evaluation = evaluations[0].result if evaluations else None
     running = [job for job in history if job.status == "running"]
     queued = sorted(

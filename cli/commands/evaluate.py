@@ -95,6 +95,7 @@ def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
 
 def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
     from service.evaluation import Phase, evaluate_log
+    from service.runtime import open_runtime
 
     log = drive_log_arg(args.log, settings)  # a bag is converted (once) before the ingest bar starts
     bars = {"ingest": progress_bar(None, "ingest", unit="frame"), "evaluate": progress_bar(None, "evaluate", "state")}
@@ -108,16 +109,18 @@ def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
         bar.refresh()
 
     try:
-        result = evaluate_log(
-            settings,
-            log,
-            args.model,
-            args.samples,
-            max_states=args.max_states,
-            seed=args.seed,
-            topic=args.topic,
-            on_progress=on_progress,
-        )
+        with open_runtime(settings, with_buffer=False) as rt:
+            result = evaluate_log(
+                settings,
+                log,
+                args.model,
+                args.samples,
+                registry=rt.registry,
+                max_states=args.max_states,
+                seed=args.seed,
+                topic=args.topic,
+                on_progress=on_progress,
+            )
     finally:
         for bar in bars.values():
             bar.close()

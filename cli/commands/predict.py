@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from cli.arguments import port
 from cli.drive_inputs import HELP, METAVAR, drive_log_arg
 from cli.output import Subparsers, emit, progress_bar
 from service.settings import Settings
@@ -38,16 +39,6 @@ def _metres(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be a distance in metres, got {text!r}") from None
     if not value > 0 or value != value or value == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive distance in metres, got {text}")
-    return value
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a port number, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be a port number 0-65535, got {value}")
     return value
 
 
@@ -108,7 +99,7 @@ def register(sub: Subparsers) -> None:
     live = parser.add_argument_group("live view (Foxglove WebSocket)")
     live.add_argument("--live", action="store_true", help="publish the topics over the Foxglove WebSocket protocol")
     live.add_argument("--host", default="127.0.0.1", help="address the live server binds (default 127.0.0.1)")
-    live.add_argument("--port", type=_port, default=8765, help="its port (default 8765, Foxglove's; 0: any free)")
+    live.add_argument("--port", type=port, default=8765, help="its port (default 8765, Foxglove's; 0: any free)")
     live.add_argument(
         "--speed",
         type=_factor,
@@ -133,6 +124,7 @@ def register(sub: Subparsers) -> None:
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     from service.predict_log import LiveOptions, predict_log
+    from service.runtime import open_runtime
 
     live = (
         LiveOptions(host=args.host, port=args.port, speed=args.speed, wait_s=args.wait, hold_s=args.hold)
@@ -155,21 +147,23 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         sys.stderr.flush()
 
     try:
-        result = predict_log(
-            settings,
-            drive_log_arg(args.log, settings),
-            args.out,
-            args.model,
-            args.n,
-            every_m=args.every_m,
-            shown_samples=args.show,
-            seed=args.seed,
-            topic=args.topic,
-            clouds=args.clouds,
-            live=live,
-            on_progress=on_progress,
-            on_live=on_live,
-        )
+        with open_runtime(settings, with_buffer=False) as rt:
+            result = predict_log(
+                settings,
+                drive_log_arg(args.log, settings),
+                args.out,
+                args.model,
+                args.n,
+                registry=rt.registry,
+                every_m=args.every_m,
+                shown_samples=args.show,
+                seed=args.seed,
+                topic=args.topic,
+                clouds=args.clouds,
+                live=live,
+                on_progress=on_progress,
+                on_live=on_live,
+            )
     finally:
         bar.close()
     where = " and ".join(str(x) for x in (result.out, result.live_url) if x)

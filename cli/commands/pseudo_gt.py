@@ -42,6 +42,7 @@ def register(sub: Subparsers) -> None:
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     from service.pseudo_gt import regenerate  # lazy: keeps torch out of unrelated commands' start-up
+    from service.runtime import open_runtime
 
     bar = progress_bar(None, "x_star", unit="sample")
 
@@ -51,7 +52,15 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         bar.refresh()
 
     try:
-        report = regenerate(settings, mode=args.mode, version=args.model_version, on_progress=on_progress)
+        with open_runtime(settings) as rt:
+            report = regenerate(
+                settings,
+                buffer=rt.buffer,
+                registry=rt.registry,
+                mode=args.mode,
+                version=args.model_version,
+                on_progress=on_progress,
+            )
     finally:
         bar.close()
     skipped = report["skipped"]

@@ -45,12 +45,14 @@ def _load_state(path: Path) -> NDArray[Any]:
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     from perception.render import contact_sheet, write_png
-    from service.serving import get_inference_config
-    from service.training import resolve_model_path
+    from service.model_loading import get_inference_config
+    from service.registry import WORLD_MODEL, resolve_checkpoint
+    from service.runtime import open_runtime
     from worldmodel.inference import load_sampler
 
     state = _load_state(args.input)
-    path, _ = resolve_model_path(settings, args.model)
+    with open_runtime(settings, with_buffer=False) as rt:
+        path, _ = resolve_checkpoint(rt.registry, WORLD_MODEL, args.model)
     model = load_sampler(path, get_inference_config(settings))
     worlds = model.sample(
         state,

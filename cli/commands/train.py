@@ -56,6 +56,8 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         raise InvalidArgumentsError("--log applies to --stage road-labeller only")
     if args.stage == "road-labeller":
         return _train_road_labeller(args, settings)
+    from service.runtime import open_runtime
+
     if args.stage == "pseudo-gt":
         from service.pseudo_gt import train_stage1
 
@@ -73,15 +75,21 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
                 stage1_bar.refresh()
 
         try:
-            summary: dict[str, Any] = train_stage1(
-                settings, steps=args.steps, resume=args.resume, init_from=args.init_from, on_progress=on_stage1_progress
-            )
+            with open_runtime(settings) as rt:
+                summary: dict[str, Any] = train_stage1(
+                    settings,
+                    buffer=rt.buffer,
+                    registry=rt.registry,
+                    steps=args.steps,
+                    resume=args.resume,
+                    init_from=args.init_from,
+                    on_progress=on_stage1_progress,
+                )
         finally:
             stage1_bar.close()
         emit(summary, args.json, f"stage 1 trained: version {summary['version']}  ({summary['seconds']:.1f} s)")
         return 0
 
-    from service.runtime import open_runtime
     from service.training import train_stage2
 
     bar = progress_bar(args.steps or settings.worldmodel.steps, "train", unit="step")

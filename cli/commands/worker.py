@@ -47,8 +47,8 @@ def register(sub: Subparsers) -> None:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
+    from service.assembly import build_worker
     from service.embedded import stop_on_signals
-    from service.runtime import build_worker
 
     worker, runtime = build_worker(settings, name=args.name, kinds=args.kinds, policy=not args.no_policy)
     stop = stop_on_signals()

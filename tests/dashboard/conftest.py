@@ -59,7 +59,7 @@ class IngestWorker:
     """The real worker, limited to ingestion, in a thread (what ``pwm worker --kinds ingest`` runs)."""
 
     def __init__(self, settings: Settings) -> None:
-        from service.runtime import build_worker
+        from service.assembly import build_worker
 
         self.worker, self.runtime = build_worker(settings, name="dashboard-test-worker", kinds=["ingest"], policy=False)
         self.stop = threading.Event()

@@ -20,8 +20,9 @@ import replay.db
 import service.runtime
 from api.app import create_app
 from cli import main
+from service.assembly import build_worker
 from service.embedded import queue_local_log
-from service.runtime import build_worker, open_runtime
+from service.runtime import open_runtime
 from service.settings import Settings, load_settings
 from tests.service.conftest import SimLogs, loop_settings
 

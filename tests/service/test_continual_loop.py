@@ -10,8 +10,9 @@ from pathlib import Path
 from sqlalchemy import func, select
 
 from replay.schema import JobRow, ModelRow, SampleRow
+from service.assembly import build_worker
 from service.embedded import queue_local_log
-from service.runtime import Runtime, build_worker, open_runtime
+from service.runtime import Runtime, open_runtime
 from service.scheduler import ContinualPolicy
 from tests.service.conftest import SimLogs, loop_settings, start_worker, wait_for, write_config
 from worldmodel.model import WorldModel

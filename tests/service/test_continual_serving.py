@@ -11,8 +11,8 @@ from pathlib import Path
 import httpx
 
 from api.npy import encode_b64_npy
+from service.assembly import build_worker
 from service.embedded import queue_local_log
-from service.runtime import build_worker
 from tests.api.conftest import LiveServer, partial_road
 from tests.service.conftest import SimLogs, loop_settings, wait_for
 

@@ -16,9 +16,9 @@ from cli import main
 from perception.sample import BevSample, SampleMeta
 from replay.db import make_engine, session_factory
 from service.evaluation import evaluate_log, held_out_states, log_ingest_config, score_held_out
-from service.registry import ModelRegistry
+from service.registry import WORLD_MODEL, ModelRegistry, resolve_checkpoint
+from service.runtime import open_runtime
 from service.settings import Settings, load_settings
-from service.training import resolve_model_path
 from sim.log import SimConfig, simulate_log
 from tests.perception.test_ingest import write_drive
 from tests.worldmodel.roads import road_dataset
@@ -156,7 +156,9 @@ def test_a_checkpoint_that_records_its_geometry_is_evaluated_on_states_of_that_g
     trained: tuple[Path, Settings], tmp_path: Path
 ) -> None:
     _, settings = trained
-    checkpoint = shutil.copytree(resolve_model_path(settings, None)[0], tmp_path / "checkpoint")
+    with open_runtime(settings, with_buffer=False) as rt:
+        promoted, _ = resolve_checkpoint(rt.registry, WORLD_MODEL, None)
+    checkpoint = shutil.copytree(promoted, tmp_path / "checkpoint")
     config_json = json.loads((checkpoint / "config.json").read_text())
     # Without a record (checkpoints from before geometry was recorded): the settings' windows on the model's grid.
     config_json["train"]["geometry"] = None
@@ -178,8 +180,9 @@ def test_states_ingested_once_score_like_pwm_evaluate_and_agreement_is_over_the_
     figures as `pwm evaluate --log`, and the observed agreement is the mean over the very samples scored."""
     _, settings = trained
     log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
-    once = evaluate_log(settings, log, None, 4, max_states=3, seed=5)
-    model_dir, version = resolve_model_path(settings, None)
+    with open_runtime(settings, with_buffer=False) as rt:
+        once = evaluate_log(settings, log, None, 4, registry=rt.registry, max_states=3, seed=5)
+        model_dir, version = resolve_checkpoint(rt.registry, WORLD_MODEL, None)
     model = WorldModel.load(model_dir, device="cpu")
     with held_out_states(settings, log, model_dir, model.grid_size, max_states=3) as held:
         first = score_held_out(model, held, 4, version=version, model_dir=model_dir, seed=5)

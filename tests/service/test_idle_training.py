@@ -14,9 +14,10 @@ from api.app import create_app
 from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
 from replay.buffer import ReplayBuffer
+from service.assembly import build_worker
 from service.continual import ReplayMixSource, promotion_gate
 from service.registry import WORLD_MODEL
-from service.runtime import Runtime, build_worker
+from service.runtime import Runtime
 from service.scheduler import ContinualPolicy, idle_verdict
 from service.settings import Settings
 from tests.replay.helpers import fake_sha, make_sample

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from cli import main
 from service.predict_log import topic_names
+from service.runtime import open_runtime
 from service.settings import Settings
 from sim.truth import WorldTruth, read_truth
 from tests.service.test_evaluate_log import _sim_log, trained  # noqa: F401  (the promoted tiny model fixture)
@@ -352,9 +353,21 @@ def test_the_live_view_publishes_the_files_messages_to_a_foxglove_websocket_clie
     def run() -> None:
         try:
             live = LiveOptions(port=0, speed=0.0, wait_s=60.0)
-            result.append(
-                predict_log(settings, log, out, None, N, shown_samples=SHOW, clouds=True, live=live, on_live=urls.put)
-            )
+            with open_runtime(settings, with_buffer=False) as rt:
+                result.append(
+                    predict_log(
+                        settings,
+                        log,
+                        out,
+                        None,
+                        N,
+                        registry=rt.registry,
+                        shown_samples=SHOW,
+                        clouds=True,
+                        live=live,
+                        on_live=urls.put,
+                    )
+                )
         except BaseException as exc:  # noqa: BLE001 (handed to the test thread)
             result.append(exc)
             urls.put("")

@@ -12,9 +12,10 @@ import pytest
 
 from perception.errors import DecompressionBombError
 from replay.buffer import ReplayBuffer
+from service.assembly import build_log_intake
 from service.errors import UploadError
 from service.ingestion import ingest_into_buffer
-from service.runtime import build_log_intake, open_runtime
+from service.runtime import open_runtime
 from service.settings import load_settings
 from tests.perception.mcap_fixtures import write_padded_log
 

@@ -18,8 +18,9 @@ import pytest
 import torch
 
 from perception.grid import N_CHANNELS
+from service.model_loading import backend_loader, get_inference_config
 from service.registry import WORLD_MODEL, ModelRegistry
-from service.serving import SamplingService, backend_loader, get_inference_config
+from service.serving import SamplingService
 from service.settings import load_settings
 from tests.worldmodel.roads import road_dataset
 from worldmodel.hvae import HierarchicalVAE

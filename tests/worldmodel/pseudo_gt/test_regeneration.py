@@ -13,6 +13,7 @@ from sqlalchemy import select
 
 from perception.sample import BevSample, SampleMeta
 from replay.schema import SampleRow
+from service.runtime import open_runtime
 from service.settings import Settings, load_settings
 from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Config, train_stage1
 from worldmodel.pseudo_gt.config import StructureConfig, TextureConfig, TrainConfig
@@ -82,7 +83,10 @@ def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_noth
         assert sorted(buffer.stale_ids(model.version)) == sorted(ids)
         updates: list[dict[str, Any]] = []
 
-        first = regenerate(settings, version=str(stage1_folder), buffer=buffer, on_progress=updates.append)
+        with open_runtime(settings, with_buffer=False) as rt:
+            first = regenerate(
+                settings, version=str(stage1_folder), buffer=buffer, registry=rt.registry, on_progress=updates.append
+            )
         assert first["version"] == model.version
         assert (first["candidates"], first["processed"], first["skipped"]) == (N_SAMPLES, N_SAMPLES, [])
         assert updates[-1] == {"stage": "pseudo-gt", "phase": "regenerate", "done": N_SAMPLES, "total": N_SAMPLES}
@@ -93,10 +97,11 @@ def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_noth
         # x_target is now x_star, stored at the buffer's 8-bit precision (steps of 1/254).
         np.testing.assert_allclose(np.asarray(batch.x_target), expected, atol=0.5 / 254 + 1e-6)
 
-        second = regenerate(settings, version=str(stage1_folder), buffer=buffer)
-        assert (second["candidates"], second["processed"]) == (0, 0)
+        with open_runtime(settings, with_buffer=False) as rt:
+            second = regenerate(settings, version=str(stage1_folder), buffer=buffer, registry=rt.registry)
+            assert (second["candidates"], second["processed"]) == (0, 0)
 
-        again = regenerate(settings, mode="all", version=str(stage1_folder), buffer=buffer)
+            again = regenerate(settings, mode="all", version=str(stage1_folder), buffer=buffer, registry=rt.registry)
         assert (again["candidates"], again["processed"]) == (N_SAMPLES, N_SAMPLES)
         np.testing.assert_array_equal(np.asarray(buffer.get(ids).x_target), np.asarray(batch.x_target))
         assert sorted(buffer.stale_ids("another-version")) == sorted(ids)
@@ -125,7 +130,8 @@ def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
         path = store.path(keys[corrupt])
         path.write_bytes(path.read_bytes()[:40] + b"\x00garbage")
 
-        report = regenerate(settings, version=str(stage1_folder), buffer=buffer)
+        with open_runtime(settings, with_buffer=False) as rt:
+            report = regenerate(settings, version=str(stage1_folder), buffer=buffer, registry=rt.registry)
         assert report["processed"] == N_SAMPLES - 2
         assert sorted(item["id"] for item in report["skipped"]) == sorted([missing, corrupt])
         assert all(item["reason"] for item in report["skipped"])
@@ -136,30 +142,32 @@ def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
 
 
 def test_service_training_registers_promotes_and_fine_tunes_from_a_version(data_dir: Path, sqlite_url: str) -> None:
-    from service.pseudo_gt import open_registry, regenerate
+    from service.pseudo_gt import regenerate
     from service.pseudo_gt import train_stage1 as service_train
 
     settings = _settings(data_dir, sqlite_url, pseudo_gt={"structure_batch": 2, "texture_batch": 2})
     buffer, ids = _filled_buffer(settings)
+    rt = open_runtime(settings, with_buffer=False)
+    registry = rt.registry
     try:
         updates: list[dict[str, Any]] = []
-        first = service_train(settings, steps=1, buffer=buffer, on_progress=updates.append)
+        first = service_train(settings, steps=1, buffer=buffer, registry=registry, on_progress=updates.append)
         assert Path(first["path"]).is_dir() and first["parent"] is None
         assert set(first["losses"]) >= {"structure", "texture_mse"}
         assert np.isfinite(first["losses"]["structure"])
         assert {u["phase"] for u in updates} == {"structure", "texture"}
         assert updates[-1]["step"] == updates[-1]["steps"] == 1
 
-        second = service_train(settings, steps=1, init_from=first["version"], buffer=buffer)
+        second = service_train(settings, steps=1, init_from=first["version"], buffer=buffer, registry=registry)
         assert second["parent"] == first["version"] and second["version"] != first["version"]
-        with open_registry(settings) as registry:
-            promoted = registry.current("pseudo-gt")
-            assert promoted is not None and promoted.version == second["version"]
-            assert {m.version for m in registry.list("pseudo-gt")} == {first["version"], second["version"]}
+        promoted = registry.current("pseudo-gt")
+        assert promoted is not None and promoted.version == second["version"]
+        assert {m.version for m in registry.list("pseudo-gt")} == {first["version"], second["version"]}
 
-        report = regenerate(settings, buffer=buffer)  # the promoted version by default
+        report = regenerate(settings, buffer=buffer, registry=registry)  # the promoted version by default
         assert report["version"] == second["version"] and report["processed"] == len(ids)
     finally:
+        rt.close()
         _close(buffer)
 
 
@@ -206,7 +214,8 @@ def test_service_settings_reach_stage1_restarts_averaging_and_snapshot_selection
     try:
         val_log = buffer.register_log("cd" * 32, "val.mcap", 456, split="val")
         buffer.add(val_log.id, _samples(4, seed=8))  # the holdout the candidates and snapshots are scored on
-        result = service_train(settings, steps=2, buffer=buffer)
+        with open_runtime(settings, with_buffer=False) as rt:
+            result = service_train(settings, steps=2, buffer=buffer, registry=rt.registry)
         folder = Path(result["path"])
         state = json.loads((folder / "state.json").read_text())
         assert len(state["structure_candidate_scores"]) == 2
