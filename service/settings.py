@@ -178,8 +178,8 @@ class PseudoGtSettings(BaseModel):
     structure_batch: int = Field(16, gt=0)
     texture_batch: int = Field(8, gt=0)
     regenerate_batch: int = Field(16, gt=0, description="x_full states filled per forward pass")
-    # Not the paper's values (no skips, 2e-4 / 1e-4): those barely learn within a CPU step budget. Measured on
-    # simulated drives: structure loss 0.18 instead of 0.45 after 200 steps, x_star IoU on holes 2.4x closing's.
+    # Not the paper's values (no skips, 2e-4 / 1e-4): those barely learn within a CPU step budget
+    # (docs/measurements.md).
     skips: bool = Field(True, description="U-Net skips from the past encoder into the structure decoder")
     structure_lr: float = Field(1e-3, gt=0, description="structure-model learning rate")
     texture_lr: float = Field(5e-4, gt=0, description="texture generator/discriminator learning rate")

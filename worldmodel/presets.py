@@ -143,8 +143,8 @@ PRESETS: dict[str, ModelConfig] = {
     ),
     # bev64-cpu's grid with a 2x2 space-to-depth stem: the network runs at 32² and below with 4x the channels
     # (bottleneck 0.5, so its 3x3 convolutions are 32-64 channels wide, not 8-24), which keeps a CPU's
-    # convolution kernels busy: about 3x the FLOPs of bev64-cpu per step at about the same step rate
-    # (benchmarks/bench_worldmodel.py --presets, docs/base-model.md). The shipped base model's preset.
+    # convolution kernels busy: more work per step at about bev64-cpu's step rate (docs/measurements.md).
+    # The shipped base model's preset.
     "bev64-s2d": ModelConfig(
         name="bev64-s2d",
         grid_size=64,
