@@ -10,7 +10,9 @@ Every departure from the default recipe is printed in the "overrides" line.
 
 Quick mode trains for a few minutes and only checks the pipeline; the acceptance figures come from the full run
 (at most 30 minutes of CPU training). ``--sweep`` trains the recipe once per BEV geometry (extent x past/future
-windows) for the same number of steps and prints one table (docs/recipe.md).
+windows) for the same number of steps and prints one table (docs/recipe.md). ``--presets A,B`` trains the recipe
+once per architecture preset for the same number of steps on the same logs and prints each one's held-out IoU
+beside its training minutes, so presets compare by IoU per CPU-minute (docs/base-model.md).
 """
 
 from __future__ import annotations
@@ -178,7 +180,7 @@ def train_hvae(recipe: TrainRecipe, train: Split, out: Path, steps: int) -> tupl
     return WorldModel.load(out, device="cpu"), result.seconds
 
 
-def main(quick: bool, likelihood: str | None = None, sweep: bool = False) -> None:
+def main(quick: bool, likelihood: str | None = None, sweep: bool = False, presets: Sequence[str] = ()) -> None:
     n_logs, duration, steps, max_val = (3, 30.0, 200, 24) if quick else (7, 90.0, 1500, 200)
     recipe = DEFAULT_RECIPE.with_overrides(likelihood=likelihood)
     overrides = [f"steps {steps} (default {DEFAULT_RECIPE.steps})", f"odometry {ODOMETRY!r} (ground-truth poses)"]
@@ -188,6 +190,9 @@ def main(quick: bool, likelihood: str | None = None, sweep: bool = False) -> Non
     print(f"overrides: {'; '.join(overrides)}")
     if sweep:
         run_sweep(recipe, n_logs, duration, steps if not quick else 150, max_val)
+        return
+    if presets:
+        run_presets(recipe, presets, n_logs, duration, steps, max_val)
         return
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -276,6 +281,33 @@ def run_sweep(recipe: TrainRecipe, n_logs: int, duration: float, steps: int, max
         )
 
 
+def run_presets(
+    recipe: TrainRecipe, presets: Sequence[str], n_logs: int, duration: float, steps: int, limit: int
+) -> None:
+    """Each preset trained ``steps`` steps on the same logs and batches, scored on the same validation states."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        train, val = ingest_dataset(simulate_logs(folder, n_logs, duration), recipe.geometry)
+        val = _evenly(val, limit)
+        print(f"presets: {len(train.past)} train / {len(val.past)} val states, {steps} steps each")
+        past = evaluate(past_only, val, deterministic=True)
+        for name in presets:
+            torch.manual_seed(0)
+            model, seconds = train_hvae(replace(recipe, preset=name), train, folder / f"hvae-{name}", steps)
+            table = evaluate(lambda s, i, m=model: m.sample(s, 8, seed=i), val, deterministic=False)
+            rows.append((name, table, seconds))
+    print(f"{'preset':>12} {'mean8 unobs':>11} {'best8 unobs':>11} {'train min':>9} {'IoU per min':>11}")
+    for name, table, seconds in rows:
+        mean8 = table.value("mean_unobserved", 8)
+        per_min = None if mean8 is None else mean8 / (seconds / 60.0)
+        print(
+            f"{name:>12} {_fmt(mean8):>11} {_fmt(table.value('best_unobserved', 8)):>11} {seconds / 60.0:>9.1f} "
+            f"{_fmt(per_min):>11}"
+        )
+    print(f"{'past only':>12} {_fmt(past.value('mean_unobserved', 1)):>11}  (the baseline, same states)")
+
+
 def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
@@ -284,4 +316,5 @@ if __name__ == "__main__":
     import sys
 
     chosen = sys.argv[sys.argv.index("--likelihood") + 1] if "--likelihood" in sys.argv else None
-    main(quick="--quick" in sys.argv, likelihood=chosen, sweep="--sweep" in sys.argv)
+    named = sys.argv[sys.argv.index("--presets") + 1].split(",") if "--presets" in sys.argv else []
+    main(quick="--quick" in sys.argv, likelihood=chosen, sweep="--sweep" in sys.argv, presets=named)

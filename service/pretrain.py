@@ -249,7 +249,8 @@ def _stage_world_model(
     out_dir: Path,
     progress: Progress,
 ) -> None:
-    from service.training import build_train_config, check_buffer_geometry, replay_source, sample_geometry
+    from service.ingestion import sample_geometry
+    from service.training import build_train_config, check_buffer_geometry, replay_source
     from worldmodel.checkpoint import latest_checkpoint, read_checkpoint
     from worldmodel.train import train_world_model
 

@@ -30,8 +30,8 @@ if TYPE_CHECKING:
 class LrSchedule:
     """AdamW's learning rate: linear warm-up over a share of the run (capped), then constant at ``peak``."""
 
-    # 2e-3 measured best for bev64-cpu on CPU budgets (worldmodel/presets.py); the paper's 1.5e-4 suits long
-    # GPU runs and barely moved the loss in 60 CPU steps.
+    # 2e-3 measured best for the 64-cell CPU presets on CPU budgets (docs/measurements.md); the paper's 1.5e-4
+    # suits long GPU runs and barely moved the loss in 60 CPU steps.
     peak: float = 2e-3
     warmup_fraction: float = 0.1
     max_warmup_steps: int = 100
@@ -73,7 +73,9 @@ class TrainRecipe:
     """How a world model is trained. ``augment`` None trains without augmentation; ``likelihood`` None keeps the
     preset's; ``steps`` is a standalone run's length (continual rounds pass their own)."""
 
-    preset: str = "bev64-cpu"
+    # bev64-s2d, the shipped base model's preset: a fine-tune must keep its parent's architecture, and from scratch
+    # it reached more held-out IoU per CPU-minute than bev64-cpu (docs/base-model.md).
+    preset: str = "bev64-s2d"
     geometry: SampleGeometry = DEFAULT_GEOMETRY
     batch_size: int = 8
     lr: LrSchedule = field(default_factory=LrSchedule)
