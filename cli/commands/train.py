@@ -22,7 +22,8 @@ def register(sub: Subparsers) -> None:
         "logs (and --log files), scores it on held-out logs against the geometric classifier and the promoted "
         "labeller, and promotes it only when it beats both; the buffer's samples labelled otherwise are then "
         "re-labelled. "
-        "Runs on CUDA when present, else on the CPU (presets bev64-s2d, the default, and bev64-cpu train usefully in minutes). Under "
+        "Runs on CUDA when present, else on the CPU (presets bev64-s2d, the default, and bev64-cpu train usefully "
+        "in minutes). Under "
         "`torchrun --nproc_per_node N $(which pwm) train ...` it trains with DistributedDataParallel.",
     )
     parser.add_argument("--stage", choices=["world-model", "pseudo-gt", "road-labeller"], default="world-model")
@@ -34,7 +35,9 @@ def register(sub: Subparsers) -> None:
         metavar="LOG.mcap",
         help="road labeller only: a labelled log to learn from besides the buffer's labelled logs (repeatable)",
     )
-    parser.add_argument("--preset", help="architecture preset, world model only: bev256-paper, bev128, bev64-s2d, bev64-cpu, tiny")
+    parser.add_argument(
+        "--preset", help="architecture preset, world model only: bev256-paper, bev128, bev64-s2d, bev64-cpu, tiny"
+    )
     parser.add_argument(
         "--steps", type=int, help="total optimiser steps (default: settings; stage 1: for each of its two models)"
     )
