@@ -110,13 +110,14 @@ class IngestConfig:
     @property
     def geometry(self) -> SampleGeometry:
         """The geometry of the samples this config makes: its grid, and a past window capped at ``memory_m``
-        (recorded with each ingested log; training checks it)."""
+        (recorded with each ingested log; training checks it). A config without a future window (``pwm
+        predict``) has no sample geometry: ``SampleGeometry`` refuses ``future_m`` 0."""
         return SampleGeometry(self.grid.size, self.grid.extent_m, min(self.past_m, self.memory_m), self.future_m)
 
     @property
     def min_path_m(self) -> float:
         """The path a log must cover to make one sample: its (memory-capped) past window, then its future."""
-        return self.geometry.past_m + self.future_m
+        return min(self.past_m, self.memory_m) + self.future_m
 
 
 class IngestReport(BaseModel):
