@@ -18,11 +18,10 @@ Library objects keep their own configs; the ``get_X(settings)`` factories next t
 
 from __future__ import annotations
 
-import importlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -158,15 +157,3 @@ def _sweep_uploads(settings: Settings) -> None:
         sweep_stale_parts(settings.upload_dir, settings.upload_part_grace_s)
     except OSError as exc:
         log.warning("could not sweep stale uploads in %s: %s", settings.upload_dir, exc)
-
-
-# Moved to service.assembly, which builds on this module; the old names still resolve here for code written
-# against them. The lookup happens when a name is used, by module name, so this module imports nothing that
-# imports it back (the acyclic contract in pyproject.toml). New code imports them from service.assembly.
-_MOVED_TO_ASSEMBLY = frozenset({"build_worker", "build_sampling_service", "build_log_intake"})
-
-
-def __getattr__(name: str) -> Any:
-    if name in _MOVED_TO_ASSEMBLY:
-        return getattr(importlib.import_module("service.assembly"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
