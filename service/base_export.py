@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import shlex
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -159,7 +158,7 @@ def export_base_models(base: Settings, run_dir: Path, dest: Path) -> BaseManifes
             )
         manifest = BaseManifest(
             created_at=now_iso(),
-            command=" ".join(shlex.quote(a) for a in ["pwm", "pretrain", *_argv_tail()]),
+            command=training_command(plan, int(record.world_model["step"])),
             git_commit=git_commit(Path(__file__).parent),
             torch_version=torch.__version__,
             plan=record.plan,
@@ -182,9 +181,15 @@ def export_base_models(base: Settings, run_dir: Path, dest: Path) -> BaseManifes
     return manifest
 
 
-def _argv_tail() -> list[str]:
-    args = sys.argv[1:]
-    return args[args.index("pretrain") + 1 :] if "pretrain" in args else args
+def training_command(plan: PretrainPlan, steps: int) -> str:
+    """The command that trains these weights again: the run's plan, up to the step the export took. The schedule's
+    warm-up is capped, so a run of ``steps`` and a longer run stopped there train the same weights."""
+    args = [
+        "pwm", "pretrain", "--out", "RUN", "--drives", str(plan.drives), "--duration", f"{plan.duration_s:g}",
+        "--steps", str(steps), "--eval-every", str(plan.eval_every), "--preset", plan.preset,
+        "--labeller-steps", str(plan.labeller_steps), "--stage1-steps", str(plan.stage1_steps),
+    ]  # fmt: skip
+    return " ".join(shlex.quote(a) for a in args)
 
 
 def model_card(manifest: BaseManifest, record: PretrainRecord) -> str:
