@@ -138,6 +138,7 @@ def bench_served(quick: bool) -> None:
 
 
 def _simulate(path: Path, world: str, seed: int, duration_s: float) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
     if not path.exists():
         subprocess.run(
             [_pwm(), "simulate", "--out", str(path), "--seed", str(seed), "--world", world, "--duration",

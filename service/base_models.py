@@ -34,11 +34,18 @@ MANIFEST = "manifest.json"
 MODEL_CARD = "MODEL_CARD.md"
 WORLD_MODEL, ROAD_LABELLER, PSEUDO_GT = "world-model", "road-labeller", "pseudo-gt"
 # What each kind ships, relative to its folder. Stage 1's optimizer state is left out: a fine-tune from the base
-# starts a fresh optimizer, as every fine-tune does.
+# starts fresh optimisers, as every fine-tune does; its discriminator ships, as the texture GAN's fine-tune goes on
+# from it.
 SHIPPED_FILES = {
     WORLD_MODEL: ("config.json", "state.json", "ema.safetensors"),
     ROAD_LABELLER: ("config.json", "state.json", "weights.safetensors"),
-    PSEUDO_GT: ("config.json", "state.json", "structure.safetensors", "texture.safetensors"),
+    PSEUDO_GT: (
+        "config.json",
+        "state.json",
+        "structure.safetensors",
+        "texture.safetensors",
+        "discriminator.safetensors",
+    ),
 }
 # Registration order: the labeller and stage 1 before the world model, so a round never sees the world model
 # without the models that made its training data.

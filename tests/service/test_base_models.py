@@ -65,6 +65,22 @@ def test_the_shipped_weights_verify_load_and_sample(tmp_path: Path) -> None:
         LearnedRoadLabeller.load(BASE / ROAD_LABELLER)
 
 
+def test_the_shipped_stage_1_seeds_a_fine_tune(tmp_path: Path) -> None:
+    # A round's stage-1 job fine-tunes from the promoted version: the base must carry what that reads (its
+    # discriminator; the optimisers start fresh), or the user's first round fails.
+    from worldmodel.pseudo_gt.checkpoint import load_checkpoint
+    from worldmodel.pseudo_gt.training import Stage1Trainer
+
+    entry = read_manifest(BASE).entry(PSEUDO_GT)
+    assert entry is not None
+    folder = materialise(BASE, entry, _settings(tmp_path))
+    ckpt = load_checkpoint(folder, training_state=True, optimizers=False)
+    assert ckpt.discriminator and not ckpt.optimizers
+    trainer = Stage1Trainer(ckpt.config)
+    trainer.initialise_from(ckpt)
+    assert trainer.parent == entry.version
+
+
 def test_the_shipped_weights_stay_under_32_mb() -> None:
     total = sum(p.stat().st_size for p in BASE.rglob("*") if p.is_file())
     assert total <= SIZE_CAP_BYTES, f"{total / 2**20:.1f} MiB of base models"

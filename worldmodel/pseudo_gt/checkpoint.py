@@ -136,10 +136,11 @@ def latest_checkpoint(root: Path) -> Path | None:
     return read_pointer(root / LATEST, _VERSION)
 
 
-def load_checkpoint(folder: Path, training_state: bool = False) -> Stage1Checkpoint:
+def load_checkpoint(folder: Path, training_state: bool = False, optimizers: bool | None = None) -> Stage1Checkpoint:
     """Read a checkpoint folder; check that its weights still hash to the version it claims.
 
-    With ``training_state`` the discriminator and optimizer states are read too (for resuming).
+    With ``training_state`` the discriminator and optimizer states are read too (for resuming); ``optimizers``
+    False leaves the optimizer state out (a fine-tune starts fresh optimisers, and the shipped base model has none).
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -156,7 +157,8 @@ def load_checkpoint(folder: Path, training_state: bool = False) -> Stage1Checkpo
         ckpt.discriminator = read_tensors(folder / "discriminator.safetensors")
         if (folder / RAW_GENERATOR).exists():
             ckpt.generator_raw = read_tensors(folder / RAW_GENERATOR)
-        ckpt.optimizers = _unflatten_optimizers(
-            read_tensors(folder / "optimizer.safetensors"), state.get("optimizers", {})
-        )
+        if optimizers is None or optimizers:
+            ckpt.optimizers = _unflatten_optimizers(
+                read_tensors(folder / "optimizer.safetensors"), state.get("optimizers", {})
+            )
     return ckpt

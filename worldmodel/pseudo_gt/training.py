@@ -335,7 +335,7 @@ def train_stage1(
         trainer.restore(load_checkpoint(previous, training_state=True))
         log.info("resuming stage 1 from %s", previous.name)
     elif init_from is not None:
-        trainer.initialise_from(load_checkpoint(Path(init_from), training_state=True))
+        trainer.initialise_from(load_checkpoint(Path(init_from), training_state=True, optimizers=False))
         log.info("stage 1 initialised from %s", Path(init_from).name)
     n_structure = config.train.structure_steps if structure_steps is None else structure_steps
     n_texture = config.train.texture_steps if texture_steps is None else texture_steps
