@@ -37,10 +37,11 @@ class PriorityUpdater:
         with store.writer() as conn, store.write_txn(conn):
             state = st.load(conn)
             found: list[Any] = []
+            # Rows are locked in ascending id order, as the sampler's bookkeeping locks them (replay.reader): two
+            # transactions that lock in one order cannot deadlock on PostgreSQL (a writer lost such a race once).
             for chunk in chunks(sorted(latest)):
-                found.extend(
-                    conn.execute(select(_S.c.id, _S.c.split, _S.c.slot, _S.c.priority).where(_S.c.id.in_(chunk)))
-                )
+                rows = select(_S.c.id, _S.c.split, _S.c.slot, _S.c.priority).where(_S.c.id.in_(chunk))
+                found.extend(conn.execute(rows.order_by(_S.c.id).with_for_update()))
             deltas: dict[str, dict[int, float]] = {s: {} for s in SPLITS}
             params = []
             for row in found:

@@ -193,6 +193,10 @@ class SampleReader:
                         # Counters only: not waiting for the WAL flush halves a batch's cost; a crash can lose
                         # the last few milliseconds of counts, never consistency.
                         conn.exec_driver_sql("SET LOCAL synchronous_commit = off")
+                    # Lock the rows in ascending id order first (the priority update does the same), then bump
+                    # them per count: the updates below then wait for no row lock, so no cycle can form.
+                    for chunk in chunks(sorted(set(ids))):
+                        conn.execute(select(_S.c.id).where(_S.c.id.in_(chunk)).order_by(_S.c.id).with_for_update())
                     for count, group in by_count.items():
                         for chunk in chunks(sorted(group)):
                             conn.execute(
