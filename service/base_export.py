@@ -24,11 +24,11 @@ from service.base_models import (
     BaseManifest,
     BaseModelEntry,
     ShippedFile,
-    file_sha256,
     materialise,
     now_iso,
 )
 from service.errors import NotFoundError
+from service.ingestion import file_sha256
 from service.pretrain import (
     RECORD,
     WORLD_MODEL_RUN,

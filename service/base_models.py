@@ -15,7 +15,6 @@ that kind trains from scratch as before. A kind that has any version is never gi
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import logging
 import shutil
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 from pydantic import BaseModel, Field
 
 from service.errors import ConflictError
+from service.ingestion import file_sha256
 from service.registry import ModelRegistry
 from service.settings import Settings
 
@@ -88,14 +88,6 @@ class BaseManifest(BaseModel):
 
 class BaseModelError(Exception):
     """A shipped base model that cannot be used (missing, corrupt, or of another format)."""
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def read_manifest(base_dir: Path) -> BaseManifest:
