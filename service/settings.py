@@ -173,13 +173,13 @@ class PseudoGtSettings(BaseModel):
 
     structure_steps: int = Field(400, ge=0, description="structure-model optimiser steps per training run")
     texture_steps: int = Field(300, ge=0, description="texture-GAN optimiser steps per training run")
-    # Half the reference code's batches: at its batch of 32 a CPU-only machine could not finish the first model of
-    # `pwm run` within its 15-minute budget (docs/measurements.md).
+    # Half the reference code's batches, so that `pwm run`'s first model fits its time budget on a CPU-only
+    # machine (figures in docs/measurements.md).
     structure_batch: int = Field(16, gt=0)
     texture_batch: int = Field(8, gt=0)
     regenerate_batch: int = Field(16, gt=0, description="x_full states filled per forward pass")
-    # Not the paper's values (no skips, 2e-4 / 1e-4): those barely learn within a CPU step budget
-    # (docs/measurements.md).
+    # Not the paper's values (no skips, 2e-4 / 1e-4): those barely learn within a CPU step budget (figures in
+    # docs/measurements.md).
     skips: bool = Field(True, description="U-Net skips from the past encoder into the structure decoder")
     structure_lr: float = Field(1e-3, gt=0, description="structure-model learning rate")
     texture_lr: float = Field(5e-4, gt=0, description="texture generator/discriminator learning rate")

@@ -5,7 +5,7 @@ ray's horizontal projection decides where it enters and leaves their footprint o
 every beam of that column then only needs a 1-D interval test against the object's height span. Objects are
 culled by range and by the azimuth sector they cover, so the work grows with what the sensor actually sees, not
 with the size of the world. Ellipsoids (tree crowns) get an exact 3-D quadratic per (object, column, beam).
-The ground is a heightfield: each downward ray hits it where a short fixed-point iteration on the height settles.
+The ground is a heightfield: each downward ray is marched until it dips under it, then the crossing is bisected.
 
 The whole scan is taken from one pose (no rolling shutter), so scans need no deskewing.
 """
@@ -24,9 +24,8 @@ from sim.surface import Surface
 F = NDArray[np.float64]
 
 # Default vertical field of view (degrees), whatever the beam count: KITTI's HDL-64E, so that simulated scans
-# look like the real data the world model also sees. Wider upward fields are available (HDL-32E: 10.67, -30.67)
-# but note: many beams above the horizon on large smooth facades make KISS-ICP drift in pitch (measured here:
-# about 2 degrees over 50 m with the HDL-32E field, 0.15 degrees with this one).
+# look like the real data the world model also sees, and few beams point above the horizon, where large smooth
+# facades make KISS-ICP drift in pitch (figures in docs/measurements.md).
 DEFAULT_FOV_DEG = (2.0, -24.8)
 SENSOR_HEIGHT_M = 1.73  # KITTI's Velodyne above the road: the named styles' mount height
 GROUND_STEP_M = 4.0  # longest step of the ground march along a ray

@@ -157,10 +157,6 @@ class RoadNetwork:
                     oneway_touch.add(n)
         return {n: widest[n] + 3.0 for n in widest if deg[n] >= 3 or n in oneway_touch}
 
-    @property
-    def total_length(self) -> float:
-        return float(sum(e.length for e in self.edges))
-
     def edge_points(self, step: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
         """All edges resampled at ``step``, stacked, with the edge index of each point."""
         pts = [polyline.resample(e.points, step) for e in self.edges]

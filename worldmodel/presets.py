@@ -4,9 +4,8 @@
 about 32 M parameters) for GPUs; ``bev128`` the same family at 128²; ``bev64-cpu`` is sized to train usefully on
 a small CPU-only machine in half an hour; ``tiny`` builds and trains quickly, for tests.
 
-Learning rate: the paper's 1.5e-4 suits long GPU runs. For ``bev64-cpu`` on a CPU budget use about 2e-3
-(measured in benchmarks/bench_quality.py: mean road IoU 86 % on simulated logs after 200 steps at 2e-3, while
-3e-4 left the model predicting no road at all after 60 steps).
+Learning rate: the paper's 1.5e-4 suits long GPU runs. For ``bev64-cpu`` on a CPU budget use about 2e-3: a
+small lr does not get the model past predicting no road within a few hundred steps (docs/measurements.md).
 """
 
 from __future__ import annotations
