@@ -17,8 +17,16 @@ class NoPointCloudTopicError(InvalidLogError):
     """The log holds no point-cloud topic; the message lists the topics found."""
 
 
+class NoPoseTopicError(InvalidLogError):
+    """A named pose topic is not in the log, or poses are needed and it has none; the message lists the topics."""
+
+
 class AmbiguousTopicError(PerceptionError, ValueError):
-    """Several point-cloud topics and none chosen; the message lists the candidates."""
+    """Several point-cloud (or, where poses are needed, pose) topics and none chosen; the message lists them."""
+
+
+class InvalidExtrinsicsError(PerceptionError, ValueError):
+    """An ``--extrinsics`` value is not six finite numbers ``x,y,z,roll,pitch,yaw`` (metres, degrees)."""
 
 
 class InvalidPointCloudError(PerceptionError, ValueError):

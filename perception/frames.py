@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.errors import TfCycleError, TransformNotFoundError
+from perception.errors import InvalidExtrinsicsError, TfCycleError, TransformNotFoundError
 from perception.rosmsg import quaternion_to_rotation
 
 # Schemas read as tf messages: (schema name, message encoding). ROS 1's TFMessage has the same fields.
@@ -59,6 +59,48 @@ def transform(
     if not np.all(np.isfinite(out)):
         raise ValueError("transform translation is not finite")
     return out
+
+
+@dataclass(frozen=True)
+class Extrinsics:
+    """Where the lidar sits on the vehicle, for a log without tf: the sensor frame's origin in the vehicle frame
+    (metres) and its roll, pitch, yaw (degrees, about x, y, z; ROS's fixed-axis convention: R = Rz Ry Rx)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+    def matrix(self) -> Transform:
+        """The 4x4 transform mapping sensor-frame points into the vehicle frame."""
+        r, p, y = np.radians([self.roll, self.pitch, self.yaw])
+        rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+        ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+        rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+        out = np.eye(4)
+        out[:3, :3] = rz @ ry @ rx
+        out[:3, 3] = (self.x, self.y, self.z)
+        return out
+
+    def __str__(self) -> str:
+        return ",".join(f"{v:g}" for v in (self.x, self.y, self.z, self.roll, self.pitch, self.yaw))
+
+
+def parse_extrinsics(text: str) -> Extrinsics:
+    """``"x,y,z,roll,pitch,yaw"`` (metres, degrees; spaces allowed) as ``Extrinsics``. Raises
+    ``InvalidExtrinsicsError`` for anything but six finite numbers."""
+    parts = [part.strip() for part in str(text).split(",")]
+    try:
+        values = [float(part) for part in parts]
+    except ValueError:
+        values = []
+    if len(values) != 6 or not all(np.isfinite(values)):
+        raise InvalidExtrinsicsError(
+            f"extrinsics must be six numbers x,y,z,roll,pitch,yaw (metres, degrees), got {text!r}"
+        )
+    return Extrinsics(*values)
 
 
 def invert(t: Transform) -> Transform:
