@@ -16,6 +16,7 @@ from typing import NoReturn
 
 from pydantic import ValidationError
 
+from cli.arguments import given
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
 from service.errors import ServiceError
@@ -62,20 +63,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     from cli import commands
 
+    # Each command module names its help and description; the parser for it is made here, once for all of them.
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"{commands.__name__}.{info.name}")
-        module.register(sub)
+        command = sub.add_parser(
+            info.name.replace("_", "-"),
+            help=module.HELP,
+            description=getattr(module, "DESCRIPTION", None),
+            epilog=getattr(module, "EPILOG", None),
+        )
+        module.register(command)
     return parser
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
-    overrides: dict[str, object] = {}
-    if args.data_dir is not None:
-        overrides["data_dir"] = args.data_dir
-    if args.database_url is not None:
-        overrides["database_url"] = args.database_url
-    if args.log_level is not None:
-        overrides["log_level"] = args.log_level
+    overrides = given(data_dir=args.data_dir, database_url=args.database_url, log_level=args.log_level)
     return load_settings(args.config, **overrides)
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from pydantic import BaseModel
@@ -37,3 +38,17 @@ def progress(items: Iterable[T], total: int | None, desc: str, unit: str = "it")
 def progress_bar(total: float | None, desc: str, unit: str = "it") -> tqdm:
     """A manual tqdm bar (call ``update``) with the same terminal-only rule."""
     return tqdm(total=total, desc=desc, unit=unit, disable=not sys.stderr.isatty(), leave=False)
+
+
+@contextmanager
+def progress_to(desc: str, unit: str = "it") -> Iterator[Callable[[int, int | None], None]]:
+    """A ``progress_bar`` and the ``(done, total)`` callback that moves it, for the service functions that report
+    progress that way; the bar closes when the block ends, also on an error."""
+    with progress_bar(None, desc, unit) as bar:
+
+        def on_progress(done: int, total: int | None) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        yield on_progress

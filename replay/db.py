@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
@@ -17,6 +18,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from replay.errors import DatabaseUnavailableError
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 
 def redact_url(url: str) -> str:
@@ -83,3 +86,22 @@ def as_utc(value: dt.datetime | None) -> dt.datetime | None:
     if value is None or value.tzinfo is not None:
         return value
     return value.replace(tzinfo=dt.UTC)
+
+
+def snapshot(cls: type[T], row: object) -> T:
+    """The dataclass ``cls`` filled from the ORM row's attributes of the same names, detached from the session:
+    timestamps zone-aware (``as_utc``), JSON columns copied, and NULL read as the field's default where it has one
+    (a row written before a column existed)."""
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        value = getattr(row, f.name)
+        if isinstance(value, dt.datetime):
+            value = as_utc(value)
+        elif isinstance(value, dict):
+            value = dict(value)
+        elif value is None and f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        elif value is None and f.default is not dataclasses.MISSING:
+            value = f.default
+        values[f.name] = value
+    return cls(**values)

@@ -21,7 +21,7 @@ from typing import Any, Literal, get_args
 from sqlalchemy import Engine, and_, func, or_, select, text, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from replay.db import as_utc, transaction
+from replay.db import as_utc, snapshot, transaction
 from replay.schema import JobRow
 from service.errors import ConflictError, NotFoundError, ServiceError
 
@@ -68,21 +68,7 @@ class Job:
 
     @classmethod
     def from_row(cls, row: JobRow) -> Job:
-        return cls(
-            id=row.id,
-            kind=row.kind,
-            status=row.status,
-            payload=dict(row.payload or {}),
-            progress=dict(row.progress or {}),
-            result=dict(row.result or {}),
-            worker=row.worker,
-            attempts=row.attempts or 0,
-            lease_until=as_utc(row.lease_until),
-            heartbeat_at=as_utc(row.heartbeat_at),
-            error=row.error,
-            created_at=as_utc(row.created_at),
-            updated_at=as_utc(row.updated_at),
-        )
+        return snapshot(cls, row)
 
 
 class JobQueue:

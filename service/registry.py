@@ -20,7 +20,7 @@ from sqlalchemy import Engine, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from replay.db import as_utc, transaction
+from replay.db import snapshot, transaction
 from replay.schema import ModelRow
 from service.errors import ConflictError, NoModelError, NotFoundError
 
@@ -59,18 +59,7 @@ class ModelVersion:
 
     @classmethod
     def from_row(cls, row: ModelRow) -> ModelVersion:
-        return cls(
-            id=row.id,
-            kind=row.kind,
-            version=row.version,
-            parent=row.parent,
-            preset=row.preset,
-            path=row.path,
-            status=row.status,
-            metrics=dict(row.metrics or {}),
-            created_at=as_utc(row.created_at),
-            promoted_at=as_utc(row.promoted_at),
-        )
+        return snapshot(cls, row)
 
 
 class ModelRegistry:

@@ -226,25 +226,15 @@ class LogIntake:
 
     @staticmethod
     def _status(row: LogRecord, job: Job | None) -> LogStatus:
+        # The row's columns as they are (LogRecord already typed them), and what its newest job adds.
         return LogStatus(
-            id=row.id,
-            sha256=row.sha256,
-            original_name=row.original_name,
-            size_bytes=row.size_bytes,
-            status=row.status,
-            split=row.split,
-            progress=float(row.progress or 0.0),
-            frames=row.frames or 0,
-            frames_skipped=row.frames_skipped or 0,
-            samples=row.samples or 0,
-            path_length_m=float(row.path_length_m or 0.0),
+            **row.model_dump(exclude={"path", "info", "error", "created_at", "updated_at"}),
             error=row.error or (job.error if job is not None and job.status == "failed" else None),
             created_at=as_utc(row.created_at),
             updated_at=as_utc(row.updated_at),
             job_id=job.id if job is not None else None,
             job_status=job.status if job is not None else None,
             job_progress=job.progress if job is not None else {},
-            world=row.world,
         )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import datetime as dt
 from pathlib import Path
 from typing import Annotated
@@ -24,17 +25,8 @@ VersionPath = Annotated[str, PathParam(min_length=1, max_length=64, description=
 
 
 def _out(version: ModelVersion) -> ModelOut:
-    return ModelOut(
-        kind=version.kind,
-        version=version.version,
-        parent=version.parent,
-        preset=version.preset,
-        status=version.status,
-        metrics=version.metrics,
-        created_at=version.created_at,
-        promoted_at=version.promoted_at,
-        base=is_base(version.metrics),
-    )
+    # The version's own fields by name (ModelOut leaves out its id and path), and whether it is a shipped base model.
+    return ModelOut.model_validate({**dataclasses.asdict(version), "base": is_base(version.metrics)})
 
 
 @router.get("/v1/models", summary="Registered model versions, newest first", response_model=ModelList)

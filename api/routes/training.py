@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import datetime as dt
 from typing import Any
 
@@ -25,23 +26,21 @@ _HISTORY = 10
 def _job_out(job: Job, last_evaluation: dict[str, Any] | None) -> TrainingJob:
     progress = JobProgress.model_validate(job.progress)
     payload = RoundPayload.model_validate(job.payload)
-    return TrainingJob(
-        job_id=job.id,
-        kind=job.kind,
-        stage=progress.stage,
-        status=job.status,
-        reason=payload.reason,
-        round=progress.round if "round" in job.progress else _non_negative(payload.round),
-        step=progress.step,
-        steps=progress.steps if "steps" in job.progress else _non_negative(job.payload.get("steps")),
-        losses=progress.losses,
-        eta_s=progress.eta_s,
-        last_evaluation=last_evaluation,
-        error=job.error,
-        worker=job.worker,
-        created_at=job.created_at,
-        updated_at=job.updated_at,
-        result=job.result,
+    # The job's own fields by name (kind, status, error, worker, times, result), then what its progress and
+    # payload say.
+    return TrainingJob.model_validate(
+        {
+            **dataclasses.asdict(job),
+            "job_id": job.id,
+            "stage": progress.stage,
+            "reason": payload.reason,
+            "round": progress.round if "round" in job.progress else _non_negative(payload.round),
+            "step": progress.step,
+            "steps": progress.steps if "steps" in job.progress else _non_negative(job.payload.get("steps")),
+            "losses": progress.losses,
+            "eta_s": progress.eta_s,
+            "last_evaluation": last_evaluation,
+        }
     )
 
 

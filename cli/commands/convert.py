@@ -6,25 +6,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cli.output import Subparsers, emit, progress_bar
+from cli.arguments import add_json
+from cli.output import emit, progress_to
 from perception.bags import convert_bag, is_bag
 from perception.convert import DEFAULT_TOPIC, FORMATS, convert_folder
 from perception.errors import ConversionError
 from service.settings import Settings
 
+HELP = "convert KITTI .bin or PCD scans, or a ROS 1/ROS 2 bag, into an MCAP drive log"
+DESCRIPTION = (
+    "Write one sensor_msgs/msg/PointCloud2 per scan (sorted by file name) into a ROS 2 MCAP log that "
+    "`pwm ingest` reads. kitti-bin: KITTI velodyne .bin files (float32 x, y, z, reflectance), with "
+    "SemanticKITTI .label files from --labels. pcd: PCD files (ascii, binary or binary_compressed). A ROS 1 "
+    ".bag file or a ROS 2 bag folder (sqlite3 or mcap storage; no --format) has its PointCloud2, Odometry, "
+    "PoseStamped and tf messages rewritten as ROS 2 messages of the same topics."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "convert",
-        help="convert KITTI .bin or PCD scans, or a ROS 1/ROS 2 bag, into an MCAP drive log",
-        description=(
-            "Write one sensor_msgs/msg/PointCloud2 per scan (sorted by file name) into a ROS 2 MCAP log that "
-            "`pwm ingest` reads. kitti-bin: KITTI velodyne .bin files (float32 x, y, z, reflectance), with "
-            "SemanticKITTI .label files from --labels. pcd: PCD files (ascii, binary or binary_compressed). A ROS 1 "
-            ".bag file or a ROS 2 bag folder (sqlite3 or mcap storage; no --format) has its PointCloud2, Odometry, "
-            "PoseStamped and tf messages rewritten as ROS 2 messages of the same topics."
-        ),
-    )
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", type=Path, metavar="DIR|BAG", help="folder holding the scans, or a ROS bag")
     parser.add_argument("--format", choices=FORMATS, help="scan file format (not for a bag)")
     parser.add_argument("--out", required=True, type=Path, metavar="LOG.mcap", help="MCAP log to write")
@@ -32,7 +31,7 @@ def register(sub: Subparsers) -> None:
     parser.add_argument("--hz", type=float, default=10.0, help="scan rate used for the time stamps (default 10)")
     parser.add_argument("--topic", default=DEFAULT_TOPIC, help=f"point-cloud topic (default {DEFAULT_TOPIC})")
     parser.add_argument("--force", action="store_true", help="replace LOG.mcap when it exists")
-    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    add_json(parser, "the report")
     parser.set_defaults(handler=run)
 
 
@@ -41,12 +40,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         return _run_bag(args)
     if args.format is None:
         raise ConversionError(f"{args.source} is not a ROS bag: pass --format ({', '.join(FORMATS)}) for a scan folder")
-    with progress_bar(None, "convert", unit="scan") as bar:
-
-        def on_progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
+    with progress_to("convert", unit="scan") as on_progress:
         report = convert_folder(
             args.source,
             args.out,
@@ -68,12 +62,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 def _run_bag(args: argparse.Namespace) -> int:
     if args.format is not None or args.labels is not None:
         raise ConversionError("--format and --labels are for scan folders; a bag is converted as it is")
-    with progress_bar(None, "convert", unit="msg") as bar:
-
-        def on_progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
+    with progress_to("convert", unit="msg") as on_progress:
         report = convert_bag(args.source, args.out, overwrite=args.force, on_progress=on_progress)
     line = (
         f"wrote {report.out}: {report.point_clouds} clouds, {report.messages} messages on {', '.join(report.topics)} "

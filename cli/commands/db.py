@@ -4,26 +4,22 @@ from __future__ import annotations
 
 import argparse
 
-from cli.output import Subparsers, emit
+from cli.arguments import add_action, add_actions
+from cli.output import emit
 from replay.db import make_engine, redact_url
 from service.settings import Settings
 
+HELP = "database schema: upgrade to the current revision, or show the revision"
+DESCRIPTION = (
+    "pwm migrates the database automatically whenever it opens it; `pwm db upgrade` does it "
+    "explicitly (for example before starting several workers)."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "db",
-        help="database schema: upgrade to the current revision, or show the revision",
-        description="pwm migrates the database automatically whenever it opens it; `pwm db upgrade` does it "
-        "explicitly (for example before starting several workers).",
-    )
-    actions = parser.add_subparsers(dest="action", metavar="ACTION")
-    actions.required = True
-    upgrade = actions.add_parser("upgrade", help="apply every pending migration")
-    upgrade.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    upgrade.set_defaults(handler=run_upgrade)
-    current = actions.add_parser("current", help="print the database's revision and the newest one")
-    current.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    current.set_defaults(handler=run_current)
+
+def register(parser: argparse.ArgumentParser) -> None:
+    actions = add_actions(parser)
+    add_action(actions, "upgrade", run_upgrade, "apply every pending migration", json="the result")
+    add_action(actions, "current", run_current, "print the database's revision and the newest one", json="the result")
 
 
 def run_upgrade(args: argparse.Namespace, settings: Settings) -> int:

@@ -6,35 +6,29 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cli.arguments import add_json, positive_int
 from cli.drive_inputs import drive_log_arg
-from cli.output import Subparsers, emit, progress_bar
+from cli.output import emit, progress_bar, progress_to
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
 
+HELP = "Table 3 (road IoU, mean and best of N) of a world model on the buffer or on a held-out drive log"
+DESCRIPTION = (
+    "Samples N worlds for each of up to --max-states evenly spaced states and prints road IoU "
+    "against x_full (cells observed in x_full; 'unob.' = not observed in x_past), mean and best of N for N in "
+    "1, 2, 4, ... up to -n. Seeded per state, so two models compare on the same noise. Without --log the "
+    "states come from a split of the replay buffer. With --log DRIVE.mcap (or a ROS 1 .bag file or ROS 2 bag "
+    "folder, converted once into <data-dir>/converted/) the drive is ingested into a "
+    "temporary buffer (deleted afterwards; the training buffer is not touched) with the model's geometry (the "
+    "BEV extent and past/future windows its checkpoint records; for older checkpoints the settings' perception "
+    "values on the model's grid), using the log's semantic labels or, without them, "
+    "the geometric road classifier, and two baselines are scored on the same states: 'past only' (unseen "
+    "cells are not road) and 'nearest observed cell' (each unseen cell copies the nearest observed one)."
+)
+EPILOG = "examples: pwm evaluate --log drive.mcap -n 8 | pwm evaluate --log drive.mcap --model VERSION --json"
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
 
-
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "evaluate",
-        help="Table 3 (road IoU, mean and best of N) of a world model on the buffer or on a held-out drive log",
-        description="Samples N worlds for each of up to --max-states evenly spaced states and prints road IoU "
-        "against x_full (cells observed in x_full; 'unob.' = not observed in x_past), mean and best of N for N in "
-        "1, 2, 4, ... up to -n. Seeded per state, so two models compare on the same noise. Without --log the "
-        "states come from a split of the replay buffer. With --log DRIVE.mcap (or a ROS 1 .bag file or ROS 2 bag "
-        "folder, converted once into <data-dir>/converted/) the drive is ingested into a "
-        "temporary buffer (deleted afterwards; the training buffer is not touched) with the model's geometry (the "
-        "BEV extent and past/future windows its checkpoint records; for older checkpoints the settings' perception "
-        "values on the model's grid), using the log's semantic labels or, without them, "
-        "the geometric road classifier, and two baselines are scored on the same states: 'past only' (unseen "
-        "cells are not road) and 'nearest observed cell' (each unseen cell copies the nearest observed one).",
-        epilog="examples: pwm evaluate --log drive.mcap -n 8 | pwm evaluate --log drive.mcap --model VERSION --json",
-    )
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", help="checkpoint folder or registered version (default: the promoted model)")
     parser.add_argument(
         "--log", metavar="DRIVE.mcap|BAG", help="evaluate on this drive log or ROS bag instead of the buffer"
@@ -46,14 +40,14 @@ def register(sub: Subparsers) -> None:
         "--samples",
         dest="samples",
         metavar="N",
-        type=_positive,
+        type=positive_int,
         default=32,
         help="samples per state (default 32; at most the model's max_samples)",
     )
     parser.add_argument("--split", choices=["val", "train"], default="val", help="buffer split (without --log)")
-    parser.add_argument("--max-states", type=_positive, default=64, help="states scored at most (default 64)")
+    parser.add_argument("--max-states", type=positive_int, default=64, help="states scored at most (default 64)")
     parser.add_argument("--seed", type=int, default=0, help="state i is sampled with seed SEED + i")
-    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    add_json(parser, "the result")
     parser.set_defaults(handler=run)
 
 
@@ -69,28 +63,18 @@ def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
     from service.runtime import open_runtime
     from service.training import evaluate_model
 
-    bar = progress_bar(None, "evaluate", unit="state")
-
-    def on_progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.n = done
-        bar.refresh()
-
-    try:
-        with open_runtime(settings) as rt:
-            return evaluate_model(
-                settings,
-                args.model,
-                args.samples,
-                args.split,
-                max_states=args.max_states,
-                seed=args.seed,
-                buffer=rt.buffer,
-                registry=rt.registry,
-                on_progress=on_progress,
-            )
-    finally:
-        bar.close()
+    with progress_to("evaluate", unit="state") as on_progress, open_runtime(settings) as rt:
+        return evaluate_model(
+            settings,
+            args.model,
+            args.samples,
+            args.split,
+            max_states=args.max_states,
+            seed=args.seed,
+            buffer=rt.buffer,
+            registry=rt.registry,
+            on_progress=on_progress,
+        )
 
 
 def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:

@@ -12,29 +12,28 @@ from pathlib import Path
 
 import numpy as np
 
-from cli.drive_inputs import HELP, METAVAR, drive_log_arg
-from cli.output import Subparsers, emit, progress_bar
+from cli.arguments import add_json
+from cli.drive_inputs import add_drive_log, drive_log_arg
+from cli.output import emit, progress_to
 from perception.grid import SUPPORTED_SIZES, GridSpec
 from perception.ingest import IngestConfig, IngestReport, ingest_log
 from perception.sample import BevSample
 from service.ingestion import get_ingest_config, ingest_into_buffer
 from service.settings import Settings
 
+HELP = "turn an MCAP drive log or a ROS bag into partial BEV world states"
+DESCRIPTION = (
+    "Read the log's point clouds (sensor_msgs/msg/PointCloud2 or foxglove.PointCloud), localise each frame "
+    "(KISS-ICP or the log's poses), accumulate frames by path distance and write one sample per stride: "
+    "into the replay buffer of the settings, or as .npz files into --out-dir. Re-running on the same log "
+    "skips the samples the buffer already holds. A ROS 1 .bag file or a ROS 2 bag folder is first converted "
+    "into <data-dir>/converted/ (as `pwm convert` does; once per bag content, kept for re-reading). "
+    "Defaults come from the perception settings."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "ingest",
-        help="turn an MCAP drive log or a ROS bag into partial BEV world states",
-        description=(
-            "Read the log's point clouds (sensor_msgs/msg/PointCloud2 or foxglove.PointCloud), localise each frame "
-            "(KISS-ICP or the log's poses), accumulate frames by path distance and write one sample per stride: "
-            "into the replay buffer of the settings, or as .npz files into --out-dir. Re-running on the same log "
-            "skips the samples the buffer already holds. A ROS 1 .bag file or a ROS 2 bag folder is first converted "
-            "into <data-dir>/converted/ (as `pwm convert` does; once per bag content, kept for re-reading). "
-            "Defaults come from the perception settings."
-        ),
-    )
-    parser.add_argument("log", type=Path, metavar=METAVAR, help=HELP)
+
+def register(parser: argparse.ArgumentParser) -> None:
+    add_drive_log(parser)
     parser.add_argument("--topic", help="point-cloud topic (needed when the log has several)")
     parser.add_argument("--grid", type=int, choices=SUPPORTED_SIZES, help="BEV cells per side")
     parser.add_argument("--past-m", type=float, help="path length of past frames per sample (m)")
@@ -46,7 +45,7 @@ def register(sub: Subparsers) -> None:
     parser.add_argument("--poses", choices=("kiss-icp", "log"), help="odometry source")
     parser.add_argument("--out-dir", type=Path, metavar="DIR", help="write .npz samples here instead of the buffer")
     parser.add_argument("--no-skip-existing", action="store_true", help="recompose samples the buffer holds")
-    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    add_json(parser, "the report")
     parser.set_defaults(handler=run)
 
 
@@ -63,12 +62,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         topic=args.topic,
     )
     log = drive_log_arg(args.log, settings)
-    with progress_bar(None, "ingest", unit="frame") as bar:
-
-        def on_progress(done: int, total: int | None) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
+    with progress_to("ingest", unit="frame") as on_progress:
         if args.out_dir is not None:
             report = _ingest_to_folder(log, args.out_dir, config, on_progress)
             where = str(args.out_dir)

@@ -6,90 +6,48 @@ import argparse
 import sys
 from pathlib import Path
 
-from cli.arguments import port
-from cli.drive_inputs import HELP, METAVAR, drive_log_arg
-from cli.output import Subparsers, emit, progress_bar
+from cli.arguments import add_json, count, non_negative, port, positive_int, positive_metres
+from cli.drive_inputs import add_drive_log, drive_log_arg
+from cli.output import emit, progress_bar
 from service.settings import Settings
 
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
+_factor = non_negative("a speed factor")
+_seconds = non_negative("a number of seconds")
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
+HELP = "run the world model along a drive log and write its predictions as an MCAP for Foxglove / ROS"
+DESCRIPTION = (
+    "Ingests DRIVE.mcap with the model's geometry (as `pwm evaluate --log` does; nothing is stored "
+    "in the replay buffer), makes a state every --every-m metres of path, samples -n worlds per state on the "
+    "configured inference backend and writes --out: the ego pose as foxglove.FrameTransform (world -> "
+    "base_link) on /pwm/tf (and tf2_msgs/msg/TFMessage on /tf); x_past, the mean, the per-cell standard "
+    "deviation and --show sampled worlds as "
+    "foxglove.Grid on /pwm/grid/* and as nav_msgs/msg/OccupancyGrid (road probability 0-100, unseen -1) on "
+    "/pwm/map/*, all in the world frame at the state's pose; with --clouds also every localised sweep as "
+    "foxglove.PointCloud on /pwm/cloud. Open it in Foxglove with docs/foxglove-layout.json (docs/foxglove.md). "
+    "With --live the same topics are published over the Foxglove WebSocket protocol while the run goes: open "
+    "Foxglove, 'Open connection' -> Foxglove WebSocket -> the URL printed."
+)
+EPILOG = (
+    "examples: pwm predict drive.mcap --out pred.mcap | pwm predict drive.mcap --out pred.mcap "
+    "--model VERSION --n 16 --every-m 2 --json | pwm predict drive.mcap --live --clouds --hold 60"
+)
 
 
-def _metres(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a distance in metres, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive distance in metres, got {text}")
-    return value
-
-
-def _non_negative(text: str, what: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
-    if not 0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be {what} (0 or more, finite), got {text}")
-    return value
-
-
-def _factor(text: str) -> float:
-    return _non_negative(text, "a speed factor")
-
-
-def _seconds(text: str) -> float:
-    return _non_negative(text, "a number of seconds")
-
-
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "predict",
-        help="run the world model along a drive log and write its predictions as an MCAP for Foxglove / ROS",
-        description="Ingests DRIVE.mcap with the model's geometry (as `pwm evaluate --log` does; nothing is stored "
-        "in the replay buffer), makes a state every --every-m metres of path, samples -n worlds per state on the "
-        "configured inference backend and writes --out: the ego pose as foxglove.FrameTransform (world -> "
-        "base_link) on /pwm/tf (and tf2_msgs/msg/TFMessage on /tf); x_past, the mean, the per-cell standard "
-        "deviation and --show sampled worlds as "
-        "foxglove.Grid on /pwm/grid/* and as nav_msgs/msg/OccupancyGrid (road probability 0-100, unseen -1) on "
-        "/pwm/map/*, all in the world frame at the state's pose; with --clouds also every localised sweep as "
-        "foxglove.PointCloud on /pwm/cloud. Open it in Foxglove with docs/foxglove-layout.json (docs/foxglove.md). "
-        "With --live the same topics are published over the Foxglove WebSocket protocol while the run goes: open "
-        "Foxglove, 'Open connection' -> Foxglove WebSocket -> the URL printed.",
-        epilog="examples: pwm predict drive.mcap --out pred.mcap | pwm predict drive.mcap --out pred.mcap "
-        "--model VERSION --n 16 --every-m 2 --json | pwm predict drive.mcap --live --clouds --hold 60",
-    )
-    parser.add_argument("log", metavar=METAVAR, type=Path, help=HELP)
+def register(parser: argparse.ArgumentParser) -> None:
+    add_drive_log(parser)
     parser.add_argument(
         "--out", type=Path, metavar="PRED.mcap", help="where to write the MCAP (required unless --live)"
     )
     parser.add_argument("--model", help="checkpoint folder or registered version (default: the promoted model)")
     parser.add_argument(
-        "-n", "--n", dest="n", metavar="N", type=_positive_int, default=8, help="worlds per state (default 8)"
+        "-n", "--n", dest="n", metavar="N", type=positive_int, default=8, help="worlds per state (default 8)"
     )
     parser.add_argument(
-        "--every-m", type=_metres, default=5.0, metavar="M", help="metres of path between states (default 5)"
+        "--every-m", type=positive_metres, default=5.0, metavar="M", help="metres of path between states (default 5)"
     )
     parser.add_argument(
-        "--show", type=_count, default=3, metavar="K", help="sampled worlds with a topic of their own (default 3)"
+        "--show", type=count, default=3, metavar="K", help="sampled worlds with a topic of their own (default 3)"
     )
     parser.add_argument("--topic", help="point-cloud topic of the log (default: the only one in the log)")
     parser.add_argument("--seed", type=int, default=0, help="state i is sampled with seed SEED + i")
@@ -118,7 +76,7 @@ def register(sub: Subparsers) -> None:
     live.add_argument(
         "--hold", type=_seconds, default=0.0, metavar="S", help="keep serving S seconds after the drive (default 0)"
     )
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_json(parser, "the summary")
     parser.set_defaults(handler=run)
 
 

@@ -5,31 +5,37 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cli.output import Subparsers, emit, progress_bar
-from service.errors import InvalidArgumentsError
+from cli.arguments import add_json, given, positive_int
+from cli.output import emit, progress_bar
 from service.settings import Settings
 
+HELP = "pretrain the base road labeller, stage 1 and world model on simulated drives (resumable)"
+DESCRIPTION = (
+    "Simulate --drives labelled drives through randomised worlds, ingest them into a replay buffer "
+    "of its own under --out, train the road labeller, stage 1 (then regenerate x_star) and the world model "
+    "with the service's recipe, and score the world model on held-out simulated drives every --eval-every "
+    "steps (the learning curve). Everything, and the run's record pretrain.json, stays in --out: run the "
+    "same command again to resume (finished stages are skipped, the world model continues its last "
+    "checkpoint; a larger --steps trains on). `pwm pretrain --out DIR --export PKG_DIR` writes the models "
+    "for shipping. Uses CUDA when present. Run it at low priority: nice -n 19."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "pretrain",
-        help="pretrain the base road labeller, stage 1 and world model on simulated drives (resumable)",
-        description="Simulate --drives labelled drives through randomised worlds, ingest them into a replay buffer "
-        "of its own under --out, train the road labeller, stage 1 (then regenerate x_star) and the world model "
-        "with the service's recipe, and score the world model on held-out simulated drives every --eval-every "
-        "steps (the learning curve). Everything, and the run's record pretrain.json, stays in --out: run the "
-        "same command again to resume (finished stages are skipped, the world model continues its last "
-        "checkpoint; a larger --steps trains on). `pwm pretrain --out DIR --export PKG_DIR` writes the models "
-        "for shipping. Uses CUDA when present. Run it at low priority: nice -n 19.",
-    )
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="the run's folder (created)")
-    parser.add_argument("--drives", type=int, help="simulated training drives (default 24)")
+    parser.add_argument("--drives", type=positive_int, help="simulated training drives (default 24)")
     parser.add_argument("--duration", type=float, help="seconds per drive (default 30)")
-    parser.add_argument("--steps", type=int, help="world-model optimiser steps of the whole run (default 3000)")
-    parser.add_argument("--eval-every", type=int, help="world-model steps between held-out scorings (default 250)")
+    parser.add_argument(
+        "--steps", type=positive_int, help="world-model optimiser steps of the whole run (default 3000)"
+    )
+    parser.add_argument(
+        "--eval-every", type=positive_int, help="world-model steps between held-out scorings (default 250)"
+    )
     parser.add_argument("--preset", help="world-model preset (default bev64-s2d)")
-    parser.add_argument("--labeller-steps", type=int, help="road-labeller optimiser steps (default 600)")
-    parser.add_argument("--stage1-steps", type=int, help="stage-1 structure and texture steps each (default 200)")
+    parser.add_argument("--labeller-steps", type=positive_int, help="road-labeller optimiser steps (default 600)")
+    parser.add_argument(
+        "--stage1-steps", type=positive_int, help="stage-1 structure and texture steps each (default 200)"
+    )
     parser.add_argument(
         "--export",
         type=Path,
@@ -37,7 +43,7 @@ def register(sub: Subparsers) -> None:
         help="instead of training: write the run's models as a base-model folder (e.g. worldmodel/base): fp16 "
         "world-model weights when they score as fp32 on the held-out drives, manifest.json, MODEL_CARD.md",
     )
-    parser.add_argument("--json", action="store_true", help="print the run's record as one JSON object")
+    add_json(parser, "the run's record")
     parser.set_defaults(handler=run)
 
 
@@ -46,22 +52,15 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
     if args.export is not None:
         return _export(args, settings)
-    values = {
-        key: value
-        for key, value in (
-            ("drives", args.drives),
-            ("duration_s", args.duration),
-            ("world_steps", args.steps),
-            ("eval_every", args.eval_every),
-            ("preset", args.preset),
-            ("labeller_steps", args.labeller_steps),
-            ("stage1_steps", args.stage1_steps),
-        )
-        if value is not None
-    }
-    for key in ("drives", "world_steps", "eval_every", "labeller_steps", "stage1_steps"):
-        if key in values and int(values[key]) < 1:
-            raise InvalidArgumentsError(f"--{key.replace('_', '-')} must be positive, got {values[key]}")
+    values = given(
+        drives=args.drives,
+        duration_s=args.duration,
+        world_steps=args.steps,
+        eval_every=args.eval_every,
+        preset=args.preset,
+        labeller_steps=args.labeller_steps,
+        stage1_steps=args.stage1_steps,
+    )
     # A resumed run keeps its own plan; flags given again override it (and must agree with its fixed part).
     plan = PretrainPlan.model_validate({**saved_plan(args.out), **values})
     bar = progress_bar(None, "pretrain", unit="step")

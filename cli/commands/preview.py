@@ -7,25 +7,24 @@ from pathlib import Path
 
 import numpy as np
 
-from cli.output import Subparsers, emit
+from cli.arguments import add_json
+from cli.output import emit
 from perception.render import side_by_side, state_rgb, write_png
 from service.errors import NotFoundError
 from service.settings import Settings
 
+HELP = "draw a sample's past and full state side by side as a PNG"
+DESCRIPTION = (
+    "SAMPLE is a .npz written by `pwm ingest --out-dir` or the id of a sample in the replay buffer. Road "
+    "probability runs from dark (not road) to white (road), unseen cells are blue-grey, bright road "
+    "intensity is yellow and the ego is the red dot at the centre, heading up."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "preview",
-        help="draw a sample's past and full state side by side as a PNG",
-        description=(
-            "SAMPLE is a .npz written by `pwm ingest --out-dir` or the id of a sample in the replay buffer. Road "
-            "probability runs from dark (not road) to white (road), unseen cells are blue-grey, bright road "
-            "intensity is yellow and the ego is the red dot at the centre, heading up."
-        ),
-    )
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sample", metavar="SAMPLE", help="a .npz file or a buffer sample id")
     parser.add_argument("--png", required=True, type=Path, metavar="OUT.png", help="picture to write")
-    parser.add_argument("--json", action="store_true", help="print a summary as one JSON object")
+    add_json(parser, "a summary")
     parser.set_defaults(handler=run)
 
 

@@ -5,22 +5,25 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cli.output import Subparsers, emit, progress_bar
+from cli.arguments import add_action, add_actions
+from cli.output import emit, progress_bar
 from service.settings import Settings
 
+HELP = "pseudo ground truth (stage 1): regenerate x_star in the replay buffer"
+DESCRIPTION = (
+    "Pseudo ground truth x_star fills what even past + future never observed. Train stage 1 "
+    "with `pwm train --stage pseudo-gt`; then regenerate x_star for the buffer with this command."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "pseudo-gt",
-        help="pseudo ground truth (stage 1): regenerate x_star in the replay buffer",
-        description="Pseudo ground truth x_star fills what even past + future never observed. Train stage 1 "
-        "with `pwm train --stage pseudo-gt`; then regenerate x_star for the buffer with this command.",
-    )
-    actions = parser.add_subparsers(dest="action", metavar="ACTION")
-    actions.required = True
-    regen = actions.add_parser(
+
+def register(parser: argparse.ArgumentParser) -> None:
+    actions = add_actions(parser)
+    regen = add_action(
+        actions,
         "regenerate",
-        help="write x_star for stale (default) or all buffer entries",
+        run,
+        "write x_star for stale (default) or all buffer entries",
+        json="the report",
         description="Fill x_full of every selected buffer entry with the promoted stage-1 model and store the "
         "result as x_star tagged with that model's version. --stale (default) selects entries without x_star "
         "or with an older version, so running it twice writes nothing the second time; --all rewrites every "
@@ -36,8 +39,7 @@ def register(sub: Subparsers) -> None:
         default=None,
         help="stage-1 version (or checkpoint folder) to use instead of the promoted one",
     )
-    regen.add_argument("--json", action="store_true", help="print the report as one JSON object")
-    regen.set_defaults(handler=run, mode="stale")
+    regen.set_defaults(mode="stale")
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:

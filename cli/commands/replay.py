@@ -4,47 +4,50 @@ from __future__ import annotations
 
 import argparse
 
-from cli.output import Subparsers, emit
+from cli.arguments import add_action, add_actions
+from cli.output import emit
 from service.runtime import open_buffer  # keeps replay.buffer itself lazy
 from service.settings import Settings
 from service.upload_parts import stale_parts, sweep_stale_parts
 
+HELP = "replay buffer: statistics, integrity check, vacuum"
+DESCRIPTION = (
+    "The replay buffer holds every BEV sample ingested from drive logs: rows in the database "
+    "(PWM_DATABASE_URL), arrays in content-addressed blob files under the data folder."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "replay",
-        help="replay buffer: statistics, integrity check, vacuum",
-        description="The replay buffer holds every BEV sample ingested from drive logs: rows in the database "
-        "(PWM_DATABASE_URL), arrays in content-addressed blob files under the data folder.",
-    )
-    actions = parser.add_subparsers(dest="action", metavar="ACTION")
-    actions.required = True
-    stats = actions.add_parser(
+
+def register(parser: argparse.ArgumentParser) -> None:
+    actions = add_actions(parser)
+    stats = add_action(
+        actions,
         "stats",
-        help="totals, per split and per log, observed-fraction histogram, pseudo-GT coverage, counters",
+        run_stats,
+        "totals, per split and per log, observed-fraction histogram, pseudo-GT coverage, counters",
         description="Statistics computed with SQL aggregates (fast even for 100,000 samples).",
+        json="the statistics",
     )
-    stats.add_argument("--json", action="store_true", help="print the statistics as one JSON object")
     stats.add_argument("--logs", action="store_true", help="also list every log (human output)")
-    stats.set_defaults(handler=run_stats)
-    check = actions.add_parser(
+    add_action(
+        actions,
         "check",
-        help="verify every row's blobs exist and hash right; exit 1 with a list when not",
+        run_check,
+        "verify every row's blobs exist and hash right; exit 1 with a list when not",
+        json="the report",
         description="Reads every blob a row names, checks its sha256 and decodes it, and checks that the "
         "counters, slots and priority trees add up. Orphan blobs (no row names them) are reported, not errors: "
         "`pwm replay vacuum` removes them. So are stale upload files (.part files a killed upload left under "
         "uploads/.incoming, older than upload_part_grace_s).",
     )
-    check.add_argument("--json", action="store_true", help="print the report as one JSON object")
-    check.set_defaults(handler=run_check)
-    vacuum = actions.add_parser(
+    add_action(
+        actions,
         "vacuum",
-        help="remove orphan blobs and temporary files, rebuild priority trees, VACUUM the database",
+        run_vacuum,
+        "remove orphan blobs and temporary files, rebuild priority trees, VACUUM the database",
+        json="the report",
         description="Also removes stale upload files (.part files older than upload_part_grace_s; younger ones may "
         "belong to an upload in progress).",
     )
-    vacuum.add_argument("--json", action="store_true", help="print the report as one JSON object")
-    vacuum.set_defaults(handler=run_vacuum)
 
 
 def _mib(n: int) -> str:

@@ -5,21 +5,18 @@ from __future__ import annotations
 import argparse
 
 from cli.arguments import port
-from cli.output import Subparsers
 from service.settings import Settings
 
+HELP = "run the whole service on the embedded defaults (SQLite and ./var)"
+DESCRIPTION = (
+    "Serves the API and runs a worker child process. On an empty buffer it first simulates a few drive "
+    "logs (settings scheduler.bootstrap_logs / bootstrap_duration_s) and queues them for ingestion; the "
+    "worker ingests them, trains stage 1 and the world model, and promotes the first model, which the "
+    "server picks up without a restart. Afterwards every uploaded log feeds the same loop."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "run",
-        help="run the whole service on the embedded defaults (SQLite and ./var)",
-        description=(
-            "Serves the API and runs a worker child process. On an empty buffer it first simulates a few drive "
-            "logs (settings scheduler.bootstrap_logs / bootstrap_duration_s) and queues them for ingestion; the "
-            "worker ingests them, trains stage 1 and the world model, and promotes the first model, which the "
-            "server picks up without a restart. Afterwards every uploaded log feeds the same loop."
-        ),
-    )
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=None, help="bind address (default: settings api.host, 127.0.0.1)")
     parser.add_argument("--port", type=port, default=None, help="TCP port (default: settings api.port, 8000)")
     parser.set_defaults(handler=run)

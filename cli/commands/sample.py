@@ -9,19 +9,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cli.output import Subparsers, emit
+from cli.arguments import add_json
+from cli.output import emit
 from service.settings import Settings
 
+HELP = "sample complete worlds for one partial state (.npy)"
+DESCRIPTION = (
+    "Reads a (6, H, W) perception state or a (3, H, W) road/intensity/observed state in [0, 1], "
+    "writes (n, 2, H, W) float32 worlds (road probability, intensity) to --out, optionally a PNG contact "
+    "sheet (input first, then the samples). Uses the promoted world model unless --model names another, on the "
+    "inference backend the settings choose (inference.backend)."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "sample",
-        help="sample complete worlds for one partial state (.npy)",
-        description="Reads a (6, H, W) perception state or a (3, H, W) road/intensity/observed state in [0, 1], "
-        "writes (n, 2, H, W) float32 worlds (road probability, intensity) to --out, optionally a PNG contact "
-        "sheet (input first, then the samples). Uses the promoted world model unless --model names another, on the "
-        "inference backend the settings choose (inference.backend).",
-    )
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--input", required=True, type=Path, help="partial state, .npy")
     parser.add_argument("-n", type=int, default=32, help="number of worlds (default 32)")
     parser.add_argument("--out", required=True, type=Path, help="where to write the samples, .npy")
@@ -30,7 +31,7 @@ def register(sub: Subparsers) -> None:
     parser.add_argument("--temperature", type=float, default=1.0)
     parser.add_argument("--seed", type=int, help="seed for reproducible samples")
     parser.add_argument("--keep-observed", action="store_true", help="copy observed cells into every sample")
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_json(parser, "the summary")
     parser.set_defaults(handler=run)
 
 

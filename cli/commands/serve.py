@@ -5,21 +5,18 @@ from __future__ import annotations
 import argparse
 import sys
 
-from cli.arguments import port
-from cli.output import Subparsers
+from cli.arguments import given, port
 from service.settings import Settings
 
+HELP = "serve the REST API (sampling, uploads, statistics, health)"
+DESCRIPTION = (
+    "Run the FastAPI app under uvicorn. It loads the promoted world model, swaps in newly promoted "
+    "versions, and answers POST /v1/sample; /docs shows the API. Training and ingestion run in "
+    "`pwm worker`."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "serve",
-        help="serve the REST API (sampling, uploads, statistics, health)",
-        description=(
-            "Run the FastAPI app under uvicorn. It loads the promoted world model, swaps in newly promoted "
-            "versions, and answers POST /v1/sample; /docs shows the API. Training and ingestion run in "
-            "`pwm worker`."
-        ),
-    )
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", help="interface to bind (PWM_API__HOST, default 127.0.0.1)")
     parser.add_argument("--port", type=port, help="TCP port (PWM_API__PORT, default 8000; 0 picks a free one)")
     parser.add_argument("--api-key", help="require this key on mutating calls (PWM_API_KEY)")
@@ -34,13 +31,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     from api.app import create_app
     from service.http_server import server_config
 
-    updates: dict[str, object] = {}
-    if args.host is not None:
-        updates["host"] = args.host
-    if args.port is not None:
-        updates["port"] = args.port
-    if args.api_key is not None:
-        updates["api_key"] = args.api_key
+    updates = given(host=args.host, port=args.port, api_key=args.api_key)
     if updates:
         settings = settings.model_copy(update={"api": settings.api.model_copy(update=updates)})
     # The sampler thread runs Python-heavy forward passes; a shorter GIL switch interval (default 5 ms) lets the

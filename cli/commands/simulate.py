@@ -5,24 +5,26 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cli.output import Subparsers, emit, progress_bar
+from cli.arguments import add_json, given
+from cli.output import emit, progress_bar
 from service.settings import Settings
 
 # The names sim.randomise.WORLDS accepts, spelled out so that registering the command does not import the simulator.
 WORLDS = ("grid", "suburban", "rural", "random", "random-holdout")
 
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "simulate",
-        help="simulate a lidar drive through a procedural world and write it as an MCAP log",
-        description="Generate a seeded road world (grid: Manhattan blocks; suburban: curvy streets, cul-de-sacs "
-        "and roundabouts; rural: sparse roads; random: every road, layout, material, object and sensor parameter "
-        "drawn from the seed, see docs/sim-worlds.md; random-holdout: an industrial family random never draws), "
-        "drive it at 5-15 m/s and write a ROS 2 MCAP log with /lidar/points (PointCloud2: x, y, z, intensity, "
-        "SemanticKITTI label), /odom/ground_truth (Odometry) and the true road map as the attachment "
-        "world_truth.npz. The same seed gives the same log.",
-    )
+HELP = "simulate a lidar drive through a procedural world and write it as an MCAP log"
+DESCRIPTION = (
+    "Generate a seeded road world (grid: Manhattan blocks; suburban: curvy streets, cul-de-sacs "
+    "and roundabouts; rural: sparse roads; random: every road, layout, material, object and sensor parameter "
+    "drawn from the seed, see docs/sim-worlds.md; random-holdout: an industrial family random never draws), "
+    "drive it at 5-15 m/s and write a ROS 2 MCAP log with /lidar/points (PointCloud2: x, y, z, intensity, "
+    "SemanticKITTI label), /odom/ground_truth (Odometry) and the true road map as the attachment "
+    "world_truth.npz. The same seed gives the same log."
+)
+
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, metavar="PATH.mcap", help="output log file")
     parser.add_argument("--seed", type=int, default=0, help="world, route and noise seed (default 0)")
     parser.add_argument("--world", default="grid", choices=WORLDS, help="world style or family (default grid)")
@@ -47,31 +49,18 @@ def register(sub: Subparsers) -> None:
         action="store_true",
         help="leave out the per-point semantic labels: an unlabelled drive, as real logs are (ground truth stays)",
     )
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_json(parser, "the summary")
     parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
     from sim.log import SimConfig, simulate_log  # lazy: keeps the simulator out of other commands' start-up
 
-    values: dict[str, object] = {
-        "seed": args.seed,
-        "world": args.world,
-        "duration_s": args.duration,
-        "hz": args.hz,
-        "labels": not args.no_labels,
-    }
     # Only what was given: a value left out is the world's own (sim.log: explicit values win over drawn ones).
-    optional = (
-        ("beams", args.beams),
-        ("columns", args.columns),
-        ("moving_cars", args.moving_cars),
-        ("size_m", args.size),
+    drawn = given(beams=args.beams, columns=args.columns, moving_cars=args.moving_cars, size_m=args.size)
+    config = SimConfig.build(
+        seed=args.seed, world=args.world, duration_s=args.duration, hz=args.hz, labels=not args.no_labels, **drawn
     )
-    for key, value in optional:
-        if value is not None:
-            values[key] = value
-    config = SimConfig.build(**values)
     bar = progress_bar(config.frames, "simulate", unit="scan")
 
     def on_progress(done: int, total: int) -> None:

@@ -6,26 +6,27 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cli.output import Subparsers, emit, progress_bar
+from cli.arguments import add_json
+from cli.output import emit, progress_bar
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
 
+HELP = "train the world model (or stage 1) on the replay buffer"
+DESCRIPTION = (
+    "Stage `world-model` trains the HVAE on the buffer's training split (x_star where present, "
+    "else x_full), publishes the checkpoint under <data>/checkpoints/world-model/<version>/ and registers it "
+    "(the first world model is promoted). Stage `pseudo-gt` trains the stage-1 structure and texture models. "
+    "Stage `road-labeller` trains the learned road labeller for logs without labels on the buffer's labelled "
+    "logs (and --log files), scores it on held-out logs against the geometric classifier and the promoted "
+    "labeller, and promotes it only when it beats both; the buffer's samples labelled otherwise are then "
+    "re-labelled. "
+    "Runs on CUDA when present, else on the CPU (presets bev64-s2d, the default, and bev64-cpu train usefully "
+    "in minutes). Under "
+    "`torchrun --nproc_per_node N $(which pwm) train ...` it trains with DistributedDataParallel."
+)
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "train",
-        help="train the world model (or stage 1) on the replay buffer",
-        description="Stage `world-model` trains the HVAE on the buffer's training split (x_star where present, "
-        "else x_full), publishes the checkpoint under <data>/checkpoints/world-model/<version>/ and registers it "
-        "(the first world model is promoted). Stage `pseudo-gt` trains the stage-1 structure and texture models. "
-        "Stage `road-labeller` trains the learned road labeller for logs without labels on the buffer's labelled "
-        "logs (and --log files), scores it on held-out logs against the geometric classifier and the promoted "
-        "labeller, and promotes it only when it beats both; the buffer's samples labelled otherwise are then "
-        "re-labelled. "
-        "Runs on CUDA when present, else on the CPU (presets bev64-s2d, the default, and bev64-cpu train usefully "
-        "in minutes). Under "
-        "`torchrun --nproc_per_node N $(which pwm) train ...` it trains with DistributedDataParallel.",
-    )
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", choices=["world-model", "pseudo-gt", "road-labeller"], default="world-model")
     parser.add_argument(
         "--log",
@@ -48,7 +49,7 @@ def register(sub: Subparsers) -> None:
     parser.add_argument(
         "--no-register", action="store_true", help="do not record the result in the registry (world model only)"
     )
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_json(parser, "the summary")
     parser.set_defaults(handler=run)
 
 

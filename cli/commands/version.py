@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 from importlib.metadata import PackageNotFoundError, version
 
-from cli.output import Subparsers, emit
+from cli.arguments import add_json
+from cli.output import emit
 from replay.db import redact_url
 from service.settings import Settings
 
+HELP = "print the version, data folder and database URL"
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser("version", help="print the version, data folder and database URL")
-    parser.add_argument("--json", action="store_true", help="one JSON object")
+
+def register(parser: argparse.ArgumentParser) -> None:
+    add_json(parser)
     parser.set_defaults(handler=run)
 
 

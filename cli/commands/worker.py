@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 
-from cli.output import Subparsers, emit
+from cli.arguments import add_json
+from cli.output import emit
 from service.jobs import JOB_KINDS
 from service.settings import Settings
 
@@ -22,16 +23,15 @@ def _kinds(text: str) -> list[str]:
     return kinds
 
 
-def register(sub: Subparsers) -> None:
-    parser = sub.add_parser(
-        "worker",
-        help="run background jobs from the queue and the continual-learning policy",
-        description=(
-            "Claims jobs from the database queue under a lease renewed by heartbeats, so several workers can share "
-            "one PostgreSQL queue and a killed worker's job is taken over and resumed. Between jobs it runs the "
-            "continual-learning policy (settings section 'scheduler'). Stops cleanly on SIGINT/SIGTERM."
-        ),
-    )
+HELP = "run background jobs from the queue and the continual-learning policy"
+DESCRIPTION = (
+    "Claims jobs from the database queue under a lease renewed by heartbeats, so several workers can share "
+    "one PostgreSQL queue and a killed worker's job is taken over and resumed. Between jobs it runs the "
+    "continual-learning policy (settings section 'scheduler'). Stops cleanly on SIGINT/SIGTERM."
+)
+
+
+def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", help="worker name shown in the jobs table (default host:pid)")
     parser.add_argument(
         "--kinds",
@@ -42,7 +42,7 @@ def register(sub: Subparsers) -> None:
     parser.add_argument("--no-policy", action="store_true", help="only run queued jobs; never start training rounds")
     parser.add_argument("--until-idle", action="store_true", help="exit once the queue is empty (batch use, tests)")
     parser.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs")
-    parser.add_argument("--json", action="store_true", help="print a JSON summary on exit")
+    add_json(parser, "the summary on exit")
     parser.set_defaults(handler=run)
 
 
