@@ -325,13 +325,14 @@ def _refresh_gates(rows: list[Row], client: httpx.Client) -> None:
 def _score_final(held: Any, last: tuple[str, Path]) -> Any:
     """The last promoted model at N = 32 (the service stopped: the cores are the scorer's)."""
     from service.evaluation import score_held_out
+    from service.evaluation_report import render
     from worldmodel.model import WorldModel
 
     version, model_dir = last
     t0 = time.perf_counter()
     result = score_held_out(WorldModel.load(model_dir, device="cpu"), held, FINAL_N, version=version)
     print(f"final model {version} at N = {FINAL_N} (scored in {time.perf_counter() - t0:.0f} s):", flush=True)
-    print(result.text, flush=True)
+    print(render(result), flush=True)
     return result
 
 

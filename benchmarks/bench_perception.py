@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks._results import record
 from perception.accumulate import frame_counts, world_cell_m
 from perception.bev import rasterise
 from perception.grid import GridSpec
@@ -80,6 +81,14 @@ def bench_ingestion(quick: bool, folder: Path) -> None:
             f"grid {size}: ingestion {fps:.1f} frames/s ({n} samples) | KISS-ICP alone {kiss_fps:.1f} frames/s "
             f"| ratio {fps / kiss_fps:.2f} (want >= 0.7) | {fps / HZ:.1f}x real time (want >= 2)"
         )
+        record(
+            f"ingestion, {size}-cell grid",
+            fps,
+            "frames/s",
+            baseline="KISS-ICP alone on the same frames",
+            baseline_value=kiss_fps,
+            note=f"{summary.frames} frames, 32 beams, {HZ:g} Hz",
+        )
     minutes = 0.5 if quick else 10.0
     long_path = folder / "long.mcap"
     simulate_log(long_path, SimConfig(seed=4, duration_s=60.0 * minutes, beams=32, columns=900, hz=HZ))
@@ -118,6 +127,14 @@ def bench_rasterisation(quick: bool) -> None:
         f"{n / anchor / 1e6:.1f} M points/s | ratio {anchor / ours:.2f}"
     )
     print(f"world-frame sparse counts: {n / world / 1e6:.1f} M points/s | ratio to histogram2d {anchor / world:.2f}")
+    record(
+        "BEV rasterisation (8 count planes, 256 cells)",
+        n / ours / 1e6,
+        "M points/s",
+        baseline="np.histogram2d of the same points",
+        baseline_value=n / anchor / 1e6,
+        note=f"{n:,} points",
+    )
 
 
 def main(quick: bool) -> None:

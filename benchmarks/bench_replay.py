@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import create_engine, insert, text
 
+from benchmarks._results import record
 from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
 from replay import maintenance
@@ -206,6 +207,23 @@ def measure(name: str, samples: list[BevSample], batches: int, stat_rows: int, r
                     for _ in range(batches):
                         buf.sample(32, strategy, rng=rng)
                     rates[strategy] = batches * 32 / (time.perf_counter() - start)
+            record(
+                f"replay insert ({name})",
+                insert_rate,
+                "samples/s",
+                baseline="in-memory numpy ring",
+                baseline_value=ring_insert,
+                note=f"{len(samples)} samples of 256²",
+            )
+            for strategy, rate in rates.items():
+                record(
+                    f"replay sample {strategy} ({name})",
+                    rate,
+                    "samples/s",
+                    baseline="in-memory numpy ring",
+                    baseline_value=ring_sample,
+                    note="batches of 32",
+                )
             print(
                 f"[{name}] insert {insert_rate:8.1f} samples/s   ratio to numpy ring {insert_rate / ring_insert:.4f}"
                 f"   (target >= 200/s: {'ok' if insert_rate >= 200 else 'MISSED'})"

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from benchmarks._results import record
 from sim.labels import GROUND_LABELS
 from sim.lidar import LidarCaster, LidarModel
 from sim.log import SimConfig, simulate_log
@@ -112,6 +113,23 @@ def throughput_and_tracking(quick: bool) -> None:
         f"= {100 * result.end_error_fraction:.2f} % of the path (acceptance < 1.5 %)"
     )
     print(f"anchor kiss-icp {icp_rate:.1f} scans/s; ratio sim/kiss-icp = {summary.scans_per_s / icp_rate:.2f}")
+    drive = f"{duration:g} s grid drive, {config.beams} beams, {config.hz:g} Hz"
+    record(
+        "simulator scans/s",
+        summary.scans_per_s,
+        "scans/s",
+        baseline="KISS-ICP on the same scans",
+        baseline_value=icp_rate,
+        note=drive,
+    )
+    record(
+        "KISS-ICP end error",
+        100 * result.end_error_fraction,
+        "% of path",
+        baseline="acceptance limit",
+        baseline_value=1.5,
+        note=f"{drive}, {result.path_length_m:.0f} m",
+    )
 
 
 def realism() -> None:

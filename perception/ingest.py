@@ -33,7 +33,7 @@ from pydantic import BaseModel, Field
 from perception.accumulate import FrameCounts, WindowSum, frame_counts, world_cell_m
 from perception.bev import BevParams, compose_state, paint_path
 from perception.errors import FrameError, PerceptionError
-from perception.frames import DEFAULT_VEHICLE_FRAME
+from perception.frames import DEFAULT_VEHICLE_FRAME, Extrinsics
 from perception.geometry import DEFAULT_GEOMETRY, SampleGeometry
 from perception.grid import Channel, GridSpec
 from perception.ground import GroundRules, classify_geometric
@@ -83,8 +83,15 @@ class IngestConfig:
     ground_rules: GroundRules = field(default_factory=GroundRules)
     # Labels clouds that carry none (a learned labeller); None: the geometric classifier, the last resort.
     road_labeller: RoadLabeller | None = None
+    # False: label every cloud as if it had no labels, so a labelled drive can also be scored against the labels
+    # pwm's own pipeline would give it (``pwm evaluate --log`` reports both side by side).
+    use_log_labels: bool = True
     bev: BevParams = field(default_factory=BevParams)
-    topic: str | None = None
+    topic: str | None = None  # the point-cloud topic; None: the log's only one
+    # The pose topic (the log's poses, or with KISS-ICP a ground truth to compare); None: the log's only one.
+    pose_topic: str | None = None
+    # Where the lidar sits on the vehicle, for a log without tf: replaces the log's tf for the clouds.
+    extrinsics: Extrinsics | None = None
     # Clouds are moved from their header.frame_id into this frame through the log's /tf and /tf_static.
     vehicle_frame: str = DEFAULT_VEHICLE_FRAME
     max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
@@ -215,6 +222,9 @@ class IngestRun(Iterator[BevSample]):
             skip_invalid_frames=True,
             max_log_ratio=config.max_log_ratio,
             vehicle_frame=config.vehicle_frame,
+            odometry_topic=config.pose_topic,
+            poses_required=config.odometry == "log",
+            extrinsics=config.extrinsics,
         )
         self.report = IngestReport(
             log_name=config.log_name or path.name, topic=self._reader.topic, odometry=config.odometry
@@ -256,7 +266,7 @@ class IngestRun(Iterator[BevSample]):
         s_total, last_candidate_s = 0.0, -np.inf
         last_pose: NDArray[np.float64] | None = None
         path = PathMemory()  # the recent path, for the learned labeller's distance-to-path feature
-        gt_length, last_gt, gt_complete = 0.0, None, True
+        gt = _GroundTruthPath()
         seq = 0
         frame_error: str | None = None  # clouds that cannot be put in the vehicle frame: the refusal's reason
         started = time.perf_counter()
@@ -271,12 +281,7 @@ class IngestRun(Iterator[BevSample]):
                 report.drop_points("invalid_coordinates", frame.dropped_points)
                 if self._on_progress is not None:
                     self._on_progress(report.frames_read, expected)
-                if frame.gt_pose is not None:
-                    if last_gt is not None:
-                        gt_length += float(np.hypot(*(frame.gt_pose[:2, 3] - last_gt[:2, 3])))
-                    last_gt = frame.gt_pose
-                else:
-                    gt_complete = False
+                gt.add(frame.gt_pose)
                 cleaned = self._clean(frame)
                 if len(cleaned.points) < cfg.min_points:
                     report.skip("too_few_points")
@@ -339,12 +344,19 @@ class IngestRun(Iterator[BevSample]):
             sample = emit(candidates.popleft())
             if sample is not None:
                 yield sample
+        report.odometry_resets = odometry.resets
+        report.gt_path_length_m = gt.length_m
+        self._finish(s_total, frame_error)
+        report.seconds = time.perf_counter() - started
+        report.frames_per_s = report.frames_read / report.seconds if report.seconds > 0 else 0.0
+
+    def _finish(self, s_total: float, frame_error: str | None) -> None:
+        """The report's final counts and status once the log is read: partial, too short or refused, and why."""
+        cfg, report = self.config, self.report
         for reason, n in self._reader.frames_skipped.items():
             report.skip(reason, n)
             report.frames_read += n
-        report.odometry_resets = odometry.resets
         report.path_length_m = s_total
-        report.gt_path_length_m = gt_length if gt_complete and last_gt is not None else None
         if self._reader.status == "partial" and report.status == "ok":
             report.status, report.error = "partial", self._reader.error
         report.min_path_m = cfg.min_path_m
@@ -355,16 +367,10 @@ class IngestRun(Iterator[BevSample]):
         elif report.status == "ok" and s_total < cfg.min_path_m:
             # Not an error of the log, but it taught nothing: say why instead of a silent "ok, 0 samples".
             report.status = "too_short"
-            report.error = (
-                f"the drive's path ({s_total:.1f} m) is shorter than one sample needs ({cfg.min_path_m:g} m: "
-                f"past {min(cfg.past_m, cfg.memory_m):g} m + future {cfg.future_m:g} m); ingest it with shorter "
-                "past/future windows"
-            )
+            report.error = too_short_advice(s_total, cfg)
         defects = _defects(report.frames_skipped)
         if defects and report.status == "ok":
             report.status, report.error = "partial", f"frames skipped: {defects}"
-        report.seconds = time.perf_counter() - started
-        report.frames_per_s = report.frames_read / report.seconds if report.seconds > 0 else 0.0
 
     def _clean(self, frame: Frame) -> Frame:
         """Keep points within the range band. The reader already dropped NaN / inf / absurd coordinates; a NaN
@@ -389,7 +395,7 @@ class IngestRun(Iterator[BevSample]):
     def _classify(self, frame: Frame, path_xy: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
         """Log labels when the cloud has them, else the learned labeller when one is configured, else geometry.
         The report names the source (and the labeller's version), so every sample records what labelled it."""
-        if frame.labels is not None:
+        if frame.labels is not None and self.config.use_log_labels:
             self.report.labels = "labels"
             return self.config.label_map.classify(frame.labels)
         labeller = self.config.road_labeller
@@ -459,6 +465,37 @@ class IngestRun(Iterator[BevSample]):
         )
         extras = {"past_frames": float(n_past), "full_frames": float(len(full_keys)), "path_s_m": present.s}
         return BevSample(x_past=x_past, x_full=x_full, trajectory=trajectory, meta=meta, extras=extras)
+
+
+class _GroundTruthPath:
+    """The length of the log's own pose track over the frames read; None once a frame had no pose."""
+
+    def __init__(self) -> None:
+        self._length, self._complete = 0.0, True
+        self._last: NDArray[np.float64] | None = None
+
+    def add(self, pose: NDArray[np.float64] | None) -> None:
+        if pose is None:
+            self._complete = False
+            return
+        if self._last is not None:
+            self._length += float(np.hypot(*(pose[:2, 3] - self._last[:2, 3])))
+        self._last = pose
+
+    @property
+    def length_m(self) -> float | None:
+        return self._length if self._complete and self._last is not None else None
+
+
+def too_short_advice(path_m: float, config: IngestConfig) -> str:
+    """Why a drive of ``path_m`` metres makes no sample with ``config``'s windows, and what to do about it."""
+    past = min(config.past_m, config.memory_m)
+    return (
+        f"the drive's path ({path_m:.1f} m) is shorter than one sample needs ({config.min_path_m:g} m: past "
+        f"{past:g} m + future {config.future_m:g} m); record a drive of at least {config.min_path_m:g} m, or use "
+        "shorter windows (--past-m / --future-m, settings perception.past_m / perception.future_m; a model "
+        "trained on other windows will not take these states)"
+    )
 
 
 # Skip reasons that are no defect of the log: a standing car's frames add nothing, by design.

@@ -85,9 +85,9 @@ def choose_topics(
     none exists while ``poses_required``).
     """
     clouds = topics_of_kind(layout, set(POINTCLOUD_SCHEMAS))
-    cloud, cloud_reason = _choose_cloud(layout, clouds, topic)
+    cloud, cloud_reason = choose_cloud(layout, topic)
     poses = sorted(topics_of_kind(layout, POSE_SCHEMAS))
-    pose, pose_reason = _choose_pose(layout, poses, pose_topic, poses_required)
+    pose, pose_reason = choose_pose(layout, pose_topic, poses_required)
     return TopicChoice(
         cloud=cloud,
         cloud_format=POINTCLOUD_SCHEMAS[clouds[cloud]],
@@ -104,7 +104,9 @@ def _listing(layout: LogLayout) -> str:
     return ", ".join(f"{t} ({s or 'no schema'})" for t, s in sorted(layout.topics().items())) or "none"
 
 
-def _choose_cloud(layout: LogLayout, clouds: dict[str, tuple[str, str]], topic: str | None) -> tuple[str, str]:
+def choose_cloud(layout: LogLayout, topic: str | None) -> tuple[str, str]:
+    """The cloud topic and why (``choose_topics``' first half; raises as it does)."""
+    clouds = topics_of_kind(layout, set(POINTCLOUD_SCHEMAS))
     if topic is not None:
         if topic not in clouds:
             raise NoPointCloudTopicError(
@@ -133,7 +135,9 @@ def _choose_cloud(layout: LogLayout, clouds: dict[str, tuple[str, str]], topic: 
     return next(iter(clouds)), "the only point-cloud topic"
 
 
-def _choose_pose(layout: LogLayout, poses: list[str], pose_topic: str | None, required: bool) -> tuple[str | None, str]:
+def choose_pose(layout: LogLayout, pose_topic: str | None, required: bool = False) -> tuple[str | None, str]:
+    """The pose topic (None: none used) and why (``choose_topics``' second half; raises as it does)."""
+    poses = sorted(topics_of_kind(layout, POSE_SCHEMAS))
     if pose_topic is not None:
         if pose_topic not in poses:
             found = ", ".join(poses) or "none"
@@ -148,7 +152,7 @@ def _choose_pose(layout: LogLayout, poses: list[str], pose_topic: str | None, re
                 f"--poses log needs a pose topic, and this log has none; topics: {_listing(layout)}; localise with "
                 "--poses kiss-icp instead"
             )
-        return None, "no pose topic in the log (KISS-ICP localises the clouds)"
+        return None, "no pose topic in the log; KISS-ICP localises the clouds"
     if len(poses) == 1:
         return poses[0], "the only pose topic"
     if required:

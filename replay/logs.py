@@ -7,7 +7,7 @@ import logging
 from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import Table, insert, select, update
+from sqlalchemy import Connection, Table, func, insert, select, text, update
 from sqlalchemy.exc import IntegrityError
 
 from replay.errors import InvalidFieldError, UnknownLogError
@@ -73,7 +73,7 @@ class LogTable:
             "path": path,
             "size_bytes": int(size_bytes),
             "status": "queued",
-            "split": split or assign_split(sha256, self._val_fraction, self._seed),
+            "split": split,
             "world": world,
             "frames": 0,
             "frames_skipped": 0,
@@ -87,6 +87,8 @@ class LogTable:
         }
         try:
             with self._store.engine.connect() as conn, self._store.write_txn(conn):
+                if split is None:
+                    values["split"] = self._split_for_new_log(conn, sha256)
                 conn.execute(insert(_L).values(**values))
         except IntegrityError:
             pass  # registered by another process at the same moment: theirs is the record
@@ -95,6 +97,21 @@ class LogTable:
             raise UnknownLogError(f"log {sha256[:12]} vanished while registering")
         log.info("registered log %d (%s, split %s)", record.id, record.original_name, record.split)
         return record
+
+    def _split_for_new_log(self, conn: Connection, sha256: str) -> str:
+        """The hash split, except that a second (or later) log joins the validation split while it has none:
+        without a validation log the promotion gate has nothing to score a candidate on. Decided inside the
+        registering write transaction (on PostgreSQL under an advisory lock), so two logs registered at once
+        cannot both see "no validation log yet" and both go to training."""
+        split = assign_split(sha256, self._val_fraction, self._seed)
+        if split == "val" or self._val_fraction <= 0:
+            return split
+        if conn.dialect.name == "postgresql":
+            conn.execute(text("SELECT pg_advisory_xact_lock(hashtext('pwm:logs:split'))"))
+        counts = dict(conn.execute(select(_L.c.split, func.count()).group_by(_L.c.split)).all())
+        if counts.get("train", 0) >= 1 and counts.get("val", 0) == 0:
+            return "val"
+        return split
 
     def find(self, sha256: str) -> LogRecord | None:
         with self._store.engine.connect() as conn:

@@ -51,7 +51,7 @@ def build_log_intake(runtime: Runtime) -> LogIntake | None:
         settings.upload_dir,
         settings.api.max_upload_bytes,
         max_chunk_bytes=settings.perception.max_chunk_bytes,
-        max_compression_ratio=settings.perception.max_compression_ratio,
+        max_compression_ratio=settings.perception.max_ratio,
         max_log_ratio=settings.perception.max_log_ratio,
     )
     return LogIntake(store, runtime.replay, runtime.queue, runtime.factory)

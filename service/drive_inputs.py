@@ -21,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from perception.bags import convert_bag, is_bag
+from perception.frames import parse_extrinsics
 from service.ingestion import file_sha256
 from service.settings import Settings
 
@@ -44,6 +45,20 @@ def converted_path(path: Path, settings: Settings) -> Path:
     """Where the conversion of the bag ``path`` is cached (whether it exists yet or not)."""
     stem = path.name if path.is_dir() else path.stem  # a folder's name may hold dots that are no suffix
     return settings.data_dir / CONVERTED / bag_sha256(path) / f"{stem}.mcap"
+
+
+def with_topics(
+    settings: Settings, *, topic: str | None = None, pose_topic: str | None = None, extrinsics: str | None = None
+) -> Settings:
+    """``settings`` with the cloud topic, pose topic and extrinsics a command was given (None: the settings'
+    own). Raises ``InvalidExtrinsicsError`` for an extrinsics string that is not six numbers."""
+    if extrinsics:
+        parse_extrinsics(extrinsics)  # its own message, before the settings wrap it in a validation error
+    given = {k: v for k, v in {"topic": topic, "pose_topic": pose_topic, "extrinsics": extrinsics}.items() if v}
+    if not given:
+        return settings
+    perception = type(settings.perception).model_validate({**settings.perception.model_dump(), **given})
+    return settings.model_copy(update={"perception": perception})
 
 
 def drive_log(path: Path, settings: Settings, on_progress: Callable[[int, int], None] | None = None) -> Path:

@@ -7,6 +7,11 @@ scores up to ``max_states`` evenly spaced states in the paper's Table 3 layout, 
 observed cell" baselines on the very same states, and the observed agreement (do the samples keep the road they were
 shown?). The two halves are separate (``held_out_states`` ingests, ``score_held_out`` scores) so a learning curve
 ingests a held-out drive once and scores each new model on the same states (``benchmarks/bench_learning.py``).
+
+Every result names its label source (``labels``, ``learned:<version>`` or ``geometric``) and carries a warning when
+the road it is scored against was made by pwm's own pipeline: a model trained on such labels can agree with them and
+still be wrong. A labelled drive with a promoted learned labeller is scored both ways, side by side. The text people
+read is made in ``service.evaluation_report``.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -39,15 +44,51 @@ GeometrySource = Literal["checkpoint", "settings"]
 # (phase, done, total or None): frames read while ingesting, states scored while evaluating.
 PhaseProgress = Callable[[Phase, int, int | None], None]
 
-LABEL_SOURCES = {
-    "labels": "semantic labels from the log",
-    "learned": "the promoted learned road labeller (the log has no labels)",
-    "geometric": "geometric road classifier (the log has no labels)",
-}
-
 
 class LogTooShortError(ServiceError, ValueError):
     """A drive log that yields no world state (too little path for the past and future windows, or too sparse)."""
+
+
+def label_source(labels: str, labeller_version: str | None = None) -> str:
+    """The label source as reported: ``labels`` (the log's own), ``learned:<version>`` or ``geometric``."""
+    if labels == "learned" and labeller_version:
+        return f"learned:{labeller_version}"
+    return labels
+
+
+def self_labelled_warning(source: str) -> str | None:
+    """The warning a score against road labels pwm made itself carries (None for the log's own labels).
+
+    Why it matters: the world model trains on states labelled the same way, so it can reproduce the labeller's
+    mistakes and score well against them; only the drive's own labels say how right it is.
+    """
+    if source == "labels":
+        return None
+    made_by = "the learned road labeller" if source.startswith("learned") else "the geometric road classifier"
+    return (
+        f"scored against road labels pwm's own pipeline made ({source}: {made_by}), not labels of the drive: "
+        "a model can agree with them and still be wrong"
+    )
+
+
+def label_sources_warning(sources: dict[str, int]) -> str | None:
+    """The warning for a set of scored states (label source -> states), None when all carry the log's labels."""
+    own = sorted(s for s in sources if s != "labels")
+    if not own:
+        return None
+    share = sum(sources[s] for s in own) / max(1, sum(sources.values()))
+    return f"{100 * share:.0f} % of the states: " + "; ".join(w for s in own if (w := self_labelled_warning(s)))
+
+
+class LabelledScore(BaseModel):
+    """The same model on the same drive against labels from another source: the side-by-side comparison."""
+
+    label_source: str
+    label_warning: str | None
+    states: int
+    table: dict[str, Any]
+    observed_agreement: float | None
+    baselines: dict[str, dict[str, Any]]
 
 
 class LogEvaluation(BaseModel):
@@ -62,7 +103,10 @@ class LogEvaluation(BaseModel):
     past_m: float
     future_m: float
     geometry_source: GeometrySource
-    labels: str  # IngestReport.labels: a key of LABEL_SOURCES
+    labels: str  # IngestReport.labels: labels, learned or geometric
+    label_source: str  # labels, learned:<labeller version> or geometric
+    # Set when the states' road came from pwm's own pipeline (learned or geometric), not from the log.
+    label_warning: str | None
     frames_read: int
     path_length_m: float
     ingest_status: str
@@ -76,7 +120,9 @@ class LogEvaluation(BaseModel):
     # the N samples and the states (None: no state had an observed cell).
     observed_agreement: float | None
     baselines: dict[str, dict[str, Any]]
-    text: str
+    # A labelled drive scored a second time against the promoted learned labeller's road (None: the log has no
+    # labels of its own, or no labeller is promoted).
+    against_learned: LabelledScore | None = None
 
 
 def log_ingest_config(settings: Settings, model_dir: Path, grid_size: int) -> tuple[IngestConfig, GeometrySource]:
@@ -145,6 +191,10 @@ class HeldOutStates:
     all_ids: list[int]
     ids: list[int]
 
+    @property
+    def label_source(self) -> str:
+        return label_source(self.report.labels, self.report.labeller_version)
+
 
 @contextmanager
 def held_out_states(
@@ -156,13 +206,14 @@ def held_out_states(
     max_states: int = 64,
     topic: str | None = None,
     road_labeller: Any | None = None,
+    use_log_labels: bool = True,
     on_progress: PhaseProgress | None = None,
 ) -> Iterator[HeldOutStates]:
     """Ingest ``log_path`` with the geometry of the model in ``model_dir`` into a temporary buffer (deleted on exit;
     the training buffer is never touched) and pick up to ``max_states`` evenly spaced states of it.
 
     ``road_labeller`` labels the road of a log without labels of its own (:func:`training_road_labeller`; None:
-    the geometric classifier); a labelled log keeps its labels.
+    the geometric classifier); a labelled log keeps its labels unless ``use_log_labels`` is False.
 
     Raises :class:`LogTooShortError` when the log yields no state.
     """
@@ -174,6 +225,7 @@ def held_out_states(
     if not log_path.is_file():
         raise FileNotFoundError(f"no such log file: {log_path}")
     config, geometry_source = log_ingest_config(settings, model_dir, grid_size)
+    config = replace(config, use_log_labels=use_log_labels)
 
     def ingest_progress(done: int, total: int | None) -> None:
         if on_progress is not None:
@@ -219,27 +271,24 @@ class _AgreementTally:
         return 100.0 * float(np.mean(self.per_state)) if self.per_state else None
 
 
-def score_held_out(
-    model: WorldModel,
-    held: HeldOutStates,
-    n_samples: int = 32,
-    *,
-    version: str | None = None,
-    model_dir: Path | None = None,
-    seed: int = 0,
-    on_progress: PhaseProgress | None = None,
-) -> LogEvaluation:
-    """Table 3 of ``model`` on the held-out states beside the two baselines, and the observed agreement.
+@dataclass(frozen=True)
+class _Scored:
+    """One model's scores on one set of held-out states."""
 
-    State i is sampled with seed ``seed + i``. ``version``/``model_dir``: what the result names (default: the
-    model's own). Raises :class:`GeometryMismatchError` when the model's geometry is not the states'.
-    """
+    table: EvalTable
+    agreement: float | None
+    baselines: dict[str, EvalTable]
+    n: int
+
+
+def _score(
+    model: WorldModel, held: HeldOutStates, n_samples: int, seed: int, on_progress: PhaseProgress | None
+) -> _Scored:
     from service.continual import score_buffer_states
     from worldmodel.errors import GeometryMismatchError
     from worldmodel.metrics import sample_counts_up_to
 
-    model_dir = model_dir or model.path or Path(".")
-    wanted, _ = log_ingest_config(held.settings, model.path or model_dir, model.grid_size)
+    wanted, _ = log_ingest_config(held.settings, model.path or Path("."), model.grid_size)
     if _geometry(wanted) != _geometry(held.config):
         raise GeometryMismatchError(
             f"{model.version} expects states of {_describe(wanted)}, the held-out states of "
@@ -256,9 +305,28 @@ def score_held_out(
     table = score_buffer_states(
         tally, held.buffer, held.ids, n, ns, seed=seed, on_progress=eval_progress, chunk=EVAL_CHUNK
     )
-    baselines = score_baselines(held.buffer, held.ids, ns)
+    return _Scored(table, tally.percent(), score_baselines(held.buffer, held.ids, ns).tables, n)
+
+
+def score_held_out(
+    model: WorldModel,
+    held: HeldOutStates,
+    n_samples: int = 32,
+    *,
+    version: str | None = None,
+    model_dir: Path | None = None,
+    seed: int = 0,
+    on_progress: PhaseProgress | None = None,
+) -> LogEvaluation:
+    """Table 3 of ``model`` on the held-out states beside the two baselines, and the observed agreement.
+
+    State i is sampled with seed ``seed + i``. ``version``/``model_dir``: what the result names (default: the
+    model's own). Raises :class:`GeometryMismatchError` when the model's geometry is not the states'.
+    """
+    model_dir = model_dir or model.path or Path(".")
+    scored = _score(model, held, n_samples, seed, on_progress)
     config, report = held.config, held.report
-    result = LogEvaluation(
+    return LogEvaluation(
         log=str(held.log_path),
         version=model.version if version is None else version,
         path=str(model_dir),
@@ -269,21 +337,33 @@ def score_held_out(
         future_m=config.future_m,
         geometry_source=held.geometry_source,
         labels=report.labels,
+        label_source=held.label_source,
+        label_warning=self_labelled_warning(held.label_source),
         frames_read=report.frames_read,
         path_length_m=round(float(report.path_length_m), 2),
         ingest_status=report.status,
         ingest_error=report.error,
         samples_in_log=len(held.all_ids),
         states=len(held.ids),
-        n_samples=n,
+        n_samples=scored.n,
         seed=seed,
-        table=table.as_dict(),
-        observed_agreement=tally.percent(),
-        baselines={name: t.as_dict() for name, t in baselines.items()},
-        text="",
+        table=scored.table.as_dict(),
+        observed_agreement=scored.agreement,
+        baselines={name: t.as_dict() for name, t in scored.baselines.items()},
     )
-    result.text = render(result, table.as_text(f"road IoU (%) of {result.version} ({result.preset})"))
-    return result
+
+
+def score_against(model: WorldModel, held: HeldOutStates, n_samples: int = 32, *, seed: int = 0) -> LabelledScore:
+    """The model on ``held`` as the side-by-side entry: the scores and the label source only."""
+    scored = _score(model, held, n_samples, seed, None)
+    return LabelledScore(
+        label_source=held.label_source,
+        label_warning=self_labelled_warning(held.label_source),
+        states=len(held.ids),
+        table=scored.table.as_dict(),
+        observed_agreement=scored.agreement,
+        baselines={name: t.as_dict() for name, t in scored.baselines.items()},
+    )
 
 
 def _geometry(config: IngestConfig) -> tuple[int, float, float, float]:
@@ -310,7 +390,8 @@ def evaluate_log(
     """Table 3 of a world model on ``log_path`` beside the two baselines, scored on identical states.
 
     ``version_or_path``: a checkpoint folder, a registered version or None (the promoted model). State i is sampled
-    with seed ``seed + i``. Raises :class:`LogTooShortError` when the log yields no state.
+    with seed ``seed + i``. A drive with labels of its own is also scored against the promoted learned labeller's
+    road (``against_learned``) when one is promoted. Raises :class:`LogTooShortError` when the log yields no state.
     """
     from worldmodel.model import WorldModel
 
@@ -319,85 +400,46 @@ def evaluate_log(
     # The model first: a bad version fails before a long ingestion, and its grid decides the states' size.
     model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
     model = WorldModel.load(model_dir, device=settings.worldmodel.device)
+    labeller = training_road_labeller(settings, registry)
+    common: dict[str, Any] = {"max_states": max_states, "topic": topic, "road_labeller": labeller}
     with held_out_states(
-        settings,
-        log_path,
-        model.path or model_dir,
-        model.grid_size,
-        max_states=max_states,
-        topic=topic,
-        road_labeller=training_road_labeller(settings, registry),
-        on_progress=on_progress,
+        settings, log_path, model.path or model_dir, model.grid_size, on_progress=on_progress, **common
     ) as held:
-        return score_held_out(
+        result = score_held_out(
             model, held, n_samples, version=version, model_dir=model_dir, seed=seed, on_progress=on_progress
         )
+    if result.labels == "labels" and labeller is not None:
+        # The log's own labels are the truth; the same drive labelled as an unlabelled upload would be shows how
+        # far a score against the labeller can be trusted on drives without labels.
+        with held_out_states(
+            settings, log_path, model.path or model_dir, model.grid_size, use_log_labels=False, **common
+        ) as relabelled:
+            result.against_learned = score_against(model, relabelled, n_samples, seed=seed)
+    return result
 
 
-def score_baselines(buffer: ReplayBuffer, ids: list[int], ns: tuple[int, ...]) -> dict[str, EvalTable]:
+@dataclass(frozen=True)
+class BaselineScores:
+    """The baselines' tables on a set of buffer states, and those states' label sources (source -> states)."""
+
+    tables: dict[str, EvalTable]
+    label_sources: dict[str, int]
+
+
+def score_baselines(buffer: ReplayBuffer, ids: list[int], ns: tuple[int, ...]) -> BaselineScores:
     """``worldmodel.metrics.BASELINES`` scored on the buffer states ``ids``, one prediction per state (so mean and
-    best are the same for every N)."""
+    best are the same for every N), and what labelled those states' road (counted in the same pass)."""
     from worldmodel.metrics import BASELINES, Table3Accumulator
 
     accumulators = {name: Table3Accumulator(ns) for name in BASELINES}
+    sources: dict[str, int] = {}
     for start in range(0, len(ids), EVAL_CHUNK):
         batch = buffer.get(ids[start : start + EVAL_CHUNK])
+        for meta in batch.metas:
+            source = label_source(str(meta.labels_source), meta.labeller_version)
+            sources[source] = sources.get(source, 0) + 1
         for past, full in zip(batch.x_past, batch.x_full, strict=True):
             past, full = np.asarray(past, np.float32), np.asarray(full, np.float32)
             for name, (_, complete) in BASELINES.items():
                 accumulators[name].add(complete(past)[None], past, full, deterministic=True)
-    return {name: acc.table() for name, acc in accumulators.items()}
-
-
-def _cell(value: float | None) -> str:
-    return f"{value:>8.2f}" if value is not None else f"{'-':>8}"
-
-
-def render(result: LogEvaluation, model_table: str) -> str:
-    """The text ``pwm evaluate --log`` prints: what was scored, the model's table, the baselines, one verdict."""
-    from worldmodel.metrics import BASELINES
-
-    lines = [
-        f"{Path(result.log).name}: {result.states} of its {result.samples_in_log} states scored "
-        f"({result.frames_read} frames, {result.path_length_m:.0f} m of path)",
-        f"geometry: {result.grid_size} cells over {result.extent_m:g} m, past {result.past_m:g} m / future "
-        f"{result.future_m:g} m (from the {result.geometry_source}); "
-        f"road labels: {LABEL_SOURCES.get(result.labels, result.labels)}",
-    ]
-    if result.ingest_status != "ok":
-        lines.append(f"warning: the log was read only in part ({result.ingest_error})")
-    lines += [model_table, "", "baselines on the same states (one prediction per state: the same for every N)"]
-    width = max(len(label) for label, _ in BASELINES.values()) + 2
-    lines.append(f"{'':<{width}}{'all':>10}{'unob.':>10}")
-    for name, (label, _) in BASELINES.items():
-        rows = result.baselines[name]["rows"]
-        lines.append(f"{label:<{width}}{_cell(rows['mean_all'][0]):>10}{_cell(rows['mean_unobserved'][0]):>10}")
-    lines.append(agreement_line(result))
-    lines.append(verdict(result))
-    return "\n".join(lines)
-
-
-def agreement_line(result: LogEvaluation) -> str:
-    """One line: how far the samples keep the road they were given on the cells observed in the past."""
-    if result.observed_agreement is None:
-        return "observed cells: none in these states' past, no agreement to measure"
-    return (
-        f"observed cells: the samples agree with the given road on {result.observed_agreement:.2f} % of the cells "
-        f"observed in the past (mean over {result.n_samples} samples and {result.states} states)"
-    )
-
-
-def verdict(result: LogEvaluation) -> str:
-    """One line: the model's mean and best of N on unobserved cells against the better baseline there."""
-    n = max(result.table["ns"])
-    col = result.table["ns"].index(n)
-    mean = result.table["rows"]["mean_unobserved"][col]
-    best = result.table["rows"]["best_unobserved"][col]
-    nearest = result.baselines["nearest_observed"]["rows"]["mean_unobserved"][0]
-    if mean is None or nearest is None:
-        return "unobserved cells: no road to score in the future-observed part of these states"
-    word = "above" if mean > nearest else "not above"
-    return (
-        f"unobserved cells: mean of {n} {mean:.2f}, best of {n} {_cell(best).strip()}; nearest observed cell "
-        f"{nearest:.2f}: the model's mean is {word} it"
-    )
+    return BaselineScores({name: acc.table() for name, acc in accumulators.items()}, sources)

@@ -35,7 +35,7 @@ from service.job_payloads import (
 from service.jobs import JobKind
 from service.registry import PSEUDO_GT, WORLD_MODEL, ModelVersion
 from service.runtime import Runtime
-from service.worker import Handler, JobContext
+from service.worker import Handler, JobContext, JobYieldedError
 from worldmodel.metrics import EvalTable, sample_counts_up_to
 
 log = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ def _eta(step: int, steps: int, steps_per_s: float) -> float | None:
 
 
 def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
-    """Ingest one stored log into the buffer (payload: ``log_id``, ``path``, optional ``topic``)."""
+    """Ingest one stored log into the buffer (payload: ``log_id``, ``path``, optional ``topic``, ``pose_topic``)."""
     from service.ingestion import ingest_into_buffer
 
     payload = IngestPayload.model_validate(ctx.job.payload)
@@ -77,6 +77,7 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         rt.buffer,
         rt.settings,
         topic=payload.topic,
+        pose_topic=payload.pose_topic,
         on_progress=on_progress,
         road_labeller=promoted_labeller(rt.registry, rt.settings),
     )
@@ -196,18 +197,29 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         parent=parent.version if parent is not None else None,
         on_progress=on_progress,
         train_metrics=round_metrics,
+        # An upload waiting for this worker: checkpoint now, give the job back, resume here after the ingestion.
+        should_stop=ctx.should_yield,
     )
     result = trained.result
+    if result.step < steps:
+        raise JobYieldedError(f"fine-tune stopped at step {result.step} of {steps} for queued ingestion")
     if trained.published is None or result.version is None:
         raise RuntimeError(f"training in {run_dir} produced no checkpoint")
     evaluate = EvaluatePayload(**payload.round_fields(), version=result.version)
     follow = rt.queue.enqueue(JobKind.EVALUATE, evaluate.dump(), unique_on="version")
-    return {"version": result.version, "train": trained.metrics, "next_job": follow.id, "path": str(trained.published)}
+    return {
+        "version": result.version,
+        "train": trained.metrics,
+        "steps_run": result.steps_run,  # below the run's steps when it resumed (after a yield or a crash)
+        "next_job": follow.id,
+        "path": str(trained.published),
+    }
 
 
 def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 3: score the candidate, the current model and the best promoted model on the fixed validation
     states (identical noise); promote the candidate unless it is worse than the best beyond the margin."""
+    from service.evaluation import label_sources_warning, score_baselines
     from worldmodel.model import WorldModel
 
     settings, sched = rt.settings, rt.settings.scheduler
@@ -220,17 +232,25 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     ctx.report(**JobProgress(stage="evaluate", version=version, states=len(val)).dump())
     cand_gate: dict[str, Any] = {}
     cand_table: dict[str, Any] = {}
+    baseline: dict[str, Any] = {}
+    label_sources: dict[str, int] = {}
     scored: dict[str, dict[str, float | None]] = {}  # reference version -> its gate metrics on these states
     best: str | None = None
     if not val:
-        # No validation log yet: nothing to compare on. Keep the candidate promotable rather than block learning
-        # forever, and say so in its metrics.
-        decision_promote, reason = True, "no validation states yet; promoted unevaluated"
+        # Nothing to score on: a model is never promoted without a validation score. The buffer puts its second log
+        # in the validation split when the hash put none there (replay.logs), so this lasts only while the
+        # validation logs hold no states yet (one too short for the geometry, say).
+        decision_promote, reason = False, "no validation states to score the candidate on; not promoted"
     else:
         device = settings.worldmodel.device
         cand_eval = _evaluate_ids(ctx, rt, WorldModel.load(candidate.path, device=device), val, n, "candidate")
         cand_gate = gate_metrics(cand_eval, n)
         cand_table = cand_eval.as_dict()
+        # The nearest-observed-cell fill of the same states (cheap: no model), so a score can be read against
+        # copying what was seen; and what labelled those states, since a score against pwm's own labels can mislead.
+        scored_baselines = score_baselines(rt.buffer, val, cand_eval.ns)
+        baseline = {name: gate_metrics(t, n) for name, t in scored_baselines.tables.items()}
+        label_sources = scored_baselines.label_sources
         for ref in _references(rt, current, exclude=version):
             model = WorldModel.load(ref.path, device=device)
             scored[ref.version] = gate_metrics(_evaluate_ids(ctx, rt, model, val, n, ref.version), n)
@@ -254,6 +274,9 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         "current": {"version": current.version if current else None, "gate": current_gate},
         "best": best_entry,
         "table": cand_table,
+        "baseline": baseline,
+        "label_sources": label_sources,
+        "label_warning": label_sources_warning(label_sources),
         "decision": "promote" if decision_promote else "reject",
         "reason": reason,
         "round": payload.round,
@@ -316,6 +339,8 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
 
     def progress(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="evaluate", which=which, done=done, states=total).dump())
+        if ctx.should_yield():  # scoring is cheap to redo from the start, so it keeps no partial state
+            raise JobYieldedError(f"evaluation gave way to queued ingestion after {done} of {total} states")
 
     return score_buffer_states(model, rt.buffer, ids, n, sample_counts_up_to(n), on_progress=progress, chunk=EVAL_CHUNK)
 

@@ -14,6 +14,7 @@ from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any, Protocol
 
+from perception.frames import parse_extrinsics
 from perception.geometry import SampleGeometry
 from perception.grid import GridSpec
 from perception.ingest import IngestConfig, IngestReport, ingest_log
@@ -51,11 +52,10 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-# Perception settings whose IngestConfig field has another name; every other setting keeps its name, except the
-# ones the factory composes (grid, label map). A new setting that fits none of these fails the test that builds a
-# config from every setting, instead of being silently ignored.
-_RENAMED = {"poses": "odometry", "max_compression_ratio": "max_ratio"}
-_COMPOSED = {"grid_size", "extent_m", "road_labels", "dynamic_labels", "dropped_labels"}
+# Every perception setting is the IngestConfig field of its name, except the ones the factory composes into one
+# (these). A new setting that is neither fails the test that builds a config from every setting, instead of being
+# silently ignored.
+_COMPOSED = {"grid_size", "extent_m", "road_labels", "dynamic_labels", "dropped_labels", "extrinsics"}
 
 
 def get_ingest_config(settings: Settings, **overrides: Any) -> IngestConfig:
@@ -66,13 +66,13 @@ def get_ingest_config(settings: Settings, **overrides: Any) -> IngestConfig:
     for key, value in p.model_dump().items():
         if key in _COMPOSED:
             continue
-        name = _RENAMED.get(key, key)
-        if name not in names:
+        if key not in names:
             raise TypeError(f"perception setting {key!r} has no IngestConfig field")
-        values[name] = value
+        values[key] = value
     values["grid"] = GridSpec(p.grid_size, p.extent_m)
     values["icp_threads"] = settings.threads.ingestion or 0  # the ingestion's share of the cores (0: KISS-ICP's)
     values["label_map"] = LabelMap.from_lists(p.road_labels, p.dynamic_labels, p.dropped_labels)
+    values["extrinsics"] = parse_extrinsics(p.extrinsics) if p.extrinsics is not None else None
     values.update({k: v for k, v in overrides.items() if v is not None})
     return IngestConfig(**values)
 
@@ -90,14 +90,16 @@ def ingest_into_buffer(
     settings: Settings,
     *,
     topic: str | None = None,
+    pose_topic: str | None = None,
     on_progress: Callable[[int, int | None], None] | None = None,
     skip_existing: bool = True,
     config: IngestConfig | None = None,
     road_labeller: RoadLabeller | None = None,
 ) -> IngestReport:
     """Ingest one MCAP log into ``buffer``; the log row ends ``ok``, ``partial``, ``too_short``, ``refused`` (not
-    one usable point cloud; ``error`` says why) or ``failed`` (then re-raised). ``road_labeller`` labels clouds
-    without labels (else the geometric fallback does)."""
+    one usable point cloud; ``error`` says why) or ``failed`` (then re-raised). ``topic`` / ``pose_topic`` name the
+    cloud and pose topics (else the config's, else the log's only one). ``road_labeller`` labels clouds without
+    labels (else the geometric fallback does)."""
     path = Path(path)
     size = path.stat().st_size
     record = buffer.register_log(file_sha256(path), path.name, size, path=str(path.resolve()))
@@ -105,6 +107,7 @@ def ingest_into_buffer(
     cfg = replace(
         cfg,
         topic=topic or cfg.topic,
+        pose_topic=pose_topic or cfg.pose_topic,
         log_name=cfg.log_name or path.name,
         road_labeller=road_labeller or cfg.road_labeller,
     )

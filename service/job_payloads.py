@@ -30,7 +30,8 @@ class IngestPayload(JobPayload):
     log_id: int = Field(description="the drive log to ingest")
     path: str = Field(description="server-side path of the stored log file")
     sha256: str | None = Field(None, description="sha256 of the log's bytes, hex")
-    topic: str | None = Field(None, description="the lidar topic to read (default: the first point-cloud topic)")
+    topic: str | None = Field(None, description="the lidar topic to read (default: the log's only point-cloud topic)")
+    pose_topic: str | None = Field(None, description="the pose topic to read (default: the log's only pose topic)")
 
 
 class RoundPayload(JobPayload):

@@ -97,7 +97,7 @@ def pretrain_settings(base: Settings, out_dir: Path, plan: PretrainPlan) -> Sett
     values.pop("database_url", None)
     values["data_dir"] = out_dir / "work"
     values["worldmodel"] = {**values["worldmodel"], "preset": plan.preset, "seed": plan.train_seed}
-    values["perception"] = {**values["perception"], "poses": "log"}
+    values["perception"] = {**values["perception"], "odometry": "log"}
     return Settings.model_validate(values)
 
 

@@ -115,7 +115,7 @@ def train_road_labeller(
     elif not train_logs:
         train_logs = [val_logs.pop(0)]
     spec, label_map = FeatureSpec(), _label_map(settings)
-    odometry = settings.perception.poses
+    odometry = settings.perception.odometry
 
     def gather(paths: Sequence[Path], stage: str) -> LabelledCells:
         parts = []

@@ -1,19 +1,26 @@
 """Settings for every pwm process: ``PWM_*`` environment variables over an optional YAML file over defaults.
 
-Nested sections use ``__`` in environment variables, e.g. ``PWM_PERCEPTION__VOXEL_SIZE=0.5``. The YAML file is
+Nested sections use ``__`` in environment variables, e.g. ``PWM_PERCEPTION__VOXEL_SIZE_M=0.5``. The YAML file is
 named by ``PWM_CONFIG`` (or ``--config`` on the CLI). Library packages never read settings themselves: the
 service builds their objects from these values, so tests can construct them directly.
+
+Settings are strict: an unknown key at any depth, in the YAML file or as a ``PWM_*`` environment variable, stops
+:func:`load_settings` with :class:`UnknownSettingError` naming the key and the closest valid one, because a
+misspelt setting that is silently ignored leaves the default in force without anyone knowing.
 """
 
 from __future__ import annotations
 
+import difflib
 import os
+import socket
+from collections.abc import Iterator, Mapping
 from contextvars import ContextVar
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, Literal, cast, get_origin
 
 import yaml
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -21,8 +28,10 @@ from pydantic_settings import (
 )
 
 from perception.augment import AugmentParams
+from perception.frames import parse_extrinsics
 from perception.geometry import DEFAULT_GEOMETRY
 from perception.ingest import IngestConfig
+from service.errors import ServiceError
 from worldmodel.inference import Backend, InferenceConfig
 from worldmodel.recipe import DEFAULT_RECIPE
 
@@ -32,11 +41,17 @@ _INGEST = IngestConfig()
 _AUGMENT = AugmentParams()
 
 
+class Section(BaseModel):
+    """A settings section: unknown keys are refused (see the module docstring), not ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
 # What can label a sample's road: the log's own per-point labels, the learned road labeller, the geometric fallback.
 LABEL_SOURCES = ("labels", "learned", "geometric")
 
 
-class PerceptionSettings(BaseModel):
+class PerceptionSettings(Section):
     """How drive logs become BEV world states."""
 
     # The sample geometry defaults are perception.geometry.DEFAULT_GEOMETRY, the recipe's (docs/recipe.md).
@@ -63,14 +78,35 @@ class PerceptionSettings(BaseModel):
         _INGEST.voxel_size_m, gt=0, description="KISS-ICP voxel size; None = max_range / 100"
     )
     deskew: bool = Field(_INGEST.deskew, description="KISS-ICP motion compensation of clouds with per-point times")
-    poses: Literal["kiss-icp", "log"] = Field(_INGEST.odometry, description="where the ego poses come from")
+    # Named as IngestConfig names it, so the settings build the config by name; "poses", the name docs and older
+    # YAML files use (and `pwm ingest --poses`), still reads.
+    odometry: Literal["kiss-icp", "log"] = Field(
+        _INGEST.odometry,
+        validation_alias=AliasChoices("odometry", "poses"),
+        description="where the ego poses come from: KISS-ICP, or the log's own poses (YAML key also: poses)",
+    )
     vehicle_frame: str = Field(
         _INGEST.vehicle_frame,
         min_length=1,
         description="frame the clouds are moved into (through the log's /tf and /tf_static) before odometry",
     )
+    topic: str | None = Field(
+        _INGEST.topic, min_length=1, description="point-cloud topic to read (default: the log's only one)"
+    )
+    pose_topic: str | None = Field(
+        _INGEST.pose_topic,
+        min_length=1,
+        description="pose topic to read (nav_msgs/Odometry, geometry_msgs/PoseStamped, foxglove.PoseInFrame; "
+        "default: the log's only one): the ego poses with poses=log, else a ground truth to compare KISS-ICP with",
+    )
+    extrinsics: str | None = Field(
+        None,
+        description="where the lidar sits on the vehicle, for logs without tf: 'x,y,z,roll,pitch,yaw' in metres "
+        "and degrees (sensor frame in the vehicle frame; R = Rz(yaw) Ry(pitch) Rx(roll)); replaces the log's tf "
+        "for the clouds",
+    )
     max_chunk_bytes: int = Field(_INGEST.max_chunk_bytes, gt=0, description="refuse MCAP chunks inflating beyond this")
-    max_compression_ratio: float = Field(_INGEST.max_ratio, gt=1, description="refuse chunks with a larger ratio")
+    max_ratio: float = Field(_INGEST.max_ratio, gt=1, description="refuse MCAP chunks with a larger compression ratio")
     max_log_ratio: float = Field(
         _INGEST.max_log_ratio,
         gt=1,
@@ -83,8 +119,14 @@ class PerceptionSettings(BaseModel):
     dynamic_labels: list[int] = Field(default_factory=lambda: list(_INGEST.label_map.dynamic))
     dropped_labels: list[int] = Field(default_factory=lambda: list(_INGEST.label_map.dropped))
 
+    @field_validator("extrinsics")
+    @classmethod
+    def _extrinsics_parse(cls, value: str | None) -> str | None:
+        # Checked here so a bad value stops start-up, not the first ingestion; kept as the text the user wrote.
+        return None if value is None else str(parse_extrinsics(value))
 
-class RoadLabellerSettings(BaseModel):
+
+class RoadLabellerSettings(Section):
     """The learned road labeller for logs without per-point labels (``pwm train --stage road-labeller``)."""
 
     mode: Literal["auto", "geometric"] = Field(
@@ -106,7 +148,7 @@ class RoadLabellerSettings(BaseModel):
     seed: int = 0
 
 
-class ReplaySettings(BaseModel):
+class ReplaySettings(Section):
     """Capacity and sampling of the replay buffer."""
 
     capacity_samples: int | None = Field(None, gt=0, description="evict beyond this many samples")
@@ -119,7 +161,7 @@ class ReplaySettings(BaseModel):
     seed: int = 0
 
 
-class AugmentSettings(BaseModel):
+class AugmentSettings(Section):
     """Training-time augmentation of world states (perception.augment.AugmentParams); distances in metres."""
 
     enabled: bool = Field(True, description="augment training pairs at all")
@@ -132,7 +174,7 @@ class AugmentSettings(BaseModel):
     max_intensity_scale: float = Field(_AUGMENT.max_intensity_scale, ge=0)
 
 
-class WorldModelSettings(BaseModel):
+class WorldModelSettings(Section):
     """World-model training: the recipe's fields (worldmodel.recipe.DEFAULT_RECIPE holds the defaults) plus where
     it runs. The BEV geometry comes from the perception section."""
 
@@ -168,7 +210,7 @@ class WorldModelSettings(BaseModel):
         return value
 
 
-class PseudoGtSettings(BaseModel):
+class PseudoGtSettings(Section):
     """Stage-1 (pseudo ground truth) training and regeneration."""
 
     structure_steps: int = Field(400, ge=0, description="structure-model optimiser steps per training run")
@@ -194,7 +236,7 @@ class PseudoGtSettings(BaseModel):
     )
 
 
-class BaseModelSettings(BaseModel):
+class BaseModelSettings(Section):
     """The pretrained base models shipped in the package (``service/base_models.py``, ``docs/base-model.md``)."""
 
     enabled: bool = Field(
@@ -205,7 +247,7 @@ class BaseModelSettings(BaseModel):
     path: Path | None = Field(None, description="a base-model folder instead of the one in the package")
 
 
-class ThreadSettings(BaseModel):
+class ThreadSettings(Section):
     """CPU thread budgets per process, so training, serving and ingestion sharing a few cores do not oversubscribe
     them (see ``service/threads.py``). None: the library's default (all cores)."""
 
@@ -221,7 +263,7 @@ class ThreadSettings(BaseModel):
     )
 
 
-class InferenceSettings(BaseModel):
+class InferenceSettings(Section):
     """How served and sampled world models run (the API's sampler, ``pwm sample``)."""
 
     backend: Backend = Field(
@@ -233,12 +275,17 @@ class InferenceSettings(BaseModel):
     )
 
 
-class ApiSettings(BaseModel):
+class ApiSettings(Section):
     """The HTTP front door."""
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     api_key: str | None = Field(None, description="when set, mutating calls need it")
+    allow_open: bool = Field(
+        False,
+        description="serve on a non-loopback address without an api_key (`pwm serve --allow-open`); off: such a "
+        "start is refused, so a deployment never exposes uploads and promotions to its whole network by accident",
+    )
     max_samples_per_request: int = Field(64, gt=0)
     max_upload_bytes: int = Field(2 * 2**30, gt=0, description="413 above this")
     max_batch_size: int = Field(64, gt=0, description="samples merged into one forward pass")
@@ -305,7 +352,7 @@ class ApiSettings(BaseModel):
         return self
 
 
-class SchedulerSettings(BaseModel):
+class SchedulerSettings(Section):
     """Continual-learning policy."""
 
     min_new_samples: int = Field(64, gt=0, description="fine-tune once this many new samples arrived")
@@ -336,6 +383,11 @@ class SchedulerSettings(BaseModel):
     lease_s: float = Field(60.0, gt=0, description="job lease; a silent worker loses its job after this")
     heartbeat_s: float = Field(10.0, gt=0, description="how often a worker renews its lease and reports progress")
     poll_s: float = Field(2.0, gt=0, description="how often an idle worker looks for jobs and runs the policy")
+    worker_heartbeat_file: Path | None = Field(
+        None,
+        description="file a worker touches while alive, read by `pwm worker --check` (the container health "
+        "check); None: <data_dir>/workers/<hostname>.alive, one per container even on a shared data volume",
+    )
     stage1_steps_per_round: int = Field(50, gt=0, description="stage-1 (pseudo-GT) fine-tune steps per round")
     checkpoint_every: int = Field(50, gt=0, description="training steps between resumable checkpoints")
     eval_samples: int = Field(8, gt=0, le=64, description="N sampled worlds per validation state")
@@ -427,6 +479,11 @@ class Settings(BaseSettings):
     def checkpoint_dir(self) -> Path:
         return self.data_dir / "checkpoints"
 
+    @property
+    def worker_heartbeat_file(self) -> Path:
+        chosen = self.scheduler.worker_heartbeat_file
+        return chosen if chosen is not None else self.data_dir / "workers" / f"{socket.gethostname()}.alive"
+
     @classmethod
     def settings_customise_sources(
         cls,
@@ -441,10 +498,106 @@ class Settings(BaseSettings):
         return (init_settings, env_settings, yaml_source)
 
 
+class UnknownSettingError(ServiceError, ValueError):
+    """A key that names no setting (a typo, or a setting that was renamed): start-up stops rather than ignore it."""
+
+
+# PWM_* environment variables that are not settings: the config file's name, the documented short form of
+# api.api_key, and the test suite's and benchmarks' own knobs (tests/conftest.py, benchmarks/).
+ENV_PREFIX = "PWM_"
+NON_SETTING_ENV = frozenset({"PWM_CONFIG", "PWM_API_KEY"})
+NON_SETTING_ENV_PREFIXES = ("PWM_TEST_", "PWM_BENCH_")
+
+
+def setting_keys(model: type[BaseModel] = Settings) -> list[str]:
+    """Every valid dotted key (``worldmodel.steps``), sections included (``worldmodel``)."""
+
+    def walk(cls: type[BaseModel], prefix: str) -> Iterator[str]:
+        for name, info in cls.model_fields.items():
+            key = f"{prefix}{name}"
+            yield key
+            if isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel):
+                yield from walk(info.annotation, f"{key}.")
+
+    return list(walk(model, ""))
+
+
+def _closest(key: str, keys: list[str]) -> str | None:
+    """The valid key most like ``key``: by the whole dotted key, else by its last part alone (a key put in the
+    wrong section, ``stpes`` for ``worldmodel.steps``)."""
+    found = difflib.get_close_matches(key, keys, n=1, cutoff=0.6)
+    if found:
+        return found[0]
+    leaves = {k.rsplit(".", 1)[-1]: k for k in reversed(keys)}  # reversed: the first key with that leaf wins
+    near = difflib.get_close_matches(key.rsplit(".", 1)[-1], list(leaves), n=1, cutoff=0.75)
+    return leaves[near[0]] if near else None
+
+
+def _env_name(key: str) -> str:
+    return ENV_PREFIX + key.replace(".", "__").upper()
+
+
+def _env_key(variable: str) -> str | None:
+    """The dotted key a ``PWM_*`` variable sets, or None when it names no setting (case-insensitive, as
+    pydantic-settings reads them). Below a field that is not a section (a dict like label_source_weights) any
+    deeper part is that value's own key."""
+    parts = variable[len(ENV_PREFIX) :].lower().split("__")
+    cls: type[BaseModel] = Settings
+    for depth, part in enumerate(parts):
+        info = cls.model_fields.get(part)
+        if info is None:
+            return None
+        annotation = info.annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            cls = annotation
+            continue
+        if depth < len(parts) - 1 and get_origin(annotation) is not dict:
+            return None  # a plain value has no sub-keys
+        return ".".join(parts[: depth + 1])
+    return ".".join(parts)
+
+
+def check_environment(environ: Mapping[str, str]) -> None:
+    """Refuse a ``PWM_*`` variable that names no setting (pydantic-settings would ignore it), naming the closest
+    valid variable."""
+    keys = setting_keys()
+    for variable in sorted(environ):
+        upper = variable.upper()
+        if not upper.startswith(ENV_PREFIX) or upper in NON_SETTING_ENV or upper.startswith(NON_SETTING_ENV_PREFIXES):
+            continue
+        if _env_key(upper) is not None:
+            continue
+        wanted = upper[len(ENV_PREFIX) :].lower().replace("__", ".")
+        near = _closest(wanted, keys)
+        hint = f"; did you mean {_env_name(near)}?" if near else "; see service/settings.py for the settings"
+        raise UnknownSettingError(f"unknown setting {variable} in the environment{hint}")
+
+
+def _unknown_key_error(exc: ValidationError, config: Path | None) -> UnknownSettingError | None:
+    """The first "extra key" error of a validation, as an :class:`UnknownSettingError` with the closest key."""
+    for error in exc.errors():
+        if error.get("type") == "extra_forbidden":
+            key = ".".join(str(p) for p in error.get("loc", ()))
+            near = _closest(key, setting_keys())
+            where = f" in {config}" if config is not None else ""
+            hint = f"; did you mean {near}?" if near else "; see service/settings.py for the settings"
+            return UnknownSettingError(f"unknown setting {key}{where}{hint}")
+    return None
+
+
 def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:
-    """Build settings from the environment, the optional YAML file and explicit overrides (highest)."""
+    """Build settings from the environment, the optional YAML file and explicit overrides (highest).
+
+    Raises :class:`UnknownSettingError` for a key that names no setting, wherever it comes from."""
+    check_environment(os.environ)
     token = _config_file.set(config_file)
     try:
         return Settings(**overrides)
+    except ValidationError as exc:
+        config = config_file or (Path(os.environ["PWM_CONFIG"]) if os.environ.get("PWM_CONFIG") else None)
+        unknown = _unknown_key_error(exc, config)
+        if unknown is not None:
+            raise unknown from None
+        raise
     finally:
         _config_file.reset(token)

@@ -180,6 +180,7 @@ def train_and_register(
     on_progress: Callable[[TrainProgress], None] | None = None,
     register: bool = True,
     train_metrics: dict[str, Any] | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> TrainedVersion:
     """The one path from training to a registered world-model version (``pwm train`` and a round's fine-tune job).
 
@@ -189,12 +190,16 @@ def train_and_register(
     of a registry is promoted by it; every later one waits for a round's evaluate job). ``parent``: the version the
     registry records as the parent (default: the one the checkpoint names). ``train_metrics``: extra figures stored
     beside the run's under ``metrics["train"]``. Refuses a buffer ingested with another geometry than the recipe's.
+    ``should_stop``: asked after every step; once True the run checkpoints and stops early, and nothing is published
+    (a partial run is not a version): the result's ``step`` is below ``config.steps`` and a resume continues it.
     """
     from worldmodel.train import train_world_model  # lazy: torch only when training
 
     check_buffer_geometry(buffer, sample_geometry(settings))
-    result = train_world_model(source, config, run_dir, resume=resume, init_from=init_from, on_progress=on_progress)
-    if result.checkpoint is None or result.version is None:
+    result = train_world_model(
+        source, config, run_dir, resume=resume, init_from=init_from, on_progress=on_progress, should_stop=should_stop
+    )
+    if result.checkpoint is None or result.version is None or result.step < config.steps:
         return TrainedVersion(result, None)
     # The registry records an immutable published copy, not a run folder that later checkpoints may prune.
     published = publish_checkpoint(result.checkpoint, world_model_root(settings), result.version)

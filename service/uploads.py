@@ -4,7 +4,9 @@ server-generated name, deduplicated by sha256, registered in the replay buffer a
 Nothing half-written survives a refusal: bytes stream into a private ``.incoming`` file that is removed on any
 error and renamed into place (``<sha256>.mcap``) only after every check passed. The checks are
 ``perception.logscan.check_whole_log``'s: record headers only (never decompressing), so a decompression bomb is
-refused at the door.
+refused at the door. An upload that names its cloud or pose topic is also checked to hold them (the summary's
+channels, ``perception.topics.choose_topics``), so a misspelt topic is refused with the candidates at once rather
+than failing its ingestion later.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ from typing import Any, Protocol
 from sqlalchemy.orm import Session, sessionmaker
 
 from perception.errors import DecompressionBombError, InvalidLogError
-from perception.logscan import DEFAULT_MAX_LOG_RATIO, MAGIC, check_whole_log
+from perception.logscan import DEFAULT_MAX_LOG_RATIO, MAGIC, check_whole_log, scan_log
 from perception.reader import DEFAULT_MAX_CHUNK_BYTES, DEFAULT_MAX_RATIO
+from perception.topics import choose_topics
 from replay import queries
 from replay.db import as_utc
 from replay.records import LogRecord
@@ -106,8 +109,14 @@ class UploadStore:
         self.max_compression_ratio = max_compression_ratio
         self.max_log_ratio = max_log_ratio
 
-    async def receive(self, chunks: AsyncIterable[bytes], original_name: str | Callable[[], str]) -> StoredUpload:
-        """Stream ``chunks`` to disk, hashing as they come; check the result; move it into place.
+    async def receive(
+        self,
+        chunks: AsyncIterable[bytes],
+        original_name: str | Callable[[], str],
+        check: Callable[[Path], None] | None = None,
+    ) -> StoredUpload:
+        """Stream ``chunks`` to disk, hashing as they come; check the result (and with ``check``, which raises to
+        refuse it); move it into place.
 
         ``original_name`` may be a callable read after the stream ended (a multipart part names its file only
         once its headers have streamed by). Raises ``UploadTooLargeError`` past ``max_bytes`` (reading stops
@@ -141,6 +150,8 @@ class UploadStore:
             await asyncio.to_thread(
                 check_mcap_file, part, self.max_chunk_bytes, self.max_compression_ratio, self.max_log_ratio
             )
+            if check is not None:
+                await asyncio.to_thread(check, part)
             sha = digest.hexdigest()
             final = self.upload_dir / f"{sha}.mcap"
             # Same bytes, same name: a re-upload replaces the file with identical content.
@@ -166,6 +177,24 @@ def check_mcap_file(
         raise UploadError(str(exc)) from None
 
 
+@dataclass(frozen=True)
+class UploadTopics:
+    """The topics an upload names for its ingestion; None: the log's only one of that kind."""
+
+    topic: str | None = None
+    pose_topic: str | None = None
+
+    def check(self, path: Path, max_chunk_bytes: int, max_compression_ratio: float, max_log_ratio: float) -> None:
+        """Raise ``NoPointCloudTopicError`` / ``NoPoseTopicError`` / ``AmbiguousTopicError`` (naming the log's
+        topics) unless the named topics are in the log at ``path``; nothing to check when none is named (a log
+        without clouds is then refused by its ingestion, as it always was)."""
+        if self.topic is None and self.pose_topic is None:
+            return
+        with path.open("rb") as stream:
+            layout = scan_log(stream, max_chunk_bytes, max_compression_ratio, max_log_ratio)
+        choose_topics(layout, self.topic, self.pose_topic)
+
+
 class LogIntake:
     """The upload path of drive logs: store, register in the replay buffer, queue one ingestion job per log."""
 
@@ -177,12 +206,24 @@ class LogIntake:
         self._jobs = jobs
         self._factory = factory
 
-    async def accept(self, chunks: AsyncIterable[bytes], original_name: str | Callable[[], str]) -> UploadReceipt:
-        """Receive a log; answer with its log id and its ingestion job (the existing ones for known bytes)."""
-        stored = await self.store.receive(chunks, original_name)
-        return await asyncio.to_thread(self._register, stored)
+    async def accept(
+        self,
+        chunks: AsyncIterable[bytes],
+        original_name: str | Callable[[], str],
+        topics: UploadTopics = UploadTopics(),
+    ) -> UploadReceipt:
+        """Receive a log; answer with its log id and its ingestion job (the existing ones for known bytes: a
+        re-upload keeps the topics of the job it finds). ``topics`` are checked against the log and handed to the
+        ingestion job."""
+        store = self.store
 
-    def _register(self, stored: StoredUpload) -> UploadReceipt:
+        def check(part: Path) -> None:
+            topics.check(part, store.max_chunk_bytes, store.max_compression_ratio, store.max_log_ratio)
+
+        stored = await store.receive(chunks, original_name, check)
+        return await asyncio.to_thread(self._register, stored, topics)
+
+    def _register(self, stored: StoredUpload, topics: UploadTopics) -> UploadReceipt:
         known = self._log_id_for(stored.sha256)
         record = self._buffer.register_log(
             stored.sha256, stored.original_name, stored.size_bytes, path=str(stored.path)
@@ -191,7 +232,13 @@ class LogIntake:
         existing = self._jobs.find(JobKind.INGEST, "log_id", log_id)
         job = self._jobs.enqueue(
             JobKind.INGEST,
-            IngestPayload(log_id=log_id, path=str(stored.path), sha256=stored.sha256).dump(),
+            IngestPayload(
+                log_id=log_id,
+                path=str(stored.path),
+                sha256=stored.sha256,
+                topic=topics.topic,
+                pose_topic=topics.pose_topic,
+            ).dump(),
             unique_on="log_id",
         )
         duplicate = known is not None and existing is not None and existing.id == job.id

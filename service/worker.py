@@ -26,11 +26,18 @@ from typing import Any
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
 from service.errors import ConflictError, ServiceError
-from service.jobs import JOB_KINDS, Job, JobQueue
+from service.heartbeat import write_heartbeat
+from service.jobs import JOB_KINDS, Job, JobKind, JobQueue
 from service.settings import Settings
 from worldmodel.errors import WorldModelError
 
 log = logging.getLogger(__name__)
+
+# Job kinds a worker claims before any other, and that make a running job of another kind yield: an uploaded log
+# should start ingesting within seconds even while a training round runs (issue 27).
+URGENT_KINDS: tuple[str, ...] = (JobKind.INGEST,)
+# How often a running job's should_yield() asks the database; a training step calls it once per step.
+YIELD_CHECK_S = 1.0
 
 # Errors that say "this input is bad", not "this attempt was unlucky": retrying cannot help.
 PERMANENT_ERRORS: tuple[type[BaseException], ...] = (PerceptionError, WorldModelError, ReplayError, ServiceError)
@@ -38,6 +45,12 @@ PERMANENT_ERRORS: tuple[type[BaseException], ...] = (PerceptionError, WorldModel
 
 class LeaseLostError(ServiceError):
     """The worker no longer holds the job's lease: another worker took it over, so this one must stop."""
+
+
+class JobYieldedError(Exception):
+    """A handler gave its job back because more urgent work is queued (an upload waiting while a round trains):
+    the worker puts the job back in the queue, uncounted, as for a stop, and it resumes from the checkpoint the
+    handler wrote before raising this."""
 
 
 class WorkerStoppingError(Exception):
@@ -61,6 +74,8 @@ class JobContext:
     _lost: threading.Event = field(default_factory=threading.Event)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _stopping: threading.Event = field(default_factory=threading.Event)  # the worker's stop event
+    # Whether more urgent work waits for this worker (see Worker._urgent_waiting); never, unless the worker says.
+    _urgent: Callable[[], bool] = field(default=lambda: False)
 
     def report(self, **progress: Any) -> None:
         """Record progress (published by the next heartbeat); raises :class:`LeaseLostError` once the lease is gone
@@ -74,6 +89,12 @@ class JobContext:
             raise LeaseLostError(f"job {self.job.id} was taken over by another worker")
         if self._stopping.is_set():
             raise WorkerStoppingError(f"job {self.job.id}: the worker is stopping")
+
+    def should_yield(self) -> bool:
+        """True when this job should give way: an ingestion job is queued for a worker that could run it. Long
+        handlers (training, evaluation) ask between steps, write what lets them resume, and raise
+        :class:`JobYieldedError`; ingestion itself never yields."""
+        return self.job.kind not in URGENT_KINDS and self._urgent()
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
@@ -98,9 +119,12 @@ def _short(value: Any) -> str:
 class _Heartbeat(threading.Thread):
     """Renews the lease every ``interval`` seconds and publishes progress until stopped."""
 
-    def __init__(self, ctx: JobContext, interval_s: float, lease_s: float) -> None:
+    def __init__(
+        self, ctx: JobContext, interval_s: float, lease_s: float, alive: Callable[[], None] = lambda: None
+    ) -> None:
         super().__init__(name=f"heartbeat-{ctx.job.id}", daemon=True)
         self._ctx = ctx
+        self._alive = alive
         self._interval = interval_s
         self._lease = lease_s
         self._stop_event = threading.Event()
@@ -110,6 +134,7 @@ class _Heartbeat(threading.Thread):
             self.beat()
 
     def beat(self) -> None:
+        self._alive()
         progress = self._ctx.snapshot()
         if progress:  # the CLI's view of long jobs: one line per heartbeat
             shown = ", ".join(f"{k}={_short(v)}" for k, v in progress.items() if v is not None)
@@ -145,27 +170,79 @@ class Worker:
         self.kinds = [k for k in (kinds or JOB_KINDS) if k in handlers]
         self._handlers = dict(handlers)
         self._policy = policy
+        # Urgent kinds first, so a job that yielded to an upload (older, so first by id) waits for it.
+        self._claim_order = [
+            group
+            for group in (
+                [k for k in self.kinds if k in URGENT_KINDS],
+                [k for k in self.kinds if k not in URGENT_KINDS],
+            )
+            if group
+        ]
+        self._urgent_checked = float("-inf")
+        self._urgent_seen = False
+        self.heartbeat_file = settings.worker_heartbeat_file
+
+    def touch_heartbeat(self) -> None:
+        """Mark this worker alive for ``pwm worker --check`` (the container health check): the idle loop touches
+        the file every poll, a running job's heartbeat thread every beat."""
+        try:
+            write_heartbeat(self.heartbeat_file)
+        except OSError:  # a full or read-only disk must not stop the work; the health check then says so
+            log.warning("cannot write the worker heartbeat %s", self.heartbeat_file, exc_info=True)
+
+    def _urgent_waiting(self) -> bool:
+        """Is an urgent job (an ingestion) queued that this worker could take? Asked at most every YIELD_CHECK_S;
+        False for a worker that does not take ingestion jobs, since giving way would not start them sooner."""
+        urgent = [k for k in self.kinds if k in URGENT_KINDS]
+        if not urgent:
+            return False
+        now = time.monotonic()
+        if now - self._urgent_checked >= YIELD_CHECK_S:
+            self._urgent_checked = now
+            try:
+                self._urgent_seen = self.queue.count(urgent, ("queued",)) > 0
+            except Exception:  # a database hiccup: keep training, ask again next time
+                log.warning("could not look for queued ingestion jobs", exc_info=True)
+                self._urgent_seen = False
+        return self._urgent_seen
+
+    def _claim(self) -> Job | None:
+        lease_s = self.settings.scheduler.lease_s
+        for kinds in self._claim_order:
+            job = self.queue.claim(self.name, kinds, lease_s=lease_s)
+            if job is not None:
+                return job
+        return None
 
     def run_once(self, stop: threading.Event | None = None) -> Job | None:
         """Claim one job and run it to the end (or, once ``stop`` is set, to its next progress report: then it goes
         back to the queue). Returns the finished, failed or released job, or None when idle."""
         sched = self.settings.scheduler
-        job = self.queue.claim(self.name, self.kinds, lease_s=sched.lease_s)
+        job = self._claim()
         if job is None:
             return None
         log.info("worker %s took %s job %d (attempt %d)", self.name, job.kind, job.id, job.attempts)
         ctx = JobContext(
-            job=job, settings=self.settings, queue=self.queue, worker=self.name, _stopping=stop or threading.Event()
+            job=job,
+            settings=self.settings,
+            queue=self.queue,
+            worker=self.name,
+            _stopping=stop or threading.Event(),
+            _urgent=self._urgent_waiting,
         )
-        beat = _Heartbeat(ctx, interval_s=sched.heartbeat_s, lease_s=sched.lease_s)
+        self._urgent_checked = float("-inf")  # a fresh job asks afresh
+        beat = _Heartbeat(ctx, interval_s=sched.heartbeat_s, lease_s=sched.lease_s, alive=self.touch_heartbeat)
         beat.start()
         try:
             result = self._handlers[job.kind](ctx)
         except LeaseLostError:
             log.warning("job %d abandoned: its lease passed to another worker", job.id)
             return self.queue.get(job.id)
-        except WorkerStoppingError:
+        except (WorkerStoppingError, JobYieldedError) as exc:
             beat.stop()
+            if isinstance(exc, JobYieldedError):
+                log.info("job %d yields to queued ingestion: %s", job.id, exc)
             try:
                 return self.queue.release(job.id, self.name)
             except ConflictError:
@@ -205,6 +282,7 @@ class Worker:
         done = 0
         log.info("worker %s serving job kinds %s", self.name, ", ".join(self.kinds))
         while not stop.is_set():
+            self.touch_heartbeat()
             if self._policy is not None:
                 try:
                     self._policy()
@@ -215,7 +293,8 @@ class Worker:
             if job is not None and stop.is_set():
                 break  # released back to the queue (or finished just as the stop came)
             if job is not None:
-                done += 1
+                if job.status != "queued":  # not one that yielded to an upload: it comes back later
+                    done += 1
                 if max_jobs is not None and done >= max_jobs:
                     break
                 continue

@@ -240,11 +240,14 @@ def train_world_model(
     on_progress: Callable[[TrainProgress], None] | None = None,
     on_checkpoint: Callable[[CheckpointInfo], None] | None = None,
     stop_at: int | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
     """Train up to ``config.steps`` total steps, writing checkpoints into the run folder ``out_dir``.
 
     ``stop_at`` ends this call early, with a checkpoint, at that step: the learning-rate schedule is still the
     whole run's, so a run trained in pieces (resumed after each) equals one uninterrupted run.
+    ``should_stop``, asked after every step, does the same on demand: once it says True the call checkpoints and
+    returns at that step (a round's job giving way to a queued upload). It must answer alike on every rank.
 
     ``resume`` continues from ``out_dir``'s latest checkpoint (weights, EMA, optimizer, step, RNG, counters);
     without one it starts fresh. ``init_from`` (a checkpoint or run folder) starts weights and EMA from a
@@ -416,6 +419,8 @@ def train_world_model(
                 )
             )
             window = []
+        if should_stop is not None and step < last_step and should_stop():
+            break  # the save below writes the checkpoint a resume continues from
         if config.checkpoint_every and step % config.checkpoint_every == 0 and step < last_step:
             save()
     if step > first_step or (resume_from is None and config.steps == 0):

@@ -13,6 +13,7 @@ from api.deps import ApiKeyDep, ServicesDep
 from api.multipart import MultipartFile, RawBody
 from api.problems import ApiProblem, problem_responses
 from api.schemas import LogList, LogOut, UploadAccepted
+from service.uploads import UploadTopics
 
 router = APIRouter(tags=["logs"])
 
@@ -32,7 +33,10 @@ _RAW_TYPES = ("application/octet-stream", "application/x-mcap", "application/mca
         "`X-Filename`) or a `multipart/form-data` part named `file`. Streamed to disk under a size cap (413 "
         "above it), checked to be a complete MCAP within the decompression limits (415 for other content "
         "types, 422 for bad content), stored under its sha256 and queued for ingestion. The same bytes twice "
-        "give the same log id and job id."
+        "give the same log id and job id (and keep the first upload's topics). `topic` and `pose_topic` (query "
+        "parameters, for both body kinds) name the point-cloud and pose topics the ingestion reads, for a log with "
+        "several; a named topic the log lacks, or several cloud topics beside a named pose topic, is a 422 "
+        "`invalid-log` problem that lists the log's topics, and nothing is stored. `pwm inspect LOG` lists them."
     ),
     response_model=UploadAccepted,
     responses=problem_responses(401, 413, 415, 422, 503),
@@ -53,8 +57,25 @@ _RAW_TYPES = ("application/octet-stream", "application/x-mcap", "application/mca
     },
     dependencies=[ApiKeyDep],
 )
-async def upload_log(request: Request, services: ServicesDep) -> JSONResponse:
+async def upload_log(
+    request: Request,
+    services: ServicesDep,
+    topic: Annotated[
+        str | None,
+        Query(min_length=1, max_length=256, description="point-cloud topic to ingest (default: the log's only one)"),
+    ] = None,
+    pose_topic: Annotated[
+        str | None,
+        Query(
+            min_length=1,
+            max_length=256,
+            description="pose topic (nav_msgs/Odometry, geometry_msgs/PoseStamped, foxglove.PoseInFrame) to ingest "
+            "(default: the log's only one)",
+        ),
+    ] = None,
+) -> JSONResponse:
     intake = services.uploads()
+    topics = UploadTopics(topic=topic, pose_topic=pose_topic)
     limit = services.settings.api.max_upload_bytes
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit + 2**20:
@@ -66,10 +87,10 @@ async def upload_log(request: Request, services: ServicesDep) -> JSONResponse:
         if not boundary:
             raise ApiProblem(422, "invalid-upload", "Invalid upload", "multipart body without a boundary")
         part = MultipartFile(request, boundary, limit)
-        receipt = await intake.accept(part, lambda: part.filename)
+        receipt = await intake.accept(part, lambda: part.filename, topics)
     elif media_type in _RAW_TYPES:
         raw = RawBody(request, limit)
-        receipt = await intake.accept(raw, raw.filename)
+        receipt = await intake.accept(raw, raw.filename, topics)
     else:
         raise ApiProblem(
             415,

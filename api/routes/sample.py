@@ -156,6 +156,107 @@ def _wants(request: Request) -> str:
     return "application/json"
 
 
+async def _parse(
+    request: Request,
+    request_model: type[SampleRequestBase],
+    state_limit: int,
+    query: tuple[int | None, float, int | None],
+    body_limit: int,
+) -> tuple[SampleRequestBase, NDArray[np.float32]]:
+    """The validated options and the (6, H, W) state, from either media type; ``query`` holds the x-npy options
+    (n, temperature, seed) and ``state_limit`` the most elements a state may hold."""
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media not in (NPY_MEDIA_TYPE, "application/json", ""):
+        raise ApiProblem(
+            415,
+            "unsupported-media-type",
+            "Unsupported media type",
+            f"send application/json or {NPY_MEDIA_TYPE}, not {media!r}",
+        )
+    body = await read_body(request, body_limit)
+    if media == NPY_MEDIA_TYPE:
+        # The options come from the query; the state is the body itself (no detour through base64).
+        n, temperature, seed = query
+        fields: dict[str, Any] = {"state": "", "temperature": temperature}
+        if n is not None:
+            fields["n"] = n
+        if seed is not None:
+            fields["seed"] = seed
+        try:
+            options = request_model.model_validate(fields)
+        except ValidationError as exc:
+            raise RequestValidationError(exc.errors(include_url=False, include_context=False)) from None
+        return options, await asyncio.to_thread(_decode_stack, body, state_limit)
+    options = await asyncio.to_thread(_parse_json, request_model, body)
+    # Decoding and validating arrays is CPU work: off the event loop, so probes stay fast under load.
+    return options, await asyncio.to_thread(_decode_state, options.state, state_limit)
+
+
+async def _respond(wants: str, state: NDArray[np.float32], result: SampleResult, started: float) -> Response:
+    """The samples as float16 in the media type the client asked for, with the provenance headers."""
+    samples16 = np.clip(result.samples, 0.0, 1.0).astype(np.float16)
+    elapsed_ms = (time.perf_counter() - started) * 1000.0
+    headers = {
+        "X-Model-Version": result.model_version,
+        "X-Seed": str(result.seed),
+        "X-Elapsed-Ms": f"{elapsed_ms:.2f}",
+        "X-Batch-Samples": str(result.batch_samples),
+    }
+    if wants == NPY_MEDIA_TYPE:
+        payload = await asyncio.to_thread(encode_npy, samples16)
+        return Response(payload, media_type=NPY_MEDIA_TYPE, headers=headers)
+    if wants == PNG_MEDIA_TYPE:
+        picture = await asyncio.to_thread(lambda: png_bytes(contact_sheet(state, samples16)))
+        return Response(picture, media_type=PNG_MEDIA_TYPE, headers=headers)
+    answer = SampleResponse(
+        model_version=result.model_version,
+        shape=list(samples16.shape),
+        samples=await asyncio.to_thread(encode_b64_npy, samples16),
+        seed=result.seed,
+        elapsed_ms=elapsed_ms,
+        batch_samples=result.batch_samples,
+    )
+    return JSONResponse(answer.model_dump(mode="json"), headers=headers)
+
+
+_DESCRIPTION = (
+    "JSON in (base64 .npy state) or `application/x-npy` in (options as query parameters). "
+    "JSON out by default; `Accept: application/x-npy` returns the float16 samples array (n, 2, H, W) raw "
+    "with the model version in `X-Model-Version`; `Accept: image/png` returns a picture of the input "
+    "and the samples. Concurrent requests are merged into batched forward passes. The queue is bounded "
+    "in samples (503 with `Retry-After` when full); a request past its deadline gets 504 and its work "
+    "is dropped; bodies above the size limit get 413 before they are read. With a per-client rate limit "
+    "set (`api.rate_limit_per_key`), a client past it gets 429 with `Retry-After`."
+)
+
+
+def _binary() -> dict[str, Any]:
+    return {"schema": {"type": "string", "format": "binary"}}
+
+
+def _openapi_extra() -> dict[str, Any]:
+    """The request body written out: the body is parsed by hand (two media types), so FastAPI cannot infer it.
+    Fresh per router, as FastAPI merges it into each app's schema."""
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"$ref": "#/components/schemas/SampleRequest"}},
+                NPY_MEDIA_TYPE: _binary(),
+            },
+        }
+    }
+
+
+def _deadline_query() -> Any:
+    return Query(
+        gt=0,
+        le=3600,
+        description=f"seconds this request may take, queue included (lowers the server's deadline; also "
+        f"the {DEADLINE_HEADER} header); past it: 504",
+    )
+
+
 def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
     """The sampling route with ``n`` bounded by the configured cap (so OpenAPI documents the real range) and
     states bounded by the configured geometry (:func:`max_state_elements`)."""
@@ -171,66 +272,16 @@ def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
             limiters.append(get_rate_limiter(services.settings.api))
         return limiters[0]
 
-    async def _parse(
-        request: Request, n: int | None, temperature: float, seed: int | None, limit: int
-    ) -> tuple[SampleRequestBase, NDArray[np.float32]]:
-        """The validated options and the (6, H, W) state, from either media type."""
-        media = request.headers.get("content-type", "").split(";")[0].strip().lower()
-        if media not in (NPY_MEDIA_TYPE, "application/json", ""):
-            raise ApiProblem(
-                415,
-                "unsupported-media-type",
-                "Unsupported media type",
-                f"send application/json or {NPY_MEDIA_TYPE}, not {media!r}",
-            )
-        body = await read_body(request, limit)
-        if media == NPY_MEDIA_TYPE:
-            # The options come from the query; the state is the body itself (no detour through base64).
-            fields: dict[str, Any] = {"state": "", "temperature": temperature}
-            if n is not None:
-                fields["n"] = n
-            if seed is not None:
-                fields["seed"] = seed
-            try:
-                options = request_model.model_validate(fields)
-            except ValidationError as exc:
-                raise RequestValidationError(exc.errors(include_url=False, include_context=False)) from None
-            return options, await asyncio.to_thread(_decode_stack, body, state_limit)
-        options = await asyncio.to_thread(_parse_json, request_model, body)
-        # Decoding and validating arrays is CPU work: off the event loop, so probes stay fast under load.
-        return options, await asyncio.to_thread(_decode_state, options.state, state_limit)
-
     @router.post(
         "/v1/sample",
         summary="Sample complete worlds for a partial BEV state",
-        description=(
-            "JSON in (base64 .npy state) or `application/x-npy` in (options as query parameters). "
-            "JSON out by default; `Accept: application/x-npy` returns the float16 samples array (n, 2, H, W) raw "
-            "with the model version in `X-Model-Version`; `Accept: image/png` returns a picture of the input "
-            "and the samples. Concurrent requests are merged into batched forward passes. The queue is bounded "
-            "in samples (503 with `Retry-After` when full); a request past its deadline gets 504 and its work "
-            "is dropped; bodies above the size limit get 413 before they are read. With a per-client rate limit "
-            "set (`api.rate_limit_per_key`), a client past it gets 429 with `Retry-After`."
-        ),
+        description=_DESCRIPTION,
         response_model=SampleResponse,
         responses={
-            200: {
-                "content": {
-                    NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
-                    PNG_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
-                }
-            },
+            200: {"content": {NPY_MEDIA_TYPE: _binary(), PNG_MEDIA_TYPE: _binary()}},
             **problem_responses(400, 401, 406, 413, 415, 422, 429, 503, 504),
         },
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/json": {"schema": {"$ref": "#/components/schemas/SampleRequest"}},
-                    NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
-                },
-            }
-        },
+        openapi_extra=_openapi_extra(),
         dependencies=[ApiKeyDep],
     )
     async def sample(
@@ -243,21 +294,15 @@ def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
             float, Query(gt=0, le=TEMPERATURE_MAX, description="x-npy bodies only: sampling temperature")
         ] = 1.0,
         seed: Annotated[int | None, Query(ge=0, le=SEED_MAX, description="x-npy bodies only: random seed")] = None,
-        deadline_s: Annotated[
-            float | None,
-            Query(
-                gt=0,
-                le=3600,
-                description=f"seconds this request may take, queue included (lowers the server's deadline; also "
-                f"the {DEADLINE_HEADER} header); past it: 504",
-            ),
-        ] = None,
+        deadline_s: Annotated[float | None, _deadline_query()] = None,
     ) -> Response:
         started = time.perf_counter()
-        enforce(_limiter(services), request, keyed=bool(services.settings.api.api_key))
+        api = services.settings.api
+        enforce(_limiter(services), request, keyed=bool(api.api_key))
         wants = _wants(request)
-        deadline = _deadline_s(request, services.settings.api.sample_deadline_s, deadline_s)
-        body, state = await _parse(request, n, temperature, seed, services.settings.api.max_sample_body_bytes)
+        deadline = _deadline_s(request, api.sample_deadline_s, deadline_s)
+        query = (n, temperature, seed)
+        body, state = await _parse(request, request_model, state_limit, query, api.max_sample_body_bytes)
         count = int(getattr(body, "n"))  # noqa: B009 - n is added by the factory-built model
         remaining = deadline - (time.perf_counter() - started)
         if remaining <= 0:
@@ -265,28 +310,6 @@ def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
         result = await _sample_unless_gone(request, services, state, body, remaining)
         services.metrics.samples_served.inc(count)
         services.metrics.sample_requests.labels(format=wants.split("/")[-1]).inc()
-        samples16 = np.clip(result.samples, 0.0, 1.0).astype(np.float16)
-        elapsed_ms = (time.perf_counter() - started) * 1000.0
-        headers = {
-            "X-Model-Version": result.model_version,
-            "X-Seed": str(result.seed),
-            "X-Elapsed-Ms": f"{elapsed_ms:.2f}",
-            "X-Batch-Samples": str(result.batch_samples),
-        }
-        if wants == NPY_MEDIA_TYPE:
-            payload = await asyncio.to_thread(encode_npy, samples16)
-            return Response(payload, media_type=NPY_MEDIA_TYPE, headers=headers)
-        if wants == PNG_MEDIA_TYPE:
-            picture = await asyncio.to_thread(lambda: png_bytes(contact_sheet(state, samples16)))
-            return Response(picture, media_type=PNG_MEDIA_TYPE, headers=headers)
-        answer = SampleResponse(
-            model_version=result.model_version,
-            shape=list(samples16.shape),
-            samples=await asyncio.to_thread(encode_b64_npy, samples16),
-            seed=result.seed,
-            elapsed_ms=elapsed_ms,
-            batch_samples=result.batch_samples,
-        )
-        return JSONResponse(answer.model_dump(mode="json"), headers=headers)
+        return await _respond(wants, state, result, started)
 
     return router

@@ -4,13 +4,16 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cli.arguments import add_json, positive_int
-from cli.drive_inputs import drive_log_arg
+from cli.drive_inputs import add_topic_flags, drive_log_arg, with_topic_flags
 from cli.output import emit, progress_bar, progress_to
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
+
+if TYPE_CHECKING:
+    from service.evaluation import LogEvaluation
 
 HELP = "Table 3 (road IoU, mean and best of N) of a world model on the buffer or on a held-out drive log"
 DESCRIPTION = (
@@ -21,8 +24,12 @@ DESCRIPTION = (
     "folder, converted once into <data-dir>/converted/) the drive is ingested into a "
     "temporary buffer (deleted afterwards; the training buffer is not touched) with the model's geometry (the "
     "BEV extent and past/future windows its checkpoint records; for older checkpoints the settings' perception "
-    "values on the model's grid), using the log's semantic labels or, without them, "
-    "the geometric road classifier, and two baselines are scored on the same states: 'past only' (unseen "
+    "values on the model's grid). Its road is labelled as a training log's: the log's own semantic labels "
+    "(label source 'labels'), else the promoted learned road labeller ('learned:<version>'), else the geometric "
+    "road classifier ('geometric'). A score against the last two, labels pwm's own pipeline made, carries a "
+    "warning (text and the --json field label_warning): a model can agree with them and still be wrong. A drive "
+    "with labels of its own is also scored against the learned labeller's road when one is promoted, side by "
+    "side (--json: against_learned). Two baselines are scored on the same states: 'past only' (unseen "
     "cells are not road) and 'nearest observed cell' (each unseen cell copies the nearest observed one)."
 )
 EPILOG = "examples: pwm evaluate --log drive.mcap -n 8 | pwm evaluate --log drive.mcap --model VERSION --json"
@@ -33,7 +40,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--log", metavar="DRIVE.mcap|BAG", help="evaluate on this drive log or ROS bag instead of the buffer"
     )
-    parser.add_argument("--topic", help="point-cloud topic of --log (default: the only one in the log)")
+    add_topic_flags(parser)
     parser.add_argument(
         "-n",
         "--n",
@@ -52,10 +59,18 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
-    if args.log is None and args.topic is not None:
-        raise InvalidArgumentsError("--topic needs --log")
-    result = _on_log(args, settings) if args.log is not None else _on_buffer(args, settings)
-    emit(result, args.json, result["text"])
+    flags = {"--topic": args.topic, "--pose-topic": args.pose_topic, "--extrinsics": args.extrinsics}
+    given = [flag for flag, value in flags.items() if value is not None]
+    if args.log is None and given:
+        raise InvalidArgumentsError(f"{given[0]} needs --log")
+    if args.log is None:
+        result = _on_buffer(args, settings)
+        emit(result, args.json, result["text"])
+        return 0
+    from service.evaluation_report import render
+
+    evaluation = _on_log(args, settings)
+    emit(evaluation, args.json, render(evaluation))
     return 0
 
 
@@ -77,10 +92,11 @@ def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
         )
 
 
-def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
+def _on_log(args: argparse.Namespace, settings: Settings) -> LogEvaluation:
     from service.evaluation import Phase, evaluate_log
     from service.runtime import open_runtime
 
+    settings = with_topic_flags(args, settings)
     log = drive_log_arg(args.log, settings)  # a bag is converted (once) before the ingest bar starts
     bars = {"ingest": progress_bar(None, "ingest", unit="frame"), "evaluate": progress_bar(None, "evaluate", "state")}
 
@@ -108,4 +124,4 @@ def _on_log(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
     finally:
         for bar in bars.values():
             bar.close()
-    return result.model_dump(mode="json")
+    return result

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from cli.arguments import add_json
-from cli.drive_inputs import add_drive_log, drive_log_arg
+from cli.drive_inputs import add_drive_log, add_topic_flags, drive_log_arg, with_topic_flags
 from cli.output import emit, progress_to
 from perception.grid import SUPPORTED_SIZES, GridSpec
 from perception.ingest import IngestConfig, IngestReport, ingest_log
@@ -34,7 +34,7 @@ DESCRIPTION = (
 
 def register(parser: argparse.ArgumentParser) -> None:
     add_drive_log(parser)
-    parser.add_argument("--topic", help="point-cloud topic (needed when the log has several)")
+    add_topic_flags(parser)
     parser.add_argument("--grid", type=int, choices=SUPPORTED_SIZES, help="BEV cells per side")
     parser.add_argument("--past-m", type=float, help="path length of past frames per sample (m)")
     parser.add_argument("--future-m", type=float, help="path length of future frames per sample (m)")
@@ -50,6 +50,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
+    settings = with_topic_flags(args, settings)
     grid = GridSpec(args.grid, settings.perception.extent_m) if args.grid else None
     config = get_ingest_config(
         settings,
@@ -98,6 +99,9 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         print(f"pwm ingest: error: {report.log_name} refused: {report.error}", file=sys.stderr)
         return 2
     emit(report, args.json, line)
+    if report.status == "too_short":
+        # Stored as too_short and not an input error (exit 0), but nothing was learnt: say so where a person looks.
+        print(f"pwm ingest: warning: {report.log_name} made no sample: {report.error}", file=sys.stderr)
     return 0
 
 

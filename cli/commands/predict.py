@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from cli.arguments import add_json, count, non_negative, port, positive_int, positive_metres
-from cli.drive_inputs import add_drive_log, drive_log_arg
+from cli.drive_inputs import add_drive_log, add_topic_flags, drive_log_arg, with_topic_flags
 from cli.output import emit, progress_bar
 from service.settings import Settings
 
@@ -49,7 +49,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--show", type=count, default=3, metavar="K", help="sampled worlds with a topic of their own (default 3)"
     )
-    parser.add_argument("--topic", help="point-cloud topic of the log (default: the only one in the log)")
+    add_topic_flags(parser)
     parser.add_argument("--seed", type=int, default=0, help="state i is sampled with seed SEED + i")
     parser.add_argument(
         "--clouds", action="store_true", help="also pass every localised sweep through on /pwm/cloud (larger files)"
@@ -84,6 +84,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     from service.predict_log import LiveOptions, predict_log
     from service.runtime import open_runtime
 
+    settings = with_topic_flags(args, settings)
     live = (
         LiveOptions(host=args.host, port=args.port, speed=args.speed, wait_s=args.wait, hold_s=args.hold)
         if args.live

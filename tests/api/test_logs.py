@@ -159,7 +159,7 @@ def test_upload_then_ingestion_changes_the_statistics(
     settings = settings.model_copy(
         update={
             "perception": settings.perception.model_copy(
-                update={"past_m": 4.0, "future_m": 4.0, "memory_m": 15.0, "stride_m": 1.0, "poses": "log"}
+                update={"past_m": 4.0, "future_m": 4.0, "memory_m": 15.0, "stride_m": 1.0, "odometry": "log"}
             )
         }
     )

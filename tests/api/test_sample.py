@@ -13,6 +13,9 @@ from numpy.lib import format as npy_format
 from PIL import Image
 
 from api.npy import decode_npy, encode_b64_npy, encode_npy
+from api.routes.sample import max_state_elements
+from perception.geometry import SampleGeometry
+from perception.grid import N_CHANNELS
 from tests.api.conftest import GRID, Checkpoint, LiveServer, make_settings, partial_road, register_model, wait_for
 
 
@@ -237,3 +240,22 @@ def test_npy_headers_are_parsed_one_at_a_time(monkeypatch: pytest.MonkeyPatch) -
         t.join()
     assert results == [partial_road().shape] * 20
     assert most == 1
+
+
+def test_the_state_size_limit_follows_the_configured_geometry(ready_server: LiveServer) -> None:
+    # The limit is the configured grid's full (6, H, W) state, so a larger grid is refused while decoding, before
+    # its arrays are allocated, not only later by the model's shape check.
+    assert max_state_elements(SampleGeometry(grid_size=256)) == N_CHANNELS * 256 * 256
+    limit = max_state_elements(SampleGeometry(grid_size=GRID))
+    assert limit == N_CHANNELS * GRID * GRID
+    big = np.zeros((N_CHANNELS, 2 * GRID, 2 * GRID), np.float32)
+    with ready_server.client() as client:
+        refused = _problem(
+            client.post("/v1/sample", content=encode_npy(big), headers={"Content-Type": "application/x-npy"}), 422
+        )
+        assert refused["type"] == "urn:pwm:problem:invalid-npy"
+        assert f"at most {limit} are accepted" in str(refused["detail"])
+        fits = np.zeros((N_CHANNELS, GRID, GRID), np.float32)
+        fits[0] = 0.5
+        answer = client.post("/v1/sample?n=1", content=encode_npy(fits), headers={"Content-Type": "application/x-npy"})
+        assert answer.status_code == 200, answer.text

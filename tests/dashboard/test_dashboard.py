@@ -140,6 +140,54 @@ def test_promotion_without_the_key_is_refused_in_the_page(
         client.post(f"/v1/models/{service.model.version}/promote", headers={"X-API-Key": API_KEY})
 
 
+def test_the_gate_chart_shows_the_nearest_cell_baseline_and_the_label_source(
+    service: Service, page: tuple[Any, PageWatch], tmp_path: Path
+) -> None:
+    """The real evaluate job scores the model and the nearest-observed-cell fill on the same validation states of
+    an unlabelled drive; the Training page draws both per round and says the road came from pwm itself."""
+    from service.assembly import build_worker
+    from service.ingestion import file_sha256, ingest_into_buffer
+    from sim.log import SimConfig, simulate_log
+
+    drive = tmp_path / "unlabelled-val.mcap"
+    simulate_log(
+        drive,
+        SimConfig(
+            seed=5, world="grid", duration_s=8.0, beams=16, columns=720, moving_cars=0, size_m=300.0, labels=False
+        ),
+    )
+    worker, rt = build_worker(service.settings, name="dashboard-evaluator", kinds=["evaluate"], policy=False)
+    try:
+        # A validation drive by designation (as an operator's fixed one), so the job has states to score.
+        rt.buffer.register_log(file_sha256(drive), drive.name, drive.stat().st_size, split="val")
+        assert ingest_into_buffer(drive, rt.buffer, service.settings).samples > 0
+        job = rt.queue.enqueue("evaluate", {"version": service.model.version, "round": 1})
+        worker.run(until_idle=True)
+        assert rt.queue.get(job.id).status == "done"
+        evaluation = rt.registry.get(service.model.version, "world-model").metrics["eval"]
+    finally:
+        rt.close()
+    [metric] = [k for k in evaluation["gate"] if k.startswith("mean_unobserved@")]
+    nearest = evaluation["baseline"]["nearest_observed"][metric]
+    assert isinstance(nearest, float) and 0.0 <= nearest <= 100.0
+    assert evaluation["label_sources"] == {"geometric": evaluation["states"]}
+    assert "geometric road classifier" in evaluation["label_warning"]
+    tab, watch = page
+    tab.goto(service.url + "/training")
+    tab.wait_for_selector("#iou .main-svg")
+    tab.wait_for_function(
+        "() => document.getElementById('iou').data && document.getElementById('iou').data.length == 2"
+    )
+    traces = tab.evaluate("document.getElementById('iou').data.map((t) => ({name: t.name, x: t.x, y: t.y}))")
+    assert [t["name"] for t in traces] == ["model", "nearest observed cell"]
+    assert traces[0]["x"] == traces[1]["x"] == [1]
+    assert traces[0]["y"] == [evaluation["gate"][metric]] and traces[1]["y"] == [nearest]
+    labels = tab.inner_text("#iou-labels")
+    assert f"geometric ({evaluation['states']} states)" in labels and "Warning: 100 % of the states" in labels
+    assert tab.get_attribute("#iou-labels", "class") == "bad"
+    assert watch.errors == []
+
+
 def test_every_page_loads_cleanly_on_desktop_and_phone(service: Service, page: tuple[Any, PageWatch]) -> None:
     tab, watch = page
     ready = {

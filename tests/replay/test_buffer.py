@@ -70,7 +70,9 @@ def test_split_is_deterministic_and_val_logs_never_train(db_url: str, data_dir: 
     assert [assign_split(s, 0.3, seed=8) for s in shas] != expected  # the seed matters
     with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.3, seed=7) as buf:
         records = [buf.register_log(s, f"{i}.mcap", 1) for i, s in enumerate(shas)]
-        assert [r.split for r in records] == expected
+        # The hash puts the first two in training; the second joins validation, which holds no log yet.
+        assert expected[:2] == ["train", "train"]
+        assert [r.split for r in records] == ["train", "val", *expected[2:]]
         val_log = next(r for r in records if r.split == "val")
         train_log = next(r for r in records if r.split == "train")
         val_ids = buf.add(val_log.id, [make_sample(i) for i in range(5)])

@@ -11,7 +11,9 @@ from sqlalchemy import func, select
 
 from replay.schema import JobRow, ModelRow, SampleRow
 from service.assembly import build_worker
+from service.continual import gate_metrics, validation_ids
 from service.embedded import queue_local_log
+from service.evaluation import score_baselines
 from service.runtime import Runtime, open_runtime
 from service.scheduler import ContinualPolicy
 from tests.service.conftest import SimLogs, loop_settings, start_worker, wait_for, write_config
@@ -70,6 +72,16 @@ def test_rounds_train_evaluate_and_promote(sim_logs: SimLogs, data_dir: Path, sq
         evaluation = current.metrics["eval"]
         assert evaluation["states"] > 0 and evaluation["n_samples"] == 2
         assert all(v is not None and 0.0 <= v <= 100.0 for v in evaluation["gate"].values())
+        # Beside the gate: the nearest-observed-cell fill of the very states scored, and what labelled their road
+        # (the simulated drives carry labels, so no warning).
+        val = validation_ids(rt.buffer.ids(split="val"), settings.scheduler.eval_max_states)
+        baselines = score_baselines(rt.buffer, val, tuple(evaluation["table"]["ns"]))
+        nearest = evaluation["baseline"]["nearest_observed"]
+        assert nearest == gate_metrics(baselines.tables["nearest_observed"], 2) and set(nearest) == set(
+            evaluation["gate"]
+        )
+        assert all(v is not None and 0.0 <= v <= 100.0 for v in nearest.values())
+        assert evaluation["label_sources"] == {"labels": evaluation["states"]} and evaluation["label_warning"] is None
         stage1 = rt.registry.current("pseudo-gt")
         assert stage1 is not None
         # Every training sample got pseudo ground truth from the promoted stage-1 version.

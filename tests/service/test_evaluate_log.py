@@ -98,6 +98,9 @@ def test_evaluate_log_prints_table3_and_both_baselines_and_leaves_the_training_b
     assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "8", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["labels"] == "labels" and result["grid_size"] == 64 and result["extent_m"] == 40.0
+    # The drive's own labels: no warning, and no learned labeller is promoted, so nothing to set beside them.
+    assert result["label_source"] == "labels" and result["label_warning"] is None
+    assert result["against_learned"] is None
     assert result["states"] >= 2 and result["states"] == result["samples_in_log"]
     assert set(result["baselines"]) == {"past_only", "nearest_observed"}
     _check_tables(result)
@@ -114,7 +117,8 @@ def test_evaluate_log_prints_table3_and_both_baselines_and_leaves_the_training_b
 
     assert main(["--config", str(config_file), "evaluate", "--log", str(log), "-n", "2", "--max-states", "2"]) == 0
     text = capsys.readouterr().out
-    assert "semantic labels from the log" in text and "2 of " in text
+    assert "label source: labels (semantic labels from the log)" in text and "2 of " in text
+    assert "warning" not in text
     assert "Best (unob. only)" in text and "nearest observed cell" in text and "past only" in text
     assert "% of the cells observed in the past (mean over 2 samples and 2 states)" in text
     assert _buffer_fingerprint(settings) == before
@@ -128,7 +132,13 @@ def test_evaluate_log_on_an_unlabelled_drive_uses_the_geometric_road(
     assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "8", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["labels"] == "geometric" and result["states"] >= 1
+    assert result["label_source"] == "geometric"
+    assert "pwm's own pipeline made (geometric" in result["label_warning"]
     _check_tables(result)
+    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "label source: geometric (geometric road classifier" in text
+    assert "warning: scored against road labels pwm's own pipeline made (geometric" in text
 
 
 def test_a_log_too_short_for_one_state_is_one_line_and_exit_code_2(
@@ -198,3 +208,59 @@ def test_states_ingested_once_score_like_pwm_evaluate_and_agreement_is_over_the_
     assert once.states == 3
     agreements = [a for a in expected if a is not None]
     assert once.observed_agreement == pytest.approx(100.0 * float(np.mean(agreements)))
+
+
+def test_a_labelled_drive_is_also_scored_against_the_promoted_learned_labeller_side_by_side(
+    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With the shipped road labeller promoted, a drive with labels of its own is scored against them and against
+    the labeller's road (named by its version, with the warning); an unlabelled one only against the labeller."""
+    from service.base_models import ROAD_LABELLER, register_base_models
+
+    _, settings = trained
+    data_dir = tmp_path / "var"
+    config = {
+        "data_dir": str(data_dir),
+        "perception": PERCEPTION,
+        "worldmodel": {"preset": "tiny", "num_threads": 1, "device": "cpu"},
+    }
+    config_file = tmp_path / "pwm.yaml"
+    config_file.write_text(yaml.safe_dump(config))
+    own = load_settings(config_file)
+    with open_runtime(settings, with_buffer=False) as rt:
+        model_dir, _ = resolve_checkpoint(rt.registry, WORLD_MODEL, None)
+    with open_runtime(own, with_buffer=False) as rt:
+        # The tiny model first, so the shipped base fills in only the kinds without a version: the labeller.
+        model = WorldModel.load(model_dir, device="cpu")
+        rt.registry.register(WORLD_MODEL, model.version, model_dir, "tiny")
+        # (The suite turns the base models off in its environment; here they are the point.)
+        shipped = own.model_copy(update={"base_models": own.base_models.model_copy(update={"enabled": True})})
+        labeller = register_base_models(shipped, rt.registry)[ROAD_LABELLER]
+    assert labeller is not None
+
+    log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
+    args = ["--config", str(config_file), "evaluate", "--log", str(log), "-n", "2", "--max-states", "3"]
+    assert main([*args, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["label_source"] == "labels" and result["label_warning"] is None
+    beside = result["against_learned"]
+    assert beside["label_source"] == f"learned:{labeller}" and beside["states"] == result["states"] == 3
+    assert f"learned:{labeller}: the learned road labeller" in beside["label_warning"]
+    for table in (beside["table"], *beside["baselines"].values()):
+        assert table["ns"] == [1, 2] and table["n_states"] == 3
+        assert all(v is None or 0.0 <= v <= 100.0 for row in table["rows"].values() for v in row)
+    # The same states, labelled differently: the "past only" fill never finds unseen road either way, and at least
+    # one figure differs (the two labellings are not the same road).
+    assert beside["baselines"]["past_only"]["rows"]["mean_unobserved"][0] == 0.0
+    assert (beside["table"], beside["baselines"]) != (result["table"], result["baselines"])
+
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "against its own labels and against the learned labeller's road" in text
+    assert f"labels  learned:{labeller}" in text and "warning (right column)" in text
+
+    unlabelled, _, _ = write_drive(tmp_path / "plain.mcap", n_frames=50, labels=False)
+    assert main(["--config", str(config_file), "evaluate", "--log", str(unlabelled), "-n", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["label_source"] == f"learned:{labeller}" and result["against_learned"] is None
+    assert "the learned road labeller" in result["label_warning"]

@@ -52,18 +52,50 @@ async function loadCurves() {
     .filter((m) => m.metrics.eval && m.metrics.eval.round !== undefined && m.metrics.eval.round !== null)
     .sort((a, b) => a.metrics.eval.round - b.metrics.eval.round);
   const metric = evaluated.length ? Object.keys(evaluated[0].metrics.eval.gate || {})[0] : null;
+  const rounds = evaluated.map((m) => m.metrics.eval.round);
+  // The evaluate job scores the nearest-observed-cell fill on the same states: a model's score means something
+  // only beside what copying the observed road gives.
+  const nearest = (m) => ((m.metrics.eval.baseline || {}).nearest_observed || {})[metric] ?? null;
   Plotly.react(
     "iou",
-    [{
-      x: evaluated.map((m) => m.metrics.eval.round),
-      y: evaluated.map((m) => (metric ? m.metrics.eval.gate[metric] : null)),
-      text: evaluated.map((m) => `${m.version}: ${m.metrics.eval.decision}`),
-      mode: "lines+markers",
-    }],
-    { ...LAYOUT, xaxis: { title: { text: "round" } }, yaxis: { title: { text: metric ? `${metric} IoU %` : "IoU %" } } },
+    [
+      {
+        x: rounds,
+        y: evaluated.map((m) => (metric ? m.metrics.eval.gate[metric] : null)),
+        text: evaluated.map((m) => `${m.version}: ${m.metrics.eval.decision}`),
+        mode: "lines+markers",
+        name: "model",
+      },
+      {
+        x: rounds,
+        y: evaluated.map((m) => (metric ? nearest(m) : null)),
+        mode: "lines+markers",
+        name: "nearest observed cell",
+        line: { dash: "dot" },
+      },
+    ],
+    {
+      ...LAYOUT,
+      legend: { orientation: "h", y: 1.12 },
+      xaxis: { title: { text: "round" } },
+      yaxis: { title: { text: metric ? `${metric} IoU %` : "IoU %" } },
+    },
     PLOT,
   );
+  showLabelSources(evaluated.length ? evaluated[evaluated.length - 1].metrics.eval : null);
   await loadLoss();
+}
+
+// What labelled the road the latest round was scored against (labels, learned:<version>, geometric), and the
+// evaluate job's warning when pwm's own pipeline made those labels.
+function showLabelSources(evaluation) {
+  const box = document.getElementById("iou-labels");
+  const sources = (evaluation && evaluation.label_sources) || {};
+  const names = Object.keys(sources).sort();
+  const listed = names.length ? names.map((s) => `${s} (${sources[s]} states)`).join(", ") : "–";
+  box.textContent = `Scored states' label source: ${listed}`;
+  box.className = evaluation && evaluation.label_warning ? "bad" : "";
+  if (evaluation && evaluation.label_warning) box.textContent += `. Warning: ${evaluation.label_warning}`;
 }
 
 async function loadLoss() {

@@ -1,0 +1,46 @@
+"""The validation split is never empty once a buffer holds two logs, whatever the hash says (issue 27): without
+a validation log the promotion gate has nothing to score a candidate on."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+from replay.buffer import ReplayBuffer, assign_split
+
+
+def _shas_hashed_to(split: str, n: int, val_fraction: float, seed: int) -> list[str]:
+    found: list[str] = []
+    i = 0
+    while len(found) < n:
+        sha = hashlib.sha256(f"drive-{i}".encode()).hexdigest()
+        if assign_split(sha, val_fraction, seed) == split:
+            found.append(sha)
+        i += 1
+    return found
+
+
+def test_the_second_log_joins_validation_when_the_hash_sends_every_log_to_training(db_url: str, data_dir: Path) -> None:
+    shas = _shas_hashed_to("train", 4, val_fraction=0.2, seed=0)
+    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+        splits = [buf.register_log(sha, f"{i}.mcap", 1).split for i, sha in enumerate(shas)]
+        # The first alone stays where the hash put it; the second fills the empty split; later ones follow the hash.
+        assert splits == ["train", "val", "train", "train"]
+        assert [log.split for log in buf.logs()] == splits  # stored, not just returned
+        assert buf.register_log(shas[1], "again.mcap", 1).split == "val"  # fixed at first registration
+
+
+def test_a_hashed_validation_log_or_a_designated_split_needs_no_correction(db_url: str, data_dir: Path) -> None:
+    val_sha = _shas_hashed_to("val", 1, val_fraction=0.2, seed=0)[0]
+    train_shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
+    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+        assert buf.register_log(val_sha, "v.mcap", 1).split == "val"
+        assert [buf.register_log(s, f"{i}.mcap", 1).split for i, s in enumerate(train_shas[:2])] == ["train"] * 2
+        # An explicit split is kept as given, even when it leaves validation as it is.
+        assert buf.register_log(train_shas[2], "t.mcap", 1, split="train").split == "train"
+
+
+def test_no_validation_split_when_the_fraction_is_zero(db_url: str, data_dir: Path) -> None:
+    shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
+    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.0, seed=0) as buf:
+        assert [buf.register_log(s, f"{i}.mcap", 1).split for i, s in enumerate(shas)] == ["train"] * 3

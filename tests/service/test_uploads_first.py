@@ -1,0 +1,82 @@
+"""Uploads first (issue 27): a training round's job gives way to a queued ingestion at once, writing a checkpoint,
+and resumes from it afterwards; the worker claims ingestion before older round jobs."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+from service.assembly import build_worker
+from service.embedded import queue_local_log
+from service.job_payloads import FineTunePayload
+from service.jobs import JobKind
+from service.registry import WORLD_MODEL
+from sim.log import SimConfig, simulate_log
+from tests.service.conftest import loop_settings, wait_for
+from tests.service.test_idle_training import _fill, _train
+
+STEPS = 40  # many tiny steps: a fine-tune that would run far longer than the ingestion it must let through
+
+
+def test_a_fine_tune_yields_to_a_queued_upload_and_resumes_from_its_checkpoint(
+    data_dir: Path, sqlite_url: str, tmp_path: Path
+) -> None:
+    settings = loop_settings(
+        data_dir,
+        sqlite_url,
+        scheduler={"steps_per_round": STEPS, "checkpoint_every": 10_000, "enabled": False},
+    )
+    drive = tmp_path / "upload.mcap"
+    simulate_log(drive, SimConfig(seed=3, world="grid", duration_s=3.0, beams=16, columns=360, moving_cars=0))
+    worker, rt = build_worker(settings, name="only-worker", policy=False)  # pwm run's one worker
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, kwargs={"stop": stop}, daemon=True)
+    try:
+        _fill(rt)
+        parent, parent_path = _train(rt, 2, data_dir / "parent")
+        rt.registry.register(WORLD_MODEL, parent, parent_path, "tiny")  # promoted: the fine-tune has a parent
+        payload = FineTunePayload(round=1, since_seq=0, until_seq=0, reason="idle round", idle=True)
+        tune = rt.queue.enqueue(JobKind.FINE_TUNE, payload.dump(), unique_on="round")
+        thread.start()
+        wait_for(lambda: (rt.queue.get(tune.id).progress.get("step") or 0) >= 5, 30, "the fine-tune to train")
+
+        _, ingest_id, _ = queue_local_log(rt, drive)
+        queued_at = time.monotonic()
+        claimed = wait_for(lambda: rt.queue.get(ingest_id).status != "queued", 20, "the upload's ingestion to start")
+        waited = time.monotonic() - queued_at
+        assert claimed, "claimed"
+        assert waited < 5.0, f"the upload waited {waited:.1f} s"  # the product's bound is 30 s
+
+        # Given back (not failed, its attempt not counted) with a checkpoint at the step it stopped at.
+        yielded = rt.queue.get(tune.id)
+        assert yielded.status in ("queued", "running") and yielded.error is None
+        run_dir = next((settings.checkpoint_dir).rglob(f"round-0001-job-{tune.id}"))
+        stopped_at = max(int(p.name.split("-")[-1]) for p in run_dir.glob("step-*"))
+        assert 5 <= stopped_at < STEPS
+
+        done = wait_for(
+            lambda: (j := rt.queue.get(tune.id)).status in ("done", "failed") and j,
+            60,
+            f"the fine-tune {rt.queue.get(tune.id)} {rt.queue.get(ingest_id)}",
+        )
+        assert done.status == "done", done.error
+        assert rt.queue.get(ingest_id).status == "done"
+        # Resumed, not restarted: the second piece ran only the steps left after the checkpoint.
+        assert done.result["train"]["steps"] == STEPS
+        assert done.result["steps_run"] == STEPS - stopped_at
+        assert done.attempts == 1  # the yield gave its attempt back
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+        rt.close()
+
+
+def test_a_worker_that_takes_no_ingestion_never_yields(data_dir: Path, sqlite_url: str) -> None:
+    settings = loop_settings(data_dir, sqlite_url)
+    worker, rt = build_worker(settings, name="trainer", kinds=[JobKind.FINE_TUNE], policy=False)
+    try:
+        rt.queue.enqueue(JobKind.INGEST, {"log_id": 1, "path": "/nonexistent.mcap"})
+        assert not worker._urgent_waiting()  # giving way would not start the ingestion any sooner
+    finally:
+        rt.close()
