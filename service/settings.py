@@ -6,20 +6,17 @@ service builds their objects from these values, so tests can construct them dire
 
 Settings are strict: an unknown key at any depth, in the YAML file or as a ``PWM_*`` environment variable, stops
 :func:`load_settings` with :class:`UnknownSettingError` naming the key and the closest valid one, because a
-misspelt setting that is silently ignored leaves the default in force without anyone knowing.
+misspelt setting that is silently ignored leaves the default in force without anyone knowing
+(:mod:`service.settings_names` checks the names, :mod:`service.settings_sources` reads the YAML file).
 """
 
 from __future__ import annotations
 
-import difflib
 import os
 import socket
-from collections.abc import Iterator, Mapping
-from contextvars import ContextVar
 from pathlib import Path
-from typing import Any, Literal, cast, get_origin
+from typing import Any, Literal, cast
 
-import yaml
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
@@ -31,7 +28,9 @@ from perception.augment import AugmentParams
 from perception.frames import parse_extrinsics
 from perception.geometry import DEFAULT_GEOMETRY
 from perception.ingest import IngestConfig
-from service.errors import ServiceError
+from service.settings_names import UnknownSettingError as UnknownSettingError  # raised by load_settings
+from service.settings_names import check_environment, unknown_key_error
+from service.settings_sources import YamlConfigSource, chosen_config_file, config_file_override
 from worldmodel.inference import Backend, InferenceConfig
 from worldmodel.recipe import DEFAULT_RECIPE
 
@@ -398,29 +397,6 @@ class SchedulerSettings(Section):
     enabled: bool = Field(True, description="run the continual-learning policy in workers")
 
 
-# The config file named on the command line; outranks PWM_CONFIG, ranks below environment variables.
-_config_file: ContextVar[Path | None] = ContextVar("pwm_config_file", default=None)
-
-
-class YamlConfigSource(PydanticBaseSettingsSource):
-    """Reads the optional YAML config file named by ``PWM_CONFIG``."""
-
-    def __init__(self, settings_cls: type[BaseSettings], path: Path | None) -> None:
-        super().__init__(settings_cls)
-        self._data: dict[str, Any] = {}
-        if path is not None:
-            loaded = yaml.safe_load(path.read_text()) or {}
-            if not isinstance(loaded, dict):
-                raise ValueError(f"config file {path} must hold a mapping, got {type(loaded).__name__}")
-            self._data = loaded
-
-    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:
-        return self._data.get(field_name), field_name, False
-
-    def __call__(self) -> dict[str, Any]:
-        return dict(self._data)
-
-
 class Settings(BaseSettings):
     """All of pwm's settings. Build with :func:`load_settings`, never at import time."""
 
@@ -493,111 +469,22 @@ class Settings(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
-        config = _config_file.get() or (Path(os.environ["PWM_CONFIG"]) if os.environ.get("PWM_CONFIG") else None)
-        yaml_source = YamlConfigSource(settings_cls, config)
+        yaml_source = YamlConfigSource(settings_cls, chosen_config_file())
         return (init_settings, env_settings, yaml_source)
-
-
-class UnknownSettingError(ServiceError, ValueError):
-    """A key that names no setting (a typo, or a setting that was renamed): start-up stops rather than ignore it."""
-
-
-# PWM_* environment variables that are not settings: the config file's name, the documented short form of
-# api.api_key, and the test suite's and benchmarks' own knobs (tests/conftest.py, benchmarks/).
-ENV_PREFIX = "PWM_"
-NON_SETTING_ENV = frozenset({"PWM_CONFIG", "PWM_API_KEY"})
-NON_SETTING_ENV_PREFIXES = ("PWM_TEST_", "PWM_BENCH_")
-
-
-def setting_keys(model: type[BaseModel] = Settings) -> list[str]:
-    """Every valid dotted key (``worldmodel.steps``), sections included (``worldmodel``)."""
-
-    def walk(cls: type[BaseModel], prefix: str) -> Iterator[str]:
-        for name, info in cls.model_fields.items():
-            key = f"{prefix}{name}"
-            yield key
-            if isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel):
-                yield from walk(info.annotation, f"{key}.")
-
-    return list(walk(model, ""))
-
-
-def _closest(key: str, keys: list[str]) -> str | None:
-    """The valid key most like ``key``: by the whole dotted key, else by its last part alone (a key put in the
-    wrong section, ``stpes`` for ``worldmodel.steps``)."""
-    found = difflib.get_close_matches(key, keys, n=1, cutoff=0.6)
-    if found:
-        return found[0]
-    leaves = {k.rsplit(".", 1)[-1]: k for k in reversed(keys)}  # reversed: the first key with that leaf wins
-    near = difflib.get_close_matches(key.rsplit(".", 1)[-1], list(leaves), n=1, cutoff=0.75)
-    return leaves[near[0]] if near else None
-
-
-def _env_name(key: str) -> str:
-    return ENV_PREFIX + key.replace(".", "__").upper()
-
-
-def _env_key(variable: str) -> str | None:
-    """The dotted key a ``PWM_*`` variable sets, or None when it names no setting (case-insensitive, as
-    pydantic-settings reads them). Below a field that is not a section (a dict like label_source_weights) any
-    deeper part is that value's own key."""
-    parts = variable[len(ENV_PREFIX) :].lower().split("__")
-    cls: type[BaseModel] = Settings
-    for depth, part in enumerate(parts):
-        info = cls.model_fields.get(part)
-        if info is None:
-            return None
-        annotation = info.annotation
-        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-            cls = annotation
-            continue
-        if depth < len(parts) - 1 and get_origin(annotation) is not dict:
-            return None  # a plain value has no sub-keys
-        return ".".join(parts[: depth + 1])
-    return ".".join(parts)
-
-
-def check_environment(environ: Mapping[str, str]) -> None:
-    """Refuse a ``PWM_*`` variable that names no setting (pydantic-settings would ignore it), naming the closest
-    valid variable."""
-    keys = setting_keys()
-    for variable in sorted(environ):
-        upper = variable.upper()
-        if not upper.startswith(ENV_PREFIX) or upper in NON_SETTING_ENV or upper.startswith(NON_SETTING_ENV_PREFIXES):
-            continue
-        if _env_key(upper) is not None:
-            continue
-        wanted = upper[len(ENV_PREFIX) :].lower().replace("__", ".")
-        near = _closest(wanted, keys)
-        hint = f"; did you mean {_env_name(near)}?" if near else "; see service/settings.py for the settings"
-        raise UnknownSettingError(f"unknown setting {variable} in the environment{hint}")
-
-
-def _unknown_key_error(exc: ValidationError, config: Path | None) -> UnknownSettingError | None:
-    """The first "extra key" error of a validation, as an :class:`UnknownSettingError` with the closest key."""
-    for error in exc.errors():
-        if error.get("type") == "extra_forbidden":
-            key = ".".join(str(p) for p in error.get("loc", ()))
-            near = _closest(key, setting_keys())
-            where = f" in {config}" if config is not None else ""
-            hint = f"; did you mean {near}?" if near else "; see service/settings.py for the settings"
-            return UnknownSettingError(f"unknown setting {key}{where}{hint}")
-    return None
 
 
 def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:
     """Build settings from the environment, the optional YAML file and explicit overrides (highest).
 
     Raises :class:`UnknownSettingError` for a key that names no setting, wherever it comes from."""
-    check_environment(os.environ)
-    token = _config_file.set(config_file)
+    check_environment(os.environ, Settings)
+    token = config_file_override.set(config_file)
     try:
         return Settings(**overrides)
     except ValidationError as exc:
-        config = config_file or (Path(os.environ["PWM_CONFIG"]) if os.environ.get("PWM_CONFIG") else None)
-        unknown = _unknown_key_error(exc, config)
+        unknown = unknown_key_error(exc, Settings, chosen_config_file())
         if unknown is not None:
             raise unknown from None
         raise
     finally:
-        _config_file.reset(token)
+        config_file_override.reset(token)
