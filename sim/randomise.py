@@ -169,21 +169,20 @@ no curb, no sidewalk and a dirt verge, and the open ground is dirt.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import replace
-from typing import TypeVar
 
 import numpy as np
 
 from sim.errors import InvalidSimConfigError
-from sim.network import RoadProfile
-from sim.params import LayoutParams, Material, RoadParams, SceneParams, SensorParams, SurfaceParams, WorldParams
+from sim.params import LayoutParams, Material, SceneParams, SensorParams, SurfaceParams, WorldParams
 from sim.presets import BASE_LAYOUT, PRESETS
+from sim.random_draw import STREAM_BASE as STREAM_BASE  # the first stream's k, named in the docstring
+from sim.random_draw import Draw, by_setting
+from sim.random_roads import CAP_REACH_M, holdout_roads, random_roads
 
 FAMILIES = ("random", "random-holdout")
 WORLDS: tuple[str, ...] = (*PRESETS, *FAMILIES)
 SETTINGS = ("urban", "suburban", "rural")
-STREAM_BASE = 20  # k of the first parameter stream (see the module docstring)
 
 # Random families' material table: (name, reflectivity range, spread range, roughness range (m), patch size (m)).
 MATERIALS: tuple[tuple[str, tuple[float, float], tuple[float, float], tuple[float, float], float], ...] = (
@@ -196,159 +195,13 @@ MATERIALS: tuple[tuple[str, tuple[float, float], tuple[float, float], tuple[floa
     ("paint", (0.55, 0.85), (0.04, 0.10), (0.003, 0.006), 6.0),
     ("paving", (0.28, 0.42), (0.02, 0.06), (0.006, 0.015), 10.0),
 )
-MULTI_LANE_W_M = (2.75, 3.75)
-HOLDOUT_MULTI_LANE_W_M = (4.0, 4.75)
 BEAMS = {16: 0.25, 32: 0.35, 64: 0.3, 128: 0.1}
-CAP_REACH_M = 1.5  # see SurfaceParams.cap_reach_m
-
-K = TypeVar("K")
-T = TypeVar("T")
-
-
-class _Draw:
-    """A random generator with the few draw shapes the tables above use, values rounded to 4 decimals."""
-
-    def __init__(self, seed: int, stream: int) -> None:
-        self.rng = np.random.default_rng([seed, STREAM_BASE + stream])
-
-    def u(self, lo: float, hi: float) -> float:
-        return round(float(self.rng.uniform(lo, hi)), 4)
-
-    def span(self, low: tuple[float, float], extra: tuple[float, float]) -> tuple[float, float]:
-        """A (low, high) range: low from ``low``, high that plus a draw from ``extra``."""
-        a = self.u(*low)
-        return a, round(a + self.u(*extra), 4)
-
-    def chance(self, p: float) -> bool:
-        return bool(self.rng.random() < p)
-
-    def maybe(self, p: float, lo: float, hi: float) -> float:
-        """U(lo, hi) with probability ``p``, else 0 (both draws always made, so streams stay aligned)."""
-        hit = self.chance(p)
-        value = self.u(lo, hi)
-        return value if hit else 0.0
-
-    def pick(self, table: Mapping[K, float]) -> K:
-        keys = list(table)
-        weights = np.array([table[k] for k in keys], dtype=np.float64)
-        return keys[int(self.rng.choice(len(keys), p=weights / weights.sum()))]
-
-    def integer(self, lo: int, hi: int) -> int:
-        """Uniform on lo..hi inclusive."""
-        return int(self.rng.integers(lo, hi + 1))
-
-
-def _by_setting(setting: str, urban: T, suburban: T, rural: T) -> T:
-    return {"urban": urban, "suburban": suburban, "rural": rural}[setting]
-
-
-# --- roads -------------------------------------------------------------------------------------------------------
-
-
-def _lanes(d: _Draw, role: str, setting: str) -> int:
-    tables: dict[str, tuple[dict[int, float], dict[int, float], dict[int, float]]] = {
-        "main": ({2: 0.45, 3: 0.15, 4: 0.4}, {2: 0.85, 4: 0.15}, {2: 0.9, 4: 0.1}),
-        "street": ({1: 0.1, 2: 0.6, 3: 0.1, 4: 0.2}, {1: 0.15, 2: 0.85}, {1: 0.2, 2: 0.8}),
-        "dead_end": ({1: 0.7, 2: 0.3},) * 3,
-        "ring": ({1: 0.7, 2: 0.3},) * 3,
-    }
-    return d.pick(_by_setting(setting, *tables[role]))
-
-
-def _lane_w(d: _Draw, lanes: int, ring: bool) -> float:
-    if lanes >= 2:
-        return d.u(*MULTI_LANE_W_M)
-    return d.u(5.5, 8.0) if ring else d.u(4.5, 6.5)
-
-
-def _road(d: _Draw, role: str, setting: str) -> RoadProfile:
-    """One road class of the ``random`` family (see the module docstring's table)."""
-    ring = role == "ring"
-    lanes = _lanes(d, role, setting)
-    lane_w = _lane_w(d, lanes, ring)
-    p_mark = {"main": (0.97, 0.95, 0.9), "street": (0.85, 0.75, 0.6), "dead_end": (0.2,) * 3, "ring": (0.8,) * 3}
-    markings = d.chance(_by_setting(setting, *p_mark[role]))
-    parking = d.chance(_by_setting(setting, 0.45, 0.3, 0.05)) and role in ("main", "street")
-    has_walk = d.chance(_by_setting(setting, 0.97, 0.85, 0.1))
-    walk_w = d.u(1.5, 4.5) if setting == "urban" else d.u(1.2, 2.8)
-    sidewalk_w = walk_w if has_walk else 0.0
-    if has_walk:
-        curb = 0.0 if d.chance(0.1) else d.u(0.08, 0.2)
-    else:
-        kind = d.pick({"none": 0.4, "lip": 0.4, "curb": 0.2})
-        curb = {"none": 0.0, "lip": d.u(0.01, 0.05), "curb": d.u(0.08, 0.18)}[kind]
-    verge = d.pick(
-        _by_setting(
-            setting,
-            {"none": 0.55, "grass": 0.3, "gravel": 0.1, "dirt": 0.05},
-            {"none": 0.25, "grass": 0.55, "gravel": 0.12, "dirt": 0.08},
-            {"none": 0.1, "grass": 0.45, "gravel": 0.25, "dirt": 0.2},
-        )
-    )
-    verge_w = d.u(0.5, 4.0) if setting == "rural" else d.u(0.5, 3.0)
-    shoulder = d.maybe(_by_setting(setting, 0.05, 0.15, 0.5), 0.3, 1.5)
-    if role == "dead_end" and setting == "rural":
-        surface = d.pick({"gravel": 0.5, "asphalt_worn": 0.4, "concrete": 0.1})
-    else:
-        surface = d.pick({"asphalt_new": 0.35, "asphalt_worn": 0.5, "concrete": 0.15})
-    return RoadProfile(
-        lanes=lanes,
-        lane_w=lane_w,
-        parking=parking,
-        sidewalk_w=sidewalk_w,
-        oneway=ring,
-        markings=markings,
-        shoulder_w=0.0 if parking else shoulder,
-        verge=verge,
-        verge_w=verge_w if verge != "none" else 0.0,
-        curb_m=curb,
-        surface=surface,
-        parking_surface=d.pick({"asphalt_new": 0.25, "asphalt_worn": 0.55, "concrete": 0.2}),
-        sidewalk_surface=d.pick({"paving": 0.7, "concrete": 0.3}),
-    )
-
-
-def _roads(d: _Draw, setting: str, kind: str) -> RoadParams:
-    main = _road(d, "main", setting)
-    count = d.integer(1, 3)
-    streets = tuple((d.u(0.2, 1.0), _road(d, "street", setting)) for _ in range(count))
-    dead_end = _road(d, "dead_end", setting)
-    ring = replace(_road(d, "ring", "urban" if setting == "urban" else "suburban"), parking=False, shoulder_w=0.0)
-    oneway = d.maybe(0.5, 0.1, 0.5)
-    return RoadParams(main, streets, dead_end, ring, None, oneway if kind == "grid" else 0.0)
-
-
-def _holdout_road(d: _Draw, role: str) -> RoadProfile:
-    lanes = {"main": d.pick({2: 0.5, 4: 0.5}), "street": 2, "dead_end": 2, "ring": 1}[role]
-    lane_w = d.u(*HOLDOUT_MULTI_LANE_W_M) if lanes >= 2 else d.u(6.0, 8.0)
-    markings = d.chance(0.25)
-    verge_w = d.u(1.0, 4.0)
-    shoulder = d.maybe(0.6, 0.5, 2.5)
-    return RoadProfile(
-        lanes=lanes,
-        lane_w=lane_w,
-        oneway=role == "ring",
-        markings=markings,
-        shoulder_w=shoulder,
-        verge="dirt",
-        verge_w=verge_w,
-        curb_m=0.0,
-        surface="concrete",
-        parking_surface="concrete",
-        sidewalk_surface="concrete",
-    )
-
-
-def _holdout_roads(d: _Draw) -> RoadParams:
-    main = _holdout_road(d, "main")
-    streets = ((1.0, _holdout_road(d, "street")),)
-    return RoadParams(main, streets, _holdout_road(d, "dead_end"), _holdout_road(d, "ring"), None, 0.0)
 
 
 # --- layout ------------------------------------------------------------------------------------------------------
 
 
-def _layout(d: _Draw, kind: str) -> LayoutParams:
+def _layout(d: Draw, kind: str) -> LayoutParams:
     radius = d.span((11.0, 15.0), (1.0, 4.0))
     if kind == "grid":
         return replace(
@@ -392,7 +245,7 @@ def _layout(d: _Draw, kind: str) -> LayoutParams:
     )
 
 
-def _holdout_layout(d: _Draw) -> LayoutParams:
+def _holdout_layout(d: Draw) -> LayoutParams:
     return replace(
         BASE_LAYOUT,
         kind="grid",
@@ -408,21 +261,21 @@ def _holdout_layout(d: _Draw) -> LayoutParams:
 # --- surface -----------------------------------------------------------------------------------------------------
 
 
-def _materials(d: _Draw) -> tuple[Material, ...]:
+def _materials(d: Draw) -> tuple[Material, ...]:
     return tuple(
         Material(name, d.u(*refl), d.u(*spread), d.u(*rough), wavelength)
         for name, refl, spread, rough, wavelength in MATERIALS
     )
 
 
-def _surface(d: _Draw, setting: str) -> SurfaceParams:
+def _surface(d: Draw, setting: str) -> SurfaceParams:
     return SurfaceParams(
         materials=_materials(d),
         ground="grass",
         paint="paint",
         hill_m=d.u(0.2, 2.0),
         undulation_m=d.u(0.05, 0.4),
-        relief_m=d.u(*_by_setting(setting, (0.03, 0.1), (0.08, 0.2), (0.15, 0.4))),
+        relief_m=d.u(*by_setting(setting, (0.03, 0.1), (0.08, 0.2), (0.15, 0.4))),
         grade=d.maybe(0.6, 0.005, 0.05),
         grade_dir_rad=d.u(0.0, 2 * np.pi),
         cross_fall=d.maybe(0.7, 0.005, 0.025),
@@ -430,7 +283,7 @@ def _surface(d: _Draw, setting: str) -> SurfaceParams:
     )
 
 
-def _holdout_surface(d: _Draw) -> SurfaceParams:
+def _holdout_surface(d: Draw) -> SurfaceParams:
     return SurfaceParams(
         materials=_materials(d),
         ground="dirt",
@@ -448,78 +301,43 @@ def _holdout_surface(d: _Draw) -> SurfaceParams:
 # --- scene -------------------------------------------------------------------------------------------------------
 
 
-def _scene(d: _Draw, setting: str) -> SceneParams:
-    if setting == "urban":
-        return SceneParams(
-            building_spacing=d.span((12.0, 18.0), (6.0, 14.0)),
-            building_setback=d.span((0.3, 1.5), (1.0, 3.0)),
-            building_depth=d.span((10.0, 14.0), (6.0, 12.0)),
-            building_width=d.span((10.0, 14.0), (8.0, 16.0)),
-            building_height=d.span((6.0, 10.0), (8.0, 25.0)),
-            building_chance=d.u(0.75, 0.95),
-            tree_spacing=d.u(10.0, 18.0),
-            tree_chance=d.u(0.3, 0.8),
-            pole_spacing=d.u(25.0, 40.0),
-            parked_chance=d.u(0.4, 0.8),
-            fence_chance=d.u(0.0, 0.1),
-            bush_per_ha=d.u(0.5, 4.0),
-            moving_cars=d.integer(6, 30),
-        )
-    if setting == "suburban":
-        return SceneParams(
-            building_spacing=d.span((14.0, 20.0), (6.0, 14.0)),
-            building_setback=d.span((3.0, 6.0), (2.0, 6.0)),
-            building_depth=d.span((8.0, 10.0), (3.0, 6.0)),
-            building_width=d.span((8.0, 10.0), (4.0, 8.0)),
-            building_height=d.span((3.5, 5.0), (2.0, 5.0)),
-            building_chance=d.u(0.6, 0.9),
-            tree_spacing=d.u(9.0, 16.0),
-            tree_chance=d.u(0.5, 0.9),
-            pole_spacing=d.u(28.0, 45.0),
-            parked_chance=d.u(0.2, 0.7),
-            fence_chance=d.u(0.1, 0.45),
-            bush_per_ha=d.u(3.0, 10.0),
-            moving_cars=d.integer(3, 20),
-        )
-    return SceneParams(
-        building_spacing=d.span((35.0, 60.0), (20.0, 50.0)),
-        building_setback=d.span((6.0, 12.0), (6.0, 20.0)),
-        building_depth=d.span((7.0, 10.0), (4.0, 8.0)),
-        building_width=d.span((9.0, 12.0), (6.0, 12.0)),
-        building_height=d.span((3.5, 5.0), (1.5, 3.5)),
-        building_chance=d.u(0.25, 0.6),
-        tree_spacing=d.u(8.0, 14.0),
-        tree_chance=d.u(0.4, 0.8),
-        pole_spacing=d.u(40.0, 70.0),
-        parked_chance=d.u(0.0, 0.2),
-        fence_chance=d.u(0.3, 0.8),
-        bush_per_ha=d.u(8.0, 20.0),
-        moving_cars=d.integer(0, 10),
-    )
+# Each scene parameter's ranges by column, as in the module docstring's tables: urban, suburban and rural (the
+# ``random`` family's settings), then industrial (``random-holdout``). A span's four numbers are its low end's
+# U(a, b) and the extra U(c, d) its high end adds. The draws are made in this order (spans, uniforms, moving cars),
+# which fixes the stream.
+SCENE_COLUMNS = ("urban", "suburban", "rural", "industrial")
+SCENE_SPANS: dict[str, tuple[tuple[float, float, float, float], ...]] = {
+    "building_spacing": ((12, 18, 6, 14), (14, 20, 6, 14), (35, 60, 20, 50), (50, 70, 30, 60)),
+    "building_setback": ((0.3, 1.5, 1, 3), (3, 6, 2, 6), (6, 12, 6, 20), (15, 25, 5, 20)),
+    "building_depth": ((10, 14, 6, 12), (8, 10, 3, 6), (7, 10, 4, 8), (20, 30, 10, 20)),
+    "building_width": ((10, 14, 8, 16), (8, 10, 4, 8), (9, 12, 6, 12), (25, 35, 10, 25)),
+    "building_height": ((6, 10, 8, 25), (3.5, 5, 2, 5), (3.5, 5, 1.5, 3.5), (6, 9, 2, 6)),
+}
+SCENE_UNIFORMS: dict[str, tuple[tuple[float, float], ...]] = {
+    "building_chance": ((0.75, 0.95), (0.6, 0.9), (0.25, 0.6), (0.35, 0.65)),
+    "tree_spacing": ((10, 18), (9, 16), (8, 14), (15, 30)),
+    "tree_chance": ((0.3, 0.8), (0.5, 0.9), (0.4, 0.8), (0, 0.15)),
+    "pole_spacing": ((25, 40), (28, 45), (40, 70), (40, 80)),
+    "parked_chance": ((0.4, 0.8), (0.2, 0.7), (0, 0.2), (0.05, 0.35)),
+    "fence_chance": ((0, 0.1), (0.1, 0.45), (0.3, 0.8), (0.2, 0.6)),
+    "bush_per_ha": ((0.5, 4), (3, 10), (8, 20), (0, 1.5)),
+}
+SCENE_MOVING_CARS = ((6, 30), (3, 20), (0, 10), (0, 8))
 
 
-def _holdout_scene(d: _Draw) -> SceneParams:
-    return SceneParams(
-        building_spacing=d.span((50.0, 70.0), (30.0, 60.0)),
-        building_setback=d.span((15.0, 25.0), (5.0, 20.0)),
-        building_depth=d.span((20.0, 30.0), (10.0, 20.0)),
-        building_width=d.span((25.0, 35.0), (10.0, 25.0)),
-        building_height=d.span((6.0, 9.0), (2.0, 6.0)),
-        building_chance=d.u(0.35, 0.65),
-        tree_spacing=d.u(15.0, 30.0),
-        tree_chance=d.u(0.0, 0.15),
-        pole_spacing=d.u(40.0, 80.0),
-        parked_chance=d.u(0.05, 0.35),
-        fence_chance=d.u(0.2, 0.6),
-        bush_per_ha=d.u(0.0, 1.5),
-        moving_cars=d.integer(0, 8),
-    )
+def _scene(d: Draw, column: str) -> SceneParams:
+    """The scene of one column of the tables above (a ``random`` setting, or ``industrial``)."""
+    i = SCENE_COLUMNS.index(column)
+    spans = {name: d.span(ranges[i][:2], ranges[i][2:]) for name, ranges in SCENE_SPANS.items()}
+    uniforms = {name: d.u(*ranges[i]) for name, ranges in SCENE_UNIFORMS.items()}
+    # The tables' keys are SceneParams' field names; mypy cannot match a dict's values to fields of two types.
+    return SceneParams(**spans, **uniforms, moving_cars=d.integer(*SCENE_MOVING_CARS[i]))  # type: ignore[arg-type]
 
 
 # --- sensor ------------------------------------------------------------------------------------------------------
 
 
-def _sensor(d: _Draw) -> SensorParams:
+def _sensor(d: Draw) -> SensorParams:
     return SensorParams(
         beams=d.pick(BEAMS),
         mount_height_m=d.u(1.2, 2.2),
@@ -533,10 +351,10 @@ def _sensor(d: _Draw) -> SensorParams:
 
 
 def _random(seed: int) -> WorldParams:
-    d = _Draw(seed, 0)
+    d = Draw(seed, 0)
     setting = d.pick({"urban": 0.35, "suburban": 0.4, "rural": 0.25})
     kind = d.pick(
-        _by_setting(
+        by_setting(
             setting,
             {"grid": 0.85, "suburban": 0.15},
             {"suburban": 0.75, "grid": 0.25},
@@ -546,11 +364,11 @@ def _random(seed: int) -> WorldParams:
     return WorldParams(
         family="random",
         setting=setting,
-        roads=_roads(_Draw(seed, 1), setting, kind),
-        layout=_layout(_Draw(seed, 2), kind),
-        surface=_surface(_Draw(seed, 3), setting),
-        scene=_scene(_Draw(seed, 4), setting),
-        sensor=_sensor(_Draw(seed, 5)),
+        roads=random_roads(Draw(seed, 1), setting, kind),
+        layout=_layout(Draw(seed, 2), kind),
+        surface=_surface(Draw(seed, 3), setting),
+        scene=_scene(Draw(seed, 4), setting),
+        sensor=_sensor(Draw(seed, 5)),
     )
 
 
@@ -558,11 +376,11 @@ def _holdout(seed: int) -> WorldParams:
     return WorldParams(
         family="random-holdout",
         setting="industrial",
-        roads=_holdout_roads(_Draw(seed, 1)),
-        layout=_holdout_layout(_Draw(seed, 2)),
-        surface=_holdout_surface(_Draw(seed, 3)),
-        scene=_holdout_scene(_Draw(seed, 4)),
-        sensor=_sensor(_Draw(seed, 5)),
+        roads=holdout_roads(Draw(seed, 1)),
+        layout=_holdout_layout(Draw(seed, 2)),
+        surface=_holdout_surface(Draw(seed, 3)),
+        scene=_scene(Draw(seed, 4), "industrial"),
+        sensor=_sensor(Draw(seed, 5)),
     )
 
 
