@@ -25,7 +25,6 @@ most 2 points.
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from benchmarks._console import pwm_script
 from service.base_models import default_base_dir, read_manifest
 from service.settings import Settings
 
@@ -43,14 +43,6 @@ HELD_OUT = (("grid", 910_001), ("suburban", 910_002), ("rural", 910_003), ("rand
 FORGET_STYLE, FORGET_SEEDS = "suburban", (920_001, 920_002)
 N, FINAL_N = 8, 32
 SERVED_LIMIT_S = 120.0
-
-
-def _pwm() -> str:
-    beside = Path(sys.executable).with_name("pwm")
-    found = str(beside) if beside.exists() else shutil.which("pwm")
-    if found is None:
-        raise SystemExit("bench_base: the pwm console script is not installed (make install)")
-    return found
 
 
 def _env(data_dir: Path, **extra: str) -> dict[str, str]:
@@ -90,7 +82,7 @@ def bench_served(quick: bool) -> None:
         url = f"http://127.0.0.1:{port}"
         started = time.monotonic()
         proc = subprocess.Popen(
-            [_pwm(), "run", "--port", str(port)],
+            [pwm_script(), "run", "--port", str(port)],
             env=_env(Path(tmp) / "var"),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -141,7 +133,7 @@ def _simulate(path: Path, world: str, seed: int, duration_s: float) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     if not path.exists():
         subprocess.run(
-            [_pwm(), "simulate", "--out", str(path), "--seed", str(seed), "--world", world, "--duration",
+            [pwm_script(), "simulate", "--out", str(path), "--seed", str(seed), "--world", world, "--duration",
              f"{duration_s:g}"],
             check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
@@ -243,7 +235,7 @@ def bench_forgetting(quick: bool) -> None:
             queue_local_log(rt, drives[1], split="val")
         env = _env(root / "var", PWM_SCHEDULER__IDLE_TRAINING="false", PWM_SCHEDULER__MIN_NEW_SAMPLES="16")
         started = time.monotonic()
-        subprocess.run([_pwm(), "worker", "--until-idle"], env=env, check=True, stdout=subprocess.DEVNULL)
+        subprocess.run([pwm_script(), "worker", "--until-idle"], env=env, check=True, stdout=subprocess.DEVNULL)
         round_s = time.monotonic() - started
         with open_runtime(settings) as rt:
             candidates = [m for m in rt.registry.list("world-model") if not m.metrics.get("base")]

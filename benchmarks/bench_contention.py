@@ -31,7 +31,7 @@ from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.registry import ModelRegistry
 from service.settings import ThreadSettings, load_settings
-from service.threads import PASSIVE_OPENMP, openmp_env
+from service.threads import PASSIVE_OPENMP, child_environment, openmp_env
 
 PRESET = "bev64-cpu"
 BATCH = 8
@@ -138,19 +138,11 @@ class _SampleStream(threading.Thread):
 @contextmanager
 def _serving(data: Path, threads: ThreadSettings, spin: bool) -> Iterator[str]:
     """``pwm serve`` with the settings' API budget; ``spin`` turns the passive wait policy off for it."""
-    saved = {k: os.environ.get(k) for k in (*PASSIVE_OPENMP, "PWM_THREADS__PASSIVE_WAIT")}
-    for key in PASSIVE_OPENMP:
-        os.environ.pop(key, None)  # pwm serve sets them itself unless told not to
-    os.environ["PWM_THREADS__PASSIVE_WAIT"] = "false" if spin else "true"
-    try:
-        with _server(data) as url:
-            yield url
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+    # pwm serve sets the OpenMP wait variables itself unless told not to.
+    env: dict[str, str | None] = dict.fromkeys(PASSIVE_OPENMP)
+    env["PWM_THREADS__PASSIVE_WAIT"] = "false" if spin else "true"
+    with child_environment(env), _server(data) as url:
+        yield url
 
 
 def _loaded(root: Path, data: Path, log: Path, seconds: float, threads: ThreadSettings, spin: bool) -> dict[str, float]:

@@ -18,11 +18,9 @@ from __future__ import annotations
 
 import datetime as dt
 import os
-import shutil
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import time
 from contextlib import ExitStack
@@ -33,6 +31,7 @@ from typing import Any
 
 import httpx
 
+from benchmarks._console import pwm_script
 from service.embedded import BOOTSTRAP_STYLES
 from service.settings import Settings, load_settings
 
@@ -61,14 +60,6 @@ class Row:
     reason: str
 
 
-def _pwm() -> str:
-    beside = Path(sys.executable).with_name("pwm")
-    found = str(beside) if beside.exists() else shutil.which("pwm")
-    if found is None:
-        raise SystemExit("bench_learning: the pwm console script is not installed (make install)")
-    return found
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -77,7 +68,7 @@ def _free_port() -> int:
 
 def _simulate_held_out(path: Path, duration_s: float) -> None:
     # The bootstrap drives' simulator defaults (beams, cars, size), another seed: an unseen world and route.
-    cmd = [_pwm(), "simulate", "--out", str(path), "--seed", str(HELD_OUT_SEED), "--world", HELD_OUT_WORLD]
+    cmd = [pwm_script(), "simulate", "--out", str(path), "--seed", str(HELD_OUT_SEED), "--world", HELD_OUT_WORLD]
     subprocess.run([*cmd, "--duration", f"{duration_s:g}"], check=True, stdout=subprocess.DEVNULL)
 
 
@@ -179,7 +170,7 @@ def main(quick: bool) -> None:
     previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
     log_file = (tmp / "service.log").open("wb")
     service = subprocess.Popen(
-        [_pwm(), "run", "--host", "127.0.0.1", "--port", str(port)],
+        [pwm_script(), "run", "--host", "127.0.0.1", "--port", str(port)],
         env=env,
         stdout=log_file,
         stderr=subprocess.STDOUT,

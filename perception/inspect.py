@@ -16,6 +16,7 @@ Example::
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
@@ -24,7 +25,7 @@ import numpy as np
 from mcap.records import Channel
 from pydantic import BaseModel, Field
 
-from perception.errors import AmbiguousTopicError, NoPointCloudTopicError, NoPoseTopicError
+from perception.errors import AmbiguousTopicError, InvalidLogError, NoPointCloudTopicError, NoPoseTopicError
 from perception.frames import TF_SCHEMAS, normalise_frame, tf_transforms
 from perception.ingest import IngestConfig
 from perception.logscan import LogLayout, scan_log
@@ -247,24 +248,31 @@ class _Survey:
 def _choice(layout: LogLayout, config: IngestConfig) -> tuple[str | None, str, str | None, str]:
     """The topics ingestion would read and why. A choice left open is reported as the reason; a named topic that
     the log lacks raises, as it does at ingestion."""
-    try:
-        cloud, cloud_reason = choose_cloud(layout, config.topic)
-    except AmbiguousTopicError as exc:
-        cloud, cloud_reason = None, f"ambiguous: pass --topic ({exc})"
-    except NoPointCloudTopicError as exc:
-        if config.topic is not None:
-            raise
-        cloud, cloud_reason = None, str(exc)
-    pose: str | None
-    try:
-        pose, pose_reason = choose_pose(layout, config.pose_topic, required=config.odometry == "log")
-    except AmbiguousTopicError as exc:
-        pose, pose_reason = None, f"ambiguous: pass --pose-topic ({exc})"
-    except NoPoseTopicError as exc:
-        if config.pose_topic is not None:
-            raise
-        pose, pose_reason = None, str(exc)
+    cloud, cloud_reason = _reported_choice(
+        lambda: choose_cloud(layout, config.topic), config.topic, "--topic", NoPointCloudTopicError
+    )
+    pose, pose_reason = _reported_choice(
+        lambda: choose_pose(layout, config.pose_topic, required=config.odometry == "log"),
+        config.pose_topic,
+        "--pose-topic",
+        NoPoseTopicError,
+    )
     return cloud, cloud_reason, pose, pose_reason
+
+
+def _reported_choice(
+    choose: Callable[[], tuple[str | None, str]], named: str | None, flag: str, missing: type[InvalidLogError]
+) -> tuple[str | None, str]:
+    """One topic choice for the report: an open choice (several candidates, or none) becomes the reason; a topic
+    the operator named (``named``) that the log lacks still raises."""
+    try:
+        return choose()
+    except AmbiguousTopicError as exc:
+        return None, f"ambiguous: pass {flag} ({exc})"
+    except missing as exc:
+        if named is not None:
+            raise
+        return None, str(exc)
 
 
 def _placement(config: IngestConfig, cloud: TopicInfo | None, edges: set[tuple[str, str]]) -> str:

@@ -128,9 +128,7 @@ class ModelRegistry:
         _check_kind(kind)
         with transaction(self._factory) as session:
             self._serialise(session, kind)
-            row = self._row(session, kind, version)
-            if row is None:
-                raise NotFoundError(f"{kind} version {version} is not registered")
+            row = self._registered(session, kind, version)
             if row.status == "promoted":
                 return ModelVersion.from_row(row)
             if row.status == "rejected":
@@ -162,9 +160,7 @@ class ModelRegistry:
         _check_kind(kind)
         with transaction(self._factory) as session:
             self._serialise(session, kind)
-            row = self._row(session, kind, version)
-            if row is None:
-                raise NotFoundError(f"{kind} version {version} is not registered")
+            row = self._registered(session, kind, version)
             if row.status == "promoted":
                 raise ConflictError(f"{kind} version {version} is promoted; promote another one first")
             row.status = "rejected"
@@ -177,9 +173,7 @@ class ModelRegistry:
         """Merge ``metrics`` (an evaluation's figures) into a version's metrics."""
         _check_kind(kind)
         with transaction(self._factory) as session:
-            row = self._row(session, kind, version)
-            if row is None:
-                raise NotFoundError(f"{kind} version {version} is not registered")
+            row = self._registered(session, kind, version)
             row.metrics = {**(row.metrics or {}), **metrics}
             session.flush()
             return ModelVersion.from_row(row)
@@ -194,9 +188,7 @@ class ModelRegistry:
     def get(self, version: str, kind: str = WORLD_MODEL) -> ModelVersion:
         _check_kind(kind)
         with self._factory() as session:
-            row = self._row(session, kind, version)
-            if row is None:
-                raise NotFoundError(f"{kind} version {version} is not registered")
+            row = self._registered(session, kind, version)
             return ModelVersion.from_row(row)
 
     def list(self, kind: str | None = None) -> builtins.list[ModelVersion]:
@@ -207,6 +199,13 @@ class ModelRegistry:
             query = query.where(ModelRow.kind == kind)
         with self._factory() as session:
             return [ModelVersion.from_row(row) for row in session.scalars(query)]
+
+    def _registered(self, session: Session, kind: str, version: str) -> ModelRow:
+        """The row of a version that must exist (``NotFoundError`` otherwise)."""
+        row = self._row(session, kind, version)
+        if row is None:
+            raise NotFoundError(f"{kind} version {version} is not registered")
+        return row
 
     def _row(self, session: Session, kind: str, version: str) -> ModelRow | None:
         return session.scalars(select(ModelRow).where(ModelRow.kind == kind, ModelRow.version == version)).first()

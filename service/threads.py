@@ -54,15 +54,21 @@ def limit_torch_threads(num_threads: int | None) -> None:
 
 
 @contextmanager
-def child_environment(env: Mapping[str, str]) -> Iterator[None]:
-    """Set ``env`` while a child process is spawned (it copies the environment at start), then restore."""
+def child_environment(env: Mapping[str, str | None]) -> Iterator[None]:
+    """Set ``env`` while a child process is spawned (it copies the environment at start), then restore. A value
+    of None unsets that variable for the spawn."""
     saved = {key: os.environ.get(key) for key in env}
-    os.environ.update(env)
+    _apply_environment(env)
     try:
         yield
     finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+        _apply_environment(saved)
+
+
+def _apply_environment(env: Mapping[str, str | None]) -> None:
+    # One rule for setting and for restoring: restoring a variable that was unset is unsetting it again.
+    for key, value in env.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value

@@ -18,14 +18,14 @@ from api.schemas import StoredStateList, StoredStateOut, Timeline, TimelinePoint
 from replay import queries
 from replay.records import BufferStats
 
-router = APIRouter(tags=["replay"])
+# Every replay route reads the buffer, so every one answers 503 when the buffer could not be opened.
+router = APIRouter(tags=["replay"], responses=problem_responses(503))
 
 
 @router.get(
     "/v1/replay/stats",
     summary="Replay buffer statistics: samples, logs, bytes, splits, coverage, sampler counters",
     response_model=BufferStats,
-    responses=problem_responses(503),
 )
 def replay_stats(
     services: ServicesDep,
@@ -41,7 +41,6 @@ def replay_stats(
     "/v1/replay/timeline",
     summary="The buffer's growth: cumulative logs and samples by log registration time",
     response_model=Timeline,
-    responses=problem_responses(503),
 )
 def replay_timeline(
     services: ServicesDep,
@@ -56,7 +55,6 @@ def replay_timeline(
     "/v1/replay/states",
     summary="Stored states of one split (validation by default), one page of them",
     response_model=StoredStateList,
-    responses=problem_responses(503),
 )
 def list_states(
     services: ServicesDep,
@@ -84,7 +82,7 @@ def list_states(
     response_class=Response,
     responses={
         200: {"content": {NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}}},
-        **problem_responses(404, 503),
+        **problem_responses(404),
     },
 )
 async def state_arrays(

@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import TYPE_CHECKING
 
 from cli.arguments import add_action, add_actions
 from cli.output import emit
-from replay.db import make_engine, redact_url
+from replay.db import redact_url
 from service.settings import Settings
+
+if TYPE_CHECKING:
+    from sqlalchemy import Engine
 
 HELP = "database schema: upgrade to the current revision, or show the revision"
 DESCRIPTION = (
@@ -23,17 +29,13 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run_upgrade(args: argparse.Namespace, settings: Settings) -> int:
-    from replay.migrate import current_revision, upgrade
+    from replay.migrate import upgrade
 
-    url = settings.resolved_database_url
-    engine = make_engine(url)
-    try:
-        with engine.connect() as conn:
-            before = current_revision(conn)
+    with _database(settings) as engine:
+        before = _revision(engine)
         head = upgrade(engine)
-    finally:
-        engine.dispose()
-    result = {"database_url": redact_url(url), "from": before, "to": head, "changed": before != head}
+    url = redact_url(settings.resolved_database_url)
+    result = {"database_url": url, "from": before, "to": head, "changed": before != head}
     change = f"upgraded {before} -> {head}" if before != head else f"already at {head}"
     line = f"{result['database_url']}: {change}"
     emit(result, args.json, line)
@@ -41,16 +43,31 @@ def run_upgrade(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def run_current(args: argparse.Namespace, settings: Settings) -> int:
-    from replay.migrate import current_revision, head_revision
+    from replay.migrate import head_revision
 
-    url = settings.resolved_database_url
-    engine = make_engine(url)
+    with _database(settings) as engine:
+        current = _revision(engine)
+    head = head_revision()
+    url = redact_url(settings.resolved_database_url)
+    result = {"database_url": url, "current": current, "head": head, "up_to_date": current == head}
+    emit(result, args.json, f"{url}: at {current}, newest {head}")
+    return 0
+
+
+@contextmanager
+def _database(settings: Settings) -> Iterator[Engine]:
+    """The settings' database for one command (service.runtime opens it), disposed when the block ends."""
+    from service.runtime import open_engine
+
+    engine = open_engine(settings)
     try:
-        with engine.connect() as conn:
-            current = current_revision(conn)
+        yield engine
     finally:
         engine.dispose()
-    head = head_revision()
-    result = {"database_url": redact_url(url), "current": current, "head": head, "up_to_date": current == head}
-    emit(result, args.json, f"{result['database_url']}: at {current}, newest {head}")
-    return 0
+
+
+def _revision(engine: Engine) -> str | None:
+    from replay.migrate import current_revision
+
+    with engine.connect() as conn:
+        return current_revision(conn)
