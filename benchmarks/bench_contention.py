@@ -27,9 +27,7 @@ import numpy as np
 
 from api.npy import encode_npy
 from benchmarks.bench_api import _server, _state
-from replay.db import make_engine, session_factory
-from replay.migrate import upgrade
-from service.registry import ModelRegistry
+from service.runtime import open_runtime
 from service.settings import ThreadSettings, load_settings
 from service.threads import PASSIVE_OPENMP, child_environment, openmp_env
 
@@ -169,10 +167,8 @@ def _model(root: Path, data: Path) -> None:
     from benchmarks.bench_api import _train as train_once
 
     checkpoint, version, _ = train_once(root / "model", quick=False)
-    engine = make_engine(load_settings(data_dir=data).resolved_database_url)
-    upgrade(engine)
-    ModelRegistry(session_factory(engine)).register("world-model", version, checkpoint, PRESET)
-    engine.dispose()
+    with open_runtime(load_settings(data_dir=data), with_buffer=False) as rt:
+        rt.registry.register("world-model", version, checkpoint, PRESET)
 
 
 def main(quick: bool) -> None:

@@ -23,9 +23,7 @@ import numpy as np
 
 from api.npy import encode_npy
 from benchmarks.bench_api import _probe, _state, _train, serve_process
-from replay.db import make_engine, session_factory
-from replay.migrate import upgrade
-from service.registry import ModelRegistry
+from service.runtime import open_runtime
 from service.settings import load_settings
 
 N = 8
@@ -92,10 +90,8 @@ def main(quick: bool) -> None:
         root = Path(tmp)
         checkpoint, version, preset = _train(root / "model", quick=True)  # sampling cost, not quality, matters
         settings = load_settings(data_dir=root / "var")
-        engine = make_engine(settings.resolved_database_url)
-        upgrade(engine)
-        ModelRegistry(session_factory(engine)).register("world-model", version, checkpoint, preset)
-        engine.dispose()
+        with open_runtime(settings, with_buffer=False) as rt:
+            rt.registry.register("world-model", version, checkpoint, preset)
         grid = 64
         body = encode_npy(_state(grid).astype(np.float16))
         api = {"max_samples_per_request": "64", "max_queued_samples": str(QUEUE_SAMPLES), "sample_deadline_s": "10"}

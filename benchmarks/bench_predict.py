@@ -30,11 +30,9 @@ from typing import Any
 
 import yaml
 
+from benchmarks._console import pwm_script
 from benchmarks.bench_api import _train
-from benchmarks.bench_learning import _pwm
-from replay.db import make_engine, session_factory
-from replay.migrate import upgrade
-from service.registry import ModelRegistry
+from service.runtime import open_runtime
 from service.settings import Settings, load_settings
 from service.threads import child_environment, openmp_env
 from sim.log import SimConfig, simulate_log
@@ -60,19 +58,14 @@ def _settings(data: Path) -> tuple[Path, Settings]:
     path = data / "pwm.yaml"
     path.write_text(yaml.safe_dump(config))
     settings = load_settings(path)
-    engine = make_engine(settings.resolved_database_url)
-    upgrade(engine)  # before the clock: a fresh folder's migrations are no part of either command's cost
-    engine.dispose()
+    open_runtime(settings, with_buffer=False).close()  # before the clock: migrations are no part of either cost
     return path, settings
 
 
 def _promote_tiny(root: Path, settings: Settings) -> str:
     checkpoint, version, preset = _train(root / "model", quick=True)
-    engine = make_engine(settings.resolved_database_url)
-    try:
-        status = ModelRegistry(session_factory(engine)).register("world-model", version, checkpoint, preset).status
-    finally:
-        engine.dispose()
+    with open_runtime(settings, with_buffer=False) as rt:
+        status = rt.registry.register("world-model", version, checkpoint, preset).status
     assert status == "promoted", status
     return version
 
@@ -88,14 +81,14 @@ def _timed(command: list[str], env: dict[str, str]) -> tuple[float, dict[str, An
 
 
 def _predict(config: Path, log: Path, out: Path, n: int, env: dict[str, str]) -> Run:
-    command = [_pwm(), "--config", str(config), "predict", str(log), "--out", str(out), "--n", str(n)]
+    command = [pwm_script(), "--config", str(config), "predict", str(log), "--out", str(out), "--n", str(n)]
     wall, summary = _timed([*command, "--every-m", f"{EVERY_M:g}", "--json"], env)
     return Run(wall, float(summary["seconds"]), int(summary["states"]), int(summary["frames_read"]))
 
 
 def _ingest(root: Path, tag: str, log: Path, env: dict[str, str]) -> Run:
     config, _ = _settings(root / f"ingest-{tag}")
-    wall, report = _timed([_pwm(), "--config", str(config), "ingest", str(log), "--json"], env)
+    wall, report = _timed([pwm_script(), "--config", str(config), "ingest", str(log), "--json"], env)
     return Run(wall, float(report["seconds"]), int(report["samples"]), int(report["frames_read"]))
 
 

@@ -249,9 +249,8 @@ def bench_api_backends(preset: str, reps: int) -> None:
 
     from api.npy import encode_npy
     from benchmarks.bench_api import serve_process
-    from replay.db import make_engine, session_factory
-    from replay.migrate import upgrade
-    from service.registry import WORLD_MODEL, ModelRegistry
+    from service.registry import WORLD_MODEL
+    from service.runtime import open_runtime
     from service.settings import load_settings
 
     with tempfile.TemporaryDirectory(prefix="pwm-bench-backends-") as tmp, ExitStack() as stack:
@@ -261,10 +260,8 @@ def bench_api_backends(preset: str, reps: int) -> None:
         result = train_world_model(ArrayBatchSource(past, past, seed=0), cfg, root / "model")
         assert result.checkpoint is not None and result.version is not None
         settings = load_settings(data_dir=root / "var")
-        engine = make_engine(settings.resolved_database_url)
-        upgrade(engine)
-        ModelRegistry(session_factory(engine)).register(WORLD_MODEL, result.version, result.checkpoint, preset)
-        engine.dispose()
+        with open_runtime(settings, with_buffer=False) as rt:
+            rt.registry.register(WORLD_MODEL, result.version, result.checkpoint, preset)
         clients: dict[str, httpx.Client] = {}
         for backend in BACKENDS:
             with child_environment({"PWM_INFERENCE__BACKEND": backend}):  # read when the server process starts

@@ -223,6 +223,15 @@ def score_states(
     return acc.table()
 
 
+@dataclass(frozen=True)
+class BufferScores:
+    """Table 3 over buffer states, and the same per label source of the states (``labels``, ``learned``,
+    ``geometric``): a model can look good on the road its labels call road and poor on another's."""
+
+    table: EvalTable
+    by_label_source: dict[str, EvalTable]
+
+
 def score_buffer_states(
     model: _Sampler,
     buffer: _Buffer,
@@ -232,24 +241,9 @@ def score_buffer_states(
     seed: int = 0,
     on_progress: Callable[[int, int], None] | None = None,
     chunk: int = 16,
-) -> EvalTable:
+) -> BufferScores:
     """Table 3 over buffer states, loaded ``chunk`` at a time so a whole split never sits in memory. State ``i`` is
     sampled with seed ``seed + i``, so two models are scored on identical noise. ``on_progress(done, total)``."""
-    return score_by_label_source(model, buffer, ids, n_samples, ns, seed, on_progress, chunk)[0]
-
-
-def score_by_label_source(
-    model: _Sampler,
-    buffer: _Buffer,
-    ids: Sequence[int],
-    n_samples: int,
-    ns: Sequence[int],
-    seed: int = 0,
-    on_progress: Callable[[int, int], None] | None = None,
-    chunk: int = 16,
-) -> tuple[EvalTable, dict[str, EvalTable]]:
-    """:func:`score_buffer_states` over all states, and the same per label source of the states (``labels``,
-    ``learned``, ``geometric``): a model can look good on the road its labels call road and poor on another's."""
     acc = Table3Accumulator(ns)
     per_source: dict[str, Table3Accumulator] = {}
     for start in range(0, len(ids), chunk):
@@ -262,7 +256,7 @@ def score_by_label_source(
             per_source.setdefault(batch.metas[i].labels_source, Table3Accumulator(ns)).add(samples, past, full)
         if on_progress is not None:
             on_progress(min(start + chunk, len(ids)), len(ids))
-    return acc.table(), {source: a.table() for source, a in sorted(per_source.items())}
+    return BufferScores(acc.table(), {source: a.table() for source, a in sorted(per_source.items())})
 
 
 def gate_metrics(table: EvalTable, n: int) -> dict[str, float | None]:

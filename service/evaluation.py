@@ -304,7 +304,7 @@ def _score(
     tally = _AgreementTally(model)
     table = score_buffer_states(
         tally, held.buffer, held.ids, n, ns, seed=seed, on_progress=eval_progress, chunk=EVAL_CHUNK
-    )
+    ).table
     return _Scored(table, tally.percent(), score_baselines(held.buffer, held.ids, ns).tables, n)
 
 

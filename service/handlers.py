@@ -199,6 +199,8 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         train_metrics=round_metrics,
         # An upload waiting for this worker: checkpoint now, give the job back, resume here after the ingestion.
         should_stop=ctx.should_yield,
+        # Never served unscored, not even as the first model: the evaluate job promotes it once it has a score.
+        auto_promote=False,
     )
     result = trained.result
     if result.step < steps:
@@ -342,7 +344,9 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
         if ctx.should_yield():  # scoring is cheap to redo from the start, so it keeps no partial state
             raise JobYieldedError(f"evaluation gave way to queued ingestion after {done} of {total} states")
 
-    return score_buffer_states(model, rt.buffer, ids, n, sample_counts_up_to(n), on_progress=progress, chunk=EVAL_CHUNK)
+    return score_buffer_states(
+        model, rt.buffer, ids, n, sample_counts_up_to(n), on_progress=progress, chunk=EVAL_CHUNK
+    ).table
 
 
 def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:

@@ -181,6 +181,7 @@ def train_and_register(
     register: bool = True,
     train_metrics: dict[str, Any] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    auto_promote: bool = True,
 ) -> TrainedVersion:
     """The one path from training to a registered world-model version (``pwm train`` and a round's fine-tune job).
 
@@ -192,6 +193,8 @@ def train_and_register(
     beside the run's under ``metrics["train"]``. Refuses a buffer ingested with another geometry than the recipe's.
     ``should_stop``: asked after every step; once True the run checkpoints and stops early, and nothing is published
     (a partial run is not a version): the result's ``step`` is below ``config.steps`` and a resume continues it.
+    ``auto_promote`` False: even the registry's first world model stays a candidate (a round's, which its evaluate
+    job promotes only with a validation score).
     """
     from worldmodel.train import train_world_model  # lazy: torch only when training
 
@@ -220,6 +223,7 @@ def train_and_register(
                 config.preset,
                 {"train": metrics},
                 parent=parent if parent is not None else result.parent,
+                auto_promote=auto_promote,
             )
             registered, promoted = True, row.status == "promoted"
         except ConflictError:
@@ -326,16 +330,17 @@ def _evaluate(
     seed: int,
     on_progress: Callable[[int, int], None] | None,
 ) -> dict[str, Any]:
-    from service.continual import score_by_label_source, validation_ids
+    from service.continual import score_buffer_states, validation_ids
     from worldmodel.metrics import sample_counts_up_to
 
     ids = validation_ids(buf.ids(split=split), max_states)
     if not ids:
         raise NotFoundError(f"the replay buffer has no {split!r} samples to evaluate on")
     n = min(int(n_samples), model.max_samples)
-    table, by_source = score_by_label_source(
+    scores = score_buffer_states(
         model, buf, ids, n, sample_counts_up_to(n), seed=seed, on_progress=on_progress, chunk=EVAL_CHUNK
     )
+    table, by_source = scores.table, scores.by_label_source
     per_source = "; ".join(
         f"{source}: " + (f"{v:.1f}" if (v := t.value("mean_unobserved", n)) is not None else "n/a")
         for source, t in by_source.items()
