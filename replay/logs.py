@@ -38,6 +38,10 @@ def assign_split(sha256: str, val_fraction: float, seed: int) -> str:
     return "val" if int.from_bytes(digest[:8], "big") / 2**64 < val_fraction else "train"
 
 
+# Final statuses of a log that added no samples to the buffer.
+_HOLDS_NO_STATES = ("refused", "failed", "too_short")
+
+
 class LogTable:
     """The drive logs of one buffer; ``val_fraction`` and ``seed`` decide the split of a log registered without one."""
 
@@ -108,7 +112,9 @@ class LogTable:
             return split
         if conn.dialect.name == "postgresql":
             conn.execute(text("SELECT pg_advisory_xact_lock(hashtext('pwm:logs:split'))"))
-        counts = dict(conn.execute(select(_L.c.split, func.count()).group_by(_L.c.split)).all())
+        # A refused, failed or too-short log holds no states, so it cannot fill the validation slot.
+        usable = _L.c.status.not_in(_HOLDS_NO_STATES)
+        counts = dict(conn.execute(select(_L.c.split, func.count()).where(usable).group_by(_L.c.split)).all())
         if counts.get("train", 0) >= 1 and counts.get("val", 0) == 0:
             return "val"
         return split

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cli.arguments import add_json
+from cli.arguments import add_json, positive_metres
 from cli.drive_inputs import add_drive_log, add_topic_flags, drive_log_arg, with_topic_flags
 from cli.output import emit, progress_to
 from perception.grid import SUPPORTED_SIZES, GridSpec
@@ -36,11 +36,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_drive_log(parser)
     add_topic_flags(parser)
     parser.add_argument("--grid", type=int, choices=SUPPORTED_SIZES, help="BEV cells per side")
-    parser.add_argument("--past-m", type=float, help="path length of past frames per sample (m)")
-    parser.add_argument("--future-m", type=float, help="path length of future frames per sample (m)")
-    parser.add_argument("--stride-m", type=float, help="minimum path between samples (m)")
+    parser.add_argument("--past-m", type=positive_metres, help="path length of past frames per sample (m)")
+    parser.add_argument("--future-m", type=positive_metres, help="path length of future frames per sample (m)")
+    parser.add_argument("--stride-m", type=positive_metres, help="minimum path between samples (m)")
     parser.add_argument(
-        "--memory-m", type=float, help="cap on the past window (m of path; past spans min(past, memory))"
+        "--memory-m", type=positive_metres, help="cap on the past window (m of path; past spans min(past, memory))"
     )
     parser.add_argument("--poses", choices=("kiss-icp", "log"), help="odometry source")
     parser.add_argument("--out-dir", type=Path, metavar="DIR", help="write .npz samples here instead of the buffer")

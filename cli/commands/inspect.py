@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from cli.arguments import add_json
+from cli.arguments import add_json, positive_metres
 from cli.drive_inputs import add_drive_log, add_topic_flags, drive_log_arg, with_topic_flags
 from cli.output import emit
 from perception.inspect import LogInspection, TopicInfo, inspect_log
@@ -29,8 +29,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_drive_log(parser)
     add_topic_flags(parser)
     parser.add_argument("--poses", choices=("kiss-icp", "log"), help="odometry source ingestion would use")
-    parser.add_argument("--past-m", type=float, help="past window to check the drive's length against (m)")
-    parser.add_argument("--future-m", type=float, help="future window to check the drive's length against (m)")
+    parser.add_argument("--past-m", type=positive_metres, help="past window to check the drive's length against (m)")
+    parser.add_argument(
+        "--future-m", type=positive_metres, help="future window to check the drive's length against (m)"
+    )
     parser.add_argument(
         "--no-odometry", action="store_true", help="without a pose topic, do not measure the path with KISS-ICP"
     )

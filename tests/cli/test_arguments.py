@@ -64,3 +64,19 @@ def test_a_bad_count_is_one_line_and_exit_code_2(capsys: pytest.CaptureFixture[s
     assert err.endswith("argument --drives: must be a positive integer, got 0")
     assert "\n" not in err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", ["inspect", "ingest"])
+@pytest.mark.parametrize("flag", ["--past-m", "--future-m"])
+def test_a_window_of_no_length_is_refused_by_the_parser(
+    command: str, flag: str, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """Found by review: ``pwm inspect LOG --past-m -5`` ended in a ValueError traceback (exit 1)."""
+    log = tmp_path / "drive.mcap"
+    log.write_bytes(b"")
+    for value in ("-5", "0"):
+        with pytest.raises(SystemExit) as stop:
+            main(["--data-dir", str(tmp_path / "var"), command, str(log), flag, value])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.endswith(f"argument {flag}: must be a positive distance in metres, got {value}") and "\n" not in err

@@ -44,3 +44,13 @@ def test_no_validation_split_when_the_fraction_is_zero(db_url: str, data_dir: Pa
     shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
     with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.0, seed=0) as buf:
         assert [buf.register_log(s, f"{i}.mcap", 1).split for i, s in enumerate(shas)] == ["train"] * 3
+
+
+def test_a_validation_log_that_holds_no_states_does_not_fill_the_validation_slot(db_url: str, data_dir: Path) -> None:
+    shas = _shas_hashed_to("train", 4, val_fraction=0.2, seed=0)
+    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+        first, second = (buf.register_log(sha, f"{i}.mcap", 1) for i, sha in enumerate(shas[:2]))
+        assert (first.split, second.split) == ("train", "val")
+        buf.update_log(second.id, status="too_short")  # shorter than one sample: the gate has nothing from it
+        assert buf.register_log(shas[2], "2.mcap", 1).split == "val"
+        assert buf.register_log(shas[3], "3.mcap", 1).split == "train"  # a usable validation log now exists
