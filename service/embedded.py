@@ -193,8 +193,9 @@ def run_embedded(settings: Settings, create_app: AppFactory, host: str | None = 
     import uvicorn
 
     from service.base_models import register_base_models
-    from service.http_server import server_config
+    from service.http_server import check_bind, server_config
 
+    check_bind(settings, host)  # before the database, the worker or the bootstrap: a refused start changes nothing
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
     prepare_process(settings.threads)  # before torch loads here; the worker child inherits it
     with open_runtime(settings) as runtime:  # migrates the database before any child touches it

@@ -12,13 +12,43 @@ sockets).
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 from typing import Any
 
 import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from service.errors import ServiceError
 from service.settings import Settings
+
+
+class OpenBindError(ServiceError, ValueError):
+    """A bind to a non-loopback address with no API key and no explicit ``allow_open``: refused before serving."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is reachable from this machine only. A name other than ``localhost`` counts as open: what
+    it resolves to can change, and guessing wrong would expose the API."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(settings: Settings, host: str | None = None) -> None:
+    """Refuse to serve on a non-loopback ``host`` (default ``api.host``) without ``api.api_key`` unless
+    ``api.allow_open`` says so: an open API lets anyone on the network upload logs and drive training."""
+    api = settings.api
+    bound = host if host is not None else api.host
+    if is_loopback(bound) or api.api_key or api.allow_open:
+        return
+    raise OpenBindError(
+        f"refusing to serve on {bound} without an API key: set PWM_API_KEY (or --api-key), "
+        "or pass --allow-open (setting api.allow_open) to serve it open on purpose"
+    )
 
 
 class HeaderTimeoutH11(H11Protocol):
