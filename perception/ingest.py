@@ -22,32 +22,26 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable, Generator, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field
 
 from perception.accumulate import FrameCounts, WindowSum, frame_counts, world_cell_m
-from perception.bev import BevParams, compose_state, paint_path
+from perception.bev import compose_state, paint_path
 from perception.errors import FrameError, PerceptionError
-from perception.frames import DEFAULT_VEHICLE_FRAME, Extrinsics
-from perception.geometry import DEFAULT_GEOMETRY, SampleGeometry
-from perception.grid import Channel, GridSpec
-from perception.ground import GroundRules, classify_geometric
-from perception.labels import LabelMap
-from perception.odometry import OdometryFailure, OdometryName, make_odometry, pose_xy_yaw
+from perception.grid import Channel
+from perception.ground import classify_geometric
+from perception.ingest_config import IngestConfig as IngestConfig  # re-exported: ingestion's public names
+from perception.ingest_report import IngestReport as IngestReport
+from perception.ingest_report import refusal, skip_defects, too_short_advice
+from perception.odometry import OdometryFailure, make_odometry, pose_xy_yaw
 from perception.reader import (
-    DEFAULT_MAX_CHUNK_BYTES,
-    DEFAULT_MAX_LOG_RATIO,
-    DEFAULT_MAX_RATIO,
     Frame,
     LogReader,
     open_log,
 )
-from perception.road_features import RoadLabeller
 from perception.sample import BevSample, SampleMeta
 from perception.sweeps import PathMemory
 
@@ -57,111 +51,6 @@ ProgressCallback = Callable[[int, int | None], None]  # (frames read, frames exp
 # Each frame odometry placed, as used: points in the vehicle frame (deskewed when the cloud had times), and its pose
 # in the odometry frame. For callers that pass clouds on (pwm predict --clouds); ingestion itself keeps none.
 FrameObserver = Callable[["LocalisedFrame"], None]
-
-
-@dataclass(frozen=True)
-class IngestConfig:
-    """Everything ingestion needs; the service builds it from ``Settings.perception``
-    (``service.ingestion.get_ingest_config``). The geometry defaults are ``perception.geometry.DEFAULT_GEOMETRY``,
-    the world-model recipe's."""
-
-    grid: GridSpec = field(default_factory=lambda: DEFAULT_GEOMETRY.grid)
-    past_m: float = DEFAULT_GEOMETRY.past_m
-    future_m: float = DEFAULT_GEOMETRY.future_m
-    memory_m: float = 200.0  # the past window never reaches further back than this
-    stride_m: float = 1.0
-    min_observed_fraction: float = 0.01
-    odometry: OdometryName = "kiss-icp"
-    max_range_m: float = 100.0
-    min_range_m: float = 2.0  # also removes ego-vehicle returns from the BEV
-    voxel_size_m: float | None = None
-    deskew: bool = True  # KISS-ICP motion compensation; acts only on clouds with per-point times
-    # KISS-ICP's threads; 0 = its automatic choice. Only 1 gives byte-identical samples run after run: with more,
-    # its parallel reductions sum in a varying order, the poses differ in their last bits and so do the states.
-    icp_threads: int = 1
-    label_map: LabelMap = field(default_factory=LabelMap)
-    ground_rules: GroundRules = field(default_factory=GroundRules)
-    # Labels clouds that carry none (a learned labeller); None: the geometric classifier, the last resort.
-    road_labeller: RoadLabeller | None = None
-    # False: label every cloud as if it had no labels, so a labelled drive can also be scored against the labels
-    # pwm's own pipeline would give it (``pwm evaluate --log`` reports both side by side).
-    use_log_labels: bool = True
-    bev: BevParams = field(default_factory=BevParams)
-    topic: str | None = None  # the point-cloud topic; None: the log's only one
-    # The pose topic (the log's poses, or with KISS-ICP a ground truth to compare); None: the log's only one.
-    pose_topic: str | None = None
-    # Where the lidar sits on the vehicle, for a log without tf: replaces the log's tf for the clouds.
-    extrinsics: Extrinsics | None = None
-    # Clouds are moved from their header.frame_id into this frame through the log's /tf and /tf_static.
-    vehicle_frame: str = DEFAULT_VEHICLE_FRAME
-    max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
-    max_ratio: float = DEFAULT_MAX_RATIO
-    max_log_ratio: float = DEFAULT_MAX_LOG_RATIO  # all chunks' declared bytes over the file size
-    min_points: int = 50  # frames with fewer usable points are skipped
-    # A frame closer than this to the last accumulated one adds nothing new (the car stands still): it is not
-    # accumulated, so a long stop neither inflates the counts nor grows the memory (windows are by path).
-    min_step_m: float = 0.05
-    max_abs_coord_m: float = 1000.0  # sensor-frame coordinates beyond this are absurd
-    skip_sample_frames: frozenset[int] = frozenset()  # present frames already stored: not rasterised again
-    log_name: str | None = None
-
-    def __post_init__(self) -> None:
-        # future_m 0 makes each state as soon as its past is driven (its x_full is then its x_past): for predicting
-        # along a drive, never for training samples (the settings require a positive future).
-        if not (self.past_m > 0 and self.future_m >= 0 and self.memory_m > 0 and self.stride_m > 0):
-            raise ValueError("past_m, memory_m and stride_m must be positive, future_m 0 or more")
-
-    def with_skips(self, frames: frozenset[int]) -> IngestConfig:
-        return replace(self, skip_sample_frames=frames)
-
-    @property
-    def geometry(self) -> SampleGeometry:
-        """The geometry of the samples this config makes: its grid, and a past window capped at ``memory_m``
-        (recorded with each ingested log; training checks it). A config without a future window (``pwm
-        predict``) has no sample geometry: ``SampleGeometry`` refuses ``future_m`` 0."""
-        return SampleGeometry(self.grid.size, self.grid.extent_m, min(self.past_m, self.memory_m), self.future_m)
-
-    @property
-    def min_path_m(self) -> float:
-        """The path a log must cover to make one sample: its (memory-capped) past window, then its future."""
-        return min(self.past_m, self.memory_m) + self.future_m
-
-
-class IngestReport(BaseModel):
-    """What an ingestion did. ``status`` is ``partial`` when the log was truncated or broke off mid-way or some
-    frames were skipped for a defect (``frames_skipped`` counts them per reason; a standing car's frames are not a
-    defect), ``too_short`` when its path never covered one sample's past + future (``min_path_m``), and
-    ``refused`` when not one frame was usable (no valid point cloud). ``error`` says why whenever it is not ok."""
-
-    log_name: str
-    topic: str | None = None
-    frames_read: int = 0
-    frames_used: int = 0
-    frames_skipped: dict[str, int] = Field(default_factory=dict)
-    points_dropped: dict[str, int] = Field(default_factory=dict)
-    samples: int = 0
-    samples_existing: int = 0  # candidates skipped because their frame was already stored
-    samples_dropped_sparse: int = 0  # under min_observed_fraction observed in x_past
-    path_length_m: float = 0.0
-    min_path_m: float = 0.0  # the path one sample needs (past + future windows)
-    gt_path_length_m: float | None = None
-    odometry: OdometryName = "kiss-icp"
-    odometry_resets: int = 0
-    peak_kept_frames: int = 0  # frames held for the windows at once: bounded by path length, not log length
-    peak_kept_bytes: int = 0
-    labels: Literal["labels", "learned", "geometric"] = "geometric"
-    labeller_version: str | None = None  # the learned labeller's version when labels == "learned"
-    seconds: float = 0.0
-    frames_per_s: float = 0.0
-    status: Literal["ok", "partial", "too_short", "refused"] = "ok"
-    error: str | None = None
-
-    def skip(self, reason: str, n: int = 1) -> None:
-        self.frames_skipped[reason] = self.frames_skipped.get(reason, 0) + n
-
-    def drop_points(self, reason: str, n: int) -> None:
-        if n:
-            self.points_dropped[reason] = self.points_dropped.get(reason, 0) + n
 
 
 @dataclass(frozen=True)
@@ -363,12 +252,12 @@ class IngestRun(Iterator[BevSample]):
         if report.frames_used == 0:
             # Nothing in the log could be used: refuse it with the reasons instead of "ok, 0 samples".
             report.status = "refused"
-            report.error = frame_error or _refusal(report, self._reader.skip_details, report.error)
+            report.error = frame_error or refusal(report, self._reader.skip_details, report.error)
         elif report.status == "ok" and s_total < cfg.min_path_m:
             # Not an error of the log, but it taught nothing: say why instead of a silent "ok, 0 samples".
             report.status = "too_short"
             report.error = too_short_advice(s_total, cfg)
-        defects = _defects(report.frames_skipped)
+        defects = skip_defects(report.frames_skipped)
         if defects and report.status == "ok":
             report.status, report.error = "partial", f"frames skipped: {defects}"
 
@@ -485,39 +374,6 @@ class _GroundTruthPath:
     @property
     def length_m(self) -> float | None:
         return self._length if self._complete and self._last is not None else None
-
-
-def too_short_advice(path_m: float, config: IngestConfig) -> str:
-    """Why a drive of ``path_m`` metres makes no sample with ``config``'s windows, and what to do about it."""
-    past = min(config.past_m, config.memory_m)
-    return (
-        f"the drive's path ({path_m:.1f} m) is shorter than one sample needs ({config.min_path_m:g} m: past "
-        f"{past:g} m + future {config.future_m:g} m); record a drive of at least {config.min_path_m:g} m, or use "
-        "shorter windows (--past-m / --future-m, settings perception.past_m / perception.future_m; a model "
-        "trained on other windows will not take these states)"
-    )
-
-
-# Skip reasons that are no defect of the log: a standing car's frames add nothing, by design.
-_BENIGN_SKIPS = frozenset({"stationary"})
-
-
-def _defects(skipped: dict[str, int]) -> str:
-    """The skip counts that make a log partial, as ``reason n, ...`` (empty when none)."""
-    return ", ".join(f"{reason} {n}" for reason, n in sorted(skipped.items()) if reason not in _BENIGN_SKIPS and n)
-
-
-def _refusal(report: IngestReport, details: dict[str, str], error: str | None) -> str:
-    """Why a log without one usable frame is refused: the skip counts and the last detail of each reason."""
-    if report.frames_read == 0:
-        reason = f"no point cloud on {report.topic or 'the cloud topic'}"
-    else:
-        counts = ", ".join(f"{r} {n}" for r, n in sorted(report.frames_skipped.items())) or "none usable"
-        reason = f"no valid point cloud in {report.frames_read} frames (skipped: {counts})"
-        shown = [f"{r}: {d}" for r, d in sorted(details.items())]
-        if shown:
-            reason += "; last " + "; ".join(shown)
-    return reason + (f"; {error}" if error else "")
 
 
 def _ego_trajectory(poses: list[NDArray[np.float64]], present: NDArray[np.float64]) -> NDArray[np.float32]:
