@@ -25,12 +25,20 @@ def write_heartbeat(path: Path) -> None:
     path.touch()
 
 
+def clear_heartbeat(path: Path) -> None:
+    """Remove the file when the worker stops cleanly: a stopped worker is not alive, and the check should say so at
+    once rather than after the file has aged past its limit."""
+    path.unlink(missing_ok=True)
+
+
 def check_heartbeat(path: Path, max_age_s: float) -> HeartbeatStatus:
     """Fresh when ``path`` was written within ``max_age_s`` seconds."""
     try:
         age = max(0.0, time.time() - path.stat().st_mtime)
     except FileNotFoundError:
-        return HeartbeatStatus(False, None, f"no worker heartbeat at {path}: the worker has not started its loop")
+        return HeartbeatStatus(
+            False, None, f"no worker heartbeat at {path}: no worker loop runs here (not started yet, or stopped)"
+        )
     if age > max_age_s:
         return HeartbeatStatus(False, age, f"worker heartbeat {path} is {age:.0f} s old (limit {max_age_s:g} s)")
     return HeartbeatStatus(True, age, f"worker heartbeat {age:.1f} s old")

@@ -26,7 +26,7 @@ from typing import Any
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
 from service.errors import ConflictError, ServiceError
-from service.heartbeat import write_heartbeat
+from service.heartbeat import clear_heartbeat, write_heartbeat
 from service.jobs import JOB_KINDS, Job, JobKind, JobQueue
 from service.settings import Settings
 from worldmodel.errors import WorldModelError
@@ -279,8 +279,17 @@ class Worker:
 
         Returns the number of jobs run."""
         stop = stop or threading.Event()
-        done = 0
         log.info("worker %s serving job kinds %s", self.name, ", ".join(self.kinds))
+        try:
+            return self._loop(stop, max_jobs, until_idle)
+        finally:
+            try:
+                clear_heartbeat(self.heartbeat_file)
+            except OSError:
+                log.warning("cannot remove the worker heartbeat %s", self.heartbeat_file, exc_info=True)
+
+    def _loop(self, stop: threading.Event, max_jobs: int | None, until_idle: bool) -> int:
+        done = 0
         while not stop.is_set():
             self.touch_heartbeat()
             if self._policy is not None:
