@@ -21,12 +21,16 @@ import logging
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from mcap.records import Schema
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from sim import messages
@@ -34,7 +38,7 @@ from sim.errors import InvalidSimConfigError, OutputPathError
 from sim.lidar import LidarCaster, LidarModel
 from sim.presets import DEFAULT_MOVING_CARS, DEFAULT_SENSOR
 from sim.randomise import WORLDS, draw_world_params
-from sim.route import plan_route
+from sim.route import Pose2D, Route, plan_route
 from sim.shutter import rolling_scan
 from sim.traffic import Traffic
 from sim.truth import TRUTH_ATTACHMENT, WORLD_METADATA
@@ -235,14 +239,29 @@ def _sway(rng: np.random.Generator, count: int, sd: float) -> tuple[np.ndarray, 
     return out[0], out[1]
 
 
-def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: ProgressFn | None = None) -> SimSummary:
-    """Simulate ``config`` and write it to ``path`` (written under a temporary name, then moved into place)."""
-    out = Path(path)
-    _check_output(out)
-    config = config.resolved()
-    model = config.lidar()
-    world = generate_world(config.world, config.seed, config.size_m, config.cell_m)
-    started = time.perf_counter()
+@dataclass(frozen=True)
+class _Drive:
+    """Everything a drive's frames are made from: the world, the route through it, the other cars, the lidar and
+    the random streams of its noise and its sway."""
+
+    config: SimConfig
+    world: World
+    route: Route
+    traffic: Traffic
+    caster: LidarCaster
+    noise: np.random.Generator
+    pitch: NDArray[np.float64]
+    roll: NDArray[np.float64]
+
+    def attitude(self, i: int, halfway: bool) -> tuple[float, float]:
+        """(pitch, roll) at scan ``i``, or halfway to the next (odometry runs at twice the scan rate)."""
+        if not halfway:
+            return float(self.pitch[i]), float(self.roll[i])
+        return float(0.5 * (self.pitch[i] + self.pitch[i + 1])), float(0.5 * (self.roll[i] + self.roll[i + 1]))
+
+
+def _prepare_drive(config: SimConfig, world: World) -> _Drive:
+    """The drive of ``config`` through ``world``, each random part from its own stream (seed, 10..13)."""
     route = plan_route(
         world.network,
         np.random.default_rng([config.seed, 10]),
@@ -260,70 +279,105 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
         config.duration_s + 1.0,
         (start.x, start.y),
     )
-    caster = LidarCaster(model, world.surface, world.scene)
+    caster = LidarCaster(config.lidar(), world.surface, world.scene)
     noise = np.random.default_rng([config.seed, 12])
     pitch, roll = _sway(np.random.default_rng([config.seed, 13]), config.frames + 1, np.deg2rad(config.tilt_sd_deg))
+    return _Drive(config, world, route, traffic, caster, noise, pitch, roll)
 
+
+@dataclass(frozen=True)
+class _Channels:
+    """The log's two message schemas, as registered with its writer."""
+
+    cloud: Schema
+    odometry: Schema
+
+
+def _scan(drive: _Drive, t: float, ns: int, pose: Pose2D, z: float, pitch: float, roll: float) -> tuple[Any, int]:
+    """The point cloud message of the scan at ``t`` (stamped ``ns``), and how many points it holds."""
+    cfg = drive.config
+    times = None
+    if cfg.rolling_shutter:
+        scan, times = rolling_scan(
+            drive.caster,
+            drive.route,
+            drive.world,
+            t,
+            1.0 / cfg.hz,
+            drive.noise,
+            drive.traffic.boxes_at,
+            pitch,
+            roll,
+            cfg.sensor_height_m,
+        )
+    else:
+        dynamic = drive.traffic.boxes_at(t, (pose.x, pose.y))
+        scan = drive.caster.scan((pose.x, pose.y, z), pose.yaw, drive.noise, dynamic, pitch, roll)
+    label = scan.label if cfg.labels else None
+    return messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, label, times), len(scan.xyz)
+
+
+def _write_frame(writer: Writer, channels: _Channels, drive: _Drive, i: int) -> int:
+    """Frame ``i``: the odometry at its scan and halfway to the next, and the scan; returns the scan's points."""
+    cfg = drive.config
+    t = i / cfg.hz
+    points = 0
+    for k, tk in enumerate((t, t + 0.5 / cfg.hz)):
+        pose = drive.route.pose(tk)
+        pitch, roll = drive.attitude(i, halfway=k == 1)
+        ahead = drive.route.pose(tk + 0.05)
+        yaw_rate = float(np.angle(np.exp(1j * (ahead.yaw - pose.yaw)))) / 0.05
+        z = float(drive.world.ground_height(np.array([pose.x]), np.array([pose.y]))[0]) + cfg.sensor_height_m
+        ns = START_NS + int(round(tk * 1e9))
+        msg = messages.odometry(
+            ns,
+            MAP_FRAME,
+            SENSOR_FRAME,
+            (pose.x, pose.y, z),
+            pose.yaw,
+            (pose.speed, 0.0, 0.0),
+            yaw_rate,
+            pitch=pitch,
+            roll=roll,
+        )
+        writer.write_message(ODOM_TOPIC, channels.odometry, msg, log_time=ns, publish_time=ns, sequence=2 * i + k)
+        if k == 0:
+            cloud, points = _scan(drive, t, ns, pose, z, pitch, roll)
+            writer.write_message(POINTS_TOPIC, channels.cloud, cloud, log_time=ns, publish_time=ns, sequence=i)
+    return points
+
+
+def _write_log(tmp: Path, drive: _Drive, on_progress: ProgressFn | None) -> int:
+    """The whole drive as an MCAP file at ``tmp``; returns the points written."""
+    config, points = drive.config, 0
+    with open(tmp, "wb") as stream:
+        writer = Writer(stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        channels = _Channels(
+            cloud=writer.register_msgdef(messages.POINTCLOUD2, messages.POINTCLOUD2_DEF),
+            odometry=writer.register_msgdef(messages.ODOMETRY, messages.ODOMETRY_DEF),
+        )
+        writer.add_metadata(WORLD_METADATA, world_metadata(drive.world, config))
+        writer.add_attachment(START_NS, START_NS, TRUTH_ATTACHMENT, "application/x-npz", truth_npz(drive.world))
+        for i in range(config.frames):
+            points += _write_frame(writer, channels, drive, i)
+            if on_progress is not None:
+                on_progress(i + 1, config.frames)
+        writer.finish()
+    return points
+
+
+def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: ProgressFn | None = None) -> SimSummary:
+    """Simulate ``config`` and write it to ``path`` (written under a temporary name, then moved into place)."""
+    out = Path(path)
+    _check_output(out)
+    config = config.resolved()
+    world = generate_world(config.world, config.seed, config.size_m, config.cell_m)
+    started = time.perf_counter()
+    drive = _prepare_drive(config, world)
     tmp = out.with_name(f".{out.name}.partial")
-    frames, points = config.frames, 0
-    dt_odom = 0.5 / config.hz
+    frames = config.frames
     try:
-        with open(tmp, "wb") as stream:
-            writer = Writer(stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-            cloud_schema = writer.register_msgdef(messages.POINTCLOUD2, messages.POINTCLOUD2_DEF)
-            odom_schema = writer.register_msgdef(messages.ODOMETRY, messages.ODOMETRY_DEF)
-            writer.add_metadata(WORLD_METADATA, world_metadata(world, config))
-            writer.add_attachment(START_NS, START_NS, TRUTH_ATTACHMENT, "application/x-npz", truth_npz(world))
-            for i in range(frames):
-                t = i / config.hz
-                for k, tk in enumerate((t, t + dt_odom)):
-                    pose = route.pose(tk)
-                    # Between scans the attitude is halfway between the two scans' (odometry runs at 2x).
-                    p_k = pitch[i] if k == 0 else 0.5 * (pitch[i] + pitch[i + 1])
-                    r_k = roll[i] if k == 0 else 0.5 * (roll[i] + roll[i + 1])
-                    ahead = route.pose(tk + 0.05)
-                    yaw_rate = float(np.angle(np.exp(1j * (ahead.yaw - pose.yaw)))) / 0.05
-                    z = float(world.ground_height(np.array([pose.x]), np.array([pose.y]))[0]) + config.sensor_height_m
-                    ns = START_NS + int(round(tk * 1e9))
-                    msg = messages.odometry(
-                        ns,
-                        MAP_FRAME,
-                        SENSOR_FRAME,
-                        (pose.x, pose.y, z),
-                        pose.yaw,
-                        (pose.speed, 0.0, 0.0),
-                        yaw_rate,
-                        pitch=float(p_k),
-                        roll=float(r_k),
-                    )
-                    writer.write_message(ODOM_TOPIC, odom_schema, msg, log_time=ns, publish_time=ns, sequence=2 * i + k)
-                    if k == 0:
-                        times = None
-                        if config.rolling_shutter:
-                            scan, times = rolling_scan(
-                                caster,
-                                route,
-                                world,
-                                t,
-                                1.0 / config.hz,
-                                noise,
-                                traffic.boxes_at,
-                                float(p_k),
-                                float(r_k),
-                                config.sensor_height_m,
-                            )
-                        else:
-                            dynamic = traffic.boxes_at(t, (pose.x, pose.y))
-                            scan = caster.scan((pose.x, pose.y, z), pose.yaw, noise, dynamic, float(p_k), float(r_k))
-                        label = scan.label if config.labels else None
-                        cloud = messages.pointcloud2(ns, SENSOR_FRAME, scan.xyz, scan.intensity, label, times)
-                        writer.write_message(
-                            POINTS_TOPIC, cloud_schema, cloud, log_time=ns, publish_time=ns, sequence=i
-                        )
-                        points += len(scan.xyz)
-                if on_progress is not None:
-                    on_progress(i + 1, frames)
-            writer.finish()
+        points = _write_log(tmp, drive, on_progress)
         os.replace(tmp, out)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
@@ -332,7 +386,7 @@ def simulate_log(path: str | os.PathLike[str], config: SimConfig, on_progress: P
         tmp.unlink(missing_ok=True)
         raise
     seconds = time.perf_counter() - started
-    length = route.length_until((frames - 1) / config.hz)
+    length = drive.route.length_until((frames - 1) / config.hz)
     summary = SimSummary(
         path=str(out),
         world=config.world,
