@@ -4,6 +4,7 @@ and one where some frames were skipped for a defect is ``partial`` with counts p
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,8 @@ def malformed_clouds() -> list[dict[str, Any]]:
 
 def test_a_log_of_only_malformed_clouds_is_refused_with_the_reasons(tmp_path: Path) -> None:
     path = write_pointcloud2_log(tmp_path / "garbage.mcap", malformed_clouds())
-    run = ingest_log(path, CONFIG)
+    # No pose topic in this log, so KISS-ICP: a named pose source the log lacks is refused before any cloud is read.
+    run = ingest_log(path, replace(CONFIG, odometry="kiss-icp"))
     assert list(run) == []
     report = run.report
     assert report.status == "refused" and report.frames_used == 0 and report.samples == 0
@@ -86,7 +88,7 @@ def test_pwm_ingest_refuses_a_garbage_log_with_exit_code_2(
 ) -> None:
     path = write_pointcloud2_log(tmp_path / "garbage.mcap", malformed_clouds())
     config = data_dir / "pwm.yaml"
-    config.write_text(json.dumps({"data_dir": str(data_dir), "perception": {"poses": "log"}}))
+    config.write_text(json.dumps({"data_dir": str(data_dir), "perception": {"poses": "kiss-icp"}}))
     code = main(["--config", str(config), "ingest", str(path)])
     captured = capsys.readouterr()
     assert code == 2 and captured.out == ""
@@ -97,3 +99,15 @@ def test_pwm_ingest_refuses_a_garbage_log_with_exit_code_2(
         (record,) = buffer.logs()
         assert record.status == "refused" and record.error is not None and "invalid_point_cloud 3" in record.error
         assert record.info["status"] == "refused" and record.info["stored"] == 0
+
+
+def test_pwm_ingest_with_poses_from_a_log_that_has_none_says_so_and_stores_nothing(
+    tmp_path: Path, data_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write_pointcloud2_log(tmp_path / "no-poses.mcap", [cloud_columns(200, i) for i in range(3)])
+    code = main(["--data-dir", str(data_dir), "ingest", str(path), "--poses", "log"])
+    (line,) = [text for text in capsys.readouterr().err.splitlines() if text.startswith("pwm ingest: error:")]
+    assert code == 2
+    assert "--poses log needs a pose topic, and this log has none" in line and "--poses kiss-icp" in line
+    with ReplayBuffer(load_settings(data_dir=data_dir).resolved_database_url, data_dir / "blobs") as buffer:
+        assert buffer.ids() == []
