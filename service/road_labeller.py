@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from perception.ground import GroundRules
 from perception.ingest import ingest_log
@@ -27,8 +27,11 @@ from replay.buffer import ReplayBuffer
 from service.errors import NotFoundError
 from service.job_payloads import RoadLabellerPayload
 from service.jobs import Job, JobQueue
-from service.registry import ModelRegistry
+from service.registry import ModelRegistry, ModelVersion
 from service.settings import Settings
+
+if TYPE_CHECKING:  # imported where used at run time: torch loads only when a labeller trains
+    from worldmodel.road_labeller.training import LabelledCells
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +79,50 @@ def promoted_labeller(registry: ModelRegistry, settings: Settings) -> Any | None
     return _loaded[current.version]
 
 
+def _training_split(buffer: ReplayBuffer, extra_logs: Sequence[Path]) -> tuple[list[Path], list[Path]]:
+    """(training, held-out) labelled logs: the buffer's split, the extra logs added to training, and one log moved
+    across when a side would be empty. Raises ``NotFoundError`` with fewer than two labelled logs."""
+    train_logs, val_logs = labelled_logs(buffer)
+    train_logs += [Path(p) for p in extra_logs]
+    if not train_logs and not val_logs:
+        raise NotFoundError("no labelled log to train the road labeller on: ingest a log with per-point labels first")
+    if len(train_logs) + len(val_logs) < 2:
+        raise NotFoundError("the road labeller needs two labelled logs: one to learn from, one to hold out")
+    if not val_logs:
+        val_logs = [train_logs.pop()]
+    elif not train_logs:
+        train_logs = [val_logs.pop(0)]
+    return train_logs, val_logs
+
+
+def _promoted_iou(current: ModelVersion | None, val: LabelledCells) -> float | None:
+    """The promoted labeller's road IoU on the held-out sweeps; None when there is none or it cannot be read."""
+    from worldmodel.errors import CheckpointError
+    from worldmodel.road_labeller.labeller import LearnedRoadLabeller
+    from worldmodel.road_labeller.training import predict, score_cells
+
+    if current is None:
+        return None
+    try:
+        old = LearnedRoadLabeller.load(current.path)
+        return score_cells(predict(old.net, val), val.target, val.mask).iou
+    except CheckpointError as exc:  # an unreadable promoted checkpoint must not block a better one
+        log.warning("promoted road labeller %s cannot be scored: %s", current.version, exc)
+        return None
+
+
+def _gate(
+    learned_iou: float, geometric_iou: float, current: ModelVersion | None, current_iou: float | None, min_gain: float
+) -> tuple[bool, str]:
+    """Whether the new version is promoted (it beats geometric and the promoted one by ``min_gain``), and why."""
+    if not learned_iou > geometric_iou + min_gain:
+        return False, f"IoU {learned_iou:.1f} does not beat the geometric classifier's {geometric_iou:.1f}"
+    if current is not None and current_iou is not None and not learned_iou >= current_iou + min_gain:
+        return False, f"IoU {learned_iou:.1f} under {current_iou:.1f} + {min_gain} of the promoted {current.version}"
+    reason = f"IoU {learned_iou:.1f} against geometric {geometric_iou:.1f}"
+    return True, reason + (f" and promoted {current_iou:.1f}" if current_iou is not None else "")
+
+
 def train_road_labeller(
     settings: Settings,
     buffer: ReplayBuffer,
@@ -88,9 +135,7 @@ def train_road_labeller(
     """Train a labeller version, gate it on the held-out logs and register it (promoted or rejected).
 
     Raises ``NotFoundError`` when no labelled log is available to learn from."""
-    from worldmodel.errors import CheckpointError
     from worldmodel.road_labeller.checkpoint import LabellerCheckpoint, save_labeller
-    from worldmodel.road_labeller.labeller import LearnedRoadLabeller
     from worldmodel.road_labeller.network import RoadNetConfig
     from worldmodel.road_labeller.training import (
         LabelledCells,
@@ -104,16 +149,7 @@ def train_road_labeller(
 
     cfg = settings.road_labeller
     started = time.monotonic()
-    train_logs, val_logs = labelled_logs(buffer)
-    train_logs += [Path(p) for p in extra_logs]
-    if not train_logs and not val_logs:
-        raise NotFoundError("no labelled log to train the road labeller on: ingest a log with per-point labels first")
-    if len(train_logs) + len(val_logs) < 2:
-        raise NotFoundError("the road labeller needs two labelled logs: one to learn from, one to hold out")
-    if not val_logs:
-        val_logs = [train_logs.pop()]
-    elif not train_logs:
-        train_logs = [val_logs.pop(0)]
+    train_logs, val_logs = _training_split(buffer, extra_logs)
     spec, label_map = FeatureSpec(), _label_map(settings)
     odometry = settings.perception.odometry
 
@@ -137,24 +173,8 @@ def train_road_labeller(
     learned = score_cells(predict(net, val), val.target, val.mask)
     geometric = geometric_scores(val)
     current = registry.current(ROAD_LABELLER)
-    current_iou: float | None = None
-    if current is not None:
-        try:
-            old = LearnedRoadLabeller.load(current.path)
-            current_iou = score_cells(predict(old.net, val), val.target, val.mask).iou
-        except CheckpointError as exc:  # an unreadable promoted checkpoint must not block a better one
-            log.warning("promoted road labeller %s cannot be scored: %s", current.version, exc)
-    beats_geometric = learned.iou > geometric.iou + cfg.min_gain
-    beats_current = current_iou is None or learned.iou >= current_iou + cfg.min_gain
-    promote = beats_geometric and beats_current
-    if not beats_geometric:
-        reason = f"IoU {learned.iou:.1f} does not beat the geometric classifier's {geometric.iou:.1f}"
-    elif not beats_current:
-        reason = f"IoU {learned.iou:.1f} under {current_iou:.1f} + {cfg.min_gain} of the promoted {current.version}"  # type: ignore[union-attr]
-    else:
-        reason = f"IoU {learned.iou:.1f} against geometric {geometric.iou:.1f}" + (
-            f" and promoted {current_iou:.1f}" if current_iou is not None else ""
-        )
+    current_iou = _promoted_iou(current, val)
+    promote, reason = _gate(learned.iou, geometric.iou, current, current_iou, cfg.min_gain)
     metrics = {
         "held_out": {"learned": learned.model_dump(), "geometric": geometric.model_dump(), "current_iou": current_iou},
         "train_logs": [p.name for p in train_logs],
