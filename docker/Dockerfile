@@ -37,8 +37,11 @@ USER 10001
 VOLUME ["/var/lib/pwm"]
 EXPOSE 8000
 
+# The API's check, for the default CMD; other commands set their own (compose: the worker runs
+# `pwm worker --check`, the one-shot services none).
 HEALTHCHECK --interval=15s --timeout=3s --start-period=30s --retries=3 \
   CMD ["curl", "-fsS", "http://127.0.0.1:8000/healthz"]
 
-# The API by default; the compose file runs `pwm worker` from the same image.
+# The API by default; the compose file runs `pwm worker` and `pwm bootstrap` from the same image. On 0.0.0.0 it
+# needs PWM_API_KEY (or PWM_API__ALLOW_OPEN=true): without either it refuses to start, with exit code 2.
 CMD ["pwm", "serve", "--host", "0.0.0.0", "--port", "8000"]

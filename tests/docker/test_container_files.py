@@ -49,7 +49,7 @@ def test_the_image_command_and_health_check_are_real() -> None:
 def test_every_compose_command_is_a_pwm_command_line() -> None:
     services = _compose()["services"]
     commands = {name: svc["command"] for name, svc in services.items() if name != "db"}
-    assert set(commands) == {"migrate", "api", "worker"}
+    assert set(commands) == {"migrate", "bootstrap", "api", "worker"}
     for argv in commands.values():
         _parses(argv if isinstance(argv, list) else shlex.split(argv))
 
