@@ -48,9 +48,19 @@ def test_a_fine_tune_yields_to_a_queued_upload_and_resumes_from_its_checkpoint(
         assert claimed, "claimed"
         assert waited < 5.0, f"the upload waited {waited:.1f} s"  # the product's bound is 30 s
 
+        # While the ingestion runs, the fine-tune is given back and waits: read the fine-tune first, then the
+        # ingestion; an ingestion still running at the second read was running at the first one too.
+        while True:
+            tune_status = rt.queue.get(tune.id).status
+            ingest_status = rt.queue.get(ingest_id).status
+            if ingest_status != "running":
+                break
+            assert tune_status == "queued", "the fine-tune ran beside the ingestion"
+            time.sleep(0.05)
+        assert ingest_status == "done"
         # Given back (not failed, its attempt not counted) with a checkpoint at the step it stopped at.
         yielded = rt.queue.get(tune.id)
-        assert yielded.status in ("queued", "running") and yielded.error is None
+        assert yielded.status in ("queued", "running", "done") and yielded.error is None
         run_dir = next((settings.checkpoint_dir).rglob(f"round-0001-job-{tune.id}"))
         stopped_at = max(int(p.name.split("-")[-1]) for p in run_dir.glob("step-*"))
         assert 5 <= stopped_at < STEPS
