@@ -105,7 +105,13 @@ class PerceptionSettings(Section):
         "for the clouds",
     )
     max_chunk_bytes: int = Field(_INGEST.max_chunk_bytes, gt=0, description="refuse MCAP chunks inflating beyond this")
-    max_ratio: float = Field(_INGEST.max_ratio, gt=1, description="refuse MCAP chunks with a larger compression ratio")
+    # Named as IngestConfig names it; max_compression_ratio, its name in older YAML and env files, still reads.
+    max_ratio: float = Field(
+        _INGEST.max_ratio,
+        gt=1,
+        validation_alias=AliasChoices("max_ratio", "max_compression_ratio"),
+        description="refuse MCAP chunks with a larger compression ratio (YAML key also: max_compression_ratio)",
+    )
     max_log_ratio: float = Field(
         _INGEST.max_log_ratio,
         gt=1,

@@ -40,7 +40,7 @@ def test_every_perception_setting_reaches_the_ingest_config(data_dir: Path) -> N
         perception={"grid_size": 128, "extent_m": 60.0, "past_m": 12.0, "future_m": 30.0, "memory_m": 90.0,
                     "stride_m": 3.0, "min_observed_fraction": 0.2, "max_range_m": 70.0, "min_range_m": 3.0,
                     "voxel_size_m": 0.4, "deskew": True, "poses": "log", "max_chunk_bytes": 1234,
-                    "max_ratio": 50.0, "road_labels": [7]},
+                    "max_compression_ratio": 50.0, "road_labels": [7]},
     )  # fmt: skip
     config = get_ingest_config(settings, stride_m=None, future_m=31.0)
     assert (config.grid.size, config.grid.extent_m, config.past_m, config.future_m) == (128, 60.0, 12.0, 31.0)

@@ -1,5 +1,7 @@
-"""Strict settings: a key that names no setting, in the YAML file or the environment, stops start-up with the
-closest valid name; variables that are not settings, and the keys of a dict-valued setting, still read."""
+"""Setting names: a key that names no setting, in the YAML file or the environment, stops start-up with the
+closest valid name; variables that are not settings, and the keys of a dict-valued setting, still read. The
+perception settings carry IngestConfig's field names, so the ingestion config is built from them by name; the
+older names ``perception.poses`` and ``perception.max_compression_ratio`` still read, in YAML and as variables."""
 
 from __future__ import annotations
 
@@ -8,8 +10,37 @@ from pathlib import Path
 
 import pytest
 
+from service.ingestion import get_ingest_config
 from service.settings import Settings, UnknownSettingError, load_settings
 from service.settings_names import setting_keys
+
+
+@pytest.mark.parametrize("key", ["odometry", "poses"])
+def test_odometry_reads_under_its_name_and_the_documented_one(tmp_path: Path, key: str) -> None:
+    config = tmp_path / "pwm.yaml"
+    config.write_text(json.dumps({"data_dir": str(tmp_path), "perception": {key: "log", "max_ratio": 40.0}}))
+    settings = load_settings(config)
+    assert settings.perception.odometry == "log"
+    ingest = get_ingest_config(settings)
+    assert (ingest.odometry, ingest.max_ratio) == ("log", 40.0)
+
+
+def test_the_old_compression_ratio_name_loads_as_the_new_one(tmp_path: Path) -> None:
+    values = []
+    for key in ("max_ratio", "max_compression_ratio"):
+        config = tmp_path / f"{key}.yaml"
+        config.write_text(json.dumps({"data_dir": str(tmp_path), "perception": {key: 37.5}}))
+        values.append(get_ingest_config(load_settings(config)).max_ratio)
+    assert values == [37.5, 37.5]
+
+
+def test_every_perception_field_a_config_field_of_its_name_is_passed_through(tmp_path: Path) -> None:
+    settings = load_settings(None, data_dir=tmp_path)
+    ingest = get_ingest_config(settings)
+    composed = {"grid_size", "extent_m", "road_labels", "dynamic_labels", "dropped_labels", "extrinsics"}
+    for name, value in settings.perception.model_dump().items():
+        if name not in composed:
+            assert getattr(ingest, name) == value, name
 
 
 def test_keys_cover_sections_and_their_fields() -> None:
