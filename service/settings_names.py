@@ -9,11 +9,13 @@ on :mod:`service.settings`, which calls it.
 from __future__ import annotations
 
 import difflib
+import re
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import get_origin
 
-from pydantic import BaseModel, ValidationError
+from pydantic import AliasChoices, BaseModel, ValidationError
+from pydantic.fields import FieldInfo
 
 from service.errors import ServiceError
 
@@ -27,6 +29,14 @@ class UnknownSettingError(ServiceError, ValueError):
 ENV_PREFIX = "PWM_"
 NON_SETTING_ENV = frozenset({"PWM_CONFIG", "PWM_API_KEY"})
 NON_SETTING_ENV_PREFIXES = ("PWM_TEST_", "PWM_BENCH_")
+# Kubernetes injects service-link variables for every Service of the namespace, so a Service named pwm gives each pod
+# PWM_SERVICE_HOST, PWM_SERVICE_PORT[_<port name>], PWM_PORT and PWM_PORT_<n>_<proto>[_PROTO|_PORT|_ADDR]; refusing
+# them would stop every such pod. Only these exact forms pass, and PWM_PORT and PWM_PORT_<n>_<proto> only with
+# their URL value (tcp://10.0.0.7:8000), so PWM_PORT=9000 meant for PWM_API__PORT is still refused. No setting is
+# spelt like them (sections nest with "__").
+_SERVICE_LINK = re.compile(r"PWM_SERVICE_(HOST|PORT(_\w+)?)|PWM_PORT_\d+_(TCP|UDP|SCTP)_(PROTO|PORT|ADDR)")
+_SERVICE_LINK_URL = re.compile(r"PWM_PORT(_\d+_(TCP|UDP|SCTP))?")
+_URL_VALUE = re.compile(r"(tcp|udp|sctp)://\S+", re.IGNORECASE)
 
 _SEE_ALSO = "; see service/settings.py for the settings"
 
@@ -53,18 +63,38 @@ def setting_keys(model: type[BaseModel]) -> list[str]:
 
 
 def _closest(key: str, keys: list[str]) -> str | None:
-    """The valid key most like ``key``: by the whole dotted key, else by its last part alone (a key put in the
-    wrong section, ``stpes`` for ``worldmodel.steps``)."""
-    found = difflib.get_close_matches(key, keys, n=1, cutoff=0.6)
-    if found:
-        return found[0]
+    """The valid key most like ``key``. Where the key's section exists, its last part is matched within that
+    section first (``perception.bogus`` must not suggest ``perception``, a prefix of every key there); else, with a
+    misspelt section, the whole dotted key (``worldmodle.steps``). Last comes the last part alone, anywhere (a key
+    put in the wrong section, ``api.bootstrap_logz`` for ``scheduler.bootstrap_logs``)."""
+    section, _, leaf = key.rpartition(".")
+    if section == "" or section in keys:
+        siblings = {k.rsplit(".", 1)[-1]: k for k in keys if k.rpartition(".")[0] == section}
+        found = difflib.get_close_matches(leaf, list(siblings), n=1, cutoff=0.6)
+        if found:
+            return siblings[found[0]]
+    else:
+        found = difflib.get_close_matches(key, keys, n=1, cutoff=0.6)
+        if found:
+            return found[0]
     leaves = {k.rsplit(".", 1)[-1]: k for k in reversed(keys)}  # reversed: the first key with that leaf wins
-    near = difflib.get_close_matches(key.rsplit(".", 1)[-1], list(leaves), n=1, cutoff=0.75)
+    near = difflib.get_close_matches(leaf, list(leaves), n=1, cutoff=0.75)
     return leaves[near[0]] if near else None
 
 
 def _env_name(key: str) -> str:
     return ENV_PREFIX + key.replace(".", "__").upper()
+
+
+def _field_named(cls: type[BaseModel], name: str) -> FieldInfo | None:
+    """The field of ``cls`` that ``name`` sets: by its name or, as pydantic reads it, any of its validation aliases
+    (``poses`` for ``perception.odometry``)."""
+    for field_name, info in cls.model_fields.items():
+        alias = info.validation_alias
+        names = alias.choices if isinstance(alias, AliasChoices) else [alias]
+        if name == field_name or name in names:
+            return info
+    return None
 
 
 def _env_key(variable: str, model: type[BaseModel]) -> str | None:
@@ -74,7 +104,7 @@ def _env_key(variable: str, model: type[BaseModel]) -> str | None:
     parts = variable[len(ENV_PREFIX) :].lower().split("__")
     cls = model
     for depth, part in enumerate(parts):
-        info = cls.model_fields.get(part)
+        info = _field_named(cls, part)
         if info is None:
             return None
         section = _section(info.annotation)
@@ -87,10 +117,17 @@ def _env_key(variable: str, model: type[BaseModel]) -> str | None:
     return ".".join(parts)
 
 
-def _is_setting_variable(upper: str) -> bool:
+def _is_service_link(upper: str, value: str) -> bool:
+    return bool(_SERVICE_LINK.fullmatch(upper) or (_SERVICE_LINK_URL.fullmatch(upper) and _URL_VALUE.fullmatch(value)))
+
+
+def _is_setting_variable(upper: str, value: str) -> bool:
     """Whether a (upper-cased) environment variable is meant as a setting at all."""
     return (
-        upper.startswith(ENV_PREFIX) and upper not in NON_SETTING_ENV and not upper.startswith(NON_SETTING_ENV_PREFIXES)
+        upper.startswith(ENV_PREFIX)
+        and upper not in NON_SETTING_ENV
+        and not upper.startswith(NON_SETTING_ENV_PREFIXES)
+        and not _is_service_link(upper, value)
     )
 
 
@@ -100,7 +137,7 @@ def check_environment(environ: Mapping[str, str], model: type[BaseModel]) -> Non
     keys = setting_keys(model)
     for variable in sorted(environ):
         upper = variable.upper()
-        if not _is_setting_variable(upper) or _env_key(upper, model) is not None:
+        if not _is_setting_variable(upper, environ[variable]) or _env_key(upper, model) is not None:
             continue
         wanted = upper[len(ENV_PREFIX) :].lower().replace("__", ".")
         near = _closest(wanted, keys)

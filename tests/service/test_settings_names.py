@@ -89,3 +89,68 @@ def test_a_plain_value_has_no_sub_keys(tmp_path: Path, monkeypatch: pytest.Monke
     monkeypatch.setenv("PWM_WORLDMODEL__STEPS__MORE", "7")
     with pytest.raises(UnknownSettingError, match="PWM_WORLDMODEL__STEPS__MORE"):
         load_settings(None, data_dir=tmp_path)
+
+
+def test_a_misspelt_leaf_is_matched_in_its_own_section_not_as_the_section(tmp_path: Path) -> None:
+    config = tmp_path / "pwm.yaml"
+    config.write_text(json.dumps({"perception": {"bogus": 1, "deskw": True}}))
+    with pytest.raises(UnknownSettingError) as refused:
+        load_settings(config, data_dir=tmp_path)
+    assert "unknown setting perception.bogus" in str(refused.value)
+    assert "did you mean" not in str(refused.value)  # nothing is like it: no section offered instead
+    config.write_text(json.dumps({"perception": {"deskw": True}}))
+    with pytest.raises(UnknownSettingError, match=r"perception\.deskw in .*; did you mean perception\.deskew\?"):
+        load_settings(config, data_dir=tmp_path)
+
+
+def test_a_misspelt_section_is_matched_with_its_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PWM_WORLDMODLE__STEPS", "3")
+    with pytest.raises(UnknownSettingError, match=r"PWM_WORLDMODLE__STEPS in the environment; did you mean "
+                       r"PWM_WORLDMODEL__STEPS\?"):  # fmt: skip
+        load_settings(None, data_dir=tmp_path)
+
+
+def test_variables_named_by_a_settings_alias_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PWM_PERCEPTION__POSES", "log")
+    monkeypatch.setenv("PWM_PERCEPTION__MAX_COMPRESSION_RATIO", "37.5")
+    settings = load_settings(None, data_dir=tmp_path)
+    assert (settings.perception.odometry, settings.perception.max_ratio) == ("log", 37.5)
+
+
+# What Kubernetes injects into every pod of a namespace holding a Service named pwm with a port named http.
+SERVICE_LINKS = {
+    "PWM_SERVICE_HOST": "10.96.0.7",
+    "PWM_SERVICE_PORT": "8000",
+    "PWM_SERVICE_PORT_HTTP": "8000",
+    "PWM_PORT": "tcp://10.96.0.7:8000",
+    "PWM_PORT_8000_TCP": "tcp://10.96.0.7:8000",
+    "PWM_PORT_8000_TCP_PROTO": "tcp",
+    "PWM_PORT_8000_TCP_PORT": "8000",
+    "PWM_PORT_8000_TCP_ADDR": "10.96.0.7",
+}
+
+
+def test_kubernetes_service_links_do_not_stop_start_up(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    for name, value in SERVICE_LINKS.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.setenv("PWM_API__PORT", "9000")
+    assert load_settings(None, data_dir=tmp_path).api.port == 9000
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "hint"),
+    [
+        ("PWM_WORLDMODEL__STPES", "3", "PWM_WORLDMODEL__STEPS"),
+        ("PWM_PORT", "9000", "PWM_API__PORT"),  # a port number, not the service link's URL: meant as a setting
+        ("PWM_API__PROT", "9000", "PWM_API__PORT"),
+    ],
+)
+def test_a_misspelt_variable_beside_service_links_is_still_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str, value: str, hint: str
+) -> None:
+    for link, link_value in SERVICE_LINKS.items():
+        if link != name:
+            monkeypatch.setenv(link, link_value)
+    monkeypatch.setenv(name, value)
+    with pytest.raises(UnknownSettingError, match=rf"{name} in the environment; did you mean {hint}\?"):
+        load_settings(None, data_dir=tmp_path)
