@@ -127,8 +127,11 @@ class PerceptionSettings(Section):
     @field_validator("extrinsics")
     @classmethod
     def _extrinsics_parse(cls, value: str | None) -> str | None:
-        # Checked here so a bad value stops start-up, not the first ingestion; kept as the text the user wrote.
-        return None if value is None else str(parse_extrinsics(value))
+        # Checked here so a bad value stops start-up, not the first ingestion; kept as the text the user wrote, since
+        # writing the parsed numbers back would round them (service.ingestion parses the text itself).
+        if value is not None:
+            parse_extrinsics(value)
+        return value
 
 
 class RoadLabellerSettings(Section):

@@ -50,6 +50,14 @@ def test_every_perception_setting_reaches_the_ingest_config(data_dir: Path) -> N
     assert tuple(config.label_map.road) == (7,)
 
 
+def test_extrinsics_keep_the_text_the_user_gave(data_dir: Path) -> None:
+    text = "0.123456789, 0, 1.8, 0, 0, 33.333333"  # more digits than a 6-significant-figure rewrite keeps
+    settings = load_settings(data_dir=data_dir, perception={"extrinsics": text})
+    assert settings.perception.extrinsics == text
+    extrinsics = get_ingest_config(settings).extrinsics
+    assert extrinsics is not None and (extrinsics.x, extrinsics.yaw) == (0.123456789, 33.333333)
+
+
 def test_train_config_comes_from_the_recipe(data_dir: Path) -> None:
     settings = load_settings(
         data_dir=data_dir,
