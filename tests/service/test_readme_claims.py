@@ -1,5 +1,6 @@
-"""The README's CLI and API tables against the code: every command, flag and route they name exists, every command
-is listed, and the bad inputs they promise to refuse are one line on stderr with exit code 2."""
+"""The CLI and API tables (docs/cli.md and docs/api.md, which the README links) against the code: every command,
+flag and route they name exists, every command is listed, and the bad inputs they promise to refuse are one line on
+stderr with exit code 2."""
 
 from __future__ import annotations
 
@@ -11,18 +12,20 @@ import pytest
 
 from cli import build_parser, main
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+DOCS = Path(__file__).resolve().parents[2] / "docs"
+CLI_DOC = DOCS / "cli.md"
+API_DOC = DOCS / "api.md"
 
 
-def _section(title: str) -> str:
-    text = README.read_text()
+def _section(doc: Path, title: str) -> str:
+    text = doc.read_text()
     start = text.index(f"## {title}\n")
     end = text.find("\n## ", start + 1)
     return text[start : end if end > 0 else len(text)]
 
 
-def _table_first_cells(title: str) -> list[str]:
-    rows = [line for line in _section(title).splitlines() if line.startswith("| `")]
+def _table_first_cells(doc: Path, title: str) -> list[str]:
+    rows = [line for line in _section(doc, title).splitlines() if line.startswith("| `")]
     return [re.split(r"(?<!\\)\|", row)[1] for row in rows]
 
 
@@ -44,7 +47,7 @@ def _options(parser: argparse.ArgumentParser) -> set[str]:
 def _cli_rows() -> list[tuple[str, list[str], str]]:
     """(command, its sub-actions named in the row, the row's text) for each `pwm ...` in the CLI table."""
     rows = []
-    for cell in _table_first_cells("CLI"):
+    for cell in _table_first_cells(CLI_DOC, "CLI"):
         for usage in re.findall(r"`pwm ([^`]+)`", cell):
             words = usage.replace("\\|", "|").split()
             actions = words[1].split("|") if len(words) > 1 and re.fullmatch(r"[a-z][a-z|-]*", words[1]) else []
@@ -56,7 +59,7 @@ def test_every_command_and_flag_in_the_cli_table_exists_and_every_command_is_lis
     commands = _subparsers(build_parser())
     listed = set()
     for command, actions, usage in _cli_rows():
-        assert command in commands, f"README names `pwm {command}`, which does not exist"
+        assert command in commands, f"docs/cli.md names `pwm {command}`, which does not exist"
         listed.add(command)
         sub = _subparsers(commands[command])
         for action in actions:
@@ -64,7 +67,7 @@ def test_every_command_and_flag_in_the_cli_table_exists_and_every_command_is_lis
         options = _options(commands[command])
         for flag in re.findall(r"(?<![\w-])(--?[a-z][a-z-]*)", usage):
             assert flag in options, f"`pwm {usage}`: `pwm {command}` has no {flag}"
-    assert listed == set(commands), f"commands missing from the README's CLI table: {set(commands) - listed}"
+    assert listed == set(commands), f"commands missing from the CLI table of docs/cli.md: {set(commands) - listed}"
 
 
 def test_every_route_in_the_api_table_exists(data_dir: Path) -> None:
@@ -74,13 +77,13 @@ def test_every_route_in_the_api_table_exists(data_dir: Path) -> None:
     # The OpenAPI document lists what the app routes (``/docs`` shows the same).
     paths = create_app(load_settings(data_dir=data_dir)).openapi()["paths"]
     known = {(method.upper(), re.sub(r"\{[^}]+\}", "{}", path)) for path, ops in paths.items() for method in ops}
-    for cell in _table_first_cells("API"):
+    for cell in _table_first_cells(API_DOC, "API"):
         for method, named in re.findall(r"`(GET|POST|PUT|DELETE) ([^`]+)`", cell):
             # `/v1/logs[/{id}]` names both paths.
             optional = re.fullmatch(r"(.*)\[(.*)\]", named)
             for path in [optional.group(1), optional.group(1) + optional.group(2)] if optional else [named]:
                 path = re.sub(r"\{[^}]+\}", "{}", path)
-                assert (method, path) in known, f"README names {method} {path}, which the app does not route"
+                assert (method, path) in known, f"docs/api.md names {method} {path}, which the app does not route"
 
 
 @pytest.mark.parametrize(
