@@ -102,7 +102,9 @@ def test_the_topic_settings_reach_ingestion_and_bad_extrinsics_stop_start_up(
     settings = load_settings(data_dir=tmp_path / "var", perception={"topic": LIDAR_TOPIC})
     config = get_ingest_config(settings)
     assert (config.topic, config.pose_topic) == (LIDAR_TOPIC, GPS_TOPIC)
-    assert config.extrinsics == Extrinsics(z=1.8, yaw=180.0) and settings.perception.extrinsics == "0, 0, 1.8, 0, 0, 180"
+    assert (
+        config.extrinsics == Extrinsics(z=1.8, yaw=180.0) and settings.perception.extrinsics == "0, 0, 1.8, 0, 0, 180"
+    )
     monkeypatch.setenv("PWM_PERCEPTION__EXTRINSICS", "0,0,1.8")
     with pytest.raises(ValidationError, match="six numbers"):
         load_settings(data_dir=tmp_path / "var")
