@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -22,23 +22,16 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch.nn.parallel import DistributedDataParallel
 
 from perception.geometry import SampleGeometry
-from worldmodel.checkpoint import (
-    CheckpointInfo,
-    latest_checkpoint,
-    load_optimizer_meta,
-    load_tensors,
-    optimizer_from_tensors,
-    read_checkpoint,
-    write_checkpoint,
-)
+from worldmodel.checkpoint import CheckpointInfo, latest_checkpoint, read_checkpoint, write_checkpoint
 from worldmodel.device import resolve_device
 from worldmodel.distributed import DistContext, barrier, mean_across, setup_distributed
 from worldmodel.ema import ema_rate, make_ema, update_ema
-from worldmodel.errors import CheckpointError, GeometryMismatchError, InvalidRequestError
+from worldmodel.errors import GeometryMismatchError, InvalidRequestError
 from worldmodel.hvae import HierarchicalVAE
 from worldmodel.noise import derive_seed, draw_noise
 from worldmodel.presets import ModelConfig, get_preset
 from worldmodel.state import observed_mask, partial_input, target_input
+from worldmodel.train_start import TrainingState, fine_tune_from, resume_training, rng_state
 
 log = logging.getLogger(__name__)
 
@@ -194,41 +187,243 @@ def _weighted_mean(per_sample: torch.Tensor, weights: NDArray[np.float32] | None
     return (per_sample * torch.from_numpy(w).to(device)).mean()
 
 
-def _unwrap(model: torch.nn.Module) -> HierarchicalVAE:
-    inner = model.module if isinstance(model, DistributedDataParallel) else model
-    assert isinstance(inner, HierarchicalVAE)
-    return inner
+@dataclass
+class _StepTerms:
+    """One step's losses (the loss a mean over the processes, the terms this process's) and its schedule."""
+
+    loss: float
+    nll: float
+    kl_prior: float
+    kl_match: float
+    grad_norm: float
+    lr: float
 
 
-def _rng_state() -> dict[str, Any]:
-    state: dict[str, Any] = {"torch_cpu": torch.get_rng_state().tolist()}
-    if torch.cuda.is_available():
-        state["torch_cuda"] = [s.tolist() for s in torch.cuda.get_rng_state_all()]
-    return state
+@dataclass
+class _Run:
+    """What one call trains with, fixed before its first step, and the :class:`TrainingState` the steps move on."""
+
+    config: TrainConfig
+    arch: ModelConfig
+    ctx: DistContext
+    device: torch.device
+    out_dir: Path
+    model: HierarchicalVAE
+    ema: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    trained: torch.nn.Module  # the model as the steps call it: wrapped by DDP and torch.compile when asked
+    state: TrainingState
+    on_checkpoint: Callable[[CheckpointInfo], None] | None
+    checkpoints: list[CheckpointInfo] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.layout = torch.channels_last if self.config.channels_last else torch.contiguous_format
+        self.grad_clip = self.config.grad_clip if self.config.grad_clip is not None else self.arch.grad_clip
+        self.skip_threshold = (
+            self.config.skip_threshold if self.config.skip_threshold is not None else self.arch.skip_threshold
+        )
+        self.latent_shapes = self.model.latent_shapes()
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.train_dump = self.config.model_dump(mode="json")
+
+    def save(self) -> None:
+        """Checkpoint the current step on rank 0 (then tell ``on_checkpoint``); every rank waits for it."""
+        if self.ctx.is_main:
+            state, history = self.state, self.config.loss_history
+            info = write_checkpoint(
+                self.out_dir,
+                step=state.step,
+                model_config=self.arch,
+                train_config=self.train_dump,
+                model_state=self.model.state_dict(),
+                ema_state=self.ema.state_dict(),
+                optimizer=self.optimizer,
+                state={
+                    "skipped_updates": state.skipped,
+                    "updates": state.updates,
+                    "losses": state.losses[-history:] if history else [],
+                    "rng": rng_state(),
+                    "parent": state.parent,
+                    "world_size": self.ctx.world_size,
+                    "seed": self.config.seed,
+                },
+            )
+            self.checkpoints.append(info)
+            if self.on_checkpoint is not None:
+                self.on_checkpoint(info)
+        barrier(self.ctx)
 
 
-def _restore_rng(state: dict[str, Any]) -> None:
-    if "torch_cpu" in state:
-        torch.set_rng_state(torch.tensor(state["torch_cpu"], dtype=torch.uint8))
-    if "torch_cuda" in state and torch.cuda.is_available():
-        cuda = [torch.tensor(s, dtype=torch.uint8) for s in state["torch_cuda"]]
-        if len(cuda) == torch.cuda.device_count():
-            torch.cuda.set_rng_state_all(cuda)
+@dataclass
+class _ProgressWindow:
+    """The step terms since the last report, averaged into a :class:`TrainProgress` every ``log_every`` steps
+    and at the last step. ``on_progress`` is None on the ranks that do not report."""
+
+    config: TrainConfig
+    first_step: int
+    last_step: int
+    on_progress: Callable[[TrainProgress], None] | None
+    loop_start: float = field(default_factory=time.perf_counter)
+    window: list[tuple[float, float, float, float]] = field(default_factory=list)
+
+    def record(self, terms: _StepTerms, state: TrainingState) -> None:
+        self.window.append((terms.loss, terms.nll, terms.kl_prior, terms.kl_match))
+        step = state.step
+        if self.on_progress is None or not (step % self.config.log_every == 0 or step == self.last_step):
+            return
+        elapsed = time.perf_counter() - self.loop_start
+        means = np.mean(np.array(self.window), axis=0)
+        self.on_progress(
+            TrainProgress(
+                step=step,
+                steps=self.config.steps,
+                loss=float(means[0]),
+                nll=float(means[1]),
+                kl_prior=float(means[2]),
+                kl_match=float(means[3]),
+                grad_norm=terms.grad_norm,
+                lr=terms.lr,
+                skipped_updates=state.skipped,
+                steps_per_s=(step - self.first_step) / elapsed if elapsed > 0 else 0.0,
+                elapsed_s=elapsed,
+            )
+        )
+        self.window = []
 
 
-def _load_weights(model: torch.nn.Module, tensors: dict[str, torch.Tensor], where: Path) -> None:
-    try:
-        model.load_state_dict(tensors, strict=True)
-    except RuntimeError as exc:
-        raise CheckpointError(f"weights in {where} do not fit the model: {str(exc).splitlines()[0]}") from None
+def _build_model(
+    config: TrainConfig, arch: ModelConfig, device: torch.device, ctx: DistContext
+) -> tuple[HierarchicalVAE, torch.nn.Module, torch.optim.Optimizer]:
+    """The fresh model, its EMA copy and the AdamW optimiser."""
+    torch.manual_seed(config.seed)  # identical initial weights on every rank
+    model = HierarchicalVAE(arch).to(device)
+    ema = make_ema(model)
+    if ctx.is_main:
+        n_params = sum(p.numel() for p in model.parameters())
+        log.info("world model %s: %.2f M parameters on %s", arch.name, n_params / 1e6, device)
+    optimizer = torch.optim.AdamW(
+        model.parameters(),
+        lr=config.lr,
+        betas=(config.beta1, config.beta2),
+        weight_decay=config.weight_decay,
+    )
+    return model, ema, optimizer
 
 
-def _check_same_architecture(config: ModelConfig, other: ModelConfig, where: Path) -> None:
-    mine = config.model_dump(exclude={"max_samples", "sample_chunk", "grad_clip", "skip_threshold"})
-    theirs = other.model_dump(exclude={"max_samples", "sample_chunk", "grad_clip", "skip_threshold"})
-    if mine != theirs:
-        differing = sorted(k for k in mine if mine[k] != theirs.get(k))
-        raise CheckpointError(f"checkpoint {where} has a different architecture ({', '.join(differing)} differ)")
+def _starting_state(
+    resume_from: Path | None,
+    init_from: Path | None,
+    arch: ModelConfig,
+    model: torch.nn.Module,
+    ema: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    device: torch.device,
+) -> TrainingState:
+    """Resume from the run's own checkpoint, else fine-tune from ``init_from``, else start fresh."""
+    if resume_from is not None:
+        return resume_training(resume_from, arch, model, ema, optimizer, device)
+    if init_from is not None:
+        return fine_tune_from(Path(init_from), arch, model, ema, device)
+    return TrainingState()
+
+
+def _training_module(
+    model: HierarchicalVAE, config: TrainConfig, ctx: DistContext, device: torch.device
+) -> torch.nn.Module:
+    """The model in the memory format asked for, wrapped for DDP under torchrun and compiled when asked."""
+    if config.channels_last:
+        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # untyped overload
+    if config.precision == "bf16" and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        log.warning("bf16 autocast on a CPU without native bf16 support (AVX512-BF16 or AMX) is emulated and slow")
+    trained: torch.nn.Module = model
+    if ctx.distributed:
+        trained = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if config.compile:
+        trained = torch.compile(trained)  # type: ignore[assignment]
+    return trained
+
+
+def _learning_rate(config: TrainConfig, step: int) -> float:
+    """Linear warm-up over ``warmup_steps``, then constant; a function of the run's step, so resumes agree."""
+    return config.lr * min(1.0, (step + 1) / config.warmup_steps) if config.warmup_steps else config.lr
+
+
+def _apply_update(run: _Run, loss: torch.Tensor) -> float:
+    """Back-propagate, clip, and step the optimiser and EMA unless the gradient norm says skip; the norm."""
+    state, optimizer = run.state, run.optimizer
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(run.params, run.grad_clip))
+    # Every rank sees the same all-reduced gradients, so every rank takes the same decision here.
+    if not math.isfinite(grad_norm) or grad_norm >= run.skip_threshold:
+        state.skipped += 1
+        optimizer.zero_grad(set_to_none=True)
+        log.warning("step %d: skipped update (grad norm %.4g)", state.step, grad_norm)
+    else:
+        optimizer.step()
+        update_ema(run.ema, run.model, ema_rate(run.config.ema_rate, state.updates))
+        state.updates += 1
+    return grad_norm
+
+
+def _train_step(run: _Run, source: BatchSource) -> _StepTerms:
+    """One step at ``run.state.step``: the batch, its per-sample noise, the forward pass, the update, the losses."""
+    config, state, device = run.config, run.state, run.device
+    lr = _learning_rate(config, state.step)
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr
+    batch = source.next_batch(config.batch_size)
+    x_part, x_targ, _ = _to_tensors(batch, run.arch.grid_size, device, config.batch_size)
+    x_part, x_targ = x_part.contiguous(memory_format=run.layout), x_targ.contiguous(memory_format=run.layout)
+    offset = run.ctx.rank * config.batch_size
+    seeds = [derive_seed(config.seed, state.step, offset + i) for i in range(config.batch_size)]
+    noise = draw_noise(seeds, run.latent_shapes, device)
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+        terms = run.trained(x_part, x_targ, noise.latents, config.match_weight, config.detach_oracle)
+    grad_norm = _apply_update(run, _weighted_mean(terms.loss.float(), batch.weights, device))
+    per_sample = terms.loss.detach().float().cpu().numpy().astype(float)
+    report = getattr(source, "report_losses", None)
+    if callable(report):
+        report(list(batch.ids), per_sample.tolist())
+    step_loss = mean_across(run.ctx, float(per_sample.mean()), device)
+    state.losses.append(step_loss)
+    state.step += 1
+    return _StepTerms(
+        loss=step_loss,
+        nll=float(terms.nll.detach().mean()),
+        kl_prior=float(terms.kl_prior.detach().mean()),
+        kl_match=float(terms.kl_match.detach().mean()),
+        grad_norm=grad_norm,
+        lr=lr,
+    )
+
+
+def _final_checkpoint(run: _Run, resume_from: Path | None, first_step: int) -> None:
+    """Checkpoint the step the call ended at; a resume with nothing left to train names the checkpoint it found."""
+    if run.state.step > first_step or (resume_from is None and run.config.steps == 0):
+        run.save()
+    elif resume_from is not None and run.ctx.is_main:
+        run.checkpoints.append(CheckpointInfo(resume_from, read_checkpoint(resume_from).version, run.state.step))
+
+
+def _result(run: _Run, started: float, loop_start: float, first_step: int) -> TrainResult:
+    seconds = time.perf_counter() - started
+    loop_seconds = time.perf_counter() - loop_start
+    state, last = run.state, run.checkpoints[-1] if run.checkpoints else None
+    steps_run = state.step - first_step
+    return TrainResult(
+        run_dir=run.out_dir,
+        checkpoint=last.path if last else None,
+        version=last.version if last else None,
+        step=state.step,
+        steps_run=steps_run,
+        skipped_updates=state.skipped,
+        final_loss=float(np.mean(state.losses[-10:])) if state.losses else None,
+        seconds=seconds,
+        steps_per_s=steps_run / loop_seconds if loop_seconds > 0 and steps_run > 0 else 0.0,
+        parent=state.parent,
+        checkpoints=run.checkpoints,
+    )
 
 
 def train_world_model(
@@ -260,186 +455,26 @@ def train_world_model(
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)
     arch = config.architecture()
-    grad_clip = config.grad_clip if config.grad_clip is not None else arch.grad_clip
-    skip_threshold = config.skip_threshold if config.skip_threshold is not None else arch.skip_threshold
     out_dir = Path(out_dir)
 
     resume_from = latest_checkpoint(out_dir) if resume else None
-    torch.manual_seed(config.seed)  # identical initial weights on every rank
-    model = HierarchicalVAE(arch).to(device)
-    ema = make_ema(model)
-    if ctx.is_main:
-        n_params = sum(p.numel() for p in model.parameters())
-        log.info("world model %s: %.2f M parameters on %s", arch.name, n_params / 1e6, device)
-    optimizer = torch.optim.AdamW(
-        model.parameters(),
-        lr=config.lr,
-        betas=(config.beta1, config.beta2),
-        weight_decay=config.weight_decay,
-    )
-    step, skipped, updates = 0, 0, 0
-    losses: list[float] = []
-    parent: str | None = None
-    if resume_from is not None:
-        loaded = read_checkpoint(resume_from)
-        _check_same_architecture(arch, loaded.model, loaded.path)
-        _load_weights(model, load_tensors(loaded.path, "model.safetensors", device), loaded.path)
-        _load_weights(ema, load_tensors(loaded.path, "ema.safetensors", device), loaded.path)
-        opt_state = optimizer_from_tensors(
-            load_tensors(loaded.path, "optimizer.safetensors", device), load_optimizer_meta(loaded.path)
-        )
-        try:
-            optimizer.load_state_dict(opt_state)
-        except (ValueError, KeyError, RuntimeError) as exc:
-            raise CheckpointError(f"optimizer state in {loaded.path} does not fit: {exc}") from None
-        step = loaded.step
-        skipped = int(loaded.state.get("skipped_updates", 0))
-        updates = int(loaded.state.get("updates", step - skipped))
-        losses = [float(x) for x in loaded.state.get("losses", [])]
-        parent = loaded.state.get("parent")
-        _restore_rng(loaded.state.get("rng", {}))
-        log.info("resuming %s at step %d", loaded.path, step)
-    elif init_from is not None:
-        loaded = read_checkpoint(Path(init_from))
-        _check_same_architecture(arch, loaded.model, loaded.path)
-        parent_weights = load_tensors(loaded.path, "ema.safetensors", device)
-        _load_weights(model, parent_weights, loaded.path)
-        _load_weights(ema, parent_weights, loaded.path)
-        parent = loaded.version
-        log.info("fine-tuning from %s (%s)", loaded.path, parent)
-
-    layout = torch.channels_last if config.channels_last else torch.contiguous_format
-    if config.channels_last:
-        model.to(memory_format=layout)  # type: ignore[call-overload]  # untyped overload
-    if config.precision == "bf16" and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-        log.warning("bf16 autocast on a CPU without native bf16 support (AVX512-BF16 or AMX) is emulated and slow")
-    trained: torch.nn.Module = model
-    if ctx.distributed:
-        trained = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    if config.compile:
-        trained = torch.compile(trained)  # type: ignore[assignment]
+    model, ema, optimizer = _build_model(config, arch, device, ctx)
+    state = _starting_state(resume_from, init_from, arch, model, ema, optimizer, device)
+    trained = _training_module(model, config, ctx, device)
     prepare = getattr(source, "prepare", None)
     if callable(prepare):
-        prepare(ctx.rank, ctx.world_size, step)
-    report = getattr(source, "report_losses", None)
-    latent_shapes = model.latent_shapes()
-    params = [p for p in model.parameters() if p.requires_grad]
-    train_dump = config.model_dump(mode="json")
-    checkpoints: list[CheckpointInfo] = []
-    first_step = step
-    loop_start = time.perf_counter()
-    window: list[tuple[float, float, float, float]] = []
-    grad_norm = float("nan")
-    lr = config.lr
+        prepare(ctx.rank, ctx.world_size, state.step)
+    run = _Run(config, arch, ctx, device, out_dir, model, ema, optimizer, trained, state, on_checkpoint)
 
-    def save() -> None:
-        nonlocal checkpoints
-        if ctx.is_main:
-            info = write_checkpoint(
-                out_dir,
-                step=step,
-                model_config=arch,
-                train_config=train_dump,
-                model_state=model.state_dict(),
-                ema_state=ema.state_dict(),
-                optimizer=optimizer,
-                state={
-                    "skipped_updates": skipped,
-                    "updates": updates,
-                    "losses": losses[-config.loss_history :] if config.loss_history else [],
-                    "rng": _rng_state(),
-                    "parent": parent,
-                    "world_size": ctx.world_size,
-                    "seed": config.seed,
-                },
-            )
-            checkpoints.append(info)
-            if on_checkpoint is not None:
-                on_checkpoint(info)
-        barrier(ctx)
-
-    model.train()
+    first_step = state.step
     last_step = config.steps if stop_at is None else min(config.steps, stop_at)
-    while step < last_step:
-        lr = config.lr * min(1.0, (step + 1) / config.warmup_steps) if config.warmup_steps else config.lr
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        batch = source.next_batch(config.batch_size)
-        x_part, x_targ, _ = _to_tensors(batch, arch.grid_size, device, config.batch_size)
-        x_part, x_targ = x_part.contiguous(memory_format=layout), x_targ.contiguous(memory_format=layout)
-        offset = ctx.rank * config.batch_size
-        seeds = [derive_seed(config.seed, step, offset + i) for i in range(config.batch_size)]
-        noise = draw_noise(seeds, latent_shapes, device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-            terms = trained(x_part, x_targ, noise.latents, config.match_weight, config.detach_oracle)
-        loss = _weighted_mean(terms.loss.float(), batch.weights, device)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
-        grad_norm = float(norm)
-        # Every rank sees the same all-reduced gradients, so every rank takes the same decision here.
-        if not math.isfinite(grad_norm) or grad_norm >= skip_threshold:
-            skipped += 1
-            optimizer.zero_grad(set_to_none=True)
-            log.warning("step %d: skipped update (grad norm %.4g)", step, grad_norm)
-        else:
-            optimizer.step()
-            update_ema(ema, model, ema_rate(config.ema_rate, updates))
-            updates += 1
-        per_sample = terms.loss.detach().float().cpu().numpy().astype(float)
-        if callable(report):
-            report(list(batch.ids), per_sample.tolist())
-        step_loss = mean_across(ctx, float(per_sample.mean()), device)
-        losses.append(step_loss)
-        window.append(
-            (
-                step_loss,
-                float(terms.nll.detach().mean()),
-                float(terms.kl_prior.detach().mean()),
-                float(terms.kl_match.detach().mean()),
-            )
-        )
-        step += 1
-        if on_progress is not None and ctx.is_main and (step % config.log_every == 0 or step == last_step):
-            elapsed = time.perf_counter() - loop_start
-            means = np.mean(np.array(window), axis=0)
-            on_progress(
-                TrainProgress(
-                    step=step,
-                    steps=config.steps,
-                    loss=float(means[0]),
-                    nll=float(means[1]),
-                    kl_prior=float(means[2]),
-                    kl_match=float(means[3]),
-                    grad_norm=grad_norm,
-                    lr=lr,
-                    skipped_updates=skipped,
-                    steps_per_s=(step - first_step) / elapsed if elapsed > 0 else 0.0,
-                    elapsed_s=elapsed,
-                )
-            )
-            window = []
-        if should_stop is not None and step < last_step and should_stop():
-            break  # the save below writes the checkpoint a resume continues from
-        if config.checkpoint_every and step % config.checkpoint_every == 0 and step < last_step:
-            save()
-    if step > first_step or (resume_from is None and config.steps == 0):
-        save()
-    elif resume_from is not None and ctx.is_main:
-        checkpoints.append(CheckpointInfo(resume_from, read_checkpoint(resume_from).version, step))
-    seconds = time.perf_counter() - started
-    loop_seconds = time.perf_counter() - loop_start
-    last = checkpoints[-1] if checkpoints else None
-    return TrainResult(
-        run_dir=out_dir,
-        checkpoint=last.path if last else None,
-        version=last.version if last else None,
-        step=step,
-        steps_run=step - first_step,
-        skipped_updates=skipped,
-        final_loss=float(np.mean(losses[-10:])) if losses else None,
-        seconds=seconds,
-        steps_per_s=(step - first_step) / loop_seconds if loop_seconds > 0 and step > first_step else 0.0,
-        parent=parent,
-        checkpoints=checkpoints,
-    )
+    progress = _ProgressWindow(config, first_step, last_step, on_progress if ctx.is_main else None)
+    model.train()
+    while state.step < last_step:
+        progress.record(_train_step(run, source), state)
+        if should_stop is not None and state.step < last_step and should_stop():
+            break  # the final checkpoint below is the one a resume continues from
+        if config.checkpoint_every and state.step % config.checkpoint_every == 0 and state.step < last_step:
+            run.save()
+    _final_checkpoint(run, resume_from, first_step)
+    return _result(run, started, progress.loop_start, first_step)
