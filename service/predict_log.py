@@ -20,7 +20,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel
 
@@ -38,6 +38,10 @@ from service.prediction_topics import (
 )
 from service.registry import WORLD_MODEL, ModelRegistry, resolve_checkpoint
 from service.settings import Settings
+
+if TYPE_CHECKING:
+    from perception.ingest import IngestConfig, IngestReport
+    from worldmodel.model import WorldModel
 
 __all__ = ["LiveOptions", "McapSink", "PredictionSummary", "predict_log", "topic_names"]
 
@@ -113,6 +117,141 @@ class McapSink:
         self.writer.finish()
 
 
+@dataclass
+class _Sinks:
+    """Where every message of a run goes (the MCAP and/or the live view), and how many went out per topic."""
+
+    counts: dict[str, int]
+    mcap: McapSink | None = None
+    view: LiveView | None = None
+
+    def publish(self, message: EncodedMessage) -> None:
+        for sink in (self.mcap, self.view):
+            if sink is not None:
+                sink.write(message)
+        self.counts[message.topic] += 1
+
+
+def _check_arguments(
+    log_path: Path, out: Path | None, live: LiveOptions | None, n_samples: int, every_m: float, shown_samples: int
+) -> None:
+    if not log_path.is_file():
+        raise FileNotFoundError(f"no such log file: {log_path}")
+    if out is None and live is None:
+        raise InvalidArgumentsError("nothing to do: give --out PRED.mcap, --live, or both")
+    if n_samples < 1:
+        raise InvalidArgumentsError(f"--n must be at least 1, got {n_samples}")
+    if not every_m > 0:
+        raise InvalidArgumentsError(f"--every-m must be positive, got {every_m}")
+    if shown_samples < 0:
+        raise InvalidArgumentsError(f"--show must be 0 or more, got {shown_samples}")
+    if out is not None and out.resolve() == log_path.resolve():
+        raise InvalidArgumentsError(f"--out would overwrite the input log {log_path}")
+
+
+def _ingest_config(
+    settings: Settings,
+    registry: ModelRegistry,
+    model: WorldModel,
+    model_dir: Path,
+    log_path: Path,
+    every_m: float,
+    topic: str | None,
+) -> IngestConfig:
+    """The log's ingestion as ``pwm evaluate --log`` does it, with one state every ``every_m`` metres."""
+    from service.evaluation import log_ingest_config, training_road_labeller
+
+    config, _ = log_ingest_config(settings, model.path or model_dir, model.grid_size)
+    # No future window: a state goes out as soon as its past has been driven (one sweep later), which is when a
+    # robot would predict what lies ahead, and the drive's last stretch gets states too. x_past is the same as with
+    # a future window; x_full, which only evaluation needs, is not used here.
+    return replace(
+        config,
+        future_m=0.0,
+        stride_m=float(every_m),
+        topic=topic or config.topic,
+        log_name=log_path.name,
+        road_labeller=training_road_labeller(settings, registry) or config.road_labeller,
+    )
+
+
+def _open_sinks(
+    stack: ExitStack,
+    out: Path | None,
+    live: LiveOptions | None,
+    specs: list[TopicSpec],
+    on_live: Callable[[str], None] | None,
+) -> _Sinks:
+    """The MCAP being written beside ``out`` and/or the live view, once a viewer came (or the wait is over)."""
+    sinks = _Sinks(counts=dict.fromkeys((spec.topic for spec in specs), 0))
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        sinks.mcap = McapSink(stack.enter_context(atomic_output(out)), specs)
+    if live is not None:
+        sinks.view = stack.enter_context(LiveView(specs, live.host, live.port, live.speed))
+        if on_live is not None:
+            on_live(sinks.view.url)
+        if live.wait_s != 0:
+            sinks.view.wait_for_client(live.wait_s)
+    return sinks
+
+
+@dataclass(frozen=True)
+class _Sampling:
+    """How each state is sampled and shown: N worlds with seed ``seed + i`` for state i, ``shown`` with topics."""
+
+    model: WorldModel
+    n_samples: int
+    shown: int
+    seed: int
+    clouds: bool
+
+
+def _publish_predictions(
+    log_path: Path,
+    config: IngestConfig,
+    sampling: _Sampling,
+    sinks: _Sinks,
+    on_progress: PredictProgress | None,
+) -> tuple[int, IngestReport]:
+    """Ingest the log, sample every state and publish its messages (and each sweep with ``clouds``); the number
+    of states and the ingestion's report."""
+    from perception.ingest import LocalisedFrame, ingest_log
+
+    states = 0
+    frames: list[int | None] = [0, None]
+
+    def ingest_progress(done: int, total: int | None) -> None:
+        frames[:] = [done, total]
+        if on_progress is not None:
+            on_progress(done, total, states)
+
+    def on_frame(frame: LocalisedFrame) -> None:
+        sinks.publish(cloud_message(frame))
+
+    with ingest_log(log_path, config, ingest_progress, on_frame if sampling.clouds else None) as run:
+        for sample in run:
+            worlds = sampling.model.sample(sample.x_past, sampling.n_samples, seed=sampling.seed + states)
+            for message in state_messages(sample, worlds, config.grid, sampling.shown):
+                sinks.publish(message)
+            states += 1
+            if on_progress is not None:
+                on_progress(int(frames[0] or 0), frames[1], states)
+    return states, run.report
+
+
+def _mcap_metadata(log_path: Path, config: IngestConfig, sampling: _Sampling, every_m: float) -> dict[str, str]:
+    return {
+        "log": log_path.name,
+        "version": sampling.model.version,
+        "n_samples": str(sampling.n_samples),
+        "every_m": f"{every_m:g}",
+        "seed": str(sampling.seed),
+        "clouds": str(sampling.clouds).lower(),
+        "grid": json.dumps({"size": config.grid.size, "extent_m": config.grid.extent_m}),
+    }
+
+
 def predict_log(
     settings: Settings,
     log_path: str | Path,
@@ -138,113 +277,41 @@ def predict_log(
     missing log, :class:`InvalidArgumentsError` for bad numbers or no output at all, ``NoModelError`` without a
     model and ``LogTooShortError`` when the log yields no state (no file is left behind).
     """
-    from perception.ingest import LocalisedFrame, ingest_log
-    from service.evaluation import LogTooShortError, log_ingest_config, too_short_message, training_road_labeller
+    from service.evaluation import LogTooShortError, too_short_message
     from service.model_loading import get_inference_config
     from worldmodel.inference import load_sampler
 
     log_path = Path(log_path)
     out = Path(out_path) if out_path is not None else None
-    if not log_path.is_file():
-        raise FileNotFoundError(f"no such log file: {log_path}")
-    if out is None and live is None:
-        raise InvalidArgumentsError("nothing to do: give --out PRED.mcap, --live, or both")
-    if n_samples < 1:
-        raise InvalidArgumentsError(f"--n must be at least 1, got {n_samples}")
-    if not every_m > 0:
-        raise InvalidArgumentsError(f"--every-m must be positive, got {every_m}")
-    if shown_samples < 0:
-        raise InvalidArgumentsError(f"--show must be 0 or more, got {shown_samples}")
-    if out is not None and out.resolve() == log_path.resolve():
-        raise InvalidArgumentsError(f"--out would overwrite the input log {log_path}")
+    _check_arguments(log_path, out, live, n_samples, every_m, shown_samples)
     # The model first: a bad version fails before a long ingestion, and its grid decides the states' geometry.
     model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
     model = load_sampler(model_dir, get_inference_config(settings))
     if n_samples > model.max_samples:
         raise InvalidArgumentsError(f"--n must be at most {model.max_samples} for {model.version}, got {n_samples}")
-    shown = min(shown_samples, n_samples)
-    config, _ = log_ingest_config(settings, model.path or model_dir, model.grid_size)
-    # No future window: a state goes out as soon as its past has been driven (one sweep later), which is when a
-    # robot would predict what lies ahead, and the drive's last stretch gets states too. x_past is the same as with
-    # a future window; x_full, which only evaluation needs, is not used here.
-    config = replace(
-        config,
-        future_m=0.0,
-        stride_m=float(every_m),
-        topic=topic or config.topic,
-        log_name=log_path.name,
-        road_labeller=training_road_labeller(settings, registry) or config.road_labeller,
-    )
-    specs = topic_specs(shown, clouds)
-    counts: dict[str, int] = dict.fromkeys((spec.topic for spec in specs), 0)
-    states = 0
-    frames: list[int | None] = [0, None]
+    sampling = _Sampling(model, n_samples, min(shown_samples, n_samples), seed, clouds)
+    config = _ingest_config(settings, registry, model, model_dir, log_path, every_m, topic)
 
     with ExitStack() as stack:
-        sinks: list[Any] = []
-        mcap: McapSink | None = None
-        if out is not None:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            mcap = McapSink(stack.enter_context(atomic_output(out)), specs)
-            sinks.append(mcap)
-        view: LiveView | None = None
-        if live is not None:
-            view = stack.enter_context(LiveView(specs, live.host, live.port, live.speed))
-            sinks.append(view)
-            if on_live is not None:
-                on_live(view.url)
-            if live.wait_s != 0:
-                view.wait_for_client(live.wait_s)
+        sinks = _open_sinks(stack, out, live, topic_specs(sampling.shown, clouds), on_live)
         started = time.perf_counter()
-
-        def publish(message: EncodedMessage) -> None:
-            for sink in sinks:
-                sink.write(message)
-            counts[message.topic] += 1
-
-        def ingest_progress(done: int, total: int | None) -> None:
-            frames[:] = [done, total]
-            if on_progress is not None:
-                on_progress(done, total, states)
-
-        def on_frame(frame: LocalisedFrame) -> None:
-            publish(cloud_message(frame))
-
-        with ingest_log(log_path, config, ingest_progress, on_frame if clouds else None) as run:
-            for sample in run:
-                worlds = model.sample(sample.x_past, n_samples, seed=seed + states)
-                for message in state_messages(sample, worlds, config.grid, shown):
-                    publish(message)
-                states += 1
-                if on_progress is not None:
-                    on_progress(int(frames[0] or 0), frames[1], states)
-        report = run.report
+        states, report = _publish_predictions(log_path, config, sampling, sinks, on_progress)
         if states == 0:
             raise LogTooShortError(too_short_message(log_path.name, report, config))
-        if mcap is not None:
-            mcap.finish(
-                {
-                    "log": log_path.name,
-                    "version": model.version,
-                    "n_samples": str(n_samples),
-                    "every_m": f"{every_m:g}",
-                    "seed": str(seed),
-                    "clouds": str(clouds).lower(),
-                    "grid": json.dumps({"size": config.grid.size, "extent_m": config.grid.extent_m}),
-                }
-            )
+        if sinks.mcap is not None:
+            sinks.mcap.finish(_mcap_metadata(log_path, config, sampling, every_m))
         seconds = time.perf_counter() - started
         if live is not None and live.hold_s > 0:
             time.sleep(live.hold_s)
     return PredictionSummary(
         log=str(log_path),
         out=str(out) if out is not None else None,
-        live_url=view.url if view is not None else None,
+        live_url=sinks.view.url if sinks.view is not None else None,
         version=version or model.version,
         backend=model.backend,
         backend_warning=model.backend_warning,
         n_samples=n_samples,
-        shown_samples=shown,
+        shown_samples=sampling.shown,
         every_m=float(every_m),
         grid_size=config.grid.size,
         extent_m=float(config.grid.extent_m),
@@ -253,8 +320,8 @@ def predict_log(
         path_length_m=round(float(report.path_length_m), 2),
         ingest_status=report.status,
         states=states,
-        clouds=counts.get(CLOUD_TOPIC, 0),
-        topics=counts,
+        clouds=sinks.counts.get(CLOUD_TOPIC, 0),
+        topics=sinks.counts,
         bytes=out.stat().st_size if out is not None else None,
         seconds=round(seconds, 3),
         states_per_s=round(states / max(seconds, 1e-9), 3),
