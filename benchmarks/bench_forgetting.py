@@ -58,6 +58,7 @@ def _settings(root: Path, plan: Plan) -> Settings:
         data_dir=root / "var",
         perception={"grid_size": 64, "past_m": 30.0, "future_m": 30.0, "stride_m": 2.0},
         replay={"val_fraction": 0.0},  # every buffered drive trains; evaluation uses separate held-out drives
+        scheduler={"enabled": False},  # phases train directly: no continual-learning round to promote
         worldmodel={"preset": plan.preset, "batch_size": 8},
     )
 

@@ -17,7 +17,7 @@ import socket
 from pathlib import Path
 from typing import Any, Literal, cast
 
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AliasChoices, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -28,8 +28,10 @@ from perception.augment import AugmentParams
 from perception.frames import parse_extrinsics
 from perception.geometry import DEFAULT_GEOMETRY
 from perception.ingest import IngestConfig
+from service.errors import ServiceError
+from service.settings_api import ApiSettings as ApiSettings  # a section of Settings, imported from here
+from service.settings_names import Section, check_environment, unknown_key_error
 from service.settings_names import UnknownSettingError as UnknownSettingError  # raised by load_settings
-from service.settings_names import check_environment, unknown_key_error
 from service.settings_sources import YamlConfigSource, chosen_config_file, config_file_override
 from worldmodel.inference import Backend, InferenceConfig
 from worldmodel.recipe import DEFAULT_RECIPE
@@ -38,12 +40,6 @@ from worldmodel.recipe import DEFAULT_RECIPE
 # service.training turn settings back into those configs).
 _INGEST = IngestConfig()
 _AUGMENT = AugmentParams()
-
-
-class Section(BaseModel):
-    """A settings section: unknown keys are refused (see the module docstring), not ignored."""
-
-    model_config = ConfigDict(extra="forbid")
 
 
 # What can label a sample's road: the log's own per-point labels, the learned road labeller, the geometric fallback.
@@ -283,83 +279,6 @@ class InferenceSettings(Section):
     )
 
 
-class ApiSettings(Section):
-    """The HTTP front door."""
-
-    host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
-    api_key: str | None = Field(None, description="when set, mutating calls need it")
-    allow_open: bool = Field(
-        False,
-        description="serve on a non-loopback address without an api_key (`pwm serve --allow-open`); off: such a "
-        "start is refused, so a deployment never exposes uploads and promotions to its whole network by accident",
-    )
-    max_samples_per_request: int = Field(64, gt=0)
-    max_upload_bytes: int = Field(2 * 2**30, gt=0, description="413 above this")
-    max_batch_size: int = Field(64, gt=0, description="samples merged into one forward pass")
-    max_batch_wait_ms: float = Field(5.0, ge=0, description="how long a request waits for others to merge")
-    model_poll_s: float = Field(2.0, gt=0, description="how often the server looks for a promoted model")
-    max_queued_samples: int = Field(
-        256,
-        gt=0,
-        description="samples (not requests) that may wait for the model; a request past it gets 503 with "
-        "Retry-After. At least max_samples_per_request",
-    )
-    sample_deadline_s: float = Field(
-        30.0,
-        gt=0,
-        description="seconds a sampling request may take, queue included; past it: 504 and its work dropped. A "
-        "client may lower it (query deadline_s or header X-Deadline-S)",
-    )
-    max_sample_body_bytes: int = Field(
-        64 * 2**20,
-        gt=0,
-        description="413 for a POST /v1/sample body above this, judged by Content-Length before reading and by "
-        "counting a streamed body as it arrives",
-    )
-    rate_limit_per_key: float | None = Field(
-        None,
-        gt=0,
-        allow_inf_nan=False,
-        description="POST /v1/sample requests a second per client (its API key when api_key is set, else its "
-        "address), in bursts of up to one second's worth; past it 429 with Retry-After. None: off",
-    )
-    protect_reads: bool = Field(
-        False,
-        description="with api_key set, every route but /healthz and /readyz needs the key (reads, /metrics, the "
-        "docs); off for the embedded demo, on for deployments",
-    )
-    max_connections: int = Field(
-        1000,
-        gt=0,
-        description="open connections (or requests in progress) past which a request gets uvicorn's plain-text "
-        "503 at once. Connections still sending their headers count too (until header_timeout_s), and connections "
-        "past it are still accepted: it bounds work, not sockets",
-    )
-    keep_alive_s: int = Field(5, gt=0, description="an idle keep-alive connection is closed after this many seconds")
-    max_header_bytes: int = Field(
-        16 * 2**10,
-        gt=0,
-        description="bytes buffered of a request head not yet complete; past it 400 and the connection closed "
-        "(h11's bound; a head that arrives whole in one read is parsed whatever its size)",
-    )
-    header_timeout_s: float = Field(
-        10.0,
-        gt=0,
-        description="a connection must send each whole request head within this many seconds of opening (or of its "
-        "last response) or it is closed, so slow-header clients cannot hold max_connections",
-    )
-
-    @model_validator(mode="after")
-    def _queue_holds_one_request(self) -> ApiSettings:
-        if self.max_queued_samples < self.max_samples_per_request:
-            raise ValueError(
-                f"max_queued_samples ({self.max_queued_samples}) must be at least max_samples_per_request "
-                f"({self.max_samples_per_request}): a largest request could never be admitted"
-            )
-        return self
-
-
 class SchedulerSettings(Section):
     """Continual-learning policy."""
 
@@ -404,6 +323,22 @@ class SchedulerSettings(Section):
     bootstrap_duration_s: float = Field(30.0, gt=0, description="length of each bootstrap log in seconds")
     bootstrap_steps: int = Field(300, gt=0, description="HVAE steps of the first round (no parent model)")
     enabled: bool = Field(True, description="run the continual-learning policy in workers")
+
+
+class SettingConflictError(ServiceError, ValueError):
+    """Settings each valid alone that together would leave the service unable to do its job."""
+
+
+def _check_promotion_possible(settings: Settings) -> None:
+    # Rounds are promoted only once scored on the validation split, and replay.val_fraction 0 holds no log out for
+    # it, so workers would train round after round that is never promoted. 0 stays possible with the policy off,
+    # for offline use where every drive trains (benchmarks/bench_forgetting.py).
+    if settings.replay.val_fraction == 0 and settings.scheduler.enabled:
+        raise SettingConflictError(
+            "replay.val_fraction 0 holds no log out for validation, and a world model is never promoted without a "
+            "validation score, so no continual-learning round would ever be promoted; set it above 0 (or "
+            "scheduler.enabled false)"
+        )
 
 
 class Settings(BaseSettings):
@@ -485,11 +420,12 @@ class Settings(BaseSettings):
 def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:
     """Build settings from the environment, the optional YAML file and explicit overrides (highest).
 
-    Raises :class:`UnknownSettingError` for a key that names no setting, wherever it comes from."""
+    Raises :class:`UnknownSettingError` for a key that names no setting, wherever it comes from, and
+    :class:`SettingConflictError` for settings under which the service could never promote a model."""
     check_environment(os.environ, Settings)
     token = config_file_override.set(config_file)
     try:
-        return Settings(**overrides)
+        settings = Settings(**overrides)
     except ValidationError as exc:
         unknown = unknown_key_error(exc, Settings, chosen_config_file())
         if unknown is not None:
@@ -497,3 +433,5 @@ def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings
         raise
     finally:
         config_file_override.reset(token)
+    _check_promotion_possible(settings)
+    return settings

@@ -14,10 +14,16 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import get_origin
 
-from pydantic import AliasChoices, BaseModel, ValidationError
+from pydantic import AliasChoices, BaseModel, ConfigDict, ValidationError
 from pydantic.fields import FieldInfo
 
 from service.errors import ServiceError
+
+
+class Section(BaseModel):
+    """A settings section: unknown keys are refused, not ignored."""
+
+    model_config = ConfigDict(extra="forbid")
 
 
 class UnknownSettingError(ServiceError, ValueError):

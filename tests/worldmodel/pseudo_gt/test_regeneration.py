@@ -58,7 +58,6 @@ def _settings(data_dir: Path, url: str, **overrides: Any) -> Settings:
         None,
         data_dir=data_dir,
         database_url=url,
-        replay={"val_fraction": 0.0},
         worldmodel={"device": "cpu"},
         **overrides,
     )
