@@ -76,6 +76,32 @@ class _Kept:
     counts: FrameCounts
 
 
+def open_configured_log(
+    path: Path,
+    config: IngestConfig,
+    topic: str | None,
+    *,
+    odometry_topic: str | None = None,
+    poses_required: bool = False,
+) -> LogReader:
+    """``open_log`` on ``topic`` with ``config``'s decompression and coordinate limits, vehicle frame and
+    extrinsics, as ingestion reads a log (``pwm inspect`` measures the path the same way)."""
+    # Inconsistent cloud messages skip their frame (counted) instead of ending the log.
+    return open_log(
+        path,
+        topic,
+        config.max_chunk_bytes,
+        config.max_ratio,
+        max_abs_coordinate_m=config.max_abs_coord_m,
+        skip_invalid_frames=True,
+        max_log_ratio=config.max_log_ratio,
+        vehicle_frame=config.vehicle_frame,
+        odometry_topic=odometry_topic,
+        poses_required=poses_required,
+        extrinsics=config.extrinsics,
+    )
+
+
 def ingest_log(
     path: str | Path,
     config: IngestConfig = IngestConfig(),
@@ -101,19 +127,8 @@ class IngestRun(Iterator[BevSample]):
         self.config = config
         self._on_progress = on_progress
         self._on_frame = on_frame
-        # Inconsistent cloud messages skip their frame (counted) instead of ending the log.
-        self._reader: LogReader = open_log(
-            path,
-            config.topic,
-            config.max_chunk_bytes,
-            config.max_ratio,
-            max_abs_coordinate_m=config.max_abs_coord_m,
-            skip_invalid_frames=True,
-            max_log_ratio=config.max_log_ratio,
-            vehicle_frame=config.vehicle_frame,
-            odometry_topic=config.pose_topic,
-            poses_required=config.odometry == "log",
-            extrinsics=config.extrinsics,
+        self._reader: LogReader = open_configured_log(
+            path, config, config.topic, odometry_topic=config.pose_topic, poses_required=config.odometry == "log"
         )
         self.report = IngestReport(
             log_name=config.log_name or path.name, topic=self._reader.topic, odometry=config.odometry

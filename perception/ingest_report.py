@@ -52,9 +52,16 @@ def too_short_advice(path_m: float, config: IngestConfig) -> str:
     past = min(config.past_m, config.memory_m)
     return (
         f"the drive's path ({path_m:.1f} m) is shorter than one sample needs ({config.min_path_m:g} m: past "
-        f"{past:g} m + future {config.future_m:g} m); record a drive of at least {config.min_path_m:g} m, or use "
-        "shorter windows (--past-m / --future-m, settings perception.past_m / perception.future_m; a model "
-        "trained on other windows will not take these states)"
+        f"{past:g} m + future {config.future_m:g} m); {longer_drive_advice(config)}"
+    )
+
+
+def longer_drive_advice(config: IngestConfig) -> str:
+    """What to do about a drive too short for ``config``'s windows (``pwm inspect`` says it before ingestion)."""
+    return (
+        f"record a drive of at least {config.min_path_m:g} m, or use shorter windows (--past-m / --future-m, "
+        "settings perception.past_m / perception.future_m; a model trained on other windows will not take these "
+        "states)"
     )
 
 

@@ -27,13 +27,13 @@ from pydantic import BaseModel, Field
 
 from perception.errors import AmbiguousTopicError, InvalidLogError, NoPointCloudTopicError, NoPoseTopicError
 from perception.frames import TF_SCHEMAS, normalise_frame, tf_transforms
-from perception.ingest import IngestConfig
+from perception.ingest import IngestConfig, open_configured_log
+from perception.ingest_report import longer_drive_advice
 from perception.logscan import LogLayout, scan_log
 from perception.mcap_messages import Decoder, MessageStream
 from perception.odometry import OdometryFailure, make_odometry
 from perception.pointfields import LABEL_NAMES
 from perception.poses import decoded_pose, frame_id
-from perception.reader import open_log
 from perception.topics import POINTCLOUD_SCHEMAS, POSE_SCHEMAS, choose_cloud, choose_pose
 
 log = logging.getLogger(__name__)
@@ -320,11 +320,7 @@ def _length(
         at_least = "at least " if stopped else ""
         message = f"long enough: {at_least}{path_m:.1f} m of path ({where}); {windows}"
         return LengthCheck(**base, path_m=path_m, source=source, stopped_early=stopped, enough=True, message=message)
-    message = (
-        f"too short for the geometry: {path_m:.1f} m of path ({where}), {windows}; record a drive of at least "
-        f"{needed:g} m, or use shorter windows (--past-m / --future-m, settings perception.past_m / "
-        "perception.future_m; a model trained on other windows will not take these states)"
-    )
+    message = f"too short for the geometry: {path_m:.1f} m of path ({where}), {windows}; {longer_drive_advice(config)}"
     return LengthCheck(**base, path_m=path_m, source=source, stopped_early=stopped, enough=False, message=message)
 
 
@@ -335,17 +331,7 @@ def _odometry_path(
     cfg = replace(config, odometry="kiss-icp")
     odometry = make_odometry("kiss-icp", cfg.max_range_m, cfg.min_range_m, cfg.voxel_size_m, False, cfg.icp_threads)
     s, frames, last = 0.0, 0, None
-    with open_log(
-        path,
-        cloud,
-        cfg.max_chunk_bytes,
-        cfg.max_ratio,
-        max_abs_coordinate_m=cfg.max_abs_coord_m,
-        skip_invalid_frames=True,
-        max_log_ratio=cfg.max_log_ratio,
-        vehicle_frame=cfg.vehicle_frame,
-        extrinsics=cfg.extrinsics,
-    ) as reader:
+    with open_configured_log(path, cfg, cloud) as reader:
         for frame in reader:
             if len(frame.points) < cfg.min_points:
                 continue
