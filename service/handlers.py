@@ -35,7 +35,7 @@ from service.job_payloads import (
 from service.jobs import JobKind
 from service.registry import PSEUDO_GT, WORLD_MODEL, ModelVersion
 from service.runtime import Runtime
-from service.worker import Handler, JobContext, JobYieldedError
+from service.worker import Handler, JobContext, JobYieldedError, yields_of
 from worldmodel.metrics import EvalTable, sample_counts_up_to
 
 log = logging.getLogger(__name__)
@@ -341,7 +341,9 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
 
     def progress(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="evaluate", which=which, done=done, states=total).dump())
-        if ctx.should_yield():  # scoring is cheap to redo from the start, so it keeps no partial state
+        # Scoring keeps no partial state, so it gives way once: an attempt after a yield runs to the end, or a
+        # fleet that uploads more often than an evaluation takes would keep every candidate from its gate.
+        if yields_of(ctx.job) == 0 and ctx.should_yield():
             raise JobYieldedError(f"evaluation gave way to queued ingestion after {done} of {total} states")
 
     return score_buffer_states(

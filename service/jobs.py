@@ -195,9 +195,10 @@ class JobQueue:
             log.warning("job %d %s: %s", job_id, "requeued" if again else "failed", error)
             return self._get(session, job_id)
 
-    def release(self, job_id: int, worker: str) -> Job:
-        """Put a held job back in the queue, unfinished and not failed (its worker is stopping): the attempt it was
-        given is not counted, so stopping a worker again and again never exhausts a job."""
+    def release(self, job_id: int, worker: str, progress: dict[str, Any] | None = None) -> Job:
+        """Put a held job back in the queue, unfinished and not failed (its worker is stopping, or it gave way to an
+        upload): the attempt it was given is not counted, so stopping a worker again and again never exhausts a job.
+        ``progress``, when given, is stored with it (what the next attempt reads in ``Job.progress``)."""
         with transaction(self._factory) as session:
             row = self._held(session, job_id, worker)
             values: dict[str, Any] = {
@@ -207,6 +208,8 @@ class JobQueue:
                 "attempts": max((row.attempts or 0) - 1, 0),
                 "updated_at": _utcnow(),
             }
+            if progress is not None:
+                values["progress"] = dict(progress)
             self._guarded_update(session, job_id, worker, values)
             log.info("job %d back in the queue: its worker is stopping", job_id)
             return self._get(session, job_id)

@@ -47,6 +47,16 @@ class LeaseLostError(ServiceError):
     """The worker no longer holds the job's lease: another worker took it over, so this one must stop."""
 
 
+# Progress key: how many times a job gave way to an upload (``Job.progress``; kept across its attempts).
+YIELDS = "yields"
+
+
+def yields_of(job: Job) -> int:
+    """How many times ``job`` gave way to queued ingestion before this attempt."""
+    value = job.progress.get(YIELDS, 0)
+    return value if isinstance(value, int) else 0
+
+
 class JobYieldedError(Exception):
     """A handler gave its job back because more urgent work is queued (an upload waiting while a round trains):
     the worker puts the job back in the queue, uncounted, as for a stop, and it resumes from the checkpoint the
@@ -181,6 +191,7 @@ class Worker:
         ]
         self._urgent_checked = float("-inf")
         self._urgent_seen = False
+        self._yielded_last = False  # whether run_once's job gave way to an upload (it is queued again, not done)
         self.heartbeat_file = settings.worker_heartbeat_file
 
     def touch_heartbeat(self) -> None:
@@ -219,6 +230,7 @@ class Worker:
         """Claim one job and run it to the end (or, once ``stop`` is set, to its next progress report: then it goes
         back to the queue). Returns the finished, failed or released job, or None when idle."""
         sched = self.settings.scheduler
+        self._yielded_last = False
         job = self._claim()
         if job is None:
             return None
@@ -241,10 +253,14 @@ class Worker:
             return self.queue.get(job.id)
         except (WorkerStoppingError, JobYieldedError) as exc:
             beat.stop()
+            progress = None
             if isinstance(exc, JobYieldedError):
                 log.info("job %d yields to queued ingestion: %s", job.id, exc)
+                self._yielded_last = True
+                # Counted with the job, so a handler that restarts from scratch can refuse to give way twice.
+                progress = {**ctx.snapshot(), YIELDS: yields_of(job) + 1}
             try:
-                return self.queue.release(job.id, self.name)
+                return self.queue.release(job.id, self.name, progress=progress)
             except ConflictError:
                 return self.queue.get(job.id)
         except PERMANENT_ERRORS as exc:
@@ -302,7 +318,7 @@ class Worker:
             if job is not None and stop.is_set():
                 break  # released back to the queue (or finished just as the stop came)
             if job is not None:
-                if job.status != "queued":  # not one that yielded to an upload: it comes back later
+                if not self._yielded_last:  # one that yielded to an upload comes back later: not done yet
                     done += 1
                 if max_jobs is not None and done >= max_jobs:
                     break
