@@ -31,7 +31,7 @@ from worldmodel.hvae import HierarchicalVAE
 from worldmodel.noise import derive_seed, draw_noise
 from worldmodel.presets import ModelConfig, get_preset
 from worldmodel.state import observed_mask, partial_input, target_input
-from worldmodel.train_start import TrainingState, fine_tune_from, resume_training, rng_state
+from worldmodel.train_start import TrainingState, rng_state, starting_state
 
 log = logging.getLogger(__name__)
 
@@ -188,13 +188,11 @@ def _weighted_mean(per_sample: torch.Tensor, weights: NDArray[np.float32] | None
 
 
 @dataclass
-class _StepTerms:
-    """One step's losses (the loss a mean over the processes, the terms this process's) and its schedule."""
+class _StepOutcome:
+    """One step's mean (loss, nll, kl_prior, kl_match), the loss over all processes and the terms over this
+    one's samples, with the step's gradient norm and learning rate."""
 
-    loss: float
-    nll: float
-    kl_prior: float
-    kl_match: float
+    means: tuple[float, float, float, float]
     grad_norm: float
     lr: float
 
@@ -256,7 +254,7 @@ class _Run:
 
 @dataclass
 class _ProgressWindow:
-    """The step terms since the last report, averaged into a :class:`TrainProgress` every ``log_every`` steps
+    """The step means since the last report, averaged into a :class:`TrainProgress` every ``log_every`` steps
     and at the last step. ``on_progress`` is None on the ranks that do not report."""
 
     config: TrainConfig
@@ -266,8 +264,8 @@ class _ProgressWindow:
     loop_start: float = field(default_factory=time.perf_counter)
     window: list[tuple[float, float, float, float]] = field(default_factory=list)
 
-    def record(self, terms: _StepTerms, state: TrainingState) -> None:
-        self.window.append((terms.loss, terms.nll, terms.kl_prior, terms.kl_match))
+    def record(self, outcome: _StepOutcome, state: TrainingState) -> None:
+        self.window.append(outcome.means)
         step = state.step
         if self.on_progress is None or not (step % self.config.log_every == 0 or step == self.last_step):
             return
@@ -281,8 +279,8 @@ class _ProgressWindow:
                 nll=float(means[1]),
                 kl_prior=float(means[2]),
                 kl_match=float(means[3]),
-                grad_norm=terms.grad_norm,
-                lr=terms.lr,
+                grad_norm=outcome.grad_norm,
+                lr=outcome.lr,
                 skipped_updates=state.skipped,
                 steps_per_s=(step - self.first_step) / elapsed if elapsed > 0 else 0.0,
                 elapsed_s=elapsed,
@@ -308,23 +306,6 @@ def _build_model(
         weight_decay=config.weight_decay,
     )
     return model, ema, optimizer
-
-
-def _starting_state(
-    resume_from: Path | None,
-    init_from: Path | None,
-    arch: ModelConfig,
-    model: torch.nn.Module,
-    ema: torch.nn.Module,
-    optimizer: torch.optim.Optimizer,
-    device: torch.device,
-) -> TrainingState:
-    """Resume from the run's own checkpoint, else fine-tune from ``init_from``, else start fresh."""
-    if resume_from is not None:
-        return resume_training(resume_from, arch, model, ema, optimizer, device)
-    if init_from is not None:
-        return fine_tune_from(Path(init_from), arch, model, ema, device)
-    return TrainingState()
 
 
 def _training_module(
@@ -366,7 +347,7 @@ def _apply_update(run: _Run, loss: torch.Tensor) -> float:
     return grad_norm
 
 
-def _train_step(run: _Run, source: BatchSource) -> _StepTerms:
+def _train_step(run: _Run, source: BatchSource) -> _StepOutcome:
     """One step at ``run.state.step``: the batch, its per-sample noise, the forward pass, the update, the losses."""
     config, state, device = run.config, run.state, run.device
     lr = _learning_rate(config, state.step)
@@ -388,14 +369,13 @@ def _train_step(run: _Run, source: BatchSource) -> _StepTerms:
     step_loss = mean_across(run.ctx, float(per_sample.mean()), device)
     state.losses.append(step_loss)
     state.step += 1
-    return _StepTerms(
-        loss=step_loss,
-        nll=float(terms.nll.detach().mean()),
-        kl_prior=float(terms.kl_prior.detach().mean()),
-        kl_match=float(terms.kl_match.detach().mean()),
-        grad_norm=grad_norm,
-        lr=lr,
+    means = (
+        step_loss,
+        float(terms.nll.detach().mean()),
+        float(terms.kl_prior.detach().mean()),
+        float(terms.kl_match.detach().mean()),
     )
+    return _StepOutcome(means, grad_norm, lr)
 
 
 def _final_checkpoint(run: _Run, resume_from: Path | None, first_step: int) -> None:
@@ -459,7 +439,7 @@ def train_world_model(
 
     resume_from = latest_checkpoint(out_dir) if resume else None
     model, ema, optimizer = _build_model(config, arch, device, ctx)
-    state = _starting_state(resume_from, init_from, arch, model, ema, optimizer, device)
+    state = starting_state(resume_from, init_from, arch, model, ema, optimizer, device)
     trained = _training_module(model, config, ctx, device)
     prepare = getattr(source, "prepare", None)
     if callable(prepare):

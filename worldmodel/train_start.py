@@ -67,7 +67,7 @@ def _check_same_architecture(config: ModelConfig, other: ModelConfig, where: Pat
         raise CheckpointError(f"checkpoint {where} has a different architecture ({', '.join(differing)} differ)")
 
 
-def resume_training(
+def _resume(
     checkpoint: Path,
     arch: ModelConfig,
     model: torch.nn.Module,
@@ -101,7 +101,7 @@ def resume_training(
     return state
 
 
-def fine_tune_from(
+def _fine_tune_from(
     parent: Path, arch: ModelConfig, model: torch.nn.Module, ema: torch.nn.Module, device: torch.device
 ) -> TrainingState:
     """Start weights and EMA from the parent checkpoint's EMA weights; the optimizer and counters stay fresh."""
@@ -112,3 +112,21 @@ def fine_tune_from(
     _load_weights(ema, parent_weights, loaded.path)
     log.info("fine-tuning from %s (%s)", loaded.path, loaded.version)
     return TrainingState(parent=loaded.version)
+
+
+def starting_state(
+    resume_from: Path | None,
+    init_from: Path | None,
+    arch: ModelConfig,
+    model: torch.nn.Module,
+    ema: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    device: torch.device,
+) -> TrainingState:
+    """Resume from the run's own checkpoint ``resume_from`` (weights, EMA, optimizer, RNG, counters), else
+    fine-tune from ``init_from`` (a checkpoint or run folder), else start fresh."""
+    if resume_from is not None:
+        return _resume(resume_from, arch, model, ema, optimizer, device)
+    if init_from is not None:
+        return _fine_tune_from(Path(init_from), arch, model, ema, device)
+    return TrainingState()
