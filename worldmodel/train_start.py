@@ -12,6 +12,7 @@ from typing import Any
 import torch
 
 from worldmodel.checkpoint import (
+    LoadedCheckpoint,
     load_optimizer_meta,
     load_tensors,
     optimizer_from_tensors,
@@ -67,17 +68,35 @@ def _check_same_architecture(config: ModelConfig, other: ModelConfig, where: Pat
         raise CheckpointError(f"checkpoint {where} has a different architecture ({', '.join(differing)} differ)")
 
 
-def _resume(
-    checkpoint: Path,
+def starting_state(
+    resume_from: Path | None,
+    init_from: Path | None,
     arch: ModelConfig,
     model: torch.nn.Module,
     ema: torch.nn.Module,
     optimizer: torch.optim.Optimizer,
     device: torch.device,
 ) -> TrainingState:
-    """Load weights, EMA and optimizer from ``checkpoint``, restore the RNG, and return its counters."""
-    loaded = read_checkpoint(checkpoint)
+    """Resume from the run's own checkpoint ``resume_from`` (weights, EMA, optimizer, RNG, counters), else
+    fine-tune from ``init_from`` (a checkpoint or run folder), else start fresh."""
+    origin = resume_from if resume_from is not None else init_from
+    if origin is None:
+        return TrainingState()
+    loaded = read_checkpoint(Path(origin))
     _check_same_architecture(arch, loaded.model, loaded.path)
+    if resume_from is not None:
+        return _resume(loaded, model, ema, optimizer, device)
+    return _fine_tune(loaded, model, ema, device)
+
+
+def _resume(
+    loaded: LoadedCheckpoint,
+    model: torch.nn.Module,
+    ema: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    device: torch.device,
+) -> TrainingState:
+    """Load weights, EMA and optimizer from the run's checkpoint, restore the RNG, and return its counters."""
     _load_weights(model, load_tensors(loaded.path, "model.safetensors", device), loaded.path)
     _load_weights(ema, load_tensors(loaded.path, "ema.safetensors", device), loaded.path)
     opt_state = optimizer_from_tensors(
@@ -101,32 +120,12 @@ def _resume(
     return state
 
 
-def _fine_tune_from(
-    parent: Path, arch: ModelConfig, model: torch.nn.Module, ema: torch.nn.Module, device: torch.device
+def _fine_tune(
+    loaded: LoadedCheckpoint, model: torch.nn.Module, ema: torch.nn.Module, device: torch.device
 ) -> TrainingState:
-    """Start weights and EMA from the parent checkpoint's EMA weights; the optimizer and counters stay fresh."""
-    loaded = read_checkpoint(parent)
-    _check_same_architecture(arch, loaded.model, loaded.path)
+    """Start weights and EMA from the parent's EMA weights; the optimizer and counters stay fresh."""
     parent_weights = load_tensors(loaded.path, "ema.safetensors", device)
     _load_weights(model, parent_weights, loaded.path)
     _load_weights(ema, parent_weights, loaded.path)
     log.info("fine-tuning from %s (%s)", loaded.path, loaded.version)
     return TrainingState(parent=loaded.version)
-
-
-def starting_state(
-    resume_from: Path | None,
-    init_from: Path | None,
-    arch: ModelConfig,
-    model: torch.nn.Module,
-    ema: torch.nn.Module,
-    optimizer: torch.optim.Optimizer,
-    device: torch.device,
-) -> TrainingState:
-    """Resume from the run's own checkpoint ``resume_from`` (weights, EMA, optimizer, RNG, counters), else
-    fine-tune from ``init_from`` (a checkpoint or run folder), else start fresh."""
-    if resume_from is not None:
-        return _resume(resume_from, arch, model, ema, optimizer, device)
-    if init_from is not None:
-        return _fine_tune_from(Path(init_from), arch, model, ema, device)
-    return TrainingState()
