@@ -103,19 +103,22 @@ class LogTable:
         return record
 
     def _split_for_new_log(self, conn: Connection, sha256: str) -> str:
-        """The hash split, except that a second (or later) log joins the validation split while it has none:
-        without a validation log the promotion gate has nothing to score a candidate on. Decided inside the
-        registering write transaction (on PostgreSQL under an advisory lock), so two logs registered at once
-        cannot both see "no validation log yet" and both go to training."""
+        """The hash split, except where it would leave a split empty that a model needs: the first log goes to
+        training whatever its hash (a buffer whose only drive is held out has nothing to train or fine-tune on),
+        and a later log joins the validation split while it has none (without a validation log the promotion gate
+        has nothing to score a candidate on). Decided inside the registering write transaction (on PostgreSQL under
+        an advisory lock), so two logs registered at once cannot both see the same empty split."""
         split = assign_split(sha256, self._val_fraction, self._seed)
-        if split == "val" or self._val_fraction <= 0:
+        if self._val_fraction <= 0:
             return split
         if conn.dialect.name == "postgresql":
             conn.execute(text("SELECT pg_advisory_xact_lock(hashtext('pwm:logs:split'))"))
-        # A refused, failed or too-short log holds no states, so it cannot fill the validation slot.
+        # A refused, failed or too-short log holds no states, so it fills neither split.
         usable = _L.c.status.not_in(_HOLDS_NO_STATES)
         counts = dict(conn.execute(select(_L.c.split, func.count()).where(usable).group_by(_L.c.split)).all())
-        if counts.get("train", 0) >= 1 and counts.get("val", 0) == 0:
+        if counts.get("train", 0) == 0:
+            return "train"
+        if counts.get("val", 0) == 0:
             return "val"
         return split
 

@@ -30,14 +30,25 @@ def test_the_second_log_joins_validation_when_the_hash_sends_every_log_to_traini
         assert buf.register_log(shas[1], "again.mcap", 1).split == "val"  # fixed at first registration
 
 
-def test_a_hashed_validation_log_or_a_designated_split_needs_no_correction(db_url: str, data_dir: Path) -> None:
-    val_sha = _shas_hashed_to("val", 1, val_fraction=0.2, seed=0)[0]
+def test_the_first_log_trains_and_a_hashed_validation_log_later_needs_no_correction(
+    db_url: str, data_dir: Path
+) -> None:
+    val_shas = _shas_hashed_to("val", 2, val_fraction=0.2, seed=0)
     train_shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
     with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
-        assert buf.register_log(val_sha, "v.mcap", 1).split == "val"
+        # A user's only drive is trained on, whatever its hash: held out, it would leave nothing to fine-tune on.
+        assert buf.register_log(val_shas[0], "first.mcap", 1).split == "train"
+        assert buf.register_log(val_shas[1], "v.mcap", 1).split == "val"
         assert [buf.register_log(s, f"{i}.mcap", 1).split for i, s in enumerate(train_shas[:2])] == ["train"] * 2
         # An explicit split is kept as given, even when it leaves validation as it is.
         assert buf.register_log(train_shas[2], "t.mcap", 1, split="train").split == "train"
+
+
+def test_a_designated_validation_log_first_leaves_the_next_one_to_training(db_url: str, data_dir: Path) -> None:
+    val_sha = _shas_hashed_to("val", 2, val_fraction=0.2, seed=0)
+    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+        assert buf.register_log(val_sha[0], "fixed-val.mcap", 1, split="val").split == "val"
+        assert buf.register_log(val_sha[1], "next.mcap", 1).split == "train"  # hashed to val, but none trains yet
 
 
 def test_no_validation_split_when_the_fraction_is_zero(db_url: str, data_dir: Path) -> None:
