@@ -65,7 +65,13 @@ def _check_same_architecture(config: ModelConfig, other: ModelConfig, where: Pat
     theirs = other.model_dump(exclude={"max_samples", "sample_chunk", "grad_clip", "skip_threshold"})
     if mine != theirs:
         differing = sorted(k for k in mine if mine[k] != theirs.get(k))
-        raise CheckpointError(f"checkpoint {where} has a different architecture ({', '.join(differing)} differ)")
+        hint = (
+            f"; it is preset {other.name!r} and this run's is {config.name!r}: train with preset {other.name!r} "
+            "to start from it"
+            if other.name != config.name
+            else ""
+        )
+        raise CheckpointError(f"checkpoint {where} has a different architecture ({', '.join(differing)} differ){hint}")
 
 
 def starting_state(

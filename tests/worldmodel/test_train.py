@@ -101,8 +101,17 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
 def test_resume_refuses_a_different_architecture(tmp_path: Path) -> None:
     train_world_model(_source(), _config(steps=1), tmp_path)
     other = PRESETS["tiny"].model_copy(update={"zdim": 8})
-    with pytest.raises(CheckpointError, match="different architecture"):
+    with pytest.raises(CheckpointError, match="different architecture") as refused:
         train_world_model(_source(), _config(steps=2, model=other), tmp_path, resume=True)
+    assert "zdim" in str(refused.value) and "preset" not in str(refused.value)  # the same preset, altered
+
+
+def test_fine_tuning_from_another_preset_names_the_preset_to_train_with(tmp_path: Path) -> None:
+    parent = train_world_model(_source(), _config(steps=1), tmp_path / "parent")
+    assert parent.checkpoint is not None
+    other = PRESETS["tiny"].model_copy(update={"name": "tiny-wide", "zdim": 8})
+    with pytest.raises(CheckpointError, match="train with preset 'tiny' to start from it"):
+        train_world_model(_source(), _config(steps=2, model=other), tmp_path / "child", init_from=parent.checkpoint)
 
 
 def test_init_from_starts_at_the_parents_ema_weights(tmp_path: Path) -> None:
