@@ -167,6 +167,7 @@ def train_stage1(
         device=settings.worldmodel.device,
         on_progress=report,
         holdout=holdout if has_holdout else None,
+        score_states=pg.mode_score_states,
     )
     losses = {
         "structure": result.structure_loss,

@@ -34,6 +34,7 @@ from service.settings_names import Section, check_environment, unknown_key_error
 from service.settings_names import UnknownSettingError as UnknownSettingError  # raised by load_settings
 from service.settings_sources import YamlConfigSource, chosen_config_file, config_file_override
 from worldmodel.inference import Backend, InferenceConfig
+from worldmodel.pseudo_gt.training import MODE_SCORE_STATES
 from worldmodel.recipe import DEFAULT_RECIPE
 
 # Defaults are defined once, in the library configs; the settings reference them (service.ingestion and
@@ -224,6 +225,9 @@ class PseudoGtSettings(Section):
     structure_batch: int = Field(16, gt=0)
     texture_batch: int = Field(8, gt=0)
     regenerate_batch: int = Field(16, gt=0, description="x_full states filled per forward pass")
+    mode_score_states: int = Field(
+        MODE_SCORE_STATES, gt=0, description="holdout pairs the prior modes are scored on after structure training"
+    )
     # Not the paper's values (no skips, 2e-4 / 1e-4): those barely learn within a CPU step budget (figures in
     # docs/measurements.md).
     skips: bool = Field(True, description="U-Net skips from the past encoder into the structure decoder")

@@ -43,6 +43,9 @@ LOOP_SETTINGS: dict[str, Any] = {
     },
     # The loop tests count the round's jobs; the road labeller's jobs have their own tests (test_road_labeller).
     "road_labeller": {"mode": "geometric"},
+    # Stage 1 trains two steps a round here, so scoring its prior modes on the product's 256 holdout pairs would
+    # dominate every round; its quality has its own tests (tests/worldmodel).
+    "pseudo_gt": {"mode_score_states": 4, "structure_batch": 4, "texture_batch": 4, "regenerate_batch": 8},
 }
 
 

@@ -318,15 +318,16 @@ def train_stage1(
     device: str = "cpu",
     on_progress: ProgressFn | None = None,
     holdout: Stage1Source | None = None,
+    score_states: int = MODE_SCORE_STATES,
 ) -> Stage1Result:
     """Train structure then texture and write a checkpoint under ``out_root/<version>`` (marked LATEST).
 
     With ``resume`` the newest checkpoint under ``out_root`` (if any) is continued, optimiser state included.
     Otherwise ``init_from`` (a checkpoint folder) seeds the weights of a fresh run. Either way the new version
     records the checkpoint it started from as its parent. Step counts default to the config's.
-    After the structure steps every prior mode is scored on ``holdout`` pairs (``source`` when None); with
-    ``config.train.structure_restarts`` > 1 a fresh run trains that many structure candidates and keeps the one
-    whose inference mode scores best, before the texture model trains on its predictions.
+    After the structure steps every prior mode is scored on about ``score_states`` ``holdout`` pairs (``source``
+    when None); with ``config.train.structure_restarts`` > 1 a fresh run trains that many structure candidates
+    and keeps the one whose inference mode scores best, before the texture model trains on its predictions.
     """
     start = time.perf_counter()
     trainer = Stage1Trainer(config, device=device)
@@ -346,7 +347,7 @@ def train_stage1(
     fresh = previous is None and init_from is None
     candidates = config.train.structure_restarts if fresh and n_structure > 0 else 1
     trainer, mode_scores, candidate_scores, history["structure"] = _best_structure(
-        trainer, source, holdout or source, n_structure, candidates, on_progress
+        trainer, source, holdout or source, n_structure, candidates, on_progress, score_states
     )
     chosen, snapshot_scores = _train_texture(trainer, source, holdout or source, n_texture, history, on_progress)
 
@@ -388,6 +389,7 @@ def _best_structure(
     steps: int,
     candidates: int,
     on_progress: ProgressFn | None,
+    score_states: int = MODE_SCORE_STATES,
 ) -> tuple[Stage1Trainer, list[float], list[float], list[float]]:
     """Train ``candidates`` structure models (``first``, then fresh trainers seeded seed + 1, ...) and keep the one
     whose inference mode scores lowest on ``holdout``.
@@ -413,7 +415,7 @@ def _best_structure(
                 curve.append(losses["reconstruction"])
             if on_progress is not None:
                 on_progress("structure", i * steps + step + 1, candidates * steps, losses)
-        scores = trainer.score_modes(holdout) if steps > 0 else []
+        scores = trainer.score_modes(holdout, score_states) if steps > 0 else []
         score = scores[trainer.structure.default_mode()] if scores else float("inf")
         if scores:
             candidate_scores.append(score)
