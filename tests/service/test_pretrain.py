@@ -35,7 +35,7 @@ PLAN = PretrainPlan(
     world_steps=6,
     eval_every=3,
     checkpoint_every=2,
-    labeller_steps=40,
+    labeller_steps=4,
     stage1_steps=2,
     held_out=(HeldOutDrive(world="rural", seed=900_003),),
     held_out_duration_s=12.0,
@@ -45,7 +45,14 @@ PLAN = PretrainPlan(
 
 
 def _settings(tmp: Path) -> Settings:
-    values = {"data_dir": tmp / "unused", "worldmodel": {"num_threads": 1}, "threads": {"worker": 1}}
+    # Stage 1 trains two steps here: ranking its prior modes on the product's 256 holdout pairs would cost more
+    # than the rest of stage 1; its quality has its own tests.
+    values = {
+        "data_dir": tmp / "unused",
+        "worldmodel": {"num_threads": 1},
+        "threads": {"worker": 1},
+        "pseudo_gt": {"mode_score_states": 4},
+    }
     return Settings.model_validate(values)
 
 
@@ -108,7 +115,7 @@ def test_an_interrupted_and_resumed_run_ends_with_the_uninterrupted_weights(stra
 
 @pytest.mark.slow
 def test_a_run_of_another_plan_is_not_resumed(straight_run: Path) -> None:
-    other = PLAN.model_copy(update={"labeller_steps": 41})
+    other = PLAN.model_copy(update={"labeller_steps": PLAN.labeller_steps + 1})
     with pytest.raises(PretrainMismatchError, match="labeller_steps"):
         run_pretraining(_settings(straight_run.parent), other, straight_run)
 

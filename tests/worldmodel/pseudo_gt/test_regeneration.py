@@ -37,7 +37,7 @@ def stage1_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small stage-1 checkpoint trained on toy worlds, shared by the regeneration tests."""
     x_past, x_full, _ = toy_pairs(8, GRID, seed=1)
     root = tmp_path_factory.mktemp("stage1")
-    return train_stage1(ToySource(x_past, x_full), SMALL, root).path
+    return train_stage1(ToySource(x_past, x_full), SMALL, root, score_states=4).path
 
 
 def _samples(n: int, seed: int) -> list[BevSample]:
@@ -54,11 +54,15 @@ def _samples(n: int, seed: int) -> list[BevSample]:
 
 
 def _settings(data_dir: Path, url: str, **overrides: Any) -> Settings:
+    # Two training steps need no 256 holdout pairs to rank the prior modes (the product's count): that scoring
+    # would be nearly all of a service training's time here; its quality has its own tests.
+    pseudo_gt = {"mode_score_states": 4, **overrides.pop("pseudo_gt", {})}
     return load_settings(
         None,
         data_dir=data_dir,
         database_url=url,
         worldmodel={"device": "cpu"},
+        pseudo_gt=pseudo_gt,
         **overrides,
     )
 
