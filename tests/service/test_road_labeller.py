@@ -50,9 +50,12 @@ def drives(tmp_path_factory: pytest.TempPathFactory) -> Drives:
 
 
 def _settings(tmp_path: Path, **labeller: object) -> Settings:
+    # Poses from the simulator's odometry: these tests are about labels, and KISS-ICP (tested in tests/perception)
+    # would be a third of their time, once per ingestion and re-labelling.
     return loop_settings(
         tmp_path,
         f"sqlite:///{tmp_path / 'pwm.db'}",
+        perception={"odometry": "log"},
         road_labeller={"mode": "auto", "steps": 4, "batch": 2, "crop": 32, "every": 10, **labeller},
     )
 
@@ -67,7 +70,8 @@ def _sources(buffer: ReplayBuffer) -> dict[tuple[str, str | None], int]:
 
 def _make_labeller(settings: Settings, registry: ModelRegistry, seed: int) -> str:
     """A real (briefly trained) labeller checkpoint, registered and promoted through the registry's own API,
-    as `POST /v1/models/{version}/promote` would: the re-labelling tests need versions, not quality."""
+    as `POST /v1/models/{version}/promote` would: the re-labelling tests need versions, not quality, so the net is
+    the narrowest RoadNet (it classifies every frame of every re-labelled log)."""
     from perception.road_features import FEATURES, FeatureSpec
     from worldmodel.road_labeller.checkpoint import LabellerCheckpoint, save_labeller
     from worldmodel.road_labeller.network import RoadNetConfig
@@ -80,8 +84,9 @@ def _make_labeller(settings: Settings, registry: ModelRegistry, seed: int) -> st
         (rng.random((2, spec.side, spec.side)) > 0.5).astype(np.uint8),
         np.ones((2, spec.side, spec.side), bool),
     )
-    net = train_road_net(cells, LabellerTrainConfig(steps=1, batch=1, crop=16, seed=seed))
-    ckpt = LabellerCheckpoint(RoadNetConfig(), spec, net.state_dict())
+    config = RoadNetConfig(widths=(2, 2))
+    net = train_road_net(cells, LabellerTrainConfig(steps=1, batch=1, crop=16, seed=seed), config)
+    ckpt = LabellerCheckpoint(config, spec, net.state_dict())
     version, folder = save_labeller(labeller_root(settings), ckpt)
     registry.register(ROAD_LABELLER, version, folder, "roadnet", auto_promote=False)
     registry.promote(version, ROAD_LABELLER)
