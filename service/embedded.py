@@ -78,11 +78,13 @@ def queue_local_log(
     return int(record.id), job.id, str(record.split)
 
 
-def _simulate(path: str, seed: int, style: str, duration_s: float) -> str:
-    """One bootstrap drive (runs in a pool process, so the drives simulate in parallel)."""
+def _simulate(path: str, seed: int, style: str, duration_s: float, world_m: float | None = None) -> str:
+    """One bootstrap drive (runs in a pool process, so the drives simulate in parallel); ``world_m``: the side of
+    its world, None for the simulator's default."""
     from sim.log import SimConfig, simulate_log
 
-    summary = simulate_log(path, SimConfig(seed=seed, world=style, duration_s=duration_s))
+    size = {} if world_m is None else {"size_m": world_m}
+    summary = simulate_log(path, SimConfig(seed=seed, world=style, duration_s=duration_s, **size))
     return f"{summary.frames} frames, {summary.path_length_m:.0f} m in {summary.seconds:.0f} s"
 
 
@@ -112,7 +114,8 @@ def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
             if path.exists():  # simulated by an earlier, interrupted start (written atomically, so whole)
                 continue
             log.info("bootstrap: simulating a %.0f s %s drive (seed %d)", sched.bootstrap_duration_s, style, seed)
-            pending.append((path, pool.submit(_simulate, str(path), seed, style, sched.bootstrap_duration_s)))
+            drive = (str(path), seed, style, sched.bootstrap_duration_s, sched.bootstrap_world_m)
+            pending.append((path, pool.submit(_simulate, *drive)))
         for path, future in pending:
             log.info("bootstrap: %s: %s", path.name, future.result())
     r = settings.replay

@@ -325,6 +325,9 @@ class SchedulerSettings(Section):
     eval_max_states: int = Field(64, gt=0, description="validation states scored per evaluation (fixed, by id)")
     bootstrap_logs: int = Field(3, ge=0, description="simulated logs `pwm run` creates on an empty buffer")
     bootstrap_duration_s: float = Field(30.0, gt=0, description="length of each bootstrap log in seconds")
+    bootstrap_world_m: float | None = Field(
+        None, ge=200, le=2000, description="side of each bootstrap drive's simulated world (m); None: the simulator's"
+    )
     bootstrap_steps: int = Field(300, gt=0, description="HVAE steps of the first round (no parent model)")
     enabled: bool = Field(True, description="run the continual-learning policy in workers")
 

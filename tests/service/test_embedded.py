@@ -24,7 +24,8 @@ def test_bootstrap_simulates_once_and_guarantees_a_validation_drive(data_dir: Pa
     settings = load_settings(
         data_dir=data_dir,
         database_url=sqlite_url,
-        scheduler={"bootstrap_logs": 2, "bootstrap_duration_s": 2.0},
+        # Queued, never ingested: the smallest world and a short drive do.
+        scheduler={"bootstrap_logs": 2, "bootstrap_duration_s": 0.5, "bootstrap_world_m": 200.0},
         replay={"val_fraction": 0.01},  # by hash alone both drives would almost surely train
     )
     rt = open_runtime(settings)
