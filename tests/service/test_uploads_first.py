@@ -28,7 +28,9 @@ def test_a_fine_tune_yields_to_a_queued_upload_and_resumes_from_its_checkpoint(
         scheduler={"steps_per_round": STEPS, "checkpoint_every": 10_000, "enabled": False},
     )
     drive = tmp_path / "upload.mcap"
-    simulate_log(drive, SimConfig(seed=3, world="grid", duration_s=3.0, beams=16, columns=360, moving_cars=0))
+    # The smallest world the simulator makes (its raster time grows with the area); a 3 s drive needs ~30 m of it.
+    upload = SimConfig(seed=3, world="grid", duration_s=3.0, beams=16, columns=360, moving_cars=0, size_m=200.0)
+    simulate_log(drive, upload)
     worker, rt = build_worker(settings, name="only-worker", policy=False)  # pwm run's one worker
     stop = threading.Event()
     thread = threading.Thread(target=worker.run, kwargs={"stop": stop}, daemon=True)
