@@ -5,6 +5,12 @@ class ServiceError(Exception):
     """Base class for service-level failures."""
 
 
+class JobInterruptedError(Exception):
+    """A job stopped before its end on purpose (its worker is stopping, or it gave way to an upload) and goes back to
+    the queue: what it was doing is not a failure, and it resumes from what it committed. Not a ServiceError, which
+    the worker treats as bad input."""
+
+
 class NotFoundError(ServiceError, LookupError):
     """A log, job or model version that does not exist."""
 

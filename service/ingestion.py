@@ -22,6 +22,7 @@ from perception.labels import LabelMap
 from perception.road_features import RoadLabeller
 from perception.sample import BevSample
 from replay.records import LogRecord
+from service.errors import JobInterruptedError
 from service.ingest_progress import MonotonicProgress
 from service.settings import Settings
 
@@ -142,6 +143,12 @@ def ingest_into_buffer(
             if batch:
                 stored += len(buffer.add(record.id, batch))
         report = run.report
+    except JobInterruptedError:
+        if batch:
+            stored += len(buffer.add(record.id, batch))
+        # Its job is back in the queue and resumes after the frames stored: waiting, not failed.
+        buffer.update_log(record.id, status="queued", error=None)
+        raise
     except Exception as exc:
         if batch:  # keep what was composed before the failure
             stored += len(buffer.add(record.id, batch))

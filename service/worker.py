@@ -25,7 +25,7 @@ from typing import Any
 
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
-from service.errors import ConflictError, ServiceError
+from service.errors import ConflictError, JobInterruptedError, ServiceError
 from service.heartbeat import clear_heartbeat, write_heartbeat
 from service.jobs import JOB_KINDS, Job, JobKind, JobQueue
 from service.settings import Settings
@@ -57,13 +57,13 @@ def yields_of(job: Job) -> int:
     return value if isinstance(value, int) else 0
 
 
-class JobYieldedError(Exception):
+class JobYieldedError(JobInterruptedError):
     """A handler gave its job back because more urgent work is queued (an upload waiting while a round trains):
     the worker puts the job back in the queue, uncounted, as for a stop, and it resumes from the checkpoint the
     handler wrote before raising this."""
 
 
-class WorkerStoppingError(Exception):
+class WorkerStoppingError(JobInterruptedError):
     """The worker was asked to stop (SIGINT / SIGTERM): the running job goes back to the queue at its next progress
     report, so a stop takes a step, not the whole job, and the job resumes from what it committed."""
 
