@@ -7,7 +7,7 @@ import logging
 from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import Connection, Table, func, insert, select, text, update
+from sqlalchemy import Connection, Table, func, insert, or_, select, text, update
 from sqlalchemy.exc import IntegrityError
 
 from replay.errors import InvalidFieldError, UnknownLogError
@@ -38,8 +38,8 @@ def assign_split(sha256: str, val_fraction: float, seed: int) -> str:
     return "val" if int.from_bytes(digest[:8], "big") / 2**64 < val_fraction else "train"
 
 
-# Final statuses of a log that added no samples to the buffer.
-_HOLDS_NO_STATES = ("refused", "failed", "too_short")
+# Statuses a log ends in (its ingestion is over); with no sample stored, such a log holds no state.
+_ENDED = ("ok", "partial", "too_short", "refused", "failed")
 
 
 class LogTable:
@@ -113,8 +113,9 @@ class LogTable:
             return split
         if conn.dialect.name == "postgresql":
             conn.execute(text("SELECT pg_advisory_xact_lock(hashtext('pwm:logs:split'))"))
-        # A refused, failed or too-short log holds no states, so it fills neither split.
-        usable = _L.c.status.not_in(_HOLDS_NO_STATES)
+        # A log that ended without a sample (refused, too short, failed before its first) fills neither split; one
+        # still waiting or being ingested counts, as does one that failed after storing some.
+        usable = or_(_L.c.samples > 0, _L.c.status.not_in(_ENDED))
         counts = dict(conn.execute(select(_L.c.split, func.count()).where(usable).group_by(_L.c.split)).all())
         if counts.get("train", 0) == 0:
             return "train"

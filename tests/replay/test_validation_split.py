@@ -7,6 +7,7 @@ import hashlib
 from pathlib import Path
 
 from replay.buffer import ReplayBuffer, assign_split
+from tests.replay.helpers import make_sample
 
 
 def _shas_hashed_to(split: str, n: int, val_fraction: float, seed: int) -> list[str]:
@@ -65,3 +66,13 @@ def test_a_validation_log_that_holds_no_states_does_not_fill_the_validation_slot
         buf.update_log(second.id, status="too_short")  # shorter than one sample: the gate has nothing from it
         assert buf.register_log(shas[2], "2.mcap", 1).split == "val"
         assert buf.register_log(shas[3], "3.mcap", 1).split == "train"  # a usable validation log now exists
+
+
+def test_a_log_that_failed_after_storing_samples_still_counts_for_its_split(db_url: str, data_dir: Path) -> None:
+    shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
+    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+        first, second = (buf.register_log(sha, f"{i}.mcap", 1) for i, sha in enumerate(shas[:2]))
+        assert (first.split, second.split) == ("train", "val")
+        buf.add(second.id, [make_sample(i, frame=i) for i in range(3)])
+        buf.update_log(second.id, status="failed")  # after storing states the gate can score
+        assert buf.register_log(shas[2], "2.mcap", 1).split == "train"
