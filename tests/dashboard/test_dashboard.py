@@ -150,17 +150,21 @@ def test_the_gate_chart_shows_the_nearest_cell_baseline_and_the_label_source(
     from sim.log import SimConfig, simulate_log
 
     drive = tmp_path / "unlabelled-val.mcap"
+    # The smallest world the simulator makes (its raster time grows with the area); the 8 s drive needs ~80 m.
     simulate_log(
         drive,
         SimConfig(
-            seed=5, world="grid", duration_s=8.0, beams=16, columns=720, moving_cars=0, size_m=300.0, labels=False
+            seed=5, world="grid", duration_s=8.0, beams=16, columns=720, moving_cars=0, size_m=200.0, labels=False
         ),
     )
+    # Poses from the simulator's odometry: this test is about the evaluation and its chart, not KISS-ICP.
+    perception = service.settings.perception.model_copy(update={"odometry": "log"})
+    ingest_settings = service.settings.model_copy(update={"perception": perception})
     worker, rt = build_worker(service.settings, name="dashboard-evaluator", kinds=["evaluate"], policy=False)
     try:
         # A validation drive by designation (as an operator's fixed one), so the job has states to score.
         rt.buffer.register_log(file_sha256(drive), drive.name, drive.stat().st_size, split="val")
-        assert ingest_into_buffer(drive, rt.buffer, service.settings).samples > 0
+        assert ingest_into_buffer(drive, rt.buffer, ingest_settings).samples > 0
         job = rt.queue.enqueue("evaluate", {"version": service.model.version, "round": 1})
         worker.run(until_idle=True)
         assert rt.queue.get(job.id).status == "done"
