@@ -93,6 +93,7 @@ class LogInspection(BaseModel):
     cloud_reason: str
     chosen_pose: str | None
     pose_reason: str
+    odometry: str  # what ingestion would localise the clouds with, and how to choose the other source
     placement: str  # how the clouds reach the vehicle frame
     length: LengthCheck
 
@@ -134,9 +135,20 @@ def inspect_log(
         cloud_reason=cloud_reason,
         chosen_pose=pose,
         pose_reason=pose_reason,
+        odometry=_odometry(config, pose),
         placement=_placement(config, by_name.get(cloud) if cloud else None, survey.tf_edges),
         length=length,
     )
+
+
+def _odometry(config: IngestConfig, pose: str | None) -> str:
+    """Which motion estimate ingestion uses: a pose topic is read only with ``--poses log`` (KISS-ICP is the
+    default, so a user who named one with ``--pose-topic`` alone is told it is not used)."""
+    if config.odometry == "log":
+        return f"the log's poses on {pose}" if pose else "the log's poses (choose a pose topic with --pose-topic)"
+    if pose:
+        return f"KISS-ICP on the clouds (--poses log reads {pose} instead)"
+    return "KISS-ICP on the clouds"
 
 
 def _kind(schema_name: str, encoding: str) -> Literal["cloud", "pose", "tf", "other"]:

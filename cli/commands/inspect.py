@@ -78,6 +78,7 @@ def render(report: LogInspection) -> str:
         lines.append(f"tf edges: {', '.join(report.tf_edges)}")
     lines.append(f"cloud topic: {report.chosen_cloud or 'none'} ({report.cloud_reason})")
     lines.append(f"pose topic: {report.chosen_pose or 'none'} ({report.pose_reason})")
+    lines.append(f"odometry: {report.odometry}")
     lines.append(f"frames: {report.placement}")
     labels = (
         f"the log's own (per-point labels on {report.chosen_cloud})"

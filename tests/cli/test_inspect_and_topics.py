@@ -36,9 +36,11 @@ def test_pwm_inspect_prints_the_topics_the_choice_and_the_length(
     assert "fields x,y,z,intensity,label  200 points  per-point labels" in text
     assert f"cloud topic: {LIDAR_TOPIC} (the only point-cloud topic)" in text
     assert f"pose topic: {ODOM_TOPIC} (the only pose topic)" in text
+    assert f"odometry: KISS-ICP on the clouds (--poses log reads {ODOM_TOPIC} instead)" in text
     assert "length: too short for the geometry: 5.0 m of path" in text and "at least 35 m" in text
-    assert main([*var, "inspect", str(path), "--past-m", "2", "--future-m", "2", "--json"]) == 0
+    assert main([*var, "inspect", str(path), "--past-m", "2", "--future-m", "2", "--poses", "log", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
+    assert report["odometry"] == f"the log's poses on {ODOM_TOPIC}"
     assert report["chosen_cloud"] == LIDAR_TOPIC and report["length"]["enough"] is True
     assert report["length"]["needed_m"] == 4.0 and report["length"]["path_m"] == pytest.approx(5.0)
 
