@@ -72,6 +72,7 @@ class PretrainPlan(BaseModel):
     drives: int = Field(24, gt=1, description="simulated training drives (at least two: the labeller holds one out)")
     worlds: tuple[str, ...] = Field(("random",), description="world families, drawn in turn")
     duration_s: float = Field(30.0, gt=0, description="seconds per drive")
+    world_size_m: float = Field(600.0, ge=200, le=2000, description="side of every simulated world, held-out ones too")
     sim_seed: int = Field(1000, ge=0, description="drive i is simulated with seed sim_seed + i")
     preset: str = "bev64-s2d"
     world_steps: int = Field(3000, gt=0, description="world-model optimiser steps of the whole run")
@@ -156,7 +157,7 @@ def drive_path(work: Path, world: str, seed: int) -> Path:
     return work / "drives" / f"{world}-{seed}.mcap"
 
 
-def simulate_drive(work: Path, world: str, seed: int, duration_s: float) -> Path:
+def simulate_drive(work: Path, world: str, seed: int, duration_s: float, size_m: float = 600.0) -> Path:
     """A labelled simulated drive (kept: the road labeller re-reads its logs); already there: kept as it is, since
     the simulator is deterministic in its seed."""
     from sim.log import SimConfig, simulate_log
@@ -164,7 +165,8 @@ def simulate_drive(work: Path, world: str, seed: int, duration_s: float) -> Path
     path = drive_path(work, world, seed)
     if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
-        simulate_log(path, SimConfig.build(seed=seed, world=world, duration_s=duration_s, labels=True))
+        config = SimConfig.build(seed=seed, world=world, duration_s=duration_s, size_m=size_m, labels=True)
+        simulate_log(path, config)
     return path
 
 
@@ -186,7 +188,7 @@ def _stage_drives(
             continue
         progress("simulate + ingest drives", i, len(drives))
         started = time.monotonic()
-        path = simulate_drive(work, world, seed, plan.duration_s)
+        path = simulate_drive(work, world, seed, plan.duration_s, plan.world_size_m)
         # Every fifth drive, from the second on, is validation: the labeller and stage 1 hold those out.
         split = "val" if i % 5 == 1 else "train"
         buffer.register_log(file_sha256(path), path.name, path.stat().st_size, path=str(path.resolve()), split=split)
@@ -204,7 +206,8 @@ def held_out_set(plan: PretrainPlan, settings: Settings, model_dir: Path) -> Ite
     with ExitStack() as stack:
         held: dict[str, HeldOutStates] = {}
         for drive in plan.held_out:
-            path = simulate_drive(settings.data_dir / "held-out", drive.world, drive.seed, plan.held_out_duration_s)
+            held_out_dir = settings.data_dir / "held-out"
+            path = simulate_drive(held_out_dir, drive.world, drive.seed, plan.held_out_duration_s, plan.world_size_m)
             held[f"{drive.world}-{drive.seed}"] = stack.enter_context(
                 held_out_states(settings, path, model_dir, 64, max_states=plan.held_out_states)
             )

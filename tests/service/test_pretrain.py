@@ -31,6 +31,7 @@ PLAN = PretrainPlan(
     drives=2,
     worlds=("grid", "suburban"),
     duration_s=12.0,
+    world_size_m=400.0,  # under half the default area to rasterise; a 12 s drive needs ~120 m
     preset="tiny",
     world_steps=6,
     eval_every=3,
