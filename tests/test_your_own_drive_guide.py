@@ -27,7 +27,8 @@ REAL_SCANS = "../shared/data/kitti-hdl64-22"  # as the guide names them, from th
 
 # What the test changes in the guide's commands, and why (the guide's source says the same in an HTML comment).
 SUBSTITUTIONS = {
-    "--duration 60": "--duration 8",  # an 8 s drive (~80 m) makes states; a 60 s one takes minutes to ingest
+    # An 8 s drive (~80 m) in a 200 m world makes states; a 60 s one in the default 600 m takes minutes to ingest.
+    "--duration 60": "--duration 8 --size 200",
     "--steps 200": "--steps 2",  # the tiny model fine-tunes for 2 steps: the command's plumbing, not its quality
     REAL_SCANS: str(KITTI_DIR),  # the test runs in a temp folder, not the project root
 }
@@ -85,6 +86,8 @@ def run_commands(commands: list[Command], cwd: Path, tiny: Checkpoint) -> dict[s
         "PWM_LOG_LEVEL": "WARNING",
         # The folder's world model is the tiny one: its settings name that preset, as make run's name the base's.
         "PWM_WORLDMODEL__PRESET": "tiny",
+        # PyTorch sampling: the ONNX export at load is the inference backend's own tests' business, and slow.
+        "PWM_INFERENCE__BACKEND": "pytorch",
     }
     from service.settings import load_settings
 
