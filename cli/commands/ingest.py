@@ -8,6 +8,7 @@ import json
 import os
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ from cli.drive_inputs import add_drive_log, add_topic_flags, drive_log_arg, with
 from cli.output import emit, progress_to
 from perception.grid import SUPPORTED_SIZES, GridSpec
 from perception.ingest import IngestConfig, IngestReport, ingest_log
+from perception.road_features import RoadLabeller
 from perception.sample import BevSample
 from service.ingestion import get_ingest_config, ingest_into_buffer
 from service.settings import Settings
@@ -65,7 +67,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     log = drive_log_arg(args.log, settings)
     with progress_to("ingest", unit="frame") as on_progress:
         if args.out_dir is not None:
-            report = _ingest_to_folder(log, args.out_dir, config, on_progress)
+            report = _ingest_to_folder(log, args.out_dir, config, on_progress, lambda: _promoted_labeller(settings))
             where = str(args.out_dir)
         else:
             from service.road_labeller import promoted_labeller
@@ -106,14 +108,36 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _ingest_to_folder(
-    log: Path, out_dir: Path, config: IngestConfig, on_progress: Callable[[int, int | None], None]
+    log: Path,
+    out_dir: Path,
+    config: IngestConfig,
+    on_progress: Callable[[int, int | None], None],
+    labeller: Callable[[], RoadLabeller | None],
 ) -> IngestReport:
-    run = ingest_log(log, config, on_progress=on_progress)  # a bad log fails here, before the folder exists
+    with ingest_log(log, config):  # a bad log fails here, before the database or the folder is touched
+        pass
+    # Labelled as the buffer's samples would be: the promoted learned labeller, else the geometric classifier.
+    run = ingest_log(log, replace(config, road_labeller=labeller() or config.road_labeller), on_progress=on_progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     with run:
         for sample in run:
             save_sample(out_dir / f"{log.stem}_{sample.meta.frame_index:06d}.npz", sample)
     return run.report
+
+
+def _promoted_labeller(settings: Settings) -> RoadLabeller | None:
+    """The registry's promoted labeller, for samples written to a folder. An embedded database that does not exist
+    yet has none, and is not created for it: ``--out-dir`` alone leaves the data folder as it was."""
+    from sqlalchemy.engine import make_url
+
+    from service.road_labeller import promoted_labeller
+    from service.runtime import open_runtime  # lazy: opening runs migrations
+
+    url = make_url(settings.resolved_database_url)
+    if url.get_backend_name() == "sqlite" and not (url.database and Path(url.database).is_file()):
+        return None
+    with open_runtime(settings, with_buffer=False) as rt:
+        return promoted_labeller(rt.registry, settings)
 
 
 def save_sample(path: Path, sample: BevSample) -> Path:

@@ -166,7 +166,9 @@ def test_a_new_labeller_version_relabels_only_the_samples_it_affects(tmp_path: P
         assert buffer.check().ok
 
 
-def test_ingestion_uses_the_promoted_labeller_and_records_its_version(tmp_path: Path, drives: Drives) -> None:
+def test_ingestion_uses_the_promoted_labeller_and_records_its_version(
+    tmp_path: Path, drives: Drives, capsys: pytest.CaptureFixture[str]
+) -> None:
     settings = _settings(tmp_path)
     with open_buffer(settings) as buffer:
         registry = _registry(buffer)
@@ -177,6 +179,15 @@ def test_ingestion_uses_the_promoted_labeller_and_records_its_version(tmp_path: 
         assert _sources(buffer) == {("learned", version): report.samples}
         geometric = _settings(tmp_path, mode="geometric")
         assert promoted_labeller(registry, geometric) is None  # the setting turns the learned labeller off
+    # pwm ingest --out-dir labels as the buffer does (found walking through the guide: it took the geometric
+    # classifier whatever was promoted).
+    from cli import main
+    from tests.service.conftest import write_config
+
+    config = write_config(settings, tmp_path / "pwm.yaml")
+    assert main(["--config", str(config), "ingest", str(drives.unlabelled), "--out-dir", str(tmp_path / "npz")]) == 0
+    assert f"labels learned {version}," in capsys.readouterr().out
+    assert sorted((tmp_path / "npz").glob("*.npz"))
 
 
 def test_cli_trains_the_labeller_and_refuses_world_model_flags(
