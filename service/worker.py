@@ -180,14 +180,10 @@ class Worker:
         self.kinds = [k for k in (kinds or JOB_KINDS) if k in handlers]
         self._handlers = dict(handlers)
         self._policy = policy
+        self._urgent_kinds = [k for k in self.kinds if k in URGENT_KINDS]
         # Urgent kinds first, so a job that yielded to an upload (older, so first by id) waits for it.
         self._claim_order = [
-            group
-            for group in (
-                [k for k in self.kinds if k in URGENT_KINDS],
-                [k for k in self.kinds if k not in URGENT_KINDS],
-            )
-            if group
+            group for group in (self._urgent_kinds, [k for k in self.kinds if k not in URGENT_KINDS]) if group
         ]
         self._urgent_checked = float("-inf")
         self._urgent_seen = False
@@ -205,14 +201,13 @@ class Worker:
     def _urgent_waiting(self) -> bool:
         """Is an urgent job (an ingestion) queued that this worker could take? Asked at most every YIELD_CHECK_S;
         False for a worker that does not take ingestion jobs, since giving way would not start them sooner."""
-        urgent = [k for k in self.kinds if k in URGENT_KINDS]
-        if not urgent:
+        if not self._urgent_kinds:
             return False
         now = time.monotonic()
         if now - self._urgent_checked >= YIELD_CHECK_S:
             self._urgent_checked = now
             try:
-                self._urgent_seen = self.queue.count(urgent, ("queued",)) > 0
+                self._urgent_seen = self.queue.count(self._urgent_kinds, ("queued",)) > 0
             except Exception:  # a database hiccup: keep training, ask again next time
                 log.warning("could not look for queued ingestion jobs", exc_info=True)
                 self._urgent_seen = False
@@ -251,7 +246,7 @@ class Worker:
         except LeaseLostError:
             log.warning("job %d abandoned: its lease passed to another worker", job.id)
             return self.queue.get(job.id)
-        except (WorkerStoppingError, JobYieldedError) as exc:
+        except JobInterruptedError as exc:  # stopping, or giving way to an upload: back to the queue
             beat.stop()
             progress = None
             if isinstance(exc, JobYieldedError):
