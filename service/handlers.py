@@ -239,9 +239,9 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     scored: dict[str, dict[str, float | None]] = {}  # reference version -> its gate metrics on these states
     best: str | None = None
     if not val:
-        # Nothing to score on: a model is never promoted without a validation score. The buffer puts its second log
-        # in the validation split when the hash put none there (replay.logs), so this lasts only while the
-        # validation logs hold no states yet (one too short for the geometry, say).
+        # Nothing to score on: a model is never promoted without a validation score. The buffer's next log after
+        # the first training one joins the validation split while it has none (replay.logs), so this lasts only
+        # while the buffer holds a single usable log, or its validation logs hold no states yet.
         decision_promote, reason = False, "no validation states to score the candidate on; not promoted"
     else:
         device = settings.worldmodel.device
