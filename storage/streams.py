@@ -1,0 +1,34 @@
+"""Reading a ``Source`` (a file object or an iterable of byte chunks) in bounded pieces, never whole."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+from storage.base import Source
+
+READ_SIZE = 1 << 20
+
+
+def iter_chunks(source: Source, size: int = READ_SIZE) -> Iterator[bytes]:
+    """The stream's bytes as chunks of at most ``size`` bytes from a file object, or as the iterable yields them."""
+    read = getattr(source, "read", None)
+    if callable(read):
+        while chunk := read(size):
+            yield bytes(chunk)
+        return
+    for chunk in source:
+        if chunk:
+            yield bytes(chunk)
+
+
+def iter_parts(source: Source, part_size: int) -> Iterator[bytes]:
+    """The stream regrouped into parts of exactly ``part_size`` bytes (the last one shorter, never empty unless
+    the whole stream is): S3 multipart needs every part but the last at least 5 MiB. Holds one part at a time."""
+    buf = bytearray()
+    for chunk in iter_chunks(source, min(part_size, READ_SIZE)):
+        buf += chunk
+        while len(buf) >= part_size:
+            yield bytes(buf[:part_size])
+            del buf[:part_size]
+    if buf:
+        yield bytes(buf)
