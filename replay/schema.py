@@ -1,4 +1,5 @@
-"""SQLAlchemy 2.0 models: drive logs, samples, model versions and jobs. Alembic migrations mirror this file.
+"""SQLAlchemy 2.0 models: drive logs, samples, model versions, jobs and where-next maps. Alembic migrations
+mirror this file.
 
 The same tables serve SQLite (embedded) and PostgreSQL (scale-out). Times are UTC. Every column a query filters
 or orders on in a hot path has an index.
@@ -12,6 +13,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     DateTime,
     Double,
     Float,
@@ -182,3 +184,41 @@ class JobRow(Base):
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow, server_default=func.now())
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+class WhereNextMapRow(Base):
+    """One computed map of what a world-model version does not know (``service.where_next``); its tiles below."""
+
+    __tablename__ = "where_next_maps"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    model_version: Mapped[str] = mapped_column(String(64), index=True)
+    tile_m: Mapped[float] = mapped_column(Double)
+    visit_scale: Mapped[float] = mapped_column(Double)
+    logs: Mapped[int] = mapped_column(Integer)
+    states: Mapped[int] = mapped_column(Integer)
+    complete: Mapped[bool] = mapped_column(Boolean)  # false when the time budget stopped it before the last log
+    info: Mapped[dict[str, Any]] = mapped_column(default=dict)  # samples per state, seconds taken
+    computed_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class WhereNextTileRow(Base):
+    """One tile of one log in a where-next map; ``score`` is indexed per map so the top K is one index scan."""
+
+    __tablename__ = "where_next_tiles"
+    __table_args__ = (Index("ix_where_next_tiles_map_score", "map_id", "score"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    map_id: Mapped[int] = mapped_column(ForeignKey("where_next_maps.id", ondelete="CASCADE"))
+    log_id: Mapped[int] = mapped_column(Integer)
+    ix: Mapped[int] = mapped_column(Integer)
+    iy: Mapped[int] = mapped_column(Integer)
+    score: Mapped[float] = mapped_column(Double)
+    entropy_sum: Mapped[float] = mapped_column(Double)
+    cells: Mapped[int] = mapped_column(Integer)
+    visits: Mapped[int] = mapped_column(Integer)
+    state_ids: Mapped[dict[str, Any]] = mapped_column(default=dict)  # {"ids": [...]}: JSON on both databases
+    nearest_state_id: Mapped[int | None] = mapped_column(Integer)
+    pose_x: Mapped[float | None] = mapped_column(Double)
+    pose_y: Mapped[float | None] = mapped_column(Double)
+    pose_yaw: Mapped[float | None] = mapped_column(Double)

@@ -8,6 +8,7 @@ model version is registered only after its checkpoint folder is complete, so no 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -31,10 +32,12 @@ from service.job_payloads import (
     JobProgress,
     PseudoGtPayload,
     RoadLabellerPayload,
+    WhereNextPayload,
 )
 from service.jobs import JobKind
 from service.registry import PSEUDO_GT, WORLD_MODEL, ModelVersion
 from service.runtime import Runtime
+from service.scheduler import queue_where_next
 from service.worker import Handler, JobContext, JobYieldedError, yields_of
 from worldmodel.metrics import EvalTable, sample_counts_up_to
 
@@ -294,6 +297,8 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     elif decision_promote:
         rt.registry.promote(version, WORLD_MODEL)
         outcome = "promoted"
+        if settings.where_next.enabled:
+            queue_where_next(rt.queue, version)
     else:
         rt.registry.reject(version, WORLD_MODEL, reason=reason)
         outcome = "rejected"
@@ -371,6 +376,28 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     return result  # plain JSON values all the way down (scores are floats, names strings)
 
 
+def handle_where_next(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
+    """After a promotion: map what the promoted model does not know over the buffer (``service.where_next``).
+    A version no longer promoted when the job runs is skipped: the newer promotion queued its own map."""
+    from service.where_next import compute_map
+    from worldmodel.model import WorldModel
+
+    version = WhereNextPayload.model_validate(ctx.job.payload).version
+    current = rt.registry.current(WORLD_MODEL)
+    if current is None or current.version != version:
+        return {"version": version, "skipped": "no longer the promoted model"}
+
+    def progress(done: int, total: int) -> None:
+        ctx.report(**JobProgress(stage="where-next", version=version, states_done=done, states_total=total).dump())
+        # Keeps no partial state, so it gives way to an upload once, as the evaluation does.
+        if yields_of(ctx.job) == 0 and ctx.should_yield():
+            raise JobYieldedError(f"where-next map gave way to queued ingestion after {done} of {total} states")
+
+    model = WorldModel.load(current.path, device=rt.settings.worldmodel.device)
+    summary = compute_map(rt.settings, rt.factory, rt.buffer, model, version, on_progress=progress)
+    return dataclasses.asdict(summary)
+
+
 def build_handlers(rt: Runtime) -> dict[str, Handler]:
     """The handler of every job kind, bound to one runtime."""
 
@@ -383,4 +410,5 @@ def build_handlers(rt: Runtime) -> dict[str, Handler]:
         JobKind.FINE_TUNE: bind(handle_fine_tune),
         JobKind.EVALUATE: bind(handle_evaluate),
         JobKind.ROAD_LABELLER: bind(handle_road_labeller),
+        JobKind.WHERE_NEXT: bind(handle_where_next),
     }

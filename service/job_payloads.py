@@ -68,12 +68,19 @@ class RoadLabellerPayload(JobPayload):
     relabel_only: bool = Field(False, description="skip training; re-label with the promoted labeller only")
 
 
+class WhereNextPayload(JobPayload):
+    """``where-next``: map the promoted model's uncertainty over the buffer (queued after each promotion)."""
+
+    version: str = Field(description="the world-model version to map (the one just promoted)")
+
+
 PAYLOADS: dict[str, type[JobPayload]] = {
     JobKind.INGEST: IngestPayload,
     JobKind.PSEUDO_GT: PseudoGtPayload,
     JobKind.FINE_TUNE: FineTunePayload,
     JobKind.EVALUATE: EvaluatePayload,
     JobKind.ROAD_LABELLER: RoadLabellerPayload,
+    JobKind.WHERE_NEXT: WhereNextPayload,
 }
 
 
@@ -138,6 +145,8 @@ class JobProgress(BaseModel):
     states: Count = Field(None, description="evaluation: validation states in all")
     logs_done: Count = Field(None, description="re-labelling: logs done")
     logs_total: Count = Field(None, description="re-labelling: logs to do")
+    states_done: Count = Field(None, description="where-next map: states sampled so far")
+    states_total: Count = Field(None, description="where-next map: states to sample")
 
     def dump(self) -> dict[str, Any]:
         """The report as stored: only what the handler set (an explicit None clears an older value)."""

@@ -37,6 +37,7 @@ class JobKind(StrEnum):
     FINE_TUNE = "fine-tune"  # a round's step 2: the world model on the replay mix
     EVALUATE = "evaluate"  # a round's step 3: the promotion gate
     ROAD_LABELLER = "road-labeller"
+    WHERE_NEXT = "where-next"  # after a promotion: the map of what the promoted model does not know
 
 
 JobStatus = Literal["queued", "running", "done", "failed"]

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from sqlalchemy.orm import Session, sessionmaker
 
 from replay.queries import BEFORE_FIRST_SEQ, count_new, count_samples, newest_seq
-from service.job_payloads import FineTunePayload, PseudoGtPayload, RoundPayload
+from service.job_payloads import FineTunePayload, PseudoGtPayload, RoundPayload, WhereNextPayload
 from service.jobs import Job, JobKind, JobQueue
 from service.registry import WORLD_MODEL, ModelRegistry
 from service.settings import SchedulerSettings
@@ -232,6 +232,12 @@ class ContinualPolicy:
         since = _until_seq(last, BEFORE_FIRST_SEQ)
         until = newest_seq(self._factory)
         return self.start_round(since, until, reason=reason)
+
+
+def queue_where_next(queue: JobQueue, version: str) -> Job:
+    """After a promotion: queue the map of what ``version`` does not know (once per version), outside any round,
+    so the next round never waits for it."""
+    return queue.enqueue(JobKind.WHERE_NEXT, WhereNextPayload(version=version).dump(), unique_on="version")
 
 
 def _round_of(job: Job) -> int | None:

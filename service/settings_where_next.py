@@ -1,0 +1,28 @@
+"""The ``where_next`` section of the settings: the map of what the promoted model does not know
+(``service.where_next``, ``docs/where-next.md``)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from service.settings_names import Section
+
+
+class WhereNextSettings(Section):
+    """Where to drive next: after each promotion a background job samples the model on each log's stored states
+    and ranks world tiles by ``mean_entropy / (1 + visits / visit_scale)``."""
+
+    enabled: bool = Field(True, description="queue the map job after each promoted world model")
+    tile_m: float = Field(10.0, gt=0, le=1000, description="side of a map tile in metres")
+    visit_scale: float = Field(
+        10.0,
+        gt=0,
+        description="how many of a log's states with their ego pose in a tile halve its score (a place already "
+        "driven often counts less): score = mean unobserved-cell entropy / (1 + visits / visit_scale)",
+    )
+    states_per_log: int = Field(16, gt=0, le=1000, description="stored states sampled per log, evenly along it")
+    samples: int = Field(8, ge=2, le=64, description="N sampled worlds per state (entropy of their mean road)")
+    max_logs: int = Field(1000, gt=0, description="logs mapped per job, oldest first")
+    max_seconds: float = Field(
+        120.0, gt=0, description="time budget of a map job: logs not reached by then are left out (map incomplete)"
+    )

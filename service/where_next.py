@@ -1,0 +1,173 @@
+"""Where to drive next: sample a world model on each log's stored states, place each state's per-cell entropy
+(unobserved cells only) in the log's world tiles, and store the scored tiles (``replay.where_next``).
+
+Bounded in time and memory: ``where_next.states_per_log`` states per log, evenly spaced along it, each sampled
+``where_next.samples`` times; one state's samples are held at a time and each tile keeps a few sums. A job past
+``where_next.max_seconds`` stops after the log it is on and stores what it has, marked incomplete.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy.orm import Session, sessionmaker
+
+from perception.grid import Channel
+from perception.uncertainty_tiles import LogUncertaintyMap, Tile, merge_tiles, top_places
+from replay import where_next as store
+from replay.records import SampleBatch
+from replay.where_next import MapRecord
+from service.errors import NotFoundError, ServiceError
+from service.settings import Settings
+from worldmodel.uncertainty import cell_uncertainty
+
+log = logging.getLogger(__name__)
+
+
+class _Sampler(Protocol):
+    def sample(self, state: NDArray[np.float32], n: int, temperature: float = ..., seed: int | None = ...) -> Any: ...
+
+
+class _Buffer(Protocol):
+    def get(self, ids: Sequence[int]) -> SampleBatch: ...
+
+
+class WhereNextValueError(ServiceError, ValueError):
+    """A bad ``top`` or tile size for the where-next ranking."""
+
+
+@dataclass(frozen=True)
+class MapSummary:
+    """What a map job did (its JSON result)."""
+
+    version: str
+    logs: int
+    states: int
+    tiles: int
+    complete: bool
+    seconds: float
+
+
+def spaced(ids: Sequence[int], k: int) -> list[int]:
+    """At most ``k`` of ``ids``, evenly spaced from the first to the last (all of them when there are fewer)."""
+    if len(ids) <= k:
+        return list(ids)
+    picks = np.linspace(0, len(ids) - 1, k).round().astype(int)
+    return [ids[i] for i in sorted(set(picks.tolist()))]
+
+
+def compute_map(
+    settings: Settings,
+    factory: sessionmaker[Session],
+    buffer: _Buffer,
+    model: _Sampler,
+    version: str,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> MapSummary:
+    """Map ``model``'s uncertainty over the buffer's logs and store it under ``version``."""
+    wn = settings.where_next
+    grid, extent = settings.perception.grid_size, settings.perception.extent_m
+    started = time.monotonic()
+    logs = store.logs_with_states(factory)[: wn.max_logs]
+    plans = [(log_id, store.state_poses(factory, log_id)) for log_id in logs]
+    total = sum(min(len(poses), wn.states_per_log) for _, poses in plans)
+    tiles: list[Tile] = []
+    done = mapped = 0
+    complete = True
+    for log_id, poses in plans:
+        if time.monotonic() - started > wn.max_seconds:
+            complete = False
+            log.warning("where-next map for %s: time budget spent after %d of %d logs", version, mapped, len(logs))
+            break
+        acc = LogUncertaintyMap(log_id, wn.tile_m, grid, extent)
+        for p in poses:
+            acc.add_pose(p.id, p.pose)
+        chosen = spaced([p.id for p in poses], wn.states_per_log)
+        batch = buffer.get(chosen)
+        for i, state_id in enumerate(batch.ids):
+            past = np.asarray(batch.x_past[i], np.float32)
+            samples = np.asarray(model.sample(past, wn.samples, seed=state_id))
+            entropy = cell_uncertainty(samples[:, Channel.ROAD]).entropy
+            pose = batch.metas[i].pose_xy_yaw
+            acc.add_state(state_id, pose, entropy, past[Channel.OBSERVED] > 0.5)
+            done += 1
+            if on_progress is not None:
+                on_progress(done, total)
+        tiles.extend(acc.tiles(wn.visit_scale))
+        mapped += 1
+    seconds = round(time.monotonic() - started, 3)
+    info = {"samples": wn.samples, "states_per_log": wn.states_per_log, "seconds": seconds, "logs_total": len(logs)}
+    store.write_map(factory, version, wn.tile_m, wn.visit_scale, tiles, mapped, done, complete, info)
+    log.info("where-next map for %s: %d logs, %d states, %d tiles in %.1fs", version, mapped, done, len(tiles), seconds)
+    return MapSummary(version, mapped, done, len(tiles), complete, seconds)
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """The top places of the stored map at one tile size."""
+
+    map: MapRecord
+    tile_m: float
+    places: list[Tile]
+
+
+MAX_TOP = 1000
+
+
+def check_ranking_values(top: int, tile_m: float | None) -> None:
+    """``WhereNextValueError`` for a ``top`` outside 1..MAX_TOP or a tile size that is not positive and finite."""
+    if isinstance(top, bool) or not 1 <= top <= MAX_TOP:
+        raise WhereNextValueError(f"top must be an integer from 1 to {MAX_TOP}, got {top}")
+    if tile_m is not None and not (np.isfinite(tile_m) and tile_m > 0):
+        raise WhereNextValueError(f"tile size must be a positive number of metres, got {tile_m}")
+
+
+def tile_factor(stored_m: float, tile_m: float) -> int:
+    """How many stored tiles per side make one of ``tile_m``: it must be a whole multiple of the stored size."""
+    factor = round(tile_m / stored_m)
+    if factor < 1 or abs(factor * stored_m - tile_m) > 1e-6 * max(1.0, tile_m):
+        raise WhereNextValueError(
+            f"tile size {tile_m:g} m is not a whole multiple of the stored map's {stored_m:g} m tiles "
+            f"(set where_next.tile_m and let the map job run again for finer tiles)"
+        )
+    return factor
+
+
+def stored_map(factory: sessionmaker[Session]) -> MapRecord:
+    """The stored map; ``NotFoundError`` before the first map job finished."""
+    record = store.latest_map(factory)
+    if record is None:
+        raise NotFoundError("no where-next map yet: it is computed by a background job after a world model is promoted")
+    return record
+
+
+def ranking(factory: sessionmaker[Session], top: int, tile_m: float | None = None) -> Ranking:
+    """The ``top`` places of the stored map, at its own tile size or a whole multiple of it."""
+    check_ranking_values(top, tile_m)
+    record = stored_map(factory)
+    if tile_m is None or tile_factor(record.tile_m, tile_m) == 1:
+        return Ranking(record, record.tile_m, store.top_tiles(factory, record.id, top))
+    factor = tile_factor(record.tile_m, tile_m)
+    merged = merge_tiles(store.map_tiles(factory, record.id), factor, record.visit_scale)
+    return Ranking(record, record.tile_m * factor, top_places(merged, top))
+
+
+def log_tiles(factory: sessionmaker[Session], log_id: int) -> tuple[MapRecord, list[Tile]]:
+    """One log's tiles in the stored map; ``NotFoundError`` when the map has none for it."""
+    record = stored_map(factory)
+    tiles = store.map_tiles(factory, record.id, log_id)
+    if not tiles:
+        raise NotFoundError(f"log {log_id} is not in the where-next map of {record.model_version}")
+    return record, tiles
+
+
+def map_logs(factory: sessionmaker[Session]) -> tuple[MapRecord, list[tuple[int, str, int]]]:
+    """The stored map and (log id, name, tiles) of each of its logs."""
+    record = stored_map(factory)
+    return record, store.map_logs(factory, record.id)
