@@ -162,3 +162,14 @@ def wait_for(predicate: Callable[[], bool], timeout: float = 30.0) -> None:
         if time.monotonic() > deadline:
             raise AssertionError("condition not reached in time")
         time.sleep(0.05)
+
+
+def status_line(sock: socket.socket) -> str:
+    """The status line of the answer on a raw socket ('' when the server closed without one)."""
+    answer = b""
+    while b"\r\n" not in answer:
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        answer += chunk
+    return answer.split(b"\r\n", 1)[0].decode("latin-1")

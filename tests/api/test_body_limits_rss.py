@@ -20,7 +20,7 @@ import pytest
 from api.npy import encode_b64_npy
 from benchmarks.bench_api import serve_process
 from perception.logscan import MAGIC
-from tests.api.conftest import Checkpoint, make_settings, partial_road, register_model
+from tests.api.conftest import Checkpoint, make_settings, partial_road, register_model, status_line
 
 BODY_BYTES = 300 * 10**6
 CHUNK = 2**20
@@ -94,13 +94,7 @@ def _send(server: ServeProcess, path: str, content_type: str, start: bytes, chun
                     sock.sendall(b"0\r\n\r\n")
         except (BrokenPipeError, ConnectionResetError):
             pass  # the server closed after answering; the answer is already in the socket's buffer
-        answer = b""
-        while b"\r\n" not in answer:
-            data = sock.recv(65536)
-            if not data:
-                break
-            answer += data
-    return answer.split(b"\r\n", 1)[0].decode("latin-1"), sent
+        return status_line(sock), sent
 
 
 def _normal_sample(client: httpx.Client) -> None:

@@ -16,7 +16,15 @@ import pytest
 
 from api.npy import encode_b64_npy
 from service.serving import AdmissionCounters
-from tests.api.conftest import Checkpoint, LiveServer, make_settings, partial_road, register_model, wait_for
+from tests.api.conftest import (
+    Checkpoint,
+    LiveServer,
+    make_settings,
+    partial_road,
+    register_model,
+    status_line,
+    wait_for,
+)
 
 KEY = "s3cret-key"
 BODY_LIMIT = 2**20
@@ -70,16 +78,6 @@ def _raw_request(server: LiveServer, head: str, body: bytes = b"") -> socket.soc
     sock = socket.create_connection(("127.0.0.1", server.port), timeout=30)
     sock.sendall(head.encode("latin-1") + b"\r\n" + body)
     return sock
-
-
-def _status_line(sock: socket.socket) -> str:
-    answer = b""
-    while b"\r\n\r\n" not in answer:
-        chunk = sock.recv(65536)
-        if not chunk:
-            break
-        answer += chunk
-    return answer.split(b"\r\n", 1)[0].decode("latin-1")
 
 
 def test_a_full_queue_answers_503_with_retry_after_and_recovers(slow_batcher: LiveServer) -> None:
@@ -156,7 +154,7 @@ def test_bodies_above_the_limit_are_refused_before_they_are_read(slow_batcher: L
         b"\x93NUMPY" + b"\0" * 65536,
     )
     with declared:
-        assert _status_line(declared) == "HTTP/1.1 413 Request Entity Too Large"
+        assert status_line(declared) == "HTTP/1.1 413 Request Entity Too Large"
     # Streamed without a length: cut at the limit while the body is still coming (the last chunk never sent).
     chunked = _raw_request(
         slow_batcher,
@@ -166,7 +164,7 @@ def test_bodies_above_the_limit_are_refused_before_they_are_read(slow_batcher: L
         piece = b"[" + b" " * 65535
         for _ in range(2 * BODY_LIMIT // len(piece)):
             chunked.sendall(f"{len(piece):x}\r\n".encode() + piece + b"\r\n")
-        assert _status_line(chunked) == "HTTP/1.1 413 Request Entity Too Large"
+        assert status_line(chunked) == "HTTP/1.1 413 Request Entity Too Large"
     with slow_batcher.client() as client:
         _problem(client.post("/v1/sample", content=b"[" * (BODY_LIMIT + 1)), 413, "body-too-large")
         assert client.get("/healthz").status_code == 200

@@ -318,20 +318,20 @@ def test_undecodable_cdr_messages(tmp_path: Path) -> None:
     assert frames[0].gt_pose is not None and frames[0].gt_pose[0, 3] == 0.0
 
 
-def test_foxglove_cloud_with_bad_stride(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("stride", "problem"),
+    [
+        (7, "not a multiple of point_stride 7"),  # 10 points of 20 bytes are not a whole number of 7-byte points
+        (8, "smaller than its fields"),  # 200 bytes hold 25 points of 8 bytes, but z at offset 8 is outside them
+    ],
+)
+def test_foxglove_cloud_with_bad_stride(tmp_path: Path, stride: int, problem: str) -> None:
     path = tmp_path / "fox.mcap"
     message = foxglove_cloud(cloud_columns(10, 0), T0_NS)
-    message.point_stride = 7  # 10 points of 20 bytes are not a whole number of 7-byte points
+    message.point_stride = stride
     with path.open("wb") as stream:
         writer = ProtobufWriter(stream)
         writer.write_message("/velodyne", message, log_time=T0_NS)
         writer.finish()
-    with pytest.raises(InvalidPointCloudError, match="not a multiple of point_stride 7"):
-        _read_all(path)
-    message.point_stride = 8  # 200 bytes hold 25 points of 8 bytes, but z at offset 8 is outside them
-    with path.open("wb") as stream:
-        writer = ProtobufWriter(stream)
-        writer.write_message("/velodyne", message, log_time=T0_NS)
-        writer.finish()
-    with pytest.raises(InvalidPointCloudError, match="smaller than its fields"):
+    with pytest.raises(InvalidPointCloudError, match=problem):
         _read_all(path)

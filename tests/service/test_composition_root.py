@@ -45,6 +45,14 @@ class Census:
     def open_connections(self) -> int:
         return self.connects - self.closes
 
+    def assert_one_engine_migrated_once_and_closed(self) -> None:
+        """What a whole run of an entry point must leave: it built one engine, the composition root checked the
+        schema once (the buffer not again), and every connection it opened is closed."""
+        assert len(self.engines) == 1
+        assert self.root_migrations == 1
+        assert self.buffer_migrations == 0
+        assert self.open_connections == 0
+
 
 @pytest.fixture
 def census(monkeypatch: pytest.MonkeyPatch) -> Census:
@@ -96,12 +104,9 @@ def test_the_api_builds_one_engine_migrates_once_and_closes_everything(data_dir:
         assert len(census.engines) == 1
         assert census.open_connections >= 1  # the pool holds the connection the requests used
     assert app.state.services is None
-    assert len(census.engines) == 1
-    assert census.root_migrations == 1
-    assert census.buffer_migrations == 0
+    census.assert_one_engine_migrated_once_and_closed()
     assert census.alembic_runs == 1
     assert census.connects >= 1
-    assert census.open_connections == 0
 
 
 def test_the_worker_builds_one_engine_migrates_once_and_closes_everything(data_dir: Path, census: Census) -> None:
@@ -111,11 +116,8 @@ def test_the_worker_builds_one_engine_migrates_once_and_closes_everything(data_d
         assert runtime.buffer.engine is runtime.engine  # the buffer, queue and registry share the one engine
     finally:
         runtime.close()
-    assert len(census.engines) == 1
-    assert census.root_migrations == 1
-    assert census.buffer_migrations == 0
+    census.assert_one_engine_migrated_once_and_closed()
     assert census.alembic_runs == 1
-    assert census.open_connections == 0
 
 
 def test_a_runtime_over_a_migrated_database_does_not_migrate_again(data_dir: Path, census: Census) -> None:
@@ -170,7 +172,4 @@ def test_a_whole_training_round_runs_on_the_workers_one_engine(
         assert runtime.registry.current("pseudo-gt") is not None
     finally:
         runtime.close()
-    assert len(census.engines) == 1
-    assert census.root_migrations == 1
-    assert census.buffer_migrations == 0
-    assert census.open_connections == 0
+    census.assert_one_engine_migrated_once_and_closed()

@@ -40,20 +40,24 @@ def _sim_log(path: Path, duration_s: float, seed: int = 3) -> Path:
     return path
 
 
+def _tiny_settings(data_dir: Path, config_file: Path) -> tuple[Path, Settings]:
+    """A config file for the tiny preset on CPU over ``data_dir`` (the CLI reads it with --config) and its settings."""
+    config = {
+        "data_dir": str(data_dir),
+        "perception": PERCEPTION,
+        "worldmodel": {"preset": "tiny", "num_threads": 1, "device": "cpu"},
+    }
+    config_file.write_text(yaml.safe_dump(config))
+    return config_file, load_settings(config_file)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Settings]:
     """Settings whose training buffer holds a few hand-made states and a promoted tiny model trained on them."""
     from replay.buffer import ReplayBuffer
 
     data_dir = tmp_path_factory.mktemp("evaluate-log")
-    config = {
-        "data_dir": str(data_dir),
-        "perception": PERCEPTION,
-        "worldmodel": {"preset": "tiny", "num_threads": 1, "device": "cpu"},
-    }
-    config_file = data_dir / "pwm.yaml"
-    config_file.write_text(yaml.safe_dump(config))
-    settings = load_settings(config_file)
+    config_file, settings = _tiny_settings(data_dir, data_dir / "pwm.yaml")
     past, full, _ = road_dataset(4, seed=1)
     with ReplayBuffer(settings.resolved_database_url, settings.blob_dir, val_fraction=0.0) as buffer:
         record = buffer.register_log(hashlib.sha256(b"train").hexdigest(), "train.mcap", 10)
@@ -218,15 +222,7 @@ def test_a_labelled_drive_is_also_scored_against_the_promoted_learned_labeller_s
     from service.base_models import ROAD_LABELLER, register_base_models
 
     _, settings = trained
-    data_dir = tmp_path / "var"
-    config = {
-        "data_dir": str(data_dir),
-        "perception": PERCEPTION,
-        "worldmodel": {"preset": "tiny", "num_threads": 1, "device": "cpu"},
-    }
-    config_file = tmp_path / "pwm.yaml"
-    config_file.write_text(yaml.safe_dump(config))
-    own = load_settings(config_file)
+    config_file, own = _tiny_settings(tmp_path / "var", tmp_path / "pwm.yaml")
     with open_runtime(settings, with_buffer=False) as rt:
         model_dir, _ = resolve_checkpoint(rt.registry, WORLD_MODEL, None)
     with open_runtime(own, with_buffer=False) as rt:

@@ -83,11 +83,16 @@ def _road_agreement(truth: WorldTruth, mask: NDArray[np.bool_], place: tuple[flo
 
 
 @pytest.fixture(scope="module")
+def config_file(trained: tuple[Path, Settings]) -> Path:  # noqa: F811
+    """The promoted tiny model's config file, for ``pwm --config``."""
+    return trained[0]
+
+
+@pytest.fixture(scope="module")
 def predicted(
-    trained: tuple[Path, Settings],  # noqa: F811
+    config_file: Path,
     tmp_path_factory: pytest.TempPathFactory,
 ) -> tuple[Path, Path]:
-    config_file, _ = trained
     root = tmp_path_factory.mktemp("predict")
     log = _sim_log(root / "drive.mcap", duration_s=7.0)
     out = root / "pred.mcap"
@@ -177,11 +182,10 @@ def test_the_grids_put_the_road_where_the_true_road_map_has_it(predicted: tuple[
 
 
 def test_mean_std_and_samples_are_probabilities_and_the_summary_counts_them(
-    trained: tuple[Path, Settings],  # noqa: F811
+    config_file: Path,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    config_file, _ = trained
     log = _sim_log(tmp_path / "short.mcap", duration_s=5.0, seed=4)
     out = tmp_path / "p.mcap"
     assert main(["--config", str(config_file), "predict", str(log), "--out", str(out), "-n", "3", "--json"]) == 0
@@ -233,11 +237,10 @@ def _one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
 
 
 def test_bad_input_is_one_line_and_exit_code_2(
-    trained: tuple[Path, Settings],  # noqa: F811
+    config_file: Path,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    config_file, _ = trained
     out = tmp_path / "never.mcap"
     # WARNING: the model's INFO line on loading would be a second stderr line; the error must be the only one.
     base = ["--config", str(config_file), "--log-level", "WARNING", "predict"]
@@ -419,13 +422,12 @@ def test_the_live_view_publishes_the_files_messages_to_a_foxglove_websocket_clie
 
 
 def test_live_view_errors_are_one_line_and_a_run_without_a_viewer_still_ends(
-    trained: tuple[Path, Settings],  # noqa: F811
+    config_file: Path,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     import socket
 
-    config_file, _ = trained
     base = ["--config", str(config_file), "--log-level", "WARNING", "predict"]
     log = _sim_log(tmp_path / "drive.mcap", duration_s=5.0, seed=6)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import pytest
 import torch
@@ -22,29 +24,38 @@ def _random_full(rng: np.random.Generator, b: int = 3, size: int = 32) -> np.nda
     return x
 
 
-def test_every_confidently_observed_cell_keeps_its_observation() -> None:
-    rng = np.random.default_rng(0)
+class _Composed(NamedTuple):
+    x_full: np.ndarray
+    structure: np.ndarray
+    texture: np.ndarray
+    x_star: np.ndarray
+    observed: np.ndarray
+    confident: np.ndarray  # observed with a road value of at most 0.25 or above 0.75
+
+
+def _composed(seed: int) -> _Composed:
+    """x_star composed of a random x_full, structure and texture, with the cells the rules tell apart."""
+    rng = np.random.default_rng(seed)
     x_full = _random_full(rng)
     structure = rng.random(x_full[:, 0].shape).astype(np.float32)
     texture = rng.random(x_full[:, 0].shape).astype(np.float32)
     x_star = compose_x_star(x_full, structure, texture)
     road, observed = x_full[:, Channel.ROAD], x_full[:, Channel.OBSERVED] > 0.5
     confident = observed & ((road > 0.75) | (road < 0.25))
-    assert confident.sum() > 100
+    return _Composed(x_full, structure, texture, x_star, observed, confident)
+
+
+def test_every_confidently_observed_cell_keeps_its_observation() -> None:
+    c = _composed(seed=0)
+    assert c.confident.sum() > 100
     for channel in Channel:
         if channel != Channel.OBSERVED:
-            assert np.array_equal(x_star[:, channel][confident], x_full[:, channel][confident]), channel.name
-    assert np.all(x_star[:, Channel.OBSERVED] == 1.0)
+            assert np.array_equal(c.x_star[:, channel][c.confident], c.x_full[:, channel][c.confident]), channel.name
+    assert np.all(c.x_star[:, Channel.OBSERVED] == 1.0)
 
 
 def test_other_cells_take_the_thresholded_structure_and_texture_only_on_never_observed_road() -> None:
-    rng = np.random.default_rng(1)
-    x_full = _random_full(rng)
-    structure = rng.random(x_full[:, 0].shape).astype(np.float32)
-    texture = rng.random(x_full[:, 0].shape).astype(np.float32)
-    x_star = compose_x_star(x_full, structure, texture)
-    road, observed = x_full[:, Channel.ROAD], x_full[:, Channel.OBSERVED] > 0.5
-    confident = observed & ((road > 0.75) | (road < 0.25))
+    x_full, structure, texture, x_star, observed, confident = _composed(seed=1)
     rest = ~confident
     assert np.array_equal(x_star[:, Channel.ROAD][rest], (structure[rest] > 0.5).astype(np.float32))
     new_road = ~observed & (structure > 0.5)

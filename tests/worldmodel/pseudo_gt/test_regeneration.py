@@ -4,6 +4,8 @@ of x_star (idempotent, stale tracking, bad blobs skipped) on a real SQLite file 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -67,11 +69,13 @@ def _settings(data_dir: Path, url: str, **overrides: Any) -> Settings:
     )
 
 
-def _filled_buffer(settings: Settings) -> tuple[Any, list[int]]:
-    buffer = ReplayBuffer(settings.resolved_database_url, settings.blob_dir, val_fraction=0.0, seed=0)
-    log = buffer.register_log("ab" * 32, "toy.mcap", 123)
-    ids = buffer.add(log.id, _samples(N_SAMPLES, seed=2))
-    return buffer, list(ids)
+@contextmanager
+def _filled_buffer(settings: Settings) -> Iterator[tuple[Any, list[int]]]:
+    """The settings' buffer holding ``N_SAMPLES`` toy samples of one log, and their ids; closed when the block ends."""
+    with ReplayBuffer(settings.resolved_database_url, settings.blob_dir, val_fraction=0.0, seed=0) as buffer:
+        log = buffer.register_log("ab" * 32, "toy.mcap", 123)
+        ids = buffer.add(log.id, _samples(N_SAMPLES, seed=2))
+        yield buffer, list(ids)
 
 
 def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_nothing(
@@ -80,8 +84,7 @@ def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_noth
     from service.pseudo_gt import regenerate
 
     settings = _settings(data_dir, db_url)
-    buffer, ids = _filled_buffer(settings)
-    try:
+    with _filled_buffer(settings) as (buffer, ids):
         model = PseudoGroundTruth.load(stage1_folder)
         assert sorted(buffer.stale_ids(model.version)) == sorted(ids)
         updates: list[dict[str, Any]] = []
@@ -108,8 +111,6 @@ def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_noth
         assert (again["candidates"], again["processed"]) == (N_SAMPLES, N_SAMPLES)
         np.testing.assert_array_equal(np.asarray(buffer.get(ids).x_target), np.asarray(batch.x_target))
         assert sorted(buffer.stale_ids("another-version")) == sorted(ids)
-    finally:
-        _close(buffer)
 
 
 def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
@@ -121,8 +122,7 @@ def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
     from service.pseudo_gt import regenerate
 
     settings = _settings(data_dir, sqlite_url)
-    buffer, ids = _filled_buffer(settings)
-    try:
+    with _filled_buffer(settings) as (buffer, ids):
         engine = make_engine(sqlite_url)
         with session_factory(engine)() as session:
             keys = dict(session.execute(select(SampleRow.id, SampleRow.blob_key).where(SampleRow.id.in_(ids))).all())
@@ -140,8 +140,6 @@ def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
         assert all(item["reason"] for item in report["skipped"])
         version = PseudoGroundTruth.load(stage1_folder).version
         assert sorted(buffer.stale_ids(version)) == sorted([missing, corrupt])  # retried next time
-    finally:
-        _close(buffer)
 
 
 def test_service_training_registers_promotes_and_fine_tunes_from_a_version(data_dir: Path, sqlite_url: str) -> None:
@@ -149,10 +147,8 @@ def test_service_training_registers_promotes_and_fine_tunes_from_a_version(data_
     from service.pseudo_gt import train_stage1 as service_train
 
     settings = _settings(data_dir, sqlite_url, pseudo_gt={"structure_batch": 2, "texture_batch": 2})
-    buffer, ids = _filled_buffer(settings)
-    rt = open_runtime(settings, with_buffer=False)
-    registry = rt.registry
-    try:
+    with _filled_buffer(settings) as (buffer, ids), open_runtime(settings, with_buffer=False) as rt:
+        registry = rt.registry
         updates: list[dict[str, Any]] = []
         first = service_train(settings, steps=1, buffer=buffer, registry=registry, on_progress=updates.append)
         assert Path(first["path"]).is_dir() and first["parent"] is None
@@ -169,9 +165,6 @@ def test_service_training_registers_promotes_and_fine_tunes_from_a_version(data_
 
         report = regenerate(settings, buffer=buffer, registry=registry)  # the promoted version by default
         assert report["version"] == second["version"] and report["processed"] == len(ids)
-    finally:
-        rt.close()
-        _close(buffer)
 
 
 def test_cli_regenerate_prints_one_json_report(
@@ -180,8 +173,8 @@ def test_cli_regenerate_prints_one_json_report(
     from cli import main
 
     settings = _settings(data_dir, sqlite_url)
-    buffer, ids = _filled_buffer(settings)
-    _close(buffer)
+    with _filled_buffer(settings) as (_, ids):
+        pass  # the command opens the buffer itself
     argv = ["--data-dir", str(data_dir), "--database-url", sqlite_url, "pseudo-gt", "regenerate"]
     assert main([*argv, "--model-version", str(stage1_folder), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
@@ -192,12 +185,6 @@ def test_cli_regenerate_prints_one_json_report(
     other.mkdir()
     assert main(["--data-dir", str(other), "pseudo-gt", "regenerate", "--all"]) == 2
     assert "no pseudo-ground-truth model" in capsys.readouterr().err
-
-
-def _close(buffer: Any) -> None:
-    close = getattr(buffer, "close", None)
-    if callable(close):
-        close()
 
 
 def test_service_settings_reach_stage1_restarts_averaging_and_snapshot_selection(
@@ -213,8 +200,7 @@ def test_service_settings_reach_stage1_restarts_averaging_and_snapshot_selection
         "texture_select_every": 1,
     }
     settings = _settings(data_dir, sqlite_url, pseudo_gt=pseudo_gt)
-    buffer, _ = _filled_buffer(settings)
-    try:
+    with _filled_buffer(settings) as (buffer, _):
         val_log = buffer.register_log("cd" * 32, "val.mcap", 456, split="val")
         buffer.add(val_log.id, _samples(4, seed=8))  # the holdout the candidates and snapshots are scored on
         with open_runtime(settings, with_buffer=False) as rt:
@@ -230,5 +216,3 @@ def test_service_settings_reach_stage1_restarts_averaging_and_snapshot_selection
         with buffer.engine.connect() as conn:
             counts = conn.execute(select(SampleRow.times_sampled).where(SampleRow.id.in_(val_ids))).scalars()
             assert len(val_ids) == 4 and set(counts) == {0}
-    finally:
-        _close(buffer)
