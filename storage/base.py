@@ -100,11 +100,11 @@ class ObjectStore(Protocol):
         ...
 
     def list(self, prefix: str = "") -> Iterator[ObjectInfo]:
-        """Every object whose key starts with ``prefix`` (a plain string prefix, not only a folder), in no set
-        order; temporary files and incomplete uploads are never listed."""
+        """Every object below the folder ``prefix`` (``"x"`` and ``"x/"`` both list ``x/…``, not ``xy``; empty:
+        all), in no set order; temporary files and incomplete uploads are never listed."""
         ...
 
     def abort_stale_writes(self, prefix: str = "", older_than_s: float = 3600.0) -> int:
-        """Remove what crashed writers left below ``prefix`` (temporary files, incomplete multipart uploads)
+        """Remove what crashed writers left below the folder ``prefix`` (temporary files, incomplete multipart uploads)
         started more than ``older_than_s`` ago; returns how many."""
         ...

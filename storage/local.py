@@ -213,23 +213,20 @@ class LocalStore:
                 yield ObjectInfo(rel, st.st_size, st.st_mtime)
 
     def _walk(self, prefix: str) -> Iterator[tuple[Path, str]]:
-        """Files below the folder part of ``prefix`` whose relative key starts with ``prefix`` (temporary ones
-        included), with their keys."""
-        folder_part, _, _ = prefix.rpartition("/")
-        start = self.root / folder_part if folder_part else self.root
-        stack = [(start, folder_part)]
+        """Files below the folder ``prefix`` (temporary ones included), with their keys."""
+        folder = prefix.strip("/")
+        stack = [(self.root / folder if folder else self.root, folder)]
         while stack:
-            folder, rel = stack.pop()
+            path, rel = stack.pop()
             try:
-                entries = list(os.scandir(folder))
+                entries = list(os.scandir(path))
             except (FileNotFoundError, NotADirectoryError):
                 continue
             for entry in entries:
                 key = f"{rel}/{entry.name}" if rel else entry.name
                 if entry.is_dir(follow_symlinks=False):
-                    if key.startswith(prefix) or prefix.startswith(key + "/"):
-                        stack.append((Path(entry.path), key))
-                elif entry.is_file(follow_symlinks=False) and key.startswith(prefix):
+                    stack.append((Path(entry.path), key))
+                elif entry.is_file(follow_symlinks=False):
                     yield Path(entry.path), key
 
     def abort_stale_writes(self, prefix: str = "", older_than_s: float = 3600.0) -> int:

@@ -24,11 +24,16 @@ def iter_chunks(source: Source, size: int = READ_SIZE) -> Iterator[bytes]:
 def iter_parts(source: Source, part_size: int) -> Iterator[bytes]:
     """The stream regrouped into parts of exactly ``part_size`` bytes (the last one shorter, never empty unless
     the whole stream is): S3 multipart needs every part but the last at least 5 MiB. Holds one part at a time."""
-    buf = bytearray()
+    pending: list[bytes] = []
+    held = 0
     for chunk in iter_chunks(source, min(part_size, READ_SIZE)):
-        buf += chunk
-        while len(buf) >= part_size:
-            yield bytes(buf[:part_size])
-            del buf[:part_size]
-    if buf:
-        yield bytes(buf)
+        pending.append(chunk)
+        held += len(chunk)
+        if held >= part_size:
+            joined = b"".join(pending)
+            for start in range(0, len(joined) - part_size + 1, part_size):
+                yield joined[start : start + part_size]
+            rest = joined[len(joined) - len(joined) % part_size :]
+            pending, held = ([rest], len(rest)) if rest else ([], 0)
+    if pending:
+        yield b"".join(pending)
