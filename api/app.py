@@ -12,7 +12,6 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel
 
 from api.dashboard import router as dashboard
@@ -107,16 +106,12 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
 def _document(app: FastAPI, max_samples: int) -> None:
     """Add what FastAPI cannot infer: the problem schema and the hand-parsed request bodies' schemas."""
 
+    generated = app.openapi  # FastAPI's own schema of the routes and the app's title, summary and version
+
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is not None:
             return app.openapi_schema
-        schema = get_openapi(
-            title=app.title,
-            version=app.version,
-            summary=app.summary,
-            description=app.description,
-            routes=app.routes,
-        )
+        schema = generated()
         components = schema.setdefault("components", {}).setdefault("schemas", {})
         documented: tuple[type[BaseModel], ...] = (Problem, *sample.documented_models(max_samples))
         for model in documented:

@@ -99,14 +99,8 @@ async def upload_log(
             f"upload an MCAP log as application/octet-stream, application/x-mcap or multipart/form-data, "
             f"not {media_type!r}",
         )
-    body = UploadAccepted(
-        log_id=receipt.log_id,
-        job_id=receipt.job_id,
-        sha256=receipt.sha256,
-        size_bytes=receipt.size_bytes,
-        duplicate=receipt.duplicate,
-        status_url=f"/v1/logs/{receipt.log_id}",
-    )
+    # The answer is the receipt, field for field, and where to follow the ingestion.
+    body = UploadAccepted(**dataclasses.asdict(receipt), status_url=f"/v1/logs/{receipt.log_id}")
     return JSONResponse(body.model_dump(), status_code=202, headers={"Location": body.status_url})
 
 
