@@ -1,24 +1,23 @@
-"""Content-addressed blob files: the bytes of one sample (or one pseudo ground truth) under their sha256.
+"""Content-addressed blobs: the bytes of one sample (or one pseudo ground truth) under their sha256, in an object
+store (``storage``): the local blob folder by default, an S3 bucket when ``storage.url`` says so.
 
-A blob is written to a temporary file in its final folder, fsynced, renamed into place and the folder fsynced,
-so a reader (or a crash) never sees half a blob under a real key. Reads check the sha256 against the key, so a
-torn or bit-rotted file is a ``BlobError``, never silently wrong data. Files that no database row names are
-orphans; ``sweep_orphans`` removes them (and temporary files a crashed writer left behind).
+Each blob is written create-only under ``ab/abcd…`` (one fan-out level: 256 folders keep each below a few thousand
+files up to a million blobs, and a new blob rarely needs a new folder): the store makes it appear whole or not at
+all, so a reader (or a crash) never sees half a blob under a real key, and a blob already there is left alone (the
+same key means the same bytes). Reads check the sha256 against the key, so a torn or bit-rotted object is a
+``BlobError``, never silently wrong data. Objects that no database row names are orphans; ``sweep_orphans`` removes
+them (and what crashed writers left behind: temporary files, incomplete uploads).
 
-Keys fan out over one folder level (``ab/abcd…``): 256 folders keep each below a few thousand files up to a
-million blobs, and a new blob rarely needs a new folder (each costs two extra fsyncs). ``put_many`` writes a
-batch from a few threads so the filesystem journal can merge their fsyncs into one commit, and fsyncs each
-folder once per batch.
+``put_many`` hands the whole batch to the store, which writes it concurrently (on the folder, so the file system
+journal can merge the fsyncs; on S3, so round trips overlap), and ``read_many`` reads a batch concurrently from a
+remote store, where each read is a round trip.
 """
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import logging
-import os
 import re
-import time
 from collections.abc import Container, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -27,14 +26,15 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from durable import TMP_PREFIX, fsync_dir, write_file_atomically
 from replay import codec
 from replay.errors import BlobError
+from storage import LocalStore, ObjectCorrupt, ObjectNotFound, ObjectStore, StorageError
 
 log = logging.getLogger(__name__)
 
 _KEY = re.compile(r"[0-9a-f]{64}")
-_WRITER_THREADS = 8  # fsync waits on the disk, not the CPU: a few threads let the journal batch them
+_OBJECT = re.compile(r"([0-9a-f]{2})/([0-9a-f]{64})")
+_READ_THREADS = 8  # reads from a remote store wait on round trips, not the CPU
 
 
 @dataclass(frozen=True)
@@ -60,85 +60,98 @@ def blob_key(data: bytes) -> str:
 
 
 class BlobStore:
-    """Blobs under ``root``; see the module docstring for the guarantees."""
+    """Blobs in ``root`` (a folder, or any ``ObjectStore``); see the module docstring for the guarantees."""
 
-    def __init__(self, root: Path, *, verify: bool = True) -> None:
-        self.root = Path(root)
+    def __init__(self, root: Path | str | ObjectStore, *, verify: bool = True) -> None:
+        try:
+            self.objects: ObjectStore = LocalStore(Path(root)) if isinstance(root, str | Path) else root
+        except StorageError as exc:
+            raise BlobError(str(exc)) from exc
         self.verify = verify
-        self.root.mkdir(parents=True, exist_ok=True)
 
-    # ---- paths -------------------------------------------------------------------------------------------
-    def path(self, key: str) -> Path:
+    @property
+    def url(self) -> str:
+        """Where the blobs are (a folder, or ``s3://bucket/prefix``), for messages."""
+        return self.objects.url
+
+    @property
+    def root(self) -> Path:
+        """The blob folder of a local store (``BlobError`` for a remote one, which has none)."""
+        if not isinstance(self.objects, LocalStore):
+            raise BlobError(f"blobs in {self.url} are in no local folder")
+        return self.objects.root
+
+    # ---- keys --------------------------------------------------------------------------------------------
+    @staticmethod
+    def object_key(key: str) -> str:
         if not _KEY.fullmatch(key):
-            # Keys come from the database; refuse anything that could name a path outside the store.
+            # Keys come from the database; refuse anything that could name an object outside the blobs.
             raise BlobError(f"malformed blob key {key[:80]!r}")
-        return self.root / key[:2] / key
+        return f"{key[:2]}/{key}"
+
+    def path(self, key: str) -> Path:
+        """The file of a blob in a local store."""
+        return self.root / self.object_key(key)
 
     def exists(self, key: str) -> bool:
-        return self.path(key).is_file()
+        try:
+            return self.objects.exists(self.object_key(key))
+        except StorageError as exc:
+            raise BlobError(f"cannot look up blob {key[:12]}: {exc}") from exc
 
     # ---- writing -----------------------------------------------------------------------------------------
     def put(self, data: bytes) -> StoredBlob:
-        """Store ``data`` under its sha256 (atomically; a no-op when an intact copy is already there)."""
-        return self._put(data, sync_folder=True)
+        """Store ``data`` under its sha256 (atomically; a no-op when a copy is already there)."""
+        return self.put_many([data])[0]
 
     def put_many(self, blobs: Sequence[bytes]) -> list[StoredBlob]:
-        """``put`` for a batch: every blob durable (file and folder fsynced) when this returns."""
-        if len(blobs) <= 1:
-            return [self.put(b) for b in blobs]
-        with ThreadPoolExecutor(max_workers=min(_WRITER_THREADS, len(blobs))) as pool:
-            results = list(pool.map(lambda data: self._put(data, sync_folder=False), blobs))
-        folders = sorted({self.path(r.key).parent for r in results if r.written})
+        """``put`` for a batch, written concurrently: every blob durable when this returns."""
+        keys = [blob_key(data) for data in blobs]
+        unique = dict(zip(keys, blobs, strict=True))  # a batch may hold the same bytes twice: write them once
         try:
-            with ThreadPoolExecutor(max_workers=min(_WRITER_THREADS, max(1, len(folders)))) as pool:
-                list(pool.map(fsync_dir, folders))
-        except OSError as exc:
-            raise BlobError(f"cannot sync blob folders: {exc.strerror or exc}") from exc
+            written = self.objects.put_many([(self.object_key(k), d) for k, d in unique.items()], create_only=True)
+        except StorageError as exc:
+            raise BlobError(f"cannot write {len(unique)} blobs: {exc}") from exc
+        fresh = {k for k, w in zip(unique, written, strict=True) if w}
+        results = []
+        for key, data in zip(keys, blobs, strict=True):
+            results.append(StoredBlob(key, len(data), written=key in fresh))
+            fresh.discard(key)  # the second copy of a key in one batch was not written by this call
         return results
 
-    def _put(self, data: bytes, sync_folder: bool) -> StoredBlob:
-        key = blob_key(data)
-        path = self.path(key)
+    def delete(self, key: str) -> None:
+        """Remove a blob (nothing happens when it is not there)."""
         try:
-            if path.stat().st_size == len(data):
-                return StoredBlob(key, len(data), written=False)
-        except FileNotFoundError:
-            pass
-        self._write_atomic(path, data, sync_folder)
-        return StoredBlob(key, len(data), written=True)
+            self.objects.delete(self.object_key(key))
+        except StorageError as exc:
+            raise BlobError(f"cannot delete blob {key[:12]}: {exc}") from exc
 
-    def _write_atomic(self, path: Path, data: bytes, sync_folder: bool = True) -> None:
-        folder = path.parent
+    def delete_many(self, keys: Sequence[str]) -> None:
+        """``delete`` for a batch (one request per thousand on S3)."""
         try:
-            if not folder.is_dir():
-                folder.mkdir(parents=True, exist_ok=True)
-                # A new fan-out folder must itself survive a crash, or the renamed file could vanish.
-                fsync_dir(folder.parent)
-            write_file_atomically(path, data, sync_folder=sync_folder)
-        except OSError as exc:
-            reason = "disk full" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
-            raise BlobError(f"cannot write blob {path.name[:12]}: {reason}") from exc
-
-    def delete(self, key: str) -> bool:
-        """Remove a blob; False when it was not there."""
-        try:
-            self.path(key).unlink()
-        except FileNotFoundError:
-            return False
-        return True
+            self.objects.delete_many([self.object_key(key) for key in keys])
+        except StorageError as exc:
+            raise BlobError(f"cannot delete {len(keys)} blobs: {exc}") from exc
 
     # ---- reading -----------------------------------------------------------------------------------------
     def read(self, key: str) -> bytes:
         """The bytes of a blob, checked against its key (``BlobError`` when missing or corrupt)."""
         try:
-            data = self.path(key).read_bytes()
-        except FileNotFoundError as exc:
+            return self.objects.get(self.object_key(key), sha256=key if self.verify else None)
+        except ObjectNotFound as exc:
             raise BlobError(f"blob {key[:12]} is missing") from exc
-        except OSError as exc:
-            raise BlobError(f"cannot read blob {key[:12]}: {exc.strerror or exc}") from exc
-        if self.verify and blob_key(data) != key:
-            raise BlobError(f"blob {key[:12]} is corrupt (sha256 mismatch)")
-        return data
+        except ObjectCorrupt as exc:
+            raise BlobError(f"blob {key[:12]} is corrupt (sha256 mismatch)") from exc
+        except StorageError as exc:
+            raise BlobError(f"cannot read blob {key[:12]}: {exc}") from exc
+
+    def read_many(self, keys: Sequence[str]) -> list[bytes]:
+        """``read`` for a batch: concurrently from a remote store, in turn from the local folder (where a read is
+        a page-cache copy, cheaper than a thread hand-off)."""
+        if isinstance(self.objects, LocalStore) or len(keys) < 2:
+            return [self.read(key) for key in keys]
+        with ThreadPoolExecutor(max_workers=min(_READ_THREADS, len(keys))) as pool:
+            return list(pool.map(self.read, keys))
 
     def load(self, key: str, out: Mapping[str, NDArray[np.float32]] | None = None) -> dict[str, NDArray[np.float32]]:
         """The arrays of a blob (see ``codec.decode``)."""
@@ -147,13 +160,13 @@ class BlobStore:
     def problem(self, key: str) -> str | None:
         """Why a blob is unusable (missing, torn, wrong hash, undecodable), or None when it is intact."""
         try:
-            data = self.path(key).read_bytes()
-        except FileNotFoundError:
+            data = self.objects.get(self.object_key(key), sha256=key)
+        except ObjectNotFound:
             return "missing"
-        except OSError as exc:
-            return f"unreadable: {exc.strerror or exc}"
-        if blob_key(data) != key:
+        except ObjectCorrupt:
             return "sha256 mismatch"
+        except StorageError as exc:
+            return f"unreadable: {exc}"
         try:
             codec.decode(data)
         except BlobError as exc:
@@ -162,43 +175,39 @@ class BlobStore:
 
     # ---- housekeeping ------------------------------------------------------------------------------------
     def keys(self) -> Iterator[str]:
-        """Every blob key on disk (temporary files excluded)."""
-        for path in self._files():
-            if _KEY.fullmatch(path.name):
-                yield path.name
+        """Every blob key in the store (temporary files and incomplete uploads excluded)."""
+        for key, _ in self._blobs():
+            yield key
 
-    def _files(self) -> Iterator[Path]:
-        for first in os.scandir(self.root):
-            if not (first.is_dir() and len(first.name) == 2):
-                continue
-            for entry in os.scandir(first.path):
-                if entry.is_file():
-                    yield Path(entry.path)
+    def _blobs(self) -> Iterator[tuple[str, int]]:
+        try:
+            for info in self.objects.list():
+                match = _OBJECT.fullmatch(info.key)
+                if match and match.group(2).startswith(match.group(1)):
+                    yield match.group(2), info.size
+        except StorageError as exc:
+            raise BlobError(f"cannot list the blobs in {self.url}: {exc}") from exc
 
     def sweep_orphans(self, known_keys: Container[str], tmp_grace_s: float = 3600.0) -> SweepReport:
-        """Delete blobs not in ``known_keys`` and temporary files older than ``tmp_grace_s``.
+        """Delete blobs not in ``known_keys``, and what writers left more than ``tmp_grace_s`` ago.
 
         The caller must hold the buffer's writer lock, so no row naming a swept key commits meanwhile.
         """
-        removed = removed_bytes = tmp_removed = kept = 0
-        now = time.time()
-        for path in self._files():
-            name = path.name
-            try:
-                if name.startswith(TMP_PREFIX):
-                    if now - path.stat().st_mtime >= tmp_grace_s:
-                        path.unlink()
-                        tmp_removed += 1
-                elif _KEY.fullmatch(name):
-                    if name in known_keys:
-                        kept += 1
-                    else:
-                        size = path.stat().st_size
-                        path.unlink()
-                        removed += 1
-                        removed_bytes += size
-            except FileNotFoundError:
-                continue  # removed by someone else meanwhile
-        if removed or tmp_removed:
-            log.info("swept %d orphan blobs (%d bytes) and %d temporary files", removed, removed_bytes, tmp_removed)
-        return SweepReport(removed, removed_bytes, tmp_removed, kept)
+        orphans: list[str] = []
+        removed_bytes = kept = 0
+        for key, size in self._blobs():
+            if key in known_keys:
+                kept += 1
+            else:
+                orphans.append(self.object_key(key))
+                removed_bytes += size
+        try:
+            self.objects.delete_many(orphans)
+            tmp_removed = self.objects.abort_stale_writes(older_than_s=tmp_grace_s)
+        except StorageError as exc:
+            raise BlobError(f"cannot sweep the blobs in {self.url}: {exc}") from exc
+        if orphans or tmp_removed:
+            log.info(
+                "swept %d orphan blobs (%d bytes) and %d temporary files", len(orphans), removed_bytes, tmp_removed
+            )
+        return SweepReport(len(orphans), removed_bytes, tmp_removed, kept)

@@ -16,6 +16,8 @@ buffers (storage, writer, sampler):
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -41,6 +43,7 @@ from replay.records import AddReport, BufferStats, CheckReport, LogRecord, Sampl
 from replay.store import Store
 from replay.targets import TargetWriter
 from replay.writer import INPUT_X_STAR_VERSION, SampleWriter
+from storage import ObjectStore
 
 # Names callers import from here (kept where they were before the split).
 __all__ = [
@@ -53,18 +56,20 @@ __all__ = [
 
 
 class ReplayBuffer:
-    """The replay buffer over ``url`` (or an engine) and ``blob_dir``; migrations run on open.
+    """The replay buffer over ``url`` (or an engine) and ``blob_dir`` (a folder, or an ``ObjectStore`` such as a
+    bucket); migrations run on open.
 
     Capacity counts samples (``capacity_samples``) and/or blob bytes on disk (``capacity_bytes``). ``fifo``
     evicts the oldest insertions; ``reservoir`` keeps a uniform sample of everything ever offered (Algorithm R,
     its random choices derived from ``seed`` and the offer count so they are reproducible across restarts).
-    One buffer per blob folder: the SQLite writer lock is a file in it.
+    One buffer per blob folder: the SQLite writer lock is a file in it (beside the database file when the blobs
+    are in a bucket).
     """
 
     def __init__(
         self,
         url: str | Engine,
-        blob_dir: str | Path,
+        blob_dir: str | Path | ObjectStore,
         capacity_samples: int | None = None,
         capacity_bytes: int | None = None,
         eviction: str = "fifo",
@@ -96,8 +101,8 @@ class ReplayBuffer:
         try:
             if migrate:  # False: the caller (a process's composition root) already brought the schema to head
                 upgrade(self.engine)
-            self.blobs = BlobStore(Path(blob_dir))
-            self._store = Store(self.engine, self.blobs, Path(blob_dir) / ".writer.lock")
+            self.blobs = BlobStore(blob_dir)
+            self._store = Store(self.engine, self.blobs, _lock_file(self.engine, blob_dir))
             with self.engine.connect() as conn:
                 begin_write(conn)
                 st.ensure_keys(conn)
@@ -243,3 +248,14 @@ class ReplayBuffer:
                 trees = maintenance.rebuild_trees(conn)
             database = maintenance.vacuum_database(self.engine)
         return maintenance.vacuum_report(sweep, trees, database, started)
+
+
+def _lock_file(engine: Engine, blob_dir: str | Path | ObjectStore) -> Path:
+    """Where SQLite writers take their file lock: in the blob folder as ever, or beside the database file when the
+    blobs are in a bucket (a SQLite database is on one host, so its lock is too). PostgreSQL never uses it."""
+    if isinstance(blob_dir, str | Path):
+        return Path(blob_dir) / ".writer.lock"
+    database = engine.url.database if engine.dialect.name == "sqlite" else None
+    if database and database != ":memory:":
+        return Path(database).with_name(Path(database).name + ".writer.lock")
+    return Path(tempfile.gettempdir()) / f"pwm-{os.getpid()}-{id(engine):x}.writer.lock"

@@ -16,7 +16,7 @@ from sqlalchemy import Connection, Table, select, update
 from sqlalchemy.exc import DBAPIError
 
 from perception.sample import SampleMeta
-from replay import sampling
+from replay import codec, sampling
 from replay import state as st
 from replay.errors import BlobError, EmptyBufferError, InvalidFieldError, UnknownSampleError
 from replay.parallel import parallel_map
@@ -136,13 +136,15 @@ class SampleReader:
         first: dict[int, int] = {}
         for b, sample_id in enumerate(ids):
             first.setdefault(sample_id, b)
-        blobs = self._store.blobs
+        # Every blob of the batch fetched first, together: from a bucket each read is a round trip, and they overlap.
+        wanted = [k for b in first.values() for k in (rows[ids[b]].blob_key, rows[ids[b]].x_star_key) if k]
+        fetched = dict(zip(wanted, self._store.blobs.read_many(wanted), strict=True))
 
         def decode(b: int) -> NDArray[np.float32]:
             row = rows[ids[b]]
-            arrays = blobs.load(row.blob_key, {"x_past": x_past[b], "x_full": x_full[b]})
+            arrays = codec.decode(fetched[row.blob_key], {"x_past": x_past[b], "x_full": x_full[b]})
             if row.x_star_key is not None:
-                blobs.load(row.x_star_key, {"x_star": x_target[b]})
+                codec.decode(fetched[row.x_star_key], {"x_star": x_target[b]})
                 has_star[b] = True
             else:
                 x_target[b] = x_full[b]

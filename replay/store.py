@@ -2,8 +2,9 @@
 kinds of transaction they run in (writer-locked, write, read snapshot) and the blob deletion that follows a
 commit which dropped rows.
 
-An insert writes its blobs (fsynced, renamed) before the row that names them commits, all under the writer lock,
-so a crash at any moment leaves at most orphan blobs (swept by ``vacuum``), never a row without its blob.
+An insert writes its blobs (durable and whole: fsynced and renamed, or PUT to a bucket) before the row that names
+them commits, all under the writer lock, so a crash at any moment leaves at most orphan blobs (swept by
+``vacuum``), never a row without its blob.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ def chunks(values: Sequence[Any]) -> Iterator[Sequence[Any]]:
 
 @dataclass(frozen=True)
 class Store:
-    """Rows in the database behind ``engine``, arrays in ``blobs``; ``lock_file`` serialises SQLite writers."""
+    """Rows in the database behind ``engine``, arrays in ``blobs`` (a folder or a bucket); ``lock_file`` (a local
+    file) serialises SQLite writers."""
 
     engine: Engine
     blobs: BlobStore
@@ -68,7 +70,7 @@ class Store:
                 conn.rollback()
 
     def delete_unreferenced(self, conn: Connection, keys: Iterable[str]) -> None:
-        """Delete blob files no row names any more (writer lock held, after the commit that dropped them)."""
+        """Delete blobs no row names any more (writer lock held, after the commit that dropped them)."""
         wanted = sorted(set(keys))
         if not wanted:
             return
@@ -77,6 +79,4 @@ class Store:
             still.update(conn.execute(select(_S.c.blob_key).where(_S.c.blob_key.in_(chunk))).scalars())
             still.update(conn.execute(select(_S.c.x_star_key).where(_S.c.x_star_key.in_(chunk))).scalars())
         conn.rollback()
-        for key in wanted:
-            if key not in still:
-                self.blobs.delete(key)
+        self.blobs.delete_many([key for key in wanted if key not in still])

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from replay import blobs as blobs_module
 from replay.buffer import ReplayBuffer, assign_split
 from replay.db import make_engine
 from replay.errors import (
@@ -25,6 +24,7 @@ from replay.errors import (
     UnknownStrategyError,
 )
 from replay.schema import SampleRow
+from storage import local as local_store_module
 from tests.replay.helpers import fake_sha, make_sample
 
 
@@ -169,7 +169,7 @@ def test_unknown_strategy_empty_split_unknown_ids(buffer: ReplayBuffer) -> None:
 
 
 def test_disk_full_while_writing_a_blob_commits_no_row(buffer: ReplayBuffer, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """ENOSPC injected into the blob writer's os.write (a real tiny filesystem cannot be mounted here)."""
+    """ENOSPC injected into the local object store's os.write (a real tiny filesystem cannot be mounted here)."""
     log = buffer.register_log(fake_sha("a"), "a", 1)
     buffer.add(log.id, [make_sample(0)])
     calls = {"n": 0}
@@ -181,7 +181,7 @@ def test_disk_full_while_writing_a_blob_commits_no_row(buffer: ReplayBuffer, mon
             raise OSError(errno.ENOSPC, "No space left on device")
         return real_write(fd, data)
 
-    monkeypatch.setattr(blobs_module.os, "write", failing_write)
+    monkeypatch.setattr(local_store_module.os, "write", failing_write)
     with pytest.raises(BlobError, match="disk full"):
         buffer.add(log.id, [make_sample(i) for i in range(1, 5)])
     monkeypatch.undo()

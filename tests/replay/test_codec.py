@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from durable import TMP_PREFIX
 from replay import codec
-from replay.blobs import TMP_PREFIX, BlobStore, blob_key
+from replay.blobs import BlobStore, blob_key
 from replay.errors import BlobError
 
 
