@@ -43,7 +43,7 @@ from replay.records import AddReport, BufferStats, CheckReport, LogRecord, Sampl
 from replay.store import Store
 from replay.targets import TargetWriter
 from replay.writer import INPUT_X_STAR_VERSION, SampleWriter
-from storage import ObjectStore
+from storage import LocalStore, ObjectStore
 
 # Names callers import from here (kept where they were before the split).
 __all__ = [
@@ -255,6 +255,8 @@ def _lock_file(engine: Engine, blob_dir: str | Path | ObjectStore) -> Path:
     blobs are in a bucket (a SQLite database is on one host, so its lock is too). PostgreSQL never uses it."""
     if isinstance(blob_dir, str | Path):
         return Path(blob_dir) / ".writer.lock"
+    if isinstance(blob_dir, LocalStore):
+        return blob_dir.root / ".writer.lock"
     database = engine.url.database if engine.dialect.name == "sqlite" else None
     if database and database != ":memory:":
         return Path(database).with_name(Path(database).name + ".writer.lock")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -30,8 +31,10 @@ from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.errors import ServiceError
 from service.jobs import JobQueue
+from service.model_folders import ModelFolders
 from service.registry import ModelRegistry
 from service.settings import Settings
+from storage import ObjectStore, open_store
 
 if TYPE_CHECKING:  # lazy at run time: keeps `pwm --help` from importing the whole stack
     from replay.buffer import ReplayBuffer
@@ -49,6 +52,44 @@ def open_engine(settings: Settings) -> Engine:
     return make_engine(settings.resolved_database_url)
 
 
+def get_store(settings: Settings) -> ObjectStore:
+    """The object store the settings name: the data folder when ``storage.url`` is empty (blobs in
+    ``data_dir/blobs`` as ever), else the bucket, through ``storage.endpoint_url`` with the credentials given.
+    Each kind of bytes lives below its own prefix of it (``blobs/``, ``uploads/``...)."""
+    s = settings.storage
+    secret = s.secret_access_key.get_secret_value() if s.secret_access_key is not None else None
+    return open_store(
+        s.url,
+        local_root=settings.data_dir,
+        endpoint_url=s.endpoint_url,
+        access_key_id=s.access_key_id,
+        secret_access_key=secret,
+        region=s.region,
+    )
+
+
+def get_blob_store(settings: Settings) -> ObjectStore:
+    """Where the replay buffer's blobs live: ``blobs/`` of :func:`get_store` (``settings.blob_dir`` locally)."""
+    return get_store(settings).child("blobs")
+
+
+def get_shared_store(settings: Settings) -> ObjectStore | None:
+    """The store hosts share when ``storage.url`` names one (uploads and model folders then travel through it:
+    ``service.uploads``, ``service.model_folders``); None for the embedded default, where they stay in the data
+    folder as they always were."""
+    return get_store(settings) if settings.storage.url else None
+
+
+def get_model_folders(settings: Settings, store: ObjectStore | None) -> ModelFolders | None:
+    """Registered model folders through ``store`` (None without one), cached in this host's checkpoint folder;
+    shipped base versions are made from the package here."""
+    if store is None:
+        return None
+    from service.base_models import materialise_shipped
+
+    return ModelFolders(store, settings.checkpoint_dir, partial(materialise_shipped, settings))
+
+
 def open_buffer(settings: Settings, engine: Engine | None = None, *, migrate: bool = True) -> ReplayBuffer:
     """The replay buffer the settings describe, over ``engine`` (or an engine of its own, which it disposes on
     close: for a one-shot command that needs nothing else). Opening it applies pending migrations unless
@@ -59,7 +100,7 @@ def open_buffer(settings: Settings, engine: Engine | None = None, *, migrate: bo
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     return ReplayBuffer(
         engine if engine is not None else settings.resolved_database_url,
-        settings.blob_dir,
+        get_blob_store(settings),
         capacity_samples=r.capacity_samples,
         capacity_bytes=r.capacity_bytes,
         eviction=r.eviction,
@@ -89,6 +130,7 @@ class Runtime:
     registry: ModelRegistry
     replay: ReplayBuffer | None
     replay_error: str | None = None  # why ``replay`` is None
+    uploads: ObjectStore | None = None  # the shared store's uploads/ when hosts share a bucket (service.uploads)
 
     @property
     def buffer(self) -> ReplayBuffer:
@@ -137,14 +179,16 @@ def open_runtime(settings: Settings, *, buffer_optional: bool = False, with_buff
         raise
     if with_buffer:
         _sweep_uploads(settings)
+    shared = get_shared_store(settings)
     return Runtime(
         settings=settings,
         engine=engine,
         factory=factory,
         queue=JobQueue(factory),
-        registry=ModelRegistry(factory),
+        registry=ModelRegistry(factory, get_model_folders(settings, shared)),
         replay=replay,
         replay_error=replay_error,
+        uploads=shared.child("uploads") if shared is not None else None,
     )
 
 

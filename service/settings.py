@@ -33,6 +33,7 @@ from service.settings_api import ApiSettings as ApiSettings  # a section of Sett
 from service.settings_names import Section, check_environment, unknown_key_error
 from service.settings_names import UnknownSettingError as UnknownSettingError  # raised by load_settings
 from service.settings_sources import YamlConfigSource, chosen_config_file, config_file_override
+from service.settings_storage import StorageSettings as StorageSettings  # a section of Settings
 from service.settings_where_next import WhereNextSettings as WhereNextSettings  # a section of Settings
 from worldmodel.inference import Backend, InferenceConfig
 from worldmodel.pseudo_gt.training import MODE_SCORE_STATES
@@ -374,6 +375,7 @@ class Settings(BaseSettings):
     threads: ThreadSettings = Field(default_factory=ThreadSettings)
     base_models: BaseModelSettings = Field(default_factory=BaseModelSettings)
     where_next: WhereNextSettings = Field(default_factory=WhereNextSettings)
+    storage: StorageSettings = Field(default_factory=StorageSettings)
 
     @model_validator(mode="after")
     def _short_api_key(self) -> Settings:
