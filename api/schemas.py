@@ -81,6 +81,15 @@ class SampleRequestBase(RequestBody):
     keep_observed: bool = Field(
         False, description="copy the observed cells of the input into every sample", examples=[False]
     )
+    uncertainty: bool = Field(
+        False,
+        description=(
+            "also return, per cell, the std of the samples' road, the entropy (bits) of their mean road "
+            "probability and that mean after the model's fitted temperature (fields std, entropy, "
+            "road_probability; JSON answers only)"
+        ),
+        examples=[False],
+    )
 
 
 def sample_request_model(max_samples: int) -> type[SampleRequestBase]:
@@ -113,6 +122,27 @@ class SampleResponse(BaseModel):
     seed: int = Field(description="the seed used (the one sent, or the one drawn)", examples=[7])
     elapsed_ms: float = Field(description="server time for this request in milliseconds", ge=0, examples=[42.0])
     batch_samples: int = Field(description="samples in the merged forward pass this request rode in", ge=1)
+    # The uncertainty outputs: present only when the request asked for them (uncertainty=true).
+    std: str | None = Field(
+        None,
+        description="uncertainty=true only: base64 .npy float16 (H, W), std of the samples' road probability "
+        "(0 where all samples agree, at most 0.5)",
+    )
+    entropy: str | None = Field(
+        None,
+        description="uncertainty=true only: base64 .npy float16 (H, W), binary entropy in bits of the samples' "
+        "mean road probability (0 where they agree on 0 or 1, 1 at 0.5)",
+    )
+    road_probability: str | None = Field(
+        None,
+        description="uncertainty=true only: base64 .npy float16 (H, W), the samples' mean road probability after "
+        "the temperature fitted for the served model on held-out drives (docs/uncertainty.md)",
+    )
+    road_temperature: float | None = Field(
+        None,
+        description="uncertainty=true only: that temperature (1.0: none fitted for this model, the mean as is)",
+        gt=0,
+    )
 
 
 # -- logs -------------------------------------------------------------------------------------------------------

@@ -137,9 +137,41 @@ def _materialise_world_model(src: Path, dest_root: Path) -> Path:
         model_state=weights,
         ema_state=weights,
         optimizer=optimizer,
-        state={"base": True, "losses": list(state.get("losses", [])), "parent": None},
+        state={"base": True, "losses": list(state.get("losses", [])), "parent": None, **_calibration(state)},
     )
     return info.path
+
+
+def _calibration(state: dict[str, Any]) -> dict[str, Any]:
+    """The shipped state's fitted road temperature, carried into the materialised checkpoint (none: nothing)."""
+    from worldmodel.calibration import CALIBRATION_KEY
+
+    calibration = state.get(CALIBRATION_KEY)
+    return {CALIBRATION_KEY: calibration} if isinstance(calibration, dict) else {}
+
+
+def store_base_calibration(base_dir: Path, calibration: dict[str, Any]) -> None:
+    """Write ``calibration`` (the fitted road temperature and how it was fitted) into the shipped world model's
+    ``state.json`` and that file's sha256 and size into the manifest. The weights are not touched, so the version
+    stays; installations that materialised the base before keep their folder (temperature 1.0)."""
+    import json
+
+    from worldmodel.calibration import CALIBRATION_KEY
+
+    manifest = read_manifest(base_dir)
+    entry = manifest.entry(WORLD_MODEL)
+    if entry is None:
+        raise BaseModelError(f"no base {WORLD_MODEL} in {base_dir / MANIFEST}")
+    path = base_dir / WORLD_MODEL / "state.json"
+    state = json.loads(path.read_text())
+    state[CALIBRATION_KEY] = calibration
+    path.write_text(json.dumps(state, indent=2))  # as pretraining exported it, so the diff is the new key
+    relative = f"{WORLD_MODEL}/state.json"
+    entry.files = [
+        ShippedFile(path=relative, sha256=file_sha256(path), bytes=path.stat().st_size) if f.path == relative else f
+        for f in entry.files
+    ]
+    (base_dir / MANIFEST).write_text(manifest.model_dump_json(indent=1) + "\n")
 
 
 def _materialise_copy(src: Path, dest: Path, files: tuple[str, ...]) -> Path:

@@ -56,6 +56,8 @@ class SampleResult:
     batch_requests: int
     queue_ms: float
     compute_ms: float
+    # The temperature fitted for the mean road probability of the model that sampled (1.0: none fitted).
+    road_temperature: float = 1.0
 
 
 class BatchObserver(Protocol):
@@ -316,6 +318,7 @@ class RequestBatcher:
                         batch_requests=len(batch),
                         queue_ms=(started - p.enqueued) * 1000.0,
                         compute_ms=seconds * 1000.0,
+                        road_temperature=float(getattr(loaded.model, "road_temperature", 1.0)),
                     )
                 )
 

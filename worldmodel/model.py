@@ -22,6 +22,7 @@ import torch
 from numpy.typing import NDArray
 
 from perception.grid import Channel
+from worldmodel.calibration import read_temperature
 from worldmodel.checkpoint import LoadedCheckpoint, load_tensors, read_checkpoint, verify_version
 from worldmodel.device import resolve_device
 from worldmodel.errors import CheckpointError, InvalidRequestError
@@ -54,10 +55,12 @@ class WorldModel:
         device: torch.device,
         path: Path | None = None,
         group_bytes: int | None | Literal["auto"] = "auto",
+        road_temperature: float = 1.0,
     ):
         """``group_bytes`` bounds the decoder state of one group of samples (None: one group per chunk). "auto" is
         ``CPU_GROUP_BYTES`` on the CPU, where cache-sized groups are faster, and None on an accelerator, which
-        wants the widest batch."""
+        wants the widest batch. ``road_temperature``: the temperature fitted for the samples' mean road
+        probability (``worldmodel.calibration``; 1.0: none fitted); sampling does not use it."""
         # Frozen: serving never needs gradients (and autograd hooks, e.g. FLOP counters, then stay out of the way).
         self.network = network.to(device).eval().requires_grad_(False)
         # NHWC weights let oneDNN pick faster convolution kernels on the CPU (docs/measurements.md). Values agree
@@ -70,6 +73,7 @@ class WorldModel:
         if group_bytes == "auto":
             group_bytes = CPU_GROUP_BYTES if device.type == "cpu" else None
         self.group_bytes = group_bytes
+        self.road_temperature = float(road_temperature)
         self._latent_shapes = network.latent_shapes()
 
     @classmethod
@@ -86,7 +90,8 @@ class WorldModel:
         except RuntimeError as exc:
             raise CheckpointError(f"{loaded.path}: weights do not fit config: {str(exc).splitlines()[0]}") from None
         log.info("loaded world model %s from %s on %s", loaded.version, loaded.path, torch_device)
-        return cls(network, loaded.version, torch_device, loaded.path)
+        temperature = read_temperature(loaded.state)
+        return cls(network, loaded.version, torch_device, loaded.path, road_temperature=temperature)
 
     @property
     def uniform_shape(self) -> tuple[int, int, int] | None:

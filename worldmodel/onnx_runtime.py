@@ -292,7 +292,9 @@ class OnnxWorldModel(WorldModel):
         spin: bool = False,
         exported: bool = True,
     ) -> None:
-        super().__init__(model.network, model.version, model.device, model.path, model.group_bytes)
+        super().__init__(
+            model.network, model.version, model.device, model.path, model.group_bytes, model.road_temperature
+        )
         self._reference = model
         self.exported = exported  # False: the graphs came from the cache
         self._encoder = make_session(encoder, num_threads, spin)

@@ -43,6 +43,7 @@ from perception.render import contact_sheet, png_bytes
 from service.errors import DeadlineExceededError
 from service.serving import SampleResult
 from service.wire_state import partial_state, stacked_state
+from worldmodel.uncertainty import calibrated_probability, cell_uncertainty
 
 PNG_MEDIA_TYPE = "image/png"
 DEADLINE_HEADER = "X-Deadline-S"
@@ -160,11 +161,11 @@ async def _parse(
     request: Request,
     request_model: type[SampleRequestBase],
     state_limit: int,
-    query: tuple[int | None, float, int | None],
+    query: tuple[int | None, float, int | None, bool],
     body_limit: int,
 ) -> tuple[SampleRequestBase, NDArray[np.float32]]:
     """The validated options and the (6, H, W) state, from either media type; ``query`` holds the x-npy options
-    (n, temperature, seed) and ``state_limit`` the most elements a state may hold."""
+    (n, temperature, seed, uncertainty) and ``state_limit`` the most elements a state may hold."""
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if media not in (NPY_MEDIA_TYPE, "application/json", ""):
         raise ApiProblem(
@@ -176,8 +177,8 @@ async def _parse(
     body = await read_body(request, body_limit)
     if media == NPY_MEDIA_TYPE:
         # The options come from the query; the state is the body itself (no detour through base64).
-        n, temperature, seed = query
-        fields: dict[str, Any] = {"state": "", "temperature": temperature}
+        n, temperature, seed, uncertainty = query
+        fields: dict[str, Any] = {"state": "", "temperature": temperature, "uncertainty": uncertainty}
         if n is not None:
             fields["n"] = n
         if seed is not None:
@@ -192,8 +193,23 @@ async def _parse(
     return options, await asyncio.to_thread(_decode_state, options.state, state_limit)
 
 
-async def _respond(wants: str, state: NDArray[np.float32], result: SampleResult, started: float) -> Response:
-    """The samples as float16 in the media type the client asked for, with the provenance headers."""
+def _uncertainty_fields(result: SampleResult) -> dict[str, Any]:
+    """The per-cell uncertainty of the samples (``worldmodel.uncertainty``), as the response's base64 fields."""
+    cells = cell_uncertainty(result.samples[:, 0])
+    probability = calibrated_probability(cells.mean, result.road_temperature)
+    return {
+        "std": encode_b64_npy(cells.std.astype(np.float16)),
+        "entropy": encode_b64_npy(cells.entropy.astype(np.float16)),
+        "road_probability": encode_b64_npy(probability.astype(np.float16)),
+        "road_temperature": result.road_temperature,
+    }
+
+
+async def _respond(
+    wants: str, state: NDArray[np.float32], result: SampleResult, started: float, uncertainty: bool
+) -> Response:
+    """The samples as float16 in the media type the client asked for, with the provenance headers; with
+    ``uncertainty``, the JSON answer carries the per-cell uncertainty too."""
     samples16 = np.clip(result.samples, 0.0, 1.0).astype(np.float16)
     elapsed_ms = (time.perf_counter() - started) * 1000.0
     headers = {
@@ -208,6 +224,7 @@ async def _respond(wants: str, state: NDArray[np.float32], result: SampleResult,
     if wants == PNG_MEDIA_TYPE:
         picture = await asyncio.to_thread(lambda: png_bytes(contact_sheet(state, samples16)))
         return Response(picture, media_type=PNG_MEDIA_TYPE, headers=headers)
+    extra = await asyncio.to_thread(_uncertainty_fields, result) if uncertainty else {}
     answer = SampleResponse(
         model_version=result.model_version,
         shape=list(samples16.shape),
@@ -215,8 +232,10 @@ async def _respond(wants: str, state: NDArray[np.float32], result: SampleResult,
         seed=result.seed,
         elapsed_ms=elapsed_ms,
         batch_samples=result.batch_samples,
+        **extra,
     )
-    return JSONResponse(answer.model_dump(mode="json"), headers=headers)
+    # Unrequested uncertainty fields stay out, so the default answer is the one clients have always had.
+    return JSONResponse(answer.model_dump(mode="json", exclude_none=True), headers=headers)
 
 
 _DESCRIPTION = (
@@ -226,7 +245,9 @@ _DESCRIPTION = (
     "and the samples. Concurrent requests are merged into batched forward passes. The queue is bounded "
     "in samples (503 with `Retry-After` when full); a request past its deadline gets 504 and its work "
     "is dropped; bodies above the size limit get 413 before they are read. With a per-client rate limit "
-    "set (`api.rate_limit_per_key`), a client past it gets 429 with `Retry-After`."
+    "set (`api.rate_limit_per_key`), a client past it gets 429 with `Retry-After`. `uncertainty=true` (body "
+    "field, or query parameter for x-npy bodies) adds per-cell `std`, `entropy` and the calibrated "
+    "`road_probability` to the JSON answer (406 for the other answers)."
 )
 
 
@@ -294,6 +315,13 @@ def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
             float, Query(gt=0, le=TEMPERATURE_MAX, description="x-npy bodies only: sampling temperature")
         ] = 1.0,
         seed: Annotated[int | None, Query(ge=0, le=SEED_MAX, description="x-npy bodies only: random seed")] = None,
+        uncertainty: Annotated[
+            bool,
+            Query(
+                description="x-npy bodies only: add per-cell std, entropy and calibrated road probability to "
+                "the JSON answer"
+            ),
+        ] = False,
         deadline_s: Annotated[float | None, _deadline_query()] = None,
     ) -> Response:
         started = time.perf_counter()
@@ -301,8 +329,15 @@ def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
         enforce(_limiter(services), request, keyed=bool(api.api_key))
         wants = _wants(request)
         deadline = _deadline_s(request, api.sample_deadline_s, deadline_s)
-        query = (n, temperature, seed)
+        query = (n, temperature, seed, uncertainty)
         body, state = await _parse(request, request_model, state_limit, query, api.max_sample_body_bytes)
+        if body.uncertainty and wants != "application/json":
+            raise ApiProblem(
+                406,
+                "not-acceptable",
+                "Not acceptable",
+                f"uncertainty=true answers in JSON only (Accept: application/json), not {wants}",
+            )
         count = int(getattr(body, "n"))  # noqa: B009 - n is added by the factory-built model
         remaining = deadline - (time.perf_counter() - started)
         if remaining <= 0:
@@ -310,6 +345,6 @@ def build_router(max_samples: int, geometry: SampleGeometry) -> APIRouter:
         result = await _sample_unless_gone(request, services, state, body, remaining)
         services.metrics.samples_served.inc(count)
         services.metrics.sample_requests.labels(format=wants.split("/")[-1]).inc()
-        return await _respond(wants, state, result, started)
+        return await _respond(wants, state, result, started, body.uncertainty)
 
     return router
