@@ -40,15 +40,17 @@ def progress_bar(total: float | None, desc: str, unit: str = "it") -> tqdm:
     return tqdm(total=total, desc=desc, unit=unit, disable=not sys.stderr.isatty(), leave=False)
 
 
+def advance(bar: tqdm, done: float, total: float | None, desc: str | None = None) -> None:
+    """Move a manual bar to ``done`` of ``total`` (``desc``: its new label), redrawn once."""
+    if desc is not None:
+        bar.set_description(desc, refresh=False)
+    bar.total, bar.n = total, done
+    bar.refresh()
+
+
 @contextmanager
 def progress_to(desc: str, unit: str = "it") -> Iterator[Callable[[int, int | None], None]]:
     """A ``progress_bar`` and the ``(done, total)`` callback that moves it, for the service functions that report
     progress that way; the bar closes when the block ends, also on an error."""
     with progress_bar(None, desc, unit) as bar:
-
-        def on_progress(done: int, total: int | None) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
-        yield on_progress
+        yield lambda done, total: advance(bar, done, total)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 from cli.arguments import add_json, positive_int
 from cli.drive_inputs import add_topic_flags, drive_log_arg, with_topic_flags
-from cli.output import emit, progress_bar, progress_to
+from cli.output import advance, emit, progress_bar, progress_to
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
 
@@ -103,10 +103,7 @@ def _on_log(args: argparse.Namespace, settings: Settings) -> LogEvaluation:
     def on_progress(phase: Phase, done: int, total: int | None) -> None:
         if phase == "evaluate":
             bars["ingest"].close()
-        bar = bars[phase]
-        bar.total = total
-        bar.n = done
-        bar.refresh()
+        advance(bars[phase], done, total)
 
     try:
         with open_runtime(settings, with_buffer=False) as rt:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from cli.arguments import add_json, count, non_negative, port, positive_int, positive_metres
 from cli.drive_inputs import add_drive_log, add_topic_flags, drive_log_arg, with_topic_flags
-from cli.output import emit, progress_bar
+from cli.output import advance, emit, progress_bar
 from service.settings import Settings
 
 _factor = non_negative("a speed factor")
@@ -94,10 +94,8 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     bar = progress_bar(None, "predict", unit="frame")
 
     def on_progress(done: int, total: int | None, states: int) -> None:
-        bar.total = total
-        bar.n = done
         bar.set_postfix(states=states, refresh=False)
-        bar.refresh()
+        advance(bar, done, total)
 
     def on_live(url: str) -> None:
         # On stderr, flushed: a viewer (or a script) needs the address before the run waits for it.

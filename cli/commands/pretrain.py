@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from cli.arguments import add_json, given, positive_int
-from cli.output import emit, progress_bar
+from cli.output import advance, emit, progress_bar
 from service.settings import Settings
 
 HELP = "pretrain the base road labeller, stage 1 and world model on simulated drives (resumable)"
@@ -63,17 +63,8 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     )
     # A resumed run keeps its own plan; flags given again override it (and must agree with its fixed part).
     plan = PretrainPlan.model_validate({**saved_plan(args.out), **values})
-    bar = progress_bar(None, "pretrain", unit="step")
-
-    def on_progress(stage: str, done: int, total: int) -> None:
-        bar.set_description(stage, refresh=False)
-        bar.total, bar.n = total, done
-        bar.refresh()
-
-    try:
-        record = run_pretraining(settings, plan, args.out, on_progress)
-    finally:
-        bar.close()
+    with progress_bar(None, "pretrain", unit="step") as bar:
+        record = run_pretraining(settings, plan, args.out, lambda stage, done, total: advance(bar, done, total, stage))
     last = record.curve[-1] if record.curve else {}
     line = f"pretrained to step {record.world_model['step'] if record.world_model else 0} in {args.out}" + (
         f"; held-out unobserved mean-of-{plan.eval_samples}: "

@@ -6,7 +6,7 @@ import argparse
 from typing import Any
 
 from cli.arguments import add_action, add_actions
-from cli.output import emit, progress_bar
+from cli.output import advance, emit, progress_bar
 from service.settings import Settings
 
 HELP = "pseudo ground truth (stage 1): regenerate x_star in the replay buffer"
@@ -46,25 +46,19 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     from service.pseudo_gt import regenerate  # lazy: keeps torch out of unrelated commands' start-up
     from service.runtime import open_runtime
 
-    bar = progress_bar(None, "x_star", unit="sample")
+    with progress_bar(None, "x_star", unit="sample") as bar, open_runtime(settings) as rt:
 
-    def on_progress(update: dict[str, Any]) -> None:
-        bar.total = update["total"]
-        bar.n = update["done"]
-        bar.refresh()
+        def on_progress(update: dict[str, Any]) -> None:
+            advance(bar, update["done"], update["total"])
 
-    try:
-        with open_runtime(settings) as rt:
-            report = regenerate(
-                settings,
-                buffer=rt.buffer,
-                registry=rt.registry,
-                mode=args.mode,
-                version=args.model_version,
-                on_progress=on_progress,
-            )
-    finally:
-        bar.close()
+        report = regenerate(
+            settings,
+            buffer=rt.buffer,
+            registry=rt.registry,
+            mode=args.mode,
+            version=args.model_version,
+            on_progress=on_progress,
+        )
     skipped = report["skipped"]
     line = (
         f"x_star {report['mode']}: {report['processed']}/{report['candidates']} written, {len(skipped)} skipped, "

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from cli.arguments import add_json
-from cli.output import emit, progress_bar
+from cli.output import advance, emit, progress_bar
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
 
@@ -70,54 +70,47 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         if refused:
             verb = "applies" if len(refused) == 1 else "apply"
             raise InvalidArgumentsError(f"{' and '.join(refused)} {verb} to --stage world-model only")
-        stage1_bar = progress_bar(None, "stage 1", unit="step")
+        with progress_bar(None, "stage 1", unit="step") as stage1_bar, open_runtime(settings) as rt:
 
-        def on_stage1_progress(update: dict[str, Any]) -> None:
-            if "step" in update and "steps" in update:
-                stage1_bar.set_description(f"stage 1 {update.get('phase', '')}".strip(), refresh=False)
-                stage1_bar.total, stage1_bar.n = update["steps"], update["step"]
-                stage1_bar.refresh()
+            def on_stage1_progress(update: dict[str, Any]) -> None:
+                if "step" in update and "steps" in update:
+                    phase = f"stage 1 {update.get('phase', '')}".strip()
+                    advance(stage1_bar, update["step"], update["steps"], phase)
 
-        try:
-            with open_runtime(settings) as rt:
-                summary: dict[str, Any] = train_stage1(
-                    settings,
-                    buffer=rt.buffer,
-                    registry=rt.registry,
-                    steps=args.steps,
-                    resume=args.resume,
-                    init_from=args.init_from,
-                    on_progress=on_stage1_progress,
-                )
-        finally:
-            stage1_bar.close()
+            summary: dict[str, Any] = train_stage1(
+                settings,
+                buffer=rt.buffer,
+                registry=rt.registry,
+                steps=args.steps,
+                resume=args.resume,
+                init_from=args.init_from,
+                on_progress=on_stage1_progress,
+            )
         emit(summary, args.json, f"stage 1 trained: version {summary['version']}  ({summary['seconds']:.1f} s)")
         return 0
 
     from service.training import train_stage2
 
-    bar = progress_bar(args.steps or settings.worldmodel.steps, "train", unit="step")
+    with (
+        progress_bar(args.steps or settings.worldmodel.steps, "train", unit="step") as bar,
+        open_runtime(settings) as rt,
+    ):
 
-    def on_progress(p: Any) -> None:
-        bar.n = p.step
-        bar.set_postfix(loss=f"{p.loss:.4f}", kl=f"{p.kl_prior + p.kl_match:.4f}", refresh=False)
-        bar.refresh()
+        def on_progress(p: Any) -> None:
+            bar.set_postfix(loss=f"{p.loss:.4f}", kl=f"{p.kl_prior + p.kl_match:.4f}", refresh=False)
+            advance(bar, p.step, bar.total)
 
-    try:
-        with open_runtime(settings) as rt:
-            summary = train_stage2(
-                settings,
-                steps=args.steps,
-                preset=args.preset,
-                resume=args.resume,
-                init_from=args.init_from,
-                buffer=rt.buffer,
-                registry=rt.registry,
-                on_progress=on_progress,
-                register=not args.no_register,
-            )
-    finally:
-        bar.close()
+        summary = train_stage2(
+            settings,
+            steps=args.steps,
+            preset=args.preset,
+            resume=args.resume,
+            init_from=args.init_from,
+            buffer=rt.buffer,
+            registry=rt.registry,
+            on_progress=on_progress,
+            register=not args.no_register,
+        )
     if "version" not in summary:  # a torchrun worker rank: rank 0 publishes and reports the result
         emit(summary, args.json, f"rank {summary['rank']} done at step {summary['steps']}")
         return 0
@@ -150,22 +143,16 @@ def _train_road_labeller(args: argparse.Namespace, settings: Settings) -> int:
     missing = [str(p) for p in args.log if not p.is_file()]
     if missing:
         raise InvalidArgumentsError(f"no such log: {', '.join(missing)}")
-    bar = progress_bar(None, "road labeller", unit="step")
+    with progress_bar(None, "road labeller", unit="step") as bar, open_runtime(settings) as rt:
 
-    def on_progress(stage: str, done: int, total: int) -> None:
-        bar.set_description(f"road labeller: {stage}", refresh=False)
-        bar.total, bar.n = total, done
-        bar.refresh()
+        def on_progress(stage: str, done: int, total: int) -> None:
+            advance(bar, done, total, f"road labeller: {stage}")
 
-    try:
-        with open_runtime(settings) as rt:
-            summary = train_road_labeller(
-                settings, rt.buffer, rt.registry, extra_logs=args.log, steps=args.steps, on_progress=on_progress
-            )
-            if summary["promoted"]:
-                summary["relabelled"] = relabel_buffer(settings, rt.buffer, rt.registry)
-    finally:
-        bar.close()
+        summary = train_road_labeller(
+            settings, rt.buffer, rt.registry, extra_logs=args.log, steps=args.steps, on_progress=on_progress
+        )
+        if summary["promoted"]:
+            summary["relabelled"] = relabel_buffer(settings, rt.buffer, rt.registry)
     held = summary["held_out"]
     line = (
         f"road labeller {summary['version']} {'promoted' if summary['promoted'] else 'rejected'}: {summary['reason']}"
