@@ -35,6 +35,7 @@ from service.errors import (
     OverloadedError,
     ServiceError,
     UploadError,
+    UploadStorageError,
     UploadTooLargeError,
 )
 from sim.errors import SimError
@@ -83,6 +84,7 @@ ERROR_MAP: list[tuple[type[BaseException], int, str, str]] = [
     (UploadError, 422, "invalid-upload", "Invalid upload"),
     (NotFoundError, 404, "not-found", "Not found"),
     (ConflictError, 409, "conflict", "Conflict"),
+    (UploadStorageError, 503, "storage-unavailable", "Object store unavailable"),
     (NoModelError, 503, "no-model", "No model loaded"),
     (OverloadedError, 503, "overloaded", "Sampling queue full"),
     (DeadlineExceededError, 504, "deadline-exceeded", "Deadline exceeded"),

@@ -53,6 +53,7 @@ def build_log_intake(runtime: Runtime) -> LogIntake | None:
         max_chunk_bytes=settings.perception.max_chunk_bytes,
         max_compression_ratio=settings.perception.max_ratio,
         max_log_ratio=settings.perception.max_log_ratio,
+        objects=runtime.uploads,
     )
     return LogIntake(store, runtime.replay, runtime.queue, runtime.factory)
 

@@ -25,6 +25,7 @@ from pydantic import BaseModel, Field
 from service.errors import ConflictError
 from service.ingestion import file_sha256
 from service.registry import ModelRegistry
+from service.registry import is_base as is_base  # where api.routes.models finds it
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -194,6 +195,21 @@ def materialise(base_dir: Path, entry: BaseModelEntry, settings: Settings) -> Pa
     return _materialise_copy(src, root / entry.version, SHIPPED_FILES[entry.kind])
 
 
+def materialise_shipped(settings: Settings, kind: str, version: str) -> Path | None:
+    """A shipped base version's folder made on this host from the package (a host without a shared disk that did
+    not register the base itself); None when the package ships another version of ``kind`` or none."""
+    base_dir = settings.base_models.path or default_base_dir()
+    try:
+        entry = read_manifest(base_dir).entry(kind)
+        if entry is None or entry.version != version:
+            return None
+        verify_files(base_dir, entry)
+    except BaseModelError as exc:
+        log.error("base %s %s cannot be materialised here: %s", kind, version, exc)
+        return None
+    return materialise(base_dir, entry, settings)
+
+
 def _check_version(entry: BaseModelEntry, folder: Path) -> None:
     """The materialised checkpoint is the version the manifest names (loading it re-checks its weights)."""
     if entry.kind == WORLD_MODEL:
@@ -251,12 +267,6 @@ def register_base_models(
         registered[kind] = entry.version
         log.info("registered the shipped base %s %s (promoted)", kind, entry.version)
     return registered
-
-
-def is_base(metrics: dict[str, Any]) -> bool:
-    """Whether a registered version's metrics mark it as the shipped base."""
-    base = metrics.get("base")
-    return isinstance(base, dict) and bool(base.get("shipped"))
 
 
 def now_iso() -> str:

@@ -23,6 +23,10 @@ class UploadTooLargeError(UploadError):
     """An upload above the configured size cap."""
 
 
+class UploadStorageError(ServiceError, RuntimeError):
+    """An accepted upload that the object store could not keep (unreachable, denied): the client may retry."""
+
+
 class NoModelError(ServiceError, RuntimeError):
     """No model has been promoted yet."""
 

@@ -56,6 +56,11 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
     payload = IngestPayload.model_validate(ctx.job.payload)
     path = Path(payload.path)
+    if payload.object_key is not None and rt.uploads is not None and payload.sha256 is not None:
+        # Accepted by a replica on any host: fetched from the bucket into this host's upload folder (scratch).
+        from service.uploads import fetch_upload
+
+        path = fetch_upload(rt.uploads, payload.object_key, rt.settings.upload_dir / payload.object_key, payload.sha256)
     if not path.is_file():
         raise NotFoundError(f"log file {path} of job {ctx.job.id} is missing")
     started = time.monotonic()

@@ -29,6 +29,11 @@ class JobPayload(BaseModel):
 class IngestPayload(JobPayload):
     log_id: int = Field(description="the drive log to ingest")
     path: str = Field(description="server-side path of the stored log file")
+    object_key: str | None = Field(
+        None,
+        description="the log's key below the store's uploads/ prefix when uploads are kept in a bucket: a worker "
+        "on another host fetches it from there into its own upload folder",
+    )
     sha256: str | None = Field(None, description="sha256 of the log's bytes, hex")
     topic: str | None = Field(None, description="the lidar topic to read (default: the log's only point-cloud topic)")
     pose_topic: str | None = Field(None, description="the pose topic to read (default: the log's only pose topic)")

@@ -5,11 +5,16 @@ and records ``promoted_at``; rows are never deleted, so the history stays and a 
 older version. The first version registered for a kind is promoted at once, so a server is ready after a single
 training run. Promotions are serialised (an advisory lock on PostgreSQL, the write lock on SQLite), so two
 concurrent promotions can never leave two versions promoted.
+
+With ``folders`` (a bucket is configured: ``service.model_folders``) a version's folder is published to the store
+before its row exists, and ``current`` and ``get`` return versions whose ``path`` is a folder on this host,
+downloaded from the store when another host published it.
 """
 
 from __future__ import annotations
 
 import builtins
+import dataclasses
 import datetime as dt
 import logging
 from dataclasses import dataclass, field
@@ -23,6 +28,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from replay.db import snapshot, transaction
 from replay.schema import ModelRow
 from service.errors import ConflictError, NoModelError, NotFoundError
+from service.model_folders import ModelFolders
 
 log = logging.getLogger(__name__)
 
@@ -72,8 +78,9 @@ class ModelRegistry:
     'promoted'
     """
 
-    def __init__(self, factory: sessionmaker[Session]) -> None:
+    def __init__(self, factory: sessionmaker[Session], folders: ModelFolders | None = None) -> None:
         self._factory = factory
+        self.folders = folders
         bind = factory.kw.get("bind")
         self._postgres = isinstance(bind, Engine) and bind.dialect.name == "postgresql"
 
@@ -90,10 +97,13 @@ class ModelRegistry:
         """Record a new version as a candidate; promote it when no version of ``kind`` is promoted yet (unless
         ``auto_promote`` is off: a kind with its own gate, such as the road labeller, promotes explicitly).
 
-        Raises ``ConflictError`` when the version is already registered for that kind."""
+        Raises ``ConflictError`` when the version is already registered for that kind. With ``folders``, the
+        folder is in the store before the row is written (a shipped base version excepted: hosts have it)."""
         _check_kind(kind)
         if not version or len(version) > 64:
             raise ValueError(f"a model version must be 1 to 64 characters, got {version!r}")
+        if self.folders is not None and not is_base(metrics or {}):
+            self.folders.publish(kind, version, Path(path))
         try:
             with transaction(self._factory) as session:
                 self._serialise(session, kind)
@@ -178,18 +188,29 @@ class ModelRegistry:
             session.flush()
             return ModelVersion.from_row(row)
 
-    def current(self, kind: str = WORLD_MODEL) -> ModelVersion | None:
-        """The promoted version of ``kind``, or None when nothing has been promoted yet."""
+    def current(self, kind: str = WORLD_MODEL, *, local: bool = True) -> ModelVersion | None:
+        """The promoted version of ``kind``, or None when nothing has been promoted yet. ``local`` False: its
+        registered path, without making sure its folder is on this host (a look at which version it is)."""
         _check_kind(kind)
         with self._factory() as session:
             row = self._promoted(session, kind)
-            return ModelVersion.from_row(row) if row is not None else None
+            found = ModelVersion.from_row(row) if row is not None else None
+        return self.local(found) if found is not None and local else found
 
     def get(self, version: str, kind: str = WORLD_MODEL) -> ModelVersion:
         _check_kind(kind)
         with self._factory() as session:
             row = self._registered(session, kind, version)
-            return ModelVersion.from_row(row)
+            found = ModelVersion.from_row(row)
+        return self.local(found)
+
+    def local(self, version: ModelVersion) -> ModelVersion:
+        """``version`` with a ``path`` on this host: downloaded from the store when it is not here yet (with
+        ``folders``; without, the registered path as it is)."""
+        if self.folders is None:
+            return version
+        path = self.folders.local(version.kind, version.version, version.path, shipped=is_base(version.metrics))
+        return dataclasses.replace(version, path=str(path))
 
     def list(self, kind: str | None = None) -> builtins.list[ModelVersion]:
         """Every version (of ``kind``, when given), newest registration first."""
@@ -222,6 +243,12 @@ class ModelRegistry:
         else:
             # A write that changes nothing still takes SQLite's write lock for the rest of the transaction.
             session.execute(update(ModelRow).where(ModelRow.id == -1).values(status="retired"))
+
+
+def is_base(metrics: dict[str, Any]) -> bool:
+    """Whether a registered version's metrics mark it as the shipped base (``service.base_models`` records them)."""
+    base = metrics.get("base")
+    return isinstance(base, dict) and bool(base.get("shipped"))
 
 
 def _check_kind(kind: str) -> None:

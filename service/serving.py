@@ -187,7 +187,8 @@ class SamplingService:
         if self._registry is None or self._refresh_lock is None:
             return False
         async with self._refresh_lock:
-            wanted = await asyncio.to_thread(self._registry.current, WORLD_MODEL)
+            # Which version only: its folder is fetched (from the bucket, on another host) by the loader below.
+            wanted = await asyncio.to_thread(self._registry.current, WORLD_MODEL, local=False)
             if wanted is None:
                 return False
             loaded = self._loaded
@@ -213,7 +214,8 @@ class SamplingService:
             return True
 
     def _load_and_check(self, version: ModelVersion) -> ServableModel:
-        return load_and_check(self._loader, version)
+        local = self._registry.local(version) if self._registry is not None else version
+        return load_and_check(self._loader, local)
 
     def refresh_soon(self) -> None:
         """Look at the registry now rather than at the next poll (after a promotion through this server)."""

@@ -7,6 +7,12 @@ error and renamed into place (``<sha256>.mcap``) only after every check passed. 
 refused at the door. An upload that names its cloud or pose topic is also checked to hold them (the summary's
 channels, ``perception.topics.choose_topics``), so a misspelt topic is refused with the candidates at once rather
 than failing its ingestion later.
+
+With a bucket (``objects``: the store's ``uploads/`` prefix, ``storage.url`` set) an accepted log goes on from the
+checked local file to the bucket as ``<sha256>.mcap`` (streamed in multipart parts, its sha256 checked before the
+object becomes visible) and the local file is removed: the ingestion job names the object, and whichever worker
+claims it, on any host, fetches it into its own upload folder (``fetch_upload``). The job queue's one ingestion
+job per log (``unique_on="log_id"``) and the log's unique sha256 make an upload to any replica one ingestion.
 """
 
 from __future__ import annotations
@@ -32,21 +38,24 @@ from perception.topics import choose_topics
 from replay import queries
 from replay.db import as_utc
 from replay.records import LogRecord
-from service.errors import NotFoundError, UploadError, UploadTooLargeError
+from service.errors import NotFoundError, UploadError, UploadStorageError, UploadTooLargeError
 from service.job_payloads import IngestPayload
 from service.jobs import Job, JobKind, JobQueue
+from storage import ObjectNotFound, ObjectStore, StorageError
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class StoredUpload:
-    """A log accepted onto disk: its server-side path, content hash and size. ``original_name`` is metadata."""
+    """A log accepted: its server-side path, content hash and size. ``original_name`` is metadata. With a bucket,
+    ``object_key`` names it in the store and ``path`` is where a worker fetches it to (no file is left there)."""
 
     path: Path
     sha256: str
     size_bytes: int
     original_name: str
+    object_key: str | None = None
 
 
 @dataclass(frozen=True)
@@ -93,7 +102,8 @@ class LogRegistrar(Protocol):
 
 
 class UploadStore:
-    """Receives a byte stream into ``upload_dir`` as ``<sha256>.mcap`` or refuses it, leaving nothing behind."""
+    """Receives a byte stream into ``upload_dir`` as ``<sha256>.mcap`` (or, with ``objects``, into that store) or
+    refuses it, leaving nothing behind."""
 
     def __init__(
         self,
@@ -102,8 +112,10 @@ class UploadStore:
         max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
         max_compression_ratio: float = DEFAULT_MAX_RATIO,
         max_log_ratio: float = DEFAULT_MAX_LOG_RATIO,
+        objects: ObjectStore | None = None,
     ) -> None:
         self.upload_dir = Path(upload_dir)
+        self.objects = objects
         self.max_bytes = max_bytes
         self.max_chunk_bytes = max_chunk_bytes
         self.max_compression_ratio = max_compression_ratio
@@ -154,14 +166,44 @@ class UploadStore:
                 await asyncio.to_thread(check, part)
             sha = digest.hexdigest()
             final = self.upload_dir / f"{sha}.mcap"
-            # Same bytes, same name: a re-upload replaces the file with identical content.
-            os.replace(part, final)
+            key = await asyncio.to_thread(self._keep, part, final, sha)
         except BaseException:
             part.unlink(missing_ok=True)
             raise
         name = _clean_name(original_name() if callable(original_name) else original_name)
-        log.info("stored upload %s (%d bytes) as %s", name, size, final.name)
-        return StoredUpload(path=final, sha256=sha, size_bytes=size, original_name=name)
+        log.info("stored upload %s (%d bytes) as %s", name, size, key or final.name)
+        return StoredUpload(path=final, sha256=sha, size_bytes=size, original_name=name, object_key=key)
+
+    def _keep(self, part: Path, final: Path, sha: str) -> str | None:
+        """Move a checked upload into place: renamed to ``final``, or streamed into the bucket (then removed
+        here). Returns its object key with a bucket."""
+        if self.objects is None:
+            # Same bytes, same name: a re-upload replaces the file with identical content.
+            os.replace(part, final)
+            return None
+        key = final.name
+        try:
+            # Known bytes are there already (content-addressed); otherwise multipart, checked before it shows.
+            if not self.objects.exists(key):
+                with part.open("rb") as stream:
+                    self.objects.put_stream(key, stream, expected_sha256=sha)
+        except StorageError as exc:
+            raise UploadStorageError(f"the upload could not be stored in {self.objects.url}: {exc}") from exc
+        part.unlink(missing_ok=True)
+        return key
+
+
+def fetch_upload(objects: ObjectStore, key: str, dest: Path, sha256: str) -> Path:
+    """An uploaded log's file on this host: ``dest`` when a whole copy is there, else downloaded from the store
+    (streamed, checked against ``sha256``, appearing whole under ``dest``). ``NotFoundError`` when neither has it."""
+    if dest.is_file() and dest.stat().st_size > 0:
+        return dest
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        objects.download(key, dest, sha256=sha256)
+    except ObjectNotFound as exc:
+        raise NotFoundError(f"log {key} is neither on this host nor in {objects.url}") from exc
+    return dest
 
 
 def check_mcap_file(
@@ -235,6 +277,7 @@ class LogIntake:
             IngestPayload(
                 log_id=log_id,
                 path=str(stored.path),
+                object_key=stored.object_key,
                 sha256=stored.sha256,
                 topic=topics.topic,
                 pose_topic=topics.pose_topic,

@@ -5,6 +5,10 @@ name and renamed into place (``durable.atomic_folder``), so a reader or a crash 
 A pointer file in the parent folder names the newest one and is replaced atomically too. Every read turns a
 missing, torn or foreign file into ``CheckpointError``, never into wrong weights.
 
+A published folder can also travel through an object store (``upload_folder`` / ``download_folder``): its files
+first, then a manifest naming each with its size and sha256, so a reader that finds the manifest finds every file,
+and every file it downloads is checked against it before the local copy appears (whole, by the same rename).
+
 The model-specific modules keep only what is theirs: which files a folder holds, how its version is derived
 from the weights, and what a loaded config must satisfy (``worldmodel.checkpoint`` for world models,
 ``worldmodel.pseudo_gt.checkpoint`` for stage 1, ``worldmodel.road_labeller.checkpoint`` for the labeller).
@@ -12,6 +16,7 @@ from the weights, and what a loaded config must satisfy (``worldmodel.checkpoint
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from collections.abc import Mapping
@@ -24,7 +29,13 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from durable import atomic_folder, write_file_atomically
+from storage import ObjectExists, ObjectNotFound, ObjectStore, StorageError
 from worldmodel.errors import CheckpointError
+
+FOLDER_MANIFEST = "MANIFEST.json"  # written last: its presence in a store means the whole folder is there
+FOLDER_FORMAT = "pwm-folder/1"
+_SMALL_FILE = 8 * 1024 * 1024  # files up to this size are put whole; larger ones stream in multipart parts
+_PART_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 
 def new_checkpoint_folder(final: Path, *, replace: bool = False) -> AbstractContextManager[Path]:
@@ -140,3 +151,65 @@ def require_files(folder: Path, names: tuple[str, ...]) -> None:
     for name in names:
         if not (folder / name).is_file():
             raise CheckpointError(f"checkpoint {folder} lacks {name}")
+
+
+def upload_folder(folder: Path, store: ObjectStore) -> bool:
+    """Copy the files of ``folder`` to ``store`` (streamed), then the manifest naming them; False when the manifest
+    was already there (a version names its weights, so the stored copy holds the same files).
+
+    Only the folder's own files travel: subfolders (the ONNX graphs a host exports into ``onnx/``, keyed by its
+    torch and runtime versions) are per host and rebuilt where they are needed."""
+    if store.exists(FOLDER_MANIFEST):
+        return False
+    files = []
+    for path in sorted(p for p in folder.iterdir() if p.is_file() and _PART_NAME.fullmatch(p.name)):
+        if path.stat().st_size <= _SMALL_FILE:  # one request, where a multipart upload would take three
+            data = path.read_bytes()
+            store.put(path.name, data)
+            files.append({"name": path.name, "size": len(data), "sha256": hashlib.sha256(data).hexdigest()})
+            continue
+        with path.open("rb") as stream:
+            put = store.put_stream(path.name, stream)
+        files.append({"name": path.name, "size": put.size, "sha256": put.sha256})
+    if not files:
+        raise CheckpointError(f"checkpoint folder {folder} holds no files to publish")
+    manifest = {"format": FOLDER_FORMAT, "files": files}
+    try:
+        store.put(FOLDER_MANIFEST, json.dumps(manifest, sort_keys=True).encode(), create_only=True)
+    except ObjectExists:  # a concurrent publisher of the same version finished first
+        return False
+    return True
+
+
+def stored_files(store: ObjectStore) -> list[dict[str, Any]] | None:
+    """The files the manifest in ``store`` names (name, size, sha256), or None when there is no manifest."""
+    try:
+        data = json.loads(store.get(FOLDER_MANIFEST))
+    except ObjectNotFound:
+        return None
+    except ValueError as exc:
+        raise CheckpointError(f"the folder manifest in {store.url} is unreadable: {exc}") from None
+    files = data.get("files") if isinstance(data, dict) and data.get("format") == FOLDER_FORMAT else None
+    if not isinstance(files, list) or not all(
+        isinstance(f, dict) and isinstance(f.get("name"), str) and _PART_NAME.fullmatch(f["name"]) for f in files
+    ):
+        raise CheckpointError(f"the folder manifest in {store.url} is not a {FOLDER_FORMAT} manifest")
+    return files
+
+
+def download_folder(store: ObjectStore, final: Path) -> Path | None:
+    """The folder ``store`` holds, copied to ``final`` whole or not at all, each file checked against the sha256 the
+    manifest gives (``CheckpointError`` when one does not match or cannot be read); ``final`` as it is when it
+    exists already, None when the store holds no manifest."""
+    if final.is_dir():
+        return final
+    files = stored_files(store)
+    if files is None:
+        return None
+    try:
+        with new_checkpoint_folder(final) as tmp:
+            for entry in files:
+                store.download(entry["name"], tmp / entry["name"], sha256=str(entry["sha256"]))
+    except StorageError as exc:
+        raise CheckpointError(f"cannot download the checkpoint in {store.url}: {exc}") from exc
+    return final
