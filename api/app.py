@@ -19,7 +19,7 @@ from api.deps import Services
 from api.metrics import ApiMetrics, RequestTimer
 from api.middleware import AllowedMethods, HeadAsGet, ReadGuard
 from api.problems import PROBLEM_JSON, Problem, install_problem_handlers
-from api.routes import health, logs, models, replay, sample, training
+from api.routes import health, logs, models, replay, sample, training, where_next
 from service.assembly import build_log_intake, build_sampling_service
 from service.ingestion import sample_geometry
 from service.runtime import open_runtime
@@ -98,6 +98,7 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
     app.include_router(replay.router)
     app.include_router(models.router)
     app.include_router(training.router)
+    app.include_router(where_next.router)
     dashboard.install(app)
     _document(app, settings.api.max_samples_per_request)
     return app

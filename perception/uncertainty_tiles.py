@@ -209,3 +209,15 @@ def score_raster(tiles: Sequence[Tile]) -> tuple[NDArray[np.float32], tuple[int,
     for t in tiles:
         raster[iy1 - t.iy, t.ix - ix0] = t.score
     return raster, (ix0, iy0)
+
+
+def map_rgb(tiles: Sequence[Tile], vmax: float, scale: int = 8) -> NDArray[np.uint8]:
+    """One log's map as an (H, W, 3) picture, north (largest y) up: black (score 0) through red to yellow
+    (``vmax``), dark blue where no sampled state saw the tile; each tile ``scale`` pixels wide."""
+    raster, _ = score_raster(tiles)
+    seen = np.isfinite(raster)
+    t = np.clip(np.where(seen, raster, 0.0) / (vmax if vmax > 0 else 1.0), 0.0, 1.0)
+    rgb = np.stack([np.clip(2 * t, 0, 1) * 255, np.clip(2 * t - 1, 0, 1) * 255, 0 * t], axis=-1)
+    rgb[~seen] = (20, 24, 48)
+    out = rgb.astype(np.uint8)
+    return out.repeat(scale, axis=0).repeat(scale, axis=1) if scale > 1 else out

@@ -8,6 +8,7 @@ Bounded in time and memory: ``where_next.states_per_log`` states per log, evenly
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -16,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session, sessionmaker
 
 from perception.grid import Channel
@@ -24,6 +26,7 @@ from replay import where_next as store
 from replay.records import SampleBatch
 from replay.where_next import MapRecord
 from service.errors import NotFoundError, ServiceError
+from service.registry import ModelVersion
 from service.settings import Settings
 from worldmodel.uncertainty import cell_uncertainty
 
@@ -156,6 +159,69 @@ def ranking(factory: sessionmaker[Session], top: int, tile_m: float | None = Non
     factor = tile_factor(record.tile_m, tile_m)
     merged = merge_tiles(store.map_tiles(factory, record.id), factor, record.visit_scale)
     return Ranking(record, record.tile_m * factor, top_places(merged, top))
+
+
+class Place(BaseModel):
+    """One tile of one log worth driving again, best first."""
+
+    log_id: int = Field(description="the drive log whose odometry frame the tile is in")
+    score: float = Field(description="mean unobserved-cell entropy (bits) / (1 + visits / visit_scale)")
+    mean_entropy: float = Field(description="mean entropy (bits) of the samples' mean road over unobserved cells")
+    visits: int = Field(description="the log's stored states whose ego pose lies in the tile (already driven)")
+    states_seen: int = Field(description="sampled states whose unobserved cells reached the tile")
+    state_ids: list[int] = Field(description="ids of those states (GET /v1/replay/states/{id})")
+    tile_centre: tuple[float, float] = Field(description="tile centre (x, y) in the log's odometry frame, metres")
+    tile_m: float = Field(description="side of the tile in metres")
+    pose: tuple[float, float, float] | None = Field(
+        description="the log's stored ego pose (x, y, yaw in radians) nearest the tile centre: where to start"
+    )
+    pose_state_id: int | None = Field(description="the stored state at that pose")
+
+
+class WhereNext(BaseModel):
+    """The top places of the stored map and which model it describes."""
+
+    model_version: str = Field(description="the world-model version the map was computed for")
+    current_version: str | None = Field(description="the promoted world-model version now")
+    stale: bool = Field(description="the map describes another version than the promoted one (a new map is due)")
+    computed_at: dt.datetime = Field(description="when the map job stored the map (UTC)")
+    complete: bool = Field(description="false when the job's time budget left logs out")
+    logs: int = Field(description="logs in the map")
+    states: int = Field(description="states sampled for the map")
+    tile_m: float = Field(description="side of the tiles ranked here, metres")
+    places: list[Place] = Field(description="the top places, best first")
+
+
+def answer(factory: sessionmaker[Session], current: ModelVersion | None, top: int, tile_m: float | None) -> WhereNext:
+    """The ranking as the API and ``pwm where-next`` give it, against ``current`` (the promoted model)."""
+    ranked = ranking(factory, top, tile_m)
+    record = ranked.map
+    return WhereNext(
+        model_version=record.model_version,
+        current_version=current.version if current else None,
+        stale=current is None or current.version != record.model_version,
+        computed_at=record.computed_at,
+        complete=record.complete,
+        logs=record.logs,
+        states=record.states,
+        tile_m=ranked.tile_m,
+        places=[_place(t) for t in ranked.places],
+    )
+
+
+def _place(t: Tile) -> Place:
+    return Place(
+        log_id=t.log_id,
+        score=round(t.score, 6),
+        mean_entropy=round(t.mean_entropy, 6),
+        visits=t.visits,
+        states_seen=t.states_seen,
+        state_ids=list(t.state_ids),
+        tile_centre=t.centre,
+        tile_m=t.tile_m,
+        pose=t.nearest_pose,
+        pose_state_id=t.nearest_state_id,
+    )
 
 
 def log_tiles(factory: sessionmaker[Session], log_id: int) -> tuple[MapRecord, list[Tile]]:
