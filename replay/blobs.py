@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 
 _KEY = re.compile(r"[0-9a-f]{64}")
 _OBJECT = re.compile(r"([0-9a-f]{2})/([0-9a-f]{64})")
-_READ_THREADS = 8  # reads from a remote store wait on round trips, not the CPU
+_READ_THREADS = 16  # reads from a remote store wait on round trips, not the CPU
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from storage.streams import iter_parts
 if TYPE_CHECKING:
     from obstore.store import ClientConfig
 
-_THREADS = 8  # requests in flight for put_many: round trips, not CPU, bound them
+_THREADS = 16  # requests in flight for put_many: round trips, not CPU, bound them
 _PARTS_IN_FLIGHT = 2  # put_stream holds at most this many parts (and the one it is reading) in memory
 _DELETE_BATCH = 1000  # S3 DeleteObjects' limit
 
