@@ -29,6 +29,7 @@ COPY replay ./replay
 COPY api ./api
 COPY perception ./perception
 COPY sim ./sim
+COPY storage ./storage
 COPY durable ./durable
 # An unprivileged user (numeric, so Kubernetes' runAsNonRoot can verify it) owns only the data folder.
 RUN pip install . \

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,15 @@ def test_the_image_command_and_health_check_are_real() -> None:
     assert re.search(r"^USER\s+10001\s*$", text, re.MULTILINE), "runs as the unprivileged uid"
     health = re.search(r"HEALTHCHECK .*\n\s*CMD (\[.*\])", text)
     assert health and "http://127.0.0.1:8000/healthz" in yaml.safe_load(health.group(1))
+
+
+def test_the_image_holds_every_package_pwm_installs() -> None:
+    """`pip install .` in the image installs the packages of pyproject.toml's packages.find that were copied in: a
+    package left out of the COPY lines is missing from the image, and `pwm` fails on its first import of it."""
+    find = tomllib.loads((DOCKER.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    packages = {pattern.rstrip("*") for pattern in find["include"]}
+    copied = dict(re.findall(r"^COPY\s+(\S+)\s+\./(\S+)\s*$", _dockerfile(), re.MULTILINE))
+    assert {name for name, dest in copied.items() if name == dest} == packages
 
 
 def test_every_compose_command_is_a_pwm_command_line() -> None:
