@@ -40,6 +40,7 @@ PAGES = (
     Page("/training", "training.html", "Training"),
     Page("/models", "models.html", "Models"),
     Page("/explore", "explore.html", "Explore"),
+    Page("/where-next", "where_next.html", "Where next"),
     Page("/upload", "upload.html", "Upload"),
 )
 PUBLIC_PATHS = frozenset(page.path for page in PAGES)

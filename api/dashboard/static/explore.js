@@ -1,5 +1,6 @@
 // Explore: a partial state (stored, or a .npy / PNG file) in, N sampled worlds from POST /v1/sample out, with
-// their mean and per-cell standard deviation (the model's uncertainty) and x_full when the state has one.
+// their mean and the per-cell uncertainty the API computes (uncertainty=true: std, entropy of the mean, and the
+// mean after the model's fitted temperature) and x_full when the state has one.
 "use strict";
 
 const ex = { file: null, download: null };
@@ -75,6 +76,10 @@ async function currentState() {
   return { bytes: new Uint8Array(past), full: npy.read(full), label: `state #${id}` };
 }
 
+function base64Bytes(text) {
+  return Uint8Array.from(atob(text), (c) => c.charCodeAt(0));
+}
+
 function planes(array) {
   const [h, w] = array.shape.slice(-2);
   const per = h * w;
@@ -88,13 +93,16 @@ async function sample(event) {
   status.textContent = "Sampling…";
   try {
     const state = await currentState();
-    const params = new URLSearchParams({ n: $("n").value, seed: $("seed").value, temperature: $("temperature").value });
+    const params = new URLSearchParams({
+      n: $("n").value, seed: $("seed").value, temperature: $("temperature").value, uncertainty: "true",
+    });
     const response = await pwm.call(`/v1/sample?${params}`, {
       method: "POST",
-      headers: { "Content-Type": "application/x-npy", Accept: "application/x-npy" },
+      headers: { "Content-Type": "application/x-npy", Accept: "application/json" },
       body: state.bytes,
     });
-    const raw = await response.arrayBuffer();
+    const answer = await response.json();
+    const raw = base64Bytes(answer.samples).buffer; // the same .npy bytes an Accept: application/x-npy answer holds
     const samples = npy.read(raw); // (n, 2, H, W) float16: road probability, intensity
     const [n, channels, h, w] = samples.shape;
     const per = h * w;
@@ -105,15 +113,19 @@ async function sample(event) {
     $("inputs").replaceChildren(...inputs);
     $("samples").replaceChildren(...road.map((plane, i) => tile(`sample ${i + 1} road`, plane, w)));
     const mean = new Float32Array(per);
-    const std = new Float32Array(per);
     for (let c = 0; c < per; c += 1) {
       let sum = 0;
-      let squares = 0;
-      for (const plane of road) { sum += plane[c]; squares += plane[c] * plane[c]; }
+      for (const plane of road) sum += plane[c];
       mean[c] = sum / n;
-      std[c] = Math.sqrt(Math.max(0, squares / n - mean[c] * mean[c]));
     }
-    $("summary").replaceChildren(tile("mean road", mean, w), tile("per-cell std (0 to 0.5)", std, w, "heat", 0.5));
+    const grid = (field) => npy.read(base64Bytes(answer[field]).buffer).data;
+    const temperature = Number(answer.road_temperature);
+    $("summary").replaceChildren(
+      tile("mean road", mean, w),
+      tile("per-cell std (0 to 0.5)", grid("std"), w, "heat", 0.5),
+      tile("entropy of the mean (0 to 1 bit)", grid("entropy"), w, "heat"),
+      tile(`calibrated road probability (T = ${temperature === 1 ? "1, none fitted" : temperature.toFixed(2)})`, grid("road_probability"), w),
+    );
     if (ex.download) URL.revokeObjectURL(ex.download);
     ex.download = URL.createObjectURL(new Blob([raw], { type: "application/x-npy" }));
     const link = $("download");
@@ -145,5 +157,16 @@ drop.addEventListener("keydown", (event) => {
 drop.addEventListener("dragover", (event) => { event.preventDefault(); drop.classList.add("over"); });
 drop.addEventListener("dragleave", () => drop.classList.remove("over"));
 drop.addEventListener("drop", (event) => { event.preventDefault(); drop.classList.remove("over"); useFile(event.dataTransfer.files[0]); });
+// ``?state=ID`` (the Where next page's links): that stored state, chosen whatever its split.
+async function openWanted() {
+  const wanted = new URLSearchParams(location.search).get("state");
+  await loadStates(!wanted);
+  if (!wanted) return;
+  if (![...$("state-id").options].some((o) => o.value === wanted)) {
+    $("state-id").append(pwm.el("option", { value: wanted, text: `#${wanted}` }));
+  }
+  $("state-id").value = wanted;
+}
+
 document.addEventListener("pwm:key", () => loadStates(true));
-loadStates(true);
+openWanted();
