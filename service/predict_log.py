@@ -232,7 +232,8 @@ def _publish_predictions(
     with ingest_log(log_path, config, ingest_progress, on_frame if sampling.clouds else None) as run:
         for sample in run:
             worlds = sampling.model.sample(sample.x_past, sampling.n_samples, seed=sampling.seed + states)
-            for message in state_messages(sample, worlds, config.grid, sampling.shown):
+            temperature = sampling.model.road_temperature
+            for message in state_messages(sample, worlds, config.grid, sampling.shown, temperature):
                 sinks.publish(message)
             states += 1
             if on_progress is not None:

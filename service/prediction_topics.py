@@ -66,7 +66,7 @@ class EncodedMessage:
 
 def grid_names(shown_samples: int) -> list[str]:
     """The rasters written per state, in topic order."""
-    return ["x_past", "mean", "std", *(f"sample_{k}" for k in range(shown_samples))]
+    return ["x_past", "mean", "std", "entropy", "probability", *(f"sample_{k}" for k in range(shown_samples))]
 
 
 TF_SPEC = TopicSpec(TF_TOPIC, FRAME_TRANSFORM, "protobuf")
@@ -138,9 +138,14 @@ def encode(spec: TopicSpec, log_time_ns: int, message: Any) -> EncodedMessage:
 
 
 def state_messages(
-    sample: BevSample, worlds: NDArray[np.float32], grid: GridSpec, shown_samples: int
+    sample: BevSample,
+    worlds: NDArray[np.float32],
+    grid: GridSpec,
+    shown_samples: int,
+    road_temperature: float = 1.0,
 ) -> list[EncodedMessage]:
-    """The ego transform and every grid of one state, in topic order; ``worlds`` is the model's (n, 2, H, W)."""
+    """The ego transform and every grid of one state, in topic order; ``worlds`` is the model's (n, 2, H, W) and
+    ``road_temperature`` the one fitted for its mean road probability (``worldmodel.calibration``)."""
     from perception.world_messages import (
         foxglove_grid,
         frame_transform,
@@ -149,14 +154,16 @@ def state_messages(
         occupancy_values,
         tf_message,
     )
+    from worldmodel.uncertainty import calibrated_probability, cell_uncertainty
 
     ns = int(sample.meta.timestamp_ns)
     pose = sample.meta.pose_xy_yaw
     placement = grid_placement(pose, grid)
     past = sample.x_past
     road, intensity = worlds[:, 0], worlds[:, 1]
-    mean_road = road.mean(axis=0)
-    std = road.std(axis=0)
+    cells = cell_uncertainty(road)
+    mean_road, std = cells.mean, cells.std
+    probability = calibrated_probability(mean_road, road_temperature)
     rasters: dict[str, tuple[dict[str, NDArray[np.floating]], NDArray[np.int8]]] = {
         "x_past": (
             {"road": past[Channel.ROAD], "intensity": past[Channel.INTENSITY], "observed": past[Channel.OBSERVED]},
@@ -165,6 +172,9 @@ def state_messages(
         "mean": ({"road": mean_road, "intensity": intensity.mean(axis=0)}, occupancy_values(mean_road)),
         # 200 x std: the widest spread a probability can have, 0.5, is 100.
         "std": ({"road_std": std}, occupancy_values(2.0 * std)),
+        # Entropy in bits is already in [0, 1]: 100 at a mean of 0.5.
+        "entropy": ({"road_entropy": cells.entropy}, occupancy_values(cells.entropy)),
+        "probability": ({"road_probability": probability}, occupancy_values(probability)),
     }
     for k in range(shown_samples):
         rasters[f"sample_{k}"] = ({"road": road[k], "intensity": intensity[k]}, occupancy_values(road[k]))

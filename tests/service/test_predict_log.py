@@ -224,6 +224,31 @@ def test_mean_std_and_samples_are_probabilities_and_the_summary_counts_them(
                 assert settings["colorField"] in names, (topic, settings["colorField"])
 
 
+def test_entropy_and_calibrated_probability_follow_the_samples_mean(predicted: tuple[Path, Path]) -> None:
+    from worldmodel.uncertainty import binary_entropy
+
+    decoded = _read(predicted[1])
+    for name in ("entropy", "probability"):
+        assert decoded.schemas[f"/pwm/grid/{name}"] == "foxglove.Grid"
+        assert decoded.schemas[f"/pwm/map/{name}"] == "nav_msgs/msg/OccupancyGrid"
+    uncertain = 0
+    for mean, std, entropy, probability in zip(
+        *(decoded.messages[f"/pwm/grid/{n}"] for n in ("mean", "std", "entropy", "probability")), strict=True
+    ):
+        m = _grid_fields(mean)[0]["road"]
+        s = _grid_fields(std)[0]["road_std"]
+        h = _grid_fields(entropy)[0]["road_entropy"]
+        p = _grid_fields(probability)[0]["road_probability"]
+        assert 0.0 <= h.min() and h.max() <= 1.0
+        np.testing.assert_allclose(h, binary_entropy(m), atol=1e-4)
+        # The tiny model records no fitted temperature: the calibrated probability is the mean itself.
+        np.testing.assert_allclose(p, m, atol=1e-5)
+        # Where the samples differ, the mean is neither 0 nor 1 and its entropy is positive.
+        assert np.all(h[s > 1e-3] > 0.0)
+        uncertain += int((h > 0.1).sum())
+    assert uncertain > 0
+
+
 def _layout_leaves(node: Any) -> list[str]:
     if isinstance(node, str):
         return [node]
