@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"
-FLOAT32, UINT32 = 7, 6  # sensor_msgs/PointField datatype codes
+FLOAT32, FLOAT64, UINT32 = 7, 8, 6  # sensor_msgs/PointField datatype codes
 
 _SEP = "=" * 80 + "\n"
 _HEADER = "builtin_interfaces/Time stamp\nstring frame_id\n"
@@ -64,13 +64,19 @@ POINT_DTYPE = np.dtype(
         "itemsize": 20,
     }
 )
-POINT_FIELDS = [
-    {"name": "x", "offset": 0, "datatype": FLOAT32, "count": 1},
-    {"name": "y", "offset": 4, "datatype": FLOAT32, "count": 1},
-    {"name": "z", "offset": 8, "datatype": FLOAT32, "count": 1},
-    {"name": "intensity", "offset": 12, "datatype": FLOAT32, "count": 1},
-    {"name": "label", "offset": 16, "datatype": UINT32, "count": 1},
-]
+
+
+def pointcloud2_fields(dtype: np.dtype[Any]) -> list[dict[str, Any]]:
+    """The sensor_msgs/PointField list that describes points of ``dtype`` (float32, float64 or uint32 fields)."""
+    layout: Mapping[str, Any] = dtype.fields or {}
+    codes = {np.dtype("<f4"): FLOAT32, np.dtype("<f8"): FLOAT64, np.dtype("<u4"): UINT32}
+    return [
+        {"name": name, "offset": layout[name][1], "datatype": codes[layout[name][0]], "count": 1}
+        for name in dtype.names or ()
+    ]
+
+
+POINT_FIELDS = pointcloud2_fields(POINT_DTYPE)
 
 
 def stamp(ns: int) -> dict[str, int]:

@@ -116,6 +116,15 @@ class ParkingLot:
 BAY_W_M, BAY_DEPTH_M = 2.6, 5.0
 
 
+def node_degrees(n_nodes: int, edges: list[RoadEdge]) -> NDArray[np.int64]:
+    """How many edges end at each node (a loop edge counts twice), for a finished network or one being built."""
+    deg = np.zeros(n_nodes, dtype=np.int64)
+    for edge in edges:
+        deg[edge.a] += 1
+        deg[edge.b] += 1
+    return deg
+
+
 @dataclass
 class RoadNetwork:
     nodes: NDArray[np.float64]  # (N, 2)
@@ -139,11 +148,7 @@ class RoadNetwork:
         return out
 
     def degree(self) -> NDArray[np.int64]:
-        deg = np.zeros(len(self.nodes), dtype=np.int64)
-        for edge in self.edges:
-            deg[edge.a] += 1
-            deg[edge.b] += 1
-        return deg
+        return node_degrees(len(self.nodes), self.edges)
 
     def junction_radius(self) -> dict[int, float]:
         """Nodes where roads meet (degree >= 3, or a roundabout entry) -> radius of the marking-free zone."""

@@ -7,7 +7,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import polyline
-from sim.network import Island, ParkingLot, RoadEdge, RoadNetwork, RoadProfile
+from sim.network import Island, ParkingLot, RoadEdge, RoadNetwork, RoadProfile, node_degrees
 
 MARGIN_M = 50.0  # roads stay this far inside the world edge
 STEP_M = 2.0  # point spacing along a drawn road
@@ -35,11 +35,7 @@ class RoadBuilder:
         return len(self.edges) - 1
 
     def degree(self) -> NDArray[np.int64]:
-        deg = np.zeros(len(self.nodes), dtype=np.int64)
-        for e in self.edges:
-            deg[e.a] += 1
-            deg[e.b] += 1
-        return deg
+        return node_degrees(len(self.nodes), self.edges)
 
     def connected(self, skip: int | None = None, directed: bool = False) -> bool:
         """Whether every node with an edge is reachable from every other: ignoring direction, or (``directed``)

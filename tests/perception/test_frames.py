@@ -38,7 +38,6 @@ except ImportError:
 
 YAW_90 = (0.0, 0.0, math.sin(math.pi / 4), math.cos(math.pi / 4))
 MOUNT = transform((0.0, 0.0, 1.8), YAW_90)  # lidar points into base_link
-FLOAT64 = 8
 REWRITTEN_DTYPE = np.dtype(
     {
         "names": ["x", "y", "z", "intensity", "label"],
@@ -47,13 +46,7 @@ REWRITTEN_DTYPE = np.dtype(
         "itemsize": 32,
     }
 )
-REWRITTEN_FIELDS = [
-    {"name": "x", "offset": 0, "datatype": FLOAT64, "count": 1},
-    {"name": "y", "offset": 8, "datatype": FLOAT64, "count": 1},
-    {"name": "z", "offset": 16, "datatype": FLOAT64, "count": 1},
-    {"name": "intensity", "offset": 24, "datatype": messages.FLOAT32, "count": 1},
-    {"name": "label", "offset": 28, "datatype": messages.UINT32, "count": 1},
-]
+REWRITTEN_FIELDS = messages.pointcloud2_fields(REWRITTEN_DTYPE)
 
 
 # -- the tree -----------------------------------------------------------------------------------------------------

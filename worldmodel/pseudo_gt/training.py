@@ -148,15 +148,23 @@ class Stage1Trainer:
         if self.generator_ema is not None:
             self.generator_ema.load_state_dict(ckpt.texture)
 
-    def restore(self, ckpt: Stage1Checkpoint) -> None:
-        """Continue from a checkpoint read with ``training_state=True``; its version becomes the parent."""
+    def _load_weights(self, ckpt: Stage1Checkpoint, action: str) -> None:
+        """The networks' weights from ``ckpt``, refused when its architecture differs from this run's; ``action``
+        ("resume", "initialise") says in the error what could not be done."""
         if ckpt.config.structure != self.config.structure or ckpt.config.texture != self.config.texture:
-            raise CheckpointError("cannot resume: the checkpoint's architecture differs from the requested one")
+            raise CheckpointError(f"cannot {action}: the checkpoint's architecture differs from the requested one")
         try:
             self.structure.load_state_dict(ckpt.structure)
             self._load_generators(ckpt)
             if ckpt.discriminator:
                 self.discriminator.load_state_dict(ckpt.discriminator)
+        except (RuntimeError, KeyError, ValueError) as exc:
+            raise CheckpointError(f"cannot {action} from checkpoint: {exc}") from exc
+
+    def restore(self, ckpt: Stage1Checkpoint) -> None:
+        """Continue from a checkpoint read with ``training_state=True``; its version becomes the parent."""
+        self._load_weights(ckpt, "resume")
+        try:
             for name, opt in (
                 ("structure", self.opt_structure),
                 ("generator", self.opt_generator),
@@ -178,15 +186,7 @@ class Stage1Trainer:
         Unlike :meth:`restore`, the optimiser moments are not carried over: the data and the schedule of the
         new run differ, and stale Adam moments would steer its first steps. The source becomes the parent.
         """
-        if ckpt.config.structure != self.config.structure or ckpt.config.texture != self.config.texture:
-            raise CheckpointError("cannot initialise: the checkpoint's architecture differs from the requested one")
-        try:
-            self.structure.load_state_dict(ckpt.structure)
-            self._load_generators(ckpt)
-            if ckpt.discriminator:
-                self.discriminator.load_state_dict(ckpt.discriminator)
-        except (RuntimeError, KeyError, ValueError) as exc:
-            raise CheckpointError(f"cannot initialise from checkpoint: {exc}") from exc
+        self._load_weights(ckpt, "initialise")
         self.parent = ckpt.state.get("version")
 
     def pseudo_ground_truth(self) -> PseudoGroundTruth:
