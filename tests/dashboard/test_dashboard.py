@@ -99,7 +99,14 @@ def test_explore_shows_n_samples_and_downloads_the_apis_arrays(
     tab.wait_for_selector("#download:not([hidden])")
     assert tab.locator("#samples canvas").count() == 3
     assert tab.locator("#inputs canvas").count() == 2  # x_past and x_full
-    assert tab.locator("#summary canvas").count() == 2  # mean and per-cell std
+    # Mean, and the API's uncertainty outputs: std, entropy of the mean, calibrated probability.
+    labels = [tab.locator("#summary canvas").nth(i).get_attribute("aria-label") for i in range(4)]
+    assert tab.locator("#summary canvas").count() == 4
+    assert labels[1:] == [
+        "per-cell std (0 to 0.5)",
+        "entropy of the mean (0 to 1 bit)",
+        "calibrated road probability (T = 1, none fitted)",  # the tiny model records no fitted temperature
+    ]
     with tab.expect_download() as download:
         tab.click("#download")
     downloaded = np.load(download.value.path())
