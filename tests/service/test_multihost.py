@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+from collections.abc import Sequence
 from pathlib import Path
 
 import httpx
@@ -41,9 +42,11 @@ def _host_settings(folder: Path, pg_url: str, s3_url: str, server: SeaweedServer
     )
 
 
-def _spawn(settings: Settings, folder: Path, *args: str) -> subprocess.Popen[bytes]:
+def _spawn(
+    settings: Settings, folder: Path, *args: str, launcher: Sequence[str] = (str(PWM),)
+) -> subprocess.Popen[bytes]:
     """A pwm process of one "host": its own data folder and config file; the bucket's secret in its environment
-    (a config file dump masks it)."""
+    (a config file dump masks it). ``launcher`` runs pwm (``torchrun ... pwm``)."""
     folder.mkdir(parents=True, exist_ok=True)
     data = settings.model_dump(mode="json")
     storage = data.pop("storage")
@@ -54,7 +57,7 @@ def _spawn(settings: Settings, folder: Path, *args: str) -> subprocess.Popen[byt
     assert settings.storage.secret_access_key is not None
     env["PWM_STORAGE__SECRET_ACCESS_KEY"] = settings.storage.secret_access_key.get_secret_value()
     out = (folder / "pwm.log").open("ab")
-    return subprocess.Popen([str(PWM), "--config", str(config), *args], env=env, stdout=out, stderr=out)
+    return subprocess.Popen([*launcher, "--config", str(config), *args], env=env, stdout=out, stderr=out)
 
 
 def _serve(settings: Settings, folder: Path) -> tuple[subprocess.Popen[bytes], str]:
