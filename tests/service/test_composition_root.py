@@ -160,14 +160,15 @@ def test_a_whole_training_round_runs_on_the_workers_one_engine(
     sim_logs: SimLogs, data_dir: Path, sqlite_url: str, census: Census
 ) -> None:
     # Stage-1 training, x_star regeneration, fine-tuning and the gate each look models up in the registry; all of
-    # them must use the worker's runtime rather than open engines of their own.
+    # them must use the worker's runtime rather than open engines of their own; so must the where-next map that the
+    # promotion queues.
     worker, runtime = build_worker(loop_settings(data_dir, sqlite_url), name="census-round")
     try:
         queue_local_log(runtime, sim_logs.train[0])
         queue_local_log(runtime, sim_logs.val[0])
         worker.run(until_idle=True)
         kinds = [(j.kind, j.status) for j in runtime.queue.recent(newest_first=False)]
-        assert [k for k, _ in kinds] == ["ingest", "ingest", "pseudo-gt", "fine-tune", "evaluate"]
+        assert [k for k, _ in kinds] == ["ingest", "ingest", "pseudo-gt", "fine-tune", "evaluate", "where-next"]
         assert {s for _, s in kinds} == {"done"}
         assert runtime.registry.current("pseudo-gt") is not None
     finally:
