@@ -51,13 +51,7 @@ def main(quick: bool) -> None:
         (work / "local").mkdir()
         local = _measure(work / "local", work / "local" / "blobs", samples, batches)
         with start_seaweedfs(work / "seaweedfs") as server:
-            bucket = open_store(
-                f"s3://{server.bucket}/bench",
-                local_root=work,
-                endpoint_url=server.endpoint_url,
-                access_key_id=server.access_key_id,
-                secret_access_key=server.secret_access_key,
-            )
+            bucket = open_store(f"s3://{server.bucket}/bench", local_root=work, **server.connection())
             (work / "s3").mkdir()
             s3 = _measure(work / "s3", bucket.child("blobs"), samples, batches)
     finally:

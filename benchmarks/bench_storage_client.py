@@ -17,14 +17,12 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import boto3
 import numpy as np
 import obstore
 from boto3.s3.transfer import TransferConfig
-from botocore.config import Config
-from obstore.store import S3Store as ObS3Store
 
 from benchmarks._results import record
+from storage.s3 import boto_client, obstore_client
 from storage.seaweedfs import SeaweedServer, start_seaweedfs
 
 THREADS = 8
@@ -44,20 +42,8 @@ def _rate(count: int, fn: Callable[[int], Any]) -> float:
 
 
 def _boto3(server: SeaweedServer, blobs: list[bytes], big: bytes, run: str) -> tuple[float, float, float]:
-    client = boto3.client(
-        "s3",
-        endpoint_url=server.endpoint_url,
-        aws_access_key_id=server.access_key_id,
-        aws_secret_access_key=server.secret_access_key,
-        region_name=server.region,
-        config=Config(
-            max_pool_connections=THREADS * 2,
-            s3={"addressing_style": "path"},
-            # Its default CRC32 of every body is a second hash of bytes pwm already addresses by sha256.
-            request_checksum_calculation="when_required",
-            response_checksum_validation="when_required",
-        ),
-    )
+    # Both clients configured as S3Store configures them: without it boto3 would also CRC32 every body.
+    client = boto_client(**server.connection(), connections=THREADS * 2)
     b = server.bucket
     put = _rate(
         len(blobs), lambda i: client.put_object(Bucket=b, Key=f"{run}/boto/{i}", Body=blobs[i], IfNoneMatch="*")
@@ -72,15 +58,7 @@ def _boto3(server: SeaweedServer, blobs: list[bytes], big: bytes, run: str) -> t
 
 
 def _obstore(server: SeaweedServer, blobs: list[bytes], big: bytes, run: str) -> tuple[float, float, float]:
-    store = ObS3Store(
-        server.bucket,
-        endpoint=server.endpoint_url,
-        access_key_id=server.access_key_id,
-        secret_access_key=server.secret_access_key,
-        region=server.region,
-        virtual_hosted_style_request=False,
-        client_options={"allow_http": True},
-    )
+    store = obstore_client(server.bucket, "", **server.connection())
     put = _rate(len(blobs), lambda i: obstore.put(store, f"{run}/ob/{i}", blobs[i], mode="create"))
     get = _rate(len(blobs), lambda i: obstore.get(store, f"{run}/ob/{i}").bytes())
     start = time.perf_counter()

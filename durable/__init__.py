@@ -12,6 +12,7 @@ from durable.atomic import (
     fsync_file,
     temp_sibling,
     write_file_atomically,
+    write_temp_sibling,
 )
 
 __all__ = [
@@ -22,4 +23,5 @@ __all__ = [
     "fsync_file",
     "temp_sibling",
     "write_file_atomically",
+    "write_temp_sibling",
 ]

@@ -40,23 +40,33 @@ def temp_sibling(path: Path) -> Path:
     return path.with_name(f"{TMP_PREFIX}{path.name}-{os.getpid()}-{secrets.token_hex(4)}")
 
 
+def write_temp_sibling(path: Path, data: bytes) -> Path:
+    """Write ``data`` to a fresh temporary sibling of ``path`` and fsync it; returns the sibling, for the caller to
+    rename or link into place (and remove if that fails). On any error here the sibling is removed."""
+    tmp = temp_sibling(path)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return tmp
+
+
 def write_file_atomically(path: Path, data: bytes | str, *, sync_folder: bool = True) -> None:
     """Replace ``path`` with ``data`` atomically and durably.
 
     ``sync_folder=False`` leaves the folder's fsync to the caller, who can then sync a folder once for a whole
     batch of files (``fsync_dir``). On any error the temporary file is removed and the error propagates.
     """
-    payload = data.encode() if isinstance(data, str) else data
-    tmp = temp_sibling(path)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    tmp = write_temp_sibling(path, data.encode() if isinstance(data, str) else data)
     try:
-        try:
-            view = memoryview(payload)
-            while view:
-                view = view[os.write(fd, view) :]
-            os.fsync(fd)
-        finally:
-            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

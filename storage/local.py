@@ -17,11 +17,11 @@ from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from durable import TMP_PREFIX, atomic_output, fsync_dir, temp_sibling
+from durable import TMP_PREFIX, atomic_output, fsync_dir, temp_sibling, write_temp_sibling
 from storage.base import ObjectInfo, ObjectStore, PutResult, Source
 from storage.errors import ObjectCorrupt, ObjectExists, ObjectNotFound, StorageError
 from storage.keys import check_key, check_prefix
-from storage.streams import iter_chunks
+from storage.streams import copy_hashing, iter_chunks
 
 _WRITER_THREADS = 8  # fsync waits on the disk, not the CPU: a few threads let the journal batch them
 
@@ -78,16 +78,8 @@ class LocalStore:
             return False  # cheaper than writing a temporary file only to find the name taken
         try:
             self._ensure_folder(path.parent)
-            tmp = temp_sibling(path)
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            tmp = write_temp_sibling(path, data)
             try:
-                try:
-                    view = memoryview(data)
-                    while view:
-                        view = view[os.write(fd, view) :]
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
                 written = self._publish(tmp, path, create_only)
             finally:
                 tmp.unlink(missing_ok=True)
@@ -122,20 +114,15 @@ class LocalStore:
         path = self.path(key)
         if create_only and path.is_file():
             raise ObjectExists(f"object {key} already exists")
-        digest = hashlib.sha256()
-        size = 0
         try:
             self._ensure_folder(path.parent)
             tmp = temp_sibling(path)
             try:
                 with open(tmp, "xb") as out:
-                    for chunk in iter_chunks(source):
-                        out.write(chunk)
-                        digest.update(chunk)
-                        size += len(chunk)
+                    size, sha256 = copy_hashing(iter_chunks(source), out)
                     out.flush()
                     os.fsync(out.fileno())
-                if expected_sha256 is not None and digest.hexdigest() != expected_sha256:
+                if expected_sha256 is not None and sha256 != expected_sha256:
                     raise ObjectCorrupt(f"stream for {key} does not hash to {expected_sha256[:12]}")
                 if not self._publish(tmp, path, create_only):
                     raise ObjectExists(f"object {key} already exists")
@@ -144,7 +131,7 @@ class LocalStore:
             fsync_dir(path.parent)
         except OSError as exc:
             raise _os_error(f"write object {key}", exc) from exc
-        return PutResult(key, size, digest.hexdigest())
+        return PutResult(key, size, sha256)
 
     # ---- reading -----------------------------------------------------------------------------------------
     def get(self, key: str, *, sha256: str | None = None) -> bytes:
@@ -160,15 +147,10 @@ class LocalStore:
 
     def download(self, key: str, dest: Path, *, sha256: str | None = None) -> int:
         src = self.path(key)
-        digest = hashlib.sha256()
-        size = 0
         try:
             with open(src, "rb") as fh, atomic_output(dest) as out:
-                while chunk := fh.read(1 << 20):
-                    out.write(chunk)
-                    digest.update(chunk)
-                    size += len(chunk)
-                if sha256 is not None and digest.hexdigest() != sha256:
+                size, copied = copy_hashing(iter_chunks(fh), out)
+                if sha256 is not None and copied != sha256:
                     raise ObjectCorrupt(f"object {key} is corrupt (sha256 mismatch)")
         except (FileNotFoundError, IsADirectoryError) as exc:
             if not src.is_file():

@@ -31,7 +31,7 @@ from durable import atomic_output
 from storage.base import ObjectInfo, ObjectStore, PutResult, Source
 from storage.errors import ObjectCorrupt, ObjectExists, ObjectNotFound, StorageConfigError, StorageError
 from storage.keys import check_key, check_prefix, join
-from storage.streams import iter_parts
+from storage.streams import copy_hashing, iter_parts
 
 if TYPE_CHECKING:
     from obstore.store import ClientConfig
@@ -64,18 +64,7 @@ class S3Store:
         self.part_size = part_size
         self._access_key_id = access_key_id
         self._secret_access_key = secret_access_key
-        config: dict[str, Any] = {"region": self.region}
-        if endpoint_url:
-            config["endpoint"] = endpoint_url
-            config["virtual_hosted_style_request"] = False  # an on-premise endpoint serves buckets as paths
-        if access_key_id and secret_access_key:
-            config["access_key_id"] = access_key_id
-            config["secret_access_key"] = secret_access_key
-        options: ClientConfig = {"allow_http": bool(endpoint_url and endpoint_url.startswith("http://"))}
-        try:
-            self._ob = _ObStore(bucket, prefix=self.prefix or None, client_options=options, **config)
-        except BaseError as exc:
-            raise StorageConfigError(f"cannot configure the bucket {bucket!r}: {exc}") from exc
+        self._ob = obstore_client(bucket, self.prefix, endpoint_url, access_key_id, secret_access_key, self.region)
 
     @property
     def url(self) -> str:
@@ -94,22 +83,12 @@ class S3Store:
 
     @cached_property
     def _boto(self) -> Any:
-        import boto3
-        from botocore.config import Config
-
-        return boto3.client(
-            "s3",
-            endpoint_url=self.endpoint_url,
-            aws_access_key_id=self._access_key_id,
-            aws_secret_access_key=self._secret_access_key,
-            region_name=self.region,
-            config=Config(
-                s3={"addressing_style": "path"} if self.endpoint_url else {},
-                max_pool_connections=_PARTS_IN_FLIGHT * 2,
-                # The parts are hashed with sha256 here already; a CRC32 of each besides would only cost CPU.
-                request_checksum_calculation="when_required",
-                response_checksum_validation="when_required",
-            ),
+        return boto_client(
+            self.endpoint_url,
+            self._access_key_id,
+            self._secret_access_key,
+            self.region,
+            connections=_PARTS_IN_FLIGHT * 2,
         )
 
     def _full(self, key: str) -> str:
@@ -201,16 +180,11 @@ class S3Store:
 
     def download(self, key: str, dest: Path, *, sha256: str | None = None) -> int:
         check_key(key)
-        digest = hashlib.sha256()
-        size = 0
         try:
             result = obstore.get(self._ob, key)
             with atomic_output(dest) as out:
-                for chunk in result.stream(min_chunk_size=1 << 20):
-                    out.write(chunk)
-                    digest.update(chunk)
-                    size += len(chunk)
-                if sha256 is not None and digest.hexdigest() != sha256:
+                size, copied = copy_hashing(result.stream(min_chunk_size=1 << 20), out)
+                if sha256 is not None and copied != sha256:
                     raise ObjectCorrupt(f"object {key} in {self.url} is corrupt (sha256 mismatch)")
         except (NotFoundError, FileNotFoundError) as exc:
             raise ObjectNotFound(f"object {key} is missing from {self.url}") from exc
@@ -280,6 +254,59 @@ class S3Store:
         except Exception as exc:
             raise self._error("abort stale uploads", exc) from exc
         return aborted
+
+
+def obstore_client(
+    bucket: str,
+    prefix: str,
+    endpoint_url: str | None,
+    access_key_id: str | None,
+    secret_access_key: str | None,
+    region: str,
+) -> _ObStore:
+    """The obstore client ``S3Store`` uses for ``bucket`` below ``prefix`` ("": the whole bucket); None for a
+    credential: the client's own chain. ``StorageConfigError`` when obstore refuses the configuration."""
+    config: dict[str, Any] = {"region": region}
+    if endpoint_url:
+        config["endpoint"] = endpoint_url
+        config["virtual_hosted_style_request"] = False  # an on-premise endpoint serves buckets as paths
+    if access_key_id and secret_access_key:
+        config["access_key_id"] = access_key_id
+        config["secret_access_key"] = secret_access_key
+    options: ClientConfig = {"allow_http": bool(endpoint_url and endpoint_url.startswith("http://"))}
+    try:
+        return _ObStore(bucket, prefix=prefix or None, client_options=options, **config)
+    except BaseError as exc:
+        raise StorageConfigError(f"cannot configure the bucket {bucket!r}: {exc}") from exc
+
+
+def boto_client(
+    endpoint_url: str | None,
+    access_key_id: str | None,
+    secret_access_key: str | None,
+    region: str | None,
+    *,
+    connections: int = 10,
+) -> Any:
+    """A boto3 S3 client configured as ``S3Store`` uses it: path-style buckets on an on-premise endpoint, at most
+    ``connections`` pooled, and no CRC32 of every body (pwm hashes its bytes with sha256 already; a second hash
+    would only cost CPU). None for a credential: boto3's own chain (environment, instance role)."""
+    import boto3  # loaded only where a multipart upload or a stale-upload sweep needs it
+    from botocore.config import Config
+
+    return boto3.client(
+        "s3",
+        endpoint_url=endpoint_url,
+        aws_access_key_id=access_key_id,
+        aws_secret_access_key=secret_access_key,
+        region_name=region,
+        config=Config(
+            s3={"addressing_style": "path"} if endpoint_url else {},
+            max_pool_connections=connections,
+            request_checksum_calculation="when_required",
+            response_checksum_validation="when_required",
+        ),
+    )
 
 
 def _code(exc: BaseException) -> str | None:

@@ -20,6 +20,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import TypedDict
 
 from storage.errors import StorageError
 
@@ -46,6 +47,15 @@ def _free_ports(count: int) -> list[int]:
             s.close()
 
 
+class S3Connection(TypedDict):
+    """How to reach a bucket's server, under the names both ``open_store`` and the storage settings take."""
+
+    endpoint_url: str
+    access_key_id: str
+    secret_access_key: str
+    region: str
+
+
 @dataclass
 class SeaweedServer:
     """A running ``weed mini`` with one bucket; ``stop`` (or the context manager) ends it and removes nothing."""
@@ -57,6 +67,15 @@ class SeaweedServer:
     region: str
     process: subprocess.Popen[bytes]
     log_path: Path
+
+    def connection(self) -> S3Connection:
+        """This server's endpoint and credentials: ``open_store(url, local_root=…, **server.connection())``."""
+        return S3Connection(
+            endpoint_url=self.endpoint_url,
+            access_key_id=self.access_key_id,
+            secret_access_key=self.secret_access_key,
+            region=self.region,
+        )
 
     def stop(self) -> None:
         if self.process.poll() is None:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import hashlib
+from collections.abc import Iterable, Iterator
+from typing import BinaryIO
 
 from storage.base import Source
 
@@ -37,3 +39,15 @@ def iter_parts(source: Source, part_size: int) -> Iterator[bytes]:
             pending, held = ([rest], len(rest)) if rest else ([], 0)
     if pending:
         yield b"".join(pending)
+
+
+def copy_hashing(chunks: Iterable[bytes], out: BinaryIO) -> tuple[int, str]:
+    """Write ``chunks`` to ``out``, hashing them on the way: returns (bytes written, their sha256 hex), so a copy
+    can be checked against its content address before it is published."""
+    digest = hashlib.sha256()
+    size = 0
+    for chunk in chunks:
+        out.write(chunk)
+        digest.update(chunk)
+        size += len(chunk)
+    return size, digest.hexdigest()

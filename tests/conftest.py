@@ -90,15 +90,7 @@ def s3_url(seaweedfs: SeaweedServer) -> str:
 
 @pytest.fixture
 def s3_store(seaweedfs: SeaweedServer, s3_url: str, tmp_path: Path) -> ObjectStore:
-    return open_store(
-        s3_url,
-        local_root=tmp_path,
-        endpoint_url=seaweedfs.endpoint_url,
-        access_key_id=seaweedfs.access_key_id,
-        secret_access_key=seaweedfs.secret_access_key,
-        region=seaweedfs.region,
-        part_size=5 * 1024 * 1024,
-    )
+    return open_store(s3_url, local_root=tmp_path, part_size=5 * 1024 * 1024, **seaweedfs.connection())
 
 
 @pytest.fixture(params=["local", "s3"])

@@ -60,12 +60,7 @@ def test_a_buffer_with_blobs_in_a_bucket(db_url: str, data_dir: Path, seaweedfs:
     settings = load_settings(
         data_dir=data_dir,
         database_url=db_url,
-        storage={
-            "url": s3_url,
-            "endpoint_url": seaweedfs.endpoint_url,
-            "access_key_id": seaweedfs.access_key_id,
-            "secret_access_key": seaweedfs.secret_access_key,
-        },
+        storage={"url": s3_url, **seaweedfs.connection()},
     )
     with open_buffer(settings) as buf:
         log = buf.register_log(fake_sha("a"), "a.mcap", 1)

@@ -7,7 +7,6 @@ import tracemalloc
 from collections.abc import Iterator
 from pathlib import Path
 
-import boto3
 import pytest
 
 from durable import TMP_PREFIX
@@ -23,7 +22,7 @@ from storage import (
     open_store,
     sha256_hex,
 )
-from storage.s3 import S3Store
+from storage.s3 import S3Store, boto_client
 from storage.seaweedfs import SeaweedServer
 
 MiB = 1024 * 1024
@@ -130,13 +129,7 @@ def _leave_a_crashed_write(store: ObjectStore, seaweedfs: SeaweedServer | None) 
         (store.root / "up" / f"{TMP_PREFIX}half").write_bytes(b"half an object")
         return
     assert isinstance(store, S3Store) and seaweedfs is not None
-    client = boto3.client(
-        "s3",
-        endpoint_url=seaweedfs.endpoint_url,
-        aws_access_key_id=seaweedfs.access_key_id,
-        aws_secret_access_key=seaweedfs.secret_access_key,
-        region_name=seaweedfs.region,
-    )
+    client = boto_client(**seaweedfs.connection())
     upload = client.create_multipart_upload(Bucket=store.bucket, Key=f"{store.prefix}/up/half")
     client.upload_part(Bucket=store.bucket, Key=upload["Key"], UploadId=upload["UploadId"], PartNumber=1, Body=b"x")
 
@@ -156,13 +149,7 @@ def test_sweep_removes_crashed_writes_and_orphans(object_store: ObjectStore, req
 
 
 def test_s3_refuses_a_wrong_secret(seaweedfs: SeaweedServer, s3_url: str, tmp_path: Path) -> None:
-    store = open_store(
-        s3_url,
-        local_root=tmp_path,
-        endpoint_url=seaweedfs.endpoint_url,
-        access_key_id=seaweedfs.access_key_id,
-        secret_access_key="not-the-secret",
-    )
+    store = open_store(s3_url, local_root=tmp_path, **{**seaweedfs.connection(), "secret_access_key": "not-the-secret"})
     with pytest.raises(StorageError):
         store.put("x", b"x")
 
