@@ -75,7 +75,7 @@ def build_worker(
         limit_torch_threads(settings.threads.worker)
         register_base_models(settings, runtime.registry)
         continual = ContinualPolicy(runtime.factory, runtime.queue, settings.scheduler)
-        labeller = LabellerTrigger(runtime.buffer, runtime.registry, runtime.queue, settings)
+        labeller = LabellerTrigger(runtime.buffer, runtime.registry, runtime.queue, settings, uploads=runtime.uploads)
 
         def tick() -> None:
             continual.tick()

@@ -372,12 +372,14 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         def on_progress(stage: str, done: int, total: int) -> None:
             ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
 
-        result = train_road_labeller(rt.settings, rt.buffer, rt.registry, on_progress=on_progress)
+        result = train_road_labeller(rt.settings, rt.buffer, rt.registry, uploads=rt.uploads, on_progress=on_progress)
 
     def on_relabel(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="road labeller: re-label", logs_done=done, logs_total=total).dump())
 
-    result["relabelled"] = relabel_buffer(rt.settings, rt.buffer, rt.registry, on_progress=on_relabel)
+    result["relabelled"] = relabel_buffer(
+        rt.settings, rt.buffer, rt.registry, on_progress=on_relabel, uploads=rt.uploads
+    )
     return result  # plain JSON values all the way down (scores are floats, names strings)
 
 

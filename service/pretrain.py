@@ -331,7 +331,9 @@ def run_pretraining(
         if record.labeller is None:
             report("road labeller", 0, 1)
             started = time.monotonic()
-            record.labeller = train_road_labeller(settings, rt.buffer, rt.registry, steps=plan.labeller_steps)
+            record.labeller = train_road_labeller(
+                settings, rt.buffer, rt.registry, uploads=rt.uploads, steps=plan.labeller_steps
+            )
             record.add_wall("labeller", time.monotonic() - started)
             save_record(out_dir, record)
         if record.stage1 is None:

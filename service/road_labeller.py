@@ -29,8 +29,10 @@ from service.job_payloads import RoadLabellerPayload
 from service.jobs import Job, JobQueue
 from service.registry import ModelRegistry, ModelVersion
 from service.settings import Settings
+from service.uploads import log_file_here
 
 if TYPE_CHECKING:  # imported where used at run time: torch loads only when a labeller trains
+    from storage import ObjectStore
     from worldmodel.road_labeller.training import LabelledCells
 
 log = logging.getLogger(__name__)
@@ -51,15 +53,19 @@ def _label_map(settings: Settings) -> LabelMap:
     return LabelMap.from_lists(p.road_labels, p.dynamic_labels, p.dropped_labels)
 
 
-def labelled_logs(buffer: ReplayBuffer) -> tuple[list[Path], list[Path]]:
-    """(training, held-out) files of the buffer's logs ingested with their own labels and still on disk."""
+def labelled_logs(
+    buffer: ReplayBuffer, settings: Settings, uploads: ObjectStore | None = None, *, fetch: bool = True
+) -> tuple[list[Path], list[Path]]:
+    """(training, held-out) files of the buffer's logs ingested with their own labels and still held: on this
+    host's disk, or (``uploads``: hosts sharing a bucket) in the bucket, fetched here unless ``fetch`` is False
+    (``service.uploads.log_file_here``)."""
     train: list[Path] = []
     val: list[Path] = []
     for record in buffer.logs():
-        if record.status not in ("ok", "partial") or not record.path or record.info.get("labels") != "labels":
+        if record.status not in ("ok", "partial") or record.info.get("labels") != "labels":
             continue
-        path = Path(record.path)
-        if path.is_file():
+        path = log_file_here(record, settings.upload_dir, uploads, fetch=fetch)
+        if path is not None:
             (val if record.split == "val" else train).append(path)
     return train, val
 
@@ -79,10 +85,12 @@ def promoted_labeller(registry: ModelRegistry, settings: Settings) -> Any | None
     return _loaded[current.version]
 
 
-def _training_split(buffer: ReplayBuffer, extra_logs: Sequence[Path]) -> tuple[list[Path], list[Path]]:
+def _training_split(
+    buffer: ReplayBuffer, settings: Settings, uploads: ObjectStore | None, extra_logs: Sequence[Path]
+) -> tuple[list[Path], list[Path]]:
     """(training, held-out) labelled logs: the buffer's split, the extra logs added to training, and one log moved
     across when a side would be empty. Raises ``NotFoundError`` with fewer than two labelled logs."""
-    train_logs, val_logs = labelled_logs(buffer)
+    train_logs, val_logs = labelled_logs(buffer, settings, uploads)
     train_logs += [Path(p) for p in extra_logs]
     if not train_logs and not val_logs:
         raise NotFoundError("no labelled log to train the road labeller on: ingest a log with per-point labels first")
@@ -128,11 +136,13 @@ def train_road_labeller(
     buffer: ReplayBuffer,
     registry: ModelRegistry,
     *,
+    uploads: ObjectStore | None = None,
     extra_logs: Sequence[Path] = (),
     steps: int | None = None,
     on_progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Train a labeller version, gate it on the held-out logs and register it (promoted or rejected).
+    """Train a labeller version, gate it on the held-out logs and register it (promoted or rejected). With
+    ``uploads`` (hosts sharing a bucket) a log another host took is fetched from the bucket.
 
     Raises ``NotFoundError`` when no labelled log is available to learn from."""
     from worldmodel.road_labeller.checkpoint import LabellerCheckpoint, save_labeller
@@ -149,7 +159,7 @@ def train_road_labeller(
 
     cfg = settings.road_labeller
     started = time.monotonic()
-    train_logs, val_logs = _training_split(buffer, extra_logs)
+    train_logs, val_logs = _training_split(buffer, settings, uploads, extra_logs)
     spec, label_map = FeatureSpec(), _label_map(settings)
     odometry = settings.perception.odometry
 
@@ -211,9 +221,11 @@ def relabel_buffer(
     buffer: ReplayBuffer,
     registry: ModelRegistry,
     on_progress: Callable[[int, int], None] | None = None,
+    uploads: ObjectStore | None = None,
 ) -> dict[str, Any]:
     """Re-label every log holding samples of another labeller version or of the geometric fallback with the
-    promoted labeller; only those samples change. Resumable: a log done is no longer stale."""
+    promoted labeller; only those samples change. Resumable: a log done is no longer stale. With ``uploads``
+    (hosts sharing a bucket) a log another host took is fetched from the bucket."""
     from service.ingestion import get_ingest_config
 
     labeller = promoted_labeller(registry, settings)
@@ -225,13 +237,14 @@ def relabel_buffer(
         if on_progress is not None:
             on_progress(i, len(stale))
         record = buffer.log(log_id)
-        if not record.path or not Path(record.path).is_file():
+        path = log_file_here(record, settings.upload_dir, uploads)
+        if path is None:
             log.warning("log %d (%s): file gone, its samples keep their labels", log_id, record.original_name)
             skipped += 1
             continue
         config = replace(get_ingest_config(settings), road_labeller=labeller, log_name=record.original_name)
         batch: list[BevSample] = []
-        with ingest_log(record.path, config) as run:
+        with ingest_log(path, config) as run:
             for sample in run:
                 batch.append(sample)
                 if len(batch) >= settings.replay.insert_batch:
@@ -241,16 +254,18 @@ def relabel_buffer(
     return {"version": labeller.version, "logs": len(stale) - skipped, "logs_missing": skipped, "samples": changed}
 
 
-def labeller_job_due(buffer: ReplayBuffer, registry: ModelRegistry, settings: Settings) -> RoadLabellerPayload | None:
+def labeller_job_due(
+    buffer: ReplayBuffer, registry: ModelRegistry, settings: Settings, uploads: ObjectStore | None = None
+) -> RoadLabellerPayload | None:
     """The payload of a ``road-labeller`` job worth queuing now, or None.
 
     Training is due when at least two labelled logs are held and the newest labeller version learned from fewer
     (new labelled data arrived), but only once a world model is promoted, so a fresh installation's first model is
     not delayed. Re-labelling alone is due when the promoted labeller has stale samples whose logs are still on
-    disk (after a rollback through the API, say)."""
+    disk or in the bucket (after a rollback through the API, say). Nothing is downloaded to decide."""
     if settings.road_labeller.mode == "geometric" or registry.current("world-model") is None:
         return None
-    train, val = labelled_logs(buffer)
+    train, val = labelled_logs(buffer, settings, uploads, fetch=False)
     available = len(train) + len(val)
     versions = registry.list(ROAD_LABELLER)
     newest = max(versions, key=lambda v: v.id) if versions else None
@@ -263,18 +278,22 @@ def labeller_job_due(buffer: ReplayBuffer, registry: ModelRegistry, settings: Se
     current = registry.current(ROAD_LABELLER)
     if current is not None:
         stale = [buffer.log(i) for i in buffer.relabel_stale_logs(current.version)]
-        if any(r.path and Path(r.path).is_file() for r in stale):
+        if any(log_file_here(r, settings.upload_dir, uploads, fetch=False) is not None for r in stale):
             reason = f"{len(stale)} logs labelled by another labeller than {current.version}"
             return RoadLabellerPayload(reason=reason, relabel_only=True, key=f"relabel:{current.version}")
     return None
 
 
 def queue_labeller_job(
-    buffer: ReplayBuffer, registry: ModelRegistry, queue: JobQueue, settings: Settings
+    buffer: ReplayBuffer,
+    registry: ModelRegistry,
+    queue: JobQueue,
+    settings: Settings,
+    uploads: ObjectStore | None = None,
 ) -> Job | None:
     """Queue the due ``road-labeller`` job (see :func:`labeller_job_due`); each key runs once, whatever its
     outcome, so a labeller that keeps losing its gate or a log that cannot be re-labelled is not retried forever."""
-    payload = labeller_job_due(buffer, registry, settings)
+    payload = labeller_job_due(buffer, registry, settings, uploads)
     if payload is None:
         return None
     return queue.enqueue(
@@ -294,8 +313,9 @@ class LabellerTrigger:
         queue: JobQueue,
         settings: Settings,
         clock: Callable[[], float] = time.monotonic,
+        uploads: ObjectStore | None = None,
     ) -> None:
-        self._args = (buffer, registry, queue, settings)
+        self._args = (buffer, registry, queue, settings, uploads)
         self._every = settings.road_labeller.check_every_s
         self._clock = clock
         self._last: float | None = None

@@ -181,7 +181,7 @@ class UploadStore:
             # Same bytes, same name: a re-upload replaces the file with identical content.
             os.replace(part, final)
             return None
-        key = final.name
+        key = upload_key(sha)
         try:
             # Known bytes are there already (content-addressed); otherwise multipart, checked before it shows.
             if not self.objects.exists(key):
@@ -204,6 +204,36 @@ def fetch_upload(objects: ObjectStore, key: str, dest: Path, sha256: str) -> Pat
     except ObjectNotFound as exc:
         raise NotFoundError(f"log {key} is neither on this host nor in {objects.url}") from exc
     return dest
+
+
+def upload_key(sha256: str) -> str:
+    """The key of an accepted log below the store's ``uploads/`` prefix (as ``UploadStore`` writes it)."""
+    return f"{sha256}.mcap"
+
+
+def log_file_here(
+    record: LogRecord, upload_dir: Path, objects: ObjectStore | None, *, fetch: bool = True
+) -> Path | None:
+    """A buffer log's file on this host, or None when it has none. The path the ingesting host recorded when it is a
+    file here; else, with hosts sharing a bucket (``objects``), the accepted upload under ``upload_dir``, fetched
+    (``fetch_upload``) when not there yet. ``fetch`` False only looks (the path it would be fetched to, when the
+    bucket holds it): a due-check must not download every log on every host."""
+    if record.path and Path(record.path).is_file():
+        return Path(record.path)
+    if objects is None:
+        return None
+    key = upload_key(record.sha256)
+    dest = upload_dir / key
+    if not fetch:
+        try:
+            return dest if (dest.is_file() or objects.exists(key)) else None
+        except StorageError as exc:
+            log.warning("cannot look up log %s in %s: %s", key, objects.url, exc)
+            return None
+    try:
+        return fetch_upload(objects, key, dest, record.sha256)
+    except NotFoundError:  # a log registered on some host's disk only (``pwm ingest``), never uploaded
+        return None
 
 
 def check_mcap_file(

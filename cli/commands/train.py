@@ -149,10 +149,16 @@ def _train_road_labeller(args: argparse.Namespace, settings: Settings) -> int:
             advance(bar, done, total, f"road labeller: {stage}")
 
         summary = train_road_labeller(
-            settings, rt.buffer, rt.registry, extra_logs=args.log, steps=args.steps, on_progress=on_progress
+            settings,
+            rt.buffer,
+            rt.registry,
+            uploads=rt.uploads,
+            extra_logs=args.log,
+            steps=args.steps,
+            on_progress=on_progress,
         )
         if summary["promoted"]:
-            summary["relabelled"] = relabel_buffer(settings, rt.buffer, rt.registry)
+            summary["relabelled"] = relabel_buffer(settings, rt.buffer, rt.registry, uploads=rt.uploads)
     held = summary["held_out"]
     line = (
         f"road labeller {summary['version']} {'promoted' if summary['promoted'] else 'rejected'}: {summary['reason']}"

@@ -5,6 +5,7 @@ samples another labeller (or the fallback) labelled. Real simulated drives, a re
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,17 +14,21 @@ import pytest
 
 from replay.buffer import ReplayBuffer
 from replay.db import session_factory
-from service.ingestion import ingest_into_buffer
+from service.errors import NotFoundError
+from service.ingestion import file_sha256, ingest_into_buffer
 from service.registry import ModelRegistry
 from service.road_labeller import (
     ROAD_LABELLER,
+    labelled_logs,
     labeller_root,
     promoted_labeller,
     relabel_buffer,
     train_road_labeller,
 )
-from service.runtime import open_buffer
+from service.runtime import open_buffer, open_runtime
 from service.settings import Settings
+from service.uploads import upload_key
+from storage.seaweedfs import SeaweedServer
 from tests.service.conftest import loop_settings
 
 
@@ -127,8 +132,6 @@ def test_the_gate_rejects_a_labeller_that_does_not_beat_the_geometric_classifier
 
 
 def test_no_labelled_log_is_a_clear_error(tmp_path: Path, drives: Drives) -> None:
-    from service.errors import NotFoundError
-
     settings = _settings(tmp_path)
     with open_buffer(settings) as buffer:
         ingest_into_buffer(drives.unlabelled, buffer, settings)
@@ -251,3 +254,61 @@ def test_label_source_weights_reject_unknown_sources_and_negative_weights(tmp_pa
         loop_settings(tmp_path, "sqlite://", worldmodel={"label_source_weights": {"geometric": -0.5}})
     ok = loop_settings(tmp_path, "sqlite://", worldmodel={"label_source_weights": {"geometric": 0.0}})
     assert ok.worldmodel.label_source_weights == {"geometric": 0.0}
+
+
+def test_a_host_without_the_uploading_replicas_disk_trains_and_relabels_from_the_bucket(
+    tmp_path: Path, drives: Drives, s3_url: str, seaweedfs: SeaweedServer
+) -> None:
+    """Hosts sharing a bucket: the logs were uploaded to (and ingested on) host A, whose recorded paths host B does
+    not have; B's road labeller fetches them from the bucket's uploads/ as an ingestion job does."""
+    storage = {
+        "url": s3_url,
+        "endpoint_url": seaweedfs.endpoint_url,
+        "access_key_id": seaweedfs.access_key_id,
+        "secret_access_key": seaweedfs.secret_access_key,
+        "region": seaweedfs.region,
+    }
+
+    def host(name: str) -> Settings:
+        return loop_settings(
+            tmp_path / name,
+            f"sqlite:///{tmp_path / 'pwm.db'}",
+            perception={"odometry": "log"},
+            road_labeller={"mode": "auto", "steps": 4, "batch": 2, "crop": 32, "every": 10},
+            storage=storage,
+        )
+
+    settings_a, settings_b = host("host-a"), host("host-b")
+    with open_runtime(settings_a) as rt_a:
+        assert rt_a.uploads is not None
+        for drive in [*drives.labelled, drives.unlabelled]:
+            sha = file_sha256(drive)
+            accepted = settings_a.upload_dir / upload_key(sha)  # where replica A checked it before the bucket
+            accepted.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(drive, accepted)
+            ingest_into_buffer(accepted, rt_a.buffer, settings_a)
+            with accepted.open("rb") as stream:
+                rt_a.uploads.put_stream(upload_key(sha), stream, expected_sha256=sha)
+    shutil.rmtree(settings_a.upload_dir)  # host A's disk is not host B's
+
+    with open_runtime(settings_b) as rt_b:
+        assert rt_b.uploads is not None
+        buffer, registry = rt_b.buffer, rt_b.registry
+        assert labelled_logs(buffer, settings_b) == ([], [])  # the recorded paths are nowhere on this host
+        looked = labelled_logs(buffer, settings_b, rt_b.uploads, fetch=False)
+        assert len(looked[0]) + len(looked[1]) == 2 and not any(p.exists() for p in looked[0] + looked[1])
+        with pytest.raises(NotFoundError, match="no labelled log"):
+            train_road_labeller(settings_b, buffer, registry)
+        summary = train_road_labeller(settings_b, buffer, registry, uploads=rt_b.uploads)
+        assert summary["train_logs"] + summary["held_out_logs"] == 2
+        assert sorted(p.name for p in settings_b.upload_dir.glob("*.mcap")) == sorted(
+            upload_key(file_sha256(d)) for d in drives.labelled
+        )  # fetched, checked against their sha256, into B's own upload folder
+
+        version = _make_labeller(settings_b, registry, seed=4)
+        unlabelled = next(r for r in buffer.logs() if r.sha256 == file_sha256(drives.unlabelled))
+        unl_ids = buffer.ids(log_id=unlabelled.id)
+        assert relabel_buffer(settings_b, buffer, registry)["logs_missing"] == 1  # without the bucket: no file
+        relabelled = relabel_buffer(settings_b, buffer, registry, uploads=rt_b.uploads)
+        assert relabelled == {"version": version, "logs": 1, "logs_missing": 0, "samples": len(unl_ids)}
+        assert _sources(buffer)[("learned", version)] == len(unl_ids)
