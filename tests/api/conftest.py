@@ -138,6 +138,16 @@ def live_server(data_dir: Path) -> Iterator[Callable[..., LiveServer]]:
         server.__exit__(None, None, None)
 
 
+@pytest.fixture
+def ready_server(
+    live_server: Callable[..., LiveServer], data_dir: Path, tiny_models: tuple[Checkpoint, Checkpoint]
+) -> LiveServer:
+    """A server on default settings whose registry holds the first tiny model (promoted, being the only one)."""
+    settings = make_settings(data_dir)
+    register_model(settings, tiny_models[0])
+    return live_server(settings)
+
+
 def register_model(settings: Settings, checkpoint: Checkpoint, promote: bool = False) -> None:
     """Record a checkpoint in the server's registry, as ``pwm train`` does."""
     from replay.db import make_engine, session_factory

@@ -23,15 +23,6 @@ def _decode(b64: str) -> np.ndarray:
     return decode_npy(base64.b64decode(b64), 10**8, 4)
 
 
-@pytest.fixture
-def ready_server(
-    live_server: Callable[..., LiveServer], data_dir: Path, tiny_models: tuple[Checkpoint, Checkpoint]
-) -> LiveServer:
-    settings = make_settings(data_dir)
-    register_model(settings, tiny_models[0])
-    return live_server(settings)
-
-
 def test_readiness_is_false_before_a_model_exists_and_true_after(
     live_server: Callable[..., LiveServer], data_dir: Path, tiny_models: tuple[Checkpoint, Checkpoint]
 ) -> None:

@@ -10,7 +10,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from api.npy import decode_npy, encode_b64_npy, encode_npy
 from tests.api.conftest import GRID, Checkpoint, LiveServer, make_settings, partial_road, register_model
@@ -33,27 +32,18 @@ def _calibrated_copy(checkpoint: Checkpoint, folder: Path, temperature: float) -
     return Checkpoint(folder, checkpoint.version)
 
 
-@pytest.fixture
-def server(
-    live_server: Callable[..., LiveServer], data_dir: Path, tiny_models: tuple[Checkpoint, Checkpoint]
-) -> LiveServer:
-    settings = make_settings(data_dir)
-    register_model(settings, tiny_models[0])
-    return live_server(settings)
-
-
-def test_the_default_answer_has_no_uncertainty_fields(server: LiveServer) -> None:
-    with server.client() as client:
+def test_the_default_answer_has_no_uncertainty_fields(ready_server: LiveServer) -> None:
+    with ready_server.client() as client:
         answer = client.post("/v1/sample", json={"state": encode_b64_npy(partial_road()), "n": 2, "seed": 1})
     assert answer.status_code == 200, answer.text
     assert not UNCERTAINTY_FIELDS & set(answer.json())
 
 
-def test_equal_samples_have_zero_uncertainty_and_differing_ones_positive(server: LiveServer) -> None:
+def test_equal_samples_have_zero_uncertainty_and_differing_ones_positive(ready_server: LiveServer) -> None:
     state = partial_road()
     seen = state[2] >= 0.5
     body = {"state": encode_b64_npy(state), "n": 4, "seed": 3, "keep_observed": True, "uncertainty": True}
-    with server.client() as client:
+    with ready_server.client() as client:
         answer = client.post("/v1/sample", json=body)
         single = client.post("/v1/sample", json={**body, "n": 1})
     assert answer.status_code == 200 and single.status_code == 200, answer.text
@@ -92,9 +82,9 @@ def test_the_fitted_temperature_comes_from_the_model_folder(
     np.testing.assert_allclose(_grid(data["road_probability"]), expected, atol=2e-3)
 
 
-def test_bad_uncertainty_options_are_4xx(server: LiveServer) -> None:
+def test_bad_uncertainty_options_are_4xx(ready_server: LiveServer) -> None:
     state = encode_b64_npy(partial_road())
-    with server.client() as client:
+    with ready_server.client() as client:
         for value in ("yes", 1, None):
             answer = client.post("/v1/sample", json={"state": state, "n": 1, "uncertainty": value})
             assert answer.status_code == 422, (value, answer.text)
@@ -116,8 +106,8 @@ def test_bad_uncertainty_options_are_4xx(server: LiveServer) -> None:
         assert client.post("/v1/sample", json={"state": state, "n": 1}).status_code == 200
 
 
-def test_openapi_describes_the_option_and_the_fields(server: LiveServer) -> None:
-    with server.client() as client:
+def test_openapi_describes_the_option_and_the_fields(ready_server: LiveServer) -> None:
+    with ready_server.client() as client:
         schema = client.get("/openapi.json").json()
     request = schema["components"]["schemas"]["SampleRequest"]["properties"]["uncertainty"]
     response = schema["components"]["schemas"]["SampleResponse"]["properties"]
