@@ -1,10 +1,14 @@
-"""Where the benchmarks that drive pwm as a user would find the ``pwm`` console script."""
+"""For the benchmarks that drive pwm as a user would: where the ``pwm`` console script is, and how a ``pwm``
+process they started is stopped."""
 
 from __future__ import annotations
 
 import shutil
+import signal
+import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def pwm_script() -> str:
@@ -15,3 +19,18 @@ def pwm_script() -> str:
     if found is None:
         raise SystemExit("this benchmark runs the pwm console script, which is not installed (make install)")
     return found
+
+
+def stop_pwm(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout_s: float = 30.0) -> bool:
+    """Ask a ``pwm`` process to stop with ``sig`` (``pwm serve`` and ``pwm run`` shut down cleanly on SIGINT and
+    SIGTERM), wait up to ``timeout_s``, and only then kill it. True when it stopped on its own (or had already)."""
+    if proc.poll() is not None:
+        return True
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return False
+    return True

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.npy import encode_b64_npy, encode_npy
+from benchmarks._console import stop_pwm
 from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
 from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
@@ -117,12 +118,7 @@ def serve_process(
             time.sleep(0.1)
         yield url, proc.pid
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_pwm(proc, signal.SIGINT)
 
 
 def _interleaved_ms(calls: dict[str, Callable[[], object]], reps: int) -> dict[str, float]:

@@ -35,7 +35,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from benchmarks._console import pwm_script
+from benchmarks._console import pwm_script, stop_pwm
 from service.base_models import default_base_dir, read_manifest
 from service.settings import Settings
 
@@ -113,11 +113,7 @@ def bench_served(quick: bool) -> None:
                     pass
                 time.sleep(0.5)
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_pwm(proc, timeout_s=60)
     if answer_s is None or health_s is None:
         print(f"served: no answer within {SERVED_LIMIT_S * 3:.0f} s (FAIL)")
         return

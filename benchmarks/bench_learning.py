@@ -31,7 +31,7 @@ from typing import Any
 
 import httpx
 
-from benchmarks._console import pwm_script
+from benchmarks._console import pwm_script, stop_pwm
 from service.embedded import BOOTSTRAP_STYLES
 from service.settings import Settings, load_settings
 
@@ -74,15 +74,8 @@ def _simulate_held_out(path: Path, duration_s: float) -> None:
 
 def _stop(service: subprocess.Popen[bytes], timeout_s: float = 90.0) -> None:
     """SIGTERM (``pwm run`` then stops its worker between steps), wait, and only then kill."""
-    if service.poll() is not None:
-        return
-    service.send_signal(signal.SIGTERM)
-    try:
-        service.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
+    if not stop_pwm(service, signal.SIGTERM, timeout_s):
         print(f"  (pwm run did not stop within {timeout_s:.0f} s of SIGTERM: killed)", flush=True)
-        service.kill()
-        service.wait()
 
 
 def _get(client: httpx.Client, path: str) -> Any:
@@ -355,32 +348,13 @@ def _summary(rows: list[Row], final: Any, start_wall: dt.datetime) -> None:
 
 def draw_learning_curve(rows: list[Row], path: Path, duration_min: float) -> None:
     """IoU (unobserved, mean and best of N) against minutes, the baselines as horizontal lines, with Pillow."""
-    from PIL import Image, ImageDraw, ImageFont
+    from perception.chart import iou_chart
 
-    width, height = 900, 560
-    left, right, top, bottom = 70, 230, 40, 60
-    image = Image.new("RGB", (width, height), "white")
-    draw = ImageDraw.Draw(image)
-    font = ImageFont.load_default()
     x_max = max(duration_min, max(r.minutes for r in rows)) * 1.05  # the last point off the frame's edge
-
-    def xy(minutes: float, iou: float) -> tuple[float, float]:
-        x = left + (width - left - right) * minutes / x_max
-        y = height - bottom - (height - top - bottom) * iou / 100.0
-        return x, y
-
-    for iou in range(0, 101, 10):  # grid and y ticks
-        _, y = xy(0, iou)
-        draw.line([(left, y), (width - right, y)], fill=(225, 225, 225))
-        draw.text((left - 30, y - 6), f"{iou:>3d}", fill="black", font=font)
-    step = 5 if x_max <= 30 else 10
-    for minute in range(0, int(x_max) + 1, step):
-        x, _ = xy(minute, 0)
-        draw.line([(x, height - bottom), (x, height - bottom + 5)], fill="black")
-        draw.text((x - 6, height - bottom + 8), str(minute), fill="black", font=font)
-    draw.rectangle([left, top, width - right, height - bottom], outline="black")
-    draw.text((left + 150, height - 25), "minutes since `pwm run` started", fill="black", font=font)
-    draw.text((10, top - 25), f"road IoU (%) on cells unobserved in the past, held-out drive, N = {N}", fill="black")
+    title = f"road IoU (%) on cells unobserved in the past, held-out drive, N = {N}"
+    ticks = range(0, int(x_max) + 1, 5 if x_max <= 30 else 10)
+    chart = iou_chart(x_max, ticks, "minutes since `pwm run` started", title, right=230)
+    draw, xy = chart.pen, chart.xy
 
     series = [
         ("nearest observed cell", (200, 40, 40), [r.nearest for r in rows], True),
@@ -399,10 +373,7 @@ def draw_learning_curve(rows: list[Row], path: Path, duration_min: float) -> Non
                 draw.line(points, fill=colour, width=2)
             for x, y in points:
                 draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=colour)
-        ly = top + 10 + 20 * i
-        draw.line([(width - right + 15, ly + 6), (width - right + 45, ly + 6)], fill=colour, width=3)
         last = next((v for v in reversed(values) if v is not None), None)
         # The value in the legend: "past only" sits on the frame's bottom edge (0 on unobserved cells).
-        draw.text((width - right + 52, ly), f"{label} ({_cell(last, 0).strip()})", fill="black", font=font)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    image.save(path)
+        chart.legend(i, colour, f"{label} ({_cell(last, 0).strip()})")
+    chart.save(path)

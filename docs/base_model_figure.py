@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from PIL import Image, ImageDraw, ImageFont
+from perception.chart import WIDTH, iou_chart
 
 COLOURS = [(30, 80, 200), (20, 150, 60), (200, 120, 20), (160, 40, 160), (90, 90, 90), (200, 40, 40)]
 
@@ -21,32 +21,12 @@ COLOURS = [(30, 80, 200), (20, 150, 60), (200, 120, 20), (160, 40, 160), (90, 90
 def draw(record: dict[str, Any], path: Path) -> None:
     curve = record["curve"]
     names = sorted({name for point in curve for name in point["held_out"]})
-    width, height = 900, 560
-    left, right, top, bottom = 70, 260, 40, 60
-    image = Image.new("RGB", (width, height), "white")
-    pen = ImageDraw.Draw(image)
-    font = ImageFont.load_default()
     x_max = max(p["step"] for p in curve) * 1.05
-
-    def xy(step: float, iou: float) -> tuple[float, float]:
-        return (
-            left + (width - left - right) * step / x_max,
-            height - bottom - (height - top - bottom) * iou / 100.0,
-        )
-
-    for iou in range(0, 101, 10):
-        _, y = xy(0, iou)
-        pen.line([(left, y), (width - right, y)], fill=(225, 225, 225))
-        pen.text((left - 30, y - 6), f"{iou:>3d}", fill="black", font=font)
-    tick = max(250, int(x_max / 8) // 250 * 250)
-    for step in range(0, int(x_max) + 1, tick):
-        x, _ = xy(step, 0)
-        pen.line([(x, height - bottom), (x, height - bottom + 5)], fill="black")
-        pen.text((x - 10, height - bottom + 8), str(step), fill="black", font=font)
-    pen.rectangle([left, top, width - right, height - bottom], outline="black")
-    pen.text((left + 200, height - 25), "world-model optimiser steps", fill="black", font=font)
     n = record["plan"]["eval_samples"]
-    pen.text((10, top - 25), f"held-out road IoU (%) on cells unobserved in the past, mean of {n}", fill="black")
+    title = f"held-out road IoU (%) on cells unobserved in the past, mean of {n}"
+    tick = max(250, int(x_max / 8) // 250 * 250)
+    chart = iou_chart(x_max, range(0, int(x_max) + 1, tick), "world-model optimiser steps", title, right=260)
+    pen, xy = chart.pen, chart.xy
     for i, name in enumerate(names):
         colour = COLOURS[i % len(COLOURS)]
         points = [(p["step"], p["held_out"][name]["unobserved_mean"]) for p in curve if name in p["held_out"]]
@@ -61,13 +41,12 @@ def draw(record: dict[str, Any], path: Path) -> None:
             for x0 in range(0, int(x_max), max(1, int(x_max / 60))):  # dashed: the baseline
                 x1 = min(x_max, x0 + x_max / 120)
                 pen.line([xy(x0, nearest), xy(x1, nearest)], fill=colour, width=1)
-        ly = top + 10 + 34 * i
-        pen.line([(width - right + 15, ly + 6), (width - right + 45, ly + 6)], fill=colour, width=3)
         last = points[-1][1] if points else None
-        pen.text((width - right + 52, ly), f"{name}: {last if last is not None else 'n/a'}", fill="black", font=font)
-        pen.text((width - right + 52, ly + 13), f"  dashed: nearest cell {nearest}", fill="black", font=font)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    image.save(path)
+        ly = chart.legend(i, colour, f"{name}: {last if last is not None else 'n/a'}", spacing=34)
+        pen.text(
+            (WIDTH - chart.right + 52, ly + 13), f"  dashed: nearest cell {nearest}", fill="black", font=chart.font
+        )
+    chart.save(path)
 
 
 def table(record: dict[str, Any]) -> str:
