@@ -181,6 +181,41 @@ def main(quick: bool) -> None:
     report(plan, curves, cpu_h, time.perf_counter() - wall0, quick)
 
 
+@dataclass(frozen=True)
+class Acceptance:
+    """Issue 28's check on the curves (each (seeds, drives + 1), IoU points), averaged over the seeds."""
+
+    target: float  # the random arm's final score
+    improved: bool  # the random arm rose above its start (else "reaching" its final score says nothing)
+    match: int | None  # fewest added drives at which the ranked arm's mean reaches ``target``
+    share: float | None  # ``match`` over the drives the random arm added
+    mean_gap: float  # ranked minus random at equal drives, over every added drive and seed
+    gap_spread: float  # std over seeds of each seed's mean gap
+
+    @property
+    def passed(self) -> bool:
+        return (self.share is not None and self.share <= MATCH_SHARE) or self.mean_gap >= GAP_POINTS
+
+
+def acceptance(ranked: np.ndarray, rand: np.ndarray) -> Acceptance:
+    """The ranked arm reaches the random arm's final score with at most 60 % of its drives, or is at least 3
+    points higher at equal drives; both on the means over seeds."""
+    adds = rand.shape[1] - 1
+    target = float(rand[:, -1].mean())
+    improved = target > float(rand[:, 0].mean())
+    reached = [k for k in range(1, adds + 1) if improved and ranked[:, k].mean() >= target]
+    match = reached[0] if reached else None
+    gaps = ranked[:, 1:] - rand[:, 1:]
+    return Acceptance(
+        target=target,
+        improved=improved,
+        match=match,
+        share=None if match is None else match / adds,
+        mean_gap=float(gaps.mean()),
+        gap_spread=float(gaps.mean(axis=1).std()),
+    )
+
+
 def _stack(curves: list[Curve], arm: str) -> np.ndarray:
     return np.array([c.scores for c in curves if c.arm == arm], dtype=np.float64)
 
@@ -202,24 +237,18 @@ def report(plan: Plan, curves: list[Curve], cpu_h: float, wall_s: float, quick: 
         )
     for c in curves:
         _log(f"  {c.arm:6s} seed {c.seed}: {' -> '.join(c.added)} (gate: {', '.join(c.outcomes)})")
-    target = rand[:, -1].mean()
-    # Reaching a target the random arm never rose to (its final score at or below the start's) proves nothing.
-    improved = target > rand[:, 0].mean()
-    reached = [k for k in range(1, plan.adds + 1) if improved and ranked[:, k].mean() >= target]
-    match = reached[0] if reached else None
-    mean_gap = float((ranked[:, 1:] - rand[:, 1:]).mean())
-    gap_spread = float((ranked[:, 1:] - rand[:, 1:]).mean(axis=1).std())
-    share = None if match is None else match / plan.adds
-    by_match = share is not None and share <= MATCH_SHARE
-    by_gap = mean_gap >= GAP_POINTS
+    check = acceptance(ranked, rand)
+    if check.share is not None:
+        reach = f"after {check.match} drives ({100 * check.share:.0f} %, target <= {100 * MATCH_SHARE:.0f} %)"
+    else:
+        reach = "never" if check.improved else "(not counted: the random arm did not rise above its start)"
     _log(
-        f"acceptance: random arm's final score {target:.1f} after {plan.adds} drives; the ranked arm reaches it "
-        + (f"after {match} drives ({100 * share:.0f} %, target <= {100 * MATCH_SHARE:.0f} %)" if share is not None
-           else "never" if improved else "(not counted: the random arm did not rise above the start)")
-        + f"; mean gap at equal drives {mean_gap:+.1f} points (spread over seeds {gap_spread:.1f}, target >= "
-        f"{GAP_POINTS:+.0f}): {'PASS' if by_match or by_gap else 'FAIL'}"
-    )  # fmt: skip
+        f"acceptance: random arm's final score {check.target:.1f} after {plan.adds} drives; the ranked arm reaches "
+        f"it {reach}; mean gap at equal drives {check.mean_gap:+.1f} points (spread over seeds {check.gap_spread:.1f},"
+        f" target >= {GAP_POINTS:+.0f}): {'PASS' if check.passed else 'FAIL'}"
+    )
     _log(f"cost: {cpu_h:.3f} CPU hours (process CPU time) in {wall_s / 60:.1f} min wall")
+    share, mean_gap, gap_spread, target = check.share, check.mean_gap, check.gap_spread, check.target
     record("ranked arm: drives to reach the random arm's final score", 100 * share if share is not None else
            float("nan"), "% of drives", baseline="acceptance limit", baseline_value=100 * MATCH_SHARE,
            note=f"{seeds} seeds, {plan.adds} added drives of {len(plan.pool)}")  # fmt: skip
