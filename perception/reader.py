@@ -115,8 +115,6 @@ class LogReader:
         self.topics = layout.topics()
         self._stream = stream
         self._layout = layout
-        self._max_chunk_bytes = max_chunk_bytes
-        self._max_ratio = max_ratio
         self._max_points = max_points
         self._max_abs_coordinate_m = max_abs_coordinate_m
         self._skip_invalid_frames = skip_invalid_frames
@@ -135,6 +133,8 @@ class LogReader:
         if layout.truncated and layout.truncation:
             self._problems.append(layout.truncation)
         self._problems.extend(layout.corrupt_chunks)
+        # Read lazily, once: the chunk limits travel with the stream rather than being copied here.
+        self._messages = MessageStream(stream, layout, max_chunk_bytes, max_ratio, self._problems, path.name)
         self._iterated = False
 
     # -- what the caller sees ---------------------------------------------------------------------------------
@@ -249,9 +249,7 @@ class LogReader:
     def _decoded_messages(self) -> Iterator[tuple[str, int, Any]]:
         """(topic, log time, decoded message) for the cloud topic (a ``_CloudMessage``), the pose and tf topics."""
         wanted = {self.topic, *self._tf_topics} | ({self.odometry_topic} if self.odometry_topic else set())
-        messages = MessageStream(
-            self._stream, self._layout, self._max_chunk_bytes, self._max_ratio, self._problems, self.path.name
-        )
+        messages = self._messages
         decoders: dict[int, Decoder | None] = {}
         for channel, log_time, payload in messages:
             if channel.topic not in wanted:

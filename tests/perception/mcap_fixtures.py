@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import json
 import struct
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,21 +75,24 @@ def write_pointcloud2_log(
     extra_cloud_topics: Sequence[str] = (),
     chunk_size: int = 1 << 20,
     compression: CompressionType = CompressionType.ZSTD,
+    extra_pose_topics: Mapping[str, Sequence[NDArray[np.float64]]] | None = None,
 ) -> Path:
     """A ROS 2 MCAP with one PointCloud2 per cloud (a column dict, or an already built message dict for hostile
-    messages) and, when ``poses`` is given, a nav_msgs/Odometry after each cloud at the same time."""
+    messages) and, when ``poses`` is given, a nav_msgs/Odometry after each cloud at the same time on
+    ``ODOM_TOPIC`` (then one on each of ``extra_pose_topics``, a second odometry source, with its own poses)."""
+    pose_topics = {ODOM_TOPIC: poses, **(extra_pose_topics or {})} if poses is not None else {}
     with path.open("wb") as stream:
         writer = Ros2Writer(stream, chunk_size=chunk_size, compression=compression)
         cloud_schema = writer.register_msgdef(POINTCLOUD2, POINTCLOUD2_MSGDEF)
-        odom_schema = writer.register_msgdef(ODOMETRY, ODOMETRY_MSGDEF) if poses is not None else None
+        odom_schema = writer.register_msgdef(ODOMETRY, ODOMETRY_MSGDEF) if pose_topics else None
         for i, cloud in enumerate(clouds):
             t = T0_NS + int(i * 1e9 / hz)
             message = cloud if "header" in cloud else pointcloud2_message(dict(cloud), t)
             for name in (topic, *extra_cloud_topics):
                 writer.write_message(name, cloud_schema, message, log_time=t, publish_time=t, sequence=i)
-            if poses is not None and odom_schema is not None:
-                odom = odometry_message(poses[i], t)
-                writer.write_message(ODOM_TOPIC, odom_schema, odom, log_time=t, publish_time=t, sequence=i)
+            for pose_topic, topic_poses in pose_topics.items():
+                odom = odometry_message(topic_poses[i], t)
+                writer.write_message(pose_topic, odom_schema, odom, log_time=t, publish_time=t, sequence=i)
         writer.finish()
     return path
 

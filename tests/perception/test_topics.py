@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap_ros2.writer import Writer as Ros2Writer
 
 from perception.errors import AmbiguousTopicError, InvalidExtrinsicsError, NoPoseTopicError
 from perception.frames import Extrinsics, parse_extrinsics
@@ -15,17 +14,11 @@ from perception.ingest import IngestConfig, ingest_log
 from perception.inspect import inspect_log
 from perception.reader import open_log
 from perception.rosmsg import (
-    ODOMETRY,
-    ODOMETRY_MSGDEF,
     POINTCLOUD2,
-    POINTCLOUD2_MSGDEF,
-    odometry_message,
-    pointcloud2_message,
 )
 from tests.perception.mcap_fixtures import (
     LIDAR_TOPIC,
     ODOM_TOPIC,
-    T0_NS,
     cloud_columns,
     straight_poses,
     write_pointcloud2_log,
@@ -36,19 +29,9 @@ GPS_TOPIC = "/gps/odom"
 
 def write_two_pose_log(path: Path, n: int = 5, step_m: float = 0.8) -> Path:
     """One cloud topic and two odometry topics: the ground truth driving ``step_m`` per frame, a GPS at twice that."""
-    with path.open("wb") as stream:
-        writer = Ros2Writer(stream)
-        cloud_schema = writer.register_msgdef(POINTCLOUD2, POINTCLOUD2_MSGDEF)
-        odom_schema = writer.register_msgdef(ODOMETRY, ODOMETRY_MSGDEF)
-        for i, pose in enumerate(straight_poses(n, step_m)):
-            t = T0_NS + i * 100_000_000
-            writer.write_message(LIDAR_TOPIC, cloud_schema, pointcloud2_message(cloud_columns(200, i), t), log_time=t)
-            writer.write_message(ODOM_TOPIC, odom_schema, odometry_message(pose, t), log_time=t)
-            gps = pose.copy()
-            gps[0, 3] *= 2
-            writer.write_message(GPS_TOPIC, odom_schema, odometry_message(gps, t), log_time=t)
-        writer.finish()
-    return path
+    clouds = [cloud_columns(200, i) for i in range(n)]
+    gps = straight_poses(n, 2 * step_m)
+    return write_pointcloud2_log(path, clouds, poses=straight_poses(n, step_m), extra_pose_topics={GPS_TOPIC: gps})
 
 
 def test_two_pose_topics_are_refused_where_poses_localise_and_not_guessed_otherwise(tmp_path: Path) -> None:
