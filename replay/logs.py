@@ -55,11 +55,13 @@ class LogTable:
         sha256: str,
         original_name: str,
         size_bytes: int,
-        path: str | None = None,
-        world: str | None = None,
-        split: str | None = None,
+        *,
+        path: str | None,
+        world: str | None,
+        split: str | None,
     ) -> LogRecord:
-        """The log with these bytes, registered now (status ``queued``) unless it already was."""
+        """The log with these bytes, registered now (status ``queued``) unless it already was; see
+        ``ReplayBuffer.register_log``, which holds the defaults."""
         if split is not None and split not in ("train", "val"):
             raise InvalidFieldError(f"split must be 'train' or 'val', got {split!r}")
         sha256 = str(sha256).lower()

@@ -58,13 +58,14 @@ class SampleReader:
     def sample(
         self,
         batch_size: int,
-        strategy: str = "uniform",
-        split: str = "train",
-        rng: np.random.Generator | None = None,
-        record: bool = True,
-        priority_beta: float | None = None,
+        strategy: str,
+        split: str,
+        *,
+        rng: np.random.Generator | None,
+        record: bool,
+        priority_beta: float | None,
     ) -> SampleBatch:
-        """Draw a batch (with replacement) from a split; see ``ReplayBuffer.sample``."""
+        """Draw a batch (with replacement) from a split; see ``ReplayBuffer.sample``, which holds the defaults."""
         draw_fn = sampling.strategy(strategy)
         if batch_size < 1:
             raise InvalidFieldError(f"batch_size must be at least 1, got {batch_size}")
