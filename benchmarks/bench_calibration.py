@@ -20,7 +20,7 @@ Reported, each with N and the number of states:
 
 Quick: three drives per set (grid, suburban, rural) of 12 s in 400 m worlds, 8 states each, N = 16 (about two
 minutes on 2 cores).
-Full: five drives per set of 30 s, 32 states each, N = 64 (about 8 minutes), and it draws
+Full: five drives per set of 20 s, 24 states each, N = 64, and it draws
 ``docs/calibration-reliability.png``. ``python -m benchmarks.bench_calibration --store`` (full mode) also writes the
 fitted temperature into the shipped base model's ``state.json`` and manifest (the weights are not touched).
 """
@@ -49,6 +49,7 @@ FIT_DRIVES = (("grid", 940_001), ("suburban", 940_002), ("rural", 940_003), ("ra
 SCORE_DRIVES = (("grid", 950_001), ("suburban", 950_002), ("rural", 950_003), ("random-holdout", 950_004),
                 ("random", 950_005))  # fmt: skip
 NEAR_ROAD_M = 5.0
+STRIDE_M = 3.0
 ECE_TARGET, RANK_TARGET = 0.05, 0.5
 FIGURE = REPO / "docs" / "calibration-reliability.png"
 OBJECTIVES: tuple[FitObjective, ...] = ("log_loss", "brier", "ece")
@@ -65,7 +66,7 @@ class Plan:
 
 # Quick: 400 m worlds, as the tests simulate small worlds: generating the 600 m world was most of a drive's time.
 QUICK = Plan(drives=3, duration_s=12.0, states_per_drive=8, n=16, world_m=400.0)
-FULL = Plan(drives=5, duration_s=30.0, states_per_drive=32, n=64, world_m=600.0)
+FULL = Plan(drives=5, duration_s=20.0, states_per_drive=24, n=64, world_m=600.0)
 
 
 @dataclass(frozen=True)
@@ -102,7 +103,9 @@ def collect(model_dir: Path, drives: tuple[tuple[str, int], ...], plan: Plan, fo
     model = WorldModel.load(model_dir, device="cpu")
     settings = Settings.model_validate({"data_dir": folder / "var"})
     config, _ = log_ingest_config(settings, model_dir, model.grid_size)
-    config = replace(config, odometry="log")
+    # One state every STRIDE_M: the states scored are a few evenly spaced ones, and cutting a state per metre (the
+    # training stride) was most of a drive's time.
+    config = replace(config, odometry="log", stride_m=STRIDE_M)
     cell_m = config.grid.extent_m / config.grid.size
     records: list[StateRecord] = []
     for world, seed in drives:
