@@ -10,14 +10,16 @@ from typing import Any
 import pytest
 
 from service.registry import WORLD_MODEL
+from service.settings import Settings
 from tests.api.conftest import Checkpoint, LiveServer, register_model
-from tests.dashboard.conftest import PageWatch, dashboard_settings, save_screenshot
+from tests.dashboard.conftest import API_KEY, PageWatch, dashboard_settings, save_screenshot
 from tests.service.test_where_next import _state
 
 
 @pytest.fixture(scope="module")
-def mapped_url(tmp_path_factory: pytest.TempPathFactory, tiny_model: Checkpoint) -> Iterator[str]:
-    """A server over a buffer of two logs and a where-next map computed with the promoted tiny model."""
+def mapped(tmp_path_factory: pytest.TempPathFactory, tiny_model: Checkpoint) -> Iterator[tuple[str, Settings]]:
+    """A server over a buffer of two logs and a where-next map computed with the promoted tiny model (its URL), and
+    the settings it runs with."""
     from service.runtime import open_runtime
     from service.where_next import compute_map
     from worldmodel.model import WorldModel
@@ -36,10 +38,13 @@ def mapped_url(tmp_path_factory: pytest.TempPathFactory, tiny_model: Checkpoint)
         assert current is not None
         compute_map(settings, rt.factory, rt.buffer, WorldModel.load(current.path, device="cpu"), current.version)
     with LiveServer(settings) as server:
-        yield server.url
+        yield server.url, settings
 
 
-def test_where_next_page_shows_places_maps_and_links_to_states(mapped_url: str, page: tuple[Any, PageWatch]) -> None:
+def test_where_next_page_shows_places_maps_and_links_to_states(
+    mapped: tuple[str, Settings], page: tuple[Any, PageWatch]
+) -> None:
+    mapped_url, _ = mapped
     browser_page, watch = page
     browser_page.goto(f"{mapped_url}/where-next")
     rows = browser_page.locator("#places tbody tr")
@@ -56,4 +61,32 @@ def test_where_next_page_shows_places_maps_and_links_to_states(mapped_url: str, 
     link.click()
     browser_page.wait_for_url(f"**/explore?state={state}")
     browser_page.wait_for_function(f"document.getElementById('state-id').value === '{state}'")
+    assert _chosen(browser_page).startswith(f"#{state} "), _chosen(browser_page)
+    assert ".mcap frame " in _chosen(browser_page), _chosen(browser_page)  # with its log and frame, not the id alone
     assert watch.errors == []
+
+
+def test_with_protected_reads_a_place_link_opens_its_state_once_the_key_is_entered(
+    mapped: tuple[str, Settings], page: tuple[Any, PageWatch]
+) -> None:
+    """A link followed in a tab without the key: the state stays chosen through the reload the key triggers."""
+    _, settings = mapped
+    protected = settings.model_copy(
+        update={"api": settings.api.model_copy(update={"api_key": API_KEY, "protect_reads": True})}
+    )
+    browser_page, watch = page
+    with LiveServer(protected) as server, server.client() as http:
+        state = http.get("/v1/where-next", headers={"X-API-Key": API_KEY}).json()["places"][0]["state_ids"][0]
+        browser_page.goto(f"{server.url}/explore?state={state}")
+        browser_page.wait_for_selector("#notice:not([hidden])")  # 401: no key in this tab yet
+        browser_page.fill("#api-key", API_KEY)
+        browser_page.click("#key-form button[type=submit]")
+        browser_page.wait_for_function("document.getElementById('state-id').options.length > 1")
+        browser_page.wait_for_function(f"document.getElementById('state-id').value === '{state}'")
+        assert ".mcap frame " in _chosen(browser_page), _chosen(browser_page)
+        assert browser_page.is_hidden("#notice")
+    assert watch.besides(401) == []
+
+
+def _chosen(browser_page: Any) -> str:
+    return str(browser_page.eval_on_selector("#state-id", "s => s.options[s.selectedIndex].text"))

@@ -152,21 +152,37 @@ def test_coarser_tiles_merge_the_stored_ones_and_bad_values_are_refused(mapped: 
                 ranking(rt.factory, top, tile_m)
 
 
-def test_cli_prints_the_ranking_and_exits_2_on_bad_values(mapped: Mapped, tmp_path: Path) -> None:
+def test_cli_prints_the_ranking_and_exits_2_on_bad_values(
+    mapped: Mapped, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     db = ["--database-url", mapped.settings.resolved_database_url, "--data-dir", str(mapped.settings.data_dir)]
     env = {"PATH": str(PWM.parent), "PYTHONPATH": str(REPO), "PWM_BASE_MODELS__ENABLED": "false"}
+    # Two real processes (each pays an interpreter and torch's import): the answer, and a refusal's exit status.
     out = subprocess.run([str(PWM), *db, "where-next", "--top", "2", "--json"], capture_output=True, env=env)
     assert out.returncode == 0, out.stderr.decode()
     answer = json.loads(out.stdout)
     assert [p["log_id"] for p in answer["places"]] == [mapped.unseen_log] * 2
     assert answer["model_version"] == mapped.candidate and answer["stale"] is False
-    for bad in (["--top", "0"], ["--top", "x"], ["--tile-m", "-3"], ["--tile-m", "12"]):
-        run = subprocess.run([str(PWM), *db, "where-next", *bad], capture_output=True, env=env)
-        err = run.stderr.decode().strip()
-        assert run.returncode == 2 and len(err.splitlines()) == 1, (bad, err)
+    run = subprocess.run([str(PWM), *db, "where-next", "--tile-m", "12"], capture_output=True, env=env)
+    assert run.returncode == 2 and len(run.stderr.decode().strip().splitlines()) == 1, run.stderr
+    # The other refusals through the same entry point in this process: argparse's exit, or main's return value.
+    for bad in (["--top", "0"], ["--top", "x"], ["--tile-m", "-3"]):
+        assert _main_code([*db, "where-next", *bad]) == 2, bad
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1, (bad, err)
     empty = ["--database-url", f"sqlite:///{tmp_path / 'empty.db'}", "--data-dir", str(tmp_path)]
-    none = subprocess.run([str(PWM), *empty, "where-next"], capture_output=True, env=env)
-    assert none.returncode == 2 and "no where-next map yet" in none.stderr.decode()
+    assert _main_code([*empty, "where-next"]) == 2
+    assert "no where-next map yet" in capsys.readouterr().err
+
+
+def _main_code(argv: list[str]) -> object:
+    """``pwm ARGV``'s exit status through ``cli.main`` (argparse refuses by raising SystemExit)."""
+    from cli import main
+
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return exc.code
 
 
 def test_no_map_is_a_not_found(tmp_path: Path) -> None:

@@ -157,16 +157,21 @@ drop.addEventListener("keydown", (event) => {
 drop.addEventListener("dragover", (event) => { event.preventDefault(); drop.classList.add("over"); });
 drop.addEventListener("dragleave", () => drop.classList.remove("over"));
 drop.addEventListener("drop", (event) => { event.preventDefault(); drop.classList.remove("over"); useFile(event.dataTransfer.files[0]); });
-// ``?state=ID`` (the Where next page's links): that stored state, chosen whatever its split.
+// ``?state=ID`` (the Where next page's links): that stored state, chosen whatever its split. Its split's list is
+// loaded so the state shows with its log and frame; and again once a key is entered (protected reads), so the
+// wanted state survives the reload the key triggers.
 async function openWanted() {
   const wanted = new URLSearchParams(location.search).get("state");
   await loadStates(!wanted);
   if (!wanted) return;
-  if (![...$("state-id").options].some((o) => o.value === wanted)) {
-    $("state-id").append(pwm.el("option", { value: wanted, text: `#${wanted}` }));
+  const listed = () => [...$("state-id").options].some((o) => o.value === wanted);
+  if (!listed() && $("split").value === "val") {
+    $("split").value = "train";
+    await loadStates();
   }
+  if (!listed()) $("state-id").append(pwm.el("option", { value: wanted, text: `#${wanted}` }));
   $("state-id").value = wanted;
 }
 
-document.addEventListener("pwm:key", () => loadStates(true));
+document.addEventListener("pwm:key", openWanted);
 openWanted();
