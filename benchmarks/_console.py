@@ -1,10 +1,11 @@
-"""For the benchmarks that drive pwm as a user would: where the ``pwm`` console script is, and how a ``pwm``
-process they started is stopped."""
+"""For the benchmarks that drive pwm as a user would: where the ``pwm`` console script is, a free port to serve
+on, and how a ``pwm`` process they started is stopped."""
 
 from __future__ import annotations
 
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,13 @@ def pwm_script() -> str:
     if found is None:
         raise SystemExit("this benchmark runs the pwm console script, which is not installed (make install)")
     return found
+
+
+def free_port() -> int:
+    """A port on 127.0.0.1 that nothing listens on right now (for a ``pwm serve`` the benchmark starts)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 def stop_pwm(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout_s: float = 30.0) -> bool:

@@ -17,7 +17,6 @@ import logging
 import multiprocessing as mp
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -34,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from api.npy import encode_b64_npy, encode_npy
-from benchmarks._console import stop_pwm
+from benchmarks._console import free_port, stop_pwm
 from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
 from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
@@ -76,12 +75,6 @@ def _state(size: int) -> NDArray[np.float32]:
     return state
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 @contextmanager
 def _server(data_dir: Path, **api: str) -> Iterator[str]:
     """``pwm serve`` in its own process (clients here never share its GIL), ready once a model is loaded."""
@@ -96,7 +89,7 @@ def serve_process(
     """``pwm serve`` with ``api`` settings (``PWM_API__*``) and ``extra_env`` in its own process; yields its URL and
     pid once a model is loaded, and stops it (SIGINT, then kill) afterwards. Also the harness of
     ``tests/api/test_body_limits_rss.py``."""
-    port = _free_port()
+    port = free_port()
     settings = {f"PWM_API__{key.upper()}": value for key, value in (api or {}).items()}
     env = {**os.environ, **(extra_env or {}), **settings}
     command = [sys.executable, "-c", "from cli import entry_point; entry_point()"]

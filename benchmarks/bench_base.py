@@ -35,7 +35,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from benchmarks._console import pwm_script, stop_pwm
+from benchmarks._console import free_port, pwm_script, stop_pwm
 from service.base_models import default_base_dir, read_manifest
 from service.settings import Settings
 
@@ -55,14 +55,6 @@ def _env(data_dir: Path, **extra: str) -> dict[str, str]:
     }
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _partial_state() -> bytes:
     from api.npy import encode_npy
 
@@ -78,7 +70,7 @@ def _partial_state() -> bytes:
 
 def bench_served(quick: bool) -> None:
     with tempfile.TemporaryDirectory(prefix="pwm-bench-base-") as tmp:
-        port = _free_port()
+        port = free_port()
         url = f"http://127.0.0.1:{port}"
         started = time.monotonic()
         proc = subprocess.Popen(

@@ -19,7 +19,6 @@ from __future__ import annotations
 import datetime as dt
 import os
 import signal
-import socket
 import subprocess
 import tempfile
 import time
@@ -31,7 +30,7 @@ from typing import Any
 
 import httpx
 
-from benchmarks._console import pwm_script, stop_pwm
+from benchmarks._console import free_port, pwm_script, stop_pwm
 from service.embedded import BOOTSTRAP_STYLES
 from service.settings import Settings, load_settings
 
@@ -58,12 +57,6 @@ class Row:
     past_only: float | None
     gate: float | None  # the service's own validation figure for this version (mean_unobserved@N of its gate)
     reason: str
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _simulate_held_out(path: Path, duration_s: float) -> None:
@@ -137,7 +130,7 @@ def main(quick: bool) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="pwm-learning-"))
     data_dir = tmp / "data"
     held_out = tmp / f"held-out-{HELD_OUT_WORLD}-{HELD_OUT_SEED}.mcap"
-    port = _free_port()
+    port = free_port()
     # As `make run` starts it: thread counts the caller may have pinned (OMP_NUM_THREADS=1 for this scorer) would
     # otherwise reach the worker, whose budget is left to torch's default.
     env = {k: v for k, v in os.environ.items() if k not in THREAD_ENV} | {"PWM_DATA_DIR": str(data_dir)}

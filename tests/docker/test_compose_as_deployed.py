@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,6 +25,7 @@ from sqlalchemy import create_engine, text
 
 from service.base_models import WORLD_MODEL, default_base_dir, read_manifest
 from storage.seaweedfs import SeaweedServer
+from tests.api.conftest import free_port
 from tests.docker.compose_file import interpolate
 from tests.docker.compose_file import services as _services
 
@@ -46,19 +46,13 @@ FAST = {
 }
 
 
-def _free_port() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return str(sock.getsockname()[1])
-
-
 class Host:
     """Where the containers' paths and addresses land on this machine: each service its own data folder (its
     container's /var/lib/pwm), each API replica its own free port, the s3 service the session's SeaweedFS."""
 
     def __init__(self, database_url: str, root: Path, s3: SeaweedServer, s3_url: str, api_key: str) -> None:
         self.database_url, self.root, self.s3_url, self.endpoint_url = database_url, root, s3_url, s3.endpoint_url
-        self.ports = {name: _free_port() for name in API_REPLICAS}
+        self.ports = {name: str(free_port()) for name in API_REPLICAS}
         # What the deploying user exports (compose interpolates from it): the key, and the bucket's identity.
         self.user_env = {
             "PWM_API_KEY": api_key,

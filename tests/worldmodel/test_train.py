@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +13,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from tests.api.conftest import free_port
 from tests.worldmodel.ddp_worker import ddp_config, ddp_source
 from tests.worldmodel.roads import road_dataset
 from worldmodel.checkpoint import latest_checkpoint, read_checkpoint
@@ -160,12 +160,6 @@ def test_checkpoint_round_trip_reproduces_samples(tmp_path: Path) -> None:
     assert any(not torch.equal(raw[k], ema[k]) for k in raw)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.slow
 def test_two_process_ddp_step_matches_a_single_process_step(tmp_path: Path) -> None:
     single = train_world_model(ddp_source(), ddp_config(batch_size=4, steps=2), tmp_path / "single")
@@ -179,7 +173,7 @@ def test_two_process_ddp_step_matches_a_single_process_step(tmp_path: Path) -> N
         "--master_addr",
         "127.0.0.1",
         "--master_port",
-        str(_free_port()),
+        str(free_port()),
         str(REPO / "tests" / "worldmodel" / "ddp_worker.py"),
         str(tmp_path / "ddp"),
         "2",
