@@ -4,6 +4,7 @@ exact priority-tree rebuild, database VACUUM)."""
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from typing import cast
 
 import numpy as np
@@ -121,12 +122,6 @@ def vacuum_database(engine: Engine) -> str:
 
 
 def vacuum_report(sweep: SweepReport, trees: int, database: str, started: float) -> VacuumReport:
-    return VacuumReport(
-        orphans_removed=sweep.orphans_removed,
-        orphan_bytes=sweep.orphan_bytes,
-        temp_files_removed=sweep.temp_files_removed,
-        blobs_kept=sweep.blobs_kept,
-        priority_trees_rebuilt=trees,
-        database=database,
-        seconds=time.perf_counter() - started,
-    )
+    """The sweep's figures (VacuumReport repeats its fields, flat, for the JSON answer), the trees and the VACUUM."""
+    seconds = time.perf_counter() - started
+    return VacuumReport(**asdict(sweep), priority_trees_rebuilt=trees, database=database, seconds=seconds)
