@@ -99,6 +99,12 @@ def _rounded(value: float | None) -> float | None:
     return None if value is None else round(float(value), 4)
 
 
+def current_figures() -> list[Figure]:
+    """The figures recorded since the last :func:`take_figures`, left in place (a benchmark rendering its own
+    document from what it recorded)."""
+    return list(_figures)
+
+
 def take_figures() -> list[Figure]:
     """The figures recorded since the last call, cleared (one benchmark's worth)."""
     taken = list(_figures)
@@ -139,11 +145,9 @@ def command_line() -> str:
     return shlex.join(["python", "-m", module if module == "benchmarks" else f"benchmarks.{module}", *args])
 
 
-def write_run(out_dir: Path, benchmark: str, quick: bool, figures: list[Figure]) -> Path | None:
-    """``out_dir/<benchmark>.json`` with ``figures`` and where they were measured (None: nothing recorded)."""
-    if not figures:
-        return None
-    run = RunRecord(
+def run_record(benchmark: str, quick: bool, figures: list[Figure]) -> RunRecord:
+    """``figures`` with where they were measured: this commit, machine and command, today."""
+    return RunRecord(
         benchmark=benchmark,
         quick=quick,
         date=dt.datetime.now(dt.UTC).strftime("%Y-%m-%d"),
@@ -152,6 +156,13 @@ def write_run(out_dir: Path, benchmark: str, quick: bool, figures: list[Figure])
         machine=Machine.here(),
         figures=figures,
     )
+
+
+def write_run(out_dir: Path, benchmark: str, quick: bool, figures: list[Figure]) -> Path | None:
+    """``out_dir/<benchmark>.json`` with ``figures`` and where they were measured (None: nothing recorded)."""
+    if not figures:
+        return None
+    run = run_record(benchmark, quick, figures)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{benchmark}.json"
     path.write_text(run.to_json())

@@ -1,0 +1,234 @@
+"""The faults themselves: each waits for its moment on the running stack (a job in the right stage, read from the
+shared database), adds a random delay, injects the fault and returns the window it lasted. What a fault did to the
+service is read afterwards from the sampler's record and the invariants (``benchmarks._faults_invariants``).
+"""
+
+from __future__ import annotations
+
+import random
+import signal
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import create_engine, func, select
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session
+
+from benchmarks._faults_drives import Drive
+from benchmarks._faults_postgres import PrivatePostgres
+from benchmarks._faults_stack import LEASE_S, Stack, upload
+from replay.schema import JobRow, SampleRow
+from service.runtime import get_store
+
+WAIT_S = 600.0  # for a job to reach its stage on a busy 2-core machine
+
+
+class FaultMissed(RuntimeError):
+    """The moment a fault waits for never came (say, no round started): the round is reported, not counted."""
+
+
+@dataclass
+class Context:
+    stack: Stack
+    postgres: PrivatePostgres
+    drives: Iterator[Drive]
+    rng: random.Random
+    expected: dict[int, frozenset[int]] = field(default_factory=dict)  # log id -> frames it must hold
+    engine: Engine | None = None
+
+    def db(self) -> Session:
+        if self.engine is None:
+            self.engine = create_engine(self.stack.database_url, pool_pre_ping=True)
+        return Session(self.engine)
+
+    def running(self, kind: str, ready: Callable[[JobRow], bool] = lambda _: True) -> JobRow | None:
+        """A running job of ``kind`` whose owner is one of the stack's workers and for which ``ready`` holds."""
+        try:
+            with self.db() as session:
+                rows = session.scalars(select(JobRow).where(JobRow.kind == kind, JobRow.status == "running")).all()
+        except Exception:  # the database is down for a moment (a restart fault of an earlier round)
+            return None
+        return next((r for r in rows if r.worker in self.stack.procs and ready(r)), None)
+
+    def job(self, job_id: int) -> JobRow:
+        with self.db() as session:
+            row = session.get(JobRow, job_id)
+            assert row is not None
+            return row
+
+    def samples(self, log_id: int) -> int:
+        with self.db() as session:
+            return int(session.scalar(select(func.count()).where(SampleRow.log_id == log_id)) or 0)
+
+    def upload_next(self) -> dict[str, Any]:
+        drive = next(self.drives)
+        answer = upload(self.stack.url, drive.path)
+        self.expected[int(answer["log_id"])] = drive.frames
+        return answer
+
+    def jitter(self, most_s: float) -> None:
+        time.sleep(self.rng.uniform(0.0, most_s))
+
+
+def wait(pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise FaultMissed(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+def _ingesting(ctx: Context) -> JobRow:
+    """Upload a drive and wait until its ingestion job has committed its first samples (then a random delay)."""
+    answer = ctx.upload_next()
+    job_id, log_id = int(answer["job_id"]), int(answer["log_id"])
+    wait(lambda: ctx.samples(log_id) > 0, WAIT_S, f"log {log_id}'s first samples")
+    ctx.jitter(1.0)
+    return ctx.job(job_id)
+
+
+def _done(ctx: Context, job_id: int) -> None:
+    wait(lambda: ctx.job(job_id).status in ("done", "failed"), WAIT_S, f"job {job_id} to end")
+
+
+def _in_stage(ctx: Context, kind: str, ready: Callable[[JobRow], bool] = lambda _: True) -> JobRow:
+    """Wait for a running ``kind`` job where ``ready`` holds; uploads a drive first when no round is under way,
+    since rounds start only on new samples."""
+    with ctx.db() as session:
+        busy = session.scalar(
+            select(func.count()).where(
+                JobRow.kind.in_(["pseudo-gt", "fine-tune", "evaluate"]), JobRow.status.in_(["queued", "running"])
+            )
+        )
+    if not busy:
+        ctx.upload_next()
+    row: JobRow = wait(lambda: ctx.running(kind, ready), WAIT_S, f"a running {kind} job")
+    return row
+
+
+def _step(row: JobRow) -> tuple[int, int]:
+    progress = row.progress or {}
+    return int(progress.get("step") or 0), int(progress.get("steps") or 0)
+
+
+def kill_worker_ingesting(ctx: Context) -> tuple[float, float]:
+    job = _ingesting(ctx)
+    start = time.monotonic()
+    ctx.stack.kill(str(job.worker))
+    end = time.monotonic()
+    _done(ctx, job.id)
+    return start, end
+
+
+def kill_worker_training(ctx: Context) -> tuple[float, float]:
+    job = _in_stage(ctx, "fine-tune", lambda r: 0 < _step(r)[0] < _step(r)[1])
+    start = time.monotonic()
+    ctx.stack.kill(str(job.worker))
+    end = time.monotonic()
+    _done(ctx, job.id)
+    return start, end
+
+
+def kill_worker_publishing(ctx: Context) -> tuple[float, float]:
+    """At the last step: what is left of the job is writing, uploading and registering the checkpoint."""
+    job = _in_stage(ctx, "fine-tune", lambda r: _step(r)[1] > 0 and _step(r)[0] >= _step(r)[1])
+    start = time.monotonic()
+    ctx.stack.kill(str(job.worker))
+    end = time.monotonic()
+    _done(ctx, job.id)
+    return start, end
+
+
+def kill_worker_regenerating(ctx: Context) -> tuple[float, float]:
+    job = _in_stage(ctx, "pseudo-gt", lambda r: "regenerating" in str((r.progress or {}).get("stage", "")))
+    start = time.monotonic()
+    ctx.stack.kill(str(job.worker))
+    end = time.monotonic()
+    _done(ctx, job.id)
+    return start, end
+
+
+def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
+    """SIGSTOP the ingesting worker until the other took the job over (or 3 leases), then SIGCONT it."""
+    job = _ingesting(ctx)
+    name = str(job.worker)
+    proc = ctx.stack.procs[name]
+    start = time.monotonic()
+    proc.send_signal(signal.SIGSTOP)
+    try:
+        wait(lambda: ctx.job(job.id).worker != name, 3 * LEASE_S + 30, f"job {job.id} taken from {name}")
+    finally:
+        proc.send_signal(signal.SIGCONT)
+    end = time.monotonic()
+    _done(ctx, job.id)
+    return start, end
+
+
+def restart_postgres_ingesting(ctx: Context) -> tuple[float, float]:
+    job = _ingesting(ctx)
+    start = time.monotonic()
+    ctx.postgres.restart()
+    end = time.monotonic()
+    _done(ctx, job.id)
+    return start, end
+
+
+def restart_postgres_promoting(ctx: Context) -> tuple[float, float]:
+    job = _in_stage(ctx, "evaluate")
+    ctx.jitter(0.5)
+    start = time.monotonic()
+    ctx.postgres.restart()
+    end = time.monotonic()
+    _done(ctx, job.id)
+    return start, end
+
+
+def kill_api(ctx: Context) -> tuple[float, float]:
+    ctx.jitter(2.0)
+    start = time.monotonic()
+    ctx.stack.kill("api")
+    wait(ctx.stack.api_up, 180, "the API back up")
+    return start, time.monotonic()
+
+
+def corrupt_blob(ctx: Context) -> tuple[float, float]:
+    """Flip one byte of one stored sample blob in the bucket; ``pwm replay check`` must name it, the service keep
+    serving. The blob is put back afterwards, so that later rounds' checks read a sound buffer."""
+    with ctx.db() as session:
+        keys = list(session.scalars(select(SampleRow.blob_key).limit(50)))
+    if not keys:
+        raise FaultMissed("no stored blob to corrupt")
+    key = ctx.rng.choice(keys)
+    store = get_store(ctx.stack.settings("api")).child("blobs")
+    name = next((o.key for o in store.list() if key in o.key), None)
+    if name is None:
+        raise FaultMissed(f"blob {key} not found in the bucket")
+    good = store.get(name)
+    bad = bytearray(good)
+    bad[len(bad) // 2] ^= 0xFF
+    start = time.monotonic()
+    store.put(name, bytes(bad))
+    check = ctx.stack.pwm("api", "replay", "check", "--json")
+    detected = check.returncode == 1 and key in check.stdout
+    store.put(name, good)
+    end = time.monotonic()
+    if not detected:
+        raise AssertionError(f"replay check did not name the corrupt blob {key}: {check.stdout[-500:]}")
+    return start, end
+
+
+FAULTS: dict[str, Callable[[Context], tuple[float, float]]] = {
+    "SIGKILL worker during ingestion": kill_worker_ingesting,
+    "SIGKILL worker during training": kill_worker_training,
+    "SIGKILL worker during checkpoint publishing": kill_worker_publishing,
+    "SIGKILL worker during stage-1 regeneration": kill_worker_regenerating,
+    "SIGSTOP worker past its lease, then SIGCONT": pause_worker_past_lease,
+    "restart PostgreSQL during ingestion": restart_postgres_ingesting,
+    "restart PostgreSQL during promotion": restart_postgres_promoting,
+    "corrupt one stored blob": corrupt_blob,
+    "SIGKILL the API under load": kill_api,
+}

@@ -1,0 +1,147 @@
+"""The service as deployed, for the fault benchmark: one ``pwm serve`` and two ``pwm worker`` processes (each worker
+runs the continual policy), each with a data folder of its own, sharing only a private PostgreSQL and a throw-away
+SeaweedFS bucket. A process the benchmark kills is started again under the same name, as a supervisor would.
+
+The settings make a round short on a busy 2-core machine: the tiny preset on 64² grids, a few steps per round,
+leases of 3 s (so a silent worker loses its job quickly), poses from the simulator's odometry (KISS-ICP was most
+of an ingestion's CPU), commits of 2 samples (so a kill always falls mid-job) and no where-next map.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import yaml
+
+from benchmarks._console import free_port, pwm_script, stop_pwm
+from service.settings import Settings, load_settings
+from storage.seaweedfs import SeaweedServer
+
+LEASE_S = 3.0
+WORKERS = ("worker-1", "worker-2")
+
+_SECTIONS: dict[str, dict[str, Any]] = {
+    "perception": {"grid_size": 64, "past_m": 20.0, "future_m": 20.0, "memory_m": 60.0, "stride_m": 2.0},
+    "worldmodel": {"preset": "tiny", "batch_size": 4, "device": "cpu", "num_threads": 1},
+    "scheduler": {
+        "min_new_samples": 4,
+        "steps_per_round": 6,
+        "bootstrap_steps": 6,
+        "stage1_steps_per_round": 2,
+        "checkpoint_every": 2,
+        "eval_samples": 2,
+        "eval_max_states": 4,
+        "promotion_margin": 1.0,  # every candidate passes: the gate has its own tests, the faults need promotions
+        "lease_s": LEASE_S,
+        "heartbeat_s": 0.5,
+        "poll_s": 0.2,
+        "idle_training": False,
+    },
+    "road_labeller": {"mode": "geometric"},
+    "pseudo_gt": {"mode_score_states": 4, "structure_batch": 4, "texture_batch": 4, "regenerate_batch": 8},
+    "api": {"model_poll_s": 0.5},
+    "replay": {"insert_batch": 2},
+    "where_next": {"enabled": False},
+    "inference": {"backend": "pytorch"},
+}
+
+
+def stack_settings(folder: Path, database_url: str, s3: SeaweedServer) -> Settings:
+    storage = {"url": f"s3://{s3.bucket}/data", **s3.connection()}
+    perception = {**_SECTIONS["perception"], "odometry": "log"}
+    sections: dict[str, Any] = {**_SECTIONS, "perception": perception}
+    return load_settings(data_dir=folder, database_url=database_url, storage=storage, **sections)
+
+
+@dataclass
+class Stack:
+    """The running processes by name (``api``, ``worker-1``, ``worker-2``), their folders, and the API's URL."""
+
+    root: Path
+    database_url: str
+    s3: SeaweedServer
+    port: int = field(default_factory=free_port)
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def folder(self, name: str) -> Path:
+        return self.root / name
+
+    def settings(self, name: str) -> Settings:
+        return stack_settings(self.folder(name), self.database_url, self.s3)
+
+    def config(self, name: str) -> tuple[Path, dict[str, str]]:
+        """``name``'s config file and environment (the bucket's secret in the environment, as deployed)."""
+        folder = self.folder(name)
+        folder.mkdir(parents=True, exist_ok=True)
+        data = self.settings(name).model_dump(mode="json")
+        storage = data.pop("storage")
+        path = folder / "pwm.yaml"
+        path.write_text(yaml.safe_dump(data))
+        env = {k: v for k, v in os.environ.items() if not k.startswith("PWM_")}
+        env.update({f"PWM_STORAGE__{k.upper()}": str(v) for k, v in storage.items() if v is not None})
+        env["PWM_STORAGE__SECRET_ACCESS_KEY"] = self.s3.secret_access_key
+        env["OMP_NUM_THREADS"] = "1"
+        return path, env
+
+    def pwm(self, name: str, *args: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
+        """A one-off ``pwm`` command with ``name``'s settings (``replay check``, say)."""
+        config, env = self.config(name)
+        argv = [pwm_script(), "--config", str(config), *args]
+        return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout_s)
+
+    def start(self, name: str) -> subprocess.Popen[bytes]:
+        config, env = self.config(name)
+        if name == "api":
+            args = ["serve", "--host", "127.0.0.1", "--port", str(self.port)]
+        else:
+            args = ["worker", "--name", name]
+        out = (self.folder(name) / "pwm.log").open("ab")
+        proc = subprocess.Popen([pwm_script(), "--config", str(config), *args], env=env, stdout=out, stderr=out)
+        self.procs[name] = proc
+        return proc
+
+    def kill(self, name: str) -> None:
+        """SIGKILL ``name`` and start it again (its supervisor would)."""
+        proc = self.procs[name]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        self.start(name)
+
+    def api_up(self) -> bool:
+        try:
+            return httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def log_tail(self, name: str, chars: int = 3000) -> str:
+        return (self.folder(name) / "pwm.log").read_text(errors="replace")[-chars:]
+
+    def stop(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)  # a paused worker cannot stop on SIGTERM
+        for proc in self.procs.values():
+            stop_pwm(proc, timeout_s=20)
+
+
+def upload(url: str, log: Path) -> dict[str, Any]:
+    """POST the log; its answer (202: log id, job id, sha256)."""
+    answer = httpx.post(
+        f"{url}/v1/logs", content=log.read_bytes(), headers={"Content-Type": "application/x-mcap"}, timeout=120
+    )
+    if answer.status_code != 202:
+        print(f"upload of {log.name} refused: {answer.status_code} {answer.text[:300]}", file=sys.stderr)
+    answer.raise_for_status()
+    body: dict[str, Any] = answer.json()
+    return body

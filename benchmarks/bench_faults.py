@@ -1,0 +1,127 @@
+"""Faults while it works (issue 31): the service as deployed, under steady load, with faults injected on a schedule.
+
+The stack: ``pwm serve`` and two ``pwm worker`` processes (continual policy) on a private PostgreSQL (``initdb`` +
+``pg_ctl`` on a free port, as an unprivileged user) and a throw-away SeaweedFS bucket; a client thread samples at
+2 Hz for the whole run and simulated drives are uploaded as the faults need them. Each fault of
+``benchmarks._faults_inject.FAULTS`` runs once per round at a random moment of its stage (5 rounds; ``--quick``: 1),
+the rounds' faults in a random order. After each: ``pwm replay check`` and the invariants of
+``benchmarks._faults_invariants``. Before the faults, ``/healthz`` and ``/readyz`` are timed during a 200-request
+sampling burst (target p99 <= 20 ms). The table is printed and written to ``docs/reliability.md``.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks._faults_drives import drives
+from benchmarks._faults_inject import FAULTS, Context, FaultMissed, wait
+from benchmarks._faults_invariants import verify
+from benchmarks._faults_load import Sampler, health_burst
+from benchmarks._faults_postgres import start_private_postgres
+from benchmarks._faults_report import FaultRow, write_doc
+from benchmarks._faults_stack import LEASE_S, Stack
+from benchmarks._results import REPO, current_figures, record, run_record
+from storage.seaweedfs import start_seaweedfs
+
+DRIVE_CACHE = REPO / "var" / "bench-faults" / "drives"
+RECOVER_LIMIT_S = 30.0
+
+
+def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
+    """One round of ``row``'s fault: inject, wait for sampling to answer again, verify."""
+    try:
+        start, end = FAULTS[row.fault](ctx)
+    except FaultMissed as exc:
+        row.missed += 1
+        row.problems.append(f"missed: {exc}")
+        print(f"  {row.fault}: missed ({exc})", flush=True)
+        return
+    row.times += 1
+    deadline = time.monotonic() + RECOVER_LIMIT_S + 30
+    while sampler.recovered_at(end) is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+    back = sampler.recovered_at(end)
+    recover = (back - end) if back is not None else float("inf")
+    window = sampler.window(start, end)
+    failed = sum(1 for r in window if r.status != 200)
+    row.failed += failed
+    row.sent += len(window)
+    row.recover_s = max(row.recover_s, max(0.0, recover))
+    check = ctx.stack.pwm("api", "replay", "check", "--json")
+    served = {r.model_version for r in list(sampler.requests) if r.model_version}
+    verdict = verify(ctx.stack.database_url, (check.returncode, check.stdout), ctx.expected, served, 3 * LEASE_S + 10)
+    row.lost += verdict.missing
+    row.duplicated += verdict.duplicated
+    problems = list(verdict.problems)
+    if recover > RECOVER_LIMIT_S:
+        problems.append(f"sampling recovered after {recover:.0f} s")
+    row.checks_passed += int(verdict.ok and not problems)
+    row.problems += problems
+    print(
+        f"  {row.fault}: {end - start:.1f} s, {failed}/{len(window)} requests failed, recovered in "
+        f"{recover:.1f} s, lost {verdict.missing}, duplicated {verdict.duplicated}, "
+        f"{'ok' if verdict.ok and not problems else 'PROBLEMS: ' + '; '.join(problems)}",
+        flush=True,
+    )
+
+
+def _health(stack: Stack, grid_size: int) -> None:
+    burst = health_burst(stack.url, grid_size)
+    print(
+        f"health during a 200-request sampling burst: /healthz p99 {burst['healthz_p99_ms']:.1f} ms, "
+        f"/readyz p99 {burst['readyz_p99_ms']:.1f} ms ({burst['probes']:.0f} probes; "
+        f"{burst['sample_not_200']:.0f} sampling requests not 200)",
+        flush=True,
+    )
+    for path in ("healthz", "readyz"):
+        record(f"health /{path} p99", burst[f"{path}_p99_ms"], "ms", baseline="target", baseline_value=20.0)
+        record(f"health /{path} p50", burst[f"{path}_p50_ms"], "ms", baseline="target", baseline_value=20.0)
+
+
+def main(quick: bool) -> None:
+    rounds = 1 if quick else 5
+    rng = random.Random(int(os.environ.get("PWM_FAULTS_SEED", "31")))
+    work = Path(tempfile.mkdtemp(prefix="pwm-faults-"))
+    work.chmod(0o755)  # the PostgreSQL cluster's owner is another user
+    postgres = start_private_postgres(work / "postgres")
+    s3 = start_seaweedfs(work / "seaweedfs")
+    stack = Stack(work / "hosts", postgres.url, s3)
+    sampler: Sampler | None = None
+    rows = {name: FaultRow(name) for name in FAULTS}
+    try:
+        settings = stack.settings("api")
+        uploads_per_round = 8
+        made = drives(DRIVE_CACHE, 2 + rounds * uploads_per_round, settings)
+        print(f"{len(made)} drives ready in {DRIVE_CACHE}", flush=True)
+        ctx = Context(stack, postgres, iter(made), rng)
+        stack.pwm("api", "db", "upgrade")
+        for name in ("api", "worker-1", "worker-2"):
+            stack.start(name)
+        wait(stack.api_up, 180, "pwm serve")
+        sampler = Sampler(stack.url, settings.perception.grid_size)
+        sampler.start()
+        ctx.upload_next()  # the first round's data
+        _health(stack, settings.perception.grid_size)
+        for r in range(rounds):
+            order = list(FAULTS)
+            rng.shuffle(order)
+            print(f"round {r + 1} of {rounds}: {', '.join(order)}", flush=True)
+            for fault in order:
+                _one(ctx, sampler, rows[fault])
+    finally:
+        if sampler is not None:
+            sampler.stop()
+        stack.stop()
+        s3.stop()
+        postgres.stop()
+    for row in rows.values():
+        row.record()
+    doc = write_doc(run_record("faults", quick, current_figures()))
+    print(doc.read_text())
+    print(f"wrote {doc}")
+    shutil.rmtree(work, ignore_errors=True)
