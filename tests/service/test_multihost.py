@@ -22,7 +22,7 @@ from sqlalchemy import func, select
 from api.npy import encode_b64_npy
 from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
 from replay.schema import JobRow, LogRow, SampleRow
-from service.runtime import get_store, open_runtime
+from service.runtime import Runtime, get_store, open_runtime
 from service.settings import Settings
 from storage.seaweedfs import SeaweedServer
 from tests.api.conftest import free_port
@@ -37,8 +37,20 @@ def _host_settings(folder: Path, pg_url: str, s3_url: str, server: SeaweedServer
         "secret_access_key": server.secret_access_key,
         "region": server.region,
     }
+    # Poses from the simulator's odometry (KISS-ICP has its own tests; here it was most of the ingestion's CPU);
+    # commits of 2 samples, so the first lands early and the kill below always falls mid-job; no where-next map
+    # after the promotion (its job has its own tests, and the survivor would run it before going idle); replicas
+    # serve through PyTorch (the ONNX export, 18 s of a replica's CPU here, has its own tests: tests/api).
     return loop_settings(
-        folder, pg_url, api={"model_poll_s": 0.3}, storage=storage, scheduler={"lease_s": 2.0, "heartbeat_s": 0.3}
+        folder,
+        pg_url,
+        api={"model_poll_s": 0.2},
+        storage=storage,
+        scheduler={"lease_s": 2.0, "heartbeat_s": 0.3, "poll_s": 0.1},
+        perception={"odometry": "log"},
+        replay={"insert_batch": 2},
+        where_next={"enabled": False},
+        inference={"backend": "pytorch"},
     )
 
 
@@ -61,10 +73,13 @@ def _spawn(
 
 
 def _serve(settings: Settings, folder: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """A ``pwm serve`` started (not waited for: replicas start side by side, see ``_wait_up``) and its URL."""
     port = free_port()
     proc = _spawn(settings, folder, "serve", "--host", "127.0.0.1", "--port", str(port))
-    url = f"http://127.0.0.1:{port}"
+    return proc, f"http://127.0.0.1:{port}"
 
+
+def _wait_up(proc: subprocess.Popen[bytes], url: str, folder: Path) -> None:
     def up() -> bool:
         assert proc.poll() is None, (folder / "pwm.log").read_text()[-3000:]
         try:
@@ -73,7 +88,6 @@ def _serve(settings: Settings, folder: Path) -> tuple[subprocess.Popen[bytes], s
             return False
 
     wait_for(up, 90, f"pwm serve in {folder.name}")
-    return proc, url
 
 
 def _upload(url: str, log: Path) -> dict[str, object]:
@@ -101,32 +115,43 @@ def test_two_replicas_and_two_workers_share_only_postgres_and_the_bucket(
     hosts = {name: tmp_path / name for name in ("api-a", "api-b", "worker-1", "worker-2")}
     settings = {name: _host_settings(folder, pg_url, s3_url, seaweedfs) for name, folder in hosts.items()}
     observer = _host_settings(tmp_path / "observer", pg_url, s3_url, seaweedfs)
-    rt = open_runtime(observer, with_buffer=False)
     procs: list[subprocess.Popen[bytes]] = []
+    rt: Runtime | None = None
     try:
+        # The replicas and the doomed worker start side by side (start-ups were most of this test's wall time; the
+        # migrations they race to run are serialised by PostgreSQL's advisory lock); the worker idles until the
+        # first upload queues its job.
         replica_a, url_a = _serve(settings["api-a"], hosts["api-a"])
         replica_b, url_b = _serve(settings["api-b"], hosts["api-b"])
-        procs += [replica_a, replica_b]
+        doomed = _spawn(settings["worker-1"], hosts["worker-1"], "worker", "--name", "doomed")
+        procs += [replica_a, replica_b, doomed]
+        rt = open_runtime(observer, with_buffer=False)
+        _wait_up(replica_a, url_a, hosts["api-a"])
+        _wait_up(replica_b, url_b, hosts["api-b"])
         first = _upload(url_a, sim_logs.train[2])
+        job_id = int(str(first["job_id"]))
+
+        def samples() -> int:
+            assert rt is not None
+            with rt.factory() as session:
+                query = select(func.count()).select_from(SampleRow).where(SampleRow.log_id == first["log_id"])
+                return int(session.scalar(query) or 0)
+
+        # Killed at its first committed samples (commits of 2: always mid-job), before the other uploads, so that
+        # nothing it does can race them.
+        wait_for(lambda: samples() > 0, 180, "the first committed samples")
+        doomed.send_signal(signal.SIGKILL)
+        doomed.wait()
+        orphan = rt.queue.get(job_id)
+        assert orphan.status == "running" and orphan.worker == "doomed"  # orphaned under its lease
+        assert (hosts["worker-1"] / "uploads" / f"{first['sha256']}.mcap").is_file()  # fetched from the bucket
+
         _upload(url_b, sim_logs.val[0])
         again = _upload(url_b, sim_logs.train[2])
         assert again["duplicate"] is True and (again["log_id"], again["job_id"]) == (first["log_id"], first["job_id"])
         # The replica kept no copy: the log is in the bucket only.
         assert not any((hosts["api-a"] / "uploads").glob("*.mcap"))
         assert get_store(observer).child("uploads").exists(f"{first['sha256']}.mcap")
-
-        def samples() -> int:
-            with rt.factory() as session:
-                query = select(func.count()).select_from(SampleRow).where(SampleRow.log_id == first["log_id"])
-                return int(session.scalar(query) or 0)
-
-        doomed = _spawn(settings["worker-1"], hosts["worker-1"], "worker", "--name", "doomed")
-        procs.append(doomed)
-        wait_for(lambda: samples() > 0, 180, "the first committed samples")
-        doomed.send_signal(signal.SIGKILL)
-        doomed.wait()
-        assert rt.queue.get(int(str(first["job_id"]))).status == "running"  # orphaned under its lease
-        assert (hosts["worker-1"] / "uploads" / f"{first['sha256']}.mcap").is_file()  # fetched from the bucket
 
         survivor = _spawn(settings["worker-2"], hosts["worker-2"], "worker", "--name", "survivor", "--until-idle")
         procs.append(survivor)
@@ -163,4 +188,5 @@ def test_two_replicas_and_two_workers_share_only_postgres_and_the_bucket(
     finally:
         for proc in procs:
             _stop(proc)
-        rt.close()
+        if rt is not None:
+            rt.close()
