@@ -35,6 +35,7 @@ def build_sampling_service(runtime: Runtime) -> SamplingService:
         max_wait_s=api.max_batch_wait_ms / 1000.0,
         poll_s=api.model_poll_s,
         num_threads=settings.threads.api,
+        niceness=settings.threads.api_niceness,
         max_queued_samples=api.max_queued_samples,
         deadline_s=api.sample_deadline_s,
     )

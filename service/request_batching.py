@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from service.errors import DeadlineExceededError, NoModelError, OverloadedError
 from service.model_loading import LoadedModel, ServableModel
+from service.threads import lower_thread_priority
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,7 @@ class RequestBatcher:
         max_wait_s: float = 0.005,
         batching: bool = True,
         num_threads: int | None = None,
+        niceness: int = 0,
         max_queued_samples: int | None = None,
         deadline_s: float | None = None,
         on_batch: BatchObserver | None = None,
@@ -131,6 +133,7 @@ class RequestBatcher:
         self.deadline_s = deadline_s
         self.on_batch = on_batch
         self._num_threads = num_threads
+        self._niceness = niceness
         self._pending: deque[_Pending] = deque()
         self._queued = 0  # samples of the entries in _pending
         self._counts = _Counts()
@@ -166,6 +169,9 @@ class RequestBatcher:
             self._sampler = None
 
     def _init_sampler_thread(self) -> None:
+        # A forward pass is seconds of CPU on a small host; at the loop's priority it delays every probe queued
+        # behind it (benchmarks/bench_faults_health.py measures both).
+        lower_thread_priority(self._niceness)
         if self._num_threads:
             import torch
 
@@ -295,7 +301,7 @@ class RequestBatcher:
         self._counts.computed_samples += total
         loop = asyncio.get_running_loop()
         try:
-            outputs = await loop.run_in_executor(self._sampler, _forward, loaded.model, [p.request for p in batch])
+            outputs = await loop.run_in_executor(self._sampler, forward_pass, loaded.model, [p.request for p in batch])
         except Exception as exc:
             for p in batch:
                 if not p.future.done():
@@ -323,8 +329,9 @@ class RequestBatcher:
                 )
 
 
-def _forward(model: ServableModel, requests: Sequence[SampleRequest]) -> list[NDArray[np.float32]]:
-    """One pass for several requests: the model's merged sampler when it has one, else one call each."""
+def forward_pass(model: ServableModel, requests: Sequence[SampleRequest]) -> list[NDArray[np.float32]]:
+    """One pass for several requests: the model's merged sampler when it has one, else one call each. The
+    samples of each request are those of its own ``model.sample`` call up to float rounding (same seeds)."""
     sample_many: Any = getattr(model, "sample_many", None)
     if sample_many is not None and len(requests) > 1:
         outputs = sample_many(

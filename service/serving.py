@@ -31,6 +31,7 @@ from service.errors import NoModelError
 from service.model_loading import LoadedModel, ModelLoader, ServableModel, load_and_check, load_world_model
 from service.registry import WORLD_MODEL, ModelRegistry, ModelVersion
 from service.request_batching import AdmissionCounters, BatchObserver, RequestBatcher, SampleRequest, SampleResult
+from service.threads import lower_thread_priority
 from worldmodel.errors import InvalidRequestError, InvalidStateError
 
 # Tests and the API name these through this module, the service's front.
@@ -69,6 +70,7 @@ class SamplingService:
         poll_s: float = 2.0,
         batching: bool = True,
         num_threads: int | None = None,
+        niceness: int = 0,
         retry_failed_s: float = 60.0,
         max_queued_samples: int | None = None,
         deadline_s: float | None = None,
@@ -96,6 +98,7 @@ class SamplingService:
             max_wait_s=max_wait_s,
             batching=batching,
             num_threads=num_threads,
+            niceness=niceness,
             max_queued_samples=max_queued_samples,
             deadline_s=deadline_s,
             on_batch=on_batch,
@@ -103,6 +106,7 @@ class SamplingService:
         self._watcher: asyncio.Task[None] | None = None
         self._background: set[asyncio.Task[bool]] = set()
         self._loader_pool: ThreadPoolExecutor | None = None
+        self._niceness = niceness
         self._refresh_lock: asyncio.Lock | None = None
 
     def observe(
@@ -121,7 +125,9 @@ class SamplingService:
     async def start(self, watch: bool = True) -> None:
         """Start the sampler thread and batcher; load the promoted model now; then watch for promotions."""
         self._refresh_lock = asyncio.Lock()
-        self._loader_pool = ThreadPoolExecutor(1, "pwm-model-loader")
+        self._loader_pool = ThreadPoolExecutor(
+            1, "pwm-model-loader", initializer=lower_thread_priority, initargs=(self._niceness,)
+        )
         self._batcher.start()
         if self._registry is not None:
             try:

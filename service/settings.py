@@ -262,6 +262,13 @@ class ThreadSettings(Section):
     them (see ``service/threads.py``). None: the library's default (all cores)."""
 
     api: int | None = Field(1, gt=0, description="torch threads of the API's sampling thread")
+    api_niceness: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="added to the nice value of the API's sampling and model-loading threads, so the event loop "
+        "that answers /healthz, /readyz and uploads wins the CPU from inference (0: same priority)",
+    )
     worker: int | None = Field(None, gt=0, description="torch threads of a worker's training and evaluation")
     ingestion: int | None = Field(
         1, gt=0, description="KISS-ICP threads of an ingestion (IngestConfig.icp_threads); only 1 is reproducible"

@@ -44,6 +44,21 @@ def prepare_process(threads: ThreadSettings) -> None:
         log.debug("torch was imported before the OpenMP wait policy was set; it applies to child processes only")
 
 
+def lower_thread_priority(niceness: int) -> None:
+    """Add ``niceness`` to the calling thread's nice value (Linux schedules threads, so this thread alone yields
+    the CPU to the others of its process, such as the event loop). Where threads have no nice value of their own
+    (not Linux), or the call is refused, nothing changes."""
+    if niceness <= 0 or not sys.platform.startswith("linux"):
+        return
+    import threading
+
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + niceness))
+    except OSError as exc:
+        log.warning("could not lower the priority of thread %d: %s", tid, exc)
+
+
 def limit_torch_threads(num_threads: int | None) -> None:
     """torch's intra-op threads of this process (None: leave torch's default, one per core)."""
     if num_threads is None:
