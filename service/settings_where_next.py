@@ -22,6 +22,13 @@ class WhereNextSettings(Section):
     )
     states_per_log: int = Field(16, gt=0, le=1000, description="stored states sampled per log, evenly along it")
     samples: int = Field(8, ge=2, le=64, description="N sampled worlds per state (entropy of their mean road)")
+    batch_samples: int = Field(
+        64,
+        ge=1,
+        le=4096,
+        description="samples per model call: a log's states are sampled together, as many as fit (at least one); "
+        "bounds the job's memory, as api.max_batch_size bounds a served pass",
+    )
     max_logs: int = Field(1000, gt=0, description="logs mapped per job, oldest first")
     max_seconds: float = Field(
         120.0, gt=0, description="time budget of a map job: logs not reached by then are left out (map incomplete)"

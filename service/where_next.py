@@ -2,7 +2,9 @@
 (unobserved cells only) in the log's world tiles, and store the scored tiles (``replay.where_next``).
 
 Bounded in time and memory: ``where_next.states_per_log`` states per log, evenly spaced along it, each sampled
-``where_next.samples`` times; one state's samples are held at a time and each tile keeps a few sums. A job past
+``where_next.samples`` times; a log's states go through the model together, up to ``where_next.batch_samples``
+samples per pass (one call per state spent most of the job on each call's fixed cost), only one pass's samples are
+held at a time, and each tile keeps a few sums. A job past
 ``where_next.max_seconds`` stops after the log it is on and stores what it has, marked incomplete.
 """
 
@@ -13,10 +15,9 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -26,15 +27,13 @@ from replay import where_next as store
 from replay.records import SampleBatch
 from replay.where_next import MapRecord
 from service.errors import NotFoundError, ServiceError
+from service.model_loading import ServableModel
 from service.registry import ModelVersion
+from service.request_batching import SampleRequest, forward_pass
 from service.settings import Settings
 from worldmodel.uncertainty import cell_uncertainty
 
 log = logging.getLogger(__name__)
-
-
-class _Sampler(Protocol):
-    def sample(self, state: NDArray[np.float32], n: int, temperature: float = ..., seed: int | None = ...) -> Any: ...
 
 
 class _Buffer(Protocol):
@@ -69,7 +68,7 @@ def compute_map(
     settings: Settings,
     factory: sessionmaker[Session],
     buffer: _Buffer,
-    model: _Sampler,
+    model: ServableModel,
     version: str,
     on_progress: Callable[[int, int], None] | None = None,
 ) -> MapSummary:
@@ -92,14 +91,9 @@ def compute_map(
         for p in poses:
             acc.add_pose(p.id, p.pose)
         chosen = spaced([p.id for p in poses], wn.states_per_log)
-        batch = buffer.get(chosen)
-        for i, state_id in enumerate(batch.ids):
-            past = np.asarray(batch.x_past[i], np.float32)
-            samples = np.asarray(model.sample(past, wn.samples, seed=state_id))
-            entropy = cell_uncertainty(samples[:, Channel.ROAD]).entropy
-            pose = batch.metas[i].pose_xy_yaw
-            acc.add_state(state_id, pose, entropy, past[Channel.OBSERVED] > 0.5)
-            done += 1
+        per_pass = max(1, wn.batch_samples // wn.samples)
+        for start in range(0, len(chosen), per_pass):
+            done += _add_states(acc, buffer.get(chosen[start : start + per_pass]), model, wn.samples)
             if on_progress is not None:
                 on_progress(done, total)
         tiles.extend(acc.tiles(wn.visit_scale))
@@ -109,6 +103,17 @@ def compute_map(
     store.write_map(factory, version, wn.tile_m, wn.visit_scale, tiles, mapped, done, complete, info)
     log.info("where-next map for %s: %d logs, %d states, %d tiles in %.1fs", version, mapped, done, len(tiles), seconds)
     return MapSummary(version, mapped, done, len(tiles), complete, seconds)
+
+
+def _add_states(acc: LogUncertaintyMap, batch: SampleBatch, model: ServableModel, samples: int) -> int:
+    """Sample ``batch``'s states in one model pass (each seeded by its state id, as one call per state would be)
+    and add each state's entropy to ``acc``; how many states."""
+    pasts = [np.asarray(x, np.float32) for x in batch.x_past]
+    requests = [SampleRequest(past, samples, seed=state_id) for past, state_id in zip(pasts, batch.ids, strict=True)]
+    for past, state_id, meta, worlds in zip(pasts, batch.ids, batch.metas, forward_pass(model, requests), strict=True):
+        entropy = cell_uncertainty(worlds[:, Channel.ROAD]).entropy
+        acc.add_state(state_id, meta.pose_xy_yaw, entropy, past[Channel.OBSERVED] > 0.5)
+    return len(requests)
 
 
 @dataclass(frozen=True)

@@ -190,3 +190,54 @@ def test_no_map_is_a_not_found(tmp_path: Path) -> None:
 
     with open_runtime(_settings(tmp_path), with_buffer=False) as rt, pytest.raises(NotFoundError):
         ranking(rt.factory, 3)
+
+
+def test_sampling_a_logs_states_together_gives_the_map_of_one_call_per_state(tmp_path: Path) -> None:
+    """The map job samples a log's states in shared passes (``where_next.batch_samples``); each state keeps its own
+    seed, so the map is the one a call per state gives, up to float rounding, whatever the pass size. An untrained
+    tiny model (seeded weights): any weights do, the test compares the job with itself."""
+    import torch
+
+    from replay import where_next as store
+    from service.runtime import open_runtime
+    from service.where_next import compute_map
+    from worldmodel.hvae import HierarchicalVAE
+    from worldmodel.model import WorldModel
+    from worldmodel.presets import PRESETS
+
+    base = _settings(tmp_path)
+    settings = base.model_copy(
+        update={
+            "base_models": base.base_models.model_copy(update={"enabled": False}),
+            "where_next": base.where_next.model_copy(update={"states_per_log": 3, "samples": 2}),
+        }
+    )
+    torch.manual_seed(0)
+    model = WorldModel(HierarchicalVAE(PRESETS["tiny"]), "tiny-untrained", torch.device("cpu"))
+    maps = []
+    passes: list[list[int]] = []  # the progress reports of each run, once per model pass
+    with open_runtime(settings) as rt:
+        for name, rows in (("seen", GRID // 2), ("unseen", 6)):
+            record = rt.buffer.register_log(hashlib.sha256(name.encode()).hexdigest(), f"{name}.mcap", 1, split="train")
+            rt.buffer.add(record.id, [_state(i, rows) for i in range(STATES)])
+        # One state per pass (2 samples each), two per pass, and every chosen state of a log in one pass.
+        for batch_samples, expected_passes in ((2, 6), (4, 4), (64, 2)):
+            run = settings.model_copy(
+                update={"where_next": settings.where_next.model_copy(update={"batch_samples": batch_samples})}
+            )
+            passes.append([])
+            summary = compute_map(
+                run, rt.factory, rt.buffer, model, "tiny-untrained", lambda d, _: passes[-1].append(d)
+            )
+            assert summary.states == 6 and summary.complete
+            assert len(passes[-1]) == expected_passes and passes[-1][-1] == 6
+            record_id = store.latest_map(rt.factory).id  # type: ignore[union-attr]
+            maps.append({(t.log_id, t.ix, t.iy): t for t in store.map_tiles(rt.factory, record_id)})
+    one, *batched = maps
+    assert any(t.entropy_sum > 0 for t in one.values())
+    for other in batched:
+        assert other.keys() == one.keys()
+        for key, tile in one.items():
+            assert other[key].cells == tile.cells and other[key].state_ids == tile.state_ids
+            assert other[key].entropy_sum == pytest.approx(tile.entropy_sum, rel=1e-5, abs=1e-6)
+            assert other[key].score == pytest.approx(tile.score, rel=1e-5, abs=1e-6)
