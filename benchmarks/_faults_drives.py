@@ -10,7 +10,7 @@ from pathlib import Path
 from service.ingestion import get_ingest_config
 from service.settings import Settings
 
-DURATION_S = 6.0
+DURATION_S = 10.0  # ingestion takes seconds: long enough for a fault to land inside it
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,8 @@ def drives(cache: Path, count: int, settings: Settings) -> list[Drive]:
     cache.mkdir(parents=True, exist_ok=True)
     made: list[Drive] = []
     for seed in range(1000, 1000 + count):
-        path, reference = cache / f"drive-{seed}.mcap", cache / f"drive-{seed}.frames.json"
+        stem = cache / f"drive-{seed}-{DURATION_S:g}s"
+        path, reference = Path(f"{stem}.mcap"), Path(f"{stem}.frames.json")
         if not (path.is_file() and reference.is_file()):
             config = SimConfig(
                 seed=seed, world="grid", duration_s=DURATION_S, beams=16, columns=720, moving_cars=4, size_m=300.0

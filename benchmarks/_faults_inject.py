@@ -18,9 +18,12 @@ from sqlalchemy.orm import Session
 
 from benchmarks._faults_drives import Drive
 from benchmarks._faults_postgres import PrivatePostgres
-from benchmarks._faults_stack import LEASE_S, Stack, upload
-from replay.schema import JobRow, SampleRow
+from benchmarks._faults_stack import LEASE_S, WORKERS, Stack, upload
+from replay.schema import JobRow, ModelRow, SampleRow
+from service.base_models import WORLD_MODEL
+from service.model_folders import MODELS
 from service.runtime import get_store
+from service.uploads import upload_key
 
 WAIT_S = 600.0  # for a job to reach its stage on a busy 2-core machine
 
@@ -95,18 +98,25 @@ def _done(ctx: Context, job_id: int) -> None:
     wait(lambda: ctx.job(job_id).status in ("done", "failed"), WAIT_S, f"job {job_id} to end")
 
 
-def _in_stage(ctx: Context, kind: str, ready: Callable[[JobRow], bool] = lambda _: True) -> JobRow:
-    """Wait for a running ``kind`` job where ``ready`` holds; uploads a drive first when no round is under way,
-    since rounds start only on new samples."""
+def _in_stage_nudge(ctx: Context) -> None:
+    """Upload another drive when no job is queued or running: rounds start only on new training samples."""
     with ctx.db() as session:
-        busy = session.scalar(
-            select(func.count()).where(
-                JobRow.kind.in_(["pseudo-gt", "fine-tune", "evaluate"]), JobRow.status.in_(["queued", "running"])
-            )
-        )
+        busy = session.scalar(select(func.count()).where(JobRow.status.in_(["queued", "running"])))
     if not busy:
         ctx.upload_next()
-    row: JobRow = wait(lambda: ctx.running(kind, ready), WAIT_S, f"a running {kind} job")
+
+
+def _in_stage(ctx: Context, kind: str, ready: Callable[[JobRow], bool] = lambda _: True) -> JobRow:
+    """Wait for a running ``kind`` job where ``ready`` holds. Rounds start only on new training samples, so while
+    no round and no ingestion is under way, another drive is uploaded (a drive may land in the validation split)."""
+
+    def found() -> JobRow | None:
+        row = ctx.running(kind, ready)
+        if row is None:
+            _in_stage_nudge(ctx)
+        return row
+
+    row: JobRow = wait(found, WAIT_S, f"a running {kind} job")
     return row
 
 
@@ -221,6 +231,59 @@ def corrupt_blob(ctx: Context) -> tuple[float, float]:
     return start, end
 
 
+def corrupt_upload(ctx: Context) -> tuple[float, float]:
+    """An accepted upload whose bytes in the bucket change before a worker fetches it (both workers paused for the
+    moment): the worker must refuse it by its sha256 (the job fails with the reason), never ingest it."""
+    workers = [ctx.stack.procs[name] for name in WORKERS]
+    for proc in workers:
+        proc.send_signal(signal.SIGSTOP)
+    try:
+        answer = upload(ctx.stack.url, next(ctx.drives).path)
+        store = get_store(ctx.stack.settings("api")).child("uploads")
+        key = upload_key(str(answer["sha256"]))
+        start = time.monotonic()
+        bad = bytearray(store.get(key))
+        bad[len(bad) // 2] ^= 0xFF
+        store.put(key, bytes(bad))
+    finally:
+        for proc in workers:
+            proc.send_signal(signal.SIGCONT)
+    job_id, log_id = int(answer["job_id"]), int(answer["log_id"])
+    _done(ctx, job_id)
+    end = time.monotonic()
+    job = ctx.job(job_id)
+    if job.status != "failed" or ctx.samples(log_id) != 0:
+        raise AssertionError(f"a corrupt upload was ingested: job {job_id} {job.status}, {ctx.samples(log_id)} samples")
+    return start, end
+
+
+def corrupt_checkpoint(ctx: Context) -> tuple[float, float]:
+    """One file of the next published candidate changes in the bucket before anyone downloads it; every host that
+    reads it must refuse it by the manifest's sha256 and the API keep serving the model it has."""
+    with ctx.db() as session:
+        known = set(session.scalars(select(ModelRow.version)))
+
+    def new_candidate() -> str | None:
+        with ctx.db() as session:
+            rows = session.scalars(select(ModelRow.version).where(ModelRow.kind == WORLD_MODEL)).all()
+        fresh = [v for v in rows if v not in known]
+        if not fresh:
+            _in_stage_nudge(ctx)
+        return fresh[0] if fresh else None
+
+    version = str(wait(new_candidate, WAIT_S, "a newly published world model"))
+    store = get_store(ctx.stack.settings("api")).child(f"{MODELS}/{WORLD_MODEL}/{version}")
+    name = next(o.key for o in store.list() if o.key.endswith(".safetensors"))
+    start = time.monotonic()
+    bad = bytearray(store.get(name))
+    bad[len(bad) // 2] ^= 0xFF
+    store.put(name, bytes(bad))
+    # Until its round ends: the evaluation on another host, and the API's next look at the registry.
+    wait(lambda: not ctx.running("evaluate"), WAIT_S, "the candidate's evaluation to end")
+    time.sleep(3 * ctx.stack.settings("api").api.model_poll_s)
+    return start, time.monotonic()
+
+
 FAULTS: dict[str, Callable[[Context], tuple[float, float]]] = {
     "SIGKILL worker during ingestion": kill_worker_ingesting,
     "SIGKILL worker during training": kill_worker_training,
@@ -231,4 +294,6 @@ FAULTS: dict[str, Callable[[Context], tuple[float, float]]] = {
     "restart PostgreSQL during promotion": restart_postgres_promoting,
     "corrupt one stored blob": corrupt_blob,
     "SIGKILL the API under load": kill_api,
+    "corrupt one stored upload": corrupt_upload,
+    "corrupt one checkpoint file": corrupt_checkpoint,
 }

@@ -3,7 +3,7 @@ runs the continual policy), each with a data folder of its own, sharing only a p
 SeaweedFS bucket. A process the benchmark kills is started again under the same name, as a supervisor would.
 
 The settings make a round short on a busy 2-core machine: the tiny preset on 64² grids, a few steps per round,
-leases of 3 s (so a silent worker loses its job quickly), poses from the simulator's odometry (KISS-ICP was most
+leases of 10 s (a silent worker loses its job soon), poses from the simulator's odometry (KISS-ICP was most
 of an ingestion's CPU), commits of 2 samples (so a kill always falls mid-job) and no where-next map.
 """
 
@@ -24,7 +24,7 @@ from benchmarks._console import free_port, pwm_script, stop_pwm
 from service.settings import Settings, load_settings
 from storage.seaweedfs import SeaweedServer
 
-LEASE_S = 3.0
+LEASE_S = 10.0  # 3 s leases were lost to heartbeats starved on 2 busy cores: takeovers of live workers
 WORKERS = ("worker-1", "worker-2")
 
 _SECTIONS: dict[str, dict[str, Any]] = {
@@ -32,7 +32,7 @@ _SECTIONS: dict[str, dict[str, Any]] = {
     "worldmodel": {"preset": "tiny", "batch_size": 4, "device": "cpu", "num_threads": 1},
     "scheduler": {
         "min_new_samples": 4,
-        "steps_per_round": 6,
+        "steps_per_round": 4,
         "bootstrap_steps": 6,
         "stage1_steps_per_round": 2,
         "checkpoint_every": 2,
@@ -40,7 +40,7 @@ _SECTIONS: dict[str, dict[str, Any]] = {
         "eval_max_states": 4,
         "promotion_margin": 1.0,  # every candidate passes: the gate has its own tests, the faults need promotions
         "lease_s": LEASE_S,
-        "heartbeat_s": 0.5,
+        "heartbeat_s": 1.0,
         "poll_s": 0.2,
         "idle_training": False,
     },

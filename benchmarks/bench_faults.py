@@ -95,7 +95,7 @@ def main(quick: bool) -> None:
     rows = {name: FaultRow(name) for name in FAULTS}
     try:
         settings = stack.settings("api")
-        uploads_per_round = 8
+        uploads_per_round = 10
         made = drives(DRIVE_CACHE, 2 + rounds * uploads_per_round, settings)
         print(f"{len(made)} drives ready in {DRIVE_CACHE}", flush=True)
         ctx = Context(stack, postgres, iter(made), rng)

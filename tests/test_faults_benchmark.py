@@ -1,0 +1,36 @@
+"""The fault benchmark's arithmetic: when sampling counts as recovered, and the table docs/reliability.md gets
+from the recorded figures (the service itself is exercised by ``python -m benchmarks faults``)."""
+
+from __future__ import annotations
+
+from benchmarks._faults_load import Request, Sampler
+from benchmarks._faults_report import FaultRow, render
+from benchmarks._results import run_record, take_figures
+
+
+def test_sampling_recovers_at_the_first_request_after_which_none_failed() -> None:
+    sampler = Sampler("http://127.0.0.1:1", 64)
+    statuses = [200, 0, 503, 200, 0, 200, 200]
+    sampler.requests = [Request(float(t), s, 0.01, None) for t, s in enumerate(statuses)]
+    assert sampler.recovered_at(1.0) == 5.0  # the 200 at 3 was followed by another failure
+    assert sampler.recovered_at(5.5) == 6.0
+    sampler.requests.append(Request(7.0, 0, 0.01, None))
+    assert sampler.recovered_at(1.0) is None
+    assert [r.start for r in sampler.window(1.0, 3.0)] == [1.0, 2.0, 3.0]
+
+
+def test_the_reliability_table_has_one_row_per_fault_with_its_figures() -> None:
+    take_figures()
+    killed = FaultRow("SIGKILL worker during ingestion", times=5, failed=2, sent=40, recover_s=1.25, checks_passed=5)
+    broken = FaultRow("corrupt one stored blob", times=1, missed=1, lost=3, duplicated=1, checks_passed=0)
+    broken.problems.append("replay check: blob ab12 corrupt")
+    killed.record()
+    broken.record()
+    doc = render(run_record("faults", True, take_figures()))
+    rows = [line for line in doc.splitlines() if line.startswith("| ") and not line.startswith("| fault")]
+    assert rows == [
+        "| SIGKILL worker during ingestion | 5 | 2 of 40 | 1.2 s | 0 | 0 | 5/5 passed |",
+        "| corrupt one stored blob | 1 (1 missed) | 0 of 0 | 0.0 s | 3 | 1 "
+        "| 0/1 passed: replay check: blob ab12 corrupt |",
+    ]
+    assert "quick mode" in doc
