@@ -23,6 +23,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from sqlalchemy.exc import InterfaceError, OperationalError
+
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
 from service.errors import ConflictError, JobInterruptedError, ServiceError
@@ -32,6 +34,15 @@ from service.settings import Settings
 from worldmodel.errors import WorldModelError
 
 log = logging.getLogger(__name__)
+
+# What a lost or restarting database raises through SQLAlchemy (psycopg's connection errors among them).
+DATABASE_DOWN = (OperationalError, InterfaceError)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
 
 # Job kinds a worker claims before any other, and that make a running job of another kind yield: an uploaded log
 # should start ingesting within seconds even while a training round runs (issue 27).
@@ -309,7 +320,16 @@ class Worker:
                 except Exception:  # the policy must never take the worker down
                     log.exception("continual-learning policy failed")
             started = time.monotonic()
-            job = self.run_once(stop)
+            try:
+                job = self.run_once(stop)
+            except DATABASE_DOWN as exc:
+                # The database restarts or cannot be reached (a job's end could not be recorded, or no claim made):
+                # a job in hand keeps its row as it was, and once its lease expires this or another worker resumes
+                # it. Exiting instead took every worker down with a PostgreSQL restart (benchmarks/bench_faults.py).
+                wait_s = max(1.0, self.settings.scheduler.poll_s)
+                log.warning("database unavailable (%s); trying again in %.0f s", _first_line(exc), wait_s)
+                stop.wait(wait_s)
+                continue
             if job is not None and stop.is_set():
                 break  # released back to the queue (or finished just as the stop came)
             if job is not None:
