@@ -95,7 +95,13 @@ def _ingesting(ctx: Context) -> JobRow:
 
 
 def _done(ctx: Context, job_id: int) -> None:
-    wait(lambda: ctx.job(job_id).status in ("done", "failed"), WAIT_S, f"job {job_id} to end")
+    def ended() -> bool:
+        dead = [name for name, proc in ctx.stack.procs.items() if proc.poll() is not None]
+        if dead:
+            raise AssertionError(f"{', '.join(dead)} exited while job {job_id} was under way")
+        return ctx.job(job_id).status in ("done", "failed")
+
+    wait(ended, WAIT_S, f"job {job_id} to end")
 
 
 def _in_stage_nudge(ctx: Context) -> None:

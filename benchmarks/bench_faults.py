@@ -40,6 +40,13 @@ def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
         row.missed += 1
         row.problems.append(f"missed: {exc}")
         print(f"  {row.fault}: missed ({exc})", flush=True)
+        row.problems += _restart_dead(ctx.stack, row)
+        return
+    except AssertionError as exc:  # the fault landed and the service misbehaved: a finding, not the end of the run
+        row.times += 1
+        row.problems.append(str(exc)[:200])
+        print(f"  {row.fault}: PROBLEM {exc}", flush=True)
+        row.problems += _restart_dead(ctx.stack, row)
         return
     row.times += 1
     deadline = time.monotonic() + RECOVER_LIMIT_S + 30
@@ -60,6 +67,7 @@ def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
     problems = list(verdict.problems)
     if recover > RECOVER_LIMIT_S:
         problems.append(f"sampling recovered after {recover:.0f} s")
+    problems += _restart_dead(ctx.stack, row)
     row.checks_passed += int(verdict.ok and not problems)
     row.problems += problems
     print(
@@ -68,6 +76,15 @@ def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
         f"{'ok' if verdict.ok and not problems else 'PROBLEMS: ' + '; '.join(problems)}",
         flush=True,
     )
+
+
+def _restart_dead(stack: Stack, row: FaultRow) -> list[str]:
+    """Processes that exited on their own during the fault: each is a finding; started again (a supervisor would),
+    so that the next fault meets the whole stack."""
+    dead = [f"{name} exited with {proc.returncode}" for name, proc in stack.procs.items() if proc.poll() is not None]
+    for name in [n for n, proc in stack.procs.items() if proc.poll() is not None]:
+        stack.start(name)
+    return dead
 
 
 def _health(stack: Stack, grid_size: int) -> None:
