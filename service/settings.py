@@ -36,7 +36,7 @@ from service.settings_sources import YamlConfigSource, chosen_config_file, confi
 from service.settings_storage import StorageSettings as StorageSettings  # a section of Settings
 from service.settings_where_next import WhereNextSettings as WhereNextSettings  # a section of Settings
 from worldmodel.inference import Backend, InferenceConfig
-from worldmodel.pseudo_gt.training import MODE_SCORE_STATES
+from worldmodel.pseudo_gt_defaults import MODE_SCORE_STATES
 from worldmodel.recipe import DEFAULT_RECIPE
 
 # Defaults are defined once, in the library configs; the settings reference them (service.ingestion and

@@ -22,15 +22,18 @@ import re
 from collections.abc import Mapping
 from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
 
 from durable import atomic_folder, write_file_atomically
 from storage import ObjectExists, ObjectNotFound, ObjectStore, StorageError
 from worldmodel.errors import CheckpointError
+
+if TYPE_CHECKING:
+    # torch loads in the functions that move tensors: the model registry (service.model_folders) and every pwm
+    # command that only reads the database use this module's folder functions, which need no torch.
+    import torch
 
 FOLDER_MANIFEST = "MANIFEST.json"  # written last: its presence in a store means the whole folder is there
 FOLDER_FORMAT = "pwm-folder/1"
@@ -71,11 +74,15 @@ def read_json(path: Path) -> dict[str, Any]:
 
 def write_tensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
     """A weights part (safetensors; ``metadata`` goes into its header as strings)."""
+    from safetensors.torch import save_file
+
     save_file({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}, path, metadata=metadata)
 
 
 def read_tensors(path: Path, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
     """A weights part, every failure (missing, torn, not safetensors) a ``CheckpointError``."""
+    from safetensors.torch import load_file
+
     try:
         return load_file(path, device=str(device))
     except FileNotFoundError as exc:
@@ -100,6 +107,8 @@ def split_optimizer_state(
 ) -> tuple[dict[str, torch.Tensor], dict[int, dict[str, Any]]]:
     """An optimizer state dict's per-parameter state as ``<prefix>.<param>.<key>`` tensors plus the non-tensor
     values per parameter (JSON); its ``param_groups`` are plain JSON already."""
+    import torch
+
     tensors: dict[str, torch.Tensor] = {}
     scalars: dict[int, dict[str, Any]] = {}
     for pid, entry in state_dict.get("state", {}).items():

@@ -157,7 +157,7 @@ def test_cli_prints_the_ranking_and_exits_2_on_bad_values(
 ) -> None:
     db = ["--database-url", mapped.settings.resolved_database_url, "--data-dir", str(mapped.settings.data_dir)]
     env = {"PATH": str(PWM.parent), "PYTHONPATH": str(REPO), "PWM_BASE_MODELS__ENABLED": "false"}
-    # Two real processes (each pays an interpreter and torch's import): the answer, and a refusal's exit status.
+    # Two real processes (each pays an interpreter and its imports): the answer, and a refusal's exit status.
     out = subprocess.run([str(PWM), *db, "where-next", "--top", "2", "--json"], capture_output=True, env=env)
     assert out.returncode == 0, out.stderr.decode()
     answer = json.loads(out.stdout)
@@ -173,6 +173,33 @@ def test_cli_prints_the_ranking_and_exits_2_on_bad_values(
     empty = ["--database-url", f"sqlite:///{tmp_path / 'empty.db'}", "--data-dir", str(tmp_path)]
     assert _main_code([*empty, "where-next"]) == 2
     assert "no where-next map yet" in capsys.readouterr().err
+
+
+# Runs in a fresh interpreter: the commands that read the stored map and the buffer's figures, and the help,
+# then prints which heavy modules that process loaded.
+_READ_ONLY_COMMANDS = """
+import json, sys
+from cli import main
+db = sys.argv[1:]
+codes = [main([*db, "where-next", "--top", "2", "--json"]), main([*db, "replay", "stats", "--json"])]
+try:
+    main(["--help"])
+except SystemExit as exc:
+    codes.append(exc.code)
+print(json.dumps({"codes": codes, "loaded": sorted(m for m in ("torch", "onnxruntime") if m in sys.modules)}))
+"""
+
+
+def test_read_only_commands_never_import_torch(mapped: Mapped) -> None:
+    """``pwm where-next``, ``pwm replay stats`` and ``pwm --help`` answer without torch: importing it was most of
+    such a command's time (docs/where-next.md), so a module-level torch import on their path must not come back."""
+    db = ["--database-url", mapped.settings.resolved_database_url, "--data-dir", str(mapped.settings.data_dir)]
+    env = {"PATH": str(PWM.parent), "PYTHONPATH": str(REPO), "PWM_BASE_MODELS__ENABLED": "false"}
+    out = subprocess.run([sys.executable, "-c", _READ_ONLY_COMMANDS, *db], capture_output=True, env=env, cwd=REPO)
+    assert out.returncode == 0, out.stderr.decode()
+    answer = json.loads(out.stdout.decode().strip().splitlines()[-1])
+    assert answer == {"codes": [0, 0, 0], "loaded": []}, answer
+    assert f'"log_id": {mapped.unseen_log}' in out.stdout.decode()  # the ranking was read, not an error
 
 
 def _main_code(argv: list[str]) -> object:

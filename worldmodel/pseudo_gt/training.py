@@ -37,11 +37,11 @@ from worldmodel.pseudo_gt.texture import (
     generator_loss,
     sample_noise,
 )
+from worldmodel.pseudo_gt_defaults import MODE_SCORE_STATES
 
 log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[str, int, int, dict[str, float]], None]  # (phase, step, total, losses)
-MODE_SCORE_STATES = 256  # pairs the prior modes are scored on after structure training
 RESTART_SEED_STRIDE = 1  # seed offset between structure candidates
 SELECTION_STATES = 64  # holdout states the texture snapshots are scored on
 
