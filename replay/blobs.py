@@ -10,7 +10,7 @@ them (and what crashed writers left behind: temporary files, incomplete uploads)
 
 ``put_many`` hands the whole batch to the store, which writes it concurrently (on the folder, so the file system
 journal can merge the fsyncs; on S3, so round trips overlap), and ``read_many`` reads a batch concurrently from a
-remote store, where each read is a round trip.
+remote store, where each read is a round trip, on the process's one pool of reader threads (``shared_pool``).
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import hashlib
 import logging
 import re
 from collections.abc import Container, Iterator, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from numpy.typing import NDArray
 
 from replay import codec
 from replay.errors import BlobError
+from replay.parallel import shared_pool
 from storage import LocalStore, ObjectCorrupt, ObjectNotFound, ObjectStore, StorageError
 
 log = logging.getLogger(__name__)
@@ -150,8 +150,7 @@ class BlobStore:
         a page-cache copy, cheaper than a thread hand-off)."""
         if isinstance(self.objects, LocalStore) or len(keys) < 2:
             return [self.read(key) for key in keys]
-        with ThreadPoolExecutor(max_workers=min(_READ_THREADS, len(keys))) as pool:
-            return list(pool.map(self.read, keys))
+        return list(shared_pool("blob-read", _READ_THREADS).map(self.read, keys))
 
     def load(self, key: str, out: Mapping[str, NDArray[np.float32]] | None = None) -> dict[str, NDArray[np.float32]]:
         """The arrays of a blob (see ``codec.decode``)."""
