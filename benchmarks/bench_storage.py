@@ -5,9 +5,12 @@ batches of 32, each blob fetched and sha256-checked), both on SQLite, 256² samp
 baseline is the same buffer with its blobs in a local folder (fsynced). Target (issue 30): S3 at least 0.5x local.
 SeaweedFS runs on this machine, so the bucket costs round trips and the server's CPU, not a network.
 
-Measured 2026-12-25 on the 2-core box under a load average of 10-12 (other test runs): insert 40.9-43.5 samples/s
-on S3 against 53.5-94.7 local (0.44-0.81x), read 81.8-121.1 against 154.1-269.8 (0.35-0.69x), over four runs. The
-S3 path spends more CPU per sample (the server's and HTTP), so it loses more to a shared box; re-measure quiet.
+The two buffers take turns batch by batch (``_measure``), so a drift of the shared box's load hits both alike.
+
+Measured 2026-12-25 on the 2-core box under a load average of 10-16 (other test runs). Before: the stores one after
+the other and a thread pool started per read batch: read 0.35-0.69x over four runs, 0.46x and (with the pool kept,
+``replay.parallel.shared_pool``) 0.55x and 0.32x in three more, so the order of the runs decided as much as the code.
+Interleaved, with the pool kept: insert 0.66x and 0.71x, read 0.53x and 0.74x over two runs.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import shutil
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -27,20 +31,32 @@ from storage import ObjectStore, open_store
 from storage.seaweedfs import start_seaweedfs
 
 
-def _measure(folder: Path, blobs: Path | ObjectStore, samples: list[BevSample], batches: int) -> tuple[float, float]:
-    with ReplayBuffer(f"sqlite:///{folder / 'bench.db'}", blobs, val_fraction=0.0) as buf:
-        log = buf.register_log("b" * 64, "bench.mcap", 1)
-        start = time.perf_counter()
+def _measure(
+    work: Path, stores: dict[str, Path | ObjectStore], samples: list[BevSample], batches: int
+) -> dict[str, tuple[float, float]]:
+    """(insert, read) samples/s per store. The stores take turns, batch by batch, in both phases (the loaded box's
+    speed drifts within seconds: measured one after the other, the ratio swung 0.32-0.69x between runs)."""
+    elapsed = {name: [0.0, 0.0] for name in stores}
+    with ExitStack() as stack:
+        buffers = {}
+        for name, blobs in stores.items():
+            (work / name).mkdir(exist_ok=True)
+            buf = stack.enter_context(ReplayBuffer(f"sqlite:///{work / name / 'bench.db'}", blobs, val_fraction=0.0))
+            buffers[name] = (buf, buf.register_log("b" * 64, "bench.mcap", 1).id)
         for i in range(0, len(samples), 16):
-            buf.add(log.id, samples[i : i + 16])
-        insert = len(samples) / (time.perf_counter() - start)
-        rng = np.random.default_rng(0)
-        buf.sample(32, "uniform", rng=rng)  # warm the caches once
-        start = time.perf_counter()
+            for name, (buf, log_id) in buffers.items():
+                start = time.perf_counter()
+                buf.add(log_id, samples[i : i + 16])
+                elapsed[name][0] += time.perf_counter() - start
+        rngs = {name: np.random.default_rng(0) for name in buffers}
+        for name, (buf, _) in buffers.items():
+            buf.sample(32, "uniform", rng=rngs[name])  # warm the caches once
         for _ in range(batches):
-            buf.sample(32, "uniform", rng=rng)
-        read = batches * 32 / (time.perf_counter() - start)
-    return insert, read
+            for name, (buf, _) in buffers.items():
+                start = time.perf_counter()
+                buf.sample(32, "uniform", rng=rngs[name])
+                elapsed[name][1] += time.perf_counter() - start
+    return {name: (len(samples) / e[0], batches * 32 / e[1]) for name, e in elapsed.items()}
 
 
 def main(quick: bool) -> None:
@@ -48,14 +64,12 @@ def main(quick: bool) -> None:
     batches = 5 if quick else 30
     work = Path(tempfile.mkdtemp(prefix="pwm-bench-storage-"))
     try:
-        (work / "local").mkdir()
-        local = _measure(work / "local", work / "local" / "blobs", samples, batches)
         with start_seaweedfs(work / "seaweedfs") as server:
             bucket = open_store(f"s3://{server.bucket}/bench", local_root=work, **server.connection())
-            (work / "s3").mkdir()
-            s3 = _measure(work / "s3", bucket.child("blobs"), samples, batches)
+            rates = _measure(work, {"local": work / "local" / "blobs", "s3": bucket.child("blobs")}, samples, batches)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    local, s3 = rates["local"], rates["s3"]
     for what, unit_note, s3_val, local_val in (
         ("insert", "batches of 16", s3[0], local[0]),
         ("read", "uniform batches of 32", s3[1], local[1]),
