@@ -16,7 +16,7 @@ Reported, each with N and the number of states:
   against the true road on the unobserved cells (target >= 0.5);
 - a temperature fitted on the fitting set (``worldmodel.calibration.fit_temperature``: least log loss, least Brier
   score, least ECE) and the ECE each gives on the scoring set, never on the set it was fitted on; and the figures
-  for fewer samples (the first 4, 8, ... of the N drawn). The Brier fit is the one stored.
+  for fewer samples (the first 4, 8, ... of the N drawn). The ECE fit is the one stored.
 
 Quick: three drives per set (grid, suburban, rural) of 12 s in 400 m worlds, 8 states each, N = 16 (about two
 minutes on 2 cores).
@@ -170,7 +170,7 @@ def _verdict(ok: bool) -> str:
 
 def report(fit: list[StateRecord], score: list[StateRecord], plan: Plan) -> tuple[float, Reliability, Reliability]:
     """Print the table for every sample count and fit objective; returns the temperature fitted (by the default
-    objective, Brier) at N and the scoring set's diagrams at N before and after it."""
+    objective, ECE) at N and the scoring set's diagrams at N before and after it."""
     print(
         f"scored cells: unobserved in the past, within {NEAR_ROAD_M:g} m of the true road; ECE over "
         f"{DEFAULT_BINS} equal-width bins; T fitted on {len(fit)} states, ECE and rho on {len(score)} others"
@@ -184,19 +184,19 @@ def report(fit: list[StateRecord], score: list[StateRecord], plan: Plan) -> tupl
         raw = reliability(p, t)
         fitted = {o: fit_temperature(fit_p, fit_t, o) for o in OBJECTIVES}
         tuned = {o: reliability(calibrated_probability(p, temp), t) for o, temp in fitted.items()}
-        temperature = fitted["brier"]
+        temperature = fitted["ece"]
         rho_raw, counted = rank_correlation(score, n, 1.0)
         rho_fit, _ = rank_correlation(score, n, temperature)
         cols = "".join(f" {fitted[o]:>12.2f} {tuned[o].ece:>6.3f}" for o in OBJECTIVES)
         print(f"  {n:>3} {p.size:>7} {raw.ece:>8.4f}{cols} {rho_raw:>8.3f} {rho_fit:>6.3f} {counted:>6}")
         if n != plan.n:
             continue
-        result = (temperature, raw, tuned["brier"])
-        best = min(raw.ece, tuned["brier"].ece)
+        result = (temperature, raw, tuned["ece"])
+        best = min(raw.ece, tuned["ece"].ece)
         note = f"N = {n}, {len(score)} scoring states ({counted} with IoU), {p.size} cells, {DEFAULT_BINS} bins"
         record("ECE near the true road, T = 1", raw.ece, "", baseline="target", baseline_value=ECE_TARGET,
                note=note)  # fmt: skip
-        record(f"ECE near the true road, T = {temperature:.2f} (Brier fit on other drives)", tuned["brier"].ece,
+        record(f"ECE near the true road, T = {temperature:.2f} (ECE fit on other drives)", tuned["ece"].ece,
                "", baseline="ECE at T = 1, same cells", baseline_value=raw.ece, note=note)  # fmt: skip
         record("rank correlation state uncertainty / error", rho_raw, "Spearman rho", baseline="target",
                baseline_value=RANK_TARGET, note=note)  # fmt: skip

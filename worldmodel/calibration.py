@@ -5,7 +5,7 @@ A model is calibrated when, of the cells it gives road probability p, a share p 
 bins the predicted probabilities into equal-width bins and sets each bin's mean prediction beside its share of
 road; the expected calibration error (ECE) is the gap averaged over the bins, weighted by how many cells fall in
 each. Temperature scaling (``worldmodel.uncertainty.calibrated_probability``) divides the logit of the mean by one
-number, fitted on held-out drives whose truth is known (least Brier score by default); it moves no probability
+number, fitted on held-out drives whose truth is known (least ECE by default); it moves no probability
 across 0.5, so the road the samples draw is unchanged.
 
 The fitted temperature travels with the checkpoint folder: ``state.json`` holds ``{"calibration": {"temperature":
@@ -98,14 +98,15 @@ _OBJECTIVES: dict[str, Callable[[NDArray[np.floating], NDArray[np.bool_]], float
 
 
 def fit_temperature(
-    mean_road: NDArray[np.floating], truth: NDArray[np.bool_], objective: FitObjective = "brier"
+    mean_road: NDArray[np.floating], truth: NDArray[np.bool_], objective: FitObjective = "ece"
 ) -> float:
     """The temperature in [0.2, 8] whose calibrated probabilities score best against ``truth`` by ``objective``.
 
-    Brier by default: measured on held-out drives (docs/uncertainty.md), the log loss is ruled by the few cells the
-    samples are sure of and wrong about (a clipped log of 1e-6 is 14 nats) and fitted T ~ 2, which pulled the bulk
-    of the cells towards 0.5 and raised the ECE five-fold on other drives. A grid search rather than gradient
-    steps: one number, and an answer that depends on no starting point or learning rate.
+    ECE by default, the figure the fit is for: on held-out drives (docs/uncertainty.md, N = 64) the ECE fit on one
+    set (T = 1.35) gave 0.044 on another, the log-loss fit (T = 1.17) 0.050 and the Brier fit (T = 1.02) 0.055,
+    against 0.056 at T = 1. The log loss is ruled by the few cells the samples are sure of and wrong about (on a
+    smaller run it fitted T ~ 2 and raised the ECE five-fold). A grid search rather than gradient steps: one
+    number, and an answer that depends on no starting point or learning rate.
     """
     p = np.asarray(mean_road, dtype=np.float64).ravel()
     t = np.asarray(truth, dtype=bool).ravel()
