@@ -45,6 +45,29 @@ class FaultRow:
         )
 
 
+# What the runs found beyond the table, and what became of it (kept with the renderer: the table changes each run,
+# these only when a finding does).
+FINDINGS = """\
+## Findings
+
+- **A PostgreSQL restart took both workers down** (fixed): a job that crashed while the database was down could
+  not record its failure, and that error left the worker's loop, so the process exited. The loop now logs it,
+  waits and goes on; the job resumes once its lease expires (`tests/service/test_worker_database_restart.py`).
+- **Probes during a sampling burst**: on the shared 2-core machine (load average 13-15 from other work) `/healthz`
+  and `/readyz` p99 stay far above the 20 ms target. The API's sampling and model-loading threads now run niced
+  (`threads.api_niceness`); `python -m benchmarks faults_health` measures it against the loop's priority in one
+  run. On a box this loaded the wait for a core dominates, so the target needs a quiet machine to be judged.
+- **A corrupt checkpoint in the bucket** is refused by every host that downloads it (sha256 of the manifest), and
+  the API keeps serving the model it has. It is not quarantined: the worker that trained it scores it from its
+  own copy and promotes it, and the API retries the download every minute. Left open.
+- **A corrupt stored upload** is refused by its sha256 and never ingested, but the job retries it to its last
+  attempt (the mismatch is treated as transient) and nothing quarantines the object. Left open.
+- **A corrupt sample blob** is named by `pwm replay check`; nothing quarantines it. Left open.
+- Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
+  benchmark runs with 10 s leases, the product's default is 60 s.
+"""
+
+
 def _rows(figures: list[Figure]) -> dict[str, dict[str, Figure]]:
     rows: dict[str, dict[str, Figure]] = {}
     for f in figures:
@@ -91,7 +114,7 @@ def render(run: RunRecord) -> str:
         lines += ["", "## Health checks during a 200-request sampling burst", ""]
         lines += ["| figure | value | target |", "|---|---|---|"]
         lines += [f"| {f.name} | {f.value:.1f} {f.unit} | {f.baseline_value} {f.baseline_unit} |" for f in health]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n\n" + FINDINGS
 
 
 def write_doc(run: RunRecord, out: Path = DOC) -> Path:

@@ -26,9 +26,10 @@ from storage.seaweedfs import SeaweedServer
 
 LEASE_S = 10.0  # 3 s leases were lost to heartbeats starved on 2 busy cores: takeovers of live workers
 WORKERS = ("worker-1", "worker-2")
+GRID = 64
 
 _SECTIONS: dict[str, dict[str, Any]] = {
-    "perception": {"grid_size": 64, "past_m": 20.0, "future_m": 20.0, "memory_m": 60.0, "stride_m": 2.0},
+    "perception": {"grid_size": GRID, "past_m": 20.0, "future_m": 20.0, "memory_m": 60.0, "stride_m": 2.0},
     "worldmodel": {"preset": "tiny", "batch_size": 4, "device": "cpu", "num_threads": 1},
     "scheduler": {
         "min_new_samples": 4,

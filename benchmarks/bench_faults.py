@@ -7,16 +7,24 @@ The stack: ``pwm serve`` and two ``pwm worker`` processes (continual policy) on 
 the rounds' faults in a random order. After each: ``pwm replay check`` and the invariants of
 ``benchmarks._faults_invariants``. Before the faults, ``/healthz`` and ``/readyz`` are timed during a 200-request
 sampling burst (target p99 <= 20 ms). The table is printed and written to ``docs/reliability.md``.
+
+``python -m benchmarks.bench_faults --soak MINUTES``: the same stack and load with no fault, tracking each
+process's RSS, open files, database connections and the data folders' size (``benchmarks._faults_soak``).
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import random
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+
+from sqlalchemy import func, select
 
 from benchmarks._faults_drives import drives
 from benchmarks._faults_inject import FAULTS, Context, FaultMissed, wait
@@ -24,8 +32,10 @@ from benchmarks._faults_invariants import verify
 from benchmarks._faults_load import Sampler, health_burst
 from benchmarks._faults_postgres import start_private_postgres
 from benchmarks._faults_report import FaultRow, write_doc
-from benchmarks._faults_stack import LEASE_S, Stack
+from benchmarks._faults_soak import soak
+from benchmarks._faults_stack import GRID, LEASE_S, WORKERS, Stack
 from benchmarks._results import REPO, current_figures, record, run_record
+from replay.schema import JobRow
 from storage.seaweedfs import start_seaweedfs
 
 DRIVE_CACHE = REPO / "var" / "bench-faults" / "drives"
@@ -100,45 +110,75 @@ def _health(stack: Stack, grid_size: int) -> None:
         record(f"health /{path} p50", burst[f"{path}_p50_ms"], "ms", baseline="target", baseline_value=20.0)
 
 
-def main(quick: bool) -> None:
-    rounds = 1 if quick else 5
-    rng = random.Random(int(os.environ.get("PWM_FAULTS_SEED", "31")))
+@contextmanager
+def _running(drive_count: int, seed: int) -> Iterator[tuple[Context, Sampler]]:
+    """The stack started on its private PostgreSQL and bucket, the sampler running and the first drive uploaded;
+    everything stopped (and the work folder removed) at the end."""
     work = Path(tempfile.mkdtemp(prefix="pwm-faults-"))
     work.chmod(0o755)  # the PostgreSQL cluster's owner is another user
     postgres = start_private_postgres(work / "postgres")
     s3 = start_seaweedfs(work / "seaweedfs")
     stack = Stack(work / "hosts", postgres.url, s3)
     sampler: Sampler | None = None
-    rows = {name: FaultRow(name) for name in FAULTS}
     try:
         settings = stack.settings("api")
-        uploads_per_round = 10
-        made = drives(DRIVE_CACHE, 2 + rounds * uploads_per_round, settings)
+        made = drives(DRIVE_CACHE, drive_count, settings)
         print(f"{len(made)} drives ready in {DRIVE_CACHE}", flush=True)
-        ctx = Context(stack, postgres, iter(made), rng)
+        ctx = Context(stack, postgres, iter(made), random.Random(seed))
         stack.pwm("api", "db", "upgrade")
-        for name in ("api", "worker-1", "worker-2"):
+        for name in ("api", *WORKERS):
             stack.start(name)
         wait(stack.api_up, 180, "pwm serve")
         sampler = Sampler(stack.url, settings.perception.grid_size)
         sampler.start()
         ctx.upload_next()  # the first round's data
-        _health(stack, settings.perception.grid_size)
-        for r in range(rounds):
-            order = list(FAULTS)
-            rng.shuffle(order)
-            print(f"round {r + 1} of {rounds}: {', '.join(order)}", flush=True)
-            for fault in order:
-                _one(ctx, sampler, rows[fault])
+        yield ctx, sampler
     finally:
         if sampler is not None:
             sampler.stop()
         stack.stop()
         s3.stop()
         postgres.stop()
+    shutil.rmtree(work, ignore_errors=True)
+
+
+def main(quick: bool) -> None:
+    rounds = 1 if quick else 5
+    seed = int(os.environ.get("PWM_FAULTS_SEED", "31"))
+    rows = {name: FaultRow(name) for name in FAULTS}
+    with _running(2 + rounds * 10, seed) as (ctx, sampler):
+        _health(ctx.stack, GRID)
+        for r in range(rounds):
+            order = list(FAULTS)
+            ctx.rng.shuffle(order)
+            print(f"round {r + 1} of {rounds}: {', '.join(order)}", flush=True)
+            for fault in order:
+                _one(ctx, sampler, rows[fault])
     for row in rows.values():
         row.record()
     doc = write_doc(run_record("faults", quick, current_figures()))
     print(doc.read_text())
     print(f"wrote {doc}")
-    shutil.rmtree(work, ignore_errors=True)
+
+
+def soak_main(minutes: float) -> None:
+    """The same stack and load for ``minutes``, no fault: a drive uploaded whenever the queue is empty."""
+    with _running(2 + int(minutes), 31) as (ctx, _):
+        uploads = [0]
+
+        def load() -> None:
+            with ctx.db() as session:
+                busy = session.scalar(select(func.count()).where(JobRow.status.in_(["queued", "running"])))
+            if not busy and uploads[0] < 1 + int(minutes):
+                ctx.upload_next()
+                uploads[0] += 1
+
+        record = soak(ctx.stack, minutes, on_sample=load)
+    for name, value in record.figures().items():
+        print(f"soak {name}: {value:.3g}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_faults", description=__doc__)
+    parser.add_argument("--soak", type=float, metavar="MINUTES", required=True, help="soak for MINUTES, no faults")
+    soak_main(parser.parse_args().soak)
