@@ -208,6 +208,7 @@ def test_every_page_loads_cleanly_on_desktop_and_phone(service: Service, page: t
         "models": "#models tbody tr",
         "explore": "#state-id option",
         "upload": "#upload-form",
+        "where_next": "#map-status:not(:empty)",
     }
     tab.goto(service.url + "/")
     use_key(tab)  # kept in sessionStorage for the rest of the tab's life
@@ -225,6 +226,9 @@ def test_every_page_loads_cleanly_on_desktop_and_phone(service: Service, page: t
         if name == "explore":  # the key entered on the first page is still in use here: sample with it
             tab.click("#run")
             tab.wait_for_selector("#download:not([hidden])")
+        if name == "where_next":  # no model was promoted here, so no map was computed: one 404, and the page says so
+            assert "No where-next map yet" in tab.inner_text("#map-status")
+            expect_no_map_only(watch)
         assert watch.errors == [], (name, watch.errors)
         save_screenshot(tab, name)
     tab.set_viewport_size({"width": 390, "height": 844})
@@ -235,7 +239,16 @@ def test_every_page_loads_cleanly_on_desktop_and_phone(service: Service, page: t
         assert overflow <= 0, f"{name} is wider than a phone screen by {overflow} px"
         if name == "overview":
             save_screenshot(tab, "overview-phone")
+        if name == "where_next":
+            expect_no_map_only(watch)
     assert watch.errors == []
+
+
+def expect_no_map_only(watch: PageWatch) -> None:
+    """The where-next page's one 404 (no map yet) is its expected answer; anything else is a failure."""
+    assert watch.besides(404) == [], watch.errors
+    assert len(watch.errors) == 2 and "/v1/where-next?" in watch.errors[0], watch.errors  # the answer, its console line
+    watch.errors.clear()
 
 
 def test_with_protected_reads_the_pages_open_and_the_data_needs_the_key(

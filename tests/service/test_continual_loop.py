@@ -66,6 +66,7 @@ def test_rounds_train_evaluate_and_promote(sim_logs: SimLogs, data_dir: Path, sq
             ("pseudo-gt", "done"),
             ("fine-tune", "done"),
             ("evaluate", "done"),
+            ("where-next", "done"),  # queued by the promotion
         ], kinds
         current = rt.registry.current("world-model")
         assert current is not None and current.status == "promoted" and current.parent is None
