@@ -18,9 +18,10 @@ Reported, each with N and the number of states:
   score, least ECE) and the ECE each gives on the scoring set, never on the set it was fitted on; and the figures
   for fewer samples (the first 4, 8, ... of the N drawn). The ECE fit is the one stored.
 
-Quick: three drives per set (grid, suburban, rural) of 12 s in 400 m worlds, 8 states each, N = 16 (about two
-minutes on 2 cores).
-Full: five drives per set of 20 s, 24 states each, N = 64, and it draws
+Quick: three drives per set (grid, suburban, rural) of 12 s in 400 m worlds, 8 states each, N = 16 (5 minutes
+on a loaded 2-core box).
+Full: five drives per set of 20 s, 24 states each, N = 64 (66 minutes on a 2-core box loaded ~5x; mostly
+simulating the 600 m worlds), and it draws
 ``docs/calibration-reliability.png``. ``python -m benchmarks.bench_calibration --store`` (full mode) also writes the
 fitted temperature into the shipped base model's ``state.json`` and manifest (the weights are not touched).
 """
