@@ -3,7 +3,9 @@ indices of the samples an undisturbed ingestion makes of it (the reference "exac
 
 from __future__ import annotations
 
+import itertools
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,13 +28,13 @@ def _reference_frames(path: Path, settings: Settings) -> list[int]:
         return sorted(int(sample.meta.frame_index) for sample in run)
 
 
-def drives(cache: Path, count: int, settings: Settings) -> list[Drive]:
-    """``count`` drives (seeds 1000, 1001, ...) in ``cache``; made and measured once, then read back."""
+def drives(cache: Path, settings: Settings) -> Iterator[Drive]:
+    """Drives of seeds 1000, 1001, ... from ``cache``, each made and measured the first time it is asked for (a
+    run takes as many as its faults need: rounds start only on new training samples)."""
     from sim.log import SimConfig, simulate_log
 
     cache.mkdir(parents=True, exist_ok=True)
-    made: list[Drive] = []
-    for seed in range(1000, 1000 + count):
+    for seed in itertools.count(1000):
         stem = cache / f"drive-{seed}-{DURATION_S:g}s"
         path, reference = Path(f"{stem}.mcap"), Path(f"{stem}.frames.json")
         if not (path.is_file() and reference.is_file()):
@@ -41,5 +43,4 @@ def drives(cache: Path, count: int, settings: Settings) -> list[Drive]:
             )
             simulate_log(path, config)
             reference.write_text(json.dumps(_reference_frames(path, settings)))
-        made.append(Drive(path, frozenset(json.loads(reference.read_text()))))
-    return made
+        yield Drive(path, frozenset(json.loads(reference.read_text())))

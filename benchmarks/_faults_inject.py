@@ -25,6 +25,7 @@ from service.model_folders import MODELS
 from service.runtime import get_store
 from service.uploads import upload_key
 
+NUDGE_AFTER_S = 20.0
 WAIT_S = 600.0  # for a job to reach its stage on a busy 2-core machine
 
 
@@ -40,6 +41,7 @@ class Context:
     rng: random.Random
     expected: dict[int, frozenset[int]] = field(default_factory=dict)  # log id -> frames it must hold
     engine: Engine | None = None
+    last_upload: float = float("-inf")
 
     def db(self) -> Session:
         if self.engine is None:
@@ -68,6 +70,7 @@ class Context:
     def upload_next(self) -> dict[str, Any]:
         drive = next(self.drives)
         answer = upload(self.stack.url, drive.path)
+        self.last_upload = time.monotonic()
         self.expected[int(answer["log_id"])] = drive.frames
         return answer
 
@@ -108,7 +111,8 @@ def _in_stage_nudge(ctx: Context) -> None:
     """Upload another drive when no job is queued or running: rounds start only on new training samples."""
     with ctx.db() as session:
         busy = session.scalar(select(func.count()).where(JobRow.status.in_(["queued", "running"])))
-    if not busy:
+    # The policy queues a round a moment after an ingestion ends: an upload only when the queue stayed empty.
+    if not busy and time.monotonic() - ctx.last_upload > NUDGE_AFTER_S:
         ctx.upload_next()
 
 
@@ -141,7 +145,13 @@ def kill_worker_ingesting(ctx: Context) -> tuple[float, float]:
 
 
 def kill_worker_training(ctx: Context) -> tuple[float, float]:
-    job = _in_stage(ctx, "fine-tune", lambda r: 0 < _step(r)[0] < _step(r)[1])
+    """In the training loop: the job reports its step only every few steps, so "before the last step" is the
+    moment, plus a random delay (still before the last step when the kill comes)."""
+    first = _in_stage(ctx, "fine-tune", lambda r: _step(r)[1] > 0 and _step(r)[0] < _step(r)[1])
+    ctx.jitter(3.0)
+    job = ctx.running("fine-tune", lambda r: r.id == first.id and _step(r)[0] < _step(r)[1])
+    if job is None:
+        raise FaultMissed(f"fine-tune job {first.id} left its training loop during the random delay")
     start = time.monotonic()
     ctx.stack.kill(str(job.worker))
     end = time.monotonic()

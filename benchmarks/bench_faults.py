@@ -111,7 +111,7 @@ def _health(stack: Stack, grid_size: int) -> None:
 
 
 @contextmanager
-def _running(drive_count: int, seed: int) -> Iterator[tuple[Context, Sampler]]:
+def _running(seed: int) -> Iterator[tuple[Context, Sampler]]:
     """The stack started on its private PostgreSQL and bucket, the sampler running and the first drive uploaded;
     everything stopped (and the work folder removed) at the end."""
     work = Path(tempfile.mkdtemp(prefix="pwm-faults-"))
@@ -122,9 +122,7 @@ def _running(drive_count: int, seed: int) -> Iterator[tuple[Context, Sampler]]:
     sampler: Sampler | None = None
     try:
         settings = stack.settings("api")
-        made = drives(DRIVE_CACHE, drive_count, settings)
-        print(f"{len(made)} drives ready in {DRIVE_CACHE}", flush=True)
-        ctx = Context(stack, postgres, iter(made), random.Random(seed))
+        ctx = Context(stack, postgres, drives(DRIVE_CACHE, settings), random.Random(seed))
         stack.pwm("api", "db", "upgrade")
         for name in ("api", *WORKERS):
             stack.start(name)
@@ -146,7 +144,7 @@ def main(quick: bool) -> None:
     rounds = 1 if quick else 5
     seed = int(os.environ.get("PWM_FAULTS_SEED", "31"))
     rows = {name: FaultRow(name) for name in FAULTS}
-    with _running(2 + rounds * 10, seed) as (ctx, sampler):
+    with _running(seed) as (ctx, sampler):
         _health(ctx.stack, GRID)
         for r in range(rounds):
             order = list(FAULTS)
@@ -163,7 +161,7 @@ def main(quick: bool) -> None:
 
 def soak_main(minutes: float) -> None:
     """The same stack and load for ``minutes``, no fault: a drive uploaded whenever the queue is empty."""
-    with _running(2 + int(minutes), 31) as (ctx, _):
+    with _running(31) as (ctx, _):
         uploads = [0]
 
         def load() -> None:
