@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from benchmarks._faults_load import Request, Sampler
 from benchmarks._faults_report import FaultRow, render
+from benchmarks._faults_soak import SoakRecord
 from benchmarks._results import run_record, take_figures
 
 
@@ -34,3 +35,19 @@ def test_the_reliability_table_has_one_row_per_fault_with_its_figures() -> None:
         "| 0/1 passed: replay check: blob ab12 corrupt |",
     ]
     assert "quick mode" in doc
+
+
+def test_the_soak_reads_the_rss_slope_and_levels_after_warm_up() -> None:
+    # 10 samples an hour apart: the first two (warm-up) grow fast, then 2 MB an hour; files and connections settle.
+    record = SoakRecord(
+        t_s=[3600.0 * i for i in range(10)],
+        rss_mb={"api": [100.0, 300.0, *(400.0 + 2 * i for i in range(8))]},
+        open_files=[10, 50, 60, 60, 60, 60, 60, 60, 60, 66],
+        connections=[1, 4, 5, 5, 5, 5, 5, 5, 5, 5],
+        folder_mb=[0.0, 5.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 9.0],
+    )
+    figures = record.figures()
+    assert abs(figures["api RSS slope MB/h"] - 2.0) < 1e-9
+    assert abs(figures["open files end / after warm-up"] - 1.1) < 1e-9
+    assert figures["database connections end / after warm-up"] == 1.0
+    assert figures["data folders MB growth"] == 3.0
