@@ -22,7 +22,7 @@ from benchmarks._console import free_port, pwm_script, stop_pwm
 from benchmarks._faults_load import health_burst
 from benchmarks._results import record
 
-GRID = 64
+GRID = 64  # the default grid, the shipped base model's
 
 
 def _serve(folder: Path, niceness: int) -> tuple[subprocess.Popen[bytes], str]:
@@ -32,7 +32,6 @@ def _serve(folder: Path, niceness: int) -> tuple[subprocess.Popen[bytes], str]:
         PWM_DATA_DIR=str(folder),
         PWM_INFERENCE__BACKEND="pytorch",
         PWM_THREADS__API_NICENESS=str(niceness),
-        PWM_PERCEPTION__GRID_SIZE=str(GRID),
     )
     log = (folder / "serve.log").open("wb")
     argv = [pwm_script(), "serve", "--host", "127.0.0.1", "--port", str(port)]
