@@ -58,8 +58,11 @@ FINDINGS = """\
   (`threads.api_niceness`); `python -m benchmarks faults_health` measures it against the loop's priority in one
   run. On a box this loaded the wait for a core dominates, so the target needs a quiet machine to be judged.
 - **A corrupt checkpoint in the bucket** is refused by every host that downloads it (sha256 of the manifest), and
-  the API keeps serving the model it has. It is not quarantined: the worker that trained it scores it from its
-  own copy and promotes it, and the API retries the download every minute. Left open.
+  a running API keeps serving the model it has. But it is not quarantined: the worker that trained it scores it
+  from its own copy and promotes it, so an API started afterwards (the next fault killed and restarted it) finds
+  only the corrupt promoted version, serves no model (`/readyz` 503, sampling refused) and retries every minute
+  until a later round promotes a sound one. Left open: the promotion should check the stored copy, and a
+  server with nothing loaded should fall back to the newest earlier promoted version.
 - **A corrupt stored upload** is refused by its sha256 and never ingested, but the job retries it to its last
   attempt (the mismatch is treated as transient) and nothing quarantines the object. Left open.
 - **A corrupt sample blob** is named by `pwm replay check`; nothing quarantines it. Left open.
