@@ -217,7 +217,10 @@ def kill_api(ctx: Context) -> tuple[float, float]:
     ctx.jitter(2.0)
     start = time.monotonic()
     ctx.stack.kill("api")
-    wait(ctx.stack.api_up, 180, "the API back up")
+    try:
+        wait(ctx.stack.api_up, 180, "the API back up")
+    except FaultMissed as exc:  # the fault landed: an API that does not come back is the service's failure
+        raise AssertionError(f"the restarted API not ready: {exc}") from exc
     return start, time.monotonic()
 
 
