@@ -242,7 +242,7 @@ def corrupt_blob(ctx: Context) -> tuple[float, float]:
     start = time.monotonic()
     store.put(name, bytes(bad))
     check = ctx.stack.pwm("api", "replay", "check", "--json")
-    detected = check.returncode == 1 and key in check.stdout
+    detected = check.returncode == 1 and f"blob {key[:12]}" in check.stdout  # the check names a blob by 12 digits
     store.put(name, good)
     end = time.monotonic()
     if not detected:
