@@ -106,6 +106,7 @@ class SamplingService:
         self._watcher: asyncio.Task[None] | None = None
         self._background: set[asyncio.Task[bool]] = set()
         self._loader_pool: ThreadPoolExecutor | None = None
+        self._loader_niced = False  # set once the loader thread has been lowered below the event loop
         self._niceness = niceness
         self._refresh_lock: asyncio.Lock | None = None
 
@@ -125,9 +126,7 @@ class SamplingService:
     async def start(self, watch: bool = True) -> None:
         """Start the sampler thread and batcher; load the promoted model now; then watch for promotions."""
         self._refresh_lock = asyncio.Lock()
-        self._loader_pool = ThreadPoolExecutor(
-            1, "pwm-model-loader", initializer=lower_thread_priority, initargs=(self._niceness,)
-        )
+        self._loader_pool = ThreadPoolExecutor(1, "pwm-model-loader")
         self._batcher.start()
         if self._registry is not None:
             try:
@@ -220,6 +219,12 @@ class SamplingService:
             return True
 
     def _load_and_check(self, version: ModelVersion) -> ServableModel:
+        # The first load runs at the loop's priority: nothing is served yet, and on a busy host (pwm run simulates
+        # its bootstrap drives meanwhile) a niced ONNX export kept /readyz unready for ~45 s instead of ~10 s.
+        # Hot swaps run below the event loop so that requests to the model being served keep their share.
+        if self._loaded is not None and not self._loader_niced:
+            lower_thread_priority(self._niceness)
+            self._loader_niced = True
         local = self._registry.local(version) if self._registry is not None else version
         return load_and_check(self._loader, local)
 

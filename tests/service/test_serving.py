@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +15,8 @@ from perception.grid import UNSEEN_ROAD, Channel
 from replay.db import make_engine, session_factory
 from replay.schema import Base
 from service.errors import DeadlineExceededError, NoModelError, OverloadedError
-from service.registry import ModelRegistry
+from service.model_loading import ServableModel, load_world_model
+from service.registry import ModelRegistry, ModelVersion
 from service.serving import SampleResult, SamplingService
 from service.wire_state import partial_state, stacked_state
 from tests.api.conftest import Checkpoint, partial_road, train_tiny
@@ -141,6 +145,35 @@ def test_a_promotion_is_loaded_and_swapped_and_a_broken_one_keeps_the_old(
 
     asyncio.run(scenario())
     assert swaps == [first.version, second.version, first.version]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="threads have nice values of their own on Linux")
+def test_the_first_load_runs_at_the_loops_priority_and_hot_swaps_below_it(
+    sqlite_url: str, tiny_pair: tuple[Checkpoint, Checkpoint]
+) -> None:
+    """Nothing is served before the first model, so its load (an ONNX export under pwm run) must not yield the CPU
+    to the bootstrap drives being simulated beside it; a hot swap runs niced, below the requests being served."""
+    first, second = tiny_pair
+    registry = _registry(sqlite_url, first, second)
+    nice_at_load: list[int] = []
+
+    def recording_loader(version: ModelVersion) -> ServableModel:
+        nice_at_load.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return load_world_model(version)
+
+    async def scenario() -> None:
+        service = SamplingService(registry, loader=recording_loader, niceness=10)
+        await service.start(watch=False)
+        try:
+            assert service.model_version == first.version
+            registry.promote(second.version)
+            assert await service.refresh() is True and service.model_version == second.version
+        finally:
+            await service.stop()
+
+    loop_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    asyncio.run(scenario())
+    assert nice_at_load == [loop_nice, min(19, loop_nice + 10)]
 
 
 async def _queued(service: SamplingService, requests: int) -> None:
