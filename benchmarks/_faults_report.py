@@ -61,7 +61,8 @@ FINDINGS = """\
   a running API keeps serving the model it has. But it is not quarantined: the worker that trained it scores it
   from its own copy and promotes it, so an API started afterwards (the next fault killed and restarted it) finds
   only the corrupt promoted version, serves no model (`/readyz` 503, sampling refused) and retries every minute
-  until a later round promotes a sound one. Left open: the promotion should check the stored copy, and a
+  until a later round promotes a sound one. In the quick run above, every fault after the API's restart shows
+  sampling not recovering for that reason, not its own. Left open: the promotion should check the stored copy, and a
   server with nothing loaded should fall back to the newest earlier promoted version.
 - **A corrupt stored upload** is refused by its sha256 and never ingested, but the job retries it to its last
   attempt (the mismatch is treated as transient) and nothing quarantines the object. Left open.
