@@ -17,13 +17,16 @@ def draw_curves(path: Path, ranked: NDArray[np.float64], rand: NDArray[np.float6
     """``ranked`` and ``rand`` are (seeds, drives + 1) held-out scores in IoU points."""
     drives = ranked.shape[1] - 1
     chart = iou_chart(max(1, drives), range(drives + 1), "drives added to the start model's buffer", title, right=210)
-    for row, ((label, colour), scores) in enumerate(zip(ARMS, (ranked, rand), strict=True)):
-        mean = np.nanmean(scores, axis=0)
+    arms = list(zip(ARMS, (ranked, rand), strict=True))
+    # Every band before any line: an opaque band drawn after the other arm's line would hide it.
+    for (_, colour), scores in arms:
         if len(scores) > 1:
             top = [chart.xy(k, v) for k, v in enumerate(np.nanmax(scores, axis=0))]
             low = [chart.xy(k, v) for k, v in enumerate(np.nanmin(scores, axis=0))]
             pale = tuple(int(255 - (255 - c) * 0.25) for c in colour)
             chart.pen.polygon(top + low[::-1], fill=pale)
+    for row, ((label, colour), scores) in enumerate(arms):
+        mean = np.nanmean(scores, axis=0)
         points = [chart.xy(k, v) for k, v in enumerate(mean)]
         chart.pen.line(points, fill=colour, width=3)
         for x, y in points:
