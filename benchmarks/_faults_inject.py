@@ -135,13 +135,18 @@ def _step(row: JobRow) -> tuple[int, int]:
     return int(progress.get("step") or 0), int(progress.get("steps") or 0)
 
 
-def kill_worker_ingesting(ctx: Context) -> tuple[float, float]:
-    job = _ingesting(ctx)
+def _kill_owner(ctx: Context, job: JobRow) -> tuple[float, float]:
+    """SIGKILL the worker that holds ``job``, then wait until the job has ended; the kill's start and end."""
     start = time.monotonic()
     ctx.stack.kill(str(job.worker))
     end = time.monotonic()
     _done(ctx, job.id)
     return start, end
+
+
+def kill_worker_ingesting(ctx: Context) -> tuple[float, float]:
+    job = _ingesting(ctx)
+    return _kill_owner(ctx, job)
 
 
 def kill_worker_training(ctx: Context) -> tuple[float, float]:
@@ -152,30 +157,18 @@ def kill_worker_training(ctx: Context) -> tuple[float, float]:
     job = ctx.running("fine-tune", lambda r: r.id == first.id and _step(r)[0] < _step(r)[1])
     if job is None:
         raise FaultMissed(f"fine-tune job {first.id} left its training loop during the random delay")
-    start = time.monotonic()
-    ctx.stack.kill(str(job.worker))
-    end = time.monotonic()
-    _done(ctx, job.id)
-    return start, end
+    return _kill_owner(ctx, job)
 
 
 def kill_worker_publishing(ctx: Context) -> tuple[float, float]:
     """At the last step: what is left of the job is writing, uploading and registering the checkpoint."""
     job = _in_stage(ctx, "fine-tune", lambda r: _step(r)[1] > 0 and _step(r)[0] >= _step(r)[1])
-    start = time.monotonic()
-    ctx.stack.kill(str(job.worker))
-    end = time.monotonic()
-    _done(ctx, job.id)
-    return start, end
+    return _kill_owner(ctx, job)
 
 
 def kill_worker_regenerating(ctx: Context) -> tuple[float, float]:
     job = _in_stage(ctx, "pseudo-gt", lambda r: "regenerating" in str((r.progress or {}).get("stage", "")))
-    start = time.monotonic()
-    ctx.stack.kill(str(job.worker))
-    end = time.monotonic()
-    _done(ctx, job.id)
-    return start, end
+    return _kill_owner(ctx, job)
 
 
 def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
