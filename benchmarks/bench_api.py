@@ -38,7 +38,7 @@ from perception.grid import N_CHANNELS, UNSEEN_ROAD, Channel
 from replay.db import make_engine, session_factory
 from replay.migrate import upgrade
 from service.registry import ModelRegistry
-from service.serving import SamplingService
+from service.serving import BatchingConfig, SamplingService, ServingConfig
 from service.settings import load_settings
 from service.wire_state import stacked_state
 
@@ -189,7 +189,7 @@ def _service_rps(registry: ModelRegistry, state: NDArray[np.float32], batching: 
     """The sampling service alone (no HTTP): CLIENTS concurrent callers, requests of n = 4 per second."""
 
     async def run() -> float:
-        service = SamplingService(registry, max_samples=64, batching=batching)
+        service = SamplingService(registry, config=ServingConfig(batching=BatchingConfig(merge=batching)))
         await service.start(watch=False)
         try:
 

@@ -23,22 +23,11 @@ if TYPE_CHECKING:  # lazy at run time: keeps `pwm --help` from importing the who
 def build_sampling_service(runtime: Runtime) -> SamplingService:
     """The API's dynamic-batching sampler over the runtime's registry."""
     from service.model_loading import backend_loader, get_inference_config
-    from service.serving import SamplingService
+    from service.serving import SamplingService, ServingConfig
 
     settings = runtime.settings
-    api = settings.api
-    return SamplingService(
-        runtime.registry,
-        loader=backend_loader(get_inference_config(settings, num_threads=settings.threads.api)),
-        max_samples=api.max_samples_per_request,
-        max_batch_samples=api.max_batch_size,
-        max_wait_s=api.max_batch_wait_ms / 1000.0,
-        poll_s=api.model_poll_s,
-        num_threads=settings.threads.api,
-        niceness=settings.threads.api_niceness,
-        max_queued_samples=api.max_queued_samples,
-        deadline_s=api.sample_deadline_s,
-    )
+    loader = backend_loader(get_inference_config(settings, num_threads=settings.threads.api))
+    return SamplingService(runtime.registry, loader, ServingConfig.from_settings(settings))
 
 
 def build_log_intake(runtime: Runtime) -> LogIntake | None:

@@ -1,10 +1,10 @@
 """Request batching for a served model: admission, deadlines and merging queued requests into forward passes.
 
 Requests wait in a queue; the batcher merges the ones that arrive within ``max_wait_s`` of the oldest (up to
-``max_batch_samples`` samples) into one forward pass, run off the event loop on a single sampler thread (as
-TorchServe's ``batchSize``/``maxBatchDelay`` and Ray Serve's ``@serve.batch`` do). Requests that queued while a
-pass was running go at once in the next pass. Each pass takes the model the service holds when it starts, so a
-hot swap (``service.serving``) never changes the model under a running pass.
+``max_batch_samples`` samples; the knobs are a :class:`BatchingConfig`) into one forward pass, run off the event
+loop on a single sampler thread (as TorchServe's ``batchSize``/``maxBatchDelay`` and Ray Serve's ``@serve.batch``
+do). Requests that queued while a pass was running go at once in the next pass. Each pass takes the model the
+service holds when it starts, so a hot swap (``service.serving``) never changes the model under a running pass.
 
 Admission: the queue is bounded in samples, not requests (one ``n=64`` request weighs as much as 64 ``n=1``
 ones): a request that would take the queued samples past ``max_queued_samples`` is refused at once
@@ -24,7 +24,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -68,10 +68,32 @@ class BatchObserver(Protocol):
 
 
 @dataclass(frozen=True)
+class BatchingConfig:
+    """How the batcher merges and bounds requests. ``merge`` False runs each request in a pass of its own;
+    ``niceness`` and ``num_threads`` are the sampler thread's; ``max_queued_samples`` None leaves the queue
+    unbounded and ``deadline_s`` None lets requests wait for ever."""
+
+    max_batch_samples: int = 64
+    max_wait_s: float = 0.005
+    merge: bool = True
+    num_threads: int | None = None
+    niceness: int = 0
+    max_queued_samples: int | None = None
+    deadline_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_batch_samples < 1:
+            raise ValueError("max_batch_samples must be at least 1")
+        if self.deadline_s is not None and self.deadline_s <= 0:
+            raise ValueError("deadline_s must be positive")
+
+
+@dataclass
 class AdmissionCounters:
     """The queue now and what happened to requests since start. A request reaches the model only in
     ``computed_requests``; shed ones never queued, expired and abandoned ones left before their pass (or, rarely,
-    during it: a pass already running cannot be interrupted)."""
+    during it: a pass already running cannot be interrupted). ``counters()`` hands out a copy; the batcher
+    tallies in its own instance."""
 
     queued_samples: int
     queued_requests: int
@@ -83,16 +105,9 @@ class AdmissionCounters:
     computed_requests: int
     computed_samples: int
 
-
-@dataclass
-class _Counts:
-    admitted: int = 0
-    shed: int = 0
-    expired: int = 0
-    abandoned: int = 0
-    passes: int = 0
-    computed_requests: int = 0
-    computed_samples: int = 0
+    @classmethod
+    def zero(cls) -> AdmissionCounters:
+        return cls(**dict.fromkeys((f.name for f in fields(cls)), 0))
 
 
 @dataclass(eq=False)  # identity, not field equality (fields hold arrays): the queue removes entries by identity
@@ -111,32 +126,15 @@ class RequestBatcher:
     def __init__(
         self,
         current: Callable[[], LoadedModel | None],
-        *,
-        max_batch_samples: int = 64,
-        max_wait_s: float = 0.005,
-        batching: bool = True,
-        num_threads: int | None = None,
-        niceness: int = 0,
-        max_queued_samples: int | None = None,
-        deadline_s: float | None = None,
+        config: BatchingConfig = BatchingConfig(),
         on_batch: BatchObserver | None = None,
     ) -> None:
-        if max_batch_samples < 1:
-            raise ValueError("max_batch_samples must be at least 1")
-        if deadline_s is not None and deadline_s <= 0:
-            raise ValueError("deadline_s must be positive")
         self._current = current
-        self.max_batch_samples = max_batch_samples
-        self.max_wait_s = max(0.0, max_wait_s)
-        self.batching = batching
-        self.max_queued_samples = max_queued_samples
-        self.deadline_s = deadline_s
+        self.config = config
         self.on_batch = on_batch
-        self._num_threads = num_threads
-        self._niceness = niceness
         self._pending: deque[_Pending] = deque()
         self._queued = 0  # samples of the entries in _pending
-        self._counts = _Counts()
+        self._counts = AdmissionCounters.zero()  # the queue fields stay 0 here: counters() fills them in
         self._seconds_per_sample: float | None = None  # smoothed over recent passes, for Retry-After
         self._wakeup: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
@@ -154,11 +152,8 @@ class RequestBatcher:
 
     async def stop(self) -> None:
         """Stop the loop and fail every request still waiting (the server is going down)."""
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-            self._task = None
+        await cancel_task(self._task)
+        self._task = None
         while self._pending:
             pending = self._pending.popleft()
             self._queued -= pending.request.n
@@ -171,26 +166,15 @@ class RequestBatcher:
     def _init_sampler_thread(self) -> None:
         # A forward pass is seconds of CPU on a small host; at the loop's priority it delays every probe queued
         # behind it (benchmarks/bench_faults_health.py measures both).
-        lower_thread_priority(self._niceness)
-        if self._num_threads:
+        lower_thread_priority(self.config.niceness)
+        if self.config.num_threads:
             import torch
 
-            torch.set_num_threads(self._num_threads)
+            torch.set_num_threads(self.config.num_threads)
 
     def counters(self) -> AdmissionCounters:
         """Queue depth and request outcomes since start (the API exports them as metrics)."""
-        c = self._counts
-        return AdmissionCounters(
-            queued_samples=self._queued,
-            queued_requests=len(self._pending),
-            admitted=c.admitted,
-            shed=c.shed,
-            expired=c.expired,
-            abandoned=c.abandoned,
-            passes=c.passes,
-            computed_requests=c.computed_requests,
-            computed_samples=c.computed_samples,
-        )
+        return replace(self._counts, queued_samples=self._queued, queued_requests=len(self._pending))
 
     async def submit(self, request: SampleRequest, deadline_s: float | None = None) -> SampleResult:
         """Queue ``request`` (already checked against the model) and wait for its samples.
@@ -200,14 +184,14 @@ class RequestBatcher:
         if self._wakeup is None:
             raise NoModelError("the sampling service is not started")
         n = request.n
-        if self.max_queued_samples is not None and self._queued + n > self.max_queued_samples:
+        bound = self.config.max_queued_samples
+        if bound is not None and self._queued + n > bound:
             self._counts.shed += 1
             raise OverloadedError(
-                f"the sampling queue is full ({self._queued} of {self.max_queued_samples} samples waiting); "
-                "retry later",
+                f"the sampling queue is full ({self._queued} of {bound} samples waiting); retry later",
                 retry_after_s=self._retry_after_s(),
             )
-        timeout = self.deadline_s
+        timeout = self.config.deadline_s
         if deadline_s is not None:
             timeout = deadline_s if timeout is None else min(timeout, deadline_s)
         future: asyncio.Future[SampleResult] = asyncio.get_running_loop().create_future()
@@ -270,8 +254,8 @@ class RequestBatcher:
             await self._wakeup.wait()
         # The deadline counts from the oldest request's arrival: requests that queued during the last
         # pass have waited already and go now.
-        deadline = self._pending[0].enqueued + self.max_wait_s
-        while self.batching and self._queued < self.max_batch_samples:
+        deadline = self._pending[0].enqueued + max(0.0, self.config.max_wait_s)
+        while self.config.merge and self._queued < self.config.max_batch_samples:
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 return
@@ -284,8 +268,8 @@ class RequestBatcher:
     def _take_batch(self) -> list[_Pending]:
         batch = [self._pending.popleft()]
         total = batch[0].request.n
-        if self.batching:
-            while self._pending and total + self._pending[0].request.n <= self.max_batch_samples:
+        if self.config.merge:
+            while self._pending and total + self._pending[0].request.n <= self.config.max_batch_samples:
                 nxt = self._pending.popleft()
                 batch.append(nxt)
                 total += nxt.request.n
@@ -327,6 +311,15 @@ class RequestBatcher:
                         road_temperature=float(getattr(loaded.model, "road_temperature", 1.0)),
                     )
                 )
+
+
+async def cancel_task(task: asyncio.Task[None] | None) -> None:
+    """Cancel ``task`` (None: nothing to stop) and wait until it has ended."""
+    if task is None:
+        return
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
 
 
 def forward_pass(model: ServableModel, requests: Sequence[SampleRequest]) -> list[NDArray[np.float32]]:

@@ -15,13 +15,13 @@ requests in flight finish on the old model; a failed load or smoke test keeps th
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import secrets
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,12 +30,31 @@ from perception.grid import N_CHANNELS
 from service.errors import NoModelError
 from service.model_loading import LoadedModel, ModelLoader, ServableModel, load_and_check, load_world_model
 from service.registry import WORLD_MODEL, ModelRegistry, ModelVersion
-from service.request_batching import AdmissionCounters, BatchObserver, RequestBatcher, SampleRequest, SampleResult
+from service.request_batching import (
+    AdmissionCounters,
+    BatchingConfig,
+    BatchObserver,
+    RequestBatcher,
+    SampleRequest,
+    SampleResult,
+    cancel_task,
+)
 from service.threads import lower_thread_priority
 from worldmodel.errors import InvalidRequestError, InvalidStateError
 
+if TYPE_CHECKING:
+    from service.settings import Settings
+
 # Tests and the API name these through this module, the service's front.
-__all__ = ["AdmissionCounters", "SampleResult", "SamplingService", "ServableModel", "ServingStatus"]
+__all__ = [
+    "AdmissionCounters",
+    "BatchingConfig",
+    "SampleResult",
+    "SamplingService",
+    "ServableModel",
+    "ServingConfig",
+    "ServingStatus",
+]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +74,39 @@ class ServingStatus:
     backend_warning: str | None = None  # why it is not the configured one (the model serves all the same)
 
 
+@dataclass(frozen=True)
+class ServingConfig:
+    """What a :class:`SamplingService` allows and how often it looks for a promoted model; ``batching`` is its
+    batcher's. A failed version is tried again after ``retry_failed_s``."""
+
+    max_samples: int = 64
+    poll_s: float = 2.0
+    retry_failed_s: float = 60.0
+    batching: BatchingConfig = field(default_factory=BatchingConfig)
+
+    def __post_init__(self) -> None:
+        if self.max_samples < 1:
+            raise ValueError("max_samples must be at least 1")
+        queued = self.batching.max_queued_samples
+        if queued is not None and queued < self.max_samples:
+            # Otherwise a request of the largest allowed n could never be admitted.
+            raise ValueError(f"max_queued_samples ({queued}) must be at least max_samples ({self.max_samples})")
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> ServingConfig:
+        """The API's serving: ``api.*`` for the bounds and the batching, ``threads.api*`` for the sampler thread."""
+        api, threads = settings.api, settings.threads
+        batching = BatchingConfig(
+            max_batch_samples=api.max_batch_size,
+            max_wait_s=api.max_batch_wait_ms / 1000.0,
+            num_threads=threads.api,
+            niceness=threads.api_niceness,
+            max_queued_samples=api.max_queued_samples,
+            deadline_s=api.sample_deadline_s,
+        )
+        return cls(max_samples=api.max_samples_per_request, poll_s=api.model_poll_s, batching=batching)
+
+
 class SamplingService:
     """The served model and its hot swap; requests go through a :class:`RequestBatcher`. Create,
     ``await start()``, ``await sample(...)``."""
@@ -63,51 +115,24 @@ class SamplingService:
         self,
         registry: ModelRegistry | None,
         loader: ModelLoader = load_world_model,
+        config: ServingConfig = ServingConfig(),
         *,
-        max_samples: int = 64,
-        max_batch_samples: int = 64,
-        max_wait_s: float = 0.005,
-        poll_s: float = 2.0,
-        batching: bool = True,
-        num_threads: int | None = None,
-        niceness: int = 0,
-        retry_failed_s: float = 60.0,
-        max_queued_samples: int | None = None,
-        deadline_s: float | None = None,
         on_batch: BatchObserver | None = None,
         on_swap: Callable[[ModelVersion], None] | None = None,
     ) -> None:
-        if max_samples < 1:
-            raise ValueError("max_samples must be at least 1")
-        if max_queued_samples is not None and max_queued_samples < max_samples:
-            # Otherwise a request of the largest allowed n could never be admitted.
-            raise ValueError(f"max_queued_samples ({max_queued_samples}) must be at least max_samples ({max_samples})")
         self._registry = registry
         self._loader = loader
-        self.max_samples = max_samples
-        self.poll_s = poll_s
-        self._retry_failed_s = retry_failed_s
+        self.config = config
         self._on_swap = on_swap
         self._loaded: LoadedModel | None = None
         self._swaps = 0
         self._last_error: str | None = None
         self._failed: dict[str, tuple[str, float]] = {}  # version -> (error, when)
-        self._batcher = RequestBatcher(
-            lambda: self._loaded,
-            max_batch_samples=max_batch_samples,
-            max_wait_s=max_wait_s,
-            batching=batching,
-            num_threads=num_threads,
-            niceness=niceness,
-            max_queued_samples=max_queued_samples,
-            deadline_s=deadline_s,
-            on_batch=on_batch,
-        )
+        self._batcher = RequestBatcher(lambda: self._loaded, config.batching, on_batch)
         self._watcher: asyncio.Task[None] | None = None
         self._background: set[asyncio.Task[bool]] = set()
         self._loader_pool: ThreadPoolExecutor | None = None
         self._loader_niced = False  # set once the loader thread has been lowered below the event loop
-        self._niceness = niceness
         self._refresh_lock: asyncio.Lock | None = None
 
     def observe(
@@ -138,11 +163,8 @@ class SamplingService:
                 self._watcher = asyncio.create_task(self._watch(), name="pwm-model-watch")
 
     async def stop(self) -> None:
-        if self._watcher is not None:
-            self._watcher.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._watcher
-            self._watcher = None
+        await cancel_task(self._watcher)
+        self._watcher = None
         await self._batcher.stop()
         if self._loader_pool is not None:
             self._loader_pool.shutdown(wait=True, cancel_futures=True)
@@ -200,7 +222,7 @@ class SamplingService:
             if loaded is not None and loaded.version.version == wanted.version:
                 return False
             failed = self._failed.get(wanted.version)
-            if failed is not None and time.monotonic() - failed[1] < self._retry_failed_s:
+            if failed is not None and time.monotonic() - failed[1] < self.config.retry_failed_s:
                 return False
             loop = asyncio.get_running_loop()
             try:
@@ -223,7 +245,7 @@ class SamplingService:
         # its bootstrap drives meanwhile) a niced ONNX export kept /readyz unready for ~45 s instead of ~10 s.
         # Hot swaps run below the event loop so that requests to the model being served keep their share.
         if self._loaded is not None and not self._loader_niced:
-            lower_thread_priority(self._niceness)
+            lower_thread_priority(self.config.batching.niceness)
             self._loader_niced = True
         local = self._registry.local(version) if self._registry is not None else version
         return load_and_check(self._loader, local)
@@ -238,7 +260,7 @@ class SamplingService:
 
     async def _watch(self) -> None:
         while True:
-            await asyncio.sleep(self.poll_s)
+            await asyncio.sleep(self.config.poll_s)
             try:
                 await self.refresh()
             except Exception as exc:  # the DB may be away for a while; keep serving and keep looking
@@ -248,8 +270,9 @@ class SamplingService:
 
     def check(self, n: int, temperature: float) -> None:
         """Refuse arguments out of range before a request is queued."""
-        if not 1 <= n <= self.max_samples:
-            raise InvalidRequestError(f"n must be between 1 and {self.max_samples}, got {n}")
+        cap = self.config.max_samples
+        if not 1 <= n <= cap:
+            raise InvalidRequestError(f"n must be between 1 and {cap}, got {n}")
         if not (np.isfinite(temperature) and temperature > 0):
             raise InvalidRequestError(f"temperature must be a positive number, got {temperature}")
 

@@ -12,7 +12,7 @@ import numpy as np
 from api.npy import encode_npy
 from replay.db import make_engine, session_factory
 from service.registry import ModelRegistry, ModelVersion
-from service.serving import SamplingService, ServableModel
+from service.serving import SamplingService, ServableModel, ServingConfig
 from service.settings import load_settings
 from tests.api.conftest import Checkpoint, LiveServer, partial_road, register_model
 from tests.worldmodel.test_onnx_backend import unexportable_model
@@ -65,7 +65,7 @@ def test_a_model_whose_export_fails_serves_through_pytorch_and_says_so(
 
     engine = make_engine(settings.resolved_database_url)  # type: ignore[attr-defined]
     try:
-        service = SamplingService(ModelRegistry(session_factory(engine)), loader=load, max_samples=16)
+        service = SamplingService(ModelRegistry(session_factory(engine)), load, ServingConfig(max_samples=16))
         server = live_server(settings, service)
         body = encode_npy(partial_road())
         with server.client() as client:

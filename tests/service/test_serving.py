@@ -17,7 +17,7 @@ from replay.schema import Base
 from service.errors import DeadlineExceededError, NoModelError, OverloadedError
 from service.model_loading import ServableModel, load_world_model
 from service.registry import ModelRegistry, ModelVersion
-from service.serving import SampleResult, SamplingService
+from service.serving import BatchingConfig, SampleResult, SamplingService, ServingConfig
 from service.wire_state import partial_state, stacked_state
 from tests.api.conftest import Checkpoint, partial_road, train_tiny
 from worldmodel.errors import InvalidRequestError, InvalidStateError
@@ -50,10 +50,13 @@ def test_concurrent_requests_are_merged_into_one_pass_with_the_same_results(
 
     async def scenario() -> tuple[list[SampleResult], list[SampleResult]]:
         merged = SamplingService(
-            _registry(sqlite_url, tiny_pair[0]), max_wait_s=0.5, on_batch=lambda s, r, _: passes.append((s, r))
+            _registry(sqlite_url, tiny_pair[0]),
+            config=ServingConfig(batching=BatchingConfig(max_wait_s=0.5)),
+            on_batch=lambda s, r, _: passes.append((s, r)),
         )
         await merged.start(watch=False)
-        alone = SamplingService(_registry(sqlite_url), batching=False)  # same database: serves the same model
+        # The same database: serves the same model.
+        alone = SamplingService(_registry(sqlite_url), config=ServingConfig(batching=BatchingConfig(merge=False)))
         await alone.start(watch=False)
         try:
             return await _burst(merged, 4), await _burst(alone, 4)
@@ -76,8 +79,7 @@ def test_a_pass_never_exceeds_the_batch_cap(sqlite_url: str, tiny_pair: tuple[Ch
     async def scenario() -> list[SampleResult]:
         service = SamplingService(
             _registry(sqlite_url, tiny_pair[0]),
-            max_batch_samples=4,
-            max_wait_s=0.5,
+            config=ServingConfig(batching=BatchingConfig(max_batch_samples=4, max_wait_s=0.5)),
             on_batch=lambda s, r, _: passes.append((s, r)),
         )
         await service.start(watch=False)
@@ -98,7 +100,7 @@ def test_requests_are_checked_before_they_queue(sqlite_url: str, tiny_pair: tupl
         with pytest.raises(NoModelError):
             await empty.sample(stacked_state(partial_road()), 1)
         await empty.stop()
-        service = SamplingService(_registry(sqlite_url, tiny_pair[0]), max_samples=64)
+        service = SamplingService(_registry(sqlite_url, tiny_pair[0]), config=ServingConfig(max_samples=64))
         await service.start(watch=False)
         try:
             with pytest.raises(InvalidRequestError, match="at most 16"):  # the tiny preset's own cap
@@ -162,7 +164,7 @@ def test_the_first_load_runs_at_the_loops_priority_and_hot_swaps_below_it(
         return load_world_model(version)
 
     async def scenario() -> None:
-        service = SamplingService(registry, loader=recording_loader, niceness=10)
+        service = SamplingService(registry, recording_loader, ServingConfig(batching=BatchingConfig(niceness=10)))
         await service.start(watch=False)
         try:
             assert service.model_version == first.version
@@ -190,9 +192,8 @@ def test_a_full_queue_sheds_at_once_counted_in_samples(
 ) -> None:
     async def scenario() -> None:
         # The batcher waits up to 1 s for more work, so the first two requests sit in the queue meanwhile.
-        service = SamplingService(
-            _registry(sqlite_url, tiny_pair[0]), max_samples=4, max_queued_samples=8, max_wait_s=1.0
-        )
+        batching = BatchingConfig(max_queued_samples=8, max_wait_s=1.0)
+        service = SamplingService(_registry(sqlite_url, tiny_pair[0]), config=ServingConfig(4, batching=batching))
         await service.start(watch=False)
         state = stacked_state(partial_road())
         try:
@@ -212,14 +213,15 @@ def test_a_full_queue_sheds_at_once_counted_in_samples(
 
     asyncio.run(scenario())
     with pytest.raises(ValueError, match="at least max_samples"):
-        SamplingService(None, max_samples=16, max_queued_samples=8)
+        ServingConfig(max_samples=16, batching=BatchingConfig(max_queued_samples=8))
 
 
 def test_cancelled_and_expired_requests_leave_the_queue_and_never_reach_the_model(
     sqlite_url: str, tiny_pair: tuple[Checkpoint, Checkpoint]
 ) -> None:
     async def scenario() -> None:
-        service = SamplingService(_registry(sqlite_url, tiny_pair[0]), max_wait_s=0.5, max_queued_samples=64)
+        batching = BatchingConfig(max_wait_s=0.5, max_queued_samples=64)
+        service = SamplingService(_registry(sqlite_url, tiny_pair[0]), config=ServingConfig(batching=batching))
         await service.start(watch=False)
         state = stacked_state(partial_road())
         try:

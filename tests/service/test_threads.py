@@ -9,7 +9,7 @@ import threading
 
 import pytest
 
-from service.request_batching import RequestBatcher
+from service.request_batching import BatchingConfig, RequestBatcher
 from service.settings import ThreadSettings
 from service.threads import child_environment, lower_thread_priority, openmp_env, prepare_process
 
@@ -52,7 +52,7 @@ def test_the_api_sampler_thread_runs_below_the_event_loop() -> None:
         return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
 
     async def sampler_and_loop() -> tuple[int, int]:
-        batcher = RequestBatcher(lambda: None, niceness=ThreadSettings().api_niceness)
+        batcher = RequestBatcher(lambda: None, BatchingConfig(niceness=ThreadSettings().api_niceness))
         batcher.start()
         try:
             loop = asyncio.get_running_loop()

@@ -20,7 +20,7 @@ import torch
 from perception.grid import N_CHANNELS
 from service.model_loading import backend_loader, get_inference_config
 from service.registry import WORLD_MODEL, ModelRegistry
-from service.serving import SamplingService
+from service.serving import SamplingService, ServingConfig
 from service.settings import load_settings
 from tests.worldmodel.roads import road_dataset
 from worldmodel.hvae import HierarchicalVAE
@@ -209,7 +209,7 @@ def test_the_setting_selects_the_backend(
 
     async def serve(loader_settings: object) -> tuple[str | None, tuple[int, ...]]:
         config = get_inference_config(loader_settings, num_threads=1)  # type: ignore[arg-type]
-        service = SamplingService(registry, loader=backend_loader(config), max_samples=16)
+        service = SamplingService(registry, backend_loader(config), ServingConfig(max_samples=16))
         await service.start(watch=False)
         try:
             state = np.zeros((N_CHANNELS, 64, 64), dtype=np.float32)
