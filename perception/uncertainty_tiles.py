@@ -81,6 +81,24 @@ class _Acc:
     visits: int = 0
     state_ids: list[int] = field(default_factory=list)
 
+    def tile(
+        self, log_id: int, ix: int, iy: int, tile_m: float, nearest: tuple[int | None, Pose | None], visit_scale: float
+    ) -> Tile:
+        """The scored tile these sums make, with its nearest stored state (id, pose)."""
+        return Tile(
+            log_id=log_id,
+            ix=ix,
+            iy=iy,
+            tile_m=tile_m,
+            entropy_sum=self.entropy_sum,
+            cells=self.cells,
+            visits=self.visits,
+            state_ids=tuple(sorted(set(self.state_ids))),
+            nearest_state_id=nearest[0],
+            nearest_pose=nearest[1],
+            score=tile_score(self.entropy_sum / self.cells if self.cells else 0.0, self.visits, visit_scale),
+        )
+
 
 class LogUncertaintyMap:
     """Accumulates one log's sampled states (``add_state``) and its driven poses (``add_pose``) into tiles."""
@@ -129,27 +147,11 @@ class LogUncertaintyMap:
         for (ix, iy), acc in self._tiles.items():
             if acc.cells == 0:
                 continue
-            nearest_id, nearest_pose = None, None
+            nearest: tuple[int | None, Pose | None] = (None, None)
             if len(xy):
                 centre = np.array([(ix + 0.5) * self.tile_m, (iy + 0.5) * self.tile_m])
-                best = int(np.argmin(((xy - centre) ** 2).sum(axis=1)))
-                nearest_id, nearest_pose = self._poses[best]
-            mean = acc.entropy_sum / acc.cells
-            out.append(
-                Tile(
-                    log_id=self.log_id,
-                    ix=ix,
-                    iy=iy,
-                    tile_m=self.tile_m,
-                    entropy_sum=acc.entropy_sum,
-                    cells=acc.cells,
-                    visits=acc.visits,
-                    state_ids=tuple(sorted(set(acc.state_ids))),
-                    nearest_state_id=nearest_id,
-                    nearest_pose=nearest_pose,
-                    score=tile_score(mean, acc.visits, visit_scale),
-                )
-            )
+                nearest = self._poses[int(np.argmin(((xy - centre) ** 2).sum(axis=1)))]
+            out.append(acc.tile(self.log_id, ix, iy, self.tile_m, nearest, visit_scale))
         return out
 
 
@@ -165,26 +167,16 @@ def merge_tiles(tiles: Iterable[Tile], factor: int, visit_scale: float) -> list[
     for (log_id, ix, iy), parts in groups.items():
         tile_m = parts[0].tile_m * factor
         centre = ((ix + 0.5) * tile_m, (iy + 0.5) * tile_m)
-        entropy_sum = sum(p.entropy_sum for p in parts)
-        cells = sum(p.cells for p in parts)
-        visits = sum(p.visits for p in parts)
+        acc = _Acc(
+            sum(p.entropy_sum for p in parts),
+            sum(p.cells for p in parts),
+            sum(p.visits for p in parts),
+            [s for p in parts for s in p.state_ids],
+        )
         posed = [p for p in parts if p.nearest_pose is not None]
         near = min(posed, key=lambda p: _dist2(p.nearest_pose, centre)) if posed else None
-        merged.append(
-            Tile(
-                log_id=log_id,
-                ix=ix,
-                iy=iy,
-                tile_m=tile_m,
-                entropy_sum=entropy_sum,
-                cells=cells,
-                visits=visits,
-                state_ids=tuple(sorted({s for p in parts for s in p.state_ids})),
-                nearest_state_id=near.nearest_state_id if near else None,
-                nearest_pose=near.nearest_pose if near else None,
-                score=tile_score(entropy_sum / cells if cells else 0.0, visits, visit_scale),
-            )
-        )
+        nearest = (near.nearest_state_id, near.nearest_pose) if near else (None, None)
+        merged.append(acc.tile(log_id, ix, iy, tile_m, nearest, visit_scale))
     return merged
 
 

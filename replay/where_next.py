@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from sqlalchemy import delete, func, select
@@ -21,10 +21,9 @@ from replay.schema import LogRow, SampleRow, WhereNextMapRow, WhereNextTileRow
 
 
 @dataclass(frozen=True)
-class MapRecord:
-    """A stored map's header."""
+class MapHeader:
+    """What a map job stores about its map beside the tiles (the columns of the same names)."""
 
-    id: int
     model_version: str
     tile_m: float
     visit_scale: float
@@ -32,6 +31,13 @@ class MapRecord:
     states: int
     complete: bool
     info: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class MapRecord(MapHeader):
+    """A stored map's header, with its id and when it was stored."""
+
+    id: int
     computed_at: dt.datetime
 
 
@@ -43,30 +49,12 @@ class StatePose:
     pose: tuple[float, float, float]
 
 
-def write_map(
-    factory: sessionmaker[Session],
-    model_version: str,
-    tile_m: float,
-    visit_scale: float,
-    tiles: Sequence[Tile],
-    logs: int,
-    states: int,
-    complete: bool,
-    info: dict[str, Any],
-) -> MapRecord:
+def write_map(factory: sessionmaker[Session], header: MapHeader, tiles: Sequence[Tile]) -> MapRecord:
     """Store a map and its tiles in one transaction, dropping every older map (readers see the old or the new)."""
     with transaction(factory) as session:
         session.execute(delete(WhereNextTileRow))
         session.execute(delete(WhereNextMapRow))
-        row = WhereNextMapRow(
-            model_version=model_version,
-            tile_m=tile_m,
-            visit_scale=visit_scale,
-            logs=logs,
-            states=states,
-            complete=complete,
-            info=dict(info),
-        )
+        row = WhereNextMapRow(**asdict(header))  # a copy: the stored info is not the caller's dict
         session.add(row)
         session.flush()
         session.add_all([_tile_row(row.id, t) for t in tiles])
@@ -138,22 +126,20 @@ def state_poses(factory: sessionmaker[Session], log_id: int) -> list[StatePose]:
         return [StatePose(int(i), (float(x), float(y), float(yaw))) for i, x, y, yaw in session.execute(query)]
 
 
+# The fields of a Tile stored as a column of the same name, both ways; the state ids, the pose and the tile size
+# (the map's) are stored in a shape of their own.
+_TILE_COLUMNS = ("log_id", "ix", "iy", "score", "entropy_sum", "cells", "visits", "nearest_state_id")
+
+
 def _tile_row(map_id: int, t: Tile) -> WhereNextTileRow:
     pose = t.nearest_pose
     return WhereNextTileRow(
         map_id=map_id,
-        log_id=t.log_id,
-        ix=t.ix,
-        iy=t.iy,
-        score=t.score,
-        entropy_sum=t.entropy_sum,
-        cells=t.cells,
-        visits=t.visits,
         state_ids={"ids": list(t.state_ids)},
-        nearest_state_id=t.nearest_state_id,
         pose_x=pose[0] if pose else None,
         pose_y=pose[1] if pose else None,
         pose_yaw=pose[2] if pose else None,
+        **{name: getattr(t, name) for name in _TILE_COLUMNS},
     )
 
 
@@ -161,30 +147,15 @@ def _tile(row: WhereNextTileRow, tile_m: float) -> Tile:
     pose = (row.pose_x, row.pose_y, row.pose_yaw)
     ids = row.state_ids.get("ids", []) if isinstance(row.state_ids, dict) else []
     return Tile(
-        log_id=row.log_id,
-        ix=row.ix,
-        iy=row.iy,
         tile_m=float(tile_m),
-        entropy_sum=row.entropy_sum,
-        cells=row.cells,
-        visits=row.visits,
         state_ids=tuple(int(i) for i in ids),
-        nearest_state_id=row.nearest_state_id,
         nearest_pose=None if any(v is None for v in pose) else (float(pose[0]), float(pose[1]), float(pose[2])),  # type: ignore[arg-type]
-        score=row.score,
+        **{name: getattr(row, name) for name in _TILE_COLUMNS},
     )
 
 
 def _map(row: WhereNextMapRow) -> MapRecord:
     at = row.computed_at
-    return MapRecord(
-        id=row.id,
-        model_version=row.model_version,
-        tile_m=row.tile_m,
-        visit_scale=row.visit_scale,
-        logs=row.logs,
-        states=row.states,
-        complete=row.complete,
-        info=dict(row.info or {}),
-        computed_at=at.replace(tzinfo=dt.UTC) if at.tzinfo is None else at,  # SQLite hands back naive UTC
-    )
+    header: dict[str, Any] = {f.name: getattr(row, f.name) for f in fields(MapHeader)} | {"info": dict(row.info or {})}
+    # SQLite hands back naive UTC.
+    return MapRecord(**header, id=row.id, computed_at=at.replace(tzinfo=dt.UTC) if at.tzinfo is None else at)

@@ -25,7 +25,7 @@ from perception.grid import Channel
 from perception.uncertainty_tiles import LogUncertaintyMap, Tile, merge_tiles, top_places
 from replay import where_next as store
 from replay.records import SampleBatch
-from replay.where_next import MapRecord
+from replay.where_next import MapHeader, MapRecord
 from service.errors import NotFoundError, ServiceError
 from service.model_loading import ServableModel
 from service.registry import ModelVersion
@@ -100,7 +100,7 @@ def compute_map(
         mapped += 1
     seconds = round(time.monotonic() - started, 3)
     info = {"samples": wn.samples, "states_per_log": wn.states_per_log, "seconds": seconds, "logs_total": len(logs)}
-    store.write_map(factory, version, wn.tile_m, wn.visit_scale, tiles, mapped, done, complete, info)
+    store.write_map(factory, MapHeader(version, wn.tile_m, wn.visit_scale, mapped, done, complete, info), tiles)
     log.info("where-next map for %s: %d logs, %d states, %d tiles in %.1fs", version, mapped, done, len(tiles), seconds)
     return MapSummary(version, mapped, done, len(tiles), complete, seconds)
 

@@ -33,7 +33,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     with open_runtime(settings) as rt:
         log_id = rt.buffer.register_log(hashlib.sha256(b"wn").hexdigest(), "wn.mcap", 1, split="train").id
         tiles = [_tile(log_id, 0, 0.2), _tile(log_id, 1, 0.6), _tile(log_id, 2, 0.4)]
-        store.write_map(rt.factory, "wm-test", STORED_M, 10.0, tiles, 1, 1, True, {})
+        store.write_map(rt.factory, store.MapHeader("wm-test", STORED_M, 10.0, 1, 1, True, {}), tiles)
     with LiveServer(settings) as live:
         yield live
 
