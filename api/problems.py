@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
+from durable import is_disk_full
 from perception.errors import DecompressionBombError, PerceptionError
 from replay.errors import (
     BlobError,
@@ -34,6 +35,7 @@ from service.errors import (
     NotFoundError,
     OverloadedError,
     ServiceError,
+    UploadDiskFullError,
     UploadError,
     UploadStorageError,
     UploadTooLargeError,
@@ -77,6 +79,9 @@ class ApiProblem(Exception):
         self.extra = extra
 
 
+# A write that found the server's disk full: the same answer from a typed error and from a bare OSError.
+_DISK_FULL = (507, "insufficient-storage", "Insufficient storage")
+
 # Most specific first: the first matching class decides the status.
 ERROR_MAP: list[tuple[type[BaseException], int, str, str]] = [
     (UploadTooLargeError, 413, "upload-too-large", "Upload too large"),
@@ -84,6 +89,7 @@ ERROR_MAP: list[tuple[type[BaseException], int, str, str]] = [
     (UploadError, 422, "invalid-upload", "Invalid upload"),
     (NotFoundError, 404, "not-found", "Not found"),
     (ConflictError, 409, "conflict", "Conflict"),
+    (UploadDiskFullError, *_DISK_FULL),
     (UploadStorageError, 503, "storage-unavailable", "Object store unavailable"),
     (NoModelError, 503, "no-model", "No model loaded"),
     (OverloadedError, 503, "overloaded", "Sampling queue full"),
@@ -122,7 +128,12 @@ _STATUS_TITLES = {
     499: "Client closed request",
     503: "Service unavailable",
     504: "Gateway timeout",
+    507: "Insufficient storage",
 }
+
+# Answers the client may repeat later as they are: each gets a Retry-After, in seconds unless the error says.
+_RETRY_LATER = (503, 507)
+_RETRY_AFTER_S = 5
 
 DisconnectObserver = Callable[[str], None]  # called with the route template of a request whose client went away
 
@@ -156,11 +167,11 @@ def _classify(exc: BaseException) -> tuple[int, str, str]:
 
 async def _typed_error(request: Request, exc: Exception) -> JSONResponse:
     status, slug, title = _classify(exc)
-    if status >= 500 and status not in (503, 504):
+    if status >= 500 and status not in (503, 504, 507):
         log.exception("unhandled error on %s", request.url.path, exc_info=exc)
         return problem_response(request, 500, slug, title, "the server failed; the error was logged")
     detail = str(exc).strip().splitlines()[0] if str(exc).strip() else title
-    headers = {"Retry-After": str(getattr(exc, "retry_after_s", 5))} if status == 503 else None
+    headers = {"Retry-After": str(getattr(exc, "retry_after_s", _RETRY_AFTER_S))} if status in _RETRY_LATER else None
     return problem_response(request, status, slug, title, detail, headers=headers)
 
 
@@ -191,6 +202,11 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 async def _unhandled(request: Request, exc: Exception) -> JSONResponse:
+    if is_disk_full(exc):
+        # No bug and nothing the client did wrong: a write found the server's disk full; it may work later.
+        log.warning("disk full on %s: %s", request.url.path, exc)
+        detail = "no space left on the server's disk; try again once space is freed"
+        return problem_response(request, *_DISK_FULL, detail, headers={"Retry-After": str(_RETRY_AFTER_S)})
     log.exception("unhandled error on %s", request.url.path, exc_info=exc)
     return problem_response(request, 500, "internal", "Internal server error", "the server failed; it was logged")
 

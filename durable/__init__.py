@@ -14,6 +14,7 @@ from durable.atomic import (
     write_file_atomically,
     write_temp_sibling,
 )
+from durable.space import is_disk_full
 
 __all__ = [
     "TMP_PREFIX",
@@ -21,6 +22,7 @@ __all__ = [
     "atomic_output",
     "fsync_dir",
     "fsync_file",
+    "is_disk_full",
     "temp_sibling",
     "write_file_atomically",
     "write_temp_sibling",

@@ -27,6 +27,11 @@ class UploadStorageError(ServiceError, RuntimeError):
     """An accepted upload that the object store could not keep (unreachable, denied): the client may retry."""
 
 
+class UploadDiskFullError(UploadStorageError):
+    """An upload refused because the server's disk is full: nothing of it was kept, and the client may upload it
+    again once space is freed."""
+
+
 class NoModelError(ServiceError, RuntimeError):
     """No model has been promoted yet."""
 

@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from durable import is_disk_full
 from perception.errors import DecompressionBombError, InvalidLogError
 from perception.logscan import DEFAULT_MAX_LOG_RATIO, MAGIC, check_whole_log, scan_log
 from perception.reader import DEFAULT_MAX_CHUNK_BYTES, DEFAULT_MAX_RATIO
@@ -38,7 +39,7 @@ from perception.topics import choose_topics
 from replay import queries
 from replay.db import as_utc
 from replay.records import LogRecord
-from service.errors import NotFoundError, UploadError, UploadStorageError, UploadTooLargeError
+from service.errors import NotFoundError, UploadDiskFullError, UploadError, UploadStorageError, UploadTooLargeError
 from service.job_payloads import IngestPayload
 from service.jobs import Job, JobKind, JobQueue
 from storage import ObjectNotFound, ObjectStore, StorageError
@@ -132,15 +133,15 @@ class UploadStore:
 
         ``original_name`` may be a callable read after the stream ended (a multipart part names its file only
         once its headers have streamed by). Raises ``UploadTooLargeError`` past ``max_bytes`` (reading stops
-        there) and ``UploadError`` for content that is not a complete, sane MCAP file. In both cases the partial
-        file is removed."""
+        there), ``UploadError`` for content that is not a complete, sane MCAP file and ``UploadDiskFullError`` when
+        the disk fills. In every case the partial file is removed."""
         incoming = self.upload_dir / ".incoming"
-        incoming.mkdir(parents=True, exist_ok=True)
         part = incoming / f"{uuid.uuid4().hex}.part"
         digest = hashlib.sha256()
         size = 0
         head = b""
         try:
+            incoming.mkdir(parents=True, exist_ok=True)
             with part.open("wb") as sink:
                 async for chunk in chunks:
                     if not chunk:
@@ -167,8 +168,13 @@ class UploadStore:
             sha = digest.hexdigest()
             final = self.upload_dir / f"{sha}.mcap"
             key = await asyncio.to_thread(self._keep, part, final, sha)
-        except BaseException:
+        except BaseException as exc:
             part.unlink(missing_ok=True)
+            if isinstance(exc, Exception) and is_disk_full(exc):
+                raise UploadDiskFullError(
+                    "no space left on the server's disk to store the upload; nothing was kept: upload it again "
+                    "once space is freed"
+                ) from exc
             raise
         name = _clean_name(original_name() if callable(original_name) else original_name)
         log.info("stored upload %s (%d bytes) as %s", name, size, key or final.name)

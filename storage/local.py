@@ -9,7 +9,6 @@ once per batch. Temporary files start with ``durable.TMP_PREFIX``; ``abort_stale
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import os
 import time
@@ -17,7 +16,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from durable import TMP_PREFIX, atomic_output, fsync_dir, temp_sibling, write_temp_sibling
+from durable import TMP_PREFIX, atomic_output, fsync_dir, is_disk_full, temp_sibling, write_temp_sibling
 from storage.base import ObjectInfo, ObjectStore, PutResult, Source
 from storage.errors import ObjectCorrupt, ObjectExists, ObjectNotFound, StorageError
 from storage.keys import check_key, check_prefix
@@ -27,7 +26,7 @@ _WRITER_THREADS = 8  # fsync waits on the disk, not the CPU: a few threads let t
 
 
 def _os_error(what: str, exc: OSError) -> StorageError:
-    reason = "disk full" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+    reason = "disk full" if is_disk_full(exc) else (exc.strerror or str(exc))
     return StorageError(f"cannot {what}: {reason}")
 
 

@@ -32,14 +32,15 @@ _RAW_TYPES = ("application/octet-stream", "application/x-mcap", "application/mca
         "The raw body (`application/octet-stream` or `application/x-mcap`; name in `Content-Disposition` or "
         "`X-Filename`) or a `multipart/form-data` part named `file`. Streamed to disk under a size cap (413 "
         "above it), checked to be a complete MCAP within the decompression limits (415 for other content "
-        "types, 422 for bad content), stored under its sha256 and queued for ingestion. The same bytes twice "
+        "types, 422 for bad content; 507 when the server's disk fills, and nothing is kept), stored under its "
+        "sha256 and queued for ingestion. The same bytes twice "
         "give the same log id and job id (and keep the first upload's topics). `topic` and `pose_topic` (query "
         "parameters, for both body kinds) name the point-cloud and pose topics the ingestion reads, for a log with "
         "several; a named topic the log lacks, or several cloud topics beside a named pose topic, is a 422 "
         "`invalid-log` problem that lists the log's topics, and nothing is stored. `pwm inspect LOG` lists them."
     ),
     response_model=UploadAccepted,
-    responses=problem_responses(401, 413, 415, 422, 503),
+    responses=problem_responses(401, 413, 415, 422, 503, 507),
     openapi_extra={
         "requestBody": {
             "required": True,
