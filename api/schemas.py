@@ -241,7 +241,10 @@ class ModelOut(BaseModel):
     version: str = Field(description="version name", examples=["wm-3"])
     parent: str | None = Field(description="version it was fine-tuned from")
     preset: str = Field(description="architecture preset", examples=["bev64-cpu"])
-    status: str = Field(description="candidate | promoted | rejected | retired")
+    status: str = Field(
+        description="candidate | promoted | rejected | retired | quarantined (its stored copy failed its sha256; "
+        "'quarantined' in metrics says why, and 'restored' on the version promoted in its place)"
+    )
     metrics: dict[str, Any] = Field(
         description="what training and evaluation recorded. World models: 'train' (steps, final_loss in nats per "
         "cell, skipped_updates, steps_per_s) and, once a round evaluated them, 'eval' (its 'gate' figures such as "

@@ -35,7 +35,7 @@ from service.job_payloads import (
     WhereNextPayload,
 )
 from service.jobs import JobKind
-from service.registry import PSEUDO_GT, WORLD_MODEL, ModelVersion
+from service.registry import PSEUDO_GT, WORLD_MODEL, CorruptModelError, ModelVersion
 from service.runtime import Runtime
 from service.scheduler import queue_where_next
 from service.worker import Handler, JobContext, JobYieldedError, yields_of
@@ -95,6 +95,7 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 1: fine-tune stage 1 on the buffer, regenerate stale x_star, then queue the HVAE fine-tune."""
     from service.pseudo_gt import regenerate, train_stage1
+    from service.training import TrainRequest
 
     payload = PseudoGtPayload.model_validate(ctx.job.payload)
     sched = rt.settings.scheduler
@@ -115,22 +116,10 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     # (its worker died) continues the newest stage-1 checkpoint, which is this round's own partial one.
     resume = ctx.job.attempts > 1
     current = rt.registry.current(PSEUDO_GT)
-    trained = train_stage1(
-        rt.settings,
-        steps=sched.stage1_steps_per_round,
-        resume=resume,
-        init_from=current.version if current is not None and not resume else None,
-        buffer=rt.buffer,
-        registry=rt.registry,
-        on_progress=reporter("training stage 1"),
-    )
-    regenerated = regenerate(
-        rt.settings,
-        mode="stale",
-        buffer=rt.buffer,
-        registry=rt.registry,
-        on_progress=reporter("regenerating x_star"),
-    )
+    init_from = current.version if current is not None and not resume else None
+    request = TrainRequest(steps=sched.stage1_steps_per_round, resume=resume, init_from=init_from)
+    trained = train_stage1(rt, request, on_progress=reporter("training stage 1"))
+    regenerated = regenerate(rt, mode="stale", on_progress=reporter("regenerating x_star"))
     follow = rt.queue.enqueue(JobKind.FINE_TUNE, FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
 
@@ -194,9 +183,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
     round_metrics = {"new_samples": len(new_ids), "new_fraction": sched.new_fraction, "round": round_no}
     trained = train_and_register(
-        settings,
-        rt.buffer,
-        rt.registry,
+        rt,
         source,
         config,
         run_dir,
@@ -235,8 +222,13 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     settings, sched = rt.settings, rt.settings.scheduler
     payload = EvaluatePayload.model_validate(ctx.job.payload)
     version = payload.version
-    candidate = rt.registry.get(version, WORLD_MODEL)
-    current = rt.registry.current(WORLD_MODEL)
+    try:
+        candidate = rt.registry.get(version, WORLD_MODEL)
+    except CorruptModelError as exc:  # this host downloaded it: its stored copy is corrupt, and now quarantined
+        log.info("round %s: %s quarantined (%s)", payload.round, version, exc)
+        return {"version": version, "outcome": "quarantined", "reason": str(exc), "idle": payload.idle}
+    # Which version only: the references are fetched one by one below, and a corrupt one is skipped.
+    current = rt.registry.current(WORLD_MODEL, local=False)
     val = validation_ids(rt.buffer.ids(split="val"), sched.eval_max_states)
     n = sched.eval_samples
     ctx.report(**JobProgress(stage="evaluate", version=version, states=len(val)).dump())
@@ -262,6 +254,11 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         baseline = {name: gate_metrics(t, n) for name, t in scored_baselines.tables.items()}
         label_sources = scored_baselines.label_sources
         for ref in _references(rt, current, exclude=version):
+            try:
+                ref = rt.registry.local(ref)
+            except CorruptModelError as exc:  # quarantined now; the candidate is compared with the others
+                log.warning("evaluate %s: reference %s skipped: %s", version, ref.version, exc)
+                continue
             model = WorldModel.load(ref.path, device=device)
             scored[ref.version] = gate_metrics(_evaluate_ids(ctx, rt, model, val, n, ref.version), n)
             # Kept with the reference, so the next evaluation picks the best by a recent score on these states.
@@ -300,10 +297,16 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     if current is not None and current.version == version:
         outcome = "already current"
     elif decision_promote:
-        rt.registry.promote(version, WORLD_MODEL)
-        outcome = "promoted"
-        if settings.where_next.enabled:
-            queue_where_next(rt.queue, version)
+        try:
+            # Checks the stored copy every other host downloads, not the one this host scored.
+            rt.registry.promote(version, WORLD_MODEL)
+        except CorruptModelError as exc:
+            outcome, reason = "quarantined", str(exc)
+            rt.registry.update_metrics(version, {"eval": {**evaluation, "decision": "quarantine", "reason": reason}})
+        else:
+            outcome = "promoted"
+            if settings.where_next.enabled:
+                queue_where_next(rt.queue, version)
     else:
         rt.registry.reject(version, WORLD_MODEL, reason=reason)
         outcome = "rejected"
@@ -330,7 +333,7 @@ def _references(rt: Runtime, current: ModelVersion | None, exclude: str) -> list
     promoted = [
         m
         for m in rt.registry.list(WORLD_MODEL)
-        if m.promoted_at is not None and m.status != "rejected" and m.version != exclude
+        if m.promoted_at is not None and m.status not in ("rejected", "quarantined") and m.version != exclude
     ]
 
     def recorded(m: ModelVersion) -> float:
@@ -372,14 +375,12 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         def on_progress(stage: str, done: int, total: int) -> None:
             ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
 
-        result = train_road_labeller(rt.settings, rt.buffer, rt.registry, uploads=rt.uploads, on_progress=on_progress)
+        result = train_road_labeller(rt, on_progress=on_progress)
 
     def on_relabel(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="road labeller: re-label", logs_done=done, logs_total=total).dump())
 
-    result["relabelled"] = relabel_buffer(
-        rt.settings, rt.buffer, rt.registry, on_progress=on_relabel, uploads=rt.uploads
-    )
+    result["relabelled"] = relabel_buffer(rt, on_progress=on_relabel)
     return result  # plain JSON values all the way down (scores are floats, names strings)
 
 

@@ -9,18 +9,24 @@ folder present there is the version (written whole by a rename, on either path) 
 
 Shipped base versions are not published: every host has the package, and materialises them from there. Without a
 bucket there is nothing to do and the registry's paths are used as they are, as before.
+
+A host that holds its own copy (the one that trained the version) never downloads it, so its copy says nothing about
+the stored one every other host reads: ``problem`` checks the stored copy itself, every file against the manifest's
+sha256, before the registry promotes a version (``service.registry``).
 """
 
 from __future__ import annotations
 
 import logging
 import re
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from storage import ObjectStore
-from worldmodel.checkpoint_folder import download_folder, upload_folder
+from storage import ObjectCorrupt, ObjectNotFound, ObjectStore
+from worldmodel.checkpoint_folder import download_folder, stored_files, upload_folder
+from worldmodel.errors import CheckpointError
 
 log = logging.getLogger(__name__)
 
@@ -67,3 +73,28 @@ class ModelFolders:
             return registered
         log.info("downloaded %s %s from %s", kind, version, self.store.url)
         return fetched
+
+    def problem(self, kind: str, version: str) -> str | None:
+        """Why the stored copy of ``version`` is unusable (a file missing, one that does not hash to the manifest's
+        sha256, an unreadable manifest), or None when every file verifies or the store holds no copy (a version
+        registered before the bucket was configured). Reads the store, never a local copy; the files stream
+        through a temporary folder, so a large checkpoint is never held whole. An unreachable store is a
+        ``StorageError``: it says nothing about the bytes."""
+        stored = self._stored(kind, version)
+        try:
+            files = stored_files(stored)
+        except CheckpointError as exc:
+            return str(exc)
+        if files is None:
+            return None
+        with tempfile.TemporaryDirectory(prefix="pwm-verify-") as tmp:
+            for entry in files:
+                name = str(entry["name"])
+                try:
+                    stored.download(name, Path(tmp) / name, sha256=str(entry.get("sha256")))
+                except ObjectNotFound:
+                    return f"{name} of the stored copy in {stored.url} is missing"
+                except ObjectCorrupt:
+                    return f"{name} of the stored copy in {stored.url} does not match its sha256 in the manifest"
+                (Path(tmp) / name).unlink(missing_ok=True)
+        return None

@@ -9,6 +9,13 @@ concurrent promotions can never leave two versions promoted.
 With ``folders`` (a bucket is configured: ``service.model_folders``) a version's folder is published to the store
 before its row exists, and ``current`` and ``get`` return versions whose ``path`` is a folder on this host,
 downloaded from the store when another host published it.
+
+A version whose stored copy does not match its manifest is ``quarantined``: never promoted again, kept with its
+reason (``metrics["quarantined"]``) for an operator to look at. ``promote`` checks the stored copy first (the host
+that trained a version scores its own copy, which says nothing about the bytes every other host downloads), and a
+host whose download of a version fails its sha256 quarantines it. Quarantining the promoted version promotes the
+newest earlier promoted version whose stored copy verifies (finally the shipped base, which every host has), so a
+server started afterwards has a promoted version it can load rather than none.
 """
 
 from __future__ import annotations
@@ -29,11 +36,12 @@ from replay.db import snapshot, transaction
 from replay.schema import ModelRow
 from service.errors import ConflictError, NoModelError, NotFoundError
 from service.model_folders import ModelFolders
+from worldmodel.errors import CheckpointError
 
 log = logging.getLogger(__name__)
 
 ModelKind = Literal["world-model", "pseudo-gt", "road-labeller"]
-ModelStatus = Literal["candidate", "promoted", "rejected", "retired"]
+ModelStatus = Literal["candidate", "promoted", "rejected", "retired", "quarantined"]
 MODEL_KINDS: tuple[str, ...] = get_args(ModelKind)
 MODEL_STATUSES: tuple[str, ...] = get_args(ModelStatus)
 WORLD_MODEL = "world-model"
@@ -46,6 +54,10 @@ NO_PROMOTED: dict[str, str] = {
     PSEUDO_GT: "no pseudo-ground-truth model yet: run `pwm train --stage pseudo-gt` first",
     ROAD_LABELLER: "no promoted road labeller: run `pwm train --stage road-labeller` first",
 }
+
+
+class CorruptModelError(ConflictError):
+    """A version whose stored copy does not match its manifest: refused, and quarantined in the registry."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +78,15 @@ class ModelVersion:
     @classmethod
     def from_row(cls, row: ModelRow) -> ModelVersion:
         return snapshot(cls, row)
+
+
+@dataclass(frozen=True)
+class Quarantined:
+    """A quarantined version, and the earlier version promoted in its place (None: it was not the promoted one, or
+    no earlier version verifies)."""
+
+    version: ModelVersion
+    restored: ModelVersion | None
 
 
 class ModelRegistry:
@@ -133,16 +154,18 @@ class ModelRegistry:
     def promote(self, version: str, kind: str = WORLD_MODEL) -> ModelVersion:
         """Make ``version`` the served one; the previously promoted version becomes ``retired``.
 
-        Promoting an older (retired) version is a rollback. A rejected version is refused with
-        ``ConflictError``; promoting the version already promoted changes nothing."""
+        Promoting an older (retired) version is a rollback. A rejected or quarantined version is refused with
+        ``ConflictError``; promoting the version already promoted changes nothing. With ``folders`` the stored copy
+        is checked first: one that does not verify is quarantined and refused (``CorruptModelError``)."""
         _check_kind(kind)
+        self._refuse_corrupt(self._version(kind, version))
         with transaction(self._factory) as session:
             self._serialise(session, kind)
             row = self._registered(session, kind, version)
             if row.status == "promoted":
                 return ModelVersion.from_row(row)
-            if row.status == "rejected":
-                raise ConflictError(f"{kind} version {version} was rejected and cannot be promoted")
+            if row.status in ("rejected", "quarantined"):
+                raise ConflictError(f"{kind} version {version} was {row.status} and cannot be promoted")
             now = dt.datetime.now(dt.UTC)
             previous_row = self._promoted(session, kind)
             previous = previous_row.version if previous_row is not None else "none"
@@ -179,6 +202,70 @@ class ModelRegistry:
             session.flush()
             return ModelVersion.from_row(row)
 
+    def problem(self, version: ModelVersion) -> str | None:
+        """Why ``version``'s stored copy is unusable (``ModelFolders.problem``); None when it verifies, and always
+        without ``folders`` or for a shipped base version (every host makes that one from its package)."""
+        if self.folders is None or is_base(version.metrics):
+            return None
+        return self.folders.problem(version.kind, version.version)
+
+    def quarantine(self, version: str, kind: str = WORLD_MODEL, reason: str = "") -> Quarantined:
+        """Mark ``version`` quarantined with ``reason`` (it stays listed; it is never promoted again). When it was
+        the promoted version, the newest earlier promoted version whose stored copy verifies is promoted in the same
+        transaction (an earlier one that does not verify is quarantined too); nothing is promoted when none does."""
+        _check_kind(kind)
+        quarantined = {"reason": reason, "at": dt.datetime.now(dt.UTC).isoformat()}
+        # Stored copies are read outside the transaction: a download must not hold the promotion lock.
+        restore = self._verified_fallback(kind, version) if self._version(kind, version).status == "promoted" else None
+        with transaction(self._factory) as session:
+            self._serialise(session, kind)
+            row = self._registered(session, kind, version)
+            if row.status == "quarantined":
+                return Quarantined(ModelVersion.from_row(row), None)
+            was_promoted = row.status == "promoted"
+            row.status = "quarantined"
+            row.metrics = {**(row.metrics or {}), "quarantined": quarantined}
+            restored = None
+            if was_promoted and restore is not None:
+                back = self._row(session, kind, restore)
+                if back is not None and back.status == "retired":  # not quarantined or promoted meanwhile
+                    back.status = "promoted"
+                    back.promoted_at = dt.datetime.now(dt.UTC)
+                    back.metrics = {**(back.metrics or {}), "restored": {**quarantined, "instead_of": version}}
+                    restored = back
+            session.flush()
+            result = Quarantined(
+                ModelVersion.from_row(row), ModelVersion.from_row(restored) if restored is not None else None
+            )
+        if was_promoted:
+            now = result.restored.version if result.restored is not None else "none (no earlier version verifies)"
+            log.error("quarantined the promoted %s %s (%s); promoted now: %s", kind, version, reason, now)
+        else:
+            log.error("quarantined %s %s (%s)", kind, version, reason)
+        return result
+
+    def _verified_fallback(self, kind: str, version: str) -> str | None:
+        """The newest version promoted before (most recent promotion first) whose stored copy verifies; the ones
+        found corrupt on the way are quarantined."""
+        earlier = sorted(
+            (m for m in self.list(kind) if m.promoted_at is not None and m.status == "retired"),
+            key=lambda m: (m.promoted_at, m.id),
+            reverse=True,
+        )
+        for candidate in earlier:
+            problem = self.problem(candidate)
+            if problem is None:
+                return candidate.version
+            self.quarantine(candidate.version, kind, reason=problem)
+        return None
+
+    def _refuse_corrupt(self, version: ModelVersion) -> None:
+        """Quarantine ``version`` and raise ``CorruptModelError`` when its stored copy does not verify."""
+        problem = self.problem(version)
+        if problem is not None:
+            self.quarantine(version.version, version.kind, reason=problem)
+            raise CorruptModelError(f"{version.kind} version {version.version} is quarantined: {problem}")
+
     def update_metrics(self, version: str, metrics: dict[str, Any], kind: str = WORLD_MODEL) -> ModelVersion:
         """Merge ``metrics`` (an evaluation's figures) into a version's metrics."""
         _check_kind(kind)
@@ -197,19 +284,28 @@ class ModelRegistry:
             found = ModelVersion.from_row(row) if row is not None else None
         return self.local(found) if found is not None and local else found
 
-    def get(self, version: str, kind: str = WORLD_MODEL) -> ModelVersion:
+    def get(self, version: str, kind: str = WORLD_MODEL, *, local: bool = True) -> ModelVersion:
+        """A registered version (``NotFoundError`` otherwise); ``local`` as for :meth:`current`."""
+        found = self._version(kind, version)
+        return self.local(found) if local else found
+
+    def _version(self, kind: str, version: str) -> ModelVersion:
         _check_kind(kind)
         with self._factory() as session:
-            row = self._registered(session, kind, version)
-            found = ModelVersion.from_row(row)
-        return self.local(found)
+            return ModelVersion.from_row(self._registered(session, kind, version))
 
     def local(self, version: ModelVersion) -> ModelVersion:
         """``version`` with a ``path`` on this host: downloaded from the store when it is not here yet (with
-        ``folders``; without, the registered path as it is)."""
+        ``folders``; without, the registered path as it is). A download refused because the stored copy does not
+        verify quarantines the version (``CorruptModelError``); another failure (the store unreachable) is raised
+        as it is, since it says nothing about the bytes."""
         if self.folders is None:
             return version
-        path = self.folders.local(version.kind, version.version, version.path, shipped=is_base(version.metrics))
+        try:
+            path = self.folders.local(version.kind, version.version, version.path, shipped=is_base(version.metrics))
+        except CheckpointError:
+            self._refuse_corrupt(version)
+            raise
         return dataclasses.replace(version, path=str(path))
 
     def list(self, kind: str | None = None) -> builtins.list[ModelVersion]:
