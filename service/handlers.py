@@ -95,7 +95,6 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 1: fine-tune stage 1 on the buffer, regenerate stale x_star, then queue the HVAE fine-tune."""
     from service.pseudo_gt import regenerate, train_stage1
-    from service.training import TrainRequest
 
     payload = PseudoGtPayload.model_validate(ctx.job.payload)
     sched = rt.settings.scheduler
@@ -116,10 +115,22 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     # (its worker died) continues the newest stage-1 checkpoint, which is this round's own partial one.
     resume = ctx.job.attempts > 1
     current = rt.registry.current(PSEUDO_GT)
-    init_from = current.version if current is not None and not resume else None
-    request = TrainRequest(steps=sched.stage1_steps_per_round, resume=resume, init_from=init_from)
-    trained = train_stage1(rt, request, on_progress=reporter("training stage 1"))
-    regenerated = regenerate(rt, mode="stale", on_progress=reporter("regenerating x_star"))
+    trained = train_stage1(
+        rt.settings,
+        steps=sched.stage1_steps_per_round,
+        resume=resume,
+        init_from=current.version if current is not None and not resume else None,
+        buffer=rt.buffer,
+        registry=rt.registry,
+        on_progress=reporter("training stage 1"),
+    )
+    regenerated = regenerate(
+        rt.settings,
+        mode="stale",
+        buffer=rt.buffer,
+        registry=rt.registry,
+        on_progress=reporter("regenerating x_star"),
+    )
     follow = rt.queue.enqueue(JobKind.FINE_TUNE, FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
 
@@ -183,7 +194,9 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
     round_metrics = {"new_samples": len(new_ids), "new_fraction": sched.new_fraction, "round": round_no}
     trained = train_and_register(
-        rt,
+        settings,
+        rt.buffer,
+        rt.registry,
         source,
         config,
         run_dir,
@@ -375,12 +388,14 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         def on_progress(stage: str, done: int, total: int) -> None:
             ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
 
-        result = train_road_labeller(rt, on_progress=on_progress)
+        result = train_road_labeller(rt.settings, rt.buffer, rt.registry, uploads=rt.uploads, on_progress=on_progress)
 
     def on_relabel(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="road labeller: re-label", logs_done=done, logs_total=total).dump())
 
-    result["relabelled"] = relabel_buffer(rt, on_progress=on_relabel)
+    result["relabelled"] = relabel_buffer(
+        rt.settings, rt.buffer, rt.registry, on_progress=on_relabel, uploads=rt.uploads
+    )
     return result  # plain JSON values all the way down (scores are floats, names strings)
 
 
