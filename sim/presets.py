@@ -85,55 +85,51 @@ BASE_LAYOUT = LayoutParams(
 )
 
 
-GRID = WorldParams(
-    family="grid",
-    setting="urban",
-    roads=RoadParams(GRID_BORDER, GRID_PROFILES, SUBURB_CUL_DE_SAC, ROUNDABOUT_RING, DEFAULT_BULB, 0.0),
-    layout=replace(BASE_LAYOUT, kind="grid", block_m=(80.0, 130.0), prune=0.08),
-    surface=_surface(0.05),
-    scene=SceneParams(
-        (14, 26), (0.5, 3.0), (12, 24), (12, 28), (8, 30), 0.9, 14.0, 0.6, 30.0, 0.65, 0.0, 2.0, DEFAULT_MOVING_CARS
-    ),
-    sensor=DEFAULT_SENSOR,
+GRID_ROADS = RoadParams(GRID_BORDER, GRID_PROFILES, SUBURB_CUL_DE_SAC, ROUNDABOUT_RING, DEFAULT_BULB, 0.0)
+SUBURB_ROADS = RoadParams(
+    SUBURB_COLLECTOR, ((1.0, SUBURB_LOCAL),), SUBURB_CUL_DE_SAC, ROUNDABOUT_RING, DEFAULT_BULB, 0.0
 )
-SUBURBAN = WorldParams(
-    family="suburban",
-    setting="suburban",
-    roads=RoadParams(SUBURB_COLLECTOR, ((1.0, SUBURB_LOCAL),), SUBURB_CUL_DE_SAC, ROUNDABOUT_RING, DEFAULT_BULB, 0.0),
-    layout=replace(
-        BASE_LAYOUT,
-        kind="suburban",
-        block_m=(100.0, 140.0),
-        jitter_m=14.0,
-        bend=0.15,
-        prune=0.15,
-        roundabout_share=0.5,
-        cul_de_sac_rate=0.25,
-        cul_de_sac_min=2,
-    ),
-    surface=_surface(0.12),
-    scene=SceneParams(
-        (16, 26), (4.0, 9.0), (9, 14), (9, 16), (4, 8), 0.8, 12.0, 0.7, 35.0, 0.5, 0.25, 6.0, DEFAULT_MOVING_CARS
-    ),
-    sensor=DEFAULT_SENSOR,
+RURAL_ROADS = RoadParams(RURAL_MAIN, ((1.0, RURAL_MINOR),), RURAL_TRACK, ROUNDABOUT_RING, DEFAULT_BULB, 0.0)
+
+GRID_LAYOUT = replace(BASE_LAYOUT, prune=0.08)
+SUBURB_LAYOUT = replace(
+    BASE_LAYOUT,
+    kind="suburban",
+    block_m=(100.0, 140.0),
+    jitter_m=14.0,
+    bend=0.15,
+    prune=0.15,
+    roundabout_share=0.5,
+    cul_de_sac_rate=0.25,
+    cul_de_sac_min=2,
 )
-RURAL = WorldParams(
-    family="rural",
-    setting="rural",
-    roads=RoadParams(RURAL_MAIN, ((1.0, RURAL_MINOR),), RURAL_TRACK, ROUNDABOUT_RING, DEFAULT_BULB, 0.0),
-    layout=replace(
-        BASE_LAYOUT,
-        kind="rural",
-        bend=0.12,
-        stem_bend=0.1,
-        wobble_m=(6.0, 22.0),
-        crossing_chance=0.5,
-        cul_de_sac_min=2,
-    ),
-    surface=_surface(0.25),
-    scene=SceneParams(
-        (40, 90), (8.0, 25.0), (8, 16), (10, 22), (4, 7), 0.45, 10.0, 0.55, 50.0, 0.0, 0.6, 14.0, DEFAULT_MOVING_CARS
-    ),
-    sensor=DEFAULT_SENSOR,
+RURAL_LAYOUT = replace(BASE_LAYOUT, kind="rural", bend=0.12, stem_bend=0.1, cul_de_sac_min=2)
+
+# Buildings (spacing, setback, depth, width, height, chance), trees (spacing, chance), poles, parked cars, fences,
+# bushes, moving cars: SceneParams's fields in order.
+GRID_SCENE = SceneParams(
+    (14, 26), (0.5, 3.0), (12, 24), (12, 28), (8, 30), 0.9, 14.0, 0.6, 30.0, 0.65, 0.0, 2.0, DEFAULT_MOVING_CARS
 )
-PRESETS: dict[str, WorldParams] = {"grid": GRID, "suburban": SUBURBAN, "rural": RURAL}
+SUBURB_SCENE = SceneParams(
+    (16, 26), (4.0, 9.0), (9, 14), (9, 16), (4, 8), 0.8, 12.0, 0.7, 35.0, 0.5, 0.25, 6.0, DEFAULT_MOVING_CARS
+)
+RURAL_SCENE = SceneParams(
+    (40, 90), (8.0, 25.0), (8, 16), (10, 22), (4, 7), 0.45, 10.0, 0.55, 50.0, 0.0, 0.6, 14.0, DEFAULT_MOVING_CARS
+)
+
+
+def _named_style(
+    family: str, setting: str, roads: RoadParams, layout: LayoutParams, relief_m: float, scene: SceneParams
+) -> WorldParams:
+    """A named style: what sets it apart, with the named materials and ``DEFAULT_SENSOR`` every style shares."""
+    return WorldParams(family, setting, roads, layout, _surface(relief_m), scene, DEFAULT_SENSOR)
+
+
+PRESETS: dict[str, WorldParams] = {
+    style.family: style
+    for style in (
+        _named_style("grid", "urban", GRID_ROADS, GRID_LAYOUT, 0.05, GRID_SCENE),
+        _named_style("suburban", "suburban", SUBURB_ROADS, SUBURB_LAYOUT, 0.12, SUBURB_SCENE),
+        _named_style("rural", "rural", RURAL_ROADS, RURAL_LAYOUT, 0.25, RURAL_SCENE),
+    )
+}

@@ -15,8 +15,16 @@ from numpy.typing import NDArray
 F = NDArray[np.float64]
 
 
+@dataclass(kw_only=True)
+class _Primitives:
+    """What every primitive carries: its SemanticKITTI label and the mean lidar return of the object."""
+
+    label: NDArray[np.int64]
+    intensity: F
+
+
 @dataclass
-class Boxes:
+class Boxes(_Primitives):
     """Upright boxes: centre (cx, cy), half sizes (hx, hy) along the box axes, heading yaw, z from z0 to z1."""
 
     cx: F
@@ -26,8 +34,6 @@ class Boxes:
     yaw: F
     z0: F
     z1: F
-    label: NDArray[np.int64]
-    intensity: F
 
     @property
     def bound(self) -> F:
@@ -36,16 +42,12 @@ class Boxes:
 
 
 @dataclass
-class Cylinders:
-    """Upright cylinders: axis at (cx, cy), radius r, z from z0 to z1."""
+class _Round(_Primitives):
+    """A primitive round about a vertical axis at (cx, cy), radius r: its bounding circle is that radius."""
 
     cx: F
     cy: F
     r: F
-    z0: F
-    z1: F
-    label: NDArray[np.int64]
-    intensity: F
 
     @property
     def bound(self) -> F:
@@ -53,20 +55,19 @@ class Cylinders:
 
 
 @dataclass
-class Ellipsoids:
+class Cylinders(_Round):
+    """Upright cylinders: axis at (cx, cy), radius r, z from z0 to z1."""
+
+    z0: F
+    z1: F
+
+
+@dataclass
+class Ellipsoids(_Round):
     """Upright ellipsoids of revolution: centre (cx, cy, cz), horizontal radius r, vertical half height h."""
 
-    cx: F
-    cy: F
     cz: F
-    r: F
     h: F
-    label: NDArray[np.int64]
-    intensity: F
-
-    @property
-    def bound(self) -> F:
-        return self.r
 
     @property
     def z0(self) -> F:

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from sim.labels import REFLECTIVITY, Label
 from sim.network import RoadNetwork
 from sim.route import Route, plan_route
-from sim.scene import Boxes
+from sim.scene import Boxes, empty_boxes
 from sim.surface import Surface
 
 EGO_CLEARANCE_M = 4.5  # a car this close to the sensor would overlap the ego car: leave it out of that scan
@@ -62,8 +62,7 @@ class Traffic:
     def boxes_at(self, t: float, ego_xy: tuple[float, float]) -> Boxes:
         """Each car as a body box and a cabin box at time ``t`` (cars next to the ego sensor left out)."""
         if not self.routes:
-            xs = np.zeros(0)
-            return Boxes(xs, xs, xs, xs, xs, xs, xs, np.zeros(0, dtype=np.int64), xs)
+            return empty_boxes()
         poses = np.array([r.poses(np.array([t]))[:3] for r in self.routes])[:, :, 0]
         x, y, yaw = poses[:, 0], poses[:, 1], poses[:, 2]
         keep = np.hypot(x - ego_xy[0], y - ego_xy[1]) > EGO_CLEARANCE_M
