@@ -80,18 +80,29 @@ def classify_geometric(
     height = np.where(occupied, lowest, _NO_GROUND).reshape(side, side)  # finite, so differences stay defined
     flat2 = flat.reshape(side, side)
 
+    road = _road_cells(flat2, bright.reshape(side, side), height, rules).reshape(-1)
+    classes[idx[road[cell] & in_band]] = PointClass.ROAD
+    ground[idx[in_band & flat[cell]]] = True
+    return classes, ground
+
+
+def _road_cells(
+    flat: NDArray[np.bool_], bright: NDArray[np.bool_], height: NDArray[np.float64], rules: GroundRules
+) -> NDArray[np.bool_]:
+    """The road cells of the square grid around the sensor (all False when no flat cell near it seeds road)."""
+    side = flat.shape[0]
     # 2. Seeds: flat cells near the sensor at the local ground level (the lower half of nearby cell heights).
-    centres = (np.arange(side) - half + 0.5) * rules.cell_m
+    centres = (np.arange(side) - side // 2 + 0.5) * rules.cell_m
     radius = np.hypot(centres[:, None], centres[None, :])
-    nearby = flat2 & (radius <= rules.seed_radius_m)
+    nearby = flat & (radius <= rules.seed_radius_m)
     if not nearby.any():
-        return _finish(classes, ground, idx, cell, in_band, np.zeros(side * side, bool), flat)
+        return np.zeros_like(flat)
     local = height[nearby]
     level = float(np.median(local[local <= np.median(local)]))
-    road = nearby & (np.abs(height - level) <= rules.seed_tolerance_m) & ~bright.reshape(side, side)
+    road = nearby & (np.abs(height - level) <= rules.seed_tolerance_m) & ~bright
 
     # 3. Region growing into flat neighbours across small height steps (vectorised, one ring per pass).
-    candidates = flat2 & ~bright.reshape(side, side)
+    candidates = flat & ~bright
     padded_h = np.pad(height, 1, constant_values=_NO_GROUND)
     while True:
         padded_r = np.pad(road, 1)
@@ -102,21 +113,5 @@ def classify_geometric(
             grow |= neighbour_road & (np.abs(neighbour_h - height) <= rules.max_step_m)
         grow &= candidates & ~road
         if not grow.any():
-            break
+            return road
         road |= grow
-    return _finish(classes, ground, idx, cell, in_band, road.reshape(-1), flat)
-
-
-def _finish(
-    classes: NDArray[np.uint8],
-    ground: NDArray[np.bool_],
-    idx: NDArray[np.int64],
-    cell: NDArray[np.int64],
-    in_band: NDArray[np.bool_],
-    road_cells: NDArray[np.bool_],
-    flat_cells: NDArray[np.bool_],
-) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
-    is_road = road_cells[cell] & in_band
-    classes[idx[is_road]] = PointClass.ROAD
-    ground[idx[in_band & flat_cells[cell]]] = True
-    return classes, ground

@@ -21,7 +21,7 @@ import logging
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -128,15 +128,10 @@ class SimConfig(BaseModel):
         return self.model_copy(update=unset) if unset else self
 
     def lidar(self) -> LidarModel:
+        """The sensor: each field of ``LidarModel`` this config has takes the config's value, the rest their
+        defaults."""
         return LidarModel(
-            beams=self.beams,
-            fov_up_deg=self.fov_up_deg,
-            fov_down_deg=self.fov_down_deg,
-            columns=self.columns,
-            max_range_m=self.max_range_m,
-            range_noise_m=self.range_noise_m,
-            dropout=self.dropout,
-            intensity_gain=self.intensity_gain,
+            **{f.name: getattr(self, f.name) for f in fields(LidarModel) if f.name in SimConfig.model_fields}
         )
 
     @property
