@@ -13,7 +13,7 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from replay.queries import BEFORE_FIRST_SEQ, new_sample_ids, newest_seq
 from service.continual import (
@@ -38,6 +38,7 @@ from service.jobs import JobKind
 from service.registry import PSEUDO_GT, WORLD_MODEL, CorruptModelError, ModelVersion
 from service.runtime import Runtime
 from service.scheduler import queue_where_next
+from service.uploads import CorruptUploadError, fetch_upload, quarantine_local_upload
 from service.worker import Handler, JobContext, JobYieldedError, yields_of
 from worldmodel.metrics import EvalTable, sample_counts_up_to
 
@@ -58,9 +59,12 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     path = Path(payload.path)
     if payload.object_key is not None and rt.uploads is not None and payload.sha256 is not None:
         # Accepted by a replica on any host: fetched from the bucket into this host's upload folder (scratch).
-        from service.uploads import fetch_upload
-
-        path = fetch_upload(rt.uploads, payload.object_key, rt.settings.upload_dir / payload.object_key, payload.sha256)
+        try:
+            path = fetch_upload(
+                rt.uploads, payload.object_key, rt.settings.upload_dir / payload.object_key, payload.sha256
+            )
+        except CorruptUploadError as exc:  # quarantined in the bucket
+            _failed_upload(rt, payload.log_id, exc)
     if not path.is_file():
         raise NotFoundError(f"log file {path} of job {ctx.job.id} is missing")
     started = time.monotonic()
@@ -80,16 +84,30 @@ def handle_ingest(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
     from service.road_labeller import promoted_labeller
 
-    report = ingest_into_buffer(
-        path,
-        rt.buffer,
-        rt.settings,
-        topic=payload.topic,
-        pose_topic=payload.pose_topic,
-        on_progress=on_progress,
-        road_labeller=promoted_labeller(rt.registry, rt.settings),
-    )
+    try:
+        report = ingest_into_buffer(
+            path,
+            rt.buffer,
+            rt.settings,
+            topic=payload.topic,
+            pose_topic=payload.pose_topic,
+            on_progress=on_progress,
+            road_labeller=promoted_labeller(rt.registry, rt.settings),
+            expected_sha256=payload.sha256,
+        )
+    except CorruptUploadError as exc:  # this host's copy: quarantined when it is the upload folder's
+        if path.parent.resolve() == rt.settings.upload_dir.resolve():
+            where = quarantine_local_upload(path, rt.settings.upload_dir, str(payload.sha256), str(exc))
+            exc = CorruptUploadError(f"{exc}: quarantined as {where}; upload the log again")
+        _failed_upload(rt, payload.log_id, exc)
     return report.model_dump(mode="json")
+
+
+def _failed_upload(rt: Runtime, log_id: int, exc: CorruptUploadError) -> NoReturn:
+    """Fail an ingestion for good: bytes that fail their sha256 fail every attempt. The log says why (the logs
+    API shows it)."""
+    rt.buffer.update_log(log_id, status="failed", error=f"{type(exc).__name__}: {exc}")
+    raise exc
 
 
 def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:

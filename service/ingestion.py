@@ -25,6 +25,7 @@ from replay.records import LogRecord
 from service.errors import JobInterruptedError
 from service.ingest_progress import MonotonicProgress
 from service.settings import Settings
+from service.uploads import CorruptUploadError
 
 log = logging.getLogger(__name__)
 
@@ -96,14 +97,20 @@ def ingest_into_buffer(
     skip_existing: bool = True,
     config: IngestConfig | None = None,
     road_labeller: RoadLabeller | None = None,
+    expected_sha256: str | None = None,
 ) -> IngestReport:
     """Ingest one MCAP log into ``buffer``; the log row ends ``ok``, ``partial``, ``too_short``, ``refused`` (not
     one usable point cloud; ``error`` says why) or ``failed`` (then re-raised). ``topic`` / ``pose_topic`` name the
     cloud and pose topics (else the config's, else the log's only one). ``road_labeller`` labels clouds without
-    labels (else the geometric fallback does)."""
+    labels (else the geometric fallback does). ``expected_sha256``: the digest the log was accepted with (an
+    upload's); bytes that hash otherwise are ``CorruptUploadError`` before anything is registered, since a log is
+    known by its hash and other bytes would be another log."""
     path = Path(path)
     size = path.stat().st_size
-    record = buffer.register_log(file_sha256(path), path.name, size, path=str(path.resolve()))
+    sha256 = file_sha256(path)
+    if expected_sha256 is not None and sha256 != expected_sha256:
+        raise CorruptUploadError(f"the stored upload {path} does not match its sha256 {expected_sha256[:12]}")
+    record = buffer.register_log(sha256, path.name, size, path=str(path.resolve()))
     cfg = config or get_ingest_config(settings)
     cfg = replace(
         cfg,

@@ -13,6 +13,11 @@ checked local file to the bucket as ``<sha256>.mcap`` (streamed in multipart par
 object becomes visible) and the local file is removed: the ingestion job names the object, and whichever worker
 claims it, on any host, fetches it into its own upload folder (``fetch_upload``). The job queue's one ingestion
 job per log (``unique_on="log_id"``) and the log's unique sha256 make an upload to any replica one ingestion.
+
+An accepted log whose stored bytes no longer hash to its sha256 (bit rot, a damaged disk or bucket) can never become
+right by trying again: ``CorruptUploadError`` fails its ingestion at once, and the bytes are moved below
+``quarantine/`` (of the bucket's ``uploads/``, or of the upload folder) with a note of why, out of every reader's way
+and kept for an operator (``quarantine_upload``). The same log uploaded again is stored and ingested afresh.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import asyncio
 import builtins
 import datetime as dt
 import hashlib
+import json
 import logging
 import os
 import uuid
@@ -42,9 +48,16 @@ from replay.records import LogRecord
 from service.errors import NotFoundError, UploadDiskFullError, UploadError, UploadStorageError, UploadTooLargeError
 from service.job_payloads import IngestPayload
 from service.jobs import Job, JobKind, JobQueue
-from storage import ObjectNotFound, ObjectStore, StorageError
+from storage import ObjectCorrupt, ObjectNotFound, ObjectStore, StorageError
 
 log = logging.getLogger(__name__)
+
+QUARANTINE = "quarantine"  # below the uploads (bucket prefix or folder): logs whose bytes failed their sha256
+
+
+class CorruptUploadError(UploadError):
+    """An accepted log whose stored bytes do not hash to its sha256: refused for good (retrying reads the same
+    bytes), and quarantined."""
 
 
 @dataclass(frozen=True)
@@ -209,7 +222,47 @@ def fetch_upload(objects: ObjectStore, key: str, dest: Path, sha256: str) -> Pat
         objects.download(key, dest, sha256=sha256)
     except ObjectNotFound as exc:
         raise NotFoundError(f"log {key} is neither on this host nor in {objects.url}") from exc
+    except ObjectCorrupt as exc:
+        reason = f"the stored upload {key} in {objects.url} does not match its sha256 {sha256[:12]}"
+        where = quarantine_upload(objects, key, dest.parent, sha256, reason)
+        raise CorruptUploadError(f"{reason}: quarantined as {where}; upload the log again") from exc
     return dest
+
+
+def quarantine_upload(objects: ObjectStore, key: str, scratch: Path, sha256: str, reason: str) -> str:
+    """Move the upload ``key`` to ``quarantine/<key>`` of ``objects``, beside a JSON note (``<key>.json``: the
+    reason, the sha256 expected and the one the bytes have, when); returns the quarantined key. ``scratch`` is a
+    folder on this host the bytes stream through (the store has no rename). Nothing happens to an object another
+    host has quarantined already."""
+    target = f"{QUARANTINE}/{key}"
+    copy = scratch / f"{key}.quarantine"
+    try:
+        objects.download(key, copy)
+        with copy.open("rb") as stream:
+            put = objects.put_stream(target, stream)
+    except ObjectNotFound:
+        return target
+    finally:
+        copy.unlink(missing_ok=True)
+    note = {"reason": reason, "expected_sha256": sha256, "sha256": put.sha256, "bytes": put.size}
+    note["quarantined_at"] = dt.datetime.now(dt.UTC).isoformat()
+    objects.put(f"{target}.json", json.dumps(note, sort_keys=True).encode())
+    objects.delete(key)
+    log.error("quarantined upload %s as %s: %s", key, target, reason)
+    return target
+
+
+def quarantine_local_upload(path: Path, upload_dir: Path, sha256: str, reason: str) -> Path:
+    """``quarantine_upload`` for a log kept in the upload folder: renamed to ``<upload_dir>/quarantine/``, beside
+    its note; returns where it went."""
+    folder = upload_dir / QUARANTINE
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / path.name
+    note = {"reason": reason, "expected_sha256": sha256, "quarantined_at": dt.datetime.now(dt.UTC).isoformat()}
+    (folder / f"{path.name}.json").write_text(json.dumps(note, sort_keys=True))
+    os.replace(path, target)
+    log.error("quarantined upload %s as %s: %s", path, target, reason)
+    return target
 
 
 def upload_key(sha256: str) -> str:
@@ -239,6 +292,9 @@ def log_file_here(
     try:
         return fetch_upload(objects, key, dest, record.sha256)
     except NotFoundError:  # a log registered on some host's disk only (``pwm ingest``), never uploaded
+        return None
+    except CorruptUploadError as exc:  # quarantined now: this log has no usable file anywhere
+        log.warning("log %d: %s", record.id, exc)
         return None
 
 
