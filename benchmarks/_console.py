@@ -1,5 +1,5 @@
 """For the benchmarks that drive pwm as a user would: where the ``pwm`` console script is, a free port to serve
-on, and how a ``pwm`` process they started is stopped."""
+on, how a ``pwm`` process they started is stopped, and waiting for what it should do."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ import signal
 import socket
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,3 +44,14 @@ def stop_pwm(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout_s: 
         proc.wait()
         return False
     return True
+
+
+def wait_until(pred: Callable[[], Any], timeout_s: float, what: str, error: type[Exception] = TimeoutError) -> Any:
+    """``pred()``'s first true value, polled every 0.1 s; ``error`` naming ``what`` when ``timeout_s`` ran out."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise error(f"timed out after {timeout_s:.0f} s waiting for {what}")

@@ -16,6 +16,7 @@ from sqlalchemy import create_engine, func, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
+from benchmarks._console import wait_until
 from benchmarks._faults_drives import Drive
 from benchmarks._faults_postgres import PrivatePostgres
 from benchmarks._faults_stack import LEASE_S, WORKERS, Stack, upload
@@ -79,13 +80,7 @@ class Context:
 
 
 def wait(pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise FaultMissed(f"timed out after {timeout_s:.0f} s waiting for {what}")
+    return wait_until(pred, timeout_s, what, FaultMissed)
 
 
 def _ingesting(ctx: Context) -> JobRow:
@@ -135,13 +130,18 @@ def _step(row: JobRow) -> tuple[int, int]:
     return int(progress.get("step") or 0), int(progress.get("steps") or 0)
 
 
-def _kill_owner(ctx: Context, job: JobRow) -> tuple[float, float]:
-    """SIGKILL the worker that holds ``job``, then wait until the job has ended; the kill's start and end."""
+def _during(ctx: Context, job: JobRow, fault: Callable[[], object]) -> tuple[float, float]:
+    """Inject ``fault`` while ``job`` is under way, then wait until the job has ended; the fault's start and end."""
     start = time.monotonic()
-    ctx.stack.kill(str(job.worker))
+    fault()
     end = time.monotonic()
     _done(ctx, job.id)
     return start, end
+
+
+def _kill_owner(ctx: Context, job: JobRow) -> tuple[float, float]:
+    """SIGKILL the worker that holds ``job``, then wait until the job has ended; the kill's start and end."""
+    return _during(ctx, job, lambda: ctx.stack.kill(str(job.worker)))
 
 
 def kill_worker_ingesting(ctx: Context) -> tuple[float, float]:
@@ -188,22 +188,13 @@ def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
 
 
 def restart_postgres_ingesting(ctx: Context) -> tuple[float, float]:
-    job = _ingesting(ctx)
-    start = time.monotonic()
-    ctx.postgres.restart()
-    end = time.monotonic()
-    _done(ctx, job.id)
-    return start, end
+    return _during(ctx, _ingesting(ctx), ctx.postgres.restart)
 
 
 def restart_postgres_promoting(ctx: Context) -> tuple[float, float]:
     job = _in_stage(ctx, "evaluate")
     ctx.jitter(0.5)
-    start = time.monotonic()
-    ctx.postgres.restart()
-    end = time.monotonic()
-    _done(ctx, job.id)
-    return start, end
+    return _during(ctx, job, ctx.postgres.restart)
 
 
 def kill_api(ctx: Context) -> tuple[float, float]:

@@ -22,31 +22,18 @@ import yaml
 
 from benchmarks._console import free_port, pwm_script, stop_pwm
 from service.settings import Settings, load_settings
+from service.settings_small import small_loop_sections
 from storage.seaweedfs import SeaweedServer
 
 LEASE_S = 10.0  # 3 s leases were lost to heartbeats starved on 2 busy cores: takeovers of live workers
 WORKERS = ("worker-1", "worker-2")
 GRID = 64
 
+# What the fault runs add to the small preset (service.settings_small): longer leases, poses from the log, commits of 2
+# samples, a quick model poll, no where-next map, PyTorch sampling.
 _SECTIONS: dict[str, dict[str, Any]] = {
-    "perception": {"grid_size": GRID, "past_m": 20.0, "future_m": 20.0, "memory_m": 60.0, "stride_m": 2.0},
-    "worldmodel": {"preset": "tiny", "batch_size": 4, "device": "cpu", "num_threads": 1},
-    "scheduler": {
-        "min_new_samples": 4,
-        "steps_per_round": 4,
-        "bootstrap_steps": 6,
-        "stage1_steps_per_round": 2,
-        "checkpoint_every": 2,
-        "eval_samples": 2,
-        "eval_max_states": 4,
-        "promotion_margin": 1.0,  # every candidate passes: the gate has its own tests, the faults need promotions
-        "lease_s": LEASE_S,
-        "heartbeat_s": 1.0,
-        "poll_s": 0.2,
-        "idle_training": False,
-    },
-    "road_labeller": {"mode": "geometric"},
-    "pseudo_gt": {"mode_score_states": 4, "structure_batch": 4, "texture_batch": 4, "regenerate_batch": 8},
+    "perception": {"odometry": "log"},
+    "scheduler": {"lease_s": LEASE_S, "heartbeat_s": 1.0},
     "api": {"model_poll_s": 0.5},
     "replay": {"insert_batch": 2},
     "where_next": {"enabled": False},
@@ -56,9 +43,8 @@ _SECTIONS: dict[str, dict[str, Any]] = {
 
 def stack_settings(folder: Path, database_url: str, s3: SeaweedServer) -> Settings:
     storage = {"url": f"s3://{s3.bucket}/data", **s3.connection()}
-    perception = {**_SECTIONS["perception"], "odometry": "log"}
-    sections: dict[str, Any] = {**_SECTIONS, "perception": perception}
-    return load_settings(data_dir=folder, database_url=database_url, storage=storage, **sections)
+    sections = small_loop_sections(**_SECTIONS, storage=storage)
+    return load_settings(data_dir=folder, database_url=database_url, **sections)
 
 
 @dataclass

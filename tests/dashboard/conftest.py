@@ -14,8 +14,8 @@ from typing import Any
 import pytest
 
 from service.settings import Settings, load_settings
+from service.settings_small import SMALL_LOOP
 from tests.api.conftest import Checkpoint, LiveServer, register_model, train_tiny
-from tests.service.conftest import LOOP_SETTINGS
 
 CHROMIUM = Path(os.environ.get("PWM_TEST_CHROMIUM", "/usr/bin/chromium"))
 API_KEY = "dashboard-test-key"
@@ -31,7 +31,7 @@ def dashboard_settings(data_dir: Path, **api: Any) -> Settings:
         data_dir=data_dir,
         database_url=f"sqlite:///{data_dir / 'pwm.db'}",
         api={"model_poll_s": 0.2, "max_samples_per_request": 16, **api},
-        perception=LOOP_SETTINGS["perception"],
+        perception=SMALL_LOOP["perception"],
         road_labeller={"mode": "geometric"},
         scheduler={"enabled": False},
         worldmodel={"preset": "tiny", "device": "cpu", "num_threads": 1},
