@@ -6,7 +6,8 @@ the handler's latest progress; when the heartbeat learns that the lease was lost
 another worker took the job over) the handler is told to stop at its next progress report, so two workers never
 keep writing results for the same job. A worker killed outright simply stops heartbeating: its lease expires and
 the next claim resumes the job from what it committed (ingestion skips stored frames, training resumes from its
-last checkpoint).
+last checkpoint). A job that meets a full disk goes back to the queue the same way, its attempt uncounted, and the
+worker waits before its next claim (longer while the disk stays full), so the job resumes once space is freed.
 
 Between jobs the worker runs the continual-learning policy (:mod:`service.scheduler`), which enqueues the next
 training round when enough new data arrived.
@@ -25,6 +26,7 @@ from typing import Any
 
 from sqlalchemy.exc import InterfaceError, OperationalError
 
+from durable import is_disk_full
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
 from service.errors import ConflictError, JobInterruptedError, ServiceError
@@ -66,6 +68,14 @@ def yields_of(job: Job) -> int:
     """How many times ``job`` gave way to queued ingestion before this attempt."""
     value = job.progress.get(YIELDS, 0)
     return value if isinstance(value, int) else 0
+
+
+# Progress keys of a job given back because the disk was full: how many times, and the error's first line.
+POSTPONED = "postponed"
+POSTPONED_BECAUSE = "postponed_because"
+# A full disk is freed by someone else (an operator, a sweep): the worker tries again after a wait that doubles, from
+# a poll, while its disk stays full, up to this bound.
+DISK_FULL_MAX_WAIT_S = 60.0
 
 
 class JobYieldedError(JobInterruptedError):
@@ -199,6 +209,8 @@ class Worker:
         self._urgent_checked = float("-inf")
         self._urgent_seen = False
         self._yielded_last = False  # whether run_once's job gave way to an upload (it is queued again, not done)
+        self._postponed_last = False  # whether run_once's job met a full disk (it is queued again, not done)
+        self._disk_full_wait_s = 0.0  # the wait before the next claim while jobs meet a full disk
         self.heartbeat_file = settings.worker_heartbeat_file
 
     def touch_heartbeat(self) -> None:
@@ -236,7 +248,7 @@ class Worker:
         """Claim one job and run it to the end (or, once ``stop`` is set, to its next progress report: then it goes
         back to the queue). Returns the finished, failed or released job, or None when idle."""
         sched = self.settings.scheduler
-        self._yielded_last = False
+        self._yielded_last = self._postponed_last = False
         job = self._claim()
         if job is None:
             return None
@@ -269,12 +281,13 @@ class Worker:
                 return self.queue.release(job.id, self.name, progress=progress)
             except ConflictError:
                 return self.queue.get(job.id)
-        except PERMANENT_ERRORS as exc:
-            beat.stop()
-            return self._settle(ctx, error=f"{type(exc).__name__}: {exc}", retry=False)
         except Exception as exc:
-            log.exception("job %d crashed", job.id)
             beat.stop()
+            if is_disk_full(exc):  # whatever layer wrapped it: no fault of the job, nor one more attempt of it
+                return self._postpone(ctx, exc)
+            if isinstance(exc, PERMANENT_ERRORS):
+                return self._settle(ctx, error=f"{type(exc).__name__}: {exc}", retry=False)
+            log.exception("job %d crashed", job.id)
             return self._settle(ctx, error=f"{type(exc).__name__}: {exc}", retry=True)
         finally:
             beat.stop()
@@ -289,6 +302,32 @@ class Worker:
         this worker takes over once it expires): "idle" means none are left."""
         counts = self.queue.counts()
         return any(counts.get(kind, {}).get(status, 0) for kind in self.kinds for status in ("queued", "running"))
+
+    def _postpone(self, ctx: JobContext, exc: Exception) -> Job:
+        """Give a job that met a full disk back to the queue, its attempt uncounted (as for a stop), with why in its
+        progress; this worker then waits before its next claim, so another host with room may take it meanwhile.
+        What the job wrote is whole or gone (every write is atomic), so the next attempt resumes from it."""
+        self._postponed_last = True
+        self._disk_full_wait_s = min(
+            DISK_FULL_MAX_WAIT_S, max(1.0, self.settings.scheduler.poll_s, 2 * self._disk_full_wait_s)
+        )
+        count = ctx.job.progress.get(POSTPONED, 0)
+        because = f"disk full: {_first_line(exc)[:300]}"  # a folder copy's error lists every file it could not write
+        progress = {
+            **ctx.snapshot(),
+            POSTPONED: (count if isinstance(count, int) else 0) + 1,
+            POSTPONED_BECAUSE: because,
+        }
+        log.warning(
+            "job %d postponed, the disk is full (%s): trying again in %.0f s",
+            ctx.job.id,
+            because,
+            self._disk_full_wait_s,
+        )
+        try:
+            return self.queue.release(ctx.job.id, self.name, progress=progress)
+        except ConflictError:
+            return self.queue.get(ctx.job.id)
 
     def _settle(self, ctx: JobContext, error: str, retry: bool) -> Job:
         try:
@@ -332,7 +371,11 @@ class Worker:
                 continue
             if job is not None and stop.is_set():
                 break  # released back to the queue (or finished just as the stop came)
+            if job is not None and self._postponed_last:
+                stop.wait(self._disk_full_wait_s)  # queued again, not done
+                continue
             if job is not None:
+                self._disk_full_wait_s = 0.0  # the disk had room for this one
                 if not self._yielded_last:  # one that yielded to an upload comes back later: not done yet
                     done += 1
                 if max_jobs is not None and done >= max_jobs:

@@ -1,0 +1,75 @@
+"""A worker whose disk fills while it publishes a checkpoint (issue 31), on a real small filesystem: the job goes back
+to the queue uncounted, nothing half-published or registered, the promoted model unchanged; once space is freed
+the same job publishes from the checkpoint it had written, without training again."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+from durable import TMP_PREFIX
+from service.assembly import build_worker
+from service.job_payloads import FineTunePayload
+from service.jobs import JobKind
+from service.registry import WORLD_MODEL
+from service.training import world_model_root
+from service.worker import POSTPONED, POSTPONED_BECAUSE
+from tests.service.conftest import loop_settings, wait_for
+from tests.service.test_idle_training import _fill, _train
+from tests.small_disk import small_disk
+
+
+def _size(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def test_a_checkpoint_publish_into_a_full_disk_is_postponed_and_resumes_once_space_is_freed(tmp_path: Path) -> None:
+    with small_disk(tmp_path / "disk", 96 * 2**20) as disk:
+        # The data folder on the small disk; the database beside it, as a PostgreSQL server's would be.
+        settings = loop_settings(
+            disk.path, f"sqlite:///{tmp_path / 'pwm.db'}", scheduler={"checkpoint_every": 10_000, "enabled": False}
+        )
+        worker, rt = build_worker(settings, name="full-worker", policy=False)
+        stop = threading.Event()
+        thread = threading.Thread(target=worker.run, kwargs={"stop": stop}, daemon=True)
+        try:
+            _fill(rt)
+            parent, parent_path = _train(rt, 2, tmp_path / "parent")
+            rt.registry.register(WORLD_MODEL, parent, parent_path, "tiny")  # promoted: the round's parent
+            payload = FineTunePayload(round=1, since_seq=0, until_seq=0, reason="idle round", idle=True)
+            tune = rt.queue.enqueue(JobKind.FINE_TUNE, payload.dump(), unique_on="round")
+            # Room for the run's final checkpoint, not for its published copy beside it.
+            disk.fill(leave_bytes=_size(parent_path) * 3 // 2)
+            thread.start()
+
+            postponed = wait_for(
+                lambda: (j := rt.queue.get(tune.id)).status == "queued" and j.progress.get(POSTPONED) and j,
+                60,
+                "the fine-tune to meet the full disk",
+            )
+            assert postponed.error is None and postponed.attempts == 0  # not a failure, not an attempt
+            because = postponed.progress[POSTPONED_BECAUSE]
+            assert because.startswith("disk full: ") and "step-00000004" in because  # copying the final checkpoint
+            assert [m.version for m in rt.registry.list(WORLD_MODEL)] == [parent]
+            current = rt.registry.current(WORLD_MODEL)
+            assert current is not None and current.version == parent
+            root = world_model_root(settings)
+            published = [p for p in root.iterdir() if p.is_dir() and p.name not in ("rounds", "runs")]
+            assert published == [] and not list(root.rglob(f"{TMP_PREFIX}*"))  # nothing half-published
+
+            disk.free()
+            done = wait_for(
+                lambda: (j := rt.queue.get(tune.id)).status in ("done", "failed") and j, 60, "the fine-tune to end"
+            )
+            assert done.status == "done", done.error
+            assert done.result["steps_run"] == 0  # published from the checkpoint it wrote before the disk filled
+            version = done.result["version"]
+            assert {m.version: m.status for m in rt.registry.list(WORLD_MODEL)} == {
+                parent: "promoted",
+                version: "candidate",
+            }
+            assert _size(Path(done.result["path"])) == _size(next(root.glob("rounds/*/step-*")))
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+            rt.close()
