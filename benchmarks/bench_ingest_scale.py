@@ -25,7 +25,7 @@ from sqlalchemy import Engine, create_engine, func, inspect, select, table, text
 
 from benchmarks._counting_store import CountingStore
 from benchmarks._results import record
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from service.ingestion import ingest_into_buffer
 from service.settings import load_settings
 from storage import ObjectStore, open_store
@@ -62,7 +62,7 @@ def _ingest(work: Path, drive: Path, blobs: Path | ObjectStore) -> tuple[float, 
     """(wall seconds, samples, rows added per table) of one ingestion of ``drive`` into a fresh database."""
     with fresh_database() as url:
         settings = load_settings(data_dir=work, database_url=url)
-        with ReplayBuffer(url, blobs, val_fraction=settings.replay.val_fraction) as buffer:
+        with ReplayBuffer(url, blobs, BufferConfig(val_fraction=settings.replay.val_fraction)) as buffer:
             before = row_counts(buffer.engine)
             start = time.perf_counter()
             report = ingest_into_buffer(drive, buffer, settings)

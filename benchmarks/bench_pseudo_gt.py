@@ -213,14 +213,14 @@ def texture_report(test: Samples, x_star: NDArray[np.float32]) -> None:
 
 
 def regeneration_report(folder: Path, test: Samples, model: PseudoGroundTruth) -> None:
-    from replay.buffer import ReplayBuffer
+    from replay.buffer import BufferConfig, ReplayBuffer
     from service.pseudo_gt import regenerate_buffer
 
     start = time.perf_counter()
     model.fill(test.x_full)
     fill_rate = len(test.x_full) / (time.perf_counter() - start)
 
-    buffer = ReplayBuffer(f"sqlite:///{folder / 'bench.db'}", folder / "blobs", val_fraction=0.0)
+    buffer = ReplayBuffer(f"sqlite:///{folder / 'bench.db'}", folder / "blobs", BufferConfig(val_fraction=0.0))
     try:
         record = buffer.register_log("cd" * 32, "bench.mcap", 1)
         buffer.add(record.id, test.originals)

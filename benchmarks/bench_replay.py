@@ -28,7 +28,7 @@ from benchmarks._results import record
 from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
 from replay import maintenance
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from replay.schema import LogRow, SampleRow
 
 SIZE = 256
@@ -191,7 +191,7 @@ def measure(name: str, samples: list[BevSample], batches: int, stat_rows: int, r
     with backend(name) as url:
         blob_dir = Path(tempfile.mkdtemp(prefix="pwm-bench-blobs-"))
         try:
-            with ReplayBuffer(url, blob_dir, val_fraction=0.0) as buf:
+            with ReplayBuffer(url, blob_dir, BufferConfig(val_fraction=0.0)) as buf:
                 log = buf.register_log(f"{abs(hash(name)):064x}"[-64:], "bench.mcap", 1)
                 start = time.perf_counter()
                 for i in range(0, len(samples), 16):
@@ -242,7 +242,7 @@ def measure(name: str, samples: list[BevSample], batches: int, stat_rows: int, r
     with backend(name) as url:
         blob_dir = Path(tempfile.mkdtemp(prefix="pwm-bench-blobs-"))
         try:
-            with ReplayBuffer(url, blob_dir, val_fraction=0.0) as buf:
+            with ReplayBuffer(url, blob_dir, BufferConfig(val_fraction=0.0)) as buf:
                 fill_rows(buf, stat_rows)
                 buf.stats()
                 timings = []

@@ -33,7 +33,7 @@ from benchmarks._counting_store import CountingStore
 from benchmarks._results import record
 from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from service.continual import ReplayMixSource
 from storage import ObjectStore, open_store
 from storage.seaweedfs import start_seaweedfs
@@ -68,7 +68,7 @@ def scene(seed: int, size: int = 64) -> BevSample:
 def filled_buffer(folder: Path, blobs: Path | ObjectStore, count: int) -> ReplayBuffer:
     """A SQLite buffer in ``folder`` holding ``count`` samples (inserted in batches of 16), blobs in ``blobs``."""
     folder.mkdir(parents=True, exist_ok=True)
-    buffer = ReplayBuffer(f"sqlite:///{folder / 'bench.db'}", blobs, val_fraction=0.0)
+    buffer = ReplayBuffer(f"sqlite:///{folder / 'bench.db'}", blobs, BufferConfig(val_fraction=0.0))
     log = buffer.register_log(f"{count:064x}", "bench.mcap", 1)
     samples = [scene(i) for i in range(count)]
     for i in range(0, count, 16):

@@ -26,7 +26,7 @@ import numpy as np
 from benchmarks._results import record
 from benchmarks.bench_replay import bev_sample
 from perception.sample import BevSample
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from storage import ObjectStore, open_store
 from storage.seaweedfs import start_seaweedfs
 
@@ -41,7 +41,9 @@ def _measure(
         buffers = {}
         for name, blobs in stores.items():
             (work / name).mkdir(exist_ok=True)
-            buf = stack.enter_context(ReplayBuffer(f"sqlite:///{work / name / 'bench.db'}", blobs, val_fraction=0.0))
+            buf = stack.enter_context(
+                ReplayBuffer(f"sqlite:///{work / name / 'bench.db'}", blobs, BufferConfig(val_fraction=0.0))
+            )
             buffers[name] = (buf, buf.register_log("b" * 64, "bench.mcap", 1).id)
         for i in range(0, len(samples), 16):
             for name, (buf, log_id) in buffers.items():

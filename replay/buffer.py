@@ -31,8 +31,8 @@ from perception.sample import BevSample
 from replay import maintenance, sampling, statistics
 from replay import state as st
 from replay.blobs import BlobStore
+from replay.config import BufferConfig
 from replay.db import make_engine
-from replay.errors import CapacityError, InvalidFieldError
 from replay.eviction import EVICTIONS, Evictor, held
 from replay.locking import begin_write
 from replay.logs import UPDATABLE_LOG_FIELDS, LogTable, assign_split
@@ -48,6 +48,7 @@ from storage import LocalStore, ObjectStore
 # Names callers import from here (kept where they were before the split).
 __all__ = [
     "EVICTIONS",
+    "BufferConfig",
     "INPUT_X_STAR_VERSION",
     "UPDATABLE_LOG_FIELDS",
     "ReplayBuffer",
@@ -57,11 +58,8 @@ __all__ = [
 
 class ReplayBuffer:
     """The replay buffer over ``url`` (or an engine) and ``blob_dir`` (a folder, or an ``ObjectStore`` such as a
-    bucket); migrations run on open.
+    bucket), with the capacity, eviction, split and priorities of ``config``; migrations run on open.
 
-    Capacity counts samples (``capacity_samples``) and/or blob bytes on disk (``capacity_bytes``). ``fifo``
-    evicts the oldest insertions; ``reservoir`` keeps a uniform sample of everything ever offered (Algorithm R,
-    its random choices derived from ``seed`` and the offer count so they are reproducible across restarts).
     One buffer per blob folder: the SQLite writer lock is a file in it (beside the database file when the blobs
     are in a bucket).
     """
@@ -70,32 +68,11 @@ class ReplayBuffer:
         self,
         url: str | Engine,
         blob_dir: str | Path | ObjectStore,
-        capacity_samples: int | None = None,
-        capacity_bytes: int | None = None,
-        eviction: str = "fifo",
-        val_fraction: float = 0.2,
-        seed: int = 0,
-        priority_alpha: float = 0.6,
-        priority_beta: float = 0.4,
-        priority_eps: float = 1e-3,
-        recency_half_life: float = 0.25,
+        config: BufferConfig = BufferConfig(),
+        *,
         migrate: bool = True,
     ) -> None:
-        if capacity_samples is not None and capacity_samples < 1:
-            raise CapacityError(f"capacity_samples must be at least 1, got {capacity_samples}")
-        if capacity_bytes is not None and capacity_bytes < 1:
-            raise CapacityError(f"capacity_bytes must be at least 1, got {capacity_bytes}")
-        if eviction not in EVICTIONS:
-            raise CapacityError(f"eviction must be one of {EVICTIONS}, got {eviction!r}")
-        if not 0.0 <= val_fraction < 1.0:
-            raise InvalidFieldError(f"val_fraction must lie in [0, 1), got {val_fraction}")
-        self.capacity_samples = capacity_samples
-        self.capacity_bytes = capacity_bytes
-        self.eviction = eviction
-        self.val_fraction = val_fraction
-        self.seed = seed
-        self.priority_alpha = priority_alpha
-        self.priority_eps = priority_eps
+        self.config = config
         self._owns_engine = isinstance(url, str)
         self.engine = make_engine(url) if isinstance(url, str) else url
         try:
@@ -110,12 +87,12 @@ class ReplayBuffer:
         except BaseException:
             self.close()
             raise
-        self._logs = LogTable(self._store, val_fraction, seed)
-        evictor = Evictor(eviction, seed)
-        self._writer = SampleWriter(self._store, evictor, capacity_samples, capacity_bytes)
-        config = sampling.SamplerConfig(priority_beta, recency_half_life)
-        self._reader = SampleReader(self._store, config, np.random.default_rng())
-        self._priorities = PriorityUpdater(self._store, priority_alpha, priority_eps)
+        c = config
+        self._logs = LogTable(self._store, c.val_fraction, c.seed)
+        self._writer = SampleWriter(self._store, Evictor(c.eviction, c.seed), c.capacity_samples, c.capacity_bytes)
+        sampler = sampling.SamplerConfig(c.priority_beta, c.recency_half_life)
+        self._reader = SampleReader(self._store, sampler, np.random.default_rng())
+        self._priorities = PriorityUpdater(self._store, c.priority_alpha, c.priority_eps)
         self._targets = TargetWriter(self._store)
 
     def close(self) -> None:
@@ -228,8 +205,9 @@ class ReplayBuffer:
     # ---- statistics and maintenance ------------------------------------------------------------------------
     def stats(self, per_log: bool = True) -> BufferStats:
         """The buffer's statistics; ``per_log=False`` leaves ``per_log`` empty (totals only: cheap at many logs)."""
+        c = self.config
         with self._store.snapshot() as conn:
-            return statistics.compute(conn, self.capacity_samples, self.capacity_bytes, self.eviction, per_log=per_log)
+            return statistics.compute(conn, c.capacity_samples, c.capacity_bytes, c.eviction, per_log=per_log)
 
     def check(self) -> CheckReport:
         """Every row's blobs exist, hash right and decode; counters and slots add up (writer lock held)."""

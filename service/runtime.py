@@ -94,18 +94,20 @@ def open_buffer(settings: Settings, engine: Engine | None = None, *, migrate: bo
     """The replay buffer the settings describe, over ``engine`` (or an engine of its own, which it disposes on
     close: for a one-shot command that needs nothing else). Opening it applies pending migrations unless
     ``migrate`` is False (the caller has already run them on ``engine``)."""
-    from replay.buffer import ReplayBuffer
+    from replay.buffer import BufferConfig, ReplayBuffer
 
     r = settings.replay
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     return ReplayBuffer(
         engine if engine is not None else settings.resolved_database_url,
         get_blob_store(settings),
-        capacity_samples=r.capacity_samples,
-        capacity_bytes=r.capacity_bytes,
-        eviction=r.eviction,
-        val_fraction=r.val_fraction,
-        seed=r.seed,
+        BufferConfig(
+            capacity_samples=r.capacity_samples,
+            capacity_bytes=r.capacity_bytes,
+            eviction=r.eviction,
+            val_fraction=r.val_fraction,
+            seed=r.seed,
+        ),
         migrate=migrate,
     )
 
@@ -113,9 +115,9 @@ def open_buffer(settings: Settings, engine: Engine | None = None, *, migrate: bo
 def open_scratch_buffer(folder: Path) -> ReplayBuffer:
     """A throw-away buffer in ``folder`` (a SQLite file and a blob folder of its own; every state in one split,
     ``val_fraction`` 0), for a held-out log scored outside the training buffer. The caller closes it."""
-    from replay.buffer import ReplayBuffer
+    from replay.buffer import BufferConfig, ReplayBuffer
 
-    return ReplayBuffer(f"sqlite:///{folder / 'evaluate.db'}", folder / "blobs", val_fraction=0.0)
+    return ReplayBuffer(f"sqlite:///{folder / 'evaluate.db'}", folder / "blobs", BufferConfig(val_fraction=0.0))
 
 
 @dataclass

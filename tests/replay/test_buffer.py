@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from replay.buffer import ReplayBuffer, assign_split
+from replay.buffer import BufferConfig, ReplayBuffer, assign_split
 from replay.db import make_engine
 from replay.errors import (
     BlobError,
@@ -30,7 +30,7 @@ from tests.replay.helpers import fake_sha, make_sample
 
 @pytest.fixture
 def buffer(db_url: str, data_dir: Path) -> ReplayBuffer:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.0)
+    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
     yield buf
     buf.close()
 
@@ -53,7 +53,7 @@ def test_register_log_is_idempotent_by_sha256(buffer: ReplayBuffer) -> None:
 
 def test_a_designated_split_overrides_the_hash_and_a_bogus_one_is_refused(buffer: ReplayBuffer) -> None:
     sha = fake_sha("a")
-    assert assign_split(sha, buffer.val_fraction, buffer.seed) == "train"
+    assert assign_split(sha, buffer.config.val_fraction, buffer.config.seed) == "train"
     assert buffer.register_log(sha, "a.mcap", 1, split="val").split == "val"
     assert buffer.register_log(sha, "a.mcap", 1, split="train").split == "val"  # fixed at first registration
     with pytest.raises(InvalidFieldError, match="split must be 'train' or 'val', got 'test'"):
@@ -68,7 +68,7 @@ def test_split_is_deterministic_and_val_logs_never_train(db_url: str, data_dir: 
     many = [assign_split(fake_sha(f"x{i}"), 0.3, seed=7) for i in range(4000)]
     assert 0.27 < many.count("val") / len(many) < 0.33
     assert [assign_split(s, 0.3, seed=8) for s in shas] != expected  # the seed matters
-    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.3, seed=7) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.3, seed=7)) as buf:
         records = [buf.register_log(s, f"{i}.mcap", 1) for i, s in enumerate(shas)]
         # The hash puts the first two in training; the second joins validation, which holds no log yet.
         assert expected[:2] == ["train", "train"]
@@ -193,7 +193,9 @@ def test_disk_full_while_writing_a_blob_commits_no_row(buffer: ReplayBuffer, mon
 
 
 def test_fifo_capacity_in_samples(db_url: str, data_dir: Path) -> None:
-    with ReplayBuffer(db_url, data_dir / "blobs", capacity_samples=10, eviction="fifo", val_fraction=0.0) as buf:
+    with ReplayBuffer(
+        db_url, data_dir / "blobs", BufferConfig(capacity_samples=10, eviction="fifo", val_fraction=0.0)
+    ) as buf:
         log = buf.register_log(fake_sha("a"), "a", 1)
         all_ids = []
         for start in range(0, 25, 5):
@@ -207,12 +209,12 @@ def test_fifo_capacity_in_samples(db_url: str, data_dir: Path) -> None:
 
 
 def test_capacity_in_bytes(db_url: str, data_dir: Path) -> None:
-    with ReplayBuffer(db_url, data_dir / "probe", val_fraction=0.0) as probe:
+    with ReplayBuffer(db_url, data_dir / "probe", BufferConfig(val_fraction=0.0)) as probe:
         log = probe.register_log(fake_sha("a"), "a", 1)
         probe.add(log.id, [make_sample(0)])
         one = probe.stats().bytes
     budget = int(one * 4.5)
-    with ReplayBuffer(db_url, data_dir / "blobs", capacity_bytes=budget, val_fraction=0.0) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(capacity_bytes=budget, val_fraction=0.0)) as buf:
         log = buf.register_log(fake_sha("a"), "a", 1)
         buf.add(log.id, [make_sample(i) for i in range(1, 13)])
         stats = buf.stats()
@@ -223,18 +225,18 @@ def test_capacity_in_bytes(db_url: str, data_dir: Path) -> None:
         )
         assert buf.check().ok
     with pytest.raises(CapacityError):
-        ReplayBuffer(db_url, data_dir / "x", capacity_samples=0)
+        ReplayBuffer(db_url, data_dir / "x", BufferConfig(capacity_samples=0))
 
 
 def test_priorities_and_reservoir_state_survive_reopen(db_url: str, data_dir: Path) -> None:
     kwargs = {"capacity_samples": 5, "eviction": "reservoir", "val_fraction": 0.0}
-    with ReplayBuffer(db_url, data_dir / "blobs", **kwargs) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(**kwargs)) as buf:
         log = buf.register_log(fake_sha("a"), "a", 1)
         ids = buf.add(log.id, [make_sample(i) for i in range(5)])
         buf.update_priorities(ids, [0.0, 0.0, 0.0, 0.0, 100.0])
         buf.add(log.id, [make_sample(i) for i in range(5, 20)])
         before = buf.stats()
-    with ReplayBuffer(db_url, data_dir / "blobs", **kwargs) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(**kwargs)) as buf:
         after = buf.stats()
         assert after.counters == before.counters
         assert after.counters["reservoir_seen"] == 20

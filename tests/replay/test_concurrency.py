@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from replay.schema import SampleRow
 from tests.replay.helpers import fake_sha, make_sample
 
@@ -23,7 +23,7 @@ SHARED = 30  # samples every writer also offers: the buffer must store each once
 
 def _writer(url: str, blob_dir: str, index: int, seconds: float, out: Connection) -> None:
     try:
-        buf = ReplayBuffer(url, blob_dir, val_fraction=0.0)
+        buf = ReplayBuffer(url, blob_dir, BufferConfig(val_fraction=0.0))
         shared_log = buf.register_log(fake_sha("shared"), "shared", 1)  # all writers race to register it
         own = buf.register_log(fake_sha(f"writer{index}"), f"writer{index}", 1)
         offered = 0
@@ -46,7 +46,7 @@ def _writer(url: str, blob_dir: str, index: int, seconds: float, out: Connection
 
 def _sampler(url: str, blob_dir: str, seconds: float, out: Connection) -> None:
     try:
-        buf = ReplayBuffer(url, blob_dir, val_fraction=0.0)
+        buf = ReplayBuffer(url, blob_dir, BufferConfig(val_fraction=0.0))
         rng = np.random.default_rng()
         drawn = calls = 0
         deadline = time.monotonic() + seconds
@@ -72,7 +72,7 @@ def _sampler(url: str, blob_dir: str, seconds: float, out: Connection) -> None:
 def _run(pg_url: str, data_dir: Path, seconds: float) -> None:
     ctx = mp.get_context("fork")
     blob_dir = str(data_dir / "blobs")
-    ReplayBuffer(pg_url, blob_dir, val_fraction=0.0).close()  # migrate once up front
+    ReplayBuffer(pg_url, blob_dir, BufferConfig(val_fraction=0.0)).close()  # migrate once up front
     pipes, procs = [], []
     for i in range(WRITERS):
         recv, send = ctx.Pipe(duplex=False)
@@ -96,7 +96,7 @@ def _run(pg_url: str, data_dir: Path, seconds: float) -> None:
     drawn = sum(r[1] for kind, r in results if kind == "sampler")
     calls = sum(r[2] for kind, r in results if kind == "sampler")
     assert drawn > 0
-    with ReplayBuffer(pg_url, blob_dir, val_fraction=0.0) as buf:
+    with ReplayBuffer(pg_url, blob_dir, BufferConfig(val_fraction=0.0)) as buf:
         stats = buf.stats()
         with buf.engine.connect() as conn:
             rows = conn.execute(select(func.count(), func.count(func.distinct(SampleRow.content_hash)))).one()

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from tests.replay.helpers import fake_sha, make_sample
 
 KILLS = 20
@@ -21,7 +21,7 @@ CAPACITY = 25  # small, so kills also land inside evictions and blob deletions
 
 
 def _inserter(url: str, blob_dir: str, start: int, report: Connection) -> None:
-    buf = ReplayBuffer(url, blob_dir, capacity_samples=CAPACITY, eviction="fifo", val_fraction=0.0)
+    buf = ReplayBuffer(url, blob_dir, BufferConfig(capacity_samples=CAPACITY, eviction="fifo", val_fraction=0.0))
     log = buf.register_log(fake_sha("crash"), "crash.mcap", 1)
     report.send(("ready", start))
     k = start
@@ -69,7 +69,7 @@ def test_sigkill_at_random_moments_never_breaks_the_buffer(db_url: str, data_dir
                 last_ids = message[2]
                 confirmed += 1
         next_sample += 3  # the batch in flight may or may not have committed: never reuse its samples
-        with ReplayBuffer(db_url, blob_dir, capacity_samples=CAPACITY, val_fraction=0.0) as buf:
+        with ReplayBuffer(db_url, blob_dir, BufferConfig(capacity_samples=CAPACITY, val_fraction=0.0)) as buf:
             report = buf.check()
             assert report.ok, report.problems
             stats = buf.stats()
@@ -79,7 +79,7 @@ def test_sigkill_at_random_moments_never_breaks_the_buffer(db_url: str, data_dir
             assert stats.bytes == sum(p.stat().st_size for p in _blob_files(blob_dir) if p.name in _keys(buf))
             # The newest batch the child saw committed is durable (FIFO would only evict it after newer ones).
             assert set(last_ids) <= held
-    with ReplayBuffer(db_url, blob_dir, capacity_samples=CAPACITY, val_fraction=0.0) as buf:
+    with ReplayBuffer(db_url, blob_dir, BufferConfig(capacity_samples=CAPACITY, val_fraction=0.0)) as buf:
         buf.vacuum()
         report = buf.check()
         assert report.ok and report.orphan_blobs == 0

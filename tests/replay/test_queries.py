@@ -8,14 +8,14 @@ from pathlib import Path
 import pytest
 
 from replay import queries
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from replay.db import session_factory
 from tests.replay.helpers import fake_sha, make_sample
 
 
 @pytest.fixture
 def buffer(db_url: str, data_dir: Path) -> Iterator[ReplayBuffer]:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.0)
+    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
     yield buf
     buf.close()
 

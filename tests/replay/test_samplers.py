@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from tests.replay.helpers import fake_sha, make_sample
 
 DRAWS = 40  # batches of 32: 1,280 draws per test, 64 per sample on average
@@ -28,7 +28,7 @@ def _draw_counts(buf: ReplayBuffer, strategy: str, seed: int = 0) -> tuple[Count
 
 @pytest.fixture
 def filled(db_url: str, data_dir: Path) -> ReplayBuffer:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.0)
+    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
     small = buf.register_log(fake_sha("small"), "small", 1)
     big = buf.register_log(fake_sha("big"), "big", 1)
     buf.add(small.id, [make_sample(i) for i in range(4)])
@@ -50,7 +50,7 @@ def test_prioritized_follows_priorities(filled: ReplayBuffer) -> None:
     ids = filled.ids()
     losses = np.linspace(0.3, 6.0, len(ids))
     filled.update_priorities(ids, losses)
-    priorities = (np.abs(losses) + filled.priority_eps) ** filled.priority_alpha
+    priorities = (np.abs(losses) + filled.config.priority_eps) ** filled.config.priority_alpha
     counts, weights = _draw_counts(filled, "prioritized")
     observed = np.array([counts[i] for i in ids])
     expected = priorities / priorities.sum() * observed.sum()
@@ -64,12 +64,12 @@ def test_prioritized_follows_priorities(filled: ReplayBuffer) -> None:
 def test_prioritized_after_eviction_and_reopen(db_url: str, data_dir: Path) -> None:
     """The priority tree follows slot moves on eviction and is read back from the database after a restart."""
     kwargs = {"capacity_samples": 12, "eviction": "fifo", "val_fraction": 0.0}
-    with ReplayBuffer(db_url, data_dir / "blobs", **kwargs) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(**kwargs)) as buf:
         log = buf.register_log(fake_sha("a"), "a", 1)
         ids = buf.add(log.id, [make_sample(i) for i in range(12)])
         buf.update_priorities(ids, np.arange(12.0))
         buf.add(log.id, [make_sample(i) for i in range(12, 16)])  # evicts the 4 oldest (lowest losses)
-    with ReplayBuffer(db_url, data_dir / "blobs", **kwargs) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(**kwargs)) as buf:
         assert buf.check().ok
         kept = buf.ids()
         with buf.engine.connect() as conn:
@@ -111,7 +111,9 @@ def test_reservoir_keeps_early_logs_after_heavy_eviction(db_url: str, data_dir: 
     totals = np.zeros(logs)
     for seed in range(seeds):
         with ReplayBuffer(
-            db_url, data_dir / f"b{seed}", capacity_samples=capacity, eviction="reservoir", seed=seed, val_fraction=0.0
+            db_url,
+            data_dir / f"b{seed}",
+            BufferConfig(capacity_samples=capacity, eviction="reservoir", seed=seed, val_fraction=0.0),
         ) as buf:
             log_ids = []
             for k in range(logs):

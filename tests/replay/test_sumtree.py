@@ -8,14 +8,16 @@ import numpy as np
 from sqlalchemy import select
 
 from replay import sumtree
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from replay.schema import SampleRow
 from tests.replay.helpers import fake_sha, make_sample
 
 
 def test_tree_matches_brute_force_after_random_operations(db_url: str, data_dir: Path) -> None:
     rng = np.random.default_rng(11)
-    with ReplayBuffer(db_url, data_dir / "blobs", capacity_samples=13, eviction="reservoir", val_fraction=0.0) as buf:
+    with ReplayBuffer(
+        db_url, data_dir / "blobs", BufferConfig(capacity_samples=13, eviction="reservoir", val_fraction=0.0)
+    ) as buf:
         logs = [buf.register_log(fake_sha(f"l{k}"), f"l{k}", 1).id for k in range(3)]
         k = 0
         for _ in range(12):

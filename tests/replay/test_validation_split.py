@@ -6,7 +6,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from replay.buffer import ReplayBuffer, assign_split
+from replay.buffer import BufferConfig, ReplayBuffer, assign_split
 from tests.replay.helpers import make_sample
 
 
@@ -23,7 +23,7 @@ def _shas_hashed_to(split: str, n: int, val_fraction: float, seed: int) -> list[
 
 def test_the_second_log_joins_validation_when_the_hash_sends_every_log_to_training(db_url: str, data_dir: Path) -> None:
     shas = _shas_hashed_to("train", 4, val_fraction=0.2, seed=0)
-    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.2, seed=0)) as buf:
         splits = [buf.register_log(sha, f"{i}.mcap", 1).split for i, sha in enumerate(shas)]
         # The first alone stays where the hash put it; the second fills the empty split; later ones follow the hash.
         assert splits == ["train", "val", "train", "train"]
@@ -36,7 +36,7 @@ def test_the_first_log_trains_and_a_hashed_validation_log_later_needs_no_correct
 ) -> None:
     val_shas = _shas_hashed_to("val", 2, val_fraction=0.2, seed=0)
     train_shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
-    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.2, seed=0)) as buf:
         # A user's only drive is trained on, whatever its hash: held out, it would leave nothing to fine-tune on.
         assert buf.register_log(val_shas[0], "first.mcap", 1).split == "train"
         assert buf.register_log(val_shas[1], "v.mcap", 1).split == "val"
@@ -47,20 +47,20 @@ def test_the_first_log_trains_and_a_hashed_validation_log_later_needs_no_correct
 
 def test_a_designated_validation_log_first_leaves_the_next_one_to_training(db_url: str, data_dir: Path) -> None:
     val_sha = _shas_hashed_to("val", 2, val_fraction=0.2, seed=0)
-    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.2, seed=0)) as buf:
         assert buf.register_log(val_sha[0], "fixed-val.mcap", 1, split="val").split == "val"
         assert buf.register_log(val_sha[1], "next.mcap", 1).split == "train"  # hashed to val, but none trains yet
 
 
 def test_no_validation_split_when_the_fraction_is_zero(db_url: str, data_dir: Path) -> None:
     shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
-    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.0, seed=0) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0, seed=0)) as buf:
         assert [buf.register_log(s, f"{i}.mcap", 1).split for i, s in enumerate(shas)] == ["train"] * 3
 
 
 def test_a_validation_log_that_holds_no_states_does_not_fill_the_validation_slot(db_url: str, data_dir: Path) -> None:
     shas = _shas_hashed_to("train", 4, val_fraction=0.2, seed=0)
-    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.2, seed=0)) as buf:
         first, second = (buf.register_log(sha, f"{i}.mcap", 1) for i, sha in enumerate(shas[:2]))
         assert (first.split, second.split) == ("train", "val")
         buf.update_log(second.id, status="too_short")  # shorter than one sample: the gate has nothing from it
@@ -70,7 +70,7 @@ def test_a_validation_log_that_holds_no_states_does_not_fill_the_validation_slot
 
 def test_a_log_that_failed_after_storing_samples_still_counts_for_its_split(db_url: str, data_dir: Path) -> None:
     shas = _shas_hashed_to("train", 3, val_fraction=0.2, seed=0)
-    with ReplayBuffer(db_url, data_dir / "blobs", val_fraction=0.2, seed=0) as buf:
+    with ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.2, seed=0)) as buf:
         first, second = (buf.register_log(sha, f"{i}.mcap", 1) for i, sha in enumerate(shas[:2]))
         assert (first.split, second.split) == ("train", "val")
         buf.add(second.id, [make_sample(i, frame=i) for i in range(3)])

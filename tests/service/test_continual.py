@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from perception.sample import BevSample
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from service.continual import ReplayMixSource, promotion_gate, validation_ids
 from service.errors import NotFoundError
 from tests.replay.helpers import fake_sha, make_sample
@@ -39,7 +39,7 @@ def test_validation_subset_is_fixed_and_evenly_spread() -> None:
 
 
 def test_replay_mix_draws_its_share_from_the_new_samples(data_dir: Path, sqlite_url: str) -> None:
-    with ReplayBuffer(sqlite_url, data_dir / "blobs", val_fraction=0.0) as buffer:
+    with ReplayBuffer(sqlite_url, data_dir / "blobs", BufferConfig(val_fraction=0.0)) as buffer:
         old_log = buffer.register_log(fake_sha("old"), "old.mcap", 1).id
         new_log = buffer.register_log(fake_sha("new"), "new.mcap", 1).id
         old = buffer.add(old_log, [make_sample(i, frame=i) for i in range(12)])
@@ -63,7 +63,7 @@ def _with_source(seed: int, source: str, frame: int) -> BevSample:
 
 
 def test_a_buffer_of_mixed_label_sources_trains_with_the_configured_weights(data_dir: Path, sqlite_url: str) -> None:
-    with ReplayBuffer(sqlite_url, data_dir / "blobs", val_fraction=0.0) as buffer:
+    with ReplayBuffer(sqlite_url, data_dir / "blobs", BufferConfig(val_fraction=0.0)) as buffer:
         ids: dict[str, list[int]] = {}
         for k, source in enumerate(("labels", "learned", "geometric")):
             log_id = buffer.register_log(fake_sha(source), f"{source}.mcap", 1).id

@@ -54,12 +54,12 @@ def _tiny_settings(data_dir: Path, config_file: Path) -> tuple[Path, Settings]:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Settings]:
     """Settings whose training buffer holds a few hand-made states and a promoted tiny model trained on them."""
-    from replay.buffer import ReplayBuffer
+    from replay.buffer import BufferConfig, ReplayBuffer
 
     data_dir = tmp_path_factory.mktemp("evaluate-log")
     config_file, settings = _tiny_settings(data_dir, data_dir / "pwm.yaml")
     past, full, _ = road_dataset(4, seed=1)
-    with ReplayBuffer(settings.resolved_database_url, settings.blob_dir, val_fraction=0.0) as buffer:
+    with ReplayBuffer(settings.resolved_database_url, settings.blob_dir, BufferConfig(val_fraction=0.0)) as buffer:
         record = buffer.register_log(hashlib.sha256(b"train").hexdigest(), "train.mcap", 10)
         meta = [SampleMeta("train", i, i, (0.0, 0.0, 0.0), "labels", "log") for i in range(4)]
         buffer.add(record.id, [BevSample(past[i], full[i], np.zeros((2, 3), np.float32), meta[i]) for i in range(4)])

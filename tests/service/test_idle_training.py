@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
-from replay.buffer import ReplayBuffer
+from replay.buffer import BufferConfig, ReplayBuffer
 from service.assembly import build_worker
 from service.continual import ReplayMixSource, promotion_gate
 from service.registry import WORLD_MODEL
@@ -217,7 +217,7 @@ def test_idle_rounds_improve_until_a_plateau_then_new_data_restarts_them(data_di
 
 
 def test_prioritized_replay_weights_reach_the_loss(data_dir: Path, sqlite_url: str, tmp_path: Path) -> None:
-    with ReplayBuffer(sqlite_url, data_dir / "blobs", val_fraction=0.0) as buffer:
+    with ReplayBuffer(sqlite_url, data_dir / "blobs", BufferConfig(val_fraction=0.0)) as buffer:
         log_id = buffer.register_log(fake_sha("p"), "p.mcap", 1).id
         ids = buffer.add(log_id, [make_sample(i, frame=i) for i in range(8)])
         buffer.update_priorities(ids, [10.0] + [0.1] * 7)  # one sample ~100x likelier than the others
@@ -228,7 +228,7 @@ def test_prioritized_replay_weights_reach_the_loss(data_dir: Path, sqlite_url: s
         assert first.weights is not None and first.weights.shape == (16,)
         heavy = np.array([i == ids[0] for i in first.ids])
         # (n P(i))^-beta / max: the likely sample weighs (p_low / p_high)^beta, the rare ones 1.
-        p_high, p_low = ((loss + buffer.priority_eps) ** buffer.priority_alpha for loss in (10.0, 0.1))
+        p_high, p_low = ((loss + buffer.config.priority_eps) ** buffer.config.priority_alpha for loss in (10.0, 0.1))
         assert heavy.any() and (~heavy).any()
         assert np.allclose(first.weights[~heavy], 1.0)
         assert np.allclose(first.weights[heavy], (p_low / p_high) ** 0.4, rtol=1e-4)

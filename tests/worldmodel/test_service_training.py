@@ -33,12 +33,12 @@ def _config(data_dir: Path) -> dict[str, object]:
 
 @pytest.fixture
 def settings(data_dir: Path) -> Settings:
-    from replay.buffer import ReplayBuffer
+    from replay.buffer import BufferConfig, ReplayBuffer
 
     config = _config(data_dir)
     (data_dir / "pwm.yaml").write_text(yaml.safe_dump(config))
     s = load_settings(data_dir / "pwm.yaml")
-    buffer = ReplayBuffer(s.resolved_database_url, s.blob_dir, val_fraction=0.5, seed=0)
+    buffer = ReplayBuffer(s.resolved_database_url, s.blob_dir, BufferConfig(val_fraction=0.5, seed=0))
     past, full, _ = road_dataset(12, seed=1)
     for k in range(6):
         record = buffer.register_log(hashlib.sha256(f"log{k}".encode()).hexdigest(), f"log{k}.mcap", 10)
