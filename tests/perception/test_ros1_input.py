@@ -65,6 +65,8 @@ LOG_TIME_SHIFT_NS = 3_000_000
 # Message classes generated from the definitions, as mcap_ros1's decoder generates them.
 CLOUD_TYPES = dynamic.generate_dynamic("sensor_msgs/PointCloud2", POINTCLOUD2_ROS1)
 ODOMETRY_TYPES = dynamic.generate_dynamic("nav_msgs/Odometry", ODOMETRY_ROS1)
+# The PointCloud2 fields ROS 1 and ROS 2 spell and type alike, copied as they are.
+CLOUD_SCALARS = ("height", "width", "is_bigendian", "point_step", "row_step", "is_dense")
 
 
 def _header(types: dict[str, Any], header: Any, seq: int) -> Any:
@@ -75,16 +77,9 @@ def _header(types: dict[str, Any], header: Any, seq: int) -> Any:
 def _cloud(msg: Any, seq: int) -> Any:
     types = CLOUD_TYPES
     fields = [types["sensor_msgs/PointField"](f.name, f.offset, f.datatype, f.count) for f in msg.fields]
+    same = {name: getattr(msg, name) for name in CLOUD_SCALARS}
     return types["sensor_msgs/PointCloud2"](
-        header=_header(types, msg.header, seq),
-        height=msg.height,
-        width=msg.width,
-        fields=fields,
-        is_bigendian=msg.is_bigendian,
-        point_step=msg.point_step,
-        row_step=msg.row_step,
-        data=bytes(msg.data),
-        is_dense=msg.is_dense,
+        header=_header(types, msg.header, seq), fields=fields, data=bytes(msg.data), **same
     )
 
 

@@ -33,11 +33,19 @@ def observe(truth: NDArray[np.float32], radius: float, hits: int = 8) -> NDArray
     size = truth.shape[-1]
     rows, cols = np.mgrid[0:size, 0:size]
     seen = (rows - size / 2) ** 2 + (cols - size / 2) ** 2 <= radius**2
-    state = np.zeros_like(truth)
     road = truth[Channel.ROAD] > 0.5
     beta = np.where(road, (hits + 1) / (hits + 2), 1 / (hits + 2))
-    state[Channel.ROAD] = np.where(seen, beta, 0.5)
-    state[Channel.INTENSITY] = np.where(seen, truth[Channel.INTENSITY], 0.0)
+    return seen_state(seen, beta, truth[Channel.INTENSITY])
+
+
+def seen_state(
+    seen: NDArray[np.bool_], road: NDArray[np.floating], intensity: NDArray[np.floating]
+) -> NDArray[np.float32]:
+    """A partial state of the cells ``seen``: their road belief and intensity; elsewhere unseen (road 0.5, no
+    intensity). The other channels stay 0."""
+    state = np.zeros((N_CHANNELS, *seen.shape), dtype=np.float32)
+    state[Channel.ROAD] = np.where(seen, road, 0.5)
+    state[Channel.INTENSITY] = np.where(seen, intensity, 0.0)
     state[Channel.OBSERVED] = seen.astype(np.float32)
     return state
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.grid import N_CHANNELS, Channel
+from tests.worldmodel.roads import seen_state
 from worldmodel.pseudo_gt import Stage1Batch
 
 ROAD_SEEN = 0.9
@@ -33,16 +33,12 @@ def true_world(size: int, rng: np.random.Generator) -> tuple[NDArray[np.bool_], 
 
 def observe(road: NDArray[np.bool_], intensity: NDArray[np.float32], rows: range, radius: float) -> NDArray[np.float32]:
     """A partial state seen from ego positions at ``rows`` on the centre column, out to ``radius`` cells."""
-    size = road.shape[0]
-    state = np.zeros((N_CHANNELS, size, size), dtype=np.float32)  # any power-of-two size, not only GridSpec's
+    size = road.shape[0]  # any power-of-two size, not only GridSpec's
     rr, cc = np.mgrid[0:size, 0:size]
     seen = np.zeros((size, size), dtype=bool)
     for r in rows:
         seen |= (rr - r) ** 2 + (cc - size // 2) ** 2 <= radius**2
-    state[Channel.ROAD] = np.where(seen, np.where(road, ROAD_SEEN, NOT_ROAD_SEEN), 0.5)
-    state[Channel.INTENSITY] = np.where(seen & road, intensity, 0.0)
-    state[Channel.OBSERVED] = seen.astype(np.float32)
-    return state
+    return seen_state(seen, np.where(road, ROAD_SEEN, NOT_ROAD_SEEN), np.where(road, intensity, 0.0))
 
 
 def toy_pairs(
