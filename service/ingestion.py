@@ -14,6 +14,7 @@ from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any, Protocol
 
+from durable import is_disk_full
 from perception.frames import parse_extrinsics
 from perception.geometry import SampleGeometry
 from perception.grid import GridSpec
@@ -157,6 +158,10 @@ def ingest_into_buffer(
         buffer.update_log(record.id, status="queued", error=None)
         raise
     except Exception as exc:
+        if is_disk_full(exc):
+            # Its job is postponed (service.worker) and resumes after the frames stored: waiting, not failed.
+            buffer.update_log(record.id, status="queued", error=None)
+            raise
         if batch:  # keep what was composed before the failure
             stored += len(buffer.add(record.id, batch))
         buffer.update_log(record.id, status="failed", error=f"{type(exc).__name__}: {exc}")

@@ -319,7 +319,7 @@ class Worker:
             POSTPONED_BECAUSE: because,
         }
         log.warning(
-            "job %d postponed, the disk is full (%s): trying again in %.0f s",
+            "job %d postponed (%s): trying again in %.0f s",
             ctx.job.id,
             because,
             self._disk_full_wait_s,

@@ -1,20 +1,26 @@
-"""A worker whose disk fills while it publishes a checkpoint (issue 31), on a real small filesystem: the job goes back
+"""A worker whose disk fills (issue 31), on a real small filesystem. While it publishes a checkpoint: the job goes back
 to the queue uncounted, nothing half-published or registered, the promoted model unchanged; once space is freed
-the same job publishes from the checkpoint it had written, without training again."""
+the same job publishes from the checkpoint it had written, without training again. While it ingests: the log waits
+queued (not failed) and, once space is freed, holds each of its samples once."""
 
 from __future__ import annotations
 
 import threading
 from pathlib import Path
 
+from sqlalchemy import func, select
+
 from durable import TMP_PREFIX
+from replay.queries import log_record
+from replay.schema import SampleRow
 from service.assembly import build_worker
+from service.embedded import queue_local_log
 from service.job_payloads import FineTunePayload
 from service.jobs import JobKind
 from service.registry import WORLD_MODEL
 from service.training import world_model_root
 from service.worker import POSTPONED, POSTPONED_BECAUSE
-from tests.service.conftest import loop_settings, wait_for
+from tests.service.conftest import SimLogs, loop_settings, wait_for
 from tests.service.test_idle_training import _fill, _train
 from tests.small_disk import small_disk
 
@@ -69,6 +75,46 @@ def test_a_checkpoint_publish_into_a_full_disk_is_postponed_and_resumes_once_spa
                 version: "candidate",
             }
             assert _size(Path(done.result["path"])) == _size(next(root.glob("rounds/*/step-*")))
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+            rt.close()
+
+
+def test_an_ingestion_into_a_full_disk_waits_queued_and_stores_each_sample_once_after(
+    tmp_path: Path, sim_logs: SimLogs
+) -> None:
+    with small_disk(tmp_path / "disk", 64 * 2**20) as disk:
+        settings = loop_settings(disk.path, f"sqlite:///{tmp_path / 'pwm.db'}", scheduler={"enabled": False})
+        worker, rt = build_worker(settings, name="full-worker", policy=False)
+        stop = threading.Event()
+        thread = threading.Thread(target=worker.run, kwargs={"stop": stop}, daemon=True)
+        try:
+            log_id, job_id, _ = queue_local_log(rt, sim_logs.train[0])
+            disk.fill()  # the log is stored; its samples' blobs find no room
+            thread.start()
+
+            postponed = wait_for(
+                lambda: (j := rt.queue.get(job_id)).status == "queued" and j.progress.get(POSTPONED) and j,
+                60,
+                "the ingestion to meet the full disk",
+            )
+            assert postponed.error is None and postponed.attempts == 0
+            record = log_record(rt.factory, log_id)
+            assert record is not None and (record.status, record.error) == ("queued", None)  # waiting, not failed
+
+            disk.free()
+            done = wait_for(lambda: (j := rt.queue.get(job_id)).status in ("done", "failed") and j, 60, "the ingestion")
+            assert done.status == "done", done.error
+            record = log_record(rt.factory, log_id)
+            assert record is not None and record.status == "ok" and record.samples > 0
+            with rt.factory() as session:
+                frames = session.execute(
+                    select(SampleRow.frame_index, func.count())
+                    .where(SampleRow.log_id == log_id)
+                    .group_by(SampleRow.frame_index)
+                ).all()
+            assert len(frames) == record.samples and all(n == 1 for _, n in frames)
         finally:
             stop.set()
             thread.join(timeout=30)
