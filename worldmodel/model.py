@@ -15,7 +15,7 @@ import math
 import secrets
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -27,7 +27,7 @@ from worldmodel.checkpoint import LoadedCheckpoint, load_tensors, read_checkpoin
 from worldmodel.device import resolve_device
 from worldmodel.errors import CheckpointError, InvalidRequestError
 from worldmodel.hvae import HierarchicalVAE
-from worldmodel.noise import derive_seed, draw_noise
+from worldmodel.noise import SampleNoise, derive_seed, draw_noise
 from worldmodel.presets import ModelConfig
 from worldmodel.state import observed_mask, partial_input, validate_state
 
@@ -74,6 +74,7 @@ class WorldModel:
             group_bytes = CPU_GROUP_BYTES if device.type == "cpu" else None
         self.group_bytes = group_bytes
         self.road_temperature = float(road_temperature)
+        self.chunk = network.config.sample_chunk  # samples decoded per step (a backend may decode fewer)
         self._latent_shapes = network.latent_shapes()
 
     @classmethod
@@ -107,20 +108,32 @@ class WorldModel:
         sample_temps: NDArray[np.float32],
     ) -> NDArray[np.float32]:
         """(n, 2, H, W) samples, before the storage convention: sample j conditioned on ``partial[owner[j]]``
-        ((S, 3, H, W) in [-1, 1]), its noise drawn from ``sample_seeds[j]``. The part an inference backend
-        replaces (``worldmodel.onnx_runtime``)."""
+        ((S, 3, H, W) in [-1, 1]), its noise drawn from ``sample_seeds[j]``, ``chunk`` samples at a time. An
+        inference backend replaces the encoder and the decoder of a chunk (``_encode``, ``_decode``:
+        ``worldmodel.onnx_runtime``); the noise is drawn here for every backend, on the model's device (a CUDA
+        generator's stream is not the CPU's), so each backend decodes the same noise."""
         out = np.empty((len(owner), 2, self.grid_size, self.grid_size), dtype=np.float32)
-        chunk = self.config.sample_chunk
+        chunk = self.chunk
         with torch.inference_mode():
-            acts = self.network.encode_partial(torch.from_numpy(partial).to(self.device))
+            acts = self._encode(partial)
             for start in range(0, len(owner), chunk):
                 stop = min(start + chunk, len(owner))
-                index = torch.from_numpy(owner[start:stop]).to(self.device)
                 noise = draw_noise(sample_seeds[start:stop], self._latent_shapes, self.device, self.uniform_shape)
-                temp = torch.from_numpy(sample_temps[start:stop]).to(self.device).view(-1, 1, 1, 1)
-                decoded = self.network.decode_samples(acts, index, noise, temp, self.group_bytes)
-                out[start:stop] = decoded.float().cpu().numpy()
+                out[start:stop] = self._decode(acts, owner[start:stop], noise, sample_temps[start:stop])
         return out
+
+    def _encode(self, partial: NDArray[np.float32]) -> Any:
+        """The encoder's activations of the partial states (whatever ``_decode`` takes)."""
+        return self.network.encode_partial(torch.from_numpy(partial).to(self.device))
+
+    def _decode(
+        self, acts: Any, owner: NDArray[np.int64], noise: SampleNoise, temps: NDArray[np.float32]
+    ) -> NDArray[np.float32]:
+        """One chunk's samples (len(owner), 2, H, W)."""
+        index = torch.from_numpy(owner).to(self.device)
+        temp = torch.from_numpy(temps).to(self.device).view(-1, 1, 1, 1)
+        decoded = self.network.decode_samples(acts, index, noise, temp, self.group_bytes)
+        return np.asarray(decoded.float().cpu().numpy(), dtype=np.float32)
 
     @property
     def config(self) -> ModelConfig:

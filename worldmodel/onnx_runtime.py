@@ -21,7 +21,6 @@ import logging
 import tempfile
 import time
 import warnings
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +34,7 @@ from worldmodel.blocks import match_width
 from worldmodel.errors import WorldModelError
 from worldmodel.hvae import HierarchicalVAE
 from worldmodel.model import WorldModel
-from worldmodel.noise import draw_noise
+from worldmodel.noise import SampleNoise, draw_noise
 from worldmodel.state import partial_input
 
 log = logging.getLogger(__name__)
@@ -318,31 +317,22 @@ class OnnxWorldModel(WorldModel):
         """The PyTorch model this one was exported from."""
         return self._reference
 
-    def decode_raw(
-        self,
-        partial: NDArray[np.float32],
-        owner: NDArray[np.int64],
-        sample_seeds: Sequence[int],
-        sample_temps: NDArray[np.float32],
-    ) -> NDArray[np.float32]:
-        out = np.empty((len(owner), 2, self.grid_size, self.grid_size), dtype=np.float32)
+    def _encode(self, partial: NDArray[np.float32]) -> dict[str, NDArray[Any]]:
         acts = self._encoder.run(None, {"x": np.ascontiguousarray(partial, dtype=np.float32)})
-        feed_acts = dict(zip(self._act_names, acts, strict=True))
-        chunk = self.chunk
-        for start in range(0, len(owner), chunk):
-            stop = min(start + chunk, len(owner))
-            # Drawn on the model's device, as the PyTorch path draws it: a CUDA generator's stream is not the CPU's.
-            noise = draw_noise(sample_seeds[start:stop], self._latent_shapes, self.device, self.uniform_shape)
-            feed: dict[str, NDArray[Any]] = {
-                "index": owner[start:stop],
-                "temperature": np.ascontiguousarray(sample_temps[start:stop].reshape(-1, 1, 1, 1)),
-                **feed_acts,
-                **{name: e.cpu().numpy() for name, e in zip(self._eps_names, noise.latents, strict=True)},
-            }
-            if noise.uniforms is not None:
-                feed["uniforms"] = noise.uniforms.cpu().numpy()
-            out[start:stop] = self._decoder.run(None, feed)[0]
-        return out
+        return dict(zip(self._act_names, acts, strict=True))
+
+    def _decode(
+        self, acts: dict[str, NDArray[Any]], owner: NDArray[np.int64], noise: SampleNoise, temps: NDArray[np.float32]
+    ) -> NDArray[np.float32]:
+        feed: dict[str, NDArray[Any]] = {
+            "index": owner,
+            "temperature": np.ascontiguousarray(temps.reshape(-1, 1, 1, 1)),
+            **acts,
+            **{name: e.cpu().numpy() for name, e in zip(self._eps_names, noise.latents, strict=True)},
+        }
+        if noise.uniforms is not None:
+            feed["uniforms"] = noise.uniforms.cpu().numpy()
+        return np.asarray(self._decoder.run(None, feed)[0], dtype=np.float32)
 
     def check_parity(self, n: int = 2, seed: int = 0) -> tuple[float, float]:
         """Compare this graph's samples with PyTorch's for the same noise (a partly observed state, ``n``
