@@ -111,6 +111,11 @@ def sample_request_model(max_samples: int) -> type[SampleRequestBase]:
     return model
 
 
+def _uncertainty_map(what: str) -> Any:
+    """The field of one of the uncertainty maps a sample response carries when asked (uncertainty=true)."""
+    return Field(None, description=f"uncertainty=true only: base64 .npy float16 (H, W), {what}")
+
+
 class SampleResponse(BaseModel):
     model_version: str = Field(description="world-model version that produced these samples", examples=["wm-3"])
     shape: list[int] = Field(
@@ -123,20 +128,13 @@ class SampleResponse(BaseModel):
     elapsed_ms: float = Field(description="server time for this request in milliseconds", ge=0, examples=[42.0])
     batch_samples: int = Field(description="samples in the merged forward pass this request rode in", ge=1)
     # The uncertainty outputs: present only when the request asked for them (uncertainty=true).
-    std: str | None = Field(
-        None,
-        description="uncertainty=true only: base64 .npy float16 (H, W), std of the samples' road probability "
-        "(0 where all samples agree, at most 0.5)",
+    std: str | None = _uncertainty_map("std of the samples' road probability (0 where all samples agree, at most 0.5)")
+    entropy: str | None = _uncertainty_map(
+        "binary entropy in bits of the samples' mean road probability (0 where they agree on 0 or 1, 1 at 0.5)"
     )
-    entropy: str | None = Field(
-        None,
-        description="uncertainty=true only: base64 .npy float16 (H, W), binary entropy in bits of the samples' "
-        "mean road probability (0 where they agree on 0 or 1, 1 at 0.5)",
-    )
-    road_probability: str | None = Field(
-        None,
-        description="uncertainty=true only: base64 .npy float16 (H, W), the samples' mean road probability after "
-        "the temperature fitted for the served model on held-out drives (docs/uncertainty.md)",
+    road_probability: str | None = _uncertainty_map(
+        "the samples' mean road probability after the temperature fitted for the served model on held-out drives "
+        "(docs/uncertainty.md)"
     )
     road_temperature: float | None = Field(
         None,
