@@ -4,16 +4,20 @@ and a bad value the same)."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 # What ``add_actions`` returns: the sub-parsers of a command with actions (``pwm db upgrade|current``).
 if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
     Actions = argparse._SubParsersAction[argparse.ArgumentParser]
 else:
     Actions = argparse._SubParsersAction
 
 Handler = Callable[..., int]
+Request = TypeVar("Request", bound="DataclassInstance")
 
 
 def port(text: str) -> int:
@@ -93,6 +97,14 @@ def add_action(
     add_json(action, json)
     action.set_defaults(handler=handler)
     return action
+
+
+def request_from(cls: type[Request], args: argparse.Namespace, **values: object) -> Request:
+    """The service request ``cls`` (a dataclass) a command's flags describe: each field is the flag whose ``dest``
+    is its name, or one of ``values`` (what no single flag gives, such as an options object several flags make). A
+    field with neither is a mistake in the command and fails here, not as a silent default."""
+    names = [f.name for f in dataclasses.fields(cls) if f.name not in values]
+    return cls(**{name: getattr(args, name) for name in names}, **values)
 
 
 def given(**values: object) -> dict[str, object]:

@@ -34,6 +34,7 @@ from service.settings import Settings
 
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
+    from service.training import ScoreRequest
     from worldmodel.metrics import EvalTable
     from worldmodel.model import WorldModel
 
@@ -378,30 +379,27 @@ def _describe(config: IngestConfig) -> str:
 def evaluate_log(
     settings: Settings,
     log_path: str | Path,
-    version_or_path: str | Path | None = None,
-    n_samples: int = 32,
+    request: ScoreRequest,
     *,
     registry: ModelRegistry,
-    max_states: int = 64,
-    seed: int = 0,
-    topic: str | None = None,
     on_progress: PhaseProgress | None = None,
 ) -> LogEvaluation:
     """Table 3 of a world model on ``log_path`` beside the two baselines, scored on identical states.
 
-    ``version_or_path``: a checkpoint folder, a registered version or None (the promoted model). State i is sampled
-    with seed ``seed + i``. A drive with labels of its own is also scored against the promoted learned labeller's
-    road (``against_learned``) when one is promoted. Raises :class:`LogTooShortError` when the log yields no state.
+    The log is read with the settings' cloud topic. A drive with labels of its own is also scored against the
+    promoted learned labeller's road (``against_learned``) when one is promoted. Raises :class:`LogTooShortError`
+    when the log yields no state.
     """
     from worldmodel.model import WorldModel
 
     if not Path(log_path).is_file():
         raise FileNotFoundError(f"no such log file: {log_path}")
     # The model first: a bad version fails before a long ingestion, and its grid decides the states' size.
-    model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
+    model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, request.model)
     model = WorldModel.load(model_dir, device=settings.worldmodel.device)
     labeller = training_road_labeller(settings, registry)
-    common: dict[str, Any] = {"max_states": max_states, "topic": topic, "road_labeller": labeller}
+    n_samples, seed = request.n_samples, request.seed
+    common: dict[str, Any] = {"max_states": request.max_states, "road_labeller": labeller}
     with held_out_states(
         settings, log_path, model.path or model_dir, model.grid_size, on_progress=on_progress, **common
     ) as held:
@@ -434,7 +432,7 @@ def score_baselines(buffer: ReplayBuffer, ids: list[int], ns: tuple[int, ...]) -
     accumulators = {name: Table3Accumulator(ns) for name in BASELINES}
     sources: dict[str, int] = {}
     for start in range(0, len(ids), EVAL_CHUNK):
-        batch = buffer.get(ids[start : start + EVAL_CHUNK])
+        batch = buffer.get(ids[start : start + EVAL_CHUNK], skip_quarantined=True)  # as the models are scored
         for meta in batch.metas:
             source = label_source(str(meta.labels_source), meta.labeller_version)
             sources[source] = sources.get(source, 0) + 1

@@ -113,6 +113,7 @@ def _failed_upload(rt: Runtime, log_id: int, exc: CorruptUploadError) -> NoRetur
 def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 1: fine-tune stage 1 on the buffer, regenerate stale x_star, then queue the HVAE fine-tune."""
     from service.pseudo_gt import regenerate, train_stage1
+    from service.training import TrainRequest
 
     payload = PseudoGtPayload.model_validate(ctx.job.payload)
     sched = rt.settings.scheduler
@@ -133,22 +134,10 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     # (its worker died) continues the newest stage-1 checkpoint, which is this round's own partial one.
     resume = ctx.job.attempts > 1
     current = rt.registry.current(PSEUDO_GT)
-    trained = train_stage1(
-        rt.settings,
-        steps=sched.stage1_steps_per_round,
-        resume=resume,
-        init_from=current.version if current is not None and not resume else None,
-        buffer=rt.buffer,
-        registry=rt.registry,
-        on_progress=reporter("training stage 1"),
-    )
-    regenerated = regenerate(
-        rt.settings,
-        mode="stale",
-        buffer=rt.buffer,
-        registry=rt.registry,
-        on_progress=reporter("regenerating x_star"),
-    )
+    init_from = current.version if current is not None and not resume else None
+    request = TrainRequest(steps=sched.stage1_steps_per_round, resume=resume, init_from=init_from)
+    trained = train_stage1(rt, request, on_progress=reporter("training stage 1"))
+    regenerated = regenerate(rt, mode="stale", on_progress=reporter("regenerating x_star"))
     follow = rt.queue.enqueue(JobKind.FINE_TUNE, FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
 
@@ -212,9 +201,7 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
     round_metrics = {"new_samples": len(new_ids), "new_fraction": sched.new_fraction, "round": round_no}
     trained = train_and_register(
-        settings,
-        rt.buffer,
-        rt.registry,
+        rt,
         source,
         config,
         run_dir,
@@ -406,14 +393,12 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         def on_progress(stage: str, done: int, total: int) -> None:
             ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
 
-        result = train_road_labeller(rt.settings, rt.buffer, rt.registry, uploads=rt.uploads, on_progress=on_progress)
+        result = train_road_labeller(rt, on_progress=on_progress)
 
     def on_relabel(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="road labeller: re-label", logs_done=done, logs_total=total).dump())
 
-    result["relabelled"] = relabel_buffer(
-        rt.settings, rt.buffer, rt.registry, on_progress=on_relabel, uploads=rt.uploads
-    )
+    result["relabelled"] = relabel_buffer(rt, on_progress=on_relabel)
     return result  # plain JSON values all the way down (scores are floats, names strings)
 
 

@@ -43,7 +43,7 @@ if TYPE_CHECKING:
     from perception.ingest import IngestConfig, IngestReport
     from worldmodel.model import WorldModel
 
-__all__ = ["LiveOptions", "McapSink", "PredictionSummary", "predict_log", "topic_names"]
+__all__ = ["LiveOptions", "McapSink", "PredictOptions", "PredictionSummary", "predict_log", "topic_names"]
 
 METADATA_NAME = "pwm.prediction"
 
@@ -60,6 +60,22 @@ class LiveOptions:
     speed: float = 1.0  # times the drive's own pace; 0: as fast as the run goes
     wait_s: float | None = None  # wait this long for a viewer before starting; None: until one comes, 0: no wait
     hold_s: float = 0.0  # keep serving this long after the drive (the last state stays on screen)
+
+
+@dataclass(frozen=True)
+class PredictOptions:
+    """What ``pwm predict`` makes of a drive: ``model`` (a checkpoint folder, a registered version or None for the
+    promoted one) samples ``n_samples`` worlds for a state every ``every_m`` metres of path, state i with seed
+    ``seed + i``; ``shown_samples`` of them (at most N) get topics of their own; ``clouds`` passes every localised
+    sweep through on ``/pwm/cloud``; ``live`` also publishes it all over the Foxglove WebSocket protocol."""
+
+    model: str | Path | None = None
+    n_samples: int = 8
+    every_m: float = 5.0
+    shown_samples: int = 3
+    seed: int = 0
+    clouds: bool = False
+    live: LiveOptions | None = None
 
 
 class PredictionSummary(BaseModel):
@@ -132,19 +148,17 @@ class _Sinks:
         self.counts[message.topic] += 1
 
 
-def _check_arguments(
-    log_path: Path, out: Path | None, live: LiveOptions | None, n_samples: int, every_m: float, shown_samples: int
-) -> None:
+def _check_arguments(log_path: Path, out: Path | None, options: PredictOptions) -> None:
     if not log_path.is_file():
         raise FileNotFoundError(f"no such log file: {log_path}")
-    if out is None and live is None:
+    if out is None and options.live is None:
         raise InvalidArgumentsError("nothing to do: give --out PRED.mcap, --live, or both")
-    if n_samples < 1:
-        raise InvalidArgumentsError(f"--n must be at least 1, got {n_samples}")
-    if not every_m > 0:
-        raise InvalidArgumentsError(f"--every-m must be positive, got {every_m}")
-    if shown_samples < 0:
-        raise InvalidArgumentsError(f"--show must be 0 or more, got {shown_samples}")
+    if options.n_samples < 1:
+        raise InvalidArgumentsError(f"--n must be at least 1, got {options.n_samples}")
+    if not options.every_m > 0:
+        raise InvalidArgumentsError(f"--every-m must be positive, got {options.every_m}")
+    if options.shown_samples < 0:
+        raise InvalidArgumentsError(f"--show must be 0 or more, got {options.shown_samples}")
     if out is not None and out.resolve() == log_path.resolve():
         raise InvalidArgumentsError(f"--out would overwrite the input log {log_path}")
 
@@ -156,7 +170,6 @@ def _ingest_config(
     model_dir: Path,
     log_path: Path,
     every_m: float,
-    topic: str | None,
 ) -> IngestConfig:
     """The log's ingestion as ``pwm evaluate --log`` does it, with one state every ``every_m`` metres."""
     from service.evaluation import log_ingest_config, training_road_labeller
@@ -169,7 +182,6 @@ def _ingest_config(
         config,
         future_m=0.0,
         stride_m=float(every_m),
-        topic=topic or config.topic,
         log_name=log_path.name,
         road_labeller=training_road_labeller(settings, registry) or config.road_labeller,
     )
@@ -257,26 +269,19 @@ def predict_log(
     settings: Settings,
     log_path: str | Path,
     out_path: str | Path | None,
-    version_or_path: str | Path | None = None,
-    n_samples: int = 8,
+    options: PredictOptions,
     *,
     registry: ModelRegistry,
-    every_m: float = 5.0,
-    shown_samples: int = 3,
-    seed: int = 0,
-    topic: str | None = None,
-    clouds: bool = False,
-    live: LiveOptions | None = None,
     on_progress: PredictProgress | None = None,
     on_live: Callable[[str], None] | None = None,
 ) -> PredictionSummary:
-    """Run the promoted (or named) world model along ``log_path``; write its predictions to ``out_path`` and/or
-    publish them live (``live``; ``on_live`` gets the server's URL once it listens, before the wait for a viewer).
+    """Run the promoted (or named) world model along ``log_path`` (read with the settings' topics); write its
+    predictions to ``out_path`` and/or publish them live (``options.live``; ``on_live`` gets the server's URL once
+    it listens, before the wait for a viewer).
 
-    State i is sampled with seed ``seed + i``; ``shown_samples`` of the N worlds (at most N) get topics of their
-    own; ``clouds`` passes every localised sweep through on ``/pwm/cloud``. Raises ``FileNotFoundError`` for a
-    missing log, :class:`InvalidArgumentsError` for bad numbers or no output at all, ``NoModelError`` without a
-    model and ``LogTooShortError`` when the log yields no state (no file is left behind).
+    Raises ``FileNotFoundError`` for a missing log, :class:`InvalidArgumentsError` for bad numbers or no output at
+    all, ``NoModelError`` without a model and ``LogTooShortError`` when the log yields no state (no file is left
+    behind).
     """
     from service.evaluation import LogTooShortError, too_short_message
     from service.model_loading import get_inference_config
@@ -284,17 +289,18 @@ def predict_log(
 
     log_path = Path(log_path)
     out = Path(out_path) if out_path is not None else None
-    _check_arguments(log_path, out, live, n_samples, every_m, shown_samples)
+    _check_arguments(log_path, out, options)
+    n_samples, every_m, live = options.n_samples, options.every_m, options.live
     # The model first: a bad version fails before a long ingestion, and its grid decides the states' geometry.
-    model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
+    model_dir, version = resolve_checkpoint(registry, WORLD_MODEL, options.model)
     model = load_sampler(model_dir, get_inference_config(settings))
     if n_samples > model.max_samples:
         raise InvalidArgumentsError(f"--n must be at most {model.max_samples} for {model.version}, got {n_samples}")
-    sampling = _Sampling(model, n_samples, min(shown_samples, n_samples), seed, clouds)
-    config = _ingest_config(settings, registry, model, model_dir, log_path, every_m, topic)
+    sampling = _Sampling(model, n_samples, min(options.shown_samples, n_samples), options.seed, options.clouds)
+    config = _ingest_config(settings, registry, model, model_dir, log_path, every_m)
 
     with ExitStack() as stack:
-        sinks = _open_sinks(stack, out, live, topic_specs(sampling.shown, clouds), on_live)
+        sinks = _open_sinks(stack, out, live, topic_specs(sampling.shown, sampling.clouds), on_live)
         started = time.perf_counter()
         states, report = _publish_predictions(log_path, config, sampling, sinks, on_progress)
         if states == 0:

@@ -318,6 +318,7 @@ def run_pretraining(
     from service.pseudo_gt import regenerate, train_stage1
     from service.road_labeller import train_road_labeller
     from service.runtime import open_runtime
+    from service.training import TrainRequest
 
     out_dir.mkdir(parents=True, exist_ok=True)
     record = load_record(out_dir, plan)
@@ -331,23 +332,14 @@ def run_pretraining(
         if record.labeller is None:
             report("road labeller", 0, 1)
             started = time.monotonic()
-            record.labeller = train_road_labeller(
-                settings, rt.buffer, rt.registry, uploads=rt.uploads, steps=plan.labeller_steps
-            )
+            record.labeller = train_road_labeller(rt, steps=plan.labeller_steps)
             record.add_wall("labeller", time.monotonic() - started)
             save_record(out_dir, record)
         if record.stage1 is None:
             report("stage 1", 0, 1)
             started = time.monotonic()
-            stage1_settings = settings.model_copy(
-                update={
-                    "pseudo_gt": settings.pseudo_gt.model_copy(
-                        update={"structure_steps": plan.stage1_steps, "texture_steps": plan.stage1_steps}
-                    )
-                }
-            )
-            trained = train_stage1(stage1_settings, buffer=rt.buffer, registry=rt.registry)
-            regenerated = regenerate(stage1_settings, mode="all", buffer=rt.buffer, registry=rt.registry)
+            trained = train_stage1(rt, TrainRequest(steps=plan.stage1_steps))  # each of its two models
+            regenerated = regenerate(rt, mode="all")
             record.stage1 = {"trained": trained, "regenerated": _regeneration_summary(regenerated)}
             record.add_wall("stage1", time.monotonic() - started)
             save_record(out_dir, record)

@@ -22,6 +22,7 @@ from replay.errors import BlobError, ReplayError
 from service.errors import ConflictError, NoModelError, ServiceError
 from service.registry import NO_PROMOTED, PSEUDO_GT, resolve_checkpoint
 from service.settings import Settings
+from service.training import TrainRequest
 from worldmodel.errors import WorldModelError
 from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Batch, Stage1Config, latest_checkpoint
 from worldmodel.pseudo_gt import train_stage1 as train_stage1_models
@@ -29,6 +30,7 @@ from worldmodel.pseudo_gt import train_stage1 as train_stage1_models
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
     from service.registry import ModelRegistry
+    from service.runtime import Runtime
 
 log = logging.getLogger(__name__)
 
@@ -111,24 +113,18 @@ class _Throttled:
 
 
 def train_stage1(
-    settings: Settings,
-    *,
-    buffer: ReplayBuffer,
-    registry: ModelRegistry,
-    steps: int | None = None,
-    resume: bool = False,
-    init_from: str | Path | None = None,
-    on_progress: ProgressFn | None = None,
+    rt: Runtime, request: TrainRequest = TrainRequest(), *, on_progress: ProgressFn | None = None
 ) -> dict[str, Any]:
     """Train stage 1 on the buffer's (x_past, x_full) training pairs; register and promote the new version.
 
-    ``steps`` is the number of optimiser steps for each of the two models (structure, then texture); None takes
-    ``settings.pseudo_gt``'s. ``resume`` continues the newest stage-1 checkpoint (optimiser state included);
-    otherwise ``init_from`` (a registered version or a checkpoint folder) seeds the weights. ``buffer`` and
-    ``registry`` are the caller's runtime's. ``on_progress`` gets ``{"stage", "phase", "step", "steps", "losses"}``
-    dicts.
+    ``request.steps`` is the number of optimiser steps for each of the two models (structure, then texture); None
+    takes ``settings.pseudo_gt``'s. ``request.resume`` continues the newest stage-1 checkpoint (optimiser state
+    included); otherwise ``request.init_from`` (a registered version or a checkpoint folder) seeds the weights.
+    ``on_progress`` gets ``{"stage", "phase", "step", "steps", "losses"}`` dicts.
     Returns a JSON-able summary with at least ``version``, ``path`` and ``losses``.
     """
+    settings, buffer, registry = rt.settings, rt.buffer, rt.registry
+    steps, init_from = request.steps, request.init_from
     _configure_threads(settings)
     progress = _Throttled(on_progress)
 
@@ -162,7 +158,7 @@ def train_stage1(
         source,
         config,
         stage1_root(settings),
-        resume=resume,
+        resume=request.resume,
         init_from=init_path,
         device=settings.worldmodel.device,
         on_progress=report,
@@ -317,10 +313,8 @@ def _reason(exc: BaseException) -> str:
 
 
 def regenerate(
-    settings: Settings,
+    rt: Runtime,
     *,
-    buffer: ReplayBuffer,
-    registry: ModelRegistry,
     mode: RegenerationMode = "stale",
     version: str | None = None,
     on_progress: ProgressFn | None = None,
@@ -329,9 +323,10 @@ def regenerate(
 
     Entries with a missing or corrupt blob are listed under ``skipped`` and stay stale; they are not fatal.
     """
+    settings = rt.settings
     _configure_threads(settings)
-    model = current_pseudo_gt(settings, registry, version)
+    model = current_pseudo_gt(settings, rt.registry, version)
     report = regenerate_buffer(
-        buffer, model, mode, batch_size=settings.pseudo_gt.regenerate_batch, on_progress=on_progress
+        rt.buffer, model, mode, batch_size=settings.pseudo_gt.regenerate_batch, on_progress=on_progress
     )
     return report.model_dump(mode="json")

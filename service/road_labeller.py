@@ -32,6 +32,7 @@ from service.settings import Settings
 from service.uploads import log_file_here
 
 if TYPE_CHECKING:  # imported where used at run time: torch loads only when a labeller trains
+    from service.runtime import Runtime
     from storage import ObjectStore
     from worldmodel.road_labeller.training import LabelledCells
 
@@ -132,17 +133,15 @@ def _gate(
 
 
 def train_road_labeller(
-    settings: Settings,
-    buffer: ReplayBuffer,
-    registry: ModelRegistry,
+    rt: Runtime,
     *,
-    uploads: ObjectStore | None = None,
     extra_logs: Sequence[Path] = (),
     steps: int | None = None,
     on_progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Train a labeller version, gate it on the held-out logs and register it (promoted or rejected). With
-    ``uploads`` (hosts sharing a bucket) a log another host took is fetched from the bucket.
+    """Train a labeller version on the runtime's buffer, gate it on the held-out logs and register it (promoted or
+    rejected). With the runtime's ``uploads`` (hosts sharing a bucket) a log another host took is fetched from the
+    bucket.
 
     Raises ``NotFoundError`` when no labelled log is available to learn from."""
     from worldmodel.road_labeller.checkpoint import LabellerCheckpoint, save_labeller
@@ -157,9 +156,10 @@ def train_road_labeller(
         train_road_net,
     )
 
+    settings, registry = rt.settings, rt.registry
     cfg = settings.road_labeller
     started = time.monotonic()
-    train_logs, val_logs = _training_split(buffer, settings, uploads, extra_logs)
+    train_logs, val_logs = _training_split(rt.buffer, settings, rt.uploads, extra_logs)
     spec, label_map = FeatureSpec(), _label_map(settings)
     odometry = settings.perception.odometry
 
@@ -216,19 +216,14 @@ def train_road_labeller(
     }
 
 
-def relabel_buffer(
-    settings: Settings,
-    buffer: ReplayBuffer,
-    registry: ModelRegistry,
-    on_progress: Callable[[int, int], None] | None = None,
-    uploads: ObjectStore | None = None,
-) -> dict[str, Any]:
-    """Re-label every log holding samples of another labeller version or of the geometric fallback with the
-    promoted labeller; only those samples change. Resumable: a log done is no longer stale. With ``uploads``
-    (hosts sharing a bucket) a log another host took is fetched from the bucket."""
+def relabel_buffer(rt: Runtime, *, on_progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Re-label every log of the runtime's buffer holding samples of another labeller version or of the geometric
+    fallback with the promoted labeller; only those samples change. Resumable: a log done is no longer stale. With
+    the runtime's ``uploads`` (hosts sharing a bucket) a log another host took is fetched from the bucket."""
     from service.ingestion import get_ingest_config
 
-    labeller = promoted_labeller(registry, settings)
+    settings, buffer = rt.settings, rt.buffer
+    labeller = promoted_labeller(rt.registry, settings)
     if labeller is None:
         return {"version": None, "logs": 0, "samples": 0, "reason": "no road labeller promoted"}
     stale = buffer.relabel_stale_logs(labeller.version)
@@ -237,7 +232,7 @@ def relabel_buffer(
         if on_progress is not None:
             on_progress(i, len(stale))
         record = buffer.log(log_id)
-        path = log_file_here(record, settings.upload_dir, uploads)
+        path = log_file_here(record, settings.upload_dir, rt.uploads)
         if path is None:
             log.warning("log %d (%s): file gone, its samples keep their labels", log_id, record.original_name)
             skipped += 1

@@ -32,13 +32,13 @@ from perception.geometry import SampleGeometry
 from service.continual import ReplayMixSource
 from service.errors import ConflictError, NotFoundError
 from service.ingestion import sample_geometry
-from service.registry import WORLD_MODEL, ModelRegistry, resolve_checkpoint
+from service.registry import WORLD_MODEL, resolve_checkpoint
 from service.settings import Settings
 from worldmodel.recipe import LrSchedule, TrainRecipe, check_geometries
 
 if TYPE_CHECKING:
     from replay.buffer import ReplayBuffer
-    from worldmodel.model import WorldModel
+    from service.runtime import Runtime
     from worldmodel.train import BatchSource, TrainConfig, TrainProgress, TrainResult
 
 log = logging.getLogger(__name__)
@@ -156,6 +156,29 @@ def _is_worker_rank() -> bool:
 
 
 @dataclass(frozen=True)
+class TrainRequest:
+    """What one training run is asked for beyond the settings (``pwm train``'s flags, a round's job): ``steps``
+    None takes the settings' (stage 1: for each of its two models); ``resume`` continues the newest run, else
+    ``init_from`` (a checkpoint folder, a registered version or ``"current"``) seeds the weights."""
+
+    steps: int | None = None
+    resume: bool = False
+    init_from: str | Path | None = None
+
+
+@dataclass(frozen=True)
+class ScoreRequest:
+    """What ``pwm evaluate`` scores, on a buffer split or on a drive: ``model`` a checkpoint folder, a registered
+    version or None (the promoted model); ``n_samples`` worlds for each of up to ``max_states`` evenly spaced
+    states, state i sampled with seed ``seed + i`` so that two models are compared on identical noise."""
+
+    model: str | Path | None = None
+    n_samples: int = 32
+    max_states: int = 64
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class TrainedVersion:
     """What :func:`train_and_register` made: the run's result, the published folder, and what the registry did."""
 
@@ -167,9 +190,7 @@ class TrainedVersion:
 
 
 def train_and_register(
-    settings: Settings,
-    buffer: ReplayBuffer,
-    registry: ModelRegistry,
+    rt: Runtime,
     source: BatchSource,
     config: TrainConfig,
     run_dir: Path,
@@ -198,14 +219,14 @@ def train_and_register(
     """
     from worldmodel.train import train_world_model  # lazy: torch only when training
 
-    check_buffer_geometry(buffer, sample_geometry(settings))
+    check_buffer_geometry(rt.buffer, sample_geometry(rt.settings))
     result = train_world_model(
         source, config, run_dir, resume=resume, init_from=init_from, on_progress=on_progress, should_stop=should_stop
     )
     if result.checkpoint is None or result.version is None or result.step < config.steps:
         return TrainedVersion(result, None)
     # The registry records an immutable published copy, not a run folder that later checkpoints may prune.
-    published = publish_checkpoint(result.checkpoint, world_model_root(settings), result.version)
+    published = publish_checkpoint(result.checkpoint, world_model_root(rt.settings), result.version)
     metrics = {
         "steps": result.step,
         "final_loss": result.final_loss,
@@ -216,7 +237,7 @@ def train_and_register(
     registered = promoted = False
     if register:
         try:
-            row = registry.register(
+            row = rt.registry.register(
                 WORLD_MODEL,
                 result.version,
                 published,
@@ -232,41 +253,36 @@ def train_and_register(
 
 
 def train_stage2(
-    settings: Settings,
+    rt: Runtime,
+    request: TrainRequest = TrainRequest(),
     *,
-    buffer: ReplayBuffer,
-    registry: ModelRegistry,
-    steps: int | None = None,
     preset: str | None = None,
-    resume: bool = False,
-    init_from: str | Path | None = None,
-    on_progress: Callable[[TrainProgress], None] | None = None,
     register: bool = True,
+    on_progress: Callable[[TrainProgress], None] | None = None,
 ) -> dict[str, Any]:
     """``pwm train``: train the world model on the buffer's whole training split (plain replay); publish and
     (optionally) register the checkpoint, through :func:`train_and_register`.
 
-    ``steps`` and ``preset`` default to ``settings.worldmodel``; ``resume`` continues the newest run of the preset;
-    ``init_from`` fine-tunes from a checkpoint folder, a registered version or ``"current"``. Returns a JSON-able
-    summary.
+    ``request.steps`` and ``preset`` default to ``settings.worldmodel``; ``request.resume`` continues the newest run
+    of the preset. Returns a JSON-able summary.
     """
+    settings = rt.settings
     wm = settings.worldmodel
     preset_name = preset or wm.preset
-    total = steps if steps is not None else wm.steps
+    total = request.steps if request.steps is not None else wm.steps
     config = build_train_config(settings, steps=total, seed=wm.seed, preset=preset_name)
     root = world_model_root(settings)
-    run_dir = (_resumable_run(root, preset_name) if resume else None) or _new_run_dir(root, preset_name)
-    source = replay_source(settings, buffer)
-    parent_dir = resolve_checkpoint(registry, WORLD_MODEL, init_from)[0] if init_from is not None else None
+    run_dir = (_resumable_run(root, preset_name) if request.resume else None) or _new_run_dir(root, preset_name)
+    source = replay_source(settings, rt.buffer)
+    init_from = request.init_from
+    parent_dir = resolve_checkpoint(rt.registry, WORLD_MODEL, init_from)[0] if init_from is not None else None
     log.info("training %s for %d steps in %s", preset_name, total, run_dir)
     trained = train_and_register(
-        settings,
-        buffer,
-        registry,
+        rt,
         source,
         config,
         run_dir,
-        resume=resume,
+        resume=request.resume,
         init_from=parent_dir,
         on_progress=on_progress,
         register=register,
@@ -296,49 +312,26 @@ def train_stage2(
 
 
 def evaluate_model(
-    settings: Settings,
-    version_or_path: str | Path | None = None,
-    n_samples: int = 32,
-    split: str = "val",
+    rt: Runtime,
+    request: ScoreRequest = ScoreRequest(),
     *,
-    buffer: ReplayBuffer,
-    registry: ModelRegistry,
-    max_states: int = 64,
-    seed: int = 0,
+    split: str = "val",
     on_progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Table 3 of a world model on up to ``max_states`` evenly spaced states of a buffer split.
-
-    ``version_or_path`` is a checkpoint folder, a registered version, or None for the promoted model. State i is
-    sampled with seed ``seed + i``, so two models are compared on identical noise.
-    """
-    from worldmodel.model import WorldModel
-
-    path, version = resolve_checkpoint(registry, WORLD_MODEL, version_or_path)
-    model = WorldModel.load(path, device=settings.worldmodel.device)
-    return _evaluate(model, buffer, version, path, n_samples, split, max_states, seed, on_progress)
-
-
-def _evaluate(
-    model: WorldModel,
-    buf: ReplayBuffer,
-    version: str | None,
-    path: Path,
-    n_samples: int,
-    split: str,
-    max_states: int,
-    seed: int,
-    on_progress: Callable[[int, int], None] | None,
-) -> dict[str, Any]:
+    """Table 3 of a world model on up to ``request.max_states`` evenly spaced states of a buffer split."""
     from service.continual import score_buffer_states, validation_ids
     from worldmodel.metrics import sample_counts_up_to
+    from worldmodel.model import WorldModel
 
-    ids = validation_ids(buf.ids(split=split), max_states)
+    path, version = resolve_checkpoint(rt.registry, WORLD_MODEL, request.model)
+    model = WorldModel.load(path, device=rt.settings.worldmodel.device)
+    buf = rt.buffer
+    ids = validation_ids(buf.ids(split=split), request.max_states)
     if not ids:
         raise NotFoundError(f"the replay buffer has no {split!r} samples to evaluate on")
-    n = min(int(n_samples), model.max_samples)
+    n = min(int(request.n_samples), model.max_samples)
     scores = score_buffer_states(
-        model, buf, ids, n, sample_counts_up_to(n), seed=seed, on_progress=on_progress, chunk=EVAL_CHUNK
+        model, buf, ids, n, sample_counts_up_to(n), seed=request.seed, on_progress=on_progress, chunk=EVAL_CHUNK
     )
     table, by_source = scores.table, scores.by_label_source
     per_source = "; ".join(

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING, Any
 
-from cli.arguments import add_json, positive_int
+from cli.arguments import add_json, positive_int, request_from
 from cli.drive_inputs import add_topic_flags, drive_log_arg, with_topic_flags
 from cli.output import advance, emit, progress_bar, progress_to
 from service.errors import InvalidArgumentsError
@@ -45,7 +45,7 @@ def register(parser: argparse.ArgumentParser) -> None:
         "-n",
         "--n",
         "--samples",
-        dest="samples",
+        dest="n_samples",
         metavar="N",
         type=positive_int,
         default=32,
@@ -76,27 +76,18 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
 def _on_buffer(args: argparse.Namespace, settings: Settings) -> dict[str, Any]:
     from service.runtime import open_runtime
-    from service.training import evaluate_model
+    from service.training import ScoreRequest, evaluate_model
 
     with progress_to("evaluate", unit="state") as on_progress, open_runtime(settings) as rt:
-        return evaluate_model(
-            settings,
-            args.model,
-            args.samples,
-            args.split,
-            max_states=args.max_states,
-            seed=args.seed,
-            buffer=rt.buffer,
-            registry=rt.registry,
-            on_progress=on_progress,
-        )
+        return evaluate_model(rt, request_from(ScoreRequest, args), split=args.split, on_progress=on_progress)
 
 
 def _on_log(args: argparse.Namespace, settings: Settings) -> LogEvaluation:
     from service.evaluation import Phase, evaluate_log
     from service.runtime import open_runtime
+    from service.training import ScoreRequest
 
-    settings = with_topic_flags(args, settings)
+    settings = with_topic_flags(args, settings)  # the log is read with the settings' topics
     log = drive_log_arg(args.log, settings)  # a bag is converted (once) before the ingest bar starts
     bars = {"ingest": progress_bar(None, "ingest", unit="frame"), "evaluate": progress_bar(None, "evaluate", "state")}
 
@@ -107,17 +98,8 @@ def _on_log(args: argparse.Namespace, settings: Settings) -> LogEvaluation:
 
     try:
         with open_runtime(settings, with_buffer=False) as rt:
-            result = evaluate_log(
-                settings,
-                log,
-                args.model,
-                args.samples,
-                registry=rt.registry,
-                max_states=args.max_states,
-                seed=args.seed,
-                topic=args.topic,
-                on_progress=on_progress,
-            )
+            request = request_from(ScoreRequest, args)
+            result = evaluate_log(settings, log, request, registry=rt.registry, on_progress=on_progress)
     finally:
         for bar in bars.values():
             bar.close()

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from cli.arguments import add_json, count, non_negative, port, positive_int, positive_metres
+from cli.arguments import add_json, count, non_negative, port, positive_int, positive_metres, request_from
 from cli.drive_inputs import add_drive_log, add_topic_flags, drive_log_arg, with_topic_flags
 from cli.output import advance, emit, progress_bar
 from service.settings import Settings
@@ -42,13 +42,18 @@ def register(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--model", help="checkpoint folder or registered version (default: the promoted model)")
     parser.add_argument(
-        "-n", "--n", dest="n", metavar="N", type=positive_int, default=8, help="worlds per state (default 8)"
+        "-n", "--n", dest="n_samples", metavar="N", type=positive_int, default=8, help="worlds per state (default 8)"
     )
     parser.add_argument(
         "--every-m", type=positive_metres, default=5.0, metavar="M", help="metres of path between states (default 5)"
     )
     parser.add_argument(
-        "--show", type=count, default=3, metavar="K", help="sampled worlds with a topic of their own (default 3)"
+        "--show",
+        dest="shown_samples",
+        type=count,
+        default=3,
+        metavar="K",
+        help="sampled worlds with a topic of their own (default 3)",
     )
     add_topic_flags(parser)
     parser.add_argument("--seed", type=int, default=0, help="state i is sampled with seed SEED + i")
@@ -82,15 +87,16 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, settings: Settings) -> int:
-    from service.predict_log import LiveOptions, predict_log
+    from service.predict_log import LiveOptions, PredictOptions, predict_log
     from service.runtime import open_runtime
 
-    settings = with_topic_flags(args, settings)
+    settings = with_topic_flags(args, settings)  # the log is read with the settings' topics
     live = (
         LiveOptions(host=args.host, port=args.port, speed=args.speed, wait_s=args.wait, hold_s=args.hold)
         if args.live
         else None
     )
+    options = request_from(PredictOptions, args, live=live)
 
     bar = progress_bar(None, "predict", unit="frame")
 
@@ -106,21 +112,9 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
     try:
         with open_runtime(settings, with_buffer=False) as rt:
+            log = drive_log_arg(args.log, settings)
             result = predict_log(
-                settings,
-                drive_log_arg(args.log, settings),
-                args.out,
-                args.model,
-                args.n,
-                registry=rt.registry,
-                every_m=args.every_m,
-                shown_samples=args.show,
-                seed=args.seed,
-                topic=args.topic,
-                clouds=args.clouds,
-                live=live,
-                on_progress=on_progress,
-                on_live=on_live,
+                settings, log, args.out, options, registry=rt.registry, on_progress=on_progress, on_live=on_live
             )
     finally:
         bar.close()

@@ -51,14 +51,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         def on_progress(update: dict[str, Any]) -> None:
             advance(bar, update["done"], update["total"])
 
-        report = regenerate(
-            settings,
-            buffer=rt.buffer,
-            registry=rt.registry,
-            mode=args.mode,
-            version=args.model_version,
-            on_progress=on_progress,
-        )
+        report = regenerate(rt, mode=args.mode, version=args.model_version, on_progress=on_progress)
     skipped = report["skipped"]
     line = (
         f"x_star {report['mode']}: {report['processed']}/{report['candidates']} written, {len(skipped)} skipped, "

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cli.arguments import add_json
+from cli.arguments import add_json, request_from
 from cli.output import advance, emit, progress_bar
 from service.errors import InvalidArgumentsError
 from service.settings import Settings
@@ -61,7 +61,9 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     if args.stage == "road-labeller":
         return _train_road_labeller(args, settings)
     from service.runtime import open_runtime
+    from service.training import TrainRequest
 
+    request = request_from(TrainRequest, args)
     if args.stage == "pseudo-gt":
         from service.pseudo_gt import train_stage1
 
@@ -77,15 +79,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
                     phase = f"stage 1 {update.get('phase', '')}".strip()
                     advance(stage1_bar, update["step"], update["steps"], phase)
 
-            summary: dict[str, Any] = train_stage1(
-                settings,
-                buffer=rt.buffer,
-                registry=rt.registry,
-                steps=args.steps,
-                resume=args.resume,
-                init_from=args.init_from,
-                on_progress=on_stage1_progress,
-            )
+            summary: dict[str, Any] = train_stage1(rt, request, on_progress=on_stage1_progress)
         emit(summary, args.json, f"stage 1 trained: version {summary['version']}  ({summary['seconds']:.1f} s)")
         return 0
 
@@ -100,17 +94,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             bar.set_postfix(loss=f"{p.loss:.4f}", kl=f"{p.kl_prior + p.kl_match:.4f}", refresh=False)
             advance(bar, p.step, bar.total)
 
-        summary = train_stage2(
-            settings,
-            steps=args.steps,
-            preset=args.preset,
-            resume=args.resume,
-            init_from=args.init_from,
-            buffer=rt.buffer,
-            registry=rt.registry,
-            on_progress=on_progress,
-            register=not args.no_register,
-        )
+        summary = train_stage2(rt, request, preset=args.preset, register=not args.no_register, on_progress=on_progress)
     if "version" not in summary:  # a torchrun worker rank: rank 0 publishes and reports the result
         emit(summary, args.json, f"rank {summary['rank']} done at step {summary['steps']}")
         return 0
@@ -148,17 +132,9 @@ def _train_road_labeller(args: argparse.Namespace, settings: Settings) -> int:
         def on_progress(stage: str, done: int, total: int) -> None:
             advance(bar, done, total, f"road labeller: {stage}")
 
-        summary = train_road_labeller(
-            settings,
-            rt.buffer,
-            rt.registry,
-            uploads=rt.uploads,
-            extra_logs=args.log,
-            steps=args.steps,
-            on_progress=on_progress,
-        )
+        summary = train_road_labeller(rt, extra_logs=args.log, steps=args.steps, on_progress=on_progress)
         if summary["promoted"]:
-            summary["relabelled"] = relabel_buffer(settings, rt.buffer, rt.registry, uploads=rt.uploads)
+            summary["relabelled"] = relabel_buffer(rt)
     held = summary["held_out"]
     line = (
         f"road labeller {summary['version']} {'promoted' if summary['promoted'] else 'rejected'}: {summary['reason']}"

@@ -19,6 +19,7 @@ from service.evaluation import evaluate_log, held_out_states, log_ingest_config,
 from service.registry import WORLD_MODEL, ModelRegistry, resolve_checkpoint
 from service.runtime import open_runtime
 from service.settings import Settings, load_settings
+from service.training import ScoreRequest
 from sim.log import SimConfig, simulate_log
 from tests.perception.test_ingest import write_drive
 from tests.worldmodel.roads import road_dataset
@@ -195,7 +196,7 @@ def test_states_ingested_once_score_like_pwm_evaluate_and_agreement_is_over_the_
     _, settings = trained
     log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
     with open_runtime(settings, with_buffer=False) as rt:
-        once = evaluate_log(settings, log, None, 4, registry=rt.registry, max_states=3, seed=5)
+        once = evaluate_log(settings, log, ScoreRequest(n_samples=4, max_states=3, seed=5), registry=rt.registry)
         model_dir, version = resolve_checkpoint(rt.registry, WORLD_MODEL, None)
     model = WorldModel.load(model_dir, device="cpu")
     with held_out_states(settings, log, model_dir, model.grid_size, max_states=3) as held:

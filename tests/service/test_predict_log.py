@@ -370,7 +370,7 @@ def test_the_live_view_publishes_the_files_messages_to_a_foxglove_websocket_clie
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
     from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
-    from service.predict_log import LiveOptions, PredictionSummary, predict_log
+    from service.predict_log import LiveOptions, PredictionSummary, PredictOptions, predict_log
 
     _, settings = trained
     log = _sim_log(tmp_path / "drive.mcap", duration_s=6.0, seed=5)
@@ -382,20 +382,8 @@ def test_the_live_view_publishes_the_files_messages_to_a_foxglove_websocket_clie
         try:
             live = LiveOptions(port=0, speed=0.0, wait_s=60.0)
             with open_runtime(settings, with_buffer=False) as rt:
-                result.append(
-                    predict_log(
-                        settings,
-                        log,
-                        out,
-                        None,
-                        N,
-                        registry=rt.registry,
-                        shown_samples=SHOW,
-                        clouds=True,
-                        live=live,
-                        on_live=urls.put,
-                    )
-                )
+                options = PredictOptions(n_samples=N, shown_samples=SHOW, clouds=True, live=live)
+                result.append(predict_log(settings, log, out, options, registry=rt.registry, on_live=urls.put))
         except BaseException as exc:  # noqa: BLE001 (handed to the test thread)
             result.append(exc)
             urls.put("")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -117,11 +117,11 @@ def test_the_gate_rejects_a_labeller_that_does_not_beat_the_geometric_classifier
     tmp_path: Path, drives: Drives
 ) -> None:
     settings = _settings(tmp_path, min_gain=1000.0)  # no labeller beats geometry by 1000 IoU points
-    with open_buffer(settings) as buffer:
+    with open_runtime(settings) as rt:
+        buffer, registry = rt.buffer, rt.registry
         for path in drives.labelled:
             ingest_into_buffer(path, buffer, settings)
-        registry = _registry(buffer)
-        summary = train_road_labeller(settings, buffer, registry)
+        summary = train_road_labeller(rt)
         assert summary["promoted"] is False and "does not beat the geometric" in summary["reason"]
         version = registry.get(summary["version"], ROAD_LABELLER)
         assert version.status == "rejected" and registry.current(ROAD_LABELLER) is None
@@ -133,16 +133,16 @@ def test_the_gate_rejects_a_labeller_that_does_not_beat_the_geometric_classifier
 
 def test_no_labelled_log_is_a_clear_error(tmp_path: Path, drives: Drives) -> None:
     settings = _settings(tmp_path)
-    with open_buffer(settings) as buffer:
-        ingest_into_buffer(drives.unlabelled, buffer, settings)
+    with open_runtime(settings) as rt:
+        ingest_into_buffer(drives.unlabelled, rt.buffer, settings)
         with pytest.raises(NotFoundError, match="no labelled log"):
-            train_road_labeller(settings, buffer, _registry(buffer))
+            train_road_labeller(rt)
 
 
 def test_a_new_labeller_version_relabels_only_the_samples_it_affects(tmp_path: Path, drives: Drives) -> None:
     settings = _settings(tmp_path)
-    with open_buffer(settings) as buffer:
-        registry = _registry(buffer)
+    with open_runtime(settings) as rt:
+        buffer, registry = rt.buffer, rt.registry
         ingest_into_buffer(drives.labelled[0], buffer, settings)
         ingest_into_buffer(drives.unlabelled, buffer, settings)
         logs = {r.original_name: r.id for r in buffer.logs()}
@@ -152,18 +152,18 @@ def test_a_new_labeller_version_relabels_only_the_samples_it_affects(tmp_path: P
         buffer.set_pseudo_gt(unl_ids[0], before.x_full[len(lab_ids)], "stage1-a")
 
         v1 = _make_labeller(settings, registry, seed=1)
-        first = relabel_buffer(settings, buffer, registry)
+        first = relabel_buffer(rt)
         assert first == {"version": v1, "logs": 1, "logs_missing": 0, "samples": len(unl_ids)}
         after = buffer.get(lab_ids + unl_ids)
         assert {m.labeller_version for m in after.metas[len(lab_ids) :]} == {v1}
         assert {m.labels_source for m in after.metas[len(lab_ids) :]} == {"learned"}
         np.testing.assert_array_equal(after.x_past[: len(lab_ids)], before.x_past[: len(lab_ids)])  # untouched
         assert buffer.stale_ids("stage1-a")[0] == lab_ids[0] and unl_ids[0] in buffer.stale_ids("stage1-a")
-        assert relabel_buffer(settings, buffer, registry)["samples"] == 0  # nothing stale: nothing to do
+        assert relabel_buffer(rt)["samples"] == 0  # nothing stale: nothing to do
 
         v2 = _make_labeller(settings, registry, seed=2)
         assert v2 != v1
-        assert relabel_buffer(settings, buffer, registry)["samples"] == len(unl_ids)
+        assert relabel_buffer(rt)["samples"] == len(unl_ids)
         assert _sources(buffer) == {("labels", None): len(lab_ids), ("learned", v2): len(unl_ids)}
         assert buffer.ids() == sorted(lab_ids + unl_ids)  # same ids: re-labelled in place, nothing added
         assert buffer.check().ok
@@ -297,9 +297,10 @@ def test_a_host_without_the_uploading_replicas_disk_trains_and_relabels_from_the
         assert labelled_logs(buffer, settings_b) == ([], [])  # the recorded paths are nowhere on this host
         looked = labelled_logs(buffer, settings_b, rt_b.uploads, fetch=False)
         assert len(looked[0]) + len(looked[1]) == 2 and not any(p.exists() for p in looked[0] + looked[1])
+        without_bucket = replace(rt_b, uploads=None)
         with pytest.raises(NotFoundError, match="no labelled log"):
-            train_road_labeller(settings_b, buffer, registry)
-        summary = train_road_labeller(settings_b, buffer, registry, uploads=rt_b.uploads)
+            train_road_labeller(without_bucket)
+        summary = train_road_labeller(rt_b)
         assert summary["train_logs"] + summary["held_out_logs"] == 2
         assert sorted(p.name for p in settings_b.upload_dir.glob("*.mcap")) == sorted(
             upload_key(file_sha256(d)) for d in drives.labelled
@@ -308,7 +309,7 @@ def test_a_host_without_the_uploading_replicas_disk_trains_and_relabels_from_the
         version = _make_labeller(settings_b, registry, seed=4)
         unlabelled = next(r for r in buffer.logs() if r.sha256 == file_sha256(drives.unlabelled))
         unl_ids = buffer.ids(log_id=unlabelled.id)
-        assert relabel_buffer(settings_b, buffer, registry)["logs_missing"] == 1  # without the bucket: no file
-        relabelled = relabel_buffer(settings_b, buffer, registry, uploads=rt_b.uploads)
+        assert relabel_buffer(without_bucket)["logs_missing"] == 1  # without the bucket: no file
+        relabelled = relabel_buffer(rt_b)
         assert relabelled == {"version": version, "logs": 1, "logs_missing": 0, "samples": len(unl_ids)}
         assert _sources(buffer)[("learned", version)] == len(unl_ids)

@@ -16,7 +16,14 @@ from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
 from service.runtime import open_runtime
 from service.settings import Settings, load_settings
-from service.training import augmentation, evaluate_model, train_stage2, world_model_root
+from service.training import (
+    ScoreRequest,
+    TrainRequest,
+    augmentation,
+    evaluate_model,
+    train_stage2,
+    world_model_root,
+)
 from tests.worldmodel.roads import road_dataset
 
 pytest.importorskip("replay.buffer")
@@ -59,22 +66,21 @@ def settings(data_dir: Path) -> Settings:
 
 def test_train_stage2_publishes_registers_and_promotes_the_first_model(settings: Settings) -> None:
     with open_runtime(settings) as rt:
-        stores = {"buffer": rt.buffer, "registry": rt.registry}
-        first = train_stage2(settings, **stores)
+        first = train_stage2(rt)
         assert first["steps"] == 3 and first["registered"] and first["promoted"]
         published = Path(first["path"])
         assert published == world_model_root(settings) / first["version"]
         assert (published / "ema.safetensors").is_file()
-        second = train_stage2(settings, steps=2, init_from="current", **stores)
+        second = train_stage2(rt, TrainRequest(steps=2, init_from="current"))
         assert second["parent"] == first["version"] and second["registered"] and not second["promoted"]
-        resumed = train_stage2(settings, steps=4, resume=True, **stores)
+        resumed = train_stage2(rt, TrainRequest(steps=4, resume=True))
         assert resumed["steps"] == 4 and resumed["steps_run"] == 2
 
 
 def test_evaluate_model_gives_table3_on_the_validation_split(settings: Settings) -> None:
     with open_runtime(settings) as rt:
-        trained = train_stage2(settings, buffer=rt.buffer, registry=rt.registry)
-        result = evaluate_model(settings, None, n_samples=4, max_states=3, buffer=rt.buffer, registry=rt.registry)
+        trained = train_stage2(rt)
+        result = evaluate_model(rt, ScoreRequest(n_samples=4, max_states=3))
     assert result["version"] == trained["version"] and result["states"] == 3
     table = result["table"]
     assert table["ns"] == [1, 2, 4]

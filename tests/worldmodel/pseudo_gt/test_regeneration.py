@@ -15,15 +15,15 @@ from sqlalchemy import select
 
 from perception.sample import BevSample, SampleMeta
 from replay.schema import SampleRow
-from service.runtime import open_runtime
+from service.runtime import Runtime, open_runtime
 from service.settings import Settings, load_settings
+from service.training import TrainRequest
 from worldmodel.pseudo_gt import PseudoGroundTruth, Stage1Config, train_stage1
 from worldmodel.pseudo_gt.config import StructureConfig, TextureConfig, TrainConfig
 
 from .toy_worlds import ToySource, toy_pairs
 
-buffer_module = pytest.importorskip("replay.buffer", reason="replay.buffer is not there yet")
-ReplayBuffer = buffer_module.ReplayBuffer
+pytest.importorskip("replay.buffer", reason="replay.buffer is not there yet")
 
 GRID = 64  # the smallest grid the buffer accepts
 SMALL = Stage1Config(
@@ -65,17 +65,21 @@ def _settings(data_dir: Path, url: str, **overrides: Any) -> Settings:
         database_url=url,
         worldmodel={"device": "cpu"},
         pseudo_gt=pseudo_gt,
+        # The toy log trains (no split held out of it), and no continual round runs here to need a validation one.
+        replay={"val_fraction": 0.0, "seed": 0},
+        scheduler={"enabled": False},
         **overrides,
     )
 
 
 @contextmanager
-def _filled_buffer(settings: Settings) -> Iterator[tuple[Any, list[int]]]:
-    """The settings' buffer holding ``N_SAMPLES`` toy samples of one log, and their ids; closed when the block ends."""
-    with ReplayBuffer(settings.resolved_database_url, settings.blob_dir, val_fraction=0.0, seed=0) as buffer:
-        log = buffer.register_log("ab" * 32, "toy.mcap", 123)
-        ids = buffer.add(log.id, _samples(N_SAMPLES, seed=2))
-        yield buffer, list(ids)
+def _filled_runtime(settings: Settings) -> Iterator[tuple[Runtime, list[int]]]:
+    """The settings' runtime, its buffer holding ``N_SAMPLES`` toy samples of one log, and their ids; closed when
+    the block ends."""
+    with open_runtime(settings) as rt:
+        log = rt.buffer.register_log("ab" * 32, "toy.mcap", 123)
+        ids = rt.buffer.add(log.id, _samples(N_SAMPLES, seed=2))
+        yield rt, list(ids)
 
 
 def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_nothing(
@@ -84,15 +88,13 @@ def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_noth
     from service.pseudo_gt import regenerate
 
     settings = _settings(data_dir, db_url)
-    with _filled_buffer(settings) as (buffer, ids):
+    with _filled_runtime(settings) as (rt, ids):
+        buffer = rt.buffer
         model = PseudoGroundTruth.load(stage1_folder)
         assert sorted(buffer.stale_ids(model.version)) == sorted(ids)
         updates: list[dict[str, Any]] = []
 
-        with open_runtime(settings, with_buffer=False) as rt:
-            first = regenerate(
-                settings, version=str(stage1_folder), buffer=buffer, registry=rt.registry, on_progress=updates.append
-            )
+        first = regenerate(rt, version=str(stage1_folder), on_progress=updates.append)
         assert first["version"] == model.version
         assert (first["candidates"], first["processed"], first["skipped"]) == (N_SAMPLES, N_SAMPLES, [])
         assert updates[-1] == {"stage": "pseudo-gt", "phase": "regenerate", "done": N_SAMPLES, "total": N_SAMPLES}
@@ -103,11 +105,10 @@ def test_regeneration_writes_versioned_x_star_and_a_second_stale_run_writes_noth
         # x_target is now x_star, stored at the buffer's 8-bit precision (steps of 1/254).
         np.testing.assert_allclose(np.asarray(batch.x_target), expected, atol=0.5 / 254 + 1e-6)
 
-        with open_runtime(settings, with_buffer=False) as rt:
-            second = regenerate(settings, version=str(stage1_folder), buffer=buffer, registry=rt.registry)
-            assert (second["candidates"], second["processed"]) == (0, 0)
+        second = regenerate(rt, version=str(stage1_folder))
+        assert (second["candidates"], second["processed"]) == (0, 0)
 
-            again = regenerate(settings, mode="all", version=str(stage1_folder), buffer=buffer, registry=rt.registry)
+        again = regenerate(rt, mode="all", version=str(stage1_folder))
         assert (again["candidates"], again["processed"]) == (N_SAMPLES, N_SAMPLES)
         np.testing.assert_array_equal(np.asarray(buffer.get(ids).x_target), np.asarray(batch.x_target))
         assert sorted(buffer.stale_ids("another-version")) == sorted(ids)
@@ -122,7 +123,8 @@ def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
     from service.pseudo_gt import regenerate
 
     settings = _settings(data_dir, sqlite_url)
-    with _filled_buffer(settings) as (buffer, ids):
+    with _filled_runtime(settings) as (rt, ids):
+        buffer = rt.buffer
         engine = make_engine(sqlite_url)
         with session_factory(engine)() as session:
             keys = dict(session.execute(select(SampleRow.id, SampleRow.blob_key).where(SampleRow.id.in_(ids))).all())
@@ -133,8 +135,7 @@ def test_missing_and_corrupt_blobs_are_reported_and_skipped_not_fatal(
         path = store.path(keys[corrupt])
         path.write_bytes(path.read_bytes()[:40] + b"\x00garbage")
 
-        with open_runtime(settings, with_buffer=False) as rt:
-            report = regenerate(settings, version=str(stage1_folder), buffer=buffer, registry=rt.registry)
+        report = regenerate(rt, version=str(stage1_folder))
         assert report["processed"] == N_SAMPLES - 2
         assert sorted(item["id"] for item in report["skipped"]) == sorted([missing, corrupt])
         assert all(item["reason"] for item in report["skipped"])
@@ -147,23 +148,23 @@ def test_service_training_registers_promotes_and_fine_tunes_from_a_version(data_
     from service.pseudo_gt import train_stage1 as service_train
 
     settings = _settings(data_dir, sqlite_url, pseudo_gt={"structure_batch": 2, "texture_batch": 2})
-    with _filled_buffer(settings) as (buffer, ids), open_runtime(settings, with_buffer=False) as rt:
+    with _filled_runtime(settings) as (rt, ids):
         registry = rt.registry
         updates: list[dict[str, Any]] = []
-        first = service_train(settings, steps=1, buffer=buffer, registry=registry, on_progress=updates.append)
+        first = service_train(rt, TrainRequest(steps=1), on_progress=updates.append)
         assert Path(first["path"]).is_dir() and first["parent"] is None
         assert set(first["losses"]) >= {"structure", "texture_mse"}
         assert np.isfinite(first["losses"]["structure"])
         assert {u["phase"] for u in updates} == {"structure", "texture"}
         assert updates[-1]["step"] == updates[-1]["steps"] == 1
 
-        second = service_train(settings, steps=1, init_from=first["version"], buffer=buffer, registry=registry)
+        second = service_train(rt, TrainRequest(steps=1, init_from=first["version"]))
         assert second["parent"] == first["version"] and second["version"] != first["version"]
         promoted = registry.current("pseudo-gt")
         assert promoted is not None and promoted.version == second["version"]
         assert {m.version for m in registry.list("pseudo-gt")} == {first["version"], second["version"]}
 
-        report = regenerate(settings, buffer=buffer, registry=registry)  # the promoted version by default
+        report = regenerate(rt)  # the promoted version by default
         assert report["version"] == second["version"] and report["processed"] == len(ids)
 
 
@@ -173,7 +174,7 @@ def test_cli_regenerate_prints_one_json_report(
     from cli import main
 
     settings = _settings(data_dir, sqlite_url)
-    with _filled_buffer(settings) as (_, ids):
+    with _filled_runtime(settings) as (_, ids):
         pass  # the command opens the buffer itself
     argv = ["--data-dir", str(data_dir), "--database-url", sqlite_url, "pseudo-gt", "regenerate"]
     assert main([*argv, "--model-version", str(stage1_folder), "--json"]) == 0
@@ -200,11 +201,11 @@ def test_service_settings_reach_stage1_restarts_averaging_and_snapshot_selection
         "texture_select_every": 1,
     }
     settings = _settings(data_dir, sqlite_url, pseudo_gt=pseudo_gt)
-    with _filled_buffer(settings) as (buffer, _):
+    with _filled_runtime(settings) as (rt, _):
+        buffer = rt.buffer
         val_log = buffer.register_log("cd" * 32, "val.mcap", 456, split="val")
         buffer.add(val_log.id, _samples(4, seed=8))  # the holdout the candidates and snapshots are scored on
-        with open_runtime(settings, with_buffer=False) as rt:
-            result = service_train(settings, steps=2, buffer=buffer, registry=rt.registry)
+        result = service_train(rt, TrainRequest(steps=2))
         folder = Path(result["path"])
         state = json.loads((folder / "state.json").read_text())
         assert len(state["structure_candidate_scores"]) == 2
