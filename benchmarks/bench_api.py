@@ -23,7 +23,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -143,17 +143,25 @@ def _probe(url: str, ready: Any, stop: Any, out: Any) -> None:
     out.put(latencies)
 
 
-def _load(url: str, body: bytes, per_client: int, health: list[float] | None = None) -> float:
-    """CLIENTS threads each posting ``per_client`` requests; returns requests per second. With ``health``,
-    a separate process probes /healthz all along and its latencies (ms) are appended."""
+def post_load(
+    urls: Sequence[str],
+    body: bytes,
+    per_client: int,
+    clients: int = CLIENTS,
+    n: int = 4,
+    health: list[float] | None = None,
+) -> float:
+    """``clients`` threads, client i posting ``per_client`` requests of ``n`` samples to ``urls[i % len(urls)]``;
+    returns requests per second in all. With ``health``, a separate process probes /healthz of ``urls[0]`` all
+    along and its latencies (ms) are appended."""
     errors: list[str] = []
 
-    def client() -> None:
+    def client(url: str) -> None:
         with httpx.Client(base_url=url, timeout=120) as http:
             for _ in range(per_client):
                 answer = http.post(
                     "/v1/sample",
-                    params={"n": 4},
+                    params={"n": n},
                     content=body,
                     headers={"Content-Type": "application/x-npy", "Accept": "application/x-npy"},
                 )
@@ -162,8 +170,8 @@ def _load(url: str, body: bytes, per_client: int, health: list[float] | None = N
 
     ctx = mp.get_context("spawn")
     ready, stop, out = ctx.Event(), ctx.Event(), ctx.Queue()
-    workers = [threading.Thread(target=client) for _ in range(CLIENTS)]
-    probe = ctx.Process(target=_probe, args=(url, ready, stop, out)) if health is not None else None
+    workers = [threading.Thread(target=client, args=(urls[i % len(urls)],)) for i in range(clients)]
+    probe = ctx.Process(target=_probe, args=(urls[0], ready, stop, out)) if health is not None else None
     if probe is not None:
         probe.start()
         # A spawned interpreter imports this module (and torch) first: on a busy box that took longer than the
@@ -182,7 +190,7 @@ def _load(url: str, body: bytes, per_client: int, health: list[float] | None = N
         probe.join()
     if errors:
         raise RuntimeError(f"{len(errors)} failed requests under load: {errors[0]}")
-    return CLIENTS * per_client / elapsed
+    return clients * per_client / elapsed
 
 
 def _service_rps(registry: ModelRegistry, state: NDArray[np.float32], batching: bool, per_client: int) -> float:
@@ -258,11 +266,11 @@ def main(quick: bool) -> None:
             for round_index in range(rounds):
                 # Which server goes first alternates too: neither always meets the other's leftovers.
                 if round_index % 2 == 0:
-                    batched.append(_load(url, npy_body, per_client, health))
-                    unbatched.append(_load(unbatched_url, npy_body, per_client))
+                    batched.append(post_load([url], npy_body, per_client, health=health))
+                    unbatched.append(post_load([unbatched_url], npy_body, per_client))
                 else:
-                    unbatched.append(_load(unbatched_url, npy_body, per_client))
-                    batched.append(_load(url, npy_body, per_client, health))
+                    unbatched.append(post_load([unbatched_url], npy_body, per_client))
+                    batched.append(post_load([url], npy_body, per_client, health=health))
             batched_rps, unbatched_rps = statistics.median(batched), statistics.median(unbatched)
     direct_ms, binary_ms, json_ms = timings["direct"], timings["binary"], timings["json"]
 

@@ -16,15 +16,13 @@ import os
 import shutil
 import tempfile
 import time
-import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, func, inspect, select, table, text
+from sqlalchemy import Engine, func, inspect, select, table
 
 from benchmarks._counting_store import CountingStore
 from benchmarks._results import record
+from benchmarks._setup import scratch_database
 from replay.buffer import BufferConfig, ReplayBuffer
 from service.ingestion import ingest_into_buffer
 from service.settings import load_settings
@@ -32,21 +30,6 @@ from storage import ObjectStore, open_store
 from storage.seaweedfs import start_seaweedfs
 
 PG_ADMIN_URL = os.environ.get("PWM_TEST_PG_ADMIN_URL", "postgresql+psycopg://root@127.0.0.1:5432/postgres")
-
-
-@contextmanager
-def fresh_database() -> Iterator[str]:
-    """A PostgreSQL database of its own for one measurement, dropped afterwards."""
-    name = f"pwm_bench_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
 
 
 def row_counts(engine: Engine) -> dict[str, int]:
@@ -60,7 +43,7 @@ def row_counts(engine: Engine) -> dict[str, int]:
 
 def _ingest(work: Path, drive: Path, blobs: Path | ObjectStore) -> tuple[float, int, dict[str, int]]:
     """(wall seconds, samples, rows added per table) of one ingestion of ``drive`` into a fresh database."""
-    with fresh_database() as url:
+    with scratch_database(PG_ADMIN_URL) as url:
         settings = load_settings(data_dir=work, database_url=url)
         with ReplayBuffer(url, blobs, BufferConfig(val_fraction=settings.replay.val_fraction)) as buffer:
             before = row_counts(buffer.engine)

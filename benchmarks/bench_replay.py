@@ -16,46 +16,23 @@ import os
 import shutil
 import tempfile
 import time
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import create_engine, insert, text
+from sqlalchemy import insert, text
 
 from benchmarks._results import record
-from perception.grid import N_CHANNELS, Channel
-from perception.sample import BevSample, SampleMeta
+from benchmarks._setup import road_sample, scratch_database
+from perception.grid import N_CHANNELS
+from perception.sample import BevSample
 from replay import maintenance
 from replay.buffer import BufferConfig, ReplayBuffer
 from replay.schema import LogRow, SampleRow
 
 SIZE = 256
 PG_ADMIN_URL = os.environ.get("PWM_BENCH_PG_ADMIN_URL", "postgresql+psycopg://root@127.0.0.1:5432/postgres")
-
-
-def bev_sample(seed: int) -> BevSample:
-    """A plausible 256² sample: a road band, intensity where observed, unseen road at 0.5 elsewhere."""
-    rng = np.random.default_rng(seed)
-    full = np.zeros((N_CHANNELS, SIZE, SIZE), dtype=np.float32)
-    yy, xx = np.mgrid[0:SIZE, 0:SIZE]
-    centre = SIZE / 2 + 30 * np.sin(yy / 40.0 + seed)
-    road = np.abs(xx - centre) < 6 + (seed % 5)
-    observed = (np.abs(xx - centre) < 60) & (yy > rng.integers(0, 40))
-    full[Channel.ROAD] = np.where(observed, np.where(road, 0.93, 0.04), 0.5)
-    intensity = np.round((0.25 + 0.5 * road + 0.1 * rng.random((SIZE, SIZE))) * 32) / 32
-    full[Channel.INTENSITY] = np.where(observed, intensity, 0.0)
-    full[Channel.OBSERVED] = observed
-    full[Channel.INTENSITY_STD] = np.where(observed, 0.05, 0.0)
-    full[Channel.ELEVATION] = np.where(observed, 0.5, 0.0)
-    past = full.copy()
-    cut = SIZE // 2 + int(rng.integers(-20, 20))
-    for ch, unseen in ((Channel.ROAD, 0.5), (Channel.INTENSITY, 0.0), (Channel.OBSERVED, 0.0)):
-        past[ch, :cut] = unseen
-    trajectory = np.cumsum(rng.normal(size=(40, 3)), axis=0).astype(np.float32)
-    meta = SampleMeta("bench.mcap", seed, seed * 100_000_000, (float(seed), 0.0, 0.0), "labels", "kiss-icp")
-    return BevSample(past, full, trajectory, meta)
 
 
 class NumpyRing:
@@ -99,16 +76,8 @@ def backend(name: str) -> Iterator[str]:
         finally:
             shutil.rmtree(folder, ignore_errors=True)
         return
-    db = f"pwm_bench_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{db}"'))
-    try:
-        yield PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{db}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)'))
-        admin.dispose()
+    with scratch_database(PG_ADMIN_URL) as url:
+        yield url
 
 
 def fill_rows(buffer: ReplayBuffer, rows: int) -> None:
@@ -270,7 +239,7 @@ def main(quick: bool) -> None:
     n = 64 if quick else 400
     batches = 10 if quick else 40
     stat_rows = 100_000
-    samples = [bev_sample(i) for i in range(n)]
+    samples = [road_sample(i) for i in range(n)]
     ring = ring_figures(samples, batches)
     print(f"[numpy ring] insert {ring[0]:8.1f} samples/s   sample {ring[1]:8.1f} samples/s (float32, batches of 32)")
     for name in ("sqlite", "postgres"):

@@ -17,22 +17,21 @@ CPU, not a network.
 
 from __future__ import annotations
 
+import io
 import shutil
 import statistics
 import tempfile
-import threading
 import time
 from collections.abc import Sequence
 from contextlib import ExitStack
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 from benchmarks._counting_store import CountingStore
 from benchmarks._results import record
-from perception.grid import N_CHANNELS, Channel
-from perception.sample import BevSample, SampleMeta
+from benchmarks._setup import road_sample
+from benchmarks.bench_api import _state, post_load, serve_process
 from replay.buffer import BufferConfig, ReplayBuffer
 from service.continual import ReplayMixSource
 from storage import ObjectStore, open_store
@@ -42,35 +41,12 @@ CLIENTS = 4
 SAMPLES_PER_REQUEST = 4
 
 
-def scene(seed: int, size: int = 64) -> BevSample:
-    """A plausible ``size``² sample: a winding road band, intensity where observed, the far half unseen in the past."""
-    rng = np.random.default_rng(seed)
-    full = np.zeros((N_CHANNELS, size, size), dtype=np.float32)
-    yy, xx = np.mgrid[0:size, 0:size]
-    centre = size / 2 + size / 8 * np.sin(yy / (size / 6) + seed)
-    road = np.abs(xx - centre) < 2 + (seed % 3)
-    observed = (np.abs(xx - centre) < size / 4) & (yy > rng.integers(0, size // 6))
-    full[Channel.ROAD] = np.where(observed, np.where(road, 0.93, 0.04), 0.5)
-    intensity = np.round((0.25 + 0.5 * road + 0.1 * rng.random((size, size))) * 32) / 32
-    full[Channel.INTENSITY] = np.where(observed, intensity, 0.0)
-    full[Channel.OBSERVED] = observed
-    full[Channel.INTENSITY_STD] = np.where(observed, 0.05, 0.0)
-    full[Channel.ELEVATION] = np.where(observed, 0.5, 0.0)
-    past = full.copy()
-    cut = size // 2 + int(rng.integers(-size // 10, size // 10))
-    for ch, unseen in ((Channel.ROAD, 0.5), (Channel.INTENSITY, 0.0), (Channel.OBSERVED, 0.0)):
-        past[ch, :cut] = unseen
-    trajectory = np.cumsum(rng.normal(size=(20, 3)), axis=0).astype(np.float32)
-    meta = SampleMeta("bench.mcap", seed, seed * 100_000_000, (float(seed), 0.0, 0.0), "labels", "kiss-icp")
-    return BevSample(past, full, trajectory, meta)
-
-
 def filled_buffer(folder: Path, blobs: Path | ObjectStore, count: int) -> ReplayBuffer:
     """A SQLite buffer in ``folder`` holding ``count`` samples (inserted in batches of 16), blobs in ``blobs``."""
     folder.mkdir(parents=True, exist_ok=True)
     buffer = ReplayBuffer(f"sqlite:///{folder / 'bench.db'}", blobs, BufferConfig(val_fraction=0.0))
     log = buffer.register_log(f"{count:064x}", "bench.mcap", 1)
-    samples = [scene(i) for i in range(count)]
+    samples = [road_sample(i, 64) for i in range(count)]
     for i in range(0, count, 16):
         buffer.add(log.id, samples[i : i + 16])
     return buffer
@@ -166,37 +142,10 @@ def _training(work: Path, bucket: ObjectStore, quick: bool) -> None:
 
 def _load(urls: Sequence[str], body: bytes, per_client: int) -> float:
     """CLIENTS threads, client i posting to ``urls[i % len(urls)]``; returns samples per second in all."""
-    errors: list[str] = []
-
-    def client(url: str) -> None:
-        with httpx.Client(base_url=url, timeout=120) as http:
-            for _ in range(per_client):
-                answer = http.post(
-                    "/v1/sample",
-                    params={"n": SAMPLES_PER_REQUEST},
-                    content=body,
-                    headers={"Content-Type": "application/x-npy", "Accept": "application/x-npy"},
-                )
-                if answer.status_code != 200:
-                    errors.append(answer.text[:200])
-
-    threads = [threading.Thread(target=client, args=(urls[i % len(urls)],)) for i in range(CLIENTS)]
-    start = time.perf_counter()
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    elapsed = time.perf_counter() - start
-    if errors:
-        raise RuntimeError(f"{len(errors)} failed requests: {errors[0]}")
-    return CLIENTS * per_client * SAMPLES_PER_REQUEST / elapsed
+    return post_load(urls, body, per_client, clients=CLIENTS, n=SAMPLES_PER_REQUEST) * SAMPLES_PER_REQUEST
 
 
 def _replicas(work: Path, quick: bool) -> None:
-    import io
-
-    from benchmarks.bench_api import _state, serve_process
-
     buf = io.BytesIO()
     np.save(buf, _state(64))
     body = buf.getvalue()

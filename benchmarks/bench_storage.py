@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._results import record
-from benchmarks.bench_replay import bev_sample
+from benchmarks._setup import road_sample
 from perception.sample import BevSample
 from replay.buffer import BufferConfig, ReplayBuffer
 from storage import ObjectStore, open_store
@@ -62,7 +62,7 @@ def _measure(
 
 
 def main(quick: bool) -> None:
-    samples = [bev_sample(i) for i in range(64 if quick else 320)]
+    samples = [road_sample(i) for i in range(64 if quick else 320)]
     batches = 5 if quick else 30
     work = Path(tempfile.mkdtemp(prefix="pwm-bench-storage-"))
     try:
