@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli import build_parser, main
-from cli.arguments import count, given, non_negative, port, positive_int, positive_metres
+from cli.arguments import count, given, non_negative, port, positive_int, positive_metres, request_from
 
 
 def test_whole_number_types_accept_their_range_and_word_the_rest() -> None:
@@ -42,6 +42,24 @@ def test_number_types_refuse_what_is_not_finite() -> None:
 def test_given_keeps_only_the_flags_a_user_gave() -> None:
     assert given(host=None, port=0, api_key="k") == {"port": 0, "api_key": "k"}
     assert given(a=None) == {}
+
+
+def test_a_service_request_takes_each_field_from_the_flag_of_its_name() -> None:
+    from service.predict_log import LiveOptions, PredictOptions
+    from service.training import ScoreRequest, TrainRequest
+
+    parser = build_parser()
+    args = parser.parse_args(["predict", "d.mcap", "--out", "p.mcap", "--model", "v1", "-n", "4", "--show", "2"])
+    live = LiveOptions(port=0)
+    assert request_from(PredictOptions, args, live=live) == PredictOptions(
+        model="v1", n_samples=4, every_m=5.0, shown_samples=2, seed=0, clouds=False, live=live
+    )
+    args = parser.parse_args(["evaluate", "--samples", "8", "--max-states", "3", "--seed", "5"])
+    assert request_from(ScoreRequest, args) == ScoreRequest(model=None, n_samples=8, max_states=3, seed=5)
+    args = parser.parse_args(["train", "--steps", "7", "--init-from", "current"])
+    assert request_from(TrainRequest, args) == TrainRequest(steps=7, resume=False, init_from="current")
+    with pytest.raises(AttributeError, match="model"):  # a field the command has no flag for: no silent default
+        request_from(ScoreRequest, parser.parse_args(["train"]))
 
 
 def test_every_command_gets_its_help_description_and_json_flag_from_one_place() -> None:
