@@ -32,25 +32,46 @@ MATERIAL_RANGES = {  # name: (reflectivity, roughness m)
     "paving": ((0.28, 0.42), (0.006, 0.015)),
 }
 KINDS = {"urban": {"grid", "suburban"}, "suburban": {"suburban", "grid"}, "rural": {"rural", "suburban"}}
-SETTINGS = ("urban", "suburban", "rural", "industrial")
-# Per scene field, one entry per setting of SETTINGS: (low end, high end - low end) of each drawn range, or (lo, hi)
-# of each number.
-SCENE_BOUNDS: dict[str, tuple[Any, ...]] = {
-    "building_spacing": (((12, 18), (6, 14)), ((14, 20), (6, 14)), ((35, 60), (20, 50)), ((50, 70), (30, 60))),
-    "building_setback": (((0.3, 1.5), (1, 3)), ((3, 6), (2, 6)), ((6, 12), (6, 20)), ((15, 25), (5, 20))),
-    "building_depth": (((10, 14), (6, 12)), ((8, 10), (3, 6)), ((7, 10), (4, 8)), ((20, 30), (10, 20))),
-    "building_width": (((10, 14), (8, 16)), ((8, 10), (4, 8)), ((9, 12), (6, 12)), ((25, 35), (10, 25))),
-    "building_height": (((6, 10), (8, 25)), ((3.5, 5), (2, 5)), ((3.5, 5), (1.5, 3.5)), ((6, 9), (2, 6))),
-    "building_chance": ((0.75, 0.95), (0.6, 0.9), (0.25, 0.6), (0.35, 0.65)),
-    "tree_spacing": ((10, 18), (9, 16), (8, 14), (15, 30)),
-    "tree_chance": ((0.3, 0.8), (0.5, 0.9), (0.4, 0.8), (0, 0.15)),
-    "pole_spacing": ((25, 40), (28, 45), (40, 70), (40, 80)),
-    "parked_chance": ((0.4, 0.8), (0.2, 0.7), (0, 0.2), (0.05, 0.35)),
-    "fence_chance": ((0, 0.1), (0.1, 0.45), (0.3, 0.8), (0.2, 0.6)),
-    "bush_per_ha": ((0.5, 4), (3, 10), (8, 20), (0, 1.5)),
-    "moving_cars": ((6, 30), (3, 20), (0, 10), (0, 8)),
+# The scene's bounds as docs/sim-worlds.md tabulates them: (low end, high end - low end) of each drawn range, or
+# (lo, hi) of each number. The ``random`` family, one entry per setting (urban, suburban, rural):
+RANDOM_SCENE: dict[str, tuple[Any, Any, Any]] = {
+    "building_spacing": (((12, 18), (6, 14)), ((14, 20), (6, 14)), ((35, 60), (20, 50))),
+    "building_setback": (((0.3, 1.5), (1, 3)), ((3, 6), (2, 6)), ((6, 12), (6, 20))),
+    "building_depth": (((10, 14), (6, 12)), ((8, 10), (3, 6)), ((7, 10), (4, 8))),
+    "building_width": (((10, 14), (8, 16)), ((8, 10), (4, 8)), ((9, 12), (6, 12))),
+    "building_height": (((6, 10), (8, 25)), ((3.5, 5), (2, 5)), ((3.5, 5), (1.5, 3.5))),
+    "building_chance": ((0.75, 0.95), (0.6, 0.9), (0.25, 0.6)),
+    "tree_spacing": ((10, 18), (9, 16), (8, 14)),
+    "tree_chance": ((0.3, 0.8), (0.5, 0.9), (0.4, 0.8)),
+    "pole_spacing": ((25, 40), (28, 45), (40, 70)),
+    "parked_chance": ((0.4, 0.8), (0.2, 0.7), (0, 0.2)),
+    "fence_chance": ((0, 0.1), (0.1, 0.45), (0.3, 0.8)),
+    "bush_per_ha": ((0.5, 4), (3, 10), (8, 20)),
+    "moving_cars": ((6, 30), (3, 20), (0, 10)),
 }
-SCENE = {setting: {name: bounds[k] for name, bounds in SCENE_BOUNDS.items()} for k, setting in enumerate(SETTINGS)}
+# The held-out family's industrial setting (``random-holdout``):
+INDUSTRIAL_SCENE: dict[str, Any] = {
+    "building_spacing": ((50, 70), (30, 60)),
+    "building_setback": ((15, 25), (5, 20)),
+    "building_depth": ((20, 30), (10, 20)),
+    "building_width": ((25, 35), (10, 25)),
+    "building_height": ((6, 9), (2, 6)),
+    "building_chance": (0.35, 0.65),
+    "tree_spacing": (15, 30),
+    "tree_chance": (0, 0.15),
+    "pole_spacing": (40, 80),
+    "parked_chance": (0.05, 0.35),
+    "fence_chance": (0.2, 0.6),
+    "bush_per_ha": (0, 1.5),
+    "moving_cars": (0, 8),
+}
+SCENE = {
+    **{
+        setting: {name: bounds[k] for name, bounds in RANDOM_SCENE.items()}
+        for k, setting in enumerate(("urban", "suburban", "rural"))
+    },
+    "industrial": INDUSTRIAL_SCENE,
+}
 
 
 @pytest.fixture(scope="module")
