@@ -55,7 +55,15 @@ from perception.pointfields import (
 from perception.poses import PoseTrack, decoded_pose, frame_id, stamp_ns
 from perception.topics import TopicChoice, choose_topics
 
-__all__ = ["DEFAULT_MAX_CHUNK_BYTES", "DEFAULT_MAX_LOG_RATIO", "DEFAULT_MAX_RATIO", "Frame", "LogReader", "open_log"]
+__all__ = [
+    "DEFAULT_MAX_CHUNK_BYTES",
+    "DEFAULT_MAX_LOG_RATIO",
+    "DEFAULT_MAX_RATIO",
+    "Frame",
+    "LogReader",
+    "ReadOptions",
+    "open_log",
+]
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +95,21 @@ class Frame:
     dropped_points: int = 0
 
 
+@dataclass(frozen=True)
+class ReadOptions:
+    """How a log is read, beside which topics: the decompression caps, the checks of each cloud and where its
+    points are placed (``open_log`` documents each)."""
+
+    max_chunk_bytes: int
+    max_ratio: float
+    max_log_ratio: float
+    max_points: int
+    max_abs_coordinate_m: float
+    skip_invalid_frames: bool
+    vehicle_frame: str
+    extrinsics: Extrinsics | None
+
+
 class LogReader:
     """An open MCAP log positioned on one point-cloud topic. Iterate it once for its frames.
 
@@ -94,18 +117,7 @@ class LogReader:
     """
 
     def __init__(
-        self,
-        path: Path,
-        stream: BinaryIO,
-        layout: LogLayout,
-        choice: TopicChoice,
-        max_chunk_bytes: int,
-        max_ratio: float,
-        max_points: int,
-        max_abs_coordinate_m: float = DEFAULT_MAX_ABS_COORDINATE_M,
-        skip_invalid_frames: bool = False,
-        vehicle_frame: str = DEFAULT_VEHICLE_FRAME,
-        extrinsics: Extrinsics | None = None,
+        self, path: Path, stream: BinaryIO, layout: LogLayout, choice: TopicChoice, options: ReadOptions
     ) -> None:
         self.path = path
         self.choice = choice
@@ -115,13 +127,11 @@ class LogReader:
         self.topics = layout.topics()
         self._stream = stream
         self._layout = layout
-        self._max_points = max_points
-        self._max_abs_coordinate_m = max_abs_coordinate_m
-        self._skip_invalid_frames = skip_invalid_frames
+        self._options = options
         # tf topic -> static (a /tf_static holds for the whole log); no tf topic: clouds are in the vehicle frame.
         self._tf_topics = dict(choice.tf)
-        self._extrinsics = extrinsics.matrix() if extrinsics is not None else None
-        self.vehicle_frame = normalise_frame(vehicle_frame)
+        self._extrinsics = options.extrinsics.matrix() if options.extrinsics is not None else None
+        self.vehicle_frame = normalise_frame(options.vehicle_frame)
         self._tf = TfTree()
         self.frames_read = 0
         self.dropped_points = 0
@@ -134,7 +144,9 @@ class LogReader:
             self._problems.append(layout.truncation)
         self._problems.extend(layout.corrupt_chunks)
         # Read lazily, once: the chunk limits travel with the stream rather than being copied here.
-        self._messages = MessageStream(stream, layout, max_chunk_bytes, max_ratio, self._problems, path.name)
+        self._messages = MessageStream(
+            stream, layout, options.max_chunk_bytes, options.max_ratio, self._problems, path.name
+        )
         self._iterated = False
 
     # -- what the caller sees ---------------------------------------------------------------------------------
@@ -230,7 +242,7 @@ class LogReader:
         cloud = message.cloud
         if to_vehicle is not None:
             cloud = replace(cloud, points=apply(to_vehicle, cloud.points))
-        decoded, dropped = drop_bad_points(cloud, self._max_abs_coordinate_m)
+        decoded, dropped = drop_bad_points(cloud, self._options.max_abs_coordinate_m)
         if dropped:
             log.debug("%s: frame %d: dropped %d non-finite or absurd points", self.path.name, index, dropped)
         self.frames_read += 1
@@ -273,7 +285,7 @@ class LogReader:
                 log.warning("%s: ignoring a message on %s: %s", self.path.name, topic, error)
                 self.bad_pose_messages += 1
                 return None
-            if not self._skip_invalid_frames:
+            if not self._options.skip_invalid_frames:
                 raise error from exc
             self._skip("undecodable_message", str(error))
             return None
@@ -281,9 +293,9 @@ class LogReader:
             return message
         decode_cloud = decode_pointcloud2 if self.cloud_format == "ros2" else decode_foxglove_pointcloud
         try:
-            cloud = decode_cloud(message, self._max_points)
+            cloud = decode_cloud(message, self._options.max_points)
         except InvalidPointCloudError as exc:
-            if not self._skip_invalid_frames:
+            if not self._options.skip_invalid_frames:
                 raise
             self._skip("invalid_point_cloud", str(exc))
             return None
@@ -351,24 +363,22 @@ def open_log(
     but no chain from a cloud's frame to the vehicle frame (and no ``extrinsics``), ``TfCycleError`` when its tf
     loops.
     """
+    options = ReadOptions(
+        max_chunk_bytes,
+        max_ratio,
+        max_log_ratio,
+        max_points,
+        max_abs_coordinate_m,
+        skip_invalid_frames,
+        vehicle_frame,
+        extrinsics,
+    )
     path = Path(path)
     stream = path.open("rb")
     try:
         layout = scan_log(stream, max_chunk_bytes, max_ratio, max_log_ratio)
         choice = choose_topics(layout, topic, odometry_topic, poses_required)
-        return LogReader(
-            path,
-            stream,
-            layout,
-            choice,
-            max_chunk_bytes,
-            max_ratio,
-            max_points,
-            max_abs_coordinate_m,
-            skip_invalid_frames,
-            vehicle_frame,
-            extrinsics,
-        )
+        return LogReader(path, stream, layout, choice, options)
     except BaseException:
         stream.close()
         raise
