@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
 
 from cli.arguments import add_json, given, positive_int
@@ -21,21 +22,24 @@ DESCRIPTION = (
 )
 
 
+# The flags that set a field of the plan: (flag, plan field, type, help). A flag left out keeps a resumed run's
+# own value (or the plan's default); each is declared and read back from its one row.
+PLAN_FLAGS: tuple[tuple[str, str, Callable[[str], object], str], ...] = (
+    ("--drives", "drives", positive_int, "simulated training drives (default 24)"),
+    ("--duration", "duration_s", float, "seconds per drive (default 30)"),
+    ("--steps", "world_steps", positive_int, "world-model optimiser steps of the whole run (default 3000)"),
+    ("--eval-every", "eval_every", positive_int, "world-model steps between held-out scorings (default 250)"),
+    ("--preset", "preset", str, "world-model preset (default bev64-s2d)"),
+    ("--labeller-steps", "labeller_steps", positive_int, "road-labeller optimiser steps (default 600)"),
+    ("--stage1-steps", "stage1_steps", positive_int, "stage-1 structure and texture steps each (default 200)"),
+)
+
+
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="the run's folder (created)")
-    parser.add_argument("--drives", type=positive_int, help="simulated training drives (default 24)")
-    parser.add_argument("--duration", type=float, help="seconds per drive (default 30)")
-    parser.add_argument(
-        "--steps", type=positive_int, help="world-model optimiser steps of the whole run (default 3000)"
-    )
-    parser.add_argument(
-        "--eval-every", type=positive_int, help="world-model steps between held-out scorings (default 250)"
-    )
-    parser.add_argument("--preset", help="world-model preset (default bev64-s2d)")
-    parser.add_argument("--labeller-steps", type=positive_int, help="road-labeller optimiser steps (default 600)")
-    parser.add_argument(
-        "--stage1-steps", type=positive_int, help="stage-1 structure and texture steps each (default 200)"
-    )
+    for flag, field, kind, text in PLAN_FLAGS:
+        # Named after the flag in the help, as argparse would name it.
+        parser.add_argument(flag, dest=field, type=kind, metavar=flag[2:].upper().replace("-", "_"), help=text)
     parser.add_argument(
         "--export",
         type=Path,
@@ -52,15 +56,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
     if args.export is not None:
         return _export(args, settings)
-    values = given(
-        drives=args.drives,
-        duration_s=args.duration,
-        world_steps=args.steps,
-        eval_every=args.eval_every,
-        preset=args.preset,
-        labeller_steps=args.labeller_steps,
-        stage1_steps=args.stage1_steps,
-    )
+    values = given(**{field: getattr(args, field) for _, field, _, _ in PLAN_FLAGS})
     # A resumed run keeps its own plan; flags given again override it (and must agree with its fixed part).
     plan = PretrainPlan.model_validate({**saved_plan(args.out), **values})
     with progress_bar(None, "pretrain", unit="step") as bar:
