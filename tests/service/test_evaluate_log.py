@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,24 +42,46 @@ def _sim_log(path: Path, duration_s: float, seed: int = 3) -> Path:
     return path
 
 
-def _tiny_settings(data_dir: Path, config_file: Path) -> tuple[Path, Settings]:
-    """A config file for the tiny preset on CPU over ``data_dir`` (the CLI reads it with --config) and its settings."""
+@dataclass(frozen=True)
+class Service:
+    """A config file (the CLI reads it with --config) and its settings."""
+
+    config_file: Path
+    settings: Settings
+
+    def evaluate(self, log: Path, *flags: str) -> int:
+        """The exit code of ``pwm --config <config file> evaluate --log <log> <flags>``."""
+        return main(["--config", str(self.config_file), "evaluate", "--log", str(log), *flags])
+
+    def buffer_fingerprint(self) -> tuple[int, list[int], list[str]]:
+        from replay.buffer import ReplayBuffer
+
+        with ReplayBuffer(self.settings.resolved_database_url, self.settings.blob_dir) as buffer:
+            ids = buffer.ids()
+            names = [log.original_name for log in buffer.logs()]
+        blobs = sorted(p.name for p in self.settings.blob_dir.rglob("*") if p.is_file())
+        return len(ids), ids, [*names, *blobs]
+
+
+def _tiny_service(data_dir: Path, config_file: Path) -> Service:
+    """A config file for the tiny preset on CPU over ``data_dir``, and its settings."""
     config = {
         "data_dir": str(data_dir),
         "perception": PERCEPTION,
         "worldmodel": {"preset": "tiny", "num_threads": 1, "device": "cpu"},
     }
     config_file.write_text(yaml.safe_dump(config))
-    return config_file, load_settings(config_file)
+    return Service(config_file, load_settings(config_file))
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Settings]:
-    """Settings whose training buffer holds a few hand-made states and a promoted tiny model trained on them."""
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Service:
+    """A service whose training buffer holds a few hand-made states and a promoted tiny model trained on them."""
     from replay.buffer import BufferConfig, ReplayBuffer
 
     data_dir = tmp_path_factory.mktemp("evaluate-log")
-    config_file, settings = _tiny_settings(data_dir, data_dir / "pwm.yaml")
+    service = _tiny_service(data_dir, data_dir / "pwm.yaml")
+    settings = service.settings
     past, full, _ = road_dataset(4, seed=1)
     with ReplayBuffer(settings.resolved_database_url, settings.blob_dir, BufferConfig(val_fraction=0.0)) as buffer:
         record = buffer.register_log(hashlib.sha256(b"train").hexdigest(), "train.mcap", 10)
@@ -71,17 +94,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Settings]:
     assert result.checkpoint is not None and result.version is not None
     registry = ModelRegistry(session_factory(make_engine(settings.resolved_database_url)))
     assert registry.register("world-model", result.version, result.checkpoint, "tiny").status == "promoted"
-    return config_file, settings
-
-
-def _buffer_fingerprint(settings: Settings) -> tuple[int, list[int], list[str]]:
-    from replay.buffer import ReplayBuffer
-
-    with ReplayBuffer(settings.resolved_database_url, settings.blob_dir) as buffer:
-        ids = buffer.ids()
-        names = [log.original_name for log in buffer.logs()]
-    blobs = sorted(p.name for p in settings.blob_dir.rglob("*") if p.is_file())
-    return len(ids), ids, [*names, *blobs]
+    return service
 
 
 def _check_tables(result: dict[str, object]) -> None:
@@ -94,13 +107,12 @@ def _check_tables(result: dict[str, object]) -> None:
 
 
 def test_evaluate_log_prints_table3_and_both_baselines_and_leaves_the_training_buffer_alone(
-    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    trained: Service, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    config_file, settings = trained
     log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
-    before = _buffer_fingerprint(settings)
+    before = trained.buffer_fingerprint()
 
-    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "8", "--json"]) == 0
+    assert trained.evaluate(log, "--n", "8", "--json") == 0
     result = json.loads(capsys.readouterr().out)
     assert result["labels"] == "labels" and result["grid_size"] == 64 and result["extent_m"] == 40.0
     # The drive's own labels: no warning, and no learned labeller is promoted, so nothing to set beside them.
@@ -118,59 +130,56 @@ def test_evaluate_log_prints_table3_and_both_baselines_and_leaves_the_training_b
     assert nearest > 0.0
     # Observed agreement: a percentage of the past's observed cells, measured on the samples the table scored.
     assert isinstance(result["observed_agreement"], float) and 0.0 <= result["observed_agreement"] <= 100.0
-    assert _buffer_fingerprint(settings) == before
+    assert trained.buffer_fingerprint() == before
 
-    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "-n", "2", "--max-states", "2"]) == 0
+    assert trained.evaluate(log, "-n", "2", "--max-states", "2") == 0
     text = capsys.readouterr().out
     assert "label source: labels (semantic labels from the log)" in text and "2 of " in text
     assert "warning" not in text
     assert "Best (unob. only)" in text and "nearest observed cell" in text and "past only" in text
     assert "% of the cells observed in the past (mean over 2 samples and 2 states)" in text
-    assert _buffer_fingerprint(settings) == before
+    assert trained.buffer_fingerprint() == before
 
 
 def test_evaluate_log_on_an_unlabelled_drive_uses_the_geometric_road(
-    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    trained: Service, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    config_file, _ = trained
     log, _, _ = write_drive(tmp_path / "plain.mcap", n_frames=50, labels=False)
-    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "8", "--json"]) == 0
+    assert trained.evaluate(log, "--n", "8", "--json") == 0
     result = json.loads(capsys.readouterr().out)
     assert result["labels"] == "geometric" and result["states"] >= 1
     assert result["label_source"] == "geometric"
     assert "pwm's own pipeline made (geometric" in result["label_warning"]
     _check_tables(result)
-    assert main(["--config", str(config_file), "evaluate", "--log", str(log), "--n", "2"]) == 0
+    assert trained.evaluate(log, "--n", "2") == 0
     text = capsys.readouterr().out
     assert "label source: geometric (geometric road classifier" in text
     assert "warning: scored against road labels pwm's own pipeline made (geometric" in text
 
 
 def test_a_log_too_short_for_one_state_is_one_line_and_exit_code_2(
-    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    trained: Service, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    config_file, settings = trained
     log = _sim_log(tmp_path / "short.mcap", duration_s=1.0)
-    before = _buffer_fingerprint(settings)
-    assert main(["--config", str(config_file), "evaluate", "--log", str(log)]) == 2
+    before = trained.buffer_fingerprint()
+    assert trained.evaluate(log) == 2
     # (Only the error line: log records of earlier tests may reach this test's stderr too.)
     [err] = [line for line in capsys.readouterr().err.splitlines() if line.startswith("pwm evaluate: error:")]
     assert "short.mcap is too short to make one state" in err and "20 m of past and 20 m of future" in err
-    assert _buffer_fingerprint(settings) == before
+    assert trained.buffer_fingerprint() == before
 
 
 def test_a_missing_log_is_one_line_and_exit_code_2(
-    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    trained: Service, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    config_file, _ = trained
-    assert main(["--config", str(config_file), "evaluate", "--log", str(tmp_path / "nope.mcap")]) == 2
+    assert trained.evaluate(tmp_path / "nope.mcap") == 2
     assert "no such log file" in capsys.readouterr().err
 
 
 def test_a_checkpoint_that_records_its_geometry_is_evaluated_on_states_of_that_geometry(
-    trained: tuple[Path, Settings], tmp_path: Path
+    trained: Service, tmp_path: Path
 ) -> None:
-    _, settings = trained
+    settings = trained.settings
     with open_runtime(settings, with_buffer=False) as rt:
         promoted, _ = resolve_checkpoint(rt.registry, WORLD_MODEL, None)
     checkpoint = shutil.copytree(promoted, tmp_path / "checkpoint")
@@ -189,11 +198,11 @@ def test_a_checkpoint_that_records_its_geometry_is_evaluated_on_states_of_that_g
 
 
 def test_states_ingested_once_score_like_pwm_evaluate_and_agreement_is_over_the_scored_samples(
-    trained: tuple[Path, Settings], tmp_path: Path
+    trained: Service, tmp_path: Path
 ) -> None:
     """A learning curve ingests the held-out drive once and scores every new model on those states: the same
     figures as `pwm evaluate --log`, and the observed agreement is the mean over the very samples scored."""
-    _, settings = trained
+    settings = trained.settings
     log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
     with open_runtime(settings, with_buffer=False) as rt:
         once = evaluate_log(settings, log, ScoreRequest(n_samples=4, max_states=3, seed=5), registry=rt.registry)
@@ -216,14 +225,15 @@ def test_states_ingested_once_score_like_pwm_evaluate_and_agreement_is_over_the_
 
 
 def test_a_labelled_drive_is_also_scored_against_the_promoted_learned_labeller_side_by_side(
-    trained: tuple[Path, Settings], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    trained: Service, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """With the shipped road labeller promoted, a drive with labels of its own is scored against them and against
     the labeller's road (named by its version, with the warning); an unlabelled one only against the labeller."""
     from service.base_models import ROAD_LABELLER, register_base_models
 
-    _, settings = trained
-    config_file, own = _tiny_settings(tmp_path / "var", tmp_path / "pwm.yaml")
+    settings = trained.settings
+    other = _tiny_service(tmp_path / "var", tmp_path / "pwm.yaml")
+    own = other.settings
     with open_runtime(settings, with_buffer=False) as rt:
         model_dir, _ = resolve_checkpoint(rt.registry, WORLD_MODEL, None)
     with open_runtime(own, with_buffer=False) as rt:
@@ -236,8 +246,8 @@ def test_a_labelled_drive_is_also_scored_against_the_promoted_learned_labeller_s
     assert labeller is not None
 
     log = _sim_log(tmp_path / "held-out.mcap", duration_s=8.0)
-    args = ["--config", str(config_file), "evaluate", "--log", str(log), "-n", "2", "--max-states", "3"]
-    assert main([*args, "--json"]) == 0
+    flags = ("-n", "2", "--max-states", "3")
+    assert other.evaluate(log, *flags, "--json") == 0
     result = json.loads(capsys.readouterr().out)
     assert result["label_source"] == "labels" and result["label_warning"] is None
     beside = result["against_learned"]
@@ -251,13 +261,13 @@ def test_a_labelled_drive_is_also_scored_against_the_promoted_learned_labeller_s
     assert beside["baselines"]["past_only"]["rows"]["mean_unobserved"][0] == 0.0
     assert (beside["table"], beside["baselines"]) != (result["table"], result["baselines"])
 
-    assert main(args) == 0
+    assert other.evaluate(log, *flags) == 0
     text = capsys.readouterr().out
     assert "against its own labels and against the learned labeller's road" in text
     assert f"labels  learned:{labeller}" in text and "warning (right column)" in text
 
     unlabelled, _, _ = write_drive(tmp_path / "plain.mcap", n_frames=50, labels=False)
-    assert main(["--config", str(config_file), "evaluate", "--log", str(unlabelled), "-n", "2", "--json"]) == 0
+    assert other.evaluate(unlabelled, "-n", "2", "--json") == 0
     result = json.loads(capsys.readouterr().out)
     assert result["label_source"] == f"learned:{labeller}" and result["against_learned"] is None
     assert "the learned road labeller" in result["label_warning"]
