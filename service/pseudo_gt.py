@@ -112,6 +112,20 @@ class _Throttled:
             self.sink(update)
 
 
+# pseudo_gt settings of the service's own: not fields of a stage-1 TrainConfig (``skips`` is the structure model's).
+_SERVICE_ONLY = {"regenerate_batch", "mode_score_states", "skips"}
+
+
+def get_stage1_config(settings: Settings, grid_size: int, steps: int | None = None) -> Stage1Config:
+    """The stage-1 config the settings describe for ``grid_size``: every other ``pseudo_gt`` setting is the
+    training field of its name (a setting without one fails here); ``steps``, when given, is each model's steps."""
+    pg = settings.pseudo_gt
+    train = pg.model_dump(exclude=_SERVICE_ONLY)
+    if steps is not None:
+        train.update(structure_steps=steps, texture_steps=steps)
+    return Stage1Config.for_grid(grid_size, skips=pg.skips, seed=settings.worldmodel.seed, **train)
+
+
 def train_stage1(
     rt: Runtime, request: TrainRequest = TrainRequest(), *, on_progress: ProgressFn | None = None
 ) -> dict[str, Any]:
@@ -136,21 +150,8 @@ def train_stage1(
     source = BufferPairSource(buffer, seed=settings.worldmodel.seed)
     # The grid comes from the data, not the settings: the buffer may hold samples of an earlier grid setting.
     grid_size = int(source.next_batch(1).x_full.shape[-1])
+    config = get_stage1_config(settings, grid_size, steps)
     pg = settings.pseudo_gt
-    config = Stage1Config.for_grid(
-        grid_size,
-        seed=settings.worldmodel.seed,
-        structure_steps=pg.structure_steps if steps is None else steps,
-        texture_steps=pg.texture_steps if steps is None else steps,
-        structure_batch=pg.structure_batch,
-        texture_batch=pg.texture_batch,
-        skips=pg.skips,
-        structure_lr=pg.structure_lr,
-        texture_lr=pg.texture_lr,
-        structure_restarts=pg.structure_restarts,
-        texture_ema=pg.texture_ema,
-        texture_select_every=pg.texture_select_every,
-    )
     # The prior modes are scored on the validation split when it has pairs (logs training never saw).
     holdout = BufferPairSource(buffer, split="val", seed=settings.worldmodel.seed + 1, record=False)
     has_holdout = bool(buffer.ids(split="val"))
