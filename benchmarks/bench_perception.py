@@ -20,7 +20,7 @@ import numpy as np
 
 from benchmarks._results import record
 from perception.accumulate import frame_counts, world_cell_m
-from perception.bev import rasterise
+from perception.bev import ClassifiedPoints, rasterise
 from perception.grid import GridSpec
 from perception.ingest import IngestConfig, ingest_log
 from perception.odometry import KissIcpOdometry
@@ -120,8 +120,8 @@ def bench_rasterisation(quick: bool) -> None:
         return min(times)
 
     anchor = best(lambda: np.histogram2d(pts[:, 0], pts[:, 1], bins=(edges, edges)))
-    ours = best(lambda: rasterise(pts, classes, ground, intensity, grid))
-    world = best(lambda: frame_counts(pts, classes, ground, intensity, world_cell_m(grid)))
+    ours = best(lambda: rasterise(ClassifiedPoints(pts, classes, ground, intensity), grid))
+    world = best(lambda: frame_counts(ClassifiedPoints(pts, classes, ground, intensity), world_cell_m(grid)))
     print(
         f"rasterise (8 count planes, 256 cells): {n / ours / 1e6:.1f} M points/s | np.histogram2d "
         f"{n / anchor / 1e6:.1f} M points/s | ratio {anchor / ours:.2f}"

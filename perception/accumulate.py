@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.bev import N_COUNTS, Count, point_counts
+from perception.bev import N_COUNTS, ClassifiedPoints, Count, point_counts
 from perception.grid import GridSpec
 from perception.labels import PointClass
 
@@ -58,16 +58,10 @@ def world_cell_m(grid: GridSpec) -> float:
     return grid.cell_m / OVERSAMPLE
 
 
-def frame_counts(
-    world_points: NDArray[np.float64],
-    classes: NDArray[np.uint8],
-    ground: NDArray[np.bool_],
-    intensity: NDArray[np.float32] | None,
-    cell_m: float,
-) -> FrameCounts:
+def frame_counts(world: ClassifiedPoints, cell_m: float) -> FrameCounts:
     """Sparse world-frame counts of one frame's points (already in world coordinates)."""
-    keep = classes != PointClass.DROPPED
-    pts = world_points[keep]
+    kept = world.subset(world.classes != PointClass.DROPPED)
+    pts = kept.points
     ix = np.floor(pts[:, 0] / cell_m).astype(np.int64)
     iy = np.floor(pts[:, 1] / cell_m).astype(np.int64)
     if len(ix) == 0:
@@ -85,14 +79,7 @@ def frame_counts(
         inverse = lookup[keys]
     else:  # a frame spread over an absurd area: sorting is cheaper than a huge table
         unique, inverse = np.unique(keys, return_inverse=True)
-    counts = point_counts(
-        inverse.astype(np.int64, copy=False),
-        classes[keep],
-        ground[keep],
-        None if intensity is None else intensity[keep],
-        pts[:, 2],
-        len(unique),
-    )
+    counts = point_counts(inverse.astype(np.int64, copy=False), kept, len(unique))
     return FrameCounts.build(unique // width + x0, unique % width + y0, counts.astype(np.float32))
 
 

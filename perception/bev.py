@@ -50,18 +50,27 @@ class BevParams:
     vehicles_as_not_road: bool = False
 
 
-def point_counts(
-    flat_index: NDArray[np.int64],
-    classes: NDArray[np.uint8],
-    ground: NDArray[np.bool_],
-    intensity: NDArray[np.float32] | None,
-    z: NDArray[np.float64],
-    n_cells: int,
-) -> NDArray[np.float64]:
+@dataclass(frozen=True)
+class ClassifiedPoints:
+    """One frame's points (N, 3) with what classification made of each: its ``PointClass``, whether it is ground,
+    and its intensity (None: the cloud carries none)."""
+
+    points: NDArray[np.float64]
+    classes: NDArray[np.uint8]
+    ground: NDArray[np.bool_]
+    intensity: NDArray[np.float32] | None
+
+    def subset(self, keep: NDArray[np.bool_]) -> ClassifiedPoints:
+        intensity = None if self.intensity is None else self.intensity[keep]
+        return ClassifiedPoints(self.points[keep], self.classes[keep], self.ground[keep], intensity)
+
+
+def point_counts(flat_index: NDArray[np.int64], cloud: ClassifiedPoints, n_cells: int) -> NDArray[np.float64]:
     """Counts (N_COUNTS, n_cells) of points already mapped to flat cell indices in [0, n_cells)."""
     out = np.zeros((N_COUNTS, n_cells), dtype=np.float64)
     if len(flat_index) == 0:
         return out
+    classes, ground, intensity, z = cloud.classes, cloud.ground, cloud.intensity, cloud.points[:, 2]
     road = classes == PointClass.ROAD
     # One integer bincount over (cell, class) pairs gives the three class counts at once.
     per_class = np.bincount(flat_index * 4 + classes, minlength=n_cells * 4).reshape(n_cells, 4).T
@@ -78,25 +87,11 @@ def point_counts(
     return out
 
 
-def rasterise(
-    points: NDArray[np.float64],
-    classes: NDArray[np.uint8],
-    ground: NDArray[np.bool_],
-    intensity: NDArray[np.float32] | None,
-    grid: GridSpec,
-) -> NDArray[np.float64]:
-    """Counts (N_COUNTS, H, W) of ego-frame points (N, 3); points outside the square and dropped points ignored."""
-    rows, cols, inside = grid.cells(points)
-    keep = inside & (classes != PointClass.DROPPED)
-    flat = rows[keep] * grid.size + cols[keep]
-    counts = point_counts(
-        flat,
-        classes[keep],
-        ground[keep],
-        None if intensity is None else intensity[keep],
-        points[keep, 2],
-        grid.size * grid.size,
-    )
+def rasterise(cloud: ClassifiedPoints, grid: GridSpec) -> NDArray[np.float64]:
+    """Counts (N_COUNTS, H, W) of ego-frame points; points outside the square and dropped points ignored."""
+    rows, cols, inside = grid.cells(cloud.points)
+    keep = inside & (cloud.classes != PointClass.DROPPED)
+    counts = point_counts(rows[keep] * grid.size + cols[keep], cloud.subset(keep), grid.size * grid.size)
     return counts.reshape(N_COUNTS, grid.size, grid.size)
 
 

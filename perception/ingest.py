@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from perception.accumulate import FrameCounts, WindowSum, frame_counts, world_cell_m
-from perception.bev import compose_state, paint_path
+from perception.bev import ClassifiedPoints, compose_state, paint_path
 from perception.errors import FrameError, PerceptionError
 from perception.grid import Channel
 from perception.ground import classify_geometric
@@ -211,7 +211,7 @@ class IngestRun(Iterator[BevSample]):
                 path.add(pose)
                 classes, ground = self._classify(cleaned, path.in_frame(pose))
                 world = cleaned.points @ pose[:3, :3].T + pose[:3, 3]
-                counts = frame_counts(world, classes, ground, cleaned.intensity, cell_m)
+                counts = frame_counts(ClassifiedPoints(world, classes, ground, cleaned.intensity), cell_m)
                 s_total += step
                 last_pose = pose
                 kept[seq] = _Kept(frame.index, frame.timestamp_ns, pose, s_total, counts)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from perception.accumulate import WindowSum, frame_counts, world_cell_m
-from perception.bev import Count, compose_state, rasterise
+from perception.bev import ClassifiedPoints, Count, compose_state, rasterise
 from perception.grid import Channel, GridSpec
 
 GRID = GridSpec(64, 80.0)
@@ -32,9 +32,9 @@ def test_crop_conserves_counts_and_matches_direct_rasterisation(pose: tuple[floa
     pts, classes, ground, intensity = _cloud(0, n=60000)
     world = pts @ _transform(pose)[:3, :3].T + _transform(pose)[:3, 3]
     window = WindowSum(world_cell_m(GRID))
-    window.sync([0], {0: frame_counts(world, classes, ground, intensity, world_cell_m(GRID))})
+    window.sync([0], {0: frame_counts(ClassifiedPoints(world, classes, ground, intensity), world_cell_m(GRID))})
     cropped = window.crop(pose, 0.0, GRID)
-    direct = rasterise(pts, classes, ground, intensity, GRID)
+    direct = rasterise(ClassifiedPoints(pts, classes, ground, intensity), GRID)
     # Points inside the square: the same totals per class (cells can differ only at fine-cell boundaries).
     for plane in (Count.ROAD, Count.OTHER, Count.DYNAMIC):
         assert cropped[plane].sum() == pytest.approx(direct[plane].sum(), abs=0.02 * direct[plane].sum())
@@ -50,7 +50,7 @@ def test_window_subtracts_frames_exactly() -> None:
     frames = {}
     for i in range(3):
         pts, classes, ground, intensity = _cloud(i)
-        frames[i] = frame_counts(pts + [i * 5.0, 0, 0], classes, ground, intensity, cell)
+        frames[i] = frame_counts(ClassifiedPoints(pts + [i * 5.0, 0, 0], classes, ground, intensity), cell)
     window, fresh = WindowSum(cell), WindowSum(cell)
     window.sync([0, 1], frames)
     window.sync([1, 2], frames)
@@ -66,6 +66,8 @@ def test_crop_heights_are_relative_to_the_ego() -> None:
     cell = world_cell_m(GRID)
     pts = np.array([[3.0, 3.0, 101.0], [3.0, 3.0, 101.0]])
     window = WindowSum(cell)
-    window.sync([0], {0: frame_counts(pts, np.array([1, 1], np.uint8), np.array([True, True]), None, cell)})
+    window.sync(
+        [0], {0: frame_counts(ClassifiedPoints(pts, np.array([1, 1], np.uint8), np.array([True, True]), None), cell)}
+    )
     state = compose_state(window.crop((0.0, 0.0, 0.0), 102.0, GRID))
     assert state[Channel.ELEVATION].max() == pytest.approx((-1.0 + 5) / 10)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from perception.bev import BevParams, Count, compose_state, paint_path, rasterise, squash_intensity
+from perception.bev import BevParams, ClassifiedPoints, Count, compose_state, paint_path, rasterise, squash_intensity
 from perception.grid import UNSEEN_ROAD, Channel, GridSpec
 from perception.labels import PointClass
 
@@ -18,11 +18,11 @@ def _points(xy: list[tuple[float, float]], z: float = -1.7) -> np.ndarray:
 
 def test_point_ten_metres_ahead_lands_32_cells_above_centre() -> None:
     pts = _points([(10.0 + 0.01, 0.01)])
-    counts = rasterise(pts, np.array([PointClass.ROAD], np.uint8), np.array([True]), None, GRID)
+    counts = rasterise(ClassifiedPoints(pts, np.array([PointClass.ROAD], np.uint8), np.array([True]), None), GRID)
     rows, cols = np.nonzero(counts[Count.ROAD])
     assert (int(rows[0]), int(cols[0])) == (128 - 32 - 1, 127)  # cell just above row 96; y slightly left
     pts = _points([(0.01, 10.0 + 0.01)])  # 10 m to the left lands 32 cells left of the centre
-    counts = rasterise(pts, np.array([PointClass.ROAD], np.uint8), np.array([True]), None, GRID)
+    counts = rasterise(ClassifiedPoints(pts, np.array([PointClass.ROAD], np.uint8), np.array([True]), None), GRID)
     rows, cols = np.nonzero(counts[Count.ROAD])
     assert (int(rows[0]), int(cols[0])) == (127, 128 - 32 - 1)
 
@@ -32,7 +32,7 @@ def test_beta_counts_exact_and_unseen_exactly_half() -> None:
     a, b = (5.1, 5.1), (-7.3, 2.2)
     pts = _points([a, a, a, a, a, b, b])
     classes = np.array([1, 1, 1, 2, 3, 3, 3], np.uint8)
-    counts = rasterise(pts, classes, np.zeros(7, bool), None, GRID)
+    counts = rasterise(ClassifiedPoints(pts, classes, np.zeros(7, bool), None), GRID)
     state = compose_state(counts)
     ra, ca, _ = GRID.cells(pts[:1])
     rb, cb, _ = GRID.cells(pts[5:6])
@@ -54,7 +54,7 @@ def test_beta_counts_exact_and_unseen_exactly_half() -> None:
 def test_dropped_and_outside_points_are_ignored() -> None:
     pts = _points([(1.0, 1.0), (50.0, 0.0), (0.0, -45.0)])
     classes = np.array([PointClass.DROPPED, PointClass.ROAD, PointClass.ROAD], np.uint8)
-    counts = rasterise(pts, classes, np.ones(3, bool), None, GRID)
+    counts = rasterise(ClassifiedPoints(pts, classes, np.ones(3, bool), None), GRID)
     assert counts.sum() == 0
 
 
@@ -64,7 +64,7 @@ def test_intensity_mean_squash_and_std_of_road_points_only() -> None:
     pts = _points([c, c, c])
     classes = np.array([1, 1, 2], np.uint8)
     intensity = np.array([0.2, 0.4, 0.99], np.float32)  # the not-road point's intensity is not counted
-    state = compose_state(rasterise(pts, classes, np.zeros(3, bool), intensity, GRID), params)
+    state = compose_state(rasterise(ClassifiedPoints(pts, classes, np.zeros(3, bool), intensity), GRID), params)
     r, col, _ = GRID.cells(pts[:1])
     expected = float(squash_intensity(np.array([0.3]), params)[0])
     assert state[Channel.INTENSITY, r[0], col[0]] == pytest.approx(expected, rel=1e-5)
@@ -76,7 +76,7 @@ def test_elevation_is_mean_ground_height_mapped() -> None:
     c = (2.0, 2.0)
     pts = np.array([(*c, -1.0), (*c, -2.0), (*c, 3.0)])
     ground = np.array([True, True, False])
-    state = compose_state(rasterise(pts, np.array([1, 1, 2], np.uint8), ground, None, GRID))
+    state = compose_state(rasterise(ClassifiedPoints(pts, np.array([1, 1, 2], np.uint8), ground, None), GRID))
     r, col, _ = GRID.cells(pts[:1])
     assert state[Channel.ELEVATION, r[0], col[0]] == pytest.approx((-1.5 + 5) / 10)
 
