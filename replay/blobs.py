@@ -5,8 +5,9 @@ Each blob is written create-only under ``ab/abcd…`` (one fan-out level: 256 fo
 files up to a million blobs, and a new blob rarely needs a new folder): the store makes it appear whole or not at
 all, so a reader (or a crash) never sees half a blob under a real key, and a blob already there is left alone (the
 same key means the same bytes). Reads check the sha256 against the key, so a torn or bit-rotted object is a
-``BlobError``, never silently wrong data. Objects that no database row names are orphans; ``sweep_orphans`` removes
-them (and what crashed writers left behind: temporary files, incomplete uploads).
+``BlobError`` (``CorruptBlobError`` when the bytes are there but hash otherwise: the reader then quarantines the
+samples naming it, ``replay.reader``), never silently wrong data. Objects that no database row names are orphans;
+``sweep_orphans`` removes them (and what crashed writers left behind: temporary files, incomplete uploads).
 
 ``put_many`` hands the whole batch to the store, which writes it concurrently (on the folder, so the file system
 journal can merge the fsyncs; on S3, so round trips overlap), and ``read_many`` reads a batch concurrently from a
@@ -35,6 +36,14 @@ log = logging.getLogger(__name__)
 _KEY = re.compile(r"[0-9a-f]{64}")
 _OBJECT = re.compile(r"([0-9a-f]{2})/([0-9a-f]{64})")
 _READ_THREADS = 16  # reads from a remote store wait on round trips, not the CPU
+
+
+class CorruptBlobError(BlobError):
+    """A blob whose bytes do not hash to its key: reading it again gives the same bytes, so it is no transient."""
+
+    def __init__(self, key: str) -> None:
+        super().__init__(f"blob {key[:12]} is corrupt (sha256 mismatch)")
+        self.key = key
 
 
 @dataclass(frozen=True)
@@ -141,7 +150,7 @@ class BlobStore:
         except ObjectNotFound as exc:
             raise BlobError(f"blob {key[:12]} is missing") from exc
         except ObjectCorrupt as exc:
-            raise BlobError(f"blob {key[:12]} is corrupt (sha256 mismatch)") from exc
+            raise CorruptBlobError(key) from exc
         except StorageError as exc:
             raise BlobError(f"cannot read blob {key[:12]}: {exc}") from exc
 

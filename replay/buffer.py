@@ -165,9 +165,16 @@ class ReplayBuffer:
         """
         return self._reader.sample(batch_size, strategy, split, rng=rng, record=record, priority_beta=priority_beta)
 
-    def get(self, ids: Sequence[int]) -> SampleBatch:
-        """The samples with these ids, in this order (``UnknownSampleError`` for any not in the buffer)."""
-        return self._reader.get(ids)
+    def get(self, ids: Sequence[int], *, skip_quarantined: bool = False) -> SampleBatch:
+        """The samples with these ids, in this order (``UnknownSampleError`` for any not in the buffer,
+        ``QuarantinedSampleError`` for a quarantined one); ``skip_quarantined`` leaves those out of the batch
+        (training and scoring read around them, ``replay.reader``)."""
+        return self._reader.get(ids, skip_quarantined=skip_quarantined)
+
+    def quarantine_blob(self, key: str, reason: str) -> int:
+        """Quarantine the samples naming blob ``key``: kept for inspection, never drawn or read for training;
+        returns how many were marked now. Reads do this themselves when a blob fails its sha256."""
+        return self._reader.quarantine(key, reason)
 
     def ids(self, split: str | None = None, log_id: int | None = None) -> list[int]:
         return self._reader.ids(split, log_id)

@@ -37,6 +37,10 @@ class UnknownSampleError(ReplayError, LookupError):
     """A sample id that is not (or no longer) in the buffer."""
 
 
+class QuarantinedSampleError(UnknownSampleError):
+    """A sample whose blob failed its sha256: kept in the buffer for inspection, never read for training."""
+
+
 class InvalidFieldError(ReplayError, ValueError):
     """An update naming a field that cannot be set, or a value it cannot take."""
 

@@ -67,12 +67,17 @@ def check(engine: Engine, blobs: BlobStore) -> CheckReport:
     with engine.connect() as conn:
         if conn.dialect.name == "sqlite":
             conn.exec_driver_sql("BEGIN")
-        rows = conn.execute(select(_S.c.id, _S.c.blob_key, _S.c.x_star_key).order_by(_S.c.id)).all()
+        rows = conn.execute(select(_S.c.id, _S.c.blob_key, _S.c.x_star_key, _S.c.quarantined).order_by(_S.c.id)).all()
         problems.extend(_consistency(conn))
         conn.rollback()
     known: set[str] = set()
     checked: dict[str, str | None] = {}
+    quarantined: list[str] = []
     for row in rows:
+        if row.quarantined is not None:  # read around already; its blobs are kept as they were found
+            quarantined.append(f"sample {row.id}: quarantined: {row.quarantined}")
+            known.update(k for k in (row.blob_key, row.x_star_key) if k is not None)
+            continue
         for kind, key in (("blob", row.blob_key), ("x_star", row.x_star_key)):
             if key is None:
                 continue
@@ -89,6 +94,7 @@ def check(engine: Engine, blobs: BlobStore) -> CheckReport:
         problems=problems,
         orphan_blobs=orphans,
         seconds=time.perf_counter() - started,
+        quarantined=quarantined,
     )
 
 

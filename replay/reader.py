@@ -1,5 +1,11 @@
 """Reading samples: draw a batch by a strategy (``replay.sampling``) inside one snapshot, or fetch ids; decode
-their blobs into stacked arrays; count the draw in ``times_sampled`` and the counters."""
+their blobs into stacked arrays; count the draw in ``times_sampled`` and the counters.
+
+A blob whose bytes fail their sha256 (``CorruptBlobError``) fails every read of it, so retrying a job that meets
+one only fails it again: the samples naming it are quarantined instead (``samples.quarantined`` says why). A
+quarantined sample keeps its row, slots and blob for inspection, but draws skip it (its positions are drawn again)
+and ``get`` refuses it (``QuarantinedSampleError``) or, with ``skip_quarantined``, leaves it out of the batch.
+"""
 
 from __future__ import annotations
 
@@ -7,18 +13,19 @@ import dataclasses
 import logging
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, Table, select, update
+from sqlalchemy import Connection, Table, or_, select, update
 from sqlalchemy.exc import DBAPIError
 
 from perception.sample import SampleMeta
 from replay import codec, sampling
 from replay import state as st
-from replay.errors import BlobError, EmptyBufferError, InvalidFieldError, UnknownSampleError
+from replay.blobs import CorruptBlobError
+from replay.errors import BlobError, EmptyBufferError, InvalidFieldError, QuarantinedSampleError, UnknownSampleError
 from replay.parallel import parallel_map
 from replay.records import SPLITS, SampleBatch
 from replay.schema import LogRow, SampleRow
@@ -29,6 +36,7 @@ log = logging.getLogger(__name__)
 _S = cast(Table, SampleRow.__table__)
 _L = cast(Table, LogRow.__table__)
 _SAMPLE_ATTEMPTS = 5
+_QUARANTINE_REDRAWS = 20  # draws of the positions that fell on quarantined samples before a split counts as empty
 _ROW_COLUMNS = (
     _S.c.id,
     _S.c.log_id,
@@ -43,6 +51,7 @@ _ROW_COLUMNS = (
     _S.c.odometry,
     _S.c.blob_key,
     _S.c.x_star_key,
+    _S.c.quarantined,
     _L.c.original_name,
 )
 
@@ -77,36 +86,100 @@ class SampleReader:
             if not 0.0 <= priority_beta <= 1.0:
                 raise InvalidFieldError(f"priority_beta must be in [0, 1], got {priority_beta}")
             config = dataclasses.replace(config, priority_beta=priority_beta)
-        for attempt in range(_SAMPLE_ATTEMPTS):
-            with self._store.snapshot() as conn:
-                n = st.load(conn)[st.size_key(split)]
-                if n == 0:
-                    raise EmptyBufferError(f"the {split} split of the buffer is empty")
-                draw = draw_fn(conn, split, n, batch_size, generator, config)
-                rows = self._rows(conn, draw.ids)
+        attempt = 0
+        # Each corrupt blob met quarantines its samples, so the draws around them end; the bound is a backstop.
+        for _ in range(batch_size + _SAMPLE_ATTEMPTS):
+            draw, rows = self._draw(draw_fn, split, batch_size, generator, config)
             try:
                 batch = self._assemble(draw.ids, rows, draw.weights)
+            except CorruptBlobError as exc:
+                self.quarantine(exc.key, str(exc))
+                continue
             except BlobError:
                 # A concurrent eviction removed a drawn sample after our snapshot: draw again.
-                if attempt == _SAMPLE_ATTEMPTS - 1:
+                attempt += 1
+                if attempt == _SAMPLE_ATTEMPTS:
                     raise
                 continue
             if record:
                 self._record_sampling(draw.ids)
             return batch
-        raise AssertionError("unreachable")  # pragma: no cover
+        raise BlobError(f"could not draw a batch of the {split} split: too many corrupt blobs met")
 
-    def get(self, ids: Sequence[int]) -> SampleBatch:
-        """The samples with these ids, in this order (``UnknownSampleError`` for any not in the buffer)."""
+    def get(self, ids: Sequence[int], *, skip_quarantined: bool = False) -> SampleBatch:
+        """The samples with these ids, in this order (``UnknownSampleError`` for any not in the buffer,
+        ``QuarantinedSampleError`` for a quarantined one, or one whose blob is found corrupt now). With
+        ``skip_quarantined`` those are left out of the batch instead (its ``ids`` say which are in it)."""
         wanted = [int(i) for i in ids]
         if not wanted:
             raise InvalidFieldError("get needs at least one id")
+        for _ in range(len(wanted) + 1):
+            with self._store.snapshot() as conn:
+                rows = self._rows(conn, wanted)
+            missing = sorted(set(wanted) - rows.keys())
+            if missing:
+                raise UnknownSampleError(f"samples not in the buffer: {missing[:10]}")
+            held = [i for i in wanted if rows[i].quarantined is not None]
+            if held and not skip_quarantined:
+                raise QuarantinedSampleError(f"samples quarantined: {held[:10]} ({rows[held[0]].quarantined})")
+            sound = [i for i in wanted if rows[i].quarantined is None]
+            try:
+                return self._assemble(sound, rows, np.ones(len(sound), dtype=np.float32))
+            except CorruptBlobError as exc:
+                self.quarantine(exc.key, str(exc))
+                if not skip_quarantined:
+                    raise QuarantinedSampleError(f"samples naming {exc} are quarantined now") from exc
+        raise BlobError(f"could not read samples {wanted[:10]}: too many corrupt blobs met")
+
+    def quarantine(self, key: str, reason: str) -> int:
+        """Mark every sample naming the blob ``key`` (as its state or its pseudo ground truth) quarantined with
+        ``reason``; returns how many were marked now."""
+        with self._store.engine.connect() as conn, self._store.write_txn(conn):
+            marked = conn.execute(
+                update(_S)
+                .where(or_(_S.c.blob_key == key, _S.c.x_star_key == key), _S.c.quarantined.is_(None))
+                .values(quarantined=reason[:200])
+            ).rowcount
+        if marked:
+            log.error("quarantined %d samples naming blob %s: %s", marked, key[:12], reason)
+        return int(marked)
+
+    def _draw(
+        self,
+        draw_fn: sampling.Strategy,
+        split: str,
+        batch_size: int,
+        generator: np.random.Generator,
+        config: sampling.SamplerConfig,
+    ) -> tuple[sampling.Draw, dict[int, Any]]:
+        """One draw in one snapshot, around quarantined samples, and the rows it names."""
         with self._store.snapshot() as conn:
-            rows = self._rows(conn, wanted)
-        missing = sorted(set(wanted) - rows.keys())
-        if missing:
-            raise UnknownSampleError(f"samples not in the buffer: {missing[:10]}")
-        return self._assemble(wanted, rows, np.ones(len(wanted), dtype=np.float32))
+            n = st.load(conn)[st.size_key(split)]
+            if n == 0:
+                raise EmptyBufferError(f"the {split} split of the buffer is empty")
+            draw = draw_fn(conn, split, n, batch_size, generator, config)
+            rows = self._rows(conn, draw.ids)
+
+            def redraw(k: int) -> sampling.Draw:
+                return draw_fn(conn, split, n, k, generator, config)
+
+            return self._around_quarantined(conn, draw, rows, redraw), rows
+
+    def _around_quarantined(
+        self, conn: Connection, draw: sampling.Draw, rows: dict[int, Any], redraw: Callable[[int], sampling.Draw]
+    ) -> sampling.Draw:
+        """``draw`` with the positions that fell on quarantined samples drawn again (``rows`` gains the new ones);
+        ``EmptyBufferError`` when the redraws keep finding only quarantined samples."""
+        ids, weights = list(draw.ids), np.array(draw.weights, dtype=np.float32)
+        for _ in range(_QUARANTINE_REDRAWS):
+            held = [b for b, i in enumerate(ids) if rows[i].quarantined is not None]
+            if not held:
+                return sampling.Draw(ids, weights)
+            again = redraw(len(held))
+            rows.update(self._rows(conn, again.ids))
+            for b, sample_id, weight in zip(held, again.ids, again.weights, strict=True):
+                ids[b], weights[b] = sample_id, weight
+        raise EmptyBufferError("the samples drawn again keep being quarantined ones: the split holds few others")
 
     def ids(self, split: str | None = None, log_id: int | None = None) -> list[int]:
         stmt = select(_S.c.id).order_by(_S.c.id)
@@ -126,7 +199,7 @@ class SampleReader:
         return rows
 
     def _assemble(self, ids: list[int], rows: dict[int, Any], weights: NDArray[np.float32]) -> SampleBatch:
-        size = int(rows[ids[0]].grid_size)
+        size = int(next(iter(rows.values())).grid_size)  # ids may be empty: every sample asked for quarantined
         shape = (len(ids), 6, size, size)
         x_past = np.empty(shape, dtype=np.float32)
         x_full = np.empty(shape, dtype=np.float32)

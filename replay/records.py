@@ -132,6 +132,7 @@ class BufferStats(BaseModel):
     priority_mean: float | None
     times_sampled_total: int
     never_sampled: int
+    quarantined: int  # samples whose blob failed its sha256: kept for inspection, never drawn (replay.reader)
     counters: dict[str, int]  # inserted, duplicates, evicted, dropped, sampled, sample_calls, reservoir_seen
     capacity_samples: int | None
     capacity_bytes: int | None
@@ -148,6 +149,8 @@ class CheckReport(BaseModel):
     problems: list[str]
     orphan_blobs: int  # blob files no row names (left by a crash or a race; vacuum removes them)
     seconds: float
+    # Samples quarantined by a read whose blob failed its sha256, and why: known and read around, so no problem.
+    quarantined: list[str] = []
 
 
 class VacuumReport(BaseModel):

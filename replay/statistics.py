@@ -183,6 +183,7 @@ def compute(
     oldest = conn.execute(select(_S.c.created_at).order_by(_S.c.seq).limit(1)).scalar_one_or_none()
     newest = conn.execute(select(_S.c.created_at).order_by(_S.c.seq.desc()).limit(1)).scalar_one_or_none()
     never = int(conn.execute(select(func.count()).where(_S.c.times_sampled == 0)).scalar_one())
+    quarantined = int(conn.execute(select(func.count()).where(_S.c.quarantined.is_not(None))).scalar_one())
     times_total = int(conn.execute(select(func.coalesce(func.sum(_S.c.times_sampled), 0))).scalar_one())
     past, full = _histograms(conn)
     counters = st.load(conn)
@@ -212,6 +213,7 @@ def compute(
         priority_mean=prio_sum / n if n else None,
         times_sampled_total=times_total,
         never_sampled=never,
+        quarantined=quarantined,
         counters={k: counters[k] for k in (*st.COUNTERS, st.RESERVOIR_SEEN)},
         capacity_samples=capacity_samples,
         capacity_bytes=capacity_bytes,

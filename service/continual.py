@@ -43,7 +43,7 @@ class _Buffer(Protocol):
         priority_beta: float | None = ...,
     ) -> Any: ...
 
-    def get(self, ids: Sequence[int]) -> Any: ...
+    def get(self, ids: Sequence[int], *, skip_quarantined: bool = ...) -> Any: ...
 
     def update_priorities(self, ids: Sequence[int], losses: Sequence[float]) -> Any: ...
 
@@ -121,7 +121,8 @@ class ReplayMixSource:
 
         def draw_new(n: int) -> Any:
             chosen = self.rng.choice(self.new_ids, size=n, replace=self.new_ids.size < n)
-            return self.buffer.get([int(i) for i in chosen])
+            # A quarantined sample (its blob failed its sha256) is left out; the shortfall is drawn again.
+            return self.buffer.get([int(i) for i in chosen], skip_quarantined=True)
 
         def draw_old(n: int) -> Any:
             if prioritized:
@@ -247,7 +248,8 @@ def score_buffer_states(
     acc = Table3Accumulator(ns)
     per_source: dict[str, Table3Accumulator] = {}
     for start in range(0, len(ids), chunk):
-        batch = buffer.get(list(ids[start : start + chunk]))
+        # Quarantined states are left out: every model scored on these ids skips the same ones.
+        batch = buffer.get(list(ids[start : start + chunk]), skip_quarantined=True)
         for i in range(len(batch.ids)):
             past = np.asarray(batch.x_past[i], np.float32)
             samples = np.asarray(model.sample(past, n_samples, seed=seed + start + i))

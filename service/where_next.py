@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 
 class _Buffer(Protocol):
-    def get(self, ids: Sequence[int]) -> SampleBatch: ...
+    def get(self, ids: Sequence[int], *, skip_quarantined: bool = ...) -> SampleBatch: ...
 
 
 class WhereNextValueError(ServiceError, ValueError):
@@ -93,7 +93,8 @@ def compute_map(
         chosen = spaced([p.id for p in poses], wn.states_per_log)
         per_pass = max(1, wn.batch_samples // wn.samples)
         for start in range(0, len(chosen), per_pass):
-            done += _add_states(acc, buffer.get(chosen[start : start + per_pass]), model, wn.samples)
+            batch = buffer.get(chosen[start : start + per_pass], skip_quarantined=True)  # around corrupt blobs
+            done += _add_states(acc, batch, model, wn.samples)
             if on_progress is not None:
                 on_progress(done, total)
         tiles.extend(acc.tiles(wn.visit_scale))

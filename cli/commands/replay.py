@@ -63,7 +63,8 @@ def run_stats(args: argparse.Namespace, settings: Settings) -> int:
         f"pseudo-GT coverage {stats.pseudo_gt.coverage:.0%} {stats.pseudo_gt.versions}  "
         f"sampled {stats.counters['sampled']} times in {stats.counters['sample_calls']} batches  "
         f"inserted {stats.counters['inserted']}  evicted {stats.counters['evicted']}  "
-        f"dropped {stats.counters['dropped']}  duplicates {stats.counters['duplicates']}",
+        f"dropped {stats.counters['dropped']}  duplicates {stats.counters['duplicates']}  "
+        f"quarantined {stats.quarantined}",
     ]
     if args.logs:
         lines += [
@@ -81,12 +82,13 @@ def run_check(args: argparse.Namespace, settings: Settings) -> int:
     parts = stale_parts(settings.upload_dir, settings.upload_part_grace_s)
     summary = (
         f"{'ok' if report.ok else 'PROBLEMS'}: {report.rows_checked} rows, {report.blobs_checked} blobs checked, "
-        f"{len(report.problems)} problems, {report.orphan_blobs} orphan blobs, {len(parts.parts)} stale upload "
+        f"{len(report.problems)} problems, {len(report.quarantined)} quarantined samples, "
+        f"{report.orphan_blobs} orphan blobs, {len(parts.parts)} stale upload "
         f"files ({_mib(parts.stale_bytes)}) ({report.seconds:.1f} s)"
     )
     # Stale uploads, like orphan blobs, are reported but are no error: vacuum removes them.
     result = {**report.model_dump(mode="json"), "stale_uploads": [p.model_dump() for p in parts.parts]}
-    emit(result, args.json, "\n".join([summary, *report.problems]))
+    emit(result, args.json, "\n".join([summary, *report.problems, *report.quarantined]))
     return 0 if report.ok else 1
 
 
