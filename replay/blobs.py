@@ -181,6 +181,13 @@ class BlobStore:
             return str(exc)
         return None
 
+    def problems(self, keys: Sequence[str]) -> list[str | None]:
+        """``problem`` for a batch, as ``read_many`` reads one: concurrently from a remote store, in turn from the
+        local folder."""
+        if isinstance(self.objects, LocalStore) or len(keys) < 2:
+            return [self.problem(key) for key in keys]
+        return list(shared_pool("blob-read", _READ_THREADS).map(self.problem, keys))
+
     # ---- housekeeping ------------------------------------------------------------------------------------
     def keys(self) -> Iterator[str]:
         """Every blob key in the store (temporary files and incomplete uploads excluded)."""

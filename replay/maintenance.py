@@ -70,21 +70,17 @@ def check(engine: Engine, blobs: BlobStore) -> CheckReport:
         rows = conn.execute(select(_S.c.id, _S.c.blob_key, _S.c.x_star_key, _S.c.quarantined).order_by(_S.c.id)).all()
         problems.extend(_consistency(conn))
         conn.rollback()
-    known: set[str] = set()
-    checked: dict[str, str | None] = {}
+    known = {k for row in rows for k in (row.blob_key, row.x_star_key) if k is not None}
+    # Every blob a sound row names, each read once; from a bucket, many at a time (each read is a round trip).
+    wanted = list(dict.fromkeys(k for r in rows if r.quarantined is None for k in (r.blob_key, r.x_star_key) if k))
+    checked = dict(zip(wanted, blobs.problems(wanted), strict=True))
     quarantined: list[str] = []
     for row in rows:
         if row.quarantined is not None:  # read around already; its blobs are kept as they were found
             quarantined.append(f"sample {row.id}: quarantined: {row.quarantined}")
-            known.update(k for k in (row.blob_key, row.x_star_key) if k is not None)
             continue
         for kind, key in (("blob", row.blob_key), ("x_star", row.x_star_key)):
-            if key is None:
-                continue
-            known.add(key)
-            if key not in checked:
-                checked[key] = blobs.problem(key)
-            if checked[key] is not None:
+            if key is not None and checked[key] is not None:
                 problems.append(f"sample {row.id}: {kind} {key[:12]} {checked[key]}")
     orphans = sum(1 for key in blobs.keys() if key not in known)
     return CheckReport(
