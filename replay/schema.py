@@ -162,7 +162,7 @@ class ModelRow(Base):
     parent: Mapped[str | None] = mapped_column(String(64))
     preset: Mapped[str] = mapped_column(String(32))
     path: Mapped[str] = mapped_column(Text)
-    status: Mapped[str] = mapped_column(String(16), index=True)  # candidate | promoted | rejected | retired | quarantined
+    status: Mapped[str] = mapped_column(String(16), index=True)  # candidate|promoted|rejected|retired|quarantined
     metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     promoted_at: Mapped[dt.datetime | None] = mapped_column()
