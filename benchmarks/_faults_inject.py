@@ -10,6 +10,7 @@ import signal
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import create_engine, func, select
@@ -17,17 +18,22 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from benchmarks._console import wait_until
+from benchmarks._faults_disk import SmallDisk
 from benchmarks._faults_drives import Drive
 from benchmarks._faults_postgres import PrivatePostgres
-from benchmarks._faults_stack import LEASE_S, WORKERS, Stack, upload
-from replay.schema import JobRow, ModelRow, SampleRow
+from benchmarks._faults_stack import LEASE_S, WORKERS, Stack, post_log, upload
+from durable import TMP_PREFIX
+from replay.schema import JobRow, LogRow, ModelRow, SampleRow
 from service.base_models import WORLD_MODEL
 from service.model_folders import MODELS
 from service.runtime import get_store
 from service.uploads import upload_key
+from service.worker import POSTPONED
 
-NUDGE_AFTER_S = 20.0
+# The policy queues a round within a poll of an ingestion's end: a queue empty this long has no round coming.
+NUDGE_IDLE_S = 3.0
 WAIT_S = 600.0  # for a job to reach its stage on a busy 2-core machine
+API_BACK_S = 90.0  # an API not ready again within three times the recovery target has failed its round
 
 
 class FaultMissed(RuntimeError):
@@ -42,7 +48,7 @@ class Context:
     rng: random.Random
     expected: dict[int, frozenset[int]] = field(default_factory=dict)  # log id -> frames it must hold
     engine: Engine | None = None
-    last_upload: float = float("-inf")
+    idle_since: float | None = None  # since when no job has been queued or running (None: one is)
 
     def db(self) -> Session:
         if self.engine is None:
@@ -68,12 +74,27 @@ class Context:
         with self.db() as session:
             return int(session.scalar(select(func.count()).where(SampleRow.log_id == log_id)) or 0)
 
-    def upload_next(self) -> dict[str, Any]:
-        drive = next(self.drives)
+    def upload_next(self, drive: Drive | None = None) -> dict[str, Any]:
+        """Upload ``drive`` (default: the next one); it is then expected to be ingested exactly once."""
+        drive = drive or next(self.drives)
         answer = upload(self.stack.url, drive.path)
-        self.last_upload = time.monotonic()
+        self.idle_since = None
         self.expected[int(answer["log_id"])] = drive.frames
         return answer
+
+    def disk(self, name: str) -> SmallDisk:
+        """The small filesystem ``name``'s data is on; the fault is missed when there is none."""
+        if name not in self.stack.disks:
+            raise FaultMissed(f"no small filesystem to fill: {self.stack.no_disks or 'not mounted'}")
+        return self.stack.disks[name]
+
+    def logs(self) -> int:
+        with self.db() as session:
+            return int(session.scalar(select(func.count()).select_from(LogRow)) or 0)
+
+    def versions(self) -> set[str]:
+        with self.db() as session:
+            return set(session.scalars(select(ModelRow.version).where(ModelRow.kind == WORLD_MODEL)))
 
     def jitter(self, most_s: float) -> None:
         time.sleep(self.rng.uniform(0.0, most_s))
@@ -103,11 +124,16 @@ def _done(ctx: Context, job_id: int) -> None:
 
 
 def _in_stage_nudge(ctx: Context) -> None:
-    """Upload another drive when no job is queued or running: rounds start only on new training samples."""
+    """Upload another drive once no job has been queued or running for ``NUDGE_IDLE_S``: rounds start only on new
+    training samples."""
     with ctx.db() as session:
         busy = session.scalar(select(func.count()).where(JobRow.status.in_(["queued", "running"])))
-    # The policy queues a round a moment after an ingestion ends: an upload only when the queue stayed empty.
-    if not busy and time.monotonic() - ctx.last_upload > NUDGE_AFTER_S:
+    now = time.monotonic()
+    if busy:
+        ctx.idle_since = None
+    elif ctx.idle_since is None:
+        ctx.idle_since = now
+    elif now - ctx.idle_since >= NUDGE_IDLE_S:
         ctx.upload_next()
 
 
@@ -202,7 +228,7 @@ def kill_api(ctx: Context) -> tuple[float, float]:
     start = time.monotonic()
     ctx.stack.kill("api")
     try:
-        wait(ctx.stack.api_up, 180, "the API back up")
+        wait(ctx.stack.api_up, API_BACK_S, "the API back up")
     except FaultMissed as exc:  # the fault landed: an API that does not come back is the service's failure
         raise AssertionError(f"the restarted API not ready: {exc}") from exc
     return start, time.monotonic()
@@ -287,6 +313,75 @@ def corrupt_checkpoint(ctx: Context) -> tuple[float, float]:
     return start, time.monotonic()
 
 
+def _left_behind(folder: Path, before: float) -> list[str]:
+    """Temporary files or folders under ``folder`` last changed before ``before`` (wall clock): a failed write's."""
+    return [str(p) for p in folder.rglob(f"{TMP_PREFIX}*") if p.lstat().st_mtime < before]
+
+
+def fill_disk_uploading(ctx: Context) -> tuple[float, float]:
+    """The API's data folder fills while a drive streams in (at a random point of it): the upload is a 507 problem
+    and keeps nothing (no part file, no log row) while sampling goes on; once space is freed the same drive is
+    accepted and ingested."""
+    disk = ctx.disk("api")
+    drive = next(ctx.drives)
+    logs = ctx.logs()
+    start = time.monotonic()
+    disk.fill(leave_bytes=int(drive.path.stat().st_size * ctx.rng.uniform(0.1, 0.9)))
+    try:
+        answer = post_log(ctx.stack.url, drive.path)
+        left = [p.name for p in disk.path.rglob("*.part")]
+        logged = ctx.logs()
+    finally:
+        disk.free()
+    end = time.monotonic()
+    problem = answer.json() if answer.headers.get("content-type", "").startswith("application/problem+json") else {}
+    if answer.status_code != 507 or problem.get("type") != "urn:pwm:problem:insufficient-storage":
+        raise AssertionError(f"an upload into a full disk was answered {answer.status_code}: {answer.text[:200]}")
+    if "retry-after" not in answer.headers or left or logged != logs:
+        raise AssertionError(f"the refused upload left {left} and {logged - logs} log rows, or no Retry-After")
+    accepted = ctx.upload_next(drive)
+    _done(ctx, int(accepted["job_id"]))
+    return start, end
+
+
+def fill_disk_publishing(ctx: Context) -> tuple[float, float]:
+    """Both workers' checkpoint folders fill while a fine-tune job trains (then a random delay): the job's next
+    checkpoint write or the copy it publishes finds no space, and the job goes back to the queue (postponed, not
+    failed) with nothing of its version registered or left half-written, while the API serves the model it has.
+    Once space is freed the job publishes and its version is registered."""
+    disks = [ctx.disk(name) for name in WORKERS]
+    first = _in_stage(ctx, "fine-tune", lambda r: _step(r)[1] > 0 and _step(r)[0] < _step(r)[1])
+    ctx.jitter(2.0)
+    versions = ctx.versions()
+
+    def met_full_disk() -> JobRow | None:
+        row = ctx.job(first.id)
+        return row if row.status in ("done", "failed") or (row.progress or {}).get(POSTPONED) else None
+
+    start = time.monotonic()
+    for disk in disks:
+        disk.fill()
+    try:
+        if wait(met_full_disk, WAIT_S, f"fine-tune job {first.id} to meet the full disks").status in ("done", "failed"):
+            raise FaultMissed(f"fine-tune job {first.id} ended before the disks filled")
+        ctx.jitter(3.0)  # the disks stay full a while: the job is postponed again and again, never failed
+        held, registered = ctx.job(first.id), ctx.versions() - versions
+    finally:
+        for disk in disks:
+            disk.free()
+    end, freed = time.monotonic(), time.time()
+    if held.status == "failed" or registered:
+        raise AssertionError(f"on full disks job {first.id} was {held.status} ({held.error}); registered {registered}")
+    _done(ctx, first.id)
+    done = ctx.job(first.id)
+    if done.status != "done" or str((done.result or {}).get("version")) not in ctx.versions():
+        raise AssertionError(f"fine-tune job {first.id} did not publish once space was freed: {done.error}")
+    left = [p for disk in disks for p in _left_behind(disk.path, freed)]
+    if left:
+        raise AssertionError(f"the full disks' failed writes left {left[:3]}")
+    return start, end
+
+
 FAULTS: dict[str, Callable[[Context], tuple[float, float]]] = {
     "SIGKILL worker during ingestion": kill_worker_ingesting,
     "SIGKILL worker during training": kill_worker_training,
@@ -299,4 +394,6 @@ FAULTS: dict[str, Callable[[Context], tuple[float, float]]] = {
     "SIGKILL the API under load": kill_api,
     "corrupt one stored upload": corrupt_upload,
     "corrupt one checkpoint file": corrupt_checkpoint,
+    "fill the disk during an upload": fill_disk_uploading,
+    "fill the disk during checkpoint publishing": fill_disk_publishing,
 }

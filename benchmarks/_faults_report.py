@@ -67,6 +67,14 @@ FINDINGS = """\
 - **A corrupt stored upload** is refused by its sha256 and never ingested, but the job retries it to its last
   attempt (the mismatch is treated as transient) and nothing quarantines the object. Left open.
 - **A corrupt sample blob** is named by `pwm replay check`; nothing quarantines it. Left open.
+- **A full disk** (a tmpfs under the API's data folder and under each worker's world-model checkpoints, filled by
+  shrinking it to what it holds): an upload that met it was a 500 and is now a 507 `insufficient-storage` problem
+  with `Retry-After` that keeps no part file and no row (`tests/api/test_disk_full.py`). A fine-tune whose checkpoint
+  could not be written or published crashed and used up its attempts within a second, so the round was lost; an
+  ingestion whose blobs found no room failed its log for good. A job that meets a full disk now goes back to the
+  queue uncounted and its worker waits (1 s, doubling to 60 s) before the next claim; nothing half-written stays, the
+  API serves the model it has, and once space is freed the job resumes from what it wrote
+  (`tests/service/test_worker_disk_full.py`).
 - Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
   benchmark runs with 10 s leases, the product's default is 60 s.
 """

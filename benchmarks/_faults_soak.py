@@ -77,7 +77,7 @@ def soak(
             with engine.connect() as conn:
                 query = text("SELECT count(*) FROM pg_stat_activity WHERE datname = 'pwm'")
                 record.connections.append(int(conn.execute(query).scalar_one()) - 1)  # not this one
-            record.folder_mb.append(_folder_mb(stack.root))
+            record.folder_mb.append(sum(_folder_mb(stack.folder(name)) for name in stack.procs))
             if on_sample is not None:
                 on_sample()
             time.sleep(max(0.0, every_s - (time.monotonic() - start - record.t_s[-1])))

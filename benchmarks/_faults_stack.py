@@ -1,6 +1,9 @@
 """The service as deployed, for the fault benchmark: one ``pwm serve`` and two ``pwm worker`` processes (each worker
 runs the continual policy), each with a data folder of its own, sharing only a private PostgreSQL and a throw-away
 SeaweedFS bucket. A process the benchmark kills is started again under the same name, as a supervisor would.
+Where a tmpfs can be mounted (root), the API's data folder and each worker's world-model checkpoint folder lie on a
+small filesystem of their own (``benchmarks._faults_disk``), for the disk-full faults; each process's config file and
+log lie beside the folders, so that a full disk never takes the benchmark's own files with it.
 
 The settings make a round short on a busy 2-core machine: the tiny preset on 64² grids, a few steps per round,
 leases of 10 s (a silent worker loses its job soon), poses from the simulator's odometry (KISS-ICP was most
@@ -21,13 +24,17 @@ import httpx
 import yaml
 
 from benchmarks._console import free_port, pwm_script, stop_pwm
+from benchmarks._faults_disk import DiskUnavailable, SmallDisk
 from service.settings import Settings, load_settings
 from service.settings_small import small_loop_sections
+from service.training import world_model_root
 from storage.seaweedfs import SeaweedServer
 
 LEASE_S = 10.0  # 3 s leases were lost to heartbeats starved on 2 busy cores: takeovers of live workers
 WORKERS = ("worker-1", "worker-2")
 GRID = 64
+API_DISK_BYTES = 256 * 2**20  # the API's data folder: upload scratch and the model versions it downloads
+WORKER_DISK_BYTES = 512 * 2**20  # a worker's world-model checkpoints: each round's run and version, ~1 MB apiece
 
 # What the fault runs add to the small preset (service.settings_small): longer leases, poses from the log, commits of 2
 # samples, a quick model poll, no where-next map, PyTorch sampling.
@@ -56,6 +63,8 @@ class Stack:
     s3: SeaweedServer
     port: int = field(default_factory=free_port)
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    disks: dict[str, SmallDisk] = field(default_factory=dict)  # by process: the small filesystem its data is on
+    no_disks: str = ""  # why no small filesystem could be mounted (the disk-full faults are then missed)
 
     @property
     def url(self) -> str:
@@ -67,13 +76,29 @@ class Stack:
     def settings(self, name: str) -> Settings:
         return stack_settings(self.folder(name), self.database_url, self.s3)
 
+    def mount_disks(self) -> None:
+        """Before anything is written there: the API's data folder and each worker's world-model checkpoint folder
+        (where its checkpoints are written and published) on a small filesystem each; none when one cannot be."""
+        wanted = {"api": (self.folder("api"), API_DISK_BYTES)}
+        wanted |= {name: (world_model_root(self.settings(name)), WORKER_DISK_BYTES) for name in WORKERS}
+        try:
+            for name, (path, size) in wanted.items():
+                self.disks[name] = SmallDisk(path, size).mount()
+        except DiskUnavailable as exc:
+            self.unmount_disks()
+            self.no_disks = str(exc)
+
+    def unmount_disks(self) -> None:
+        for disk in self.disks.values():
+            disk.unmount()
+        self.disks.clear()
+
     def config(self, name: str) -> tuple[Path, dict[str, str]]:
         """``name``'s config file and environment (the bucket's secret in the environment, as deployed)."""
-        folder = self.folder(name)
-        folder.mkdir(parents=True, exist_ok=True)
+        self.folder(name).mkdir(parents=True, exist_ok=True)
         data = self.settings(name).model_dump(mode="json")
         storage = data.pop("storage")
-        path = folder / "pwm.yaml"
+        path = self.root / f"{name}.yaml"
         path.write_text(yaml.safe_dump(data))
         env = {k: v for k, v in os.environ.items() if not k.startswith("PWM_")}
         env.update({f"PWM_STORAGE__{k.upper()}": str(v) for k, v in storage.items() if v is not None})
@@ -93,7 +118,7 @@ class Stack:
             args = ["serve", "--host", "127.0.0.1", "--port", str(self.port)]
         else:
             args = ["worker", "--name", name]
-        out = (self.folder(name) / "pwm.log").open("ab")
+        out = self.log(name).open("ab")
         proc = subprocess.Popen([pwm_script(), "--config", str(config), *args], env=env, stdout=out, stderr=out)
         self.procs[name] = proc
         return proc
@@ -111,8 +136,11 @@ class Stack:
         except httpx.TransportError:
             return False
 
+    def log(self, name: str) -> Path:
+        return self.root / f"{name}.log"
+
     def log_tail(self, name: str, chars: int = 3000) -> str:
-        return (self.folder(name) / "pwm.log").read_text(errors="replace")[-chars:]
+        return self.log(name).read_text(errors="replace")[-chars:]
 
     def stop(self) -> None:
         for proc in self.procs.values():
@@ -120,13 +148,19 @@ class Stack:
                 proc.send_signal(signal.SIGCONT)  # a paused worker cannot stop on SIGTERM
         for proc in self.procs.values():
             stop_pwm(proc, timeout_s=20)
+        self.unmount_disks()
+
+
+def post_log(url: str, log: Path) -> httpx.Response:
+    """POST the log as a raw body; the answer as it came."""
+    return httpx.post(
+        f"{url}/v1/logs", content=log.read_bytes(), headers={"Content-Type": "application/x-mcap"}, timeout=120
+    )
 
 
 def upload(url: str, log: Path) -> dict[str, Any]:
     """POST the log; its answer (202: log id, job id, sha256)."""
-    answer = httpx.post(
-        f"{url}/v1/logs", content=log.read_bytes(), headers={"Content-Type": "application/x-mcap"}, timeout=120
-    )
+    answer = post_log(url, log)
     if answer.status_code != 202:
         print(f"upload of {log.name} refused: {answer.status_code} {answer.text[:300]}", file=sys.stderr)
     answer.raise_for_status()

@@ -6,7 +6,8 @@ The stack: ``pwm serve`` and two ``pwm worker`` processes (continual policy) on 
 ``benchmarks._faults_inject.FAULTS`` runs once per round at a random moment of its stage (5 rounds; ``--quick``: 1),
 the rounds' faults in a random order. After each: ``pwm replay check`` and the invariants of
 ``benchmarks._faults_invariants``. Before the faults, ``/healthz`` and ``/readyz`` are timed during a 200-request
-sampling burst (target p99 <= 20 ms). The table is printed and written to ``docs/reliability.md``.
+sampling burst (target p99 <= 20 ms). The table is printed and written to ``docs/reliability.md``; each fault's line
+says where its time went (waiting for its moment and through it, for sampling to recover, checking).
 
 ``python -m benchmarks.bench_faults --soak MINUTES``: the same stack and load with no fault, tracking each
 process's RSS, open files, database connections and the data folders' size (``benchmarks._faults_soak``).
@@ -15,6 +16,7 @@ process's RSS, open files, database connections and the data folders' size (``be
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import random
 import shutil
@@ -43,7 +45,8 @@ RECOVER_LIMIT_S = 30.0
 
 
 def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
-    """One round of ``row``'s fault: inject, wait for sampling to answer again, verify."""
+    """One round of ``row``'s fault: inject, wait for sampling to answer again, verify. Prints where its time went."""
+    began = time.monotonic()
     try:
         start, end = FAULTS[row.fault](ctx)
     except FaultMissed as exc:
@@ -59,9 +62,11 @@ def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
         row.problems += _restart_dead(ctx.stack, row)
         return
     row.times += 1
-    deadline = time.monotonic() + RECOVER_LIMIT_S + 30
+    injected = time.monotonic()
+    # Past the target (and a request's period), "not recovered" is the finding: waiting longer measures nothing.
+    deadline = end + RECOVER_LIMIT_S + 1.0 / sampler.rate_hz
     while sampler.recovered_at(end) is None and time.monotonic() < deadline:
-        time.sleep(0.5)
+        time.sleep(0.2)
     back = sampler.recovered_at(end)
     recover = (back - end) if back is not None else float("inf")
     window = sampler.window(start, end)
@@ -69,6 +74,7 @@ def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
     row.failed += failed
     row.sent += len(window)
     row.recover_s = max(row.recover_s, max(0.0, recover))
+    recovered = time.monotonic()
     check = ctx.stack.pwm("api", "replay", "check", "--json")
     served = {r.model_version for r in list(sampler.requests) if r.model_version}
     verdict = verify(ctx.stack.database_url, (check.returncode, check.stdout), ctx.expected, served, 3 * LEASE_S + 10)
@@ -86,6 +92,20 @@ def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
         f"{'ok' if verdict.ok and not problems else 'PROBLEMS: ' + '; '.join(problems)}",
         flush=True,
     )
+    print(
+        f"    took {time.monotonic() - began:.0f} s: {injected - began:.0f} s to its moment and through it, "
+        f"{recovered - injected:.0f} s waiting for sampling, {time.monotonic() - recovered:.0f} s checking "
+        f"(pwm replay check {_check_seconds(check.stdout)})",
+        flush=True,
+    )
+
+
+def _check_seconds(output: str) -> str:
+    """The check's own time from its JSON report (the rest of its wall time is the command's start)."""
+    try:
+        return f"{float(json.loads(output)['seconds']):.1f} s"
+    except (ValueError, KeyError, TypeError):
+        return "?"
 
 
 def _restart_dead(stack: Stack, row: FaultRow) -> list[str]:
@@ -121,6 +141,9 @@ def _running(seed: int) -> Iterator[tuple[Context, Sampler]]:
     stack = Stack(work / "hosts", postgres.url, s3)
     sampler: Sampler | None = None
     try:
+        stack.mount_disks()
+        if stack.no_disks:
+            print(f"no small filesystems, so the disk-full faults are missed: {stack.no_disks}", flush=True)
         settings = stack.settings("api")
         ctx = Context(stack, postgres, drives(DRIVE_CACHE, settings), random.Random(seed))
         stack.pwm("api", "db", "upgrade")
@@ -142,16 +165,25 @@ def _running(seed: int) -> Iterator[tuple[Context, Sampler]]:
 
 def main(quick: bool) -> None:
     rounds = 1 if quick else 5
-    seed = int(os.environ.get("PWM_FAULTS_SEED", "31"))
-    rows = {name: FaultRow(name) for name in FAULTS}
+    seed = int(os.environ.get("PWM_BENCH_FAULTS_SEED", "31"))
+    # PWM_BENCH_FAULTS_ONLY (words of fault names, comma-separated): a trial of those faults alone; records nothing.
+    only = [w.strip().lower() for w in os.environ.get("PWM_BENCH_FAULTS_ONLY", "").split(",") if w.strip()]
+    rows = {name: FaultRow(name) for name in FAULTS if not only or any(w in name.lower() for w in only)}
+    began = time.monotonic()
     with _running(seed) as (ctx, sampler):
+        print(f"stack up in {time.monotonic() - began:.0f} s", flush=True)
+        burst = time.monotonic()
         _health(ctx.stack, GRID)
+        print(f"health burst took {time.monotonic() - burst:.0f} s", flush=True)
         for r in range(rounds):
-            order = list(FAULTS)
+            order = list(rows)
             ctx.rng.shuffle(order)
             print(f"round {r + 1} of {rounds}: {', '.join(order)}", flush=True)
             for fault in order:
                 _one(ctx, sampler, rows[fault])
+    print(f"the run took {time.monotonic() - began:.0f} s", flush=True)
+    if only:
+        return
     for row in rows.values():
         row.record()
     doc = write_doc(run_record("faults", quick, current_figures()))
