@@ -19,7 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from service.errors import NotFoundError
+from service.errors import NonFiniteSamplesError, NotFoundError
 from worldmodel.metrics import EvalTable, Table3Accumulator, sample_counts_up_to
 from worldmodel.train import TrainBatch
 
@@ -244,7 +244,8 @@ def score_buffer_states(
     chunk: int = 16,
 ) -> BufferScores:
     """Table 3 over buffer states, loaded ``chunk`` at a time so a whole split never sits in memory. State ``i`` is
-    sampled with seed ``seed + i``, so two models are scored on identical noise. ``on_progress(done, total)``."""
+    sampled with seed ``seed + i``, so two models are scored on identical noise. ``on_progress(done, total)``.
+    A model that samples a non-finite value raises ``NonFiniteSamplesError``."""
     acc = Table3Accumulator(ns)
     per_source: dict[str, Table3Accumulator] = {}
     for start in range(0, len(ids), chunk):
@@ -253,6 +254,8 @@ def score_buffer_states(
         for i in range(len(batch.ids)):
             past = np.asarray(batch.x_past[i], np.float32)
             samples = np.asarray(model.sample(past, n_samples, seed=seed + start + i))
+            if not np.isfinite(samples).all():  # NaN reads as "not road" and would score as a plain miss
+                raise NonFiniteSamplesError(f"state {batch.ids[i]}: the model sampled non-finite values")
             full = np.asarray(batch.x_full[i], np.float32)
             acc.add(samples, past, full)
             per_source.setdefault(batch.metas[i].labels_source, Table3Accumulator(ns)).add(samples, past, full)

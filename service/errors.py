@@ -54,3 +54,7 @@ class OverloadedError(ServiceError, RuntimeError):
 
 class DeadlineExceededError(ServiceError, TimeoutError):
     """A sampling request whose deadline passed before its samples came; its queued work was dropped."""
+
+
+class NonFiniteSamplesError(ServiceError, ArithmeticError):
+    """A model sampled NaN or infinite values: it is not fit to serve (the promotion gate rejects it)."""

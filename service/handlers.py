@@ -24,7 +24,7 @@ from service.continual import (
     score_buffer_states,
     validation_ids,
 )
-from service.errors import NotFoundError
+from service.errors import NonFiniteSamplesError, NotFoundError
 from service.job_payloads import (
     EvaluatePayload,
     FineTunePayload,
@@ -234,10 +234,9 @@ def handle_fine_tune(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 3: score the candidate, the current model and the best promoted model on the fixed validation
     states (identical noise); promote the candidate unless it is worse than the best beyond the margin."""
-    from service.evaluation import label_sources_warning, score_baselines
-    from worldmodel.model import WorldModel
+    from service.evaluation import label_sources_warning
 
-    settings, sched = rt.settings, rt.settings.scheduler
+    sched = rt.settings.scheduler
     payload = EvaluatePayload.model_validate(ctx.job.payload)
     version = payload.version
     try:
@@ -250,41 +249,20 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     val = validation_ids(rt.buffer.ids(split="val"), sched.eval_max_states)
     n = sched.eval_samples
     ctx.report(**JobProgress(stage="evaluate", version=version, states=len(val)).dump())
-    cand_gate: dict[str, Any] = {}
-    cand_table: dict[str, Any] = {}
-    baseline: dict[str, Any] = {}
-    label_sources: dict[str, int] = {}
-    scored: dict[str, dict[str, float | None]] = {}  # reference version -> its gate metrics on these states
-    best: str | None = None
     if not val:
         # Nothing to score on: a model is never promoted without a validation score. The buffer's next log after
         # the first training one joins the validation split while it has none (replay.logs), so this lasts only
         # while the buffer holds a single usable log, or its validation logs hold no states yet.
-        decision_promote, reason = False, "no validation states to score the candidate on; not promoted"
+        gate = _Gate(promote=False, reason="no validation states to score the candidate on; not promoted")
     else:
-        device = settings.worldmodel.device
-        cand_eval = _evaluate_ids(ctx, rt, WorldModel.load(candidate.path, device=device), val, n, "candidate")
-        cand_gate = gate_metrics(cand_eval, n)
-        cand_table = cand_eval.as_dict()
-        # The nearest-observed-cell fill of the same states (cheap: no model), so a score can be read against
-        # copying what was seen; and what labelled those states, since a score against pwm's own labels can mislead.
-        scored_baselines = score_baselines(rt.buffer, val, cand_eval.ns)
-        baseline = {name: gate_metrics(t, n) for name, t in scored_baselines.tables.items()}
-        label_sources = scored_baselines.label_sources
-        for ref in _references(rt, current, exclude=version):
-            try:
-                ref = rt.registry.local(ref)
-            except CorruptModelError as exc:  # quarantined now; the candidate is compared with the others
-                log.warning("evaluate %s: reference %s skipped: %s", version, ref.version, exc)
-                continue
-            model = WorldModel.load(ref.path, device=device)
-            scored[ref.version] = gate_metrics(_evaluate_ids(ctx, rt, model, val, n, ref.version), n)
-            # Kept with the reference, so the next evaluation picks the best by a recent score on these states.
-            rt.registry.update_metrics(ref.version, {"latest_gate": {**scored[ref.version], "states": len(val)}})
-        if scored:
-            best = max(scored, key=lambda v: _or_minus_inf(primary_metric(scored[v])))
-        decision = promotion_gate(cand_gate, scored[best] if best else None, sched.promotion_margin * 100.0)
-        decision_promote, reason = decision.promote, decision.reason + (f" ({best})" if best else "")
+        gate = _run_gate(ctx, rt, candidate, current, val, n)
+    cand_gate, scored, best, decision_promote, reason = (
+        gate.candidate,
+        gate.scored,
+        gate.best,
+        gate.promote,
+        gate.reason,
+    )
     best_before = primary_metric(scored[best]) if best else None
     best_after = best_before
     cand_primary = primary_metric(cand_gate)
@@ -298,10 +276,10 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         "gate": cand_gate,
         "current": {"version": current.version if current else None, "gate": current_gate},
         "best": best_entry,
-        "table": cand_table,
-        "baseline": baseline,
-        "label_sources": label_sources,
-        "label_warning": label_sources_warning(label_sources),
+        "table": gate.table,
+        "baseline": gate.baseline,
+        "label_sources": gate.label_sources,
+        "label_warning": label_sources_warning(gate.label_sources),
         "decision": "promote" if decision_promote else "reject",
         "reason": reason,
         "round": payload.round,
@@ -312,22 +290,7 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         "best_gain": round(best_after - best_before, 4) if best_after is not None and best_before is not None else 0.0,
     }
     rt.registry.update_metrics(version, {**candidate.metrics, "eval": evaluation}, WORLD_MODEL)
-    if current is not None and current.version == version:
-        outcome = "already current"
-    elif decision_promote:
-        try:
-            # Checks the stored copy every other host downloads, not the one this host scored.
-            rt.registry.promote(version, WORLD_MODEL)
-        except CorruptModelError as exc:
-            outcome, reason = "quarantined", str(exc)
-            rt.registry.update_metrics(version, {"eval": {**evaluation, "decision": "quarantine", "reason": reason}})
-        else:
-            outcome = "promoted"
-            if settings.where_next.enabled:
-                queue_where_next(rt.queue, version)
-    else:
-        rt.registry.reject(version, WORLD_MODEL, reason=reason)
-        outcome = "rejected"
+    outcome, reason = _act_on_gate(rt, version, current, evaluation)
     log.info("round %s: %s %s (%s)", payload.round, version, outcome, reason)
     return {
         "version": version,
@@ -339,6 +302,77 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         "idle": evaluation["idle"],
         "best_gain": evaluation["best_gain"],
     }
+
+
+@dataclasses.dataclass
+class _Gate:
+    """What the promotion gate saw and decided: the candidate's metrics and table, the nearest-observed-cell
+    baseline and label sources of the states, each reference version's metrics, the best of them."""
+
+    promote: bool
+    reason: str
+    candidate: dict[str, Any] = dataclasses.field(default_factory=dict)
+    table: dict[str, Any] = dataclasses.field(default_factory=dict)
+    baseline: dict[str, Any] = dataclasses.field(default_factory=dict)
+    label_sources: dict[str, int] = dataclasses.field(default_factory=dict)
+    scored: dict[str, dict[str, float | None]] = dataclasses.field(
+        default_factory=dict
+    )  # reference version -> gate metrics
+    best: str | None = None
+
+
+def _run_gate(ctx: JobContext, rt: Runtime, candidate: ModelVersion, current: Any, val: list[int], n: int) -> _Gate:
+    """Score the candidate and the reference versions on the validation states ``val`` (identical noise) and
+    decide; a candidate that samples non-finite values is rejected, a reference that does is skipped."""
+    from service.evaluation import score_baselines
+    from worldmodel.model import WorldModel
+
+    device = rt.settings.worldmodel.device
+    try:
+        cand_eval = _evaluate_ids(ctx, rt, WorldModel.load(candidate.path, device=device), val, n, "candidate")
+    except NonFiniteSamplesError as exc:
+        return _Gate(promote=False, reason=f"not promoted: {exc}")
+    gate = _Gate(promote=False, reason="", candidate=gate_metrics(cand_eval, n), table=cand_eval.as_dict())
+    # The nearest-observed-cell fill of the same states (cheap: no model), so a score can be read against copying
+    # what was seen; and what labelled those states, since a score against pwm's own labels can mislead.
+    scored_baselines = score_baselines(rt.buffer, val, cand_eval.ns)
+    gate.baseline = {name: gate_metrics(t, n) for name, t in scored_baselines.tables.items()}
+    gate.label_sources = scored_baselines.label_sources
+    for ref in _references(rt, current, exclude=candidate.version):
+        try:
+            ref = rt.registry.local(ref)
+            table = _evaluate_ids(ctx, rt, WorldModel.load(ref.path, device=device), val, n, ref.version)
+        except (CorruptModelError, NonFiniteSamplesError) as exc:  # the candidate is compared with the others
+            log.warning("evaluate %s: reference %s skipped: %s", candidate.version, ref.version, exc)
+            continue
+        gate.scored[ref.version] = gate_metrics(table, n)
+        # Kept with the reference, so the next evaluation picks the best by a recent score on these states.
+        rt.registry.update_metrics(ref.version, {"latest_gate": {**gate.scored[ref.version], "states": len(val)}})
+    if gate.scored:
+        gate.best = max(gate.scored, key=lambda v: _or_minus_inf(primary_metric(gate.scored[v])))
+    best_gate = gate.scored[gate.best] if gate.best else None
+    decision = promotion_gate(gate.candidate, best_gate, rt.settings.scheduler.promotion_margin * 100.0)
+    gate.promote, gate.reason = decision.promote, decision.reason + (f" ({gate.best})" if gate.best else "")
+    return gate
+
+
+def _act_on_gate(rt: Runtime, version: str, current: Any, evaluation: dict[str, Any]) -> tuple[str, str]:
+    """Promote or reject ``version`` as ``evaluation`` decided; the outcome and its reason."""
+    reason = str(evaluation["reason"])
+    if current is not None and current.version == version:
+        return "already current", reason
+    if evaluation["decision"] != "promote":
+        rt.registry.reject(version, WORLD_MODEL, reason=reason)
+        return "rejected", reason
+    try:
+        # Checks the stored copy every other host downloads, not the one this host scored.
+        rt.registry.promote(version, WORLD_MODEL)
+    except CorruptModelError as exc:
+        rt.registry.update_metrics(version, {"eval": {**evaluation, "decision": "quarantine", "reason": str(exc)}})
+        return "quarantined", str(exc)
+    if rt.settings.where_next.enabled:
+        queue_where_next(rt.queue, version)
+    return "promoted", reason
 
 
 def _or_minus_inf(value: float | None) -> float:

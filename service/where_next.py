@@ -108,10 +108,14 @@ def compute_map(
 
 def _add_states(acc: LogUncertaintyMap, batch: SampleBatch, model: ServableModel, samples: int) -> int:
     """Sample ``batch``'s states in one model pass (each seeded by its state id, as one call per state would be)
-    and add each state's entropy to ``acc``; how many states."""
+    and add each state's entropy to ``acc``; how many states. A state the model samples non-finite values for is
+    left out with a warning: NaN entropy would poison its tiles' sums (and the database refuses NaN scores)."""
     pasts = [np.asarray(x, np.float32) for x in batch.x_past]
     requests = [SampleRequest(past, samples, seed=state_id) for past, state_id in zip(pasts, batch.ids, strict=True)]
     for past, state_id, meta, worlds in zip(pasts, batch.ids, batch.metas, forward_pass(model, requests), strict=True):
+        if not np.isfinite(worlds).all():
+            log.warning("where-next: state %d left out: the model sampled non-finite values for it", state_id)
+            continue
         entropy = cell_uncertainty(worlds[:, Channel.ROAD]).entropy
         acc.add_state(state_id, meta.pose_xy_yaw, entropy, past[Channel.OBSERVED] > 0.5)
     return len(requests)

@@ -16,8 +16,16 @@ def gaussian_kl(
     return 0.5 * (torch.expm1(two_d) - two_d) + 0.5 * mean_term
 
 
+# The largest log standard deviation a draw uses. The priors are near unit scale and a trained posterior is
+# tighter still, so a sane network never comes near it; a fine-tuned one shown a world unlike its data can
+# answer with a huge one (sigma of 1e3-1e6 in a layer), and the draw, amplified through the layers below,
+# reached inf and NaN in the sampled worlds. Capping the scale at ~20 prior sigmas keeps every draw finite.
+LOGSIGMA_MAX = 3.0
+
+
 def draw(
     mu: torch.Tensor, logsigma: torch.Tensor, eps: torch.Tensor, temperature: torch.Tensor | float = 1.0
 ) -> torch.Tensor:
-    """``mu + temperature · sigma · eps`` with ``eps`` drawn by the caller (so draws are seeded per sample)."""
-    return mu + torch.exp(logsigma) * eps * temperature
+    """``mu + temperature · sigma · eps`` with ``eps`` drawn by the caller (so draws are seeded per sample); sigma
+    at most ``exp(LOGSIGMA_MAX)``."""
+    return mu + torch.exp(logsigma.clamp(max=LOGSIGMA_MAX)) * eps * temperature

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+import torch
+
 from perception.sample import BevSample
 from service.assembly import build_worker
 from service.job_payloads import FineTunePayload
@@ -48,5 +51,31 @@ def test_the_first_rounds_model_waits_for_a_validation_score(data_dir: Path, sql
         evaluation = current.metrics["eval"]
         assert evaluation["states"] == 4 and evaluation["decision"] == "promote"
         assert all(v is not None for v in evaluation["gate"].values())
+    finally:
+        rt.close()
+
+
+def test_scoring_refuses_a_model_that_samples_nan(data_dir: Path, sqlite_url: str) -> None:
+    """NaN reads as "not road", so a model whose samples hold NaN would score as an ordinary poor model and could
+    pass the margin: scoring refuses it by name (the gate then rejects the candidate, or skips the reference)."""
+    from service.continual import score_buffer_states
+    from service.errors import NonFiniteSamplesError
+    from worldmodel.model import WorldModel
+
+    settings = loop_settings(data_dir, sqlite_url, scheduler={"enabled": False})
+    worker, rt = build_worker(settings, name="gate", policy=False)
+    try:
+        _fill(rt, train=8, val=4)
+        assert _round(rt, worker.run, 1)["outcome"] == "promoted"
+        served = rt.registry.current(WORLD_MODEL)
+        assert served is not None
+        model = WorldModel.load(served.path, device="cpu")
+        ids = rt.buffer.ids(split="val")
+        scores = score_buffer_states(model, rt.buffer, ids, 2, [1, 2])
+        assert scores.table.value("mean_unobserved", 2) is not None
+        with torch.no_grad():
+            model.network.head.proj.bias.fill_(float("nan"))
+        with pytest.raises(NonFiniteSamplesError, match=f"state {ids[0]}: the model sampled non-finite values"):
+            score_buffer_states(model, rt.buffer, ids, 2, [1, 2])
     finally:
         rt.close()

@@ -268,3 +268,35 @@ def test_sampling_a_logs_states_together_gives_the_map_of_one_call_per_state(tmp
             assert other[key].cells == tile.cells and other[key].state_ids == tile.state_ids
             assert other[key].entropy_sum == pytest.approx(tile.entropy_sum, rel=1e-5, abs=1e-6)
             assert other[key].score == pytest.approx(tile.score, rel=1e-5, abs=1e-6)
+
+
+def test_states_a_model_samples_nan_for_are_left_out_of_the_map(tmp_path: Path) -> None:
+    """A model that samples NaN for some input (a fine-tuned tiny one did, on a world unlike its data) made the
+    job fail on the database's refusal of a NaN score; now those states are left out and the rest is stored."""
+    import torch
+
+    from replay import where_next as store
+    from service.runtime import open_runtime
+    from service.where_next import compute_map
+    from worldmodel.hvae import HierarchicalVAE
+    from worldmodel.model import WorldModel
+    from worldmodel.presets import PRESETS
+
+    base = _settings(tmp_path)
+    settings = base.model_copy(
+        update={
+            "base_models": base.base_models.model_copy(update={"enabled": False}),
+            "where_next": base.where_next.model_copy(update={"states_per_log": 3, "samples": 2}),
+        }
+    )
+    torch.manual_seed(0)
+    model = WorldModel(HierarchicalVAE(PRESETS["tiny"]), "tiny-nan", torch.device("cpu"))
+    with torch.no_grad():
+        model.network.head.proj.bias.fill_(float("nan"))
+    with open_runtime(settings) as rt:
+        record = rt.buffer.register_log(hashlib.sha256(b"log").hexdigest(), "log.mcap", 1, split="train")
+        rt.buffer.add(record.id, [_state(i, 6) for i in range(STATES)])
+        summary = compute_map(settings, rt.factory, rt.buffer, model, "tiny-nan")
+        assert summary.states == 3 and summary.tiles == 0
+        stored = store.latest_map(rt.factory)
+        assert stored is not None and stored.model_version == "tiny-nan"

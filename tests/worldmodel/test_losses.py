@@ -8,7 +8,7 @@ import torch
 from torch.distributions import Normal, kl_divergence
 
 from tests.worldmodel.roads import road_dataset
-from worldmodel.gaussian import draw, gaussian_kl
+from worldmodel.gaussian import LOGSIGMA_MAX, draw, gaussian_kl
 from worldmodel.hvae import HierarchicalVAE
 from worldmodel.likelihood import LogisticMixtureHead, build_head, discretised_logistic_logp
 from worldmodel.presets import PRESETS
@@ -37,6 +37,16 @@ def test_draw_is_reparameterised_and_scaled_by_temperature() -> None:
     mu, ls, eps = torch.tensor([1.0]), torch.tensor([np.log(2.0)]), torch.tensor([0.5])
     assert float(draw(mu, ls, eps)) == pytest.approx(2.0)
     assert float(draw(mu, ls, eps, 0.5)) == pytest.approx(1.5)
+
+
+def test_draw_caps_a_runaway_scale() -> None:
+    """A posterior scale that overflowed the sampled worlds to NaN (sigma ~e^13 in a fine-tuned tiny model shown
+    an unfamiliar world) draws at exp(LOGSIGMA_MAX) instead; ordinary scales are untouched."""
+    mu, eps = torch.zeros(3), torch.ones(3)
+    ls = torch.tensor([0.0, LOGSIGMA_MAX, 200.0])
+    z = draw(mu, ls, eps)
+    assert torch.isfinite(z).all()
+    assert z.tolist() == pytest.approx([1.0, float(np.exp(LOGSIGMA_MAX)), float(np.exp(LOGSIGMA_MAX))])
 
 
 def test_discretised_logistic_sums_to_one_over_the_256_bins() -> None:
