@@ -163,7 +163,7 @@ def run_arm(
             curve.scores.append(score(Path(current.path), held, n))
             log(
                 f"    {curve.arm:6s} seed {curve.seed}: +{pick.name:<18s} {k:2d} drives "
-                f"{curve.scores[-1]:5.1f} ({outcome})"
+                f"{curve.scores[-1]:5.1f} ({outcome} {current.version})"
             )
     finally:
         rt.close()

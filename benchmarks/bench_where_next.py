@@ -2,8 +2,9 @@
 
 The active-learning benchmark of issue 28 (``python -m benchmarks where_next [--quick]``), on the simulator:
 
-- a start model: the service's first round on drives of one kind of world (Manhattan grids), with one drive of
-  the broad ``random`` family in the validation split (what the promotion gate scores on);
+- a start model: the service's first round on drives of one kind of world (Manhattan grids), with drives of
+  other worlds in the validation split (what the promotion gate scores on: the full plan gates like the product,
+  64 states of a ``random``, a suburban and a rural drive, 8 samples, a 1-point margin);
 - a pool of candidate drives through varied worlds: more grids like the start's, draws of the ``random`` family,
   the named suburban and rural styles and the ``random-holdout`` family (industrial desert), each with its scan:
   the drive's first ``scan_s`` seconds;
@@ -59,6 +60,7 @@ class Plan:
     stage1_steps: int
     gate_n: int
     gate_states: int
+    gate_margin: float  # the gate's allowed drop below the best promoted model (fraction)
     n: int  # samples per held-out state
     rank_n: int  # where-next samples per scan state
     rank_states: int  # where-next states per scan
@@ -79,6 +81,7 @@ QUICK = Plan(
     stage1_steps=2,
     gate_n=2,
     gate_states=4,
+    gate_margin=0.05,
     n=4,
     rank_n=4,
     rank_states=4,
@@ -86,7 +89,7 @@ QUICK = Plan(
 FULL = Plan(
     spec=DriveSpec(duration_s=16.0, scan_s=7.0, size_m=300.0, beams=16),
     start=(("grid", 11), ("grid", 12)),
-    val=(("random", 21),),
+    val=(("random", 21), ("suburban", 22), ("rural", 23)),
     pool=(
         ("grid", 31),
         ("grid", 32),
@@ -109,8 +112,9 @@ FULL = Plan(
     start_steps=300,
     round_steps=40,
     stage1_steps=5,
-    gate_n=4,
-    gate_states=8,
+    gate_n=8,
+    gate_states=64,
+    gate_margin=0.01,  # the product's default
     n=8,
     rank_n=8,
     rank_states=8,
@@ -133,10 +137,10 @@ def arm_settings(data_dir: Path, plan: Plan, seed: int) -> Settings:
             "eval_max_states": plan.gate_states,
             "idle_training": False,  # one round per drive, so both arms train alike
             "poll_s": 0.05,
-            # One validation drive, a few states, 2-4 samples each: two equal models differ by several points
-            # there. At the default 1-point margin the gate rejected 5 of the quick run's 6 rounds (all 3 of the
-            # random arm's), so neither arm learned; both arms use 5 points.
-            "promotion_margin": 0.05,
+            # The quick plan's gate scores 4 states of one drive with 2 samples: two equal models differ by several
+            # points there, and at the product's 1-point margin it rejected 5 of 6 rounds, so that plan allows 5.
+            # The full plan gates like the product (64 states of 3 drives, 8 samples, 1 point).
+            "promotion_margin": plan.gate_margin,
         },
         road_labeller={"mode": "geometric"},  # simulated drives carry labels: no labeller rounds
         pseudo_gt={"mode_score_states": 4, "structure_batch": 4, "texture_batch": 4, "regenerate_batch": 8},
