@@ -42,9 +42,7 @@ def _flip(data: bytes) -> bytes:
 def test_a_corrupt_upload_in_the_bucket_fails_once_and_is_quarantined(
     drive: Path, data_dir: Path, sqlite_url: str
 ) -> None:
-    settings = loop_settings(
-        data_dir, sqlite_url, perception=WINDOWS, storage={"url": f"file://{data_dir / 'bucket'}"}
-    )
+    settings = loop_settings(data_dir, sqlite_url, perception=WINDOWS, storage={"url": f"file://{data_dir / 'bucket'}"})
     worker, rt = build_worker(settings, name="w", kinds=["ingest"], policy=False)
     try:
         intake, uploads = build_log_intake(rt), rt.uploads
