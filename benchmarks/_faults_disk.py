@@ -1,74 +1,95 @@
-"""A small filesystem that can be filled and freed: a tmpfs mounted on a folder (root, or a mount namespace that
-allows it), for the disk-full fault and its regression tests.
+"""A filesystem of its own that can be filled and freed, mounted on a folder (root, or a mount namespace that allows
+it), for the disk-full fault and its regression tests: a tmpfs, or an ext4 image file on a loop device.
 
-``fill`` shrinks the tmpfs to what it holds plus ``leave_bytes``, so the next writes run out of space exactly as on
-a full disk, without spending memory on a filler file; ``free`` grows it back to its size.
+A tmpfs holds what is written in memory, so it suits a few megabytes (the tests); the fault benchmark's data folders
+hold checkpoints of a hundred megabytes each, round after round, so they lie on sparse images, which take only what
+is written, on the disk that holds them. ``fill`` allocates filler files over the free space but ``leave_bytes``
+(allocated, never written: instant, and on an image no real disk is spent), so the next writes run out of space as
+on a full disk; ``free`` removes them.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-_PAGE = os.sysconf("SC_PAGE_SIZE")
+FILLER = ".disk-filler"
+_SLACK = 64 * 1024  # a fill stops this close to full
 
 
 class DiskUnavailable(RuntimeError):
-    """No small filesystem can be mounted here (not root, no mount permission); the reason is the message."""
+    """No filesystem can be mounted here (not root, no mount permission, no loop device); the reason is the message."""
+
+
+def _run(*argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(list(argv), capture_output=True, text=True)
 
 
 @dataclass
 class SmallDisk:
-    """A tmpfs of ``size_bytes`` on ``path`` (created when missing), once ``mount`` returned."""
+    """A filesystem of ``size_bytes`` on ``path`` (created when missing), once ``mount`` returned: a tmpfs, or with
+    ``image`` an ext4 filesystem in that (sparse) file."""
 
     path: Path
     size_bytes: int
-    full: bool = False
-
-    def _mount(self, *options: str) -> subprocess.CompletedProcess[str]:
-        argv = ["mount", "-t", "tmpfs", "-o", ",".join(options), "tmpfs", str(self.path)]
-        return subprocess.run(argv, capture_output=True, text=True)
+    image: Path | None = None
 
     def mount(self) -> SmallDisk:
         if os.geteuid() != 0:
-            raise DiskUnavailable("mounting a tmpfs needs root")
+            raise DiskUnavailable("mounting a filesystem needs root")
         self.path.mkdir(parents=True, exist_ok=True)
-        done = self._mount(f"size={self.size_bytes}", "mode=0755")
+        if self.image is None:
+            done = _run("mount", "-t", "tmpfs", "-o", f"size={self.size_bytes},mode=0755", "tmpfs", str(self.path))
+        else:
+            with self.image.open("wb") as out:
+                out.truncate(self.size_bytes)
+            # No journal: a throw-away filesystem, and nothing written before the service writes.
+            made = _run("mkfs.ext4", "-q", "-F", "-m", "0", "-O", "^has_journal", str(self.image))
+            if made.returncode != 0:
+                self.image.unlink()
+                raise DiskUnavailable(f"mkfs.ext4 failed: {made.stderr.strip() or made.returncode}")
+            done = _run("mount", "-o", "loop", str(self.image), str(self.path))
         if done.returncode != 0:
-            raise DiskUnavailable(f"mount -t tmpfs failed: {done.stderr.strip() or done.returncode}")
+            if self.image is not None:
+                self.image.unlink()
+            raise DiskUnavailable(f"mount failed: {done.stderr.strip() or done.returncode}")
+        if (self.path / "lost+found").is_dir():
+            (self.path / "lost+found").rmdir()  # the folder as the service made it: empty
         return self
 
     def unmount(self) -> None:
-        done = subprocess.run(["umount", str(self.path)], capture_output=True, text=True)
-        if done.returncode != 0:  # a process still holds a file there: detach it now, it goes when they close
-            subprocess.run(["umount", "-l", str(self.path)], capture_output=True, text=True)
-
-    def used_bytes(self) -> int:
-        stat = os.statvfs(self.path)
-        return (stat.f_blocks - stat.f_bfree) * stat.f_frsize
+        if _run("umount", str(self.path)).returncode != 0:  # a process still holds a file there: detach it now
+            _run("umount", "-l", str(self.path))
+        if self.image is not None:
+            self.image.unlink(missing_ok=True)
 
     def free_bytes(self) -> int:
         stat = os.statvfs(self.path)
         return stat.f_bavail * stat.f_frsize
 
     def fill(self, leave_bytes: int = 0) -> None:
-        """Leave at most ``leave_bytes`` (rounded up to a page) free. Retried while writers race the resize."""
-        for _ in range(20):
-            size = -(-(self.used_bytes() + leave_bytes) // _PAGE) * _PAGE
-            if self._resize(max(size, _PAGE)):
-                self.full = True
+        """Leave at most about ``leave_bytes`` free (and at least that, but for a filesystem's own bookkeeping)."""
+        for n in range(64):
+            size = self.free_bytes() - leave_bytes
+            if size < _SLACK:
                 return
-        raise RuntimeError(f"could not fill {self.path}: it kept growing under the resize")
+            fd = os.open(self.path / f"{FILLER}-{n}", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            try:
+                # A little short: the file's own extents take blocks too (the next filler takes what is left).
+                os.posix_fallocate(fd, 0, max(size - size // 64, _SLACK))
+            except OSError as exc:
+                if exc.errno != errno.ENOSPC:
+                    raise
+            finally:
+                os.close(fd)
+        raise RuntimeError(f"could not fill {self.path}: something keeps freeing space")
 
     def free(self) -> None:
-        if not self._resize(self.size_bytes):
-            raise RuntimeError(f"could not give {self.path} its {self.size_bytes} bytes back")
-        self.full = False
-
-    def _resize(self, size: int) -> bool:
-        return self._mount("remount", f"size={size}").returncode == 0
+        for filler in self.path.glob(f"{FILLER}-*"):
+            filler.unlink()
 
     def __enter__(self) -> SmallDisk:
         return self.mount()

@@ -67,14 +67,18 @@ FINDINGS = """\
 - **A corrupt stored upload** is refused by its sha256 and never ingested, but the job retries it to its last
   attempt (the mismatch is treated as transient) and nothing quarantines the object. Left open.
 - **A corrupt sample blob** is named by `pwm replay check`; nothing quarantines it. Left open.
-- **A full disk** (a tmpfs under the API's data folder and under each worker's world-model checkpoints, filled by
-  shrinking it to what it holds): an upload that met it was a 500 and is now a 507 `insufficient-storage` problem
+- **A full disk** (the API's data folder and each worker's world-model checkpoints on a filesystem of their own,
+  filled by a filler file): an upload that met it was a 500 and is now a 507 `insufficient-storage` problem
   with `Retry-After` that keeps no part file and no row (`tests/api/test_disk_full.py`). A fine-tune whose checkpoint
   could not be written or published crashed and used up its attempts within a second, so the round was lost; an
   ingestion whose blobs found no room failed its log for good. A job that meets a full disk now goes back to the
   queue uncounted and its worker waits (1 s, doubling to 60 s) before the next claim; nothing half-written stays, the
   API serves the model it has, and once space is freed the job resumes from what it wrote
   (`tests/service/test_worker_disk_full.py`).
+- **A worker's checkpoint folder only grows**: every round keeps its run's checkpoints (two here) beside the version
+  it publishes, and every host keeps each version it downloaded, ~110 MB apiece for a model of the shipped base's
+  size. A first try with 512 MB filesystems filled them within two rounds, with no fault injected, and the workers
+  then postponed the round's fine-tune every minute. Left open: nothing removes a finished round's run folder.
 - Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
   benchmark runs with 10 s leases, the product's default is 60 s.
 """

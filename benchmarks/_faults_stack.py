@@ -1,9 +1,9 @@
 """The service as deployed, for the fault benchmark: one ``pwm serve`` and two ``pwm worker`` processes (each worker
 runs the continual policy), each with a data folder of its own, sharing only a private PostgreSQL and a throw-away
 SeaweedFS bucket. A process the benchmark kills is started again under the same name, as a supervisor would.
-Where a tmpfs can be mounted (root), the API's data folder and each worker's world-model checkpoint folder lie on a
-small filesystem of their own (``benchmarks._faults_disk``), for the disk-full faults; each process's config file and
-log lie beside the folders, so that a full disk never takes the benchmark's own files with it.
+Where a loop device can be mounted (root), the API's data folder and each worker's world-model checkpoint folder lie
+on a filesystem of their own (a sparse ext4 image, ``benchmarks._faults_disk``), for the disk-full faults; each
+process's config file and log lie beside the folders, so that a full disk never takes the benchmark's own files.
 
 The settings make a round short on a busy 2-core machine: the tiny preset on 64² grids, a few steps per round,
 leases of 10 s (a silent worker loses its job soon), poses from the simulator's odometry (KISS-ICP was most
@@ -33,8 +33,11 @@ from storage.seaweedfs import SeaweedServer
 LEASE_S = 10.0  # 3 s leases were lost to heartbeats starved on 2 busy cores: takeovers of live workers
 WORKERS = ("worker-1", "worker-2")
 GRID = 64
-API_DISK_BYTES = 256 * 2**20  # the API's data folder: upload scratch and the model versions it downloads
-WORKER_DISK_BYTES = 512 * 2**20  # a worker's world-model checkpoints: each round's run and version, ~1 MB apiece
+# Room for all a full run writes (sparse: only that is spent). A checkpoint of the shipped base model's size is
+# ~110 MB (weights, EMA, optimizer); a round writes two in its run and publishes a third, and every host downloads
+# each promoted one.
+API_DISK_BYTES = 16 * 2**30  # the API's data folder: upload scratch and the model versions it downloads
+WORKER_DISK_BYTES = 32 * 2**30  # a worker's world-model checkpoints: every round's run and version
 
 # What the fault runs add to the small preset (service.settings_small): longer leases, poses from the log, commits of 2
 # samples, a quick model poll, no where-next map, PyTorch sampling.
@@ -81,9 +84,10 @@ class Stack:
         (where its checkpoints are written and published) on a small filesystem each; none when one cannot be."""
         wanted = {"api": (self.folder("api"), API_DISK_BYTES)}
         wanted |= {name: (world_model_root(self.settings(name)), WORKER_DISK_BYTES) for name in WORKERS}
+        self.root.mkdir(parents=True, exist_ok=True)
         try:
             for name, (path, size) in wanted.items():
-                self.disks[name] = SmallDisk(path, size).mount()
+                self.disks[name] = SmallDisk(path, size, image=self.root / f"{name}.img").mount()
         except DiskUnavailable as exc:
             self.unmount_disks()
             self.no_disks = str(exc)
