@@ -32,7 +32,7 @@ from service.worker import POSTPONED
 
 # The policy queues a round within a poll of an ingestion's end: a queue empty this long has no round coming.
 NUDGE_IDLE_S = 3.0
-WAIT_S = 600.0  # for a job to reach its stage on a busy 2-core machine
+WAIT_S = 300.0  # for a job to reach its stage, or to end, on a busy 2-core machine: a few rounds
 API_BACK_S = 90.0  # an API not ready again within three times the recovery target has failed its round
 
 
