@@ -10,7 +10,7 @@ import pytest
 from pydantic import ValidationError
 from sqlalchemy import select
 
-from replay.errors import BlobError
+from replay.errors import QuarantinedSampleError
 from replay.schema import SampleRow
 from service.runtime import get_store, open_buffer
 from service.settings import load_settings
@@ -77,9 +77,16 @@ def test_a_buffer_with_blobs_in_a_bucket(db_url: str, data_dir: Path, seaweedfs:
         with buf.engine.connect() as conn:
             key = conn.execute(select(SampleRow.blob_key).where(SampleRow.id == ids[0])).scalar_one()
         bucket.put(f"blobs/{key[:2]}/{key}", b"not the bytes the key names")  # bit rot in the bucket
-        with pytest.raises(BlobError, match="corrupt"):
+        report = buf.check()  # found by the check before anything reads it
+        assert not report.ok and any(f"sample {ids[0]}" in p and "sha256" in p for p in report.problems)
+        with pytest.raises(QuarantinedSampleError, match="corrupt"):  # the first read quarantines the sample
             buf.get([ids[0]])
         report = buf.check()
-        assert not report.ok and any(f"sample {ids[0]}" in p and "sha256" in p for p in report.problems)
+        assert (
+            report.ok
+            and report.problems == []
+            and [q.split(":")[0] for q in report.quarantined] == [f"sample {ids[0]}"]
+        )
+        assert buf.get(ids[1:]).ids == ids[1:]  # the others read as before
         orphan = buf.blobs.put(b"named by no row")
         assert buf.vacuum().orphans_removed == 1 and not buf.blobs.exists(orphan.key)
