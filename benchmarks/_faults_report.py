@@ -57,16 +57,24 @@ FINDINGS = """\
   and `/readyz` p99 stay far above the 20 ms target. The API's sampling and model-loading threads now run niced
   (`threads.api_niceness`); `python -m benchmarks faults_health` measures it against the loop's priority in one
   run. On a box this loaded the wait for a core dominates, so the target needs a quiet machine to be judged.
-- **A corrupt checkpoint in the bucket** is refused by every host that downloads it (sha256 of the manifest), and
-  a running API keeps serving the model it has. But it is not quarantined: the worker that trained it scores it
-  from its own copy and promotes it, so an API started afterwards (the next fault killed and restarted it) finds
-  only the corrupt promoted version, serves no model (`/readyz` 503, sampling refused) and retries every minute
-  until a later round promotes a sound one. In the quick run above, every fault after the API's restart shows
-  sampling not recovering for that reason, not its own. Left open: the promotion should check the stored copy, and a
-  server with nothing loaded should fall back to the newest earlier promoted version.
-- **A corrupt stored upload** is refused by its sha256 and never ingested, but the job retries it to its last
-  attempt (the mismatch is treated as transient) and nothing quarantines the object. Left open.
-- **A corrupt sample blob** is named by `pwm replay check`; nothing quarantines it. Left open.
+- **A corrupt checkpoint in the bucket** was refused by every host that downloaded it (sha256 of the manifest),
+  but the worker that trained it scored it from its own copy and promoted it, so an API started afterwards found
+  only the corrupt promoted version and served no model (`/readyz` 503) until a later round promoted a sound one;
+  the first quick run's later faults all showed sampling not recovering for that reason (fixed). Every promotion now
+  checks the stored copy against its manifest first; a corrupt one is `quarantined` (status, and the reason in its
+  metrics), never promoted, and the round's evaluate job ends with outcome `quarantined`. A host whose download
+  fails its sha256 quarantines the version too, and quarantining the promoted version rolls back to the newest
+  earlier promoted version whose stored copy verifies (finally the shipped base), recorded as `restored`: an API
+  (re)started then loads that one (`tests/service/test_corrupt_checkpoints.py`).
+- **A corrupt stored upload** was refused by its sha256 but retried to its last attempt (fixed): a mismatch now
+  fails the ingestion job at once, the object moves below `uploads/quarantine/` with a note (expected and actual
+  sha256, when), the log row is `failed` with the reason, and the same log uploaded again is ingested afresh
+  (`tests/service/test_corrupt_uploads.py`).
+- **A corrupt sample blob** was named by `pwm replay check` and failed every read (fixed): the first read that
+  fails the sha256 quarantines every sample naming the blob (row, slots and bytes kept for inspection); draws,
+  training, scoring and the where-next map read around it, `pwm replay stats` counts it and `pwm replay check`
+  names it while the buffer stays consistent (`tests/replay/test_quarantine.py`, SQLite and PostgreSQL). Nothing
+  yet releases a sample whose bytes were repaired.
 - **A full disk** (the API's data folder and each worker's world-model checkpoints on a filesystem of their own,
   filled by a filler file): an upload that met it was a 500 and is now a 507 `insufficient-storage` problem
   with `Retry-After` that keeps no part file and no row (`tests/api/test_disk_full.py`). A fine-tune whose checkpoint
