@@ -17,6 +17,7 @@ import numpy as np
 from sqlalchemy import create_engine, text
 
 from benchmarks._faults_stack import Stack
+from benchmarks._results import record
 
 WARM_UP_FRACTION = 0.2
 
@@ -84,3 +85,15 @@ def soak(
     finally:
         engine.dispose()
     return record
+
+
+def record_soak(soaked: SoakRecord, minutes: float) -> None:
+    """Keep the soak's figures with issue 31's targets as their baselines (the reliability page's soak table)."""
+    record("soak minutes", minutes, "min", baseline="asked", baseline_value=minutes)
+    for name, value in soaked.figures().items():
+        if name.endswith("RSS slope MB/h"):
+            record(f"soak {name.removesuffix(' MB/h')}", value, "MB/h", baseline="at most", baseline_value=5.0)
+        elif name.endswith("end / after warm-up"):
+            record(f"soak {name}", value, "ratio", baseline="within 10 % of", baseline_value=1.0)
+        else:
+            record(f"soak {name.removesuffix(' MB growth')} growth", value, "MB", baseline="none", baseline_value=None)

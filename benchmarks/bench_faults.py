@@ -34,9 +34,18 @@ from benchmarks._faults_invariants import verify
 from benchmarks._faults_load import Sampler, health_burst
 from benchmarks._faults_postgres import start_private_postgres
 from benchmarks._faults_report import FaultRow, write_doc
-from benchmarks._faults_soak import soak
+from benchmarks._faults_soak import record_soak, soak
 from benchmarks._faults_stack import GRID, LEASE_S, WORKERS, Stack
-from benchmarks._results import REPO, current_figures, record, run_record
+from benchmarks._results import (
+    REPO,
+    RESULTS_DIR,
+    RunRecord,
+    current_figures,
+    record,
+    run_record,
+    take_figures,
+    write_run,
+)
 from replay.schema import JobRow
 from storage.seaweedfs import start_seaweedfs
 
@@ -203,9 +212,14 @@ def soak_main(minutes: float) -> None:
                 ctx.upload_next()
                 uploads[0] += 1
 
-        record = soak(ctx.stack, minutes, on_sample=load)
-    for name, value in record.figures().items():
+        soaked = soak(ctx.stack, minutes, on_sample=load)
+    for name, value in soaked.figures().items():
         print(f"soak {name}: {value:.3g}")
+    record_soak(soaked, minutes)
+    print(f"wrote {write_run(RESULTS_DIR, 'faults_soak', False, take_figures())}")
+    faults = RESULTS_DIR / "faults.json"
+    if faults.is_file():  # the reliability page shows the fault table and the soak together
+        print(f"wrote {write_doc(RunRecord.from_json(faults.read_text()))}")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from benchmarks._faults_load import Request, Sampler
 from benchmarks._faults_report import FaultRow, render
-from benchmarks._faults_soak import SoakRecord
+from benchmarks._faults_soak import SoakRecord, record_soak
 from benchmarks._results import run_record, take_figures
 
 
@@ -51,3 +51,23 @@ def test_the_soak_reads_the_rss_slope_and_levels_after_warm_up() -> None:
     assert abs(figures["open files end / after warm-up"] - 1.1) < 1e-9
     assert figures["database connections end / after warm-up"] == 1.0
     assert figures["data folders MB growth"] == 3.0
+
+
+def test_the_reliability_page_shows_the_soak_against_its_targets() -> None:
+    take_figures()
+    FaultRow("SIGKILL worker during ingestion", times=1, sent=4, checks_passed=1).record()
+    faults = run_record("faults", True, take_figures())
+    soaked = SoakRecord(
+        t_s=[0.0, 60.0, 120.0, 180.0, 240.0],
+        rss_mb={"api": [100.0, 110.0, 110.0, 110.0, 110.0]},
+        open_files=[10, 20, 20, 20, 20],
+        connections=[2, 4, 4, 4, 4],
+        folder_mb=[0.0, 1.0, 1.0, 1.0, 2.0],
+    )
+    record_soak(soaked, 4.0)
+    doc = render(faults, run_record("faults_soak", False, take_figures()))
+    soak = doc[doc.index("## Soak") : doc.index("## Findings")]
+    assert "(4 minutes; the first 20 % is warm-up)" in soak
+    assert "| soak api RSS slope | 0 MB/h | at most 5 MB/h |" in soak
+    assert "| soak open files end / after warm-up | 1 ratio | within 10 % of 1 ratio |" in soak
+    assert "| soak data folders growth | 1 MB |  |" in soak
