@@ -36,10 +36,12 @@ from service.job_payloads import (
 )
 from service.jobs import JobKind
 from service.registry import PSEUDO_GT, WORLD_MODEL, CorruptModelError, ModelVersion
+from service.retention import apply_retention, best_promoted
 from service.runtime import Runtime
 from service.scheduler import queue_where_next
 from service.uploads import CorruptUploadError, fetch_upload, quarantine_local_upload
 from service.worker import Handler, JobContext, JobYieldedError, yields_of
+from storage import StorageError
 from worldmodel.metrics import EvalTable, sample_counts_up_to
 
 log = logging.getLogger(__name__)
@@ -292,6 +294,7 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     rt.registry.update_metrics(version, {**candidate.metrics, "eval": evaluation}, WORLD_MODEL)
     outcome, reason = _act_on_gate(rt, version, current, evaluation)
     log.info("round %s: %s %s (%s)", payload.round, version, outcome, reason)
+    _retain(rt)
     return {
         "version": version,
         "outcome": outcome,
@@ -375,6 +378,15 @@ def _act_on_gate(rt: Runtime, version: str, current: Any, evaluation: dict[str, 
     return "promoted", reason
 
 
+def _retain(rt: Runtime) -> None:
+    """The round is decided: its fine-tune's run folder and versions past the retention policy can go. A failure
+    here (a full or read-only disk, an unreachable store) leaves them for the next round, never fails this job."""
+    try:
+        apply_retention(rt)
+    except (OSError, StorageError) as exc:
+        log.warning("retention sweep skipped: %s", exc)
+
+
 def _or_minus_inf(value: float | None) -> float:
     return value if value is not None else float("-inf")
 
@@ -382,22 +394,10 @@ def _or_minus_inf(value: float | None) -> float:
 def _references(rt: Runtime, current: ModelVersion | None, exclude: str) -> list[ModelVersion]:
     """What a candidate is compared with: the current model and the best model ever promoted (by its most recent
     score), re-scored on today's validation states so all three numbers are comparable."""
-    promoted = [
-        m
-        for m in rt.registry.list(WORLD_MODEL)
-        if m.promoted_at is not None and m.status not in ("rejected", "quarantined") and m.version != exclude
-    ]
-
-    def recorded(m: ModelVersion) -> float:
-        latest = m.metrics.get("latest_gate")
-        own = m.metrics.get("eval", {}).get("gate") if isinstance(m.metrics.get("eval"), dict) else None
-        return _or_minus_inf(primary_metric(latest if isinstance(latest, dict) else own))
-
     refs = [current] if current is not None and current.version != exclude else []
-    if promoted:
-        best = max(promoted, key=recorded)
-        if all(best.version != r.version for r in refs):
-            refs.append(best)
+    best = best_promoted(rt.registry.list(WORLD_MODEL), exclude=exclude)
+    if best is not None and all(best.version != r.version for r in refs):
+        refs.append(best)
     return refs
 
 

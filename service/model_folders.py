@@ -13,6 +13,9 @@ bucket there is nothing to do and the registry's paths are used as they are, as 
 A host that holds its own copy (the one that trained the version) never downloads it, so its copy says nothing about
 the stored one every other host reads: ``problem`` checks the stored copy itself, every file against the manifest's
 sha256, before the registry promotes a version (``service.registry``).
+
+``delete`` removes a stored version (the retention policy's pruning): its manifest first, so no host starts a
+download of a folder that is half gone, then its files.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from storage import ObjectCorrupt, ObjectNotFound, ObjectStore
-from worldmodel.checkpoint_folder import download_folder, stored_files, upload_folder
+from worldmodel.checkpoint_folder import FOLDER_MANIFEST, download_folder, stored_files, upload_folder
 from worldmodel.errors import CheckpointError
 
 log = logging.getLogger(__name__)
@@ -73,6 +76,18 @@ class ModelFolders:
             return registered
         log.info("downloaded %s %s from %s", kind, version, self.store.url)
         return fetched
+
+    def delete(self, kind: str, version: str) -> int:
+        """Remove ``version``'s stored copy: the manifest first (a host that reads the store from then on sees no
+        version, never part of one), then every object below its prefix. The number of objects removed."""
+        stored = self._stored(kind, version)
+        had_manifest = stored.exists(FOLDER_MANIFEST)
+        stored.delete(FOLDER_MANIFEST)
+        keys = [info.key for info in stored.list()]
+        stored.delete_many(keys)
+        if had_manifest or keys:
+            log.info("deleted %s %s from %s (%d objects)", kind, version, self.store.url, len(keys) + had_manifest)
+        return len(keys) + int(had_manifest)
 
     def problem(self, kind: str, version: str) -> str | None:
         """Why the stored copy of ``version`` is unusable (a file missing, one that does not hash to the manifest's

@@ -16,6 +16,10 @@ that trained a version scores its own copy, which says nothing about the bytes e
 host whose download of a version fails its sha256 quarantines it. Quarantining the promoted version promotes the
 newest earlier promoted version whose stored copy verifies (finally the shipped base, which every host has), so a
 server started afterwards has a promoted version it can load rather than none.
+
+A version whose folder was deleted to bound disk use (``service.retention``) is ``pruned``: its row stays with its
+status and metrics, marked in ``metrics["pruned"]``; asking for its folder (``get``, ``local``) or promoting it
+(a rollback) is refused with ``PrunedModelError``, and it is never chosen as a fallback.
 """
 
 from __future__ import annotations
@@ -58,6 +62,10 @@ NO_PROMOTED: dict[str, str] = {
 
 class CorruptModelError(ConflictError):
     """A version whose stored copy does not match its manifest: refused, and quarantined in the registry."""
+
+
+class PrunedModelError(ConflictError):
+    """A version whose folder was deleted by the retention policy: its row is history, its weights are gone."""
 
 
 @dataclass(frozen=True)
@@ -155,10 +163,14 @@ class ModelRegistry:
         """Make ``version`` the served one; the previously promoted version becomes ``retired``.
 
         Promoting an older (retired) version is a rollback. A rejected or quarantined version is refused with
-        ``ConflictError``; promoting the version already promoted changes nothing. With ``folders`` the stored copy
-        is checked first: one that does not verify is quarantined and refused (``CorruptModelError``)."""
+        ``ConflictError``, a pruned one with ``PrunedModelError``; promoting the version already promoted changes
+        nothing. With ``folders`` the stored copy is checked first: one that does not verify is quarantined and
+        refused (``CorruptModelError``)."""
         _check_kind(kind)
-        self._refuse_corrupt(self._version(kind, version))
+        wanted = self._version(kind, version)
+        if wanted.status != "promoted":
+            _refuse_pruned(wanted)
+        self._refuse_corrupt(wanted)
         with transaction(self._factory) as session:
             self._serialise(session, kind)
             row = self._registered(session, kind, version)
@@ -248,7 +260,7 @@ class ModelRegistry:
         """The newest version promoted before (most recent promotion first) whose stored copy verifies; the ones
         found corrupt on the way are quarantined."""
         earlier = sorted(
-            (m for m in self.list(kind) if m.promoted_at is not None and m.status == "retired"),
+            (m for m in self.list(kind) if m.promoted_at is not None and m.status == "retired" and not is_pruned(m)),
             key=lambda m: (m.promoted_at, m.id),
             reverse=True,
         )
@@ -298,7 +310,8 @@ class ModelRegistry:
         """``version`` with a ``path`` on this host: downloaded from the store when it is not here yet (with
         ``folders``; without, the registered path as it is). A download refused because the stored copy does not
         verify quarantines the version (``CorruptModelError``); another failure (the store unreachable) is raised
-        as it is, since it says nothing about the bytes."""
+        as it is, since it says nothing about the bytes. A pruned version is ``PrunedModelError``."""
+        _refuse_pruned(version)
         if self.folders is None:
             return version
         try:
@@ -307,6 +320,20 @@ class ModelRegistry:
             self._refuse_corrupt(version)
             raise
         return dataclasses.replace(version, path=str(path))
+
+    def mark_pruned(self, version: str, kind: str, freed_bytes: int) -> ModelVersion:
+        """Record that ``version``'s folders were deleted (``service.retention``); its status stays as it was.
+        Refused (``ConflictError``) for the promoted version: it is never pruned."""
+        _check_kind(kind)
+        with transaction(self._factory) as session:
+            self._serialise(session, kind)
+            row = self._registered(session, kind, version)
+            if row.status == "promoted":
+                raise ConflictError(f"{kind} version {version} is promoted and cannot be pruned")
+            pruned = {"at": dt.datetime.now(dt.UTC).isoformat(), "freed_bytes": int(freed_bytes)}
+            row.metrics = {**(row.metrics or {}), "pruned": pruned}
+            session.flush()
+            return ModelVersion.from_row(row)
 
     def list(self, kind: str | None = None) -> builtins.list[ModelVersion]:
         """Every version (of ``kind``, when given), newest registration first."""
@@ -345,6 +372,19 @@ def is_base(metrics: dict[str, Any]) -> bool:
     """Whether a registered version's metrics mark it as the shipped base (``service.base_models`` records them)."""
     base = metrics.get("base")
     return isinstance(base, dict) and bool(base.get("shipped"))
+
+
+def is_pruned(version: ModelVersion) -> bool:
+    """Whether the retention policy deleted ``version``'s folders (``ModelRegistry.mark_pruned``)."""
+    return isinstance(version.metrics.get("pruned"), dict)
+
+
+def _refuse_pruned(version: ModelVersion) -> None:
+    if is_pruned(version):
+        raise PrunedModelError(
+            f"{version.kind} version {version.version} was pruned (its folder was deleted to bound disk use, "
+            f"settings retention.keep_versions); promote a version that is kept, or train a new one"
+        )
 
 
 def _check_kind(kind: str) -> None:

@@ -341,6 +341,21 @@ class SchedulerSettings(Section):
     enabled: bool = Field(True, description="run the continual-learning policy in workers")
 
 
+class RetentionSettings(Section):
+    """What the data folder and the bucket keep of finished training, so a long-running service's disk use stays
+    bounded (``service.retention``): each round otherwise leaves its run folder (every resumable checkpoint, with
+    optimizer state) and a published version, locally and in the bucket."""
+
+    enabled: bool = Field(True, description="remove finished runs and prune old versions after each evaluation")
+    keep_versions: int = Field(
+        3,
+        ge=0,
+        description="retired or rejected versions of each kind kept besides the promoted one, the shipped base, "
+        "the best promoted one and any a queued or running job names; older ones are pruned (the registry row "
+        "stays, marked pruned)",
+    )
+
+
 class SettingConflictError(ServiceError, ValueError):
     """Settings each valid alone that together would leave the service unable to do its job."""
 
@@ -383,6 +398,7 @@ class Settings(BaseSettings):
     base_models: BaseModelSettings = Field(default_factory=BaseModelSettings)
     where_next: WhereNextSettings = Field(default_factory=WhereNextSettings)
     storage: StorageSettings = Field(default_factory=StorageSettings)
+    retention: RetentionSettings = Field(default_factory=RetentionSettings)
 
     @model_validator(mode="after")
     def _short_api_key(self) -> Settings:

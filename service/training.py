@@ -5,7 +5,10 @@ Layout under ``settings.checkpoint_dir / "world-model"``:
 
 * ``runs/<preset>-<UTC time>/`` — a training run folder (``step-XXXXXXXX/`` checkpoints and ``latest``), what
   ``--resume`` continues;
-* ``<version>/`` — the published checkpoint of a finished run, immutable, the path the registry records.
+* ``<version>/`` — the published checkpoint of a finished run (what serves: config, EMA weights, state), immutable,
+  the path the registry records;
+* ``rounds/round-<n>-job-<id>/`` — a continual round's run folder, removed once the round is decided
+  (``service.retention``), as are finished ``runs/`` but the newest of each preset.
 
 Batches are drawn from the buffer's training split with the configured sampling strategy, each sample's past and
 target given one identical augmentation. What is trained, and how, is the settings' recipe
@@ -136,12 +139,16 @@ def _resumable_run(root: Path, preset: str) -> Path | None:
 
 
 def publish_checkpoint(checkpoint: Path, root: Path, version: str) -> Path:
-    """Copy a run's checkpoint to ``root/<version>``, whole or not at all (``durable.atomic_folder``)."""
+    """Copy what serves of a run's checkpoint (``SERVED_FILES``: no raw weights or optimizer state, which only a
+    resume of the run reads) to ``root/<version>``, whole or not at all (``durable.atomic_folder``)."""
+    from worldmodel.checkpoint import SERVED_FILES
+
     final = root / version
     if final.is_dir():
         return final  # versions name their weights' digest: the same version is the same checkpoint
     with atomic_folder(final) as tmp:
-        shutil.copytree(checkpoint, tmp, dirs_exist_ok=True)
+        for name in SERVED_FILES:
+            shutil.copy2(checkpoint / name, tmp / name)
     return final
 
 

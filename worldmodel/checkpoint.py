@@ -5,6 +5,9 @@ A checkpoint folder holds ``config.json`` (model and training config), ``model.s
 of the optimizer state as JSON in its metadata) and ``state.json`` (step, version, RNG states, skipped updates,
 loss history). How the folder and ``latest`` are written and read back (atomically, pickle-free, damage a
 ``CheckpointError``) is ``worldmodel.checkpoint_folder``'s; this module decides the files and the version.
+
+Only a resume needs the raw weights and the optimizer state (``TRAINING_ONLY``): sampling and a fine-tune read the
+EMA weights, so a published version holds ``SERVED_FILES`` alone, a quarter of a run's checkpoint.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ from worldmodel.presets import ModelConfig
 
 FORMAT = "pwm-worldmodel/1"
 FILES = ("config.json", "model.safetensors", "ema.safetensors", "optimizer.safetensors", "state.json")
+TRAINING_ONLY = ("model.safetensors", "optimizer.safetensors")  # what only a resume reads
+SERVED_FILES = tuple(name for name in FILES if name not in TRAINING_ONLY)
 LATEST = "latest"
 _STEP_DIR = re.compile(r"step-\d{8}")
 
@@ -148,10 +153,11 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return resolve_checkpoint(run_dir)
 
 
-def read_checkpoint(path: Path) -> LoadedCheckpoint:
-    """Read and check a checkpoint's JSON parts and that every weight file is present."""
+def read_checkpoint(path: Path, *, resumable: bool = False) -> LoadedCheckpoint:
+    """Read and check a checkpoint's JSON parts and that its weight files are present: the EMA weights (what
+    serves and seeds a fine-tune), and with ``resumable`` the raw weights and optimizer state a resume needs too."""
     folder = resolve_checkpoint(path)
-    require_files(folder, FILES)
+    require_files(folder, FILES if resumable else SERVED_FILES)
     config = read_json(folder / "config.json")
     state = read_json(folder / "state.json")
     if config.get("format") != FORMAT:

@@ -88,7 +88,7 @@ def starting_state(
     origin = resume_from if resume_from is not None else init_from
     if origin is None:
         return TrainingState()
-    loaded = read_checkpoint(Path(origin))
+    loaded = read_checkpoint(Path(origin), resumable=resume_from is not None)
     _check_same_architecture(arch, loaded.model, loaded.path)
     if resume_from is not None:
         return _resume(loaded, model, ema, optimizer, device)

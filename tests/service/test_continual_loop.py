@@ -102,6 +102,11 @@ def test_rounds_train_evaluate_and_promote(sim_logs: SimLogs, data_dir: Path, sq
         assert newest is not None and newest.version != current.version and newest.parent == current.version
         history = _assert_models_whole(rt)
         assert [(r.version, r.status) for r in history] == [(current.version, "retired"), (newest.version, "promoted")]
+        # Each round's evaluation removed the finished rounds' run folders (the resumable checkpoints); what stays of
+        # a version is what serves, without the optimizer state (service.retention).
+        rounds = settings.checkpoint_dir / "world-model" / "rounds"
+        assert list(rounds.iterdir()) == []
+        assert sorted(p.name for p in Path(newest.path).iterdir()) == ["config.json", "ema.safetensors", "state.json"]
         # Nothing new: the policy stays idle.
         assert ContinualPolicy(rt.factory, rt.queue, settings.scheduler).tick() is None
     finally:

@@ -46,7 +46,9 @@ def test_torn_weights_are_a_checkpoint_error(run_dir: Path) -> None:
 def test_missing_file_and_bad_json_are_checkpoint_errors(run_dir: Path) -> None:
     (run_dir / "step-00000002" / "optimizer.safetensors").unlink()
     with pytest.raises(CheckpointError, match="lacks optimizer"):
-        read_checkpoint(run_dir)
+        read_checkpoint(run_dir, resumable=True)
+    # What serves needs the EMA weights only (a published version holds no optimizer state).
+    assert read_checkpoint(run_dir).step == 2
     (run_dir / "step-00000001" / "state.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="unreadable JSON"):
         read_checkpoint(run_dir / "step-00000001")
