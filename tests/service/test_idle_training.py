@@ -85,13 +85,18 @@ def _train(rt: Runtime, steps: int, out: Path) -> tuple[str, Path]:
 
 
 def _damaged(checkpoint: Path, out: Path, seed: int) -> tuple[str, Path]:
-    """The same weights with heavy noise on every tensor: a valid checkpoint of a broken model."""
+    """The same weights with heavy noise on every tensor and an output head that ignores its features and says "no
+    road" everywhere: a valid checkpoint of a broken model. (Noise alone once broke it by sampling inf and NaN,
+    which read as no road; with a draw's scale capped, a noised model's bounded garbage can call everything road,
+    which on these wide-road states beats a 20-step model.)"""
     loaded = read_checkpoint(checkpoint)
     gen = torch.Generator().manual_seed(seed)
     weights = {
         k: v + 3.0 * (v.float().std() + 1e-2) * torch.randn(v.shape, generator=gen) if v.is_floating_point() else v
         for k, v in load_tensors(checkpoint, "ema.safetensors").items()
     }
+    weights["head.proj.weight"] = torch.zeros_like(weights["head.proj.weight"])  # the head ignores its features
+    weights["head.proj.bias"] = torch.full_like(weights["head.proj.bias"], -20.0)  # road probability ~2e-9
     params = [torch.nn.Parameter(v.clone()) for v in weights.values() if v.is_floating_point()]
     info = write_checkpoint(
         out,

@@ -19,9 +19,8 @@ from numpy.typing import NDArray
 from cli import main
 from service.predict_log import topic_names
 from service.runtime import open_runtime
-from service.settings import Settings
 from sim.truth import WorldTruth, read_truth
-from tests.service.test_evaluate_log import _sim_log, trained  # noqa: F401  (the promoted tiny model fixture)
+from tests.service.test_evaluate_log import Service, _sim_log, trained  # noqa: F401  (the promoted tiny model fixture)
 
 N, SHOW = 4, 2
 LAYOUT = Path(__file__).resolve().parents[2] / "docs" / "foxglove-layout.json"
@@ -83,9 +82,9 @@ def _road_agreement(truth: WorldTruth, mask: NDArray[np.bool_], place: tuple[flo
 
 
 @pytest.fixture(scope="module")
-def config_file(trained: tuple[Path, Settings]) -> Path:  # noqa: F811
+def config_file(trained: Service) -> Path:  # noqa: F811
     """The promoted tiny model's config file, for ``pwm --config``."""
-    return trained[0]
+    return trained.config_file
 
 
 @pytest.fixture(scope="module")
@@ -358,7 +357,7 @@ def _raw_messages(path: Path) -> tuple[dict[str, list[bytes]], dict[str, list[in
 
 
 def test_the_live_view_publishes_the_files_messages_to_a_foxglove_websocket_client(
-    trained: tuple[Path, Settings],  # noqa: F811
+    trained: Service,  # noqa: F811
     tmp_path: Path,
 ) -> None:
     """One run writes the MCAP and serves it live: a WebSocket client that subscribed before the start receives
@@ -372,7 +371,7 @@ def test_the_live_view_publishes_the_files_messages_to_a_foxglove_websocket_clie
 
     from service.predict_log import LiveOptions, PredictionSummary, PredictOptions, predict_log
 
-    _, settings = trained
+    settings = trained.settings
     log = _sim_log(tmp_path / "drive.mcap", duration_s=6.0, seed=5)
     out = tmp_path / "pred.mcap"
     urls: queue.Queue[str] = queue.Queue()

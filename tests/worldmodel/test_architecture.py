@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from worldmodel.errors import UnknownPresetError
+from worldmodel.gaussian import LOGSIGMA_MAX
 from worldmodel.hvae import HierarchicalVAE
 from worldmodel.layer_strings import DecoderLayer, EncoderLayer, parse_decoder, parse_encoder, parse_widths
 from worldmodel.noise import SampleNoise
@@ -164,7 +165,7 @@ def _plain_decode(net: HierarchicalVAE, acts: dict[int, torch.Tensor], index: to
         a = acts[block.resolution].index_select(0, index)
         m_mu, m_logsigma = block.partial(torch.cat([x, a], dim=1)).chunk(2, dim=1)
         _, _, x_prior = block._prior(x)
-        z = m_mu + torch.exp(m_logsigma) * e * temp
+        z = m_mu + torch.exp(m_logsigma.clamp(max=LOGSIGMA_MAX)) * e * temp  # a draw caps its scale
         states[block.resolution] = block.resnet(x + x_prior + block.z_proj(z))
     return states[net.config.grid_size]
 
