@@ -174,7 +174,28 @@ def write_doc(run: RunRecord, out: Path = DOC) -> Path:
     return out
 
 
-def main() -> int:
+def losses(run: RunRecord) -> list[str]:
+    """The faults after which data was lost or samples duplicated: what must never happen, however busy the
+    machine (missed moments and slow recovery depend on the machine's load, so they are reported, not failed)."""
+    out = []
+    for fault, cols in _rows(run.figures).items():
+        lost, duplicated = cols["data lost"].value, cols["duplicated samples"].value
+        if lost or duplicated:
+            out.append(f"{fault}: {lost:.0f} samples lost, {duplicated:.0f} duplicated")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Re-render docs/reliability.md from benchmarks/results/faults.json, or with ``--check FILE`` exit 1 when the
+    run in FILE lost or duplicated data (CI runs the quick mode and this check)."""
+    args = argv if argv is not None else sys.argv[1:]
+    if args[:1] == ["--check"] and len(args) == 2:
+        run = RunRecord.from_json(Path(args[1]).read_text())
+        bad = losses(run)
+        for line in bad:
+            print(f"faults: {line}", file=sys.stderr)
+        print(f"faults: {len(_rows(run.figures))} faults, {'data lost or duplicated' if bad else 'nothing lost'}")
+        return 1 if bad else 0
     source = RESULTS_DIR / "faults.json"
     if not source.is_file():
         print(f"no {source}: run python -m benchmarks faults --json-out benchmarks/results", file=sys.stderr)

@@ -4,7 +4,7 @@ from the recorded figures (the service itself is exercised by ``python -m benchm
 from __future__ import annotations
 
 from benchmarks._faults_load import Request, Sampler
-from benchmarks._faults_report import FaultRow, render
+from benchmarks._faults_report import FaultRow, losses, render
 from benchmarks._faults_soak import SoakRecord, record_soak
 from benchmarks._results import run_record, take_figures
 
@@ -71,3 +71,14 @@ def test_the_reliability_page_shows_the_soak_against_its_targets() -> None:
     assert "| soak api RSS slope | 0 MB/h | at most 5 MB/h |" in soak
     assert "| soak open files end / after warm-up | 1 ratio | within 10 % of 1 ratio |" in soak
     assert "| soak data folders growth | 1 MB |  |" in soak
+
+
+def test_the_ci_check_fails_only_on_lost_or_duplicated_data() -> None:
+    take_figures()
+    FaultRow("SIGKILL worker during ingestion", times=1, sent=4, recover_s=99.0, missed=1).record()
+    slow_only = run_record("faults", True, take_figures())
+    assert losses(slow_only) == []  # slow recovery and a missed moment depend on the machine: reported, not failed
+    FaultRow("restart PostgreSQL during ingestion", times=1, lost=2, duplicated=1).record()
+    assert losses(run_record("faults", True, take_figures())) == [
+        "restart PostgreSQL during ingestion: 2 samples lost, 1 duplicated"
+    ]
