@@ -54,10 +54,16 @@ FINDINGS = """\
 - **A PostgreSQL restart took both workers down** (fixed): a job that crashed while the database was down could
   not record its failure, and that error left the worker's loop, so the process exited. The loop now logs it,
   waits and goes on; the job resumes once its lease expires (`tests/service/test_worker_database_restart.py`).
-- **Probes during a sampling burst**: on the shared 2-core machine (load average 13-15 from other work) `/healthz`
-  and `/readyz` p99 stay far above the 20 ms target. The API's sampling and model-loading threads now run niced
-  (`threads.api_niceness`); `python -m benchmarks faults_health` measures it against the loop's priority in one
-  run. On a box this loaded the wait for a core dominates, so the target needs a quiet machine to be judged.
+- **Probes during a sampling burst** stay above the 20 ms target (open). The API's sampling and model-loading
+  threads run niced (`threads.api_niceness`; `python -m benchmarks faults_health` measures it against the loop's
+  priority in one run). On the shared 2-core machine under a load of 13-15, p99 was 50 ms (`/healthz`) and 85 ms
+  (`/readyz`); on the same machine with nothing else running (the run above) 25 ms and 57 ms, with medians of 3 and
+  8 ms: the tail is the event loop waiting for a core that inference holds. Next: inference in a process of its
+  own, so the API's loop never shares an interpreter with it.
+- **SIGSTOP past the lease was missed** in the run above: the stopped worker's ingestion job was not taken over
+  within the benchmark's wait (3 leases + 30 s). The other worker runs one job at a time and may have been in a
+  round's job of its own; not investigated yet. Takeover of a frozen worker's job has its own regression test
+  (`tests/service/test_worker.py`); the invariants after the fault held (nothing lost or duplicated).
 - **A corrupt checkpoint in the bucket** was refused by every host that downloaded it (sha256 of the manifest),
   but the worker that trained it scored it from its own copy and promoted it, so an API started afterwards found
   only the corrupt promoted version and served no model (`/readyz` 503) until a later round promoted a sound one;
