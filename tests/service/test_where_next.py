@@ -219,6 +219,17 @@ def test_no_map_is_a_not_found(tmp_path: Path) -> None:
         ranking(rt.factory, 3)
 
 
+def _map_job_settings(tmp_path: Path) -> Settings:
+    """No shipped base model; 3 states a log, 2 samples each: a map job small enough to run in the test."""
+    base = _settings(tmp_path)
+    return base.model_copy(
+        update={
+            "base_models": base.base_models.model_copy(update={"enabled": False}),
+            "where_next": base.where_next.model_copy(update={"states_per_log": 3, "samples": 2}),
+        }
+    )
+
+
 def test_sampling_a_logs_states_together_gives_the_map_of_one_call_per_state(tmp_path: Path) -> None:
     """The map job samples a log's states in shared passes (``where_next.batch_samples``); each state keeps its own
     seed, so the map is the one a call per state gives, up to float rounding, whatever the pass size. An untrained
@@ -232,13 +243,7 @@ def test_sampling_a_logs_states_together_gives_the_map_of_one_call_per_state(tmp
     from worldmodel.model import WorldModel
     from worldmodel.presets import PRESETS
 
-    base = _settings(tmp_path)
-    settings = base.model_copy(
-        update={
-            "base_models": base.base_models.model_copy(update={"enabled": False}),
-            "where_next": base.where_next.model_copy(update={"states_per_log": 3, "samples": 2}),
-        }
-    )
+    settings = _map_job_settings(tmp_path)
     torch.manual_seed(0)
     model = WorldModel(HierarchicalVAE(PRESETS["tiny"]), "tiny-untrained", torch.device("cpu"))
     maps = []
@@ -282,13 +287,7 @@ def test_states_a_model_samples_nan_for_are_left_out_of_the_map(tmp_path: Path) 
     from worldmodel.model import WorldModel
     from worldmodel.presets import PRESETS
 
-    base = _settings(tmp_path)
-    settings = base.model_copy(
-        update={
-            "base_models": base.base_models.model_copy(update={"enabled": False}),
-            "where_next": base.where_next.model_copy(update={"states_per_log": 3, "samples": 2}),
-        }
-    )
+    settings = _map_job_settings(tmp_path)
     torch.manual_seed(0)
     model = WorldModel(HierarchicalVAE(PRESETS["tiny"]), "tiny-nan", torch.device("cpu"))
     with torch.no_grad():
