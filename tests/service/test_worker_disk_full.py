@@ -44,8 +44,9 @@ def test_a_checkpoint_publish_into_a_full_disk_is_postponed_and_resumes_once_spa
             rt.registry.register(WORLD_MODEL, parent, parent_path, "tiny")  # promoted: the round's parent
             payload = FineTunePayload(round=1, since_seq=0, until_seq=0, reason="idle round", idle=True)
             tune = rt.queue.enqueue(JobKind.FINE_TUNE, payload.dump(), unique_on="round")
-            # Room for the run's final checkpoint, not for its published copy beside it.
-            disk.fill(leave_bytes=_size(parent_path) * 3 // 2)
+            # Room for the run's final checkpoint (weights, EMA and optimizer state, the parent's size), not for its
+            # published copy beside it (config, EMA and state: about a quarter of that).
+            disk.fill(leave_bytes=_size(parent_path) * 9 // 8)
             thread.start()
 
             postponed = wait_for(
@@ -74,7 +75,10 @@ def test_a_checkpoint_publish_into_a_full_disk_is_postponed_and_resumes_once_spa
                 parent: "promoted",
                 version: "candidate",
             }
-            assert _size(Path(done.result["path"])) == _size(next(root.glob("rounds/*/step-*")))
+            published_dir, run_step = Path(done.result["path"]), next(root.glob("rounds/*/step-*"))
+            names = sorted(p.name for p in published_dir.iterdir() if p.is_file())
+            assert names == ["config.json", "ema.safetensors", "state.json"]  # what serving and --init-from read
+            assert (published_dir / "ema.safetensors").read_bytes() == (run_step / "ema.safetensors").read_bytes()
         finally:
             stop.set()
             thread.join(timeout=30)
