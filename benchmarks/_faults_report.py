@@ -93,7 +93,15 @@ FINDINGS = """\
 - **A worker's checkpoint folder only grows**: every round keeps its run's checkpoints (two here) beside the version
   it publishes, and every host keeps each version it downloaded, ~110 MB apiece for a model of the shipped base's
   size. A first try with 512 MB filesystems filled them within two rounds, with no fault injected, and the workers
-  then postponed the round's fine-tune every minute. Left open: nothing removes a finished round's run folder.
+  then postponed the round's fine-tune every minute (fixed: `service/retention.py` removes finished rounds' run
+  folders and prunes old versions locally and in the bucket; published versions hold config, EMA and state only).
+  Two 30-minute soaks on the 2-core machine, each beside other work: before retention the data folders grew 6.8 GB,
+  with it 1.2 GB (uploads, the buffer and the versions kept are what still grows).
+- **The soak's memory and file figures miss their targets** (open): the API's RSS rose 69 MB/h in the second soak
+  (168 MB/h in the first; a hot swap per promoted round is the likely cause, not yet measured apart), a worker's by
+  9-104 MB/h while another's fell; open files ended at half their level after warm-up (a drop, not a leak: the
+  warm-up level includes the first rounds' open checkpoints). 30 minutes on a shared box is short for a slope;
+  next: a longer soak on a quiet machine, and RSS per hot swap measured alone.
 - Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
   benchmark runs with 10 s leases, the product's default is 60 s.
 """
