@@ -99,8 +99,8 @@ FINDINGS = """\
   with it 1.2 GB (uploads, the buffer and the versions kept are what still grows).
 - **The soak's memory and file figures miss their targets** (open): the API's RSS rose 69 MB/h in the second soak
   (168 MB/h in the first; a hot swap per promoted round is the likely cause, not yet measured apart), a worker's by
-  9-104 MB/h while another's fell; open files ended at half their level after warm-up (a drop, not a leak: the
-  warm-up level includes the first rounds' open checkpoints). 30 minutes on a shared box is short for a slope;
+  9-104 MB/h while another's fell; open files ended at half their level after warm-up (a drop, not a leak; why
+  the level after warm-up was high is not known yet). 30 minutes on a shared box is short for a slope;
   next: a longer soak on a quiet machine, and RSS per hot swap measured alone.
 - Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
   benchmark runs with 10 s leases, the product's default is 60 s.
