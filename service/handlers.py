@@ -258,32 +258,25 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         gate = _Gate(promote=False, reason="no validation states to score the candidate on; not promoted")
     else:
         gate = _run_gate(ctx, rt, candidate, current, val, n)
-    cand_gate, scored, best, decision_promote, reason = (
-        gate.candidate,
-        gate.scored,
-        gate.best,
-        gate.promote,
-        gate.reason,
-    )
-    best_before = primary_metric(scored[best]) if best else None
+    best_before = primary_metric(gate.scored[gate.best]) if gate.best else None
     best_after = best_before
-    cand_primary = primary_metric(cand_gate)
-    if decision_promote and cand_primary is not None and (best_before is None or cand_primary > best_before):
+    cand_primary = primary_metric(gate.candidate)
+    if gate.promote and cand_primary is not None and (best_before is None or cand_primary > best_before):
         best_after = cand_primary
-    current_gate = scored.get(current.version) if current else None
-    best_entry = {"version": best, "gate": scored.get(best) if best else None}
+    current_gate = gate.scored.get(current.version) if current else None
+    best_entry = {"version": gate.best, "gate": gate.scored.get(gate.best) if gate.best else None}
     evaluation = {
         "states": len(val),
         "n_samples": n,
-        "gate": cand_gate,
+        "gate": gate.candidate,
         "current": {"version": current.version if current else None, "gate": current_gate},
         "best": best_entry,
         "table": gate.table,
         "baseline": gate.baseline,
         "label_sources": gate.label_sources,
         "label_warning": label_sources_warning(gate.label_sources),
-        "decision": "promote" if decision_promote else "reject",
-        "reason": reason,
+        "decision": "promote" if gate.promote else "reject",
+        "reason": gate.reason,
         "round": payload.round,
         "idle": payload.idle,
         # How far this round raised the best promoted model (IoU points): what the idle-training plateau sums.
@@ -299,7 +292,7 @@ def handle_evaluate(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         "version": version,
         "outcome": outcome,
         "reason": reason,
-        "gate": cand_gate,
+        "gate": gate.candidate,
         "current_gate": current_gate,
         "best": best_entry,
         "idle": evaluation["idle"],
