@@ -18,6 +18,7 @@ from sqlalchemy import create_engine, text
 
 from benchmarks._faults_stack import Stack
 from benchmarks._results import record
+from service.retention import folder_bytes
 
 WARM_UP_FRACTION = 0.2
 
@@ -31,10 +32,6 @@ def _rss_mb(pid: int) -> float:
 
 def _open_files(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/fd"))
-
-
-def _folder_mb(root: Path) -> float:
-    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 2**20
 
 
 @dataclass
@@ -66,25 +63,25 @@ def soak(
 ) -> SoakRecord:
     """Sample the running stack for ``minutes`` (``on_sample`` runs between samples: the uploads of the load)."""
     engine = create_engine(stack.database_url, pool_pre_ping=True)
-    record = SoakRecord()
+    samples = SoakRecord()
     start = time.monotonic()
     try:
         while time.monotonic() - start < minutes * 60:
-            record.t_s.append(time.monotonic() - start)
+            samples.t_s.append(time.monotonic() - start)
             pids = {name: proc.pid for name, proc in stack.procs.items() if proc.poll() is None}
             for name, pid in pids.items():
-                record.rss_mb.setdefault(name, []).append(_rss_mb(pid))
-            record.open_files.append(sum(_open_files(pid) for pid in pids.values()))
+                samples.rss_mb.setdefault(name, []).append(_rss_mb(pid))
+            samples.open_files.append(sum(_open_files(pid) for pid in pids.values()))
             with engine.connect() as conn:
                 query = text("SELECT count(*) FROM pg_stat_activity WHERE datname = 'pwm'")
-                record.connections.append(int(conn.execute(query).scalar_one()) - 1)  # not this one
-            record.folder_mb.append(sum(_folder_mb(stack.folder(name)) for name in stack.procs))
+                samples.connections.append(int(conn.execute(query).scalar_one()) - 1)  # not this one
+            samples.folder_mb.append(sum(folder_bytes(stack.folder(name)) for name in stack.procs) / 2**20)
             if on_sample is not None:
                 on_sample()
-            time.sleep(max(0.0, every_s - (time.monotonic() - start - record.t_s[-1])))
+            time.sleep(max(0.0, every_s - (time.monotonic() - start - samples.t_s[-1])))
     finally:
         engine.dispose()
-    return record
+    return samples
 
 
 def record_soak(soaked: SoakRecord, minutes: float) -> None:
