@@ -61,9 +61,10 @@ FINDINGS = """\
   8 ms: the tail is the event loop waiting for a core that inference holds. Next: inference in a process of its
   own, so the API's loop never shares an interpreter with it.
 - **SIGSTOP past the lease was missed** in the run above and in a second quick run from a fresh clone (same seeded
-  schedule): the stopped worker's ingestion job was not taken over within the benchmark's wait (3 leases + 30 s). The other worker runs one job at a time and may have been in a
-  round's job of its own; not investigated yet. Takeover of a frozen worker's job has its own regression test
-  (`tests/service/test_worker.py`); the invariants after the fault held (nothing lost or duplicated).
+  schedule): the stopped worker's ingestion job was not taken over within the benchmark's wait (3 leases + 30 s).
+  The other worker runs one job at a time and may have been in a round's job of its own; not investigated yet.
+  Takeover of a frozen worker's job has its own regression test (`tests/service/test_worker.py`); the invariants
+  after the fault held (nothing lost or duplicated).
 - **A corrupt checkpoint in the bucket** was refused by every host that downloaded it (sha256 of the manifest),
   but the worker that trained it scored it from its own copy and promoted it, so an API started afterwards found
   only the corrupt promoted version and served no model (`/readyz` 503) until a later round promoted a sound one;

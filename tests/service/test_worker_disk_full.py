@@ -18,15 +18,12 @@ from service.embedded import queue_local_log
 from service.job_payloads import FineTunePayload
 from service.jobs import JobKind
 from service.registry import WORLD_MODEL
+from service.retention import folder_bytes
 from service.training import world_model_root
 from service.worker import POSTPONED, POSTPONED_BECAUSE
 from tests.service.conftest import SimLogs, loop_settings, wait_for
 from tests.service.test_idle_training import _fill, _train
 from tests.small_disk import small_disk
-
-
-def _size(folder: Path) -> int:
-    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
 def test_a_checkpoint_publish_into_a_full_disk_is_postponed_and_resumes_once_space_is_freed(tmp_path: Path) -> None:
@@ -46,7 +43,7 @@ def test_a_checkpoint_publish_into_a_full_disk_is_postponed_and_resumes_once_spa
             tune = rt.queue.enqueue(JobKind.FINE_TUNE, payload.dump(), unique_on="round")
             # Room for the run's final checkpoint (weights, EMA and optimizer state, the parent's size), not for its
             # published copy beside it (config, EMA and state: about a quarter of that).
-            disk.fill(leave_bytes=_size(parent_path) * 9 // 8)
+            disk.fill(leave_bytes=folder_bytes(parent_path) * 9 // 8)
             thread.start()
 
             postponed = wait_for(
