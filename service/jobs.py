@@ -273,6 +273,14 @@ class JobQueue:
         with self._factory() as session:
             return int(session.scalar(query) or 0)
 
+    def claimable_count(self, kinds: Sequence[str]) -> int:
+        """How many jobs of one of ``kinds`` a worker could claim now: queued, or running past their lease (their
+        worker froze or died). A worker deciding whether to give way must see both, or a frozen worker's job waits
+        until the busy one's whole round is done."""
+        query = select(func.count()).select_from(JobRow).where(JobRow.kind.in_(list(kinds)), self._claimable(_utcnow()))
+        with self._factory() as session:
+            return int(session.scalar(query) or 0)
+
     def counts(self) -> dict[str, dict[str, int]]:
         """Jobs per kind and status, e.g. ``{"ingest": {"queued": 2, "done": 5}}``."""
         with self._factory() as session:

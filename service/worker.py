@@ -222,7 +222,8 @@ class Worker:
             log.warning("cannot write the worker heartbeat %s", self.heartbeat_file, exc_info=True)
 
     def _urgent_waiting(self) -> bool:
-        """Is an urgent job (an ingestion) queued that this worker could take? Asked at most every YIELD_CHECK_S;
+        """Is an urgent job (an ingestion) waiting that this worker could take: queued, or orphaned past its lease by
+        a frozen or dead worker? Asked at most every YIELD_CHECK_S;
         False for a worker that does not take ingestion jobs, since giving way would not start them sooner."""
         if not self._urgent_kinds:
             return False
@@ -230,7 +231,7 @@ class Worker:
         if now - self._urgent_checked >= YIELD_CHECK_S:
             self._urgent_checked = now
             try:
-                self._urgent_seen = self.queue.count(self._urgent_kinds, ("queued",)) > 0
+                self._urgent_seen = self.queue.claimable_count(self._urgent_kinds) > 0
             except Exception:  # a database hiccup: keep training, ask again next time
                 log.warning("could not look for queued ingestion jobs", exc_info=True)
                 self._urgent_seen = False

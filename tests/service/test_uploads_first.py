@@ -92,3 +92,28 @@ def test_a_worker_that_takes_no_ingestion_never_yields(data_dir: Path, sqlite_ur
         assert not worker._urgent_waiting()  # giving way would not start the ingestion any sooner
     finally:
         rt.close()
+
+
+def test_a_training_worker_gives_way_to_an_ingestion_orphaned_past_its_lease(data_dir: Path, sqlite_url: str) -> None:
+    """The fault benchmark's SIGSTOP fault: a worker froze mid-ingestion while the other trained. The trainer only
+    gave way to *queued* ingestion, so the frozen worker's job (still ``running``, its lease run out) waited for the
+    trainer's whole round. A job claimable again must count as waiting too; one under a live lease must not."""
+    settings = loop_settings(data_dir, sqlite_url)
+    worker, rt = build_worker(settings, name="trainer", policy=False)
+    try:
+        job = rt.queue.enqueue(JobKind.INGEST, {"log_id": 1, "path": "/nonexistent.mcap"})
+        assert rt.queue.claim("frozen", [JobKind.INGEST], lease_s=30.0) is not None
+        worker._urgent_checked = float("-inf")
+        assert not worker._urgent_waiting()  # its worker is alive: giving way would not start it sooner
+        assert rt.queue.claimable_count([JobKind.INGEST]) == 0
+
+        # The frozen worker's lease runs out: a short one, as if granted by its last heartbeat before SIGSTOP.
+        rt.queue.heartbeat(job.id, "frozen", lease_s=0.05)
+        time.sleep(0.1)
+        worker._urgent_checked = float("-inf")
+        assert rt.queue.claimable_count([JobKind.INGEST]) == 1
+        assert worker._urgent_waiting()
+        taken = rt.queue.claim("trainer", [JobKind.INGEST], lease_s=30.0)
+        assert taken is not None and taken.id == job.id and taken.attempts == 2
+    finally:
+        rt.close()
