@@ -9,16 +9,19 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from functools import partial
 from typing import Any
 
 from fastapi import FastAPI
 from pydantic import BaseModel
+from sqlalchemy import Engine, text
 
 from api.dashboard import router as dashboard
 from api.deps import Services
 from api.metrics import ApiMetrics, RequestTimer
 from api.middleware import AllowedMethods, HeadAsGet, ReadGuard
 from api.problems import PROBLEM_JSON, Problem, install_problem_handlers
+from api.readiness import DatabaseMonitor
 from api.routes import health, logs, models, replay, sample, training, where_next
 from service.assembly import build_log_intake, build_sampling_service
 from service.ingestion import sample_geometry
@@ -50,6 +53,7 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
         # The composition root builds this process's one engine, migrates once, and opens buffer, queue and
         # registry over it; a buffer that cannot be opened leaves the rest serving (its routes answer 503).
         runtime = open_runtime(settings, buffer_optional=True)
+        database = DatabaseMonitor(partial(_ping, runtime.engine), settings.api.readiness_interval_s)
         try:
             sampling = serving if serving is not None else build_sampling_service(runtime)
             sampling.observe(
@@ -57,8 +61,13 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
             )
             metrics.watch_sampling(sampling.counters)
             app.state.services = Services(
-                runtime=runtime, intake=build_log_intake(runtime), sampling=sampling, metrics=metrics
+                runtime=runtime,
+                intake=build_log_intake(runtime),
+                sampling=sampling,
+                metrics=metrics,
+                database=database,
             )
+            database.start()
             await sampling.start()
             where = settings.resolved_database_url.split("@")[-1]
             log.info("pwm api ready on %s (model %s)", where, sampling.model_version or "none")
@@ -67,6 +76,7 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
             finally:
                 await sampling.stop()
         finally:
+            database.stop()  # before the engine it pings is disposed
             app.state.services = None
             runtime.close()
 
@@ -102,6 +112,11 @@ def create_app(settings: Settings, *, serving: SamplingService | None = None) ->
     dashboard.install(app)
     _document(app, settings.api.max_samples_per_request)
     return app
+
+
+def _ping(engine: Engine) -> None:
+    with engine.connect() as conn:
+        conn.execute(text("SELECT 1"))
 
 
 def _document(app: FastAPI, max_samples: int) -> None:

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from api.keys import key_matches, offered_key
 from api.metrics import ApiMetrics
 from api.problems import ApiProblem
+from api.readiness import DatabaseMonitor
 from service.jobs import JobQueue
 from service.registry import ModelRegistry
 from service.serving import SamplingService
@@ -35,6 +36,7 @@ class Services:
     intake: LogIntake | None
     sampling: SamplingService
     metrics: ApiMetrics
+    database: DatabaseMonitor  # /readyz's database check, kept fresh beside the requests
 
     @property
     def settings(self) -> Settings:

@@ -8,10 +8,12 @@ while a burst of sampling requests runs beside them.
 
 from __future__ import annotations
 
+import multiprocessing
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import httpx
 import numpy as np
@@ -91,21 +93,34 @@ def _p99(values: list[float]) -> float:
     return float(np.percentile(np.asarray(values), 99)) if values else float("nan")
 
 
+def _probe_loop(url: str, stop: Any, out: Any) -> None:
+    """Poll ``/healthz`` and ``/readyz`` back to back until ``stop`` is set; send the latencies (ms) to ``out``."""
+    timings: dict[str, list[float]] = {"healthz": [], "readyz": []}
+    with httpx.Client(timeout=10) as client:
+        while not stop.is_set():
+            for path in timings:
+                start = time.perf_counter()
+                client.get(f"{url}/{path}")
+                timings[path].append((time.perf_counter() - start) * 1000)
+            time.sleep(0.02)
+    out.send(timings)
+    out.close()
+
+
 def health_burst(url: str, grid_size: int, requests: int = 200, clients: int = 4) -> dict[str, float]:
     """p50/p99 of ``/healthz`` and ``/readyz`` (ms) polled back to back while ``requests`` sampling requests run
-    from ``clients`` threads; also how many of those sampling requests were not answered 200."""
-    body = blank_request(grid_size, seed=1)
-    done = threading.Event()
-    timings: dict[str, list[float]] = {"healthz": [], "readyz": []}
+    from ``clients`` threads; also how many of those sampling requests were not answered 200.
 
-    def probe() -> None:
-        with httpx.Client(timeout=10) as client:
-            while not done.is_set():
-                for path in timings:
-                    start = time.perf_counter()
-                    client.get(f"{url}/{path}")
-                    timings[path].append((time.perf_counter() - start) * 1000)
-                time.sleep(0.02)
+    The prober is a process of its own, as an orchestrator's probe is: polled from a thread beside the sampling
+    clients, it also timed its own wait for this interpreter's GIL, which the client threads hold while they
+    encode and read bodies."""
+    body = blank_request(grid_size, seed=1)
+    context = multiprocessing.get_context("spawn")
+    stop = context.Event()
+    receive, send = context.Pipe(duplex=False)
+    prober = context.Process(target=_probe_loop, args=(url, stop, send), daemon=True)
+    prober.start()
+    send.close()
 
     def one(_: int) -> int:
         try:
@@ -113,12 +128,14 @@ def health_burst(url: str, grid_size: int, requests: int = 200, clients: int = 4
         except httpx.HTTPError:
             return 0
 
-    prober = threading.Thread(target=probe, daemon=True)
-    prober.start()
-    with ThreadPoolExecutor(clients) as pool:
-        statuses = list(pool.map(one, range(requests)))
-    done.set()
-    prober.join()
+    try:
+        time.sleep(1.0)  # the prober's interpreter starts before the burst does
+        with ThreadPoolExecutor(clients) as pool:
+            statuses = list(pool.map(one, range(requests)))
+    finally:
+        stop.set()
+    timings: dict[str, list[float]] = receive.recv() if receive.poll(30) else {"healthz": [], "readyz": []}
+    prober.join(timeout=10)
     out = {f"{path}_p99_ms": _p99(values) for path, values in timings.items()}
     out |= {f"{path}_p50_ms": float(np.median(values)) for path, values in timings.items() if values}
     out["probes"] = float(sum(len(v) for v in timings.values()))

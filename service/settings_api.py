@@ -75,6 +75,15 @@ class ApiSettings(Section):
         "last response) or it is closed, so slow-header clients cannot hold max_connections",
     )
 
+    readiness_interval_s: float = Field(
+        1.0,
+        gt=0,
+        le=60,
+        description="how often the API pings its database for /readyz; the probe answers from the last ping (no "
+        "I/O per probe, so it stays fast while sampling keeps the CPU busy) and is not ready once that answer is "
+        "older than 3 intervals + 2 s",
+    )
+
     @model_validator(mode="after")
     def _queue_holds_one_request(self) -> ApiSettings:
         if self.max_queued_samples < self.max_samples_per_request:

@@ -7,7 +7,6 @@ import logging
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
-from sqlalchemy import text
 
 from api.deps import ServicesDep
 from api.metrics import METRICS_MEDIA_TYPE, read_snapshot
@@ -25,21 +24,13 @@ async def healthz() -> Liveness:
 
 @router.get(
     "/readyz",
-    summary="Readiness: the database answers and a world model is loaded",
+    summary="Readiness: the database answered within seconds and a world model is loaded",
     response_model=Readiness,
     responses=problem_responses(503),
 )
 async def readyz(request: Request, services: ServicesDep) -> Response:
-    reasons: list[str] = []
-
-    def ping() -> None:
-        with services.engine.connect() as conn:
-            conn.execute(text("SELECT 1"))
-
-    try:
-        await asyncio.wait_for(asyncio.to_thread(ping), timeout=5.0)
-    except Exception as exc:  # any failure to answer means "not ready", with the reason
-        reasons.append(f"database unreachable: {str(exc).strip().splitlines()[0] if str(exc) else type(exc).__name__}")
+    # The database's last answer, from the API's monitor thread: no I/O here (api/readiness.py says why).
+    reasons: list[str] = [reason] if (reason := services.database.unready_reason()) else []
     version = services.sampling.model_version
     if version is None:
         last = services.sampling.status().last_error
