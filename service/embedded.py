@@ -134,9 +134,11 @@ def bootstrap_logs(runtime: Runtime, parallel: int = 2) -> list[int]:
 def _worker_process(settings_data: dict[str, Any], parent_pid: int) -> None:
     """Entry point of the worker child (spawned: a fresh interpreter, no inherited locks or threads)."""
     from service.logging_setup import configure_logging
+    from service.threads import lower_process_priority
 
     settings = Settings(**settings_data)
     configure_logging(settings.log_level)
+    lower_process_priority(settings.threads.worker_niceness)  # before any thread starts: they inherit it
     worker, runtime = build_worker(settings, name="embedded-worker")
     stop = stop_on_signals()
     _stop_when_orphaned(stop, parent_pid)

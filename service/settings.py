@@ -270,6 +270,14 @@ class ThreadSettings(Section):
         "that answers /healthz, /readyz and uploads wins the CPU from inference (0: same priority)",
     )
     worker: int | None = Field(None, gt=0, description="torch threads of a worker's training and evaluation")
+    worker_niceness: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="added to a worker process's nice value when it starts (pwm worker, pwm run's worker child): "
+        "on a host it shares with the API, training yields the CPU to the API's event loop and probes; alone on a "
+        "host it changes nothing (0: same priority)",
+    )
     ingestion: int | None = Field(
         1, gt=0, description="KISS-ICP threads of an ingestion (IngestConfig.icp_threads); only 1 is reproducible"
     )

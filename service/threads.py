@@ -59,6 +59,17 @@ def lower_thread_priority(niceness: int) -> None:
         log.warning("could not lower the priority of thread %d: %s", tid, exc)
 
 
+def lower_process_priority(niceness: int) -> None:
+    """Add ``niceness`` to this process's nice value, first thing in a worker process: every thread it starts
+    afterwards (torch's and OpenMP's pools, the heartbeat) inherits it. Refused or unsupported: nothing changes."""
+    if niceness <= 0 or not hasattr(os, "nice"):
+        return
+    try:
+        os.nice(niceness)
+    except OSError as exc:
+        log.warning("could not lower this process's priority by %d: %s", niceness, exc)
+
+
 def limit_torch_threads(num_threads: int | None) -> None:
     """torch's intra-op threads of this process (None: leave torch's default, one per core)."""
     if num_threads is None:

@@ -79,7 +79,9 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         return check(args, settings)
     from service.assembly import build_worker
     from service.embedded import stop_on_signals
+    from service.threads import lower_process_priority
 
+    lower_process_priority(settings.threads.worker_niceness)  # before any thread starts: they inherit it
     worker, runtime = build_worker(settings, name=args.name, kinds=args.kinds, policy=not args.no_policy)
     stop = stop_on_signals()
     try:
