@@ -51,25 +51,35 @@ from storage.seaweedfs import start_seaweedfs
 
 DRIVE_CACHE = REPO / "var" / "bench-faults" / "drives"
 RECOVER_LIMIT_S = 30.0
+TRIES_PER_ROUND = 3
 
 
 def _one(ctx: Context, sampler: Sampler, row: FaultRow) -> None:
-    """One round of ``row``'s fault: inject, wait for sampling to answer again, verify. Prints where its time went."""
-    began = time.monotonic()
-    try:
-        start, end = FAULTS[row.fault](ctx)
-    except FaultMissed as exc:
-        row.missed += 1
-        row.problems.append(f"missed: {exc}")
-        print(f"  {row.fault}: missed ({exc})", flush=True)
-        row.problems += _restart_dead(ctx.stack, row)
+    """One round of ``row``'s fault: inject, wait for sampling to answer again, verify. Prints where its time went.
+    A fault whose moment did not come (the stage ended during the random delay) is tried again, up to
+    ``TRIES_PER_ROUND`` times, so that each round counts one landed fault where the service lets it land."""
+    for _ in range(TRIES_PER_ROUND):
+        began = time.monotonic()
+        try:
+            start, end = FAULTS[row.fault](ctx)
+        except FaultMissed as exc:
+            row.missed += 1
+            row.problems.append(f"missed: {exc}")
+            print(f"  {row.fault}: missed ({exc})", flush=True)
+            row.problems += _restart_dead(ctx.stack, row)
+            continue
+        except AssertionError as exc:  # the fault landed and the service misbehaved: a finding, not the end of the run
+            row.times += 1
+            row.problems.append(str(exc)[:200])
+            print(f"  {row.fault}: PROBLEM {exc}", flush=True)
+            row.problems += _restart_dead(ctx.stack, row)
+            return
+        _verify(ctx, sampler, row, began, start, end)
         return
-    except AssertionError as exc:  # the fault landed and the service misbehaved: a finding, not the end of the run
-        row.times += 1
-        row.problems.append(str(exc)[:200])
-        print(f"  {row.fault}: PROBLEM {exc}", flush=True)
-        row.problems += _restart_dead(ctx.stack, row)
-        return
+
+
+def _verify(ctx: Context, sampler: Sampler, row: FaultRow, began: float, start: float, end: float) -> None:
+    """After a fault that landed: how many requests it failed, when sampling recovered, the check and invariants."""
     row.times += 1
     injected = time.monotonic()
     # Past the target (and a request's period), "not recovered" is the finding: waiting longer measures nothing.
