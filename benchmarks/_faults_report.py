@@ -79,10 +79,12 @@ FINDINGS = """\
   sha256, when), the log row is `failed` with the reason, and the same log uploaded again is ingested afresh
   (`tests/service/test_corrupt_uploads.py`).
 - **A corrupt sample blob** was named by `pwm replay check` and failed every read (fixed): the first read that
-  fails the sha256 quarantines every sample naming the blob (row, slots and bytes kept for inspection); draws,
+  fails the sha256 quarantines every sample whose blob it is (row, slots and bytes kept for inspection); draws,
   training, scoring and the where-next map read around it, `pwm replay stats` counts it and `pwm replay check`
-  names it while the buffer stays consistent (`tests/replay/test_quarantine.py`, SQLite and PostgreSQL). Nothing
-  yet releases a sample whose bytes were repaired.
+  names it while the buffer stays consistent (`tests/replay/test_quarantine.py`, SQLite and PostgreSQL). Once the
+  bytes are repaired, `pwm replay release` verifies them and gives the sample back (exit 1 while any stays
+  quarantined). A corrupt pseudo ground truth (a blob of its own, derived from x_full) quarantines nothing: it is
+  dropped and deleted, and the next stale regeneration rebuilds it (`tests/replay/test_quarantine_*.py`).
 - **A full disk** (the API's data folder and each worker's world-model checkpoints on a filesystem of their own,
   filled by a filler file): an upload that met it was a 500 and is now a 507 `insufficient-storage` problem
   with `Retry-After` that keeps no part file and no row (`tests/api/test_disk_full.py`). A fine-tune whose checkpoint

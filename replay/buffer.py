@@ -11,6 +11,8 @@ buffers (storage, writer, sampler):
 - ``replay.reader`` (with ``replay.sampling``): drawing and fetching batches;
 - ``replay.priorities``: prioritized replay's loss -> priority updates;
 - ``replay.targets``: pseudo ground truth and re-labelling, rewriting samples in place;
+- ``replay.quarantine``: what a corrupt blob does (its samples quarantined, or its pseudo ground truth dropped),
+  and releasing repaired samples;
 - ``replay.statistics`` and ``replay.maintenance``: stats, check and vacuum.
 """
 
@@ -38,8 +40,17 @@ from replay.locking import begin_write
 from replay.logs import UPDATABLE_LOG_FIELDS, LogTable, assign_split
 from replay.migrate import upgrade
 from replay.priorities import PriorityUpdater
+from replay.quarantine import ProgressFn, Quarantine
 from replay.reader import SampleReader
-from replay.records import AddReport, BufferStats, CheckReport, LogRecord, SampleBatch, VacuumReport
+from replay.records import (
+    AddReport,
+    BufferStats,
+    CheckReport,
+    LogRecord,
+    ReleaseReport,
+    SampleBatch,
+    VacuumReport,
+)
 from replay.store import Store
 from replay.targets import TargetWriter
 from replay.writer import INPUT_X_STAR_VERSION, SampleWriter
@@ -91,7 +102,8 @@ class ReplayBuffer:
         self._logs = LogTable(self._store, c.val_fraction, c.seed)
         self._writer = SampleWriter(self._store, Evictor(c.eviction, c.seed), c.capacity_samples, c.capacity_bytes)
         sampler = sampling.SamplerConfig(c.priority_beta, c.recency_half_life)
-        self._reader = SampleReader(self._store, sampler, np.random.default_rng())
+        self._quarantine = Quarantine(self._store)
+        self._reader = SampleReader(self._store, sampler, np.random.default_rng(), self._quarantine)
         self._priorities = PriorityUpdater(self._store, c.priority_alpha, c.priority_eps)
         self._targets = TargetWriter(self._store)
 
@@ -172,9 +184,17 @@ class ReplayBuffer:
         return self._reader.get(ids, skip_quarantined=skip_quarantined)
 
     def quarantine_blob(self, key: str, reason: str) -> int:
-        """Quarantine the samples naming blob ``key``: kept for inspection, never drawn or read for training;
-        returns how many were marked now. Reads do this themselves when a blob fails its sha256."""
-        return self._reader.quarantine(key, reason)
+        """Treat blob ``key`` as corrupt: the samples whose own blob it is are quarantined (kept for inspection,
+        never drawn or read for training), and where it is a pseudo ground truth that is dropped and deleted, so
+        regeneration rebuilds it (``replay.quarantine``); returns how many samples were quarantined now. Reads do
+        this themselves when a blob fails its sha256."""
+        return self._quarantine.corrupt(key, reason).quarantined
+
+    def release(self, on_progress: ProgressFn | None = None) -> ReleaseReport:
+        """Release the quarantined samples whose blob verifies again (repaired by an operator, or a healed object
+        store), in one transaction; the others stay quarantined, named in the report with their problem.
+        ``on_progress(done, total)`` follows the blobs verified."""
+        return self._quarantine.release(on_progress)
 
     def ids(self, split: str | None = None, log_id: int | None = None) -> list[int]:
         return self._reader.ids(split, log_id)

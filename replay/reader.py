@@ -2,9 +2,11 @@
 their blobs into stacked arrays; count the draw in ``times_sampled`` and the counters.
 
 A blob whose bytes fail their sha256 (``CorruptBlobError``) fails every read of it, so retrying a job that meets
-one only fails it again: the samples naming it are quarantined instead (``samples.quarantined`` says why). A
-quarantined sample keeps its row, slots and blob for inspection, but draws skip it (its positions are drawn again)
-and ``get`` refuses it (``QuarantinedSampleError``) or, with ``skip_quarantined``, leaves it out of the batch.
+one only fails it again: the samples whose own blob it is are quarantined instead (``samples.quarantined`` says
+why), and where it is a pseudo ground truth, that is dropped and the read goes on with x_full as the target
+(``replay.quarantine``). A quarantined sample keeps its row, slots and blob for inspection, but draws skip it (its
+positions are drawn again) and ``get`` refuses it (``QuarantinedSampleError``) or, with ``skip_quarantined``,
+leaves it out of the batch.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, Table, or_, select, update
+from sqlalchemy import Connection, Table, select, update
 from sqlalchemy.exc import DBAPIError
 
 from perception.sample import SampleMeta
@@ -27,6 +29,7 @@ from replay import state as st
 from replay.blobs import CorruptBlobError
 from replay.errors import BlobError, EmptyBufferError, InvalidFieldError, QuarantinedSampleError, UnknownSampleError
 from replay.parallel import parallel_map
+from replay.quarantine import CorruptOutcome, Quarantine
 from replay.records import SPLITS, SampleBatch
 from replay.schema import LogRow, SampleRow
 from replay.store import Store, chunks
@@ -59,10 +62,13 @@ _ROW_COLUMNS = (
 class SampleReader:
     """Draws and fetches samples; ``rng`` is the default generator of draws that bring none."""
 
-    def __init__(self, store: Store, config: sampling.SamplerConfig, rng: np.random.Generator) -> None:
+    def __init__(
+        self, store: Store, config: sampling.SamplerConfig, rng: np.random.Generator, quarantine: Quarantine
+    ) -> None:
         self._store = store
         self.config = config
         self._rng = rng
+        self._quarantine = quarantine
 
     def sample(
         self,
@@ -87,13 +93,14 @@ class SampleReader:
                 raise InvalidFieldError(f"priority_beta must be in [0, 1], got {priority_beta}")
             config = dataclasses.replace(config, priority_beta=priority_beta)
         attempt = 0
-        # Each corrupt blob met quarantines its samples, so the draws around them end; the bound is a backstop.
-        for _ in range(batch_size + _SAMPLE_ATTEMPTS):
+        # Each corrupt blob met quarantines its samples or drops its pseudo ground truth, so the draws around them
+        # end; the bound (a sample's blob and its x_star per position, and a few more) is a backstop.
+        for _ in range(2 * batch_size + _SAMPLE_ATTEMPTS):
             draw, rows = self._draw(draw_fn, split, batch_size, generator, config)
             try:
                 batch = self._assemble(draw.ids, rows, draw.weights)
             except CorruptBlobError as exc:
-                self.quarantine(exc.key, str(exc))
+                self.corrupt(exc)
                 continue
             except BlobError:
                 # A concurrent eviction removed a drawn sample after our snapshot: draw again.
@@ -113,7 +120,7 @@ class SampleReader:
         wanted = [int(i) for i in ids]
         if not wanted:
             raise InvalidFieldError("get needs at least one id")
-        for _ in range(len(wanted) + 1):
+        for _ in range(2 * len(wanted) + 1):  # each corrupt blob met is met once: its own and its x_star
             with self._store.snapshot() as conn:
                 rows = self._rows(conn, wanted)
             missing = sorted(set(wanted) - rows.keys())
@@ -126,23 +133,14 @@ class SampleReader:
             try:
                 return self._assemble(sound, rows, np.ones(len(sound), dtype=np.float32))
             except CorruptBlobError as exc:
-                self.quarantine(exc.key, str(exc))
-                if not skip_quarantined:
+                # A dropped pseudo ground truth only changes the target: read the same ids again.
+                if self.corrupt(exc).quarantined and not skip_quarantined:
                     raise QuarantinedSampleError(f"samples naming {exc} are quarantined now") from exc
         raise BlobError(f"could not read samples {wanted[:10]}: too many corrupt blobs met")
 
-    def quarantine(self, key: str, reason: str) -> int:
-        """Mark every sample naming the blob ``key`` (as its state or its pseudo ground truth) quarantined with
-        ``reason``; returns how many were marked now."""
-        with self._store.engine.connect() as conn, self._store.write_txn(conn):
-            marked = conn.execute(
-                update(_S)
-                .where(or_(_S.c.blob_key == key, _S.c.x_star_key == key), _S.c.quarantined.is_(None))
-                .values(quarantined=reason[:200])
-            ).rowcount
-        if marked:
-            log.error("quarantined %d samples naming blob %s: %s", marked, key[:12], reason)
-        return int(marked)
+    def corrupt(self, exc: CorruptBlobError) -> CorruptOutcome:
+        """A read met a corrupt blob: its samples quarantined, or its pseudo ground truth dropped."""
+        return self._quarantine.corrupt(exc.key, str(exc))
 
     def _draw(
         self,

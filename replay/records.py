@@ -153,6 +153,18 @@ class CheckReport(BaseModel):
     quarantined: list[str] = []
 
 
+class ReleaseReport(BaseModel):
+    """What ``release`` did: quarantined samples whose blob verifies again are released, the rest named."""
+
+    ok: bool  # no sample left quarantined
+    quarantined: int  # samples quarantined before
+    blobs_checked: int
+    released: list[int]
+    x_star_dropped: list[int]  # released samples whose pseudo ground truth did not verify: stale, regenerated
+    remaining: list[str]  # "sample ID: blob KEY PROBLEM" for each sample still quarantined
+    seconds: float
+
+
 class VacuumReport(BaseModel):
     orphans_removed: int
     orphan_bytes: int

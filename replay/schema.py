@@ -120,8 +120,8 @@ class SampleRow(Base):
     times_sampled: Mapped[int] = mapped_column(Integer, default=0)
     last_loss: Mapped[float | None] = mapped_column(Double)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-    # Why the sample is quarantined (a blob of it failed its sha256), None while it is sound: never drawn or read
-    # for training, kept for inspection (replay.reader).
+    # Why the sample is quarantined (its own blob failed its sha256), None while it is sound: never drawn or read
+    # for training, kept for inspection (replay.quarantine; a corrupt x_star is dropped instead).
     quarantined: Mapped[str | None] = mapped_column(String(200))
 
     log: Mapped[LogRow] = relationship(back_populates="sample_rows")

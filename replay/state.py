@@ -22,7 +22,19 @@ SEQ = "seq"  # next insertion sequence number
 BYTES = "bytes"  # blob bytes referenced by rows (samples and pseudo ground truth)
 GRID_SIZE = "grid_size"  # the grid size every sample of this buffer has (0 until the first sample)
 RESERVOIR_SEEN = "reservoir_seen"  # unique samples ever offered to the buffer (reservoir sampling's n)
-COUNTERS = ("inserted", "duplicates", "evicted", "dropped", "sampled", "sample_calls", "priority_updates")
+X_STAR_CORRUPT = "x_star_corrupt"  # pseudo ground truths dropped (stale again) because their blob was corrupt
+RELEASED = "released"  # quarantined samples released after their blob verified again (replay.quarantine)
+COUNTERS = (
+    "inserted",
+    "duplicates",
+    "evicted",
+    "dropped",
+    "sampled",
+    "sample_calls",
+    "priority_updates",
+    X_STAR_CORRUPT,
+    RELEASED,
+)
 
 
 def size_key(split: str) -> str:

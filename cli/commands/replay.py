@@ -1,16 +1,16 @@
-"""``pwm replay stats|check|vacuum``: look into the replay buffer and keep it healthy."""
+"""``pwm replay stats|check|release|vacuum``: look into the replay buffer and keep it healthy."""
 
 from __future__ import annotations
 
 import argparse
 
 from cli.arguments import add_action, add_actions
-from cli.output import emit
+from cli.output import emit, progress_to
 from service.runtime import open_buffer  # keeps replay.buffer itself lazy
 from service.settings import Settings
 from service.upload_parts import stale_parts, sweep_stale_parts
 
-HELP = "replay buffer: statistics, integrity check, vacuum"
+HELP = "replay buffer: statistics, integrity check, release of repaired samples, vacuum"
 DESCRIPTION = (
     "The replay buffer holds every BEV sample ingested from drive logs: rows in the database "
     "(PWM_DATABASE_URL), arrays in content-addressed blob files under the data folder."
@@ -37,7 +37,20 @@ def register(parser: argparse.ArgumentParser) -> None:
         description="Reads every blob a row names, checks its sha256 and decodes it, and checks that the "
         "counters, slots and priority trees add up. Orphan blobs (no row names them) are reported, not errors: "
         "`pwm replay vacuum` removes them. So are stale upload files (.part files a killed upload left under "
-        "uploads/.incoming, older than upload_part_grace_s).",
+        "uploads/.incoming, older than upload_part_grace_s). Quarantined samples are listed, not errors: "
+        "`pwm replay release` gives back those whose blob was repaired.",
+    )
+    add_action(
+        actions,
+        "release",
+        run_release,
+        "release quarantined samples whose blob verifies again; exit 1 with a list of those that do not",
+        json="the report",
+        description="After the bytes of a quarantined sample's blob were repaired (restored from a backup, or the "
+        "object store healed): reads every quarantined sample's blob again, checks its sha256 and decodes it, and "
+        "releases those that verify, in one transaction, so they are drawn again. The others stay quarantined, named "
+        "with what is still wrong. A released sample whose pseudo ground truth does not verify loses it, and the next "
+        "`pwm pseudo-gt regenerate` rebuilds it.",
     )
     add_action(
         actions,
@@ -89,6 +102,18 @@ def run_check(args: argparse.Namespace, settings: Settings) -> int:
     # Stale uploads, like orphan blobs, are reported but are no error: vacuum removes them.
     result = {**report.model_dump(mode="json"), "stale_uploads": [p.model_dump() for p in parts.parts]}
     emit(result, args.json, "\n".join([summary, *report.problems, *report.quarantined]))
+    return 0 if report.ok else 1
+
+
+def run_release(args: argparse.Namespace, settings: Settings) -> int:
+    with open_buffer(settings) as buffer, progress_to("verify blobs", unit="blob") as on_progress:
+        report = buffer.release(on_progress)
+    summary = (
+        f"{'ok' if report.ok else 'STILL QUARANTINED'}: {len(report.released)} of {report.quarantined} quarantined "
+        f"samples released, {len(report.remaining)} still quarantined, {report.blobs_checked} blobs checked, "
+        f"{len(report.x_star_dropped)} pseudo ground truths to regenerate ({report.seconds:.1f} s)"
+    )
+    emit(report, args.json, "\n".join([summary, *report.remaining]))
     return 0 if report.ok else 1
 
 
