@@ -4,10 +4,12 @@ an upload would be (``service.embedded.queue_local_log``), and the worker with i
 evaluate and the promotion gate), exactly the jobs ``pwm worker`` runs. No private training loop.
 
 The ranked arm orders the remaining candidates by the map the service's where-next job computes
-(``service.where_next.compute_map``) over the candidates' scans, with the arm's current model: a candidate's score
-is the mean entropy (bits) over all unobserved cells of its sampled scan states (the tiles' entropy sums over their
-cell counts: the where-next score before any visit discount, which no candidate has yet). It recomputes the map
-after every addition. The random arm adds candidates in a seeded random order.
+(``service.where_next.compute_map``) over the candidates' scans, with the arm's current model, under the settings'
+``where_next`` section (its ``measure`` and ``density_weight`` included, so ``PWM_WHERE_NEXT__*`` chooses the
+ranking): a candidate's score is the service's whole-log score (``service.where_next.log_scores``), the mean of the
+map's measure (bits) over all unobserved cells of its sampled scan states times its density factor (the where-next
+score before any visit discount, which no candidate has yet). It recomputes the map after every addition. The
+random arm adds candidates in a seeded random order.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from service.ingestion import ingest_into_buffer
 from service.registry import WORLD_MODEL
 from service.runtime import Runtime, open_runtime
 from service.settings import Settings
-from service.where_next import compute_map, log_tiles, map_logs
+from service.where_next import LogScore, compute_map, log_scores
 from worldmodel.model import WorldModel
 
 METRIC = "mean_unobserved"
@@ -87,34 +89,35 @@ class ScanRanker:
     def close(self) -> None:
         self.rt.close()
 
-    def scores(self, model_dir: Path, version: str) -> dict[str, float]:
-        """Each candidate's mean unobserved entropy (bits) under the model in ``model_dir`` (0 for a scan that
-        gave no state: nothing to say about it)."""
+    def scores(self, model_dir: Path, version: str) -> dict[str, LogScore]:
+        """Each candidate's where-next score under the model in ``model_dir``, by candidate name (a scan that gave
+        no state is not in the map, and left out: nothing to say about it)."""
         model = WorldModel.load(model_dir, device="cpu")
         compute_map(self.settings, self.rt.factory, self.rt.buffer, model, version)
-        out = {c.name: 0.0 for c in self.by_scan.values()}
-        for log_id, name, _ in map_logs(self.rt.factory)[1]:
-            _, tiles = log_tiles(self.rt.factory, log_id)
-            cells = sum(t.cells for t in tiles)
-            if name in self.by_scan and cells:
-                out[self.by_scan[name].name] = sum(t.entropy_sum for t in tiles) / cells
-        return out
+        return {self.by_scan[s.name].name: s for s in log_scores(self.rt.factory) if s.name in self.by_scan}
 
 
 Chooser = Callable[[list[Candidate], Path, str], Candidate]
 
 
 def ranked_chooser(ranker: ScanRanker, log: Callable[[str], None]) -> Chooser:
-    """Pick the remaining candidate whose scan the current model is least sure about (ties: pool order)."""
+    """Pick the remaining candidate the service ranks first (ties, and scans not in the map last: pool order)."""
 
     def choose(remaining: list[Candidate], model_dir: Path, version: str) -> Candidate:
         scores = ranker.scores(model_dir, version)
-        best = max(remaining, key=lambda c: scores[c.name])
-        ranked = sorted(remaining, key=lambda c: -scores[c.name])
-        log("      ranking: " + ", ".join(f"{c.name} {scores[c.name]:.3f}" for c in ranked))
-        return best
+        ranked = sorted(remaining, key=lambda c: -scores[c.name].score if c.name in scores else 1.0)
+        log("      ranking (score = uncertainty x density^w): " + ", ".join(_describe(c.name, scores) for c in ranked))
+        return ranked[0]
 
     return choose
+
+
+def _describe(name: str, scores: dict[str, LogScore]) -> str:
+    s = scores.get(name)
+    if s is None:
+        return f"{name} (not mapped)"
+    density = "-" if s.density is None else f"{s.density:.2f}"
+    return f"{name} {s.score:.3f} ({s.uncertainty:.3f}, {density})"
 
 
 def random_chooser(seed: int, pool: Sequence[Candidate]) -> Chooser:

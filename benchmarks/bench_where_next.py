@@ -10,10 +10,12 @@ The active-learning benchmark of issue 28 (``python -m benchmarks where_next [--
   the drive's first ``scan_s`` seconds;
 - held-out drives of those worlds at seeds no other drive uses, scored after every addition with the service's
   Table 3 (mean-of-N road IoU on the cells unobserved in the past, ``service.continual.score_states``);
-- two arms from the same start (its data folder copied): *ranked* adds the candidate whose scan the current model
-  is least sure about (the where-next map, ``service.where_next.compute_map``, recomputed after every addition);
-  *random* adds them in a seeded random order. Each addition is ingested and trained by the service's worker,
-  with the round it starts (``benchmarks._where_next_arms``). Both arms use the same settings and seeds.
+- two arms from the same start (its data folder copied): *ranked* adds the candidate the service ranks first
+  (the where-next map of the scans, ``service.where_next.compute_map``, recomputed after every addition, under
+  the ``where_next`` settings: ``PWM_WHERE_NEXT__MEASURE`` and ``PWM_WHERE_NEXT__DENSITY_WEIGHT`` choose the
+  ranking, as they would the service's); *random* adds them in a seeded random order. Each addition is ingested
+  and trained by the service's worker, with the round it starts (``benchmarks._where_next_arms``). Both arms use
+  the same settings and seeds.
 
 Seeds: seed ``s`` sets the training seed (``worldmodel.seed``) of both arms and the random arm's order; the start
 model is the same for every seed. Printed: both learning curves (mean and spread over seeds), the acceptance check
@@ -175,6 +177,8 @@ def main(quick: bool) -> None:
         version = build_start(base, start_logs, val_logs, snapshot)
         _log(f"start model {version} (preset {plan.preset}, {plan.start_steps} steps on {len(start_logs)} grid drives)")
         ranker = ScanRanker(arm_settings(root / "scans", plan, plan.seeds[0]), pool)
+        wn = ranker.settings.where_next
+        _log(f"ranking: where_next.measure {wn.measure}, where_next.density_weight {wn.density_weight:g}")
         _log("scan states per candidate: " + ", ".join(f"{c.name} {ranker.states[c.scan.name]}" for c in pool))
         curves: list[Curve] = []
         try:
@@ -186,7 +190,12 @@ def main(quick: bool) -> None:
         finally:
             ranker.close()
     cpu_h = (time.process_time() - cpu0) / 3600
-    report(plan, curves, cpu_h, time.perf_counter() - wall0, quick)
+    report(plan, curves, cpu_h, time.perf_counter() - wall0, quick, ranking_of(ranker.settings))
+
+
+def ranking_of(settings: Settings) -> dict[str, object]:
+    """The where-next settings the ranked arm ranked by (what tells two runs of the benchmark apart)."""
+    return {"measure": settings.where_next.measure, "density_weight": settings.where_next.density_weight}
 
 
 @dataclass(frozen=True)
@@ -228,7 +237,9 @@ def _stack(curves: list[Curve], arm: str) -> np.ndarray:
     return np.array([c.scores for c in curves if c.arm == arm], dtype=np.float64)
 
 
-def report(plan: Plan, curves: list[Curve], cpu_h: float, wall_s: float, quick: bool) -> None:
+def report(
+    plan: Plan, curves: list[Curve], cpu_h: float, wall_s: float, quick: bool, ranking: dict[str, object]
+) -> None:
     """The table, the acceptance check, the cost, the recorded figures and the PNG."""
     ranked, rand = _stack(curves, "ranked"), _stack(curves, "random")
     seeds = len(ranked)
@@ -257,13 +268,14 @@ def report(plan: Plan, curves: list[Curve], cpu_h: float, wall_s: float, quick: 
     )
     _log(f"cost: {cpu_h:.3f} CPU hours (process CPU time) in {wall_s / 60:.1f} min wall")
     share, mean_gap, gap_spread, target = check.share, check.mean_gap, check.gap_spread, check.target
+    label = f"{ranking['measure']}, density_weight {ranking['density_weight']}"
     if share is not None:  # nothing to record when the ranked arm never reached the target
         record("ranked arm: drives to reach the random arm's final score", 100 * share, "% of drives",
                baseline="acceptance limit", baseline_value=100 * MATCH_SHARE,
                note=f"{seeds} seeds, {plan.adds} added drives of {len(plan.pool)}")  # fmt: skip
     record("ranked minus random held-out IoU at equal drives", mean_gap, "IoU points", baseline="acceptance target",
            baseline_value=GAP_POINTS,
-           note=f"mean over the curve and {seeds} seeds; spread {gap_spread:.1f}")  # fmt: skip
+           note=f"mean over the curve and {seeds} seeds; spread {gap_spread:.1f}; ranking {label}")  # fmt: skip
     record("ranked arm final held-out IoU", ranked[:, -1].mean(), "IoU %", baseline="random arm, same run",
            baseline_value=target, note=f"unobserved cells, mean of {plan.n}")  # fmt: skip
     record("where-next benchmark cost", cpu_h, "CPU hours", baseline="wall hours, same run",
@@ -271,4 +283,5 @@ def report(plan: Plan, curves: list[Curve], cpu_h: float, wall_s: float, quick: 
     png = REPO / "docs" / ("where-next-curves-quick.png" if quick else "where-next-curves.png")
     draw_curves(png, ranked, rand, f"held-out road IoU (unobserved, mean of {plan.n}), {seeds} seed(s)")
     _log(f"learning curves: {png}")
-    _log(json.dumps({"plan": asdict(plan), "curves": [asdict(c) for c in curves], "cpu_hours": cpu_h}, default=str))
+    run = {"plan": asdict(plan), "ranking": ranking, "curves": [asdict(c) for c in curves], "cpu_hours": cpu_h}
+    _log(json.dumps(run, default=str))

@@ -3,14 +3,20 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from service.settings_names import Section
 
+# What a tile's cells are scored by (``worldmodel.uncertainty``): the entropy of the samples' mean road, or the
+# mutual information between the samples (high only where they disagree).
+Measure = Literal["entropy", "mutual_information"]
+
 
 class WhereNextSettings(Section):
     """Where to drive next: after each promotion a background job samples the model on each log's stored states
-    and ranks world tiles by ``mean_entropy / (1 + visits / visit_scale)``."""
+    and ranks world tiles by ``mean_uncertainty / (1 + visits / visit_scale) * density ** density_weight``."""
 
     enabled: bool = Field(True, description="queue the map job after each promoted world model")
     tile_m: float = Field(10.0, gt=0, le=1000, description="side of a map tile in metres")
@@ -22,6 +28,22 @@ class WhereNextSettings(Section):
     )
     states_per_log: int = Field(16, gt=0, le=1000, description="stored states sampled per log, evenly along it")
     samples: int = Field(8, ge=2, le=64, description="N sampled worlds per state (entropy of their mean road)")
+    measure: Measure = Field(
+        "entropy",
+        description="per-cell uncertainty: 'entropy' of the samples' mean road (high where they disagree and where "
+        "each is unsure), or 'mutual_information' (BALD: that entropy minus the mean of each sample's own, high only "
+        "where the samples disagree)",
+    )
+    density_weight: float = Field(
+        0.0,
+        ge=0.0,
+        le=10.0,
+        allow_inf_nan=False,
+        description="representativeness (information density): each log's scores are multiplied by its mean "
+        "similarity to the map's other logs (cosine of their observed road cells' intensity histograms, in "
+        "[0, 1]) to this power, so a log unlike the rest (an outlier) ranks below an equally uncertain typical "
+        "one; 0 leaves the ranking as uncertainty alone",
+    )
     batch_samples: int = Field(
         64,
         ge=1,

@@ -1,5 +1,11 @@
-"""Where to drive next: sample a world model on each log's stored states, place each state's per-cell entropy
-(unobserved cells only) in the log's world tiles, and store the scored tiles (``replay.where_next``).
+"""Where to drive next: sample a world model on each log's stored states, place each state's per-cell uncertainty
+(unobserved cells only; ``where_next.measure``: the entropy of the samples' mean road or the mutual information
+between the samples) in the log's world tiles, and store the scored tiles (``replay.where_next``).
+
+Each log's scores are multiplied by ``density ** where_next.density_weight``, its mean similarity to the map's
+other logs (``perception.log_density``), so that a log unlike the rest ranks below an equally uncertain typical one:
+uncertainty alone drove the most unfamiliar worlds first, and the model learnt least from them (docs/where-next.md).
+The densities are stored in the map's info, so a ranking at a coarser tile size applies the same factors.
 
 Bounded in time and memory: ``where_next.states_per_log`` states per log, evenly spaced along it, each sampled
 ``where_next.samples`` times; a log's states go through the model together, up to ``where_next.batch_samples``
@@ -14,7 +20,7 @@ import datetime as dt
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -22,6 +28,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session, sessionmaker
 
 from perception.grid import Channel
+from perception.log_density import HISTOGRAM_BINS, densities, density_factor, road_intensity_histogram
 from perception.uncertainty_tiles import LogUncertaintyMap, Tile, merge_tiles, top_places
 from replay import where_next as store
 from replay.records import SampleBatch
@@ -31,7 +38,8 @@ from service.model_loading import ServableModel
 from service.registry import ModelVersion
 from service.request_batching import SampleRequest, forward_pass
 from service.settings import Settings
-from worldmodel.uncertainty import cell_uncertainty
+from service.settings_where_next import Measure
+from worldmodel.uncertainty import cell_uncertainty, mutual_information
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +87,7 @@ def compute_map(
     logs = store.logs_with_states(factory)[: wn.max_logs]
     plans = [(log_id, store.state_poses(factory, log_id)) for log_id in logs]
     total = sum(min(len(poses), wn.states_per_log) for _, poses in plans)
-    tiles: list[Tile] = []
+    per_log: list[tuple[int, list[Tile], np.ndarray]] = []  # each mapped log's tiles and density descriptor
     done = mapped = 0
     complete = True
     for log_id, poses in plans:
@@ -88,37 +96,72 @@ def compute_map(
             log.warning("where-next map for %s: time budget spent after %d of %d logs", version, mapped, len(logs))
             break
         acc = LogUncertaintyMap(log_id, wn.tile_m, grid, extent)
+        descriptor = np.zeros(HISTOGRAM_BINS, dtype=np.float64)
         for p in poses:
             acc.add_pose(p.id, p.pose)
         chosen = spaced([p.id for p in poses], wn.states_per_log)
         per_pass = max(1, wn.batch_samples // wn.samples)
         for start in range(0, len(chosen), per_pass):
             batch = buffer.get(chosen[start : start + per_pass], skip_quarantined=True)  # around corrupt blobs
-            done += _add_states(acc, batch, model, wn.samples)
+            done += _add_states(acc, batch, model, wn.samples, wn.measure)
+            for past in batch.x_past:  # what was observed: no model involved, so every state counts
+                descriptor += road_intensity_histogram(np.asarray(past))
             if on_progress is not None:
                 on_progress(done, total)
-        tiles.extend(acc.tiles(wn.visit_scale))
+        per_log.append((log_id, acc.tiles(wn.visit_scale), descriptor))
         mapped += 1
+    density = {log_id: float(d) for (log_id, _, _), d in zip(per_log, densities([d for *_, d in per_log]), strict=True)}
+    tiles = [
+        replace(t, score=t.score * density_factor(density[log_id], wn.density_weight))
+        for log_id, mapped_tiles, _ in per_log
+        for t in mapped_tiles
+    ]
     seconds = round(time.monotonic() - started, 3)
-    info = {"samples": wn.samples, "states_per_log": wn.states_per_log, "seconds": seconds, "logs_total": len(logs)}
+    info = {
+        "samples": wn.samples,
+        "states_per_log": wn.states_per_log,
+        "seconds": seconds,
+        "logs_total": len(logs),
+        "measure": wn.measure,
+        "density_weight": wn.density_weight,
+        "density": {str(log_id): round(d, 6) for log_id, d in density.items()},
+    }
     store.write_map(factory, MapHeader(version, wn.tile_m, wn.visit_scale, mapped, done, complete, info), tiles)
     log.info("where-next map for %s: %d logs, %d states, %d tiles in %.1fs", version, mapped, done, len(tiles), seconds)
     return MapSummary(version, mapped, done, len(tiles), complete, seconds)
 
 
-def _add_states(acc: LogUncertaintyMap, batch: SampleBatch, model: ServableModel, samples: int) -> int:
+def _add_states(
+    acc: LogUncertaintyMap, batch: SampleBatch, model: ServableModel, samples: int, measure: Measure = "entropy"
+) -> int:
     """Sample ``batch``'s states in one model pass (each seeded by its state id, as one call per state would be)
-    and add each state's entropy to ``acc``; how many states. A state the model samples non-finite values for is
-    left out with a warning: NaN entropy would poison its tiles' sums (and the database refuses NaN scores)."""
+    and add each state's per-cell ``measure`` to ``acc``; how many states. A state the model samples non-finite
+    values for is left out with a warning: NaN would poison its tiles' sums (and the database refuses NaN scores)."""
     pasts = [np.asarray(x, np.float32) for x in batch.x_past]
     requests = [SampleRequest(past, samples, seed=state_id) for past, state_id in zip(pasts, batch.ids, strict=True)]
     for past, state_id, meta, worlds in zip(pasts, batch.ids, batch.metas, forward_pass(model, requests), strict=True):
         if not np.isfinite(worlds).all():
             log.warning("where-next: state %d left out: the model sampled non-finite values for it", state_id)
             continue
-        entropy = cell_uncertainty(worlds[:, Channel.ROAD]).entropy
-        acc.add_state(state_id, meta.pose_xy_yaw, entropy, past[Channel.OBSERVED] > 0.5)
+        acc.add_state(
+            state_id, meta.pose_xy_yaw, cell_measure(worlds[:, Channel.ROAD], measure), past[Channel.OBSERVED] > 0.5
+        )
     return len(requests)
+
+
+def cell_measure(road_samples: np.ndarray, measure: Measure) -> np.ndarray:
+    """Per-cell uncertainty (H, W) in bits of N road samples (N, H, W), as ``where_next.measure`` names it."""
+    if measure == "mutual_information":
+        return mutual_information(road_samples)
+    return cell_uncertainty(road_samples).entropy
+
+
+def log_factors(record: MapRecord) -> dict[int, float]:
+    """Each log's score factor in a stored map, ``density ** density_weight`` (none in a map stored before the
+    density term: every factor 1)."""
+    weight = float(record.info.get("density_weight", 0.0))
+    stored = record.info.get("density", {})
+    return {int(log_id): density_factor(float(d), weight) for log_id, d in stored.items()}
 
 
 @dataclass(frozen=True)
@@ -168,15 +211,57 @@ def ranking(factory: sessionmaker[Session], top: int, tile_m: float | None = Non
         return Ranking(record, record.tile_m, store.top_tiles(factory, record.id, top))
     factor = tile_factor(record.tile_m, tile_m)
     merged = merge_tiles(store.map_tiles(factory, record.id), factor, record.visit_scale)
+    # merge_tiles scores from the sums alone; the stored tiles' scores carry their log's density factor too.
+    logs = log_factors(record)
+    merged = [replace(t, score=t.score * logs.get(t.log_id, 1.0)) for t in merged]
     return Ranking(record, record.tile_m * factor, top_places(merged, top))
+
+
+@dataclass(frozen=True)
+class LogScore:
+    """One log of the stored map as a whole: where-next's score of the log before any visit discount."""
+
+    log_id: int
+    name: str
+    uncertainty: float  # mean of the map's measure (bits) over every unobserved cell its sampled states saw
+    density: float | None  # mean similarity to the map's other logs (None in a map stored before the term)
+    score: float  # uncertainty * density ** density_weight
+
+
+def log_scores(factory: sessionmaker[Session]) -> list[LogScore]:
+    """Every log of the stored map scored whole, best first (ties: by id): the order to drive logs again in."""
+    record = stored_map(factory)
+    factors, stored = log_factors(record), record.info.get("density", {})
+    sums: dict[int, list[float]] = {}
+    for t in store.map_tiles(factory, record.id):
+        acc = sums.setdefault(t.log_id, [0.0, 0.0])
+        acc[0] += t.entropy_sum
+        acc[1] += t.cells
+    out = []
+    for log_id, name, _ in store.map_logs(factory, record.id):
+        total, cells = sums.get(log_id, [0.0, 0.0])
+        uncertainty = total / cells if cells else 0.0
+        density = stored.get(str(log_id))
+        score = uncertainty * factors.get(log_id, 1.0)
+        out.append(LogScore(log_id, name, uncertainty, None if density is None else float(density), score))
+    return sorted(out, key=lambda s: (-s.score, s.log_id))
 
 
 class Place(BaseModel):
     """One tile of one log worth driving again, best first."""
 
     log_id: int = Field(description="the drive log whose odometry frame the tile is in")
-    score: float = Field(description="mean unobserved-cell entropy (bits) / (1 + visits / visit_scale)")
-    mean_entropy: float = Field(description="mean entropy (bits) of the samples' mean road over unobserved cells")
+    score: float = Field(
+        description="mean_entropy / (1 + visits / visit_scale) * density ** density_weight (where_next.*)"
+    )
+    mean_entropy: float = Field(
+        description="mean uncertainty (bits) over the tile's unobserved cells, by the map's measure: the entropy of "
+        "the samples' mean road, or the mutual information between the samples"
+    )
+    density: float | None = Field(
+        description="the log's mean similarity to the map's other logs, 0-1 (representativeness); None in a map "
+        "stored before it was computed"
+    )
     visits: int = Field(description="the log's stored states whose ego pose lies in the tile (already driven)")
     states_seen: int = Field(description="sampled states whose unobserved cells reached the tile")
     state_ids: list[int] = Field(description="ids of those states (GET /v1/replay/states/{id})")
@@ -199,6 +284,8 @@ class WhereNext(BaseModel):
     logs: int = Field(description="logs in the map")
     states: int = Field(description="states sampled for the map")
     tile_m: float = Field(description="side of the tiles ranked here, metres")
+    measure: str = Field(description="the per-cell uncertainty the map sums: entropy or mutual_information")
+    density_weight: float = Field(description="the power of each log's density its scores were multiplied by")
     places: list[Place] = Field(description="the top places, best first")
 
 
@@ -215,15 +302,19 @@ def answer(factory: sessionmaker[Session], current: ModelVersion | None, top: in
         logs=record.logs,
         states=record.states,
         tile_m=ranked.tile_m,
-        places=[_place(t) for t in ranked.places],
+        measure=str(record.info.get("measure", "entropy")),
+        density_weight=float(record.info.get("density_weight", 0.0)),
+        places=[_place(t, record.info.get("density", {})) for t in ranked.places],
     )
 
 
-def _place(t: Tile) -> Place:
+def _place(t: Tile, density: dict[str, float]) -> Place:
+    stored = density.get(str(t.log_id))
     return Place(
         log_id=t.log_id,
         score=round(t.score, 6),
         mean_entropy=round(t.mean_entropy, 6),
+        density=None if stored is None else float(stored),
         visits=t.visits,
         states_seen=t.states_seen,
         state_ids=list(t.state_ids),

@@ -8,6 +8,12 @@ Each sample's road channel is a probability in [0, 1]. Three per-cell quantities
   1 and 1 where it is 0.5, so it is high both where the samples disagree and where each sample is unsure.
 - ``probability``: the mean road probability after temperature scaling (``calibrated_probability``), the number a
   planner can read as a chance once the temperature has been fitted on held-out drives whose truth is known.
+- ``mutual_information`` (BALD, Houlsby et al. 2011): the entropy of the mean minus the mean of each sample's own
+  entropy, in bits. It is high only where the samples disagree (the model's latents, i.e. what it does not know),
+  not where every sample alike says 0.5 (a place that is ambiguous whatever the model learns). It needs each
+  sample to be a per-cell probability, which the default ``bernoulli-logistic`` head gives; the ``dmol`` head
+  samples road values instead, whose "entropy" is near 0 for values near 0 or 1, so there it is close to the
+  entropy of the mean.
 
 A state's uncertainty is the mean entropy over its unobserved cells: the observed cells are given, so their
 entropy says nothing about what another drive there would teach.
@@ -49,6 +55,18 @@ def cell_uncertainty(road_samples: NDArray[np.floating]) -> CellUncertainty:
         raise ValueError(f"road samples must be (N, H, W) with N >= 1, got shape {road.shape}")
     mean = road.mean(axis=0)
     return CellUncertainty(mean=mean, std=road.std(axis=0), entropy=binary_entropy(mean))
+
+
+def mutual_information(road_samples: NDArray[np.floating]) -> NDArray[np.float32]:
+    """Per-cell ``H[mean_i p_i] - mean_i H[p_i]`` in bits of ``road_samples`` (N, H, W), road probabilities in
+    [0, 1]: 0 where the samples agree (however unsure each is), at most 1 (half the samples sure of road, half
+    sure of none)."""
+    road = np.asarray(road_samples, dtype=np.float32)
+    if road.ndim != 3 or road.shape[0] < 1:
+        raise ValueError(f"road samples must be (N, H, W) with N >= 1, got shape {road.shape}")
+    each = binary_entropy(road).astype(np.float64).mean(axis=0)
+    # Entropy is concave, so the difference is >= 0 up to float rounding; clip that rounding away.
+    return np.maximum(binary_entropy(road.mean(axis=0)) - each, 0.0).astype(np.float32)
 
 
 def calibrated_probability(mean_road: NDArray[np.floating], temperature: float = 1.0) -> NDArray[np.float32]:

@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from worldmodel.uncertainty import binary_entropy, calibrated_probability, cell_uncertainty, state_uncertainty
+from worldmodel.uncertainty import (
+    binary_entropy,
+    calibrated_probability,
+    cell_uncertainty,
+    mutual_information,
+    state_uncertainty,
+)
 
 
 def test_equal_samples_have_zero_spread_and_sure_ones_zero_entropy() -> None:
@@ -53,3 +59,26 @@ def test_state_uncertainty_reads_only_unobserved_cells() -> None:
 def test_bad_shapes_are_refused() -> None:
     with pytest.raises(ValueError):
         cell_uncertainty(np.zeros((4, 4), np.float32))
+
+
+def test_mutual_information_is_zero_when_samples_agree_however_unsure() -> None:
+    agree = np.full((6, 3, 3), 0.5, np.float32)  # every sample a coin flip: entropy 1, no disagreement
+    agree[:, 0] = 0.2
+    agree[:, 1] = 1.0
+    mi = mutual_information(agree)
+    assert mi.shape == (3, 3) and mi.dtype == np.float32
+    np.testing.assert_allclose(mi, 0.0, atol=1e-5)
+    assert cell_uncertainty(agree).entropy[2, 0] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_mutual_information_is_positive_where_samples_disagree() -> None:
+    road = np.zeros((4, 1, 3), np.float32)
+    road[:2, 0, 0] = 1.0  # half sure of road, half sure of none: the most disagreement there is, 1 bit
+    road[:, 0, 1] = [0.4, 0.6, 0.4, 0.6]  # mild disagreement: a little
+    mi = mutual_information(road)
+    assert mi[0, 0] == pytest.approx(1.0, abs=1e-4)
+    assert 0.0 < mi[0, 1] < 0.05
+    assert mi[0, 2] == 0.0
+    assert np.all(mi <= cell_uncertainty(road).entropy + 1e-6)  # never above the entropy of the mean
+    with pytest.raises(ValueError):
+        mutual_information(np.zeros((4, 4), np.float32))
