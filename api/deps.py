@@ -79,7 +79,9 @@ class Services:
         return ApiProblem(503, "buffer-unavailable", "Replay buffer unavailable", reason)
 
 
-def get_services(request: Request) -> Services:
+async def get_services(request: Request) -> Services:
+    # async, as require_api_key: FastAPI runs a plain ``def`` dependency in its thread pool, a thread hop (and a
+    # wait for the interpreter lock) on every request, which a sampling burst makes slow for /readyz too.
     services: Services | None = getattr(request.app.state, "services", None)
     if services is None:
         raise ApiProblem(503, "starting", "Service starting", "the server is still starting; retry shortly")
@@ -92,7 +94,7 @@ _bearer = HTTPBearer(auto_error=False, description="the API key as a bearer toke
 _key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="the API key (when PWM_API_KEY is set)")
 
 
-def require_api_key(
+async def require_api_key(
     services: ServicesDep,
     request: Request,
     _bearer_scheme: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],

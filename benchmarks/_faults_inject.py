@@ -313,9 +313,11 @@ def corrupt_checkpoint(ctx: Context) -> tuple[float, float]:
     return start, time.monotonic()
 
 
-def _left_behind(folder: Path, before: float) -> list[str]:
-    """Temporary files or folders under ``folder`` last changed before ``before`` (wall clock): a failed write's."""
-    return [str(p) for p in folder.rglob(f"{TMP_PREFIX}*") if p.lstat().st_mtime < before]
+def _left_behind(folder: Path, since: float, before: float) -> list[str]:
+    """Temporary files or folders under ``folder`` last changed between ``since`` and ``before`` (wall clock): a
+    write failed by this fault's full disk left them. Older ones are an earlier fault's (a SIGKILL mid-write leaves
+    its temporary folder in the run folder, removed with the run or by retention's sweep of stale temporaries)."""
+    return [str(p) for p in folder.rglob(f"{TMP_PREFIX}*") if since <= p.lstat().st_mtime < before]
 
 
 def fill_disk_uploading(ctx: Context) -> tuple[float, float]:
@@ -358,7 +360,7 @@ def fill_disk_publishing(ctx: Context) -> tuple[float, float]:
         row = ctx.job(first.id)
         return row if row.status in ("done", "failed") or (row.progress or {}).get(POSTPONED) else None
 
-    start = time.monotonic()
+    start, filled = time.monotonic(), time.time()
     for disk in disks:
         disk.fill()
     try:
@@ -376,7 +378,7 @@ def fill_disk_publishing(ctx: Context) -> tuple[float, float]:
     done = ctx.job(first.id)
     if done.status != "done" or str((done.result or {}).get("version")) not in ctx.versions():
         raise AssertionError(f"fine-tune job {first.id} did not publish once space was freed: {done.error}")
-    left = [p for disk in disks for p in _left_behind(disk.path, freed)]
+    left = [p for disk in disks for p in _left_behind(disk.path, filled, freed)]
     if left:
         raise AssertionError(f"the full disks' failed writes left {left[:3]}")
     return start, end

@@ -7,6 +7,7 @@ training host and, with a bucket, in the store. After every evaluate job (``serv
 * removes the run folder of every round whose fine-tune job is done and whose version is registered (a queued,
   running or failed job keeps its own, so a yielded or re-claimed job still resumes), and the run folders of
   ``pwm train`` whose final checkpoint is registered, but the newest one of each preset (``--resume`` continues it);
+* removes temporary files and folders unchanged for an hour (``STALE_TEMP_S``): a writer killed mid-write left them;
 * prunes the versions nobody needs: of each kind, the retired and rejected versions beyond the ``keep_versions``
   used last (promoted, else registered, most recently); never the promoted one, a shipped base, the best promoted
   world model (the evaluate job's reference), a version a queued or running job names (a candidate awaiting its
@@ -25,11 +26,13 @@ import datetime as dt
 import logging
 import re
 import shutil
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from durable.atomic import TMP_PREFIX
 from service.continual import primary_metric
 from service.errors import ConflictError, NotFoundError
 from service.registry import MODEL_KINDS, PSEUDO_GT, WORLD_MODEL, ModelVersion, is_base, is_pruned
@@ -42,16 +45,20 @@ log = logging.getLogger(__name__)
 MAX_PRUNED_PER_SWEEP = 16
 PRUNABLE = ("retired", "rejected")
 ASIDE = ".pruning-"  # a local folder renamed for deletion; a crash leaves it for the next sweep
+# A checkpoint folder is written in seconds; an hour without a change is a writer that died mid-write.
+STALE_TEMP_S = 3600.0
 _ROUND_RUN = re.compile(r"round-\d+-job-(\d+)")
 _LIVE = ("queued", "running")
 
 
 @dataclass
 class RetentionReport:
-    """What one sweep removed: run folders, pruned versions (``kind/version``) and the bytes they held locally."""
+    """What one sweep removed: run folders, pruned versions (``kind/version``), stale temporaries and the bytes
+    they held locally."""
 
     runs: list[str] = field(default_factory=list)
     versions: list[str] = field(default_factory=list)
+    temporaries: list[str] = field(default_factory=list)
     freed_bytes: int = 0
 
 
@@ -90,6 +97,7 @@ def apply_retention(rt: Runtime) -> RetentionReport:
     root = rt.settings.checkpoint_dir
     for aside in (p for kind in MODEL_KINDS for p in (root / kind).glob(ASIDE + "*")):
         _remove(aside, report)
+    _remove_stale_temporaries(root, report)
     _remove_finished_runs(rt, report)
     _prune_versions(rt, report)
     if report.runs or report.versions:
@@ -111,6 +119,34 @@ def _remove(folder: Path, report: RetentionReport) -> None:
         folder.rename(aside)
     shutil.rmtree(aside, ignore_errors=True)
     report.freed_bytes += size
+
+
+def _newest_change(entry: Path) -> float:
+    times = [entry.lstat().st_mtime]
+    if entry.is_dir():
+        times += [p.lstat().st_mtime for p in entry.rglob("*")]
+    return max(times)
+
+
+def _remove_stale_temporaries(root: Path, report: RetentionReport, now: float | None = None) -> None:
+    """Temporary files and folders (``durable.atomic.TMP_PREFIX``) under ``root`` unchanged for
+    ``STALE_TEMP_S``: what a writer killed mid-write left (a SIGKILLed worker's half-written checkpoint folder, up
+    to a whole checkpoint's size). A live write changes its temporary every few seconds."""
+    cutoff = (time.time() if now is None else now) - STALE_TEMP_S
+    for entry in sorted(root.rglob(TMP_PREFIX + "*")) if root.is_dir() else []:
+        try:
+            if _newest_change(entry) >= cutoff:
+                continue
+            size = folder_bytes(entry) if entry.is_dir() else entry.lstat().st_size
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+        except FileNotFoundError:  # inside one removed before, or its writer finished meanwhile
+            continue
+        report.freed_bytes += size
+        report.temporaries.append(str(entry))
+        log.info("retention: removed a stale temporary %s (%.1f MB)", entry, size / 1e6)
 
 
 def _registered(rt: Runtime, version: object) -> bool:

@@ -146,3 +146,31 @@ def test_pruning_a_version_in_a_bucket_removes_its_objects(object_store: ObjectS
     assert folders.local(WORLD_MODEL, "wm-1", str(tmp_path / "gone")) == tmp_path / "gone"
     assert (folders.local(WORLD_MODEL, "wm-2", "") / "ema.safetensors").stat().st_size == 9 * 1024 * 1024
     assert folders.delete(WORLD_MODEL, "wm-1") == 0
+
+
+def test_a_killed_writers_stale_temporary_is_removed_and_a_live_one_kept(rt: Runtime) -> None:
+    """A worker SIGKILLed while writing a checkpoint leaves ``.tmp-step-...`` (a whole checkpoint's bytes) that no
+    later write reuses; the fault benchmark found one after a kill during publishing. Retention removes such a
+    temporary once it is an hour old, and never one still being written."""
+    import os
+    import time
+
+    from durable.atomic import TMP_PREFIX
+    from service.retention import STALE_TEMP_S
+
+    root = rt.settings.checkpoint_dir
+    crashed = root / "world-model" / "rounds" / "round-0003-job-9" / f"{TMP_PREFIX}step-00000004-4242-deadbeef"
+    crashed.mkdir(parents=True)
+    (crashed / "model.safetensors").write_bytes(b"\0" * 4096)
+    live = root / "pseudo-gt" / f"{TMP_PREFIX}v1-4343-cafef00d"
+    live.mkdir(parents=True)
+    (live / "model.safetensors").write_bytes(b"\0" * 100)
+    old = time.time() - STALE_TEMP_S - 60
+    for path in (crashed, crashed / "model.safetensors", live):
+        os.utime(path, (old, old))  # the live one's folder is old too, but a file in it changed just now
+
+    report = apply_retention(rt)
+
+    assert not crashed.exists() and crashed.parent.is_dir()  # the run folder itself is retention's other rule's
+    assert (live / "model.safetensors").is_file()
+    assert report.freed_bytes >= 4096 and report.temporaries == [str(crashed)]
