@@ -112,6 +112,10 @@ def _failed_upload(rt: Runtime, log_id: int, exc: CorruptUploadError) -> NoRetur
     raise exc
 
 
+# Progress key of a pseudo-GT job: the stage-1 summary once trained (kept across a yield or a re-claim).
+STAGE1_DONE = "stage1_done"
+
+
 def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Round step 1: fine-tune stage 1 on the buffer, regenerate stale x_star, then queue the HVAE fine-tune."""
     from service.pseudo_gt import regenerate, train_stage1
@@ -132,14 +136,26 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
         return on_progress
 
-    # First attempt: fine-tune from the promoted stage-1 version (fresh on the first round). A re-claimed job
-    # (its worker died) continues the newest stage-1 checkpoint, which is this round's own partial one.
-    resume = ctx.job.attempts > 1
-    current = rt.registry.current(PSEUDO_GT)
-    init_from = current.version if current is not None and not resume else None
-    request = TrainRequest(steps=sched.stage1_steps_per_round, resume=resume, init_from=init_from)
-    trained = train_stage1(rt, request, on_progress=reporter("training stage 1"))
-    regenerated = regenerate(rt, mode="stale", on_progress=reporter("regenerating x_star"))
+    # Stage 1 trained (and promoted) by an earlier piece of this job that then gave way to an upload, or died
+    # while regenerating: that version is this round's; training it again would only cost time.
+    trained = ctx.job.progress.get(STAGE1_DONE)
+    if not isinstance(trained, dict):
+        # First attempt: fine-tune from the promoted stage-1 version (fresh on the first round). A re-claimed job
+        # (its worker died) continues the newest stage-1 checkpoint, which is this round's own partial one.
+        resume = ctx.job.attempts > 1
+        current = rt.registry.current(PSEUDO_GT)
+        init_from = current.version if current is not None and not resume else None
+        request = TrainRequest(steps=sched.stage1_steps_per_round, resume=resume, init_from=init_from)
+        trained = train_stage1(rt, request, on_progress=reporter("training stage 1"))
+    ctx.report(**{STAGE1_DONE: trained})  # each piece's progress starts empty: carried on to the next one
+    # Regeneration rewrites every stale x_star, the whole buffer after a new stage 1: it gives way to a queued
+    # upload between batches and resumes where it stopped (stale mode skips what is done).
+    regenerated = regenerate(
+        rt, mode="stale", on_progress=reporter("regenerating x_star"), should_stop=ctx.should_yield
+    )
+    if regenerated.get("stopped"):
+        done = regenerated["processed"]
+        raise JobYieldedError(f"x_star regeneration gave way to queued ingestion after {done} samples")
     follow = rt.queue.enqueue(JobKind.FINE_TUNE, FineTunePayload(**payload.round_fields()).dump(), unique_on="round")
     return {"stage1": trained, "regenerated": regenerated, "next_job": follow.id}
 

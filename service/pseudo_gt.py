@@ -55,6 +55,7 @@ class RegenerationReport(BaseModel):
     skipped: list[SkippedSample]
     seconds: float
     samples_per_s: float
+    stopped: bool = False  # ``should_stop`` said so before every candidate was done (the rest stays stale)
 
 
 class BufferPairSource:
@@ -238,12 +239,14 @@ def regenerate_buffer(
     mode: RegenerationMode = "stale",
     batch_size: int = 16,
     on_progress: ProgressFn | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> RegenerationReport:
     """Write x_star for the buffer's stale (or all) entries, tagged with ``model.version``.
 
     A batch that cannot be read is retried one sample at a time, so one missing or corrupt blob skips only its
     own entry (reported with the reason); it stays stale and is retried next time. In stale mode a second run
-    right after the first writes nothing.
+    right after the first writes nothing, so a pass stopped by ``should_stop`` (asked between batches; the report
+    says ``stopped``) is resumed by running it again.
     """
     if mode not in ("stale", "all"):
         raise ServiceError(f"unknown regeneration mode {mode!r}; use 'stale' or 'all'")
@@ -252,7 +255,11 @@ def regenerate_buffer(
     ids = list(buffer.stale_ids(model.version)) if mode == "stale" else list(buffer.ids())
     skipped: list[SkippedSample] = []
     processed = 0
+    stopped = False
     for offset in range(0, len(ids), batch_size):
+        if offset and should_stop is not None and should_stop():
+            stopped = True
+            break
         chunk = ids[offset : offset + batch_size]
         processed += _regenerate_chunk(buffer, model, chunk, skipped)
         done = min(offset + batch_size, len(ids))
@@ -268,6 +275,7 @@ def regenerate_buffer(
         skipped=skipped,
         seconds=seconds,
         samples_per_s=processed / seconds if seconds > 0 else 0.0,
+        stopped=stopped,
     )
 
 
@@ -319,15 +327,22 @@ def regenerate(
     mode: RegenerationMode = "stale",
     version: str | None = None,
     on_progress: ProgressFn | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> dict[str, Any]:
     """Regenerate x_star in the buffer with stage-1 ``version`` (default: the promoted one); a JSON-able report.
 
     Entries with a missing or corrupt blob are listed under ``skipped`` and stay stale; they are not fatal.
+    ``should_stop`` (asked between batches) ends the pass early, with ``stopped`` true in the report.
     """
     settings = rt.settings
     _configure_threads(settings)
     model = current_pseudo_gt(settings, rt.registry, version)
     report = regenerate_buffer(
-        rt.buffer, model, mode, batch_size=settings.pseudo_gt.regenerate_batch, on_progress=on_progress
+        rt.buffer,
+        model,
+        mode,
+        batch_size=settings.pseudo_gt.regenerate_batch,
+        on_progress=on_progress,
+        should_stop=should_stop,
     )
     return report.model_dump(mode="json")

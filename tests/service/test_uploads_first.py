@@ -117,3 +117,54 @@ def test_a_training_worker_gives_way_to_an_ingestion_orphaned_past_its_lease(dat
         assert taken is not None and taken.id == job.id and taken.attempts == 2
     finally:
         rt.close()
+
+
+def test_x_star_regeneration_yields_to_a_queued_upload_and_resumes_without_training_stage1_again(
+    data_dir: Path, sqlite_url: str, tmp_path: Path
+) -> None:
+    """A round's pseudo-GT job regenerates every stale x_star (the whole buffer after a new stage 1): it used not
+    to give way, so an upload waited for the whole pass. Now it stops between batches, gives the upload the worker,
+    and its next piece regenerates only what is still stale, with the stage 1 the first piece trained."""
+    from service.job_payloads import PseudoGtPayload
+    from service.registry import PSEUDO_GT
+
+    settings = loop_settings(data_dir, sqlite_url, scheduler={"enabled": False}, pseudo_gt={"regenerate_batch": 1})
+    drive = tmp_path / "upload.mcap"
+    simulate_log(
+        drive, SimConfig(seed=4, world="grid", duration_s=3.0, beams=16, columns=360, moving_cars=0, size_m=200.0)
+    )
+    worker, rt = build_worker(settings, name="only-worker", policy=False)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, kwargs={"stop": stop}, daemon=True)
+    try:
+        _fill(rt, train=80, val=6)
+        stage1_before = len(rt.registry.list(PSEUDO_GT))
+        job = rt.queue.enqueue(JobKind.PSEUDO_GT, PseudoGtPayload(round=1, since_seq=0, until_seq=0, reason="t").dump())
+        thread.start()
+
+        def regenerating() -> bool:
+            progress = rt.queue.get(job.id).progress
+            return "regenerating" in str(progress.get("stage")) and (progress.get("done") or 0) >= 2
+
+        wait_for(regenerating, 60, "the pseudo-GT job to regenerate")
+        _, ingest_id, _ = queue_local_log(rt, drive)
+        wait_for(lambda: rt.queue.get(ingest_id).status != "queued", 20, "the upload's ingestion to start")
+        gave_way = rt.queue.get(job.id)
+        assert gave_way.status == "queued" and gave_way.error is None, gave_way  # given back, not failed
+        stopped_after = int(gave_way.progress.get("done") or 0)
+        assert 2 <= stopped_after < 86
+
+        done = wait_for(lambda: (j := rt.queue.get(job.id)).status in ("done", "failed") and j, 120, "the job")
+        assert done.status == "done", done.error
+        assert rt.queue.get(ingest_id).status == "done"
+        assert len(rt.registry.list(PSEUDO_GT)) == stage1_before + 1  # stage 1 trained once, by the first piece
+        regenerated = done.result["regenerated"]
+        assert regenerated["stopped"] is False and regenerated["processed"] <= 86 - stopped_after + 8
+        version = done.result["stage1"]["version"]
+        assert rt.buffer.stale_ids(version) == [] or all(  # only the upload's new samples may wait for a round
+            i > 86 for i in rt.buffer.stale_ids(version)
+        )
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+        rt.close()
