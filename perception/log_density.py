@@ -6,7 +6,7 @@ A log's descriptor is the histogram of the lidar intensity of its observed road 
 predicts: a model trained on one kind of world paints its own kind of road into the cells it must guess, so a
 descriptor of its predictions would make an unfamiliar world look familiar. Road intensity is what told the
 simulator's worlds apart: the ego-frame layout of observed road (mean road per cell, pooled) gave every drive of
-the where-next benchmark's pool nearly the same descriptor (mean cosine 0.87-0.94 whatever its world), while the
+the where-next benchmark's pool nearly the same descriptor (mean cosine 0.80-0.94 whatever its world), while the
 intensity histogram puts the industrial ``random-holdout`` worlds (bright road surface) at about 0.27 and the others
 at 0.6-0.8. It does not separate road layouts (a rural drive looks like a grid drive by it).
 
