@@ -11,8 +11,10 @@ from service.settings import Settings
 HELP = "the top places to drive next: where the promoted model's samples disagree most"
 DESCRIPTION = (
     "Reads the where-next map a background job stores after each promoted world model: tiles of each log's "
-    "odometry frame scored by the mean entropy of the model's sampled roads over unobserved cells, discounted by "
-    "how often the log already drove there (score = mean_entropy / (1 + visits / where_next.visit_scale)). "
+    "odometry frame scored by the model's uncertainty over unobserved cells (where_next.measure: the entropy of "
+    "the sampled roads' mean, or their mutual information), discounted by how often the log already drove there "
+    "and weighted by how typical the log is (score = mean_uncertainty / (1 + visits / where_next.visit_scale) * "
+    "density ** where_next.density_weight). "
     "Exit 2 when there is no map yet or a value is bad."
 )
 EPILOG = "Example: pwm where-next --top 5 --tile-m 20 --json"
