@@ -60,11 +60,17 @@ FINDINGS = """\
   (`/readyz`); on the same machine with nothing else running (the run above) 25 ms and 57 ms, with medians of 3 and
   8 ms: the tail is the event loop waiting for a core that inference holds. Next: inference in a process of its
   own, so the API's loop never shares an interpreter with it.
-- **SIGSTOP past the lease was missed** in the run above and in a second quick run from a fresh clone (same seeded
-  schedule): the stopped worker's ingestion job was not taken over within the benchmark's wait (3 leases + 30 s).
-  The other worker runs one job at a time and may have been in a round's job of its own; not investigated yet.
-  Takeover of a frozen worker's job has its own regression test (`tests/service/test_worker.py`); the invariants
-  after the fault held (nothing lost or duplicated).
+- **SIGSTOP past the lease was missed** in every quick run of the previous session (fixed): the frozen worker's
+  ingestion job, still `running` with its lease run out, waited for the other worker's whole round, because a
+  training job gave way only to *queued* ingestion. It now gives way to any ingestion another worker could claim
+  (queued, or past its lease), so the job is taken over within a lease and a second
+  (`tests/service/test_uploads_first.py`). A round's x_star regeneration did not give way at all; it now stops
+  between batches for a queued upload and resumes where it stopped, with the stage 1 it trained. Stage 1's own
+  training and the road labeller still run to their end, so the fault can still miss its moment while the other
+  worker is in one of those; the benchmark then tries the fault again (3 tries a round).
+- **A checkpoint folder half-written by a SIGKILLed worker** stayed in its run folder (a whole checkpoint's bytes);
+  a full-disk fault after it counted it as its own failed write's. Retention now removes temporaries unchanged for
+  an hour (`tests/service/test_retention.py`), and the full-disk check counts only temporaries of its own window.
 - **A corrupt checkpoint in the bucket** was refused by every host that downloaded it (sha256 of the manifest),
   but the worker that trained it scored it from its own copy and promoted it, so an API started afterwards found
   only the corrupt promoted version and served no model (`/readyz` 503) until a later round promoted a sound one;
