@@ -245,6 +245,7 @@ class RequestBatcher:
                     p.future.set_exception(NoModelError("no world model is loaded"))
                 continue
             await self._run_pass(loaded, batch)
+            del loaded, batch  # not held while the next batch gathers: a model swapped out meanwhile is freed now
 
     async def _gather(self) -> None:
         """Wait for a first request, then for more until the batch is full or the oldest has waited max_wait_s."""

@@ -9,7 +9,9 @@ thread (on the configured inference backend, whose exported graph the loader has
 for the same noise: ``worldmodel.inference``), smoke-tested (one sample of an empty state: right shape, finite,
 in range) and only then swapped in by replacing one reference. A pass takes the reference when it starts, so
 requests in flight finish on the old model; a failed load or smoke test keeps the old model and is reported in
-``status()``.
+``status()``. Nothing else holds the old model, so it is freed once the last pass on it ends; the heap it occupied
+is then handed back to the operating system (``service.memory``: otherwise the allocator keeps it, and an API that
+swaps a model per continual round grows).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import asyncio
 import logging
 import secrets
 import time
+import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -28,6 +31,7 @@ from numpy.typing import NDArray
 
 from perception.grid import N_CHANNELS
 from service.errors import NoModelError
+from service.memory import limit_arenas, release_memory
 from service.model_loading import LoadedModel, ModelLoader, ServableModel, load_and_check, load_world_model
 from service.registry import WORLD_MODEL, ModelRegistry, ModelVersion
 from service.request_batching import (
@@ -77,12 +81,15 @@ class ServingStatus:
 @dataclass(frozen=True)
 class ServingConfig:
     """What a :class:`SamplingService` allows and how often it looks for a promoted model; ``batching`` is its
-    batcher's. A failed version is tried again after ``retry_failed_s``."""
+    batcher's. A failed version is tried again after ``retry_failed_s``. ``release_memory`` limits malloc's arenas
+    at start and returns a swapped-out model's heap to the operating system once it is freed (``service.memory``;
+    off only for the memory benchmark's baseline)."""
 
     max_samples: int = 64
     poll_s: float = 2.0
     retry_failed_s: float = 60.0
     batching: BatchingConfig = field(default_factory=BatchingConfig)
+    release_memory: bool = True
 
     def __post_init__(self) -> None:
         if self.max_samples < 1:
@@ -134,6 +141,8 @@ class SamplingService:
         self._loader_pool: ThreadPoolExecutor | None = None
         self._loader_niced = False  # set once the loader thread has been lowered below the event loop
         self._refresh_lock: asyncio.Lock | None = None
+        # The model a swap replaced, until it is freed (a pass in flight may still hold it); then its heap is released.
+        self._replaced: weakref.ref[ServableModel] | None = None
 
     def observe(
         self, on_batch: BatchObserver | None = None, on_swap: Callable[[ModelVersion], None] | None = None
@@ -150,6 +159,8 @@ class SamplingService:
 
     async def start(self, watch: bool = True) -> None:
         """Start the sampler thread and batcher; load the promoted model now; then watch for promotions."""
+        if self.config.release_memory:
+            limit_arenas()  # before the sampler and loader threads exist: they get no arena of their own each
         self._refresh_lock = asyncio.Lock()
         self._loader_pool = ThreadPoolExecutor(1, "pwm-model-loader")
         self._batcher.start()
@@ -204,7 +215,13 @@ class SamplingService:
 
     def install(self, model: ServableModel, version: ModelVersion) -> None:
         """Serve ``model`` from now on (one reference assignment; passes already running keep the old one)."""
+        previous = self._loaded
         self._loaded = LoadedModel(model=model, version=version, loaded_at=time.time())
+        if previous is not None and self.config.release_memory:
+            try:
+                self._replaced = weakref.ref(previous.model)
+            except TypeError:  # a model type without weak references (a test double): nothing to wait for
+                self._replaced = None
         self._swaps += 1
         if self._on_swap is not None:
             self._on_swap(version)
@@ -214,12 +231,13 @@ class SamplingService:
         if self._registry is None or self._refresh_lock is None:
             return False
         async with self._refresh_lock:
+            await self._release_replaced()
             # Which version only: its folder is fetched (from the bucket, on another host) by the loader below.
             wanted = await asyncio.to_thread(self._registry.current, WORLD_MODEL, local=False)
             if wanted is None:
                 return False
-            loaded = self._loaded
-            if loaded is not None and loaded.version.version == wanted.version:
+            # Not a local of the old LoadedModel: one would keep it alive past the swap below.
+            if self.model_version == wanted.version:
                 return False
             failed = self._failed.get(wanted.version)
             if failed is not None and time.monotonic() - failed[1] < self.config.retry_failed_s:
@@ -238,7 +256,18 @@ class SamplingService:
             self._last_error = None
             backend = getattr(model, "backend", "pytorch")
             log.info("now serving %s %s on %s (was %s)", WORLD_MODEL, wanted.version, backend, previous or "none")
+            await self._release_replaced()  # at once when no pass holds the old model, else at a later refresh
             return True
+
+    async def _release_replaced(self) -> None:
+        """Once the model a swap replaced is freed, hand the heap back to the OS (on the loader thread, so the
+        event loop never waits for it). Without a cycle collection: the model is freed by its last reference, and a
+        full collection would hold the GIL that requests need."""
+        replaced = self._replaced
+        if replaced is None or replaced() is not None:
+            return
+        self._replaced = None
+        await asyncio.get_running_loop().run_in_executor(self._loader_pool, release_memory)
 
     def _load_and_check(self, version: ModelVersion) -> ServableModel:
         # The first load runs at the loop's priority: nothing is served yet, and on a busy host (pwm run simulates

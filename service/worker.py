@@ -10,7 +10,8 @@ last checkpoint). A job that meets a full disk goes back to the queue the same w
 worker waits before its next claim (longer while the disk stays full), so the job resumes once space is freed.
 
 Between jobs the worker runs the continual-learning policy (:mod:`service.scheduler`), which enqueues the next
-training round when enough new data arrived.
+training round when enough new data arrived. After each job it hands the heap the job freed back to the operating
+system (:mod:`service.memory`): a round frees hundreds of MB that malloc would otherwise keep, and fragment.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from sqlalchemy.exc import InterfaceError, OperationalError
 from durable import is_disk_full
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
+from service import memory
 from service.errors import ConflictError, JobInterruptedError, ServiceError
 from service.heartbeat import clear_heartbeat, write_heartbeat
 from service.jobs import JOB_KINDS, Job, JobKind, JobQueue
@@ -194,8 +196,12 @@ class Worker:
         name: str | None = None,
         kinds: Sequence[str] | None = None,
         policy: Callable[[], object] | None = None,
+        release_memory: bool = True,
     ) -> None:
         self.settings = settings
+        # Limit malloc's arenas when the loop starts and release the heap after each job (off only for the memory
+        # benchmark's baseline).
+        self.release_memory = release_memory
         self.queue = queue
         self.name = name or default_worker_name()
         self.kinds = [k for k in (kinds or JOB_KINDS) if k in handlers]
@@ -341,6 +347,8 @@ class Worker:
 
         Returns the number of jobs run."""
         stop = stop or threading.Event()
+        if self.release_memory:
+            memory.limit_arenas()  # before the jobs' threads (heartbeats, torch's pool) exist
         log.info("worker %s serving job kinds %s", self.name, ", ".join(self.kinds))
         try:
             return self._loop(stop, max_jobs, until_idle)
@@ -370,6 +378,8 @@ class Worker:
                 log.warning("database unavailable (%s); trying again in %.0f s", _first_line(exc), wait_s)
                 stop.wait(wait_s)
                 continue
+            if job is not None and self.release_memory:
+                memory.release_memory(collect_garbage=True)  # the heap the job freed goes back to the OS
             if job is not None and stop.is_set():
                 break  # released back to the queue (or finished just as the stop came)
             if job is not None and self._postponed_last:
