@@ -3,10 +3,24 @@ resident memory (each process), open files (each process), database connections 
 
 Read from ``/proc`` (Linux) and ``pg_stat_activity``. The figures of issue 31: the RSS slope in MB per hour after
 warm-up (target <= 5), and open files and connections at the end within 10 % of their level after warm-up.
+
+How each is read, so that the phase the run happens to end in does not decide it (:meth:`SoakRecord.figures`):
+
+* The RSS slope is the Theil–Sen slope (the median of all pairwise slopes) through the lowest sample of each of
+  ``RSS_WINDOWS`` equal windows after warm-up. A worker's RSS is a sawtooth (it rises through a training round and
+  falls after), so a least-squares line through every sample, as before, was decided by whether the run stopped on
+  a tooth or in a trough (one soak: -72 and +9 MB/h for two identical workers); the troughs are the level a process
+  returns to, and their trend is the growth.
+* Open files and connections are levels: the median of the samples in the first ``LEVEL_FRACTION`` of the run after
+  warm-up, against the median of its last ``LEVEL_FRACTION``. One last sample against three after warm-up, as
+  before, read what a worker happened to have open at those instants (0.47 in one soak).
+
+:func:`soak` also writes the raw series (``SERIES_FILE``), so a figure can be read again another way.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable
@@ -17,10 +31,15 @@ import numpy as np
 from sqlalchemy import create_engine, text
 
 from benchmarks._faults_stack import Stack
-from benchmarks._results import record
+from benchmarks._results import RESULTS_DIR, record
+from benchmarks._slopes import theil_sen_slope, window_minima
+from durable.atomic import write_file_atomically
 from service.retention import folder_bytes
 
 WARM_UP_FRACTION = 0.2
+RSS_WINDOWS = 8  # windows after warm-up, each a trough: a 30-minute soak's are 3 minutes, longer than a round
+LEVEL_FRACTION = 0.1  # of the run's samples, for a level just after warm-up and one at the end
+SERIES_FILE = RESULTS_DIR / "series" / "faults_soak.json"  # a subfolder: benchmarks.measurements reads *.json only
 
 
 def _rss_mb(pid: int) -> float:
@@ -43,25 +62,55 @@ class SoakRecord:
     folder_mb: list[float] = field(default_factory=list)
 
     def figures(self) -> dict[str, float]:
-        """Per process the RSS slope (MB/h) after warm-up; the ratio of the last open files and connections to
-        their mean level just after warm-up; the data folders' growth."""
+        """Per process the RSS slope (MB/h) after warm-up, through the troughs of its windows; the ratio of the
+        end level of open files and connections to their level just after warm-up (medians of windows); the data
+        folders' growth. The module's docstring says why."""
         start = int(len(self.t_s) * WARM_UP_FRACTION)
-        hours = np.asarray(self.t_s[start:]) / 3600
+        hours = [t / 3600 for t in self.t_s[start:]]
         out: dict[str, float] = {}
         for name, values in self.rss_mb.items():
             if len(hours) >= 2:
-                out[f"{name} RSS slope MB/h"] = float(np.polyfit(hours, np.asarray(values[start:]), 1)[0])
+                t_min, rss_min = window_minima(hours, values[start:], RSS_WINDOWS)
+                out[f"{name} RSS slope MB/h"] = theil_sen_slope(t_min, rss_min)
+        width = max(1, round(len(self.t_s) * LEVEL_FRACTION))
         for name, series in (("open files", self.open_files), ("database connections", self.connections)):
-            level = float(np.mean(series[start : start + 3])) if series[start:] else float("nan")
-            out[f"{name} end / after warm-up"] = series[-1] / level if level else float("nan")
+            after = series[start : start + width]
+            level = float(np.median(after)) if after else float("nan")
+            end = float(np.median(series[-width:])) if after else float("nan")
+            out[f"{name} end / after warm-up"] = end / level if level else float("nan")
         out["data folders MB growth"] = self.folder_mb[-1] - self.folder_mb[start] if self.folder_mb else 0.0
         return out
 
+    def write_series(self, path: Path) -> None:
+        """The raw samples as JSON (seconds since the start; RSS per process in MB; counts; folder MB)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        series = {
+            "every sample": "t_s, then one value per sample in each series",
+            "warm_up_fraction": WARM_UP_FRACTION,
+            "t_s": self.t_s,
+            "rss_mb": self.rss_mb,
+            "open_files": self.open_files,
+            "connections": self.connections,
+            "folder_mb": self.folder_mb,
+        }
+        write_file_atomically(path, json.dumps(series, indent=1) + "\n")
+
+    @classmethod
+    def read_series(cls, path: Path) -> SoakRecord:
+        """What :meth:`write_series` wrote."""
+        data = json.loads(path.read_text())
+        return cls(data["t_s"], data["rss_mb"], data["open_files"], data["connections"], data["folder_mb"])
+
 
 def soak(
-    stack: Stack, minutes: float, every_s: float = 10.0, on_sample: Callable[[], None] | None = None
+    stack: Stack,
+    minutes: float,
+    every_s: float = 10.0,
+    on_sample: Callable[[], None] | None = None,
+    series_file: Path | None = SERIES_FILE,
 ) -> SoakRecord:
-    """Sample the running stack for ``minutes`` (``on_sample`` runs between samples: the uploads of the load)."""
+    """Sample the running stack for ``minutes`` (``on_sample`` runs between samples: the uploads of the load); the
+    raw series go to ``series_file`` at the end, however the run ends."""
     engine = create_engine(stack.database_url, pool_pre_ping=True)
     samples = SoakRecord()
     start = time.monotonic()
@@ -81,6 +130,8 @@ def soak(
             time.sleep(max(0.0, every_s - (time.monotonic() - start - samples.t_s[-1])))
     finally:
         engine.dispose()
+        if series_file is not None:
+            samples.write_series(series_file)
     return samples
 
 
