@@ -54,20 +54,32 @@ FINDINGS = """\
 - **A PostgreSQL restart took both workers down** (fixed): a job that crashed while the database was down could
   not record its failure, and that error left the worker's loop, so the process exited. The loop now logs it,
   waits and goes on; the job resumes once its lease expires (`tests/service/test_worker_database_restart.py`).
-- **Probes during a sampling burst** stay above the 20 ms target (open). The API's sampling and model-loading
-  threads run niced (`threads.api_niceness`; `python -m benchmarks faults_health` measures it against the loop's
-  priority in one run). On the shared 2-core machine under a load of 13-15, p99 was 50 ms (`/healthz`) and 85 ms
-  (`/readyz`); on the same machine with nothing else running (the run above) 25 ms and 57 ms, with medians of 3 and
-  8 ms: the tail is the event loop waiting for a core that inference holds. Next: inference in a process of its
-  own, so the API's loop never shares an interpreter with it.
+- **Probes during a sampling burst**: `/readyz` meets the 20 ms target, `/healthz` does not yet (open). `/readyz`
+  pinged the database on every probe, a hop to a worker thread and back that waited for the interpreter lock the
+  sampling requests' parsing and encoding hold; it now answers from a monitor thread that pings every
+  `api.readiness_interval_s` (1 s) and is not ready once that answer is older than 3 intervals + 2 s
+  (`tests/api/test_readiness.py`: 503 within seconds of the database going away, 200 again after). Worker
+  processes nice themselves (`threads.worker_niceness`, 10; `tests/service/test_worker_priority.py`), so a round
+  trained beside the API leaves its loop the CPU; the API's sampling and loading threads were niced already. The
+  prober is now a process of its own, as an orchestrator's is (from a thread beside the sampling clients it timed
+  its own interpreter's lock too). In the full run above, on the 2-core machine with other benchmarks beside it
+  (load 3-8): `/readyz` p99 18.8 ms (57 ms in the previous session's quick run), `/healthz` p99 26.7 ms (25 ms),
+  medians 2-3 ms. `python -m benchmarks faults_health` on the same machine swings with its load: p99 9-20 ms for
+  both at a load of 1-2, 30-50 ms at 8-9, with inference niced or not; a shorter interpreter switch interval and a
+  niced default thread pool made no difference we could measure. What is left is the loop waiting for a core or
+  for the lock at the machine's load, not work of its own; next: sampling in a process of its own, so the API's
+  interpreter holds nothing but the loop.
 - **SIGSTOP past the lease was missed** in every quick run of the previous session (fixed): the frozen worker's
   ingestion job, still `running` with its lease run out, waited for the other worker's whole round, because a
   training job gave way only to *queued* ingestion. It now gives way to any ingestion another worker could claim
   (queued, or past its lease), so the job is taken over within a lease and a second
   (`tests/service/test_uploads_first.py`). A round's x_star regeneration did not give way at all; it now stops
   between batches for a queued upload and resumes where it stopped, with the stage 1 it trained. Stage 1's own
-  training and the road labeller still run to their end, so the fault can still miss its moment while the other
-  worker is in one of those; the benchmark then tries the fault again (3 tries a round).
+  training, the road labeller, an ingestion and an evaluation that already gave way once still run to their end, so
+  the fault can miss its moment while the other worker is in one of those; the benchmark then tries the fault again
+  (3 tries a round). In the full run 4 of 9 tries missed (the other worker did not take the job over within 3
+  leases + 30 s), and every round landed within its 3 tries; which of those jobs held the other worker each time
+  was not recorded.
 - **A checkpoint folder half-written by a SIGKILLed worker** stayed in its run folder (a whole checkpoint's bytes);
   a full-disk fault after it counted it as its own failed write's. Retention now removes temporaries unchanged for
   an hour (`tests/service/test_retention.py`), and the full-disk check counts only temporaries of its own window.

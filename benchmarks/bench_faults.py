@@ -211,16 +211,16 @@ def main(quick: bool) -> None:
 
 
 def soak_main(minutes: float) -> None:
-    """The same stack and load for ``minutes``, no fault: a drive uploaded whenever the queue is empty."""
+    """The same stack and load for ``minutes``, no fault: a drive uploaded whenever the queue is empty, to the end.
+    (Uploads were capped at one a minute: on a busy machine the cap was reached at 24 of 30 minutes and the last
+    samples measured an idle stack against a busy one after warm-up.)"""
     with _running(31) as (ctx, _):
-        uploads = [0]
 
         def load() -> None:
             with ctx.db() as session:
                 busy = session.scalar(select(func.count()).where(JobRow.status.in_(["queued", "running"])))
-            if not busy and uploads[0] < 1 + int(minutes):
+            if not busy:
                 ctx.upload_next()
-                uploads[0] += 1
 
         soaked = soak(ctx.stack, minutes, on_sample=load)
     for name, value in soaked.figures().items():
