@@ -62,6 +62,10 @@ class LeaseLostError(ServiceError):
     """The worker no longer holds the job's lease: another worker took it over, so this one must stop."""
 
 
+# A full garbage collection takes ~0.2 s in a worker and seconds in a process holding millions of objects (a test
+# run's): after a job, but at most this often. A round's jobs take minutes, so each still ends with one.
+RELEASE_EVERY_S = 30.0
+
 # Progress key: how many times a job gave way to an upload (``Job.progress``; kept across its attempts).
 YIELDS = "yields"
 
@@ -202,6 +206,7 @@ class Worker:
         # Limit malloc's arenas when the loop starts and release the heap after each job (off only for the memory
         # benchmark's baseline).
         self.release_memory = release_memory
+        self._released_at = float("-inf")  # when the heap was last released (RELEASE_EVERY_S)
         self.queue = queue
         self.name = name or default_worker_name()
         self.kinds = [k for k in (kinds or JOB_KINDS) if k in handlers]
@@ -378,8 +383,13 @@ class Worker:
                 log.warning("database unavailable (%s); trying again in %.0f s", _first_line(exc), wait_s)
                 stop.wait(wait_s)
                 continue
-            if job is not None and self.release_memory:
+            if job is not None and self.release_memory and time.monotonic() - self._released_at >= RELEASE_EVERY_S:
+                # The job's heartbeat thread has stopped and a full collection holds the GIL: beat first, so the
+                # liveness file never ages by the collection's time on top of the job's end.
+                self.touch_heartbeat()
                 memory.release_memory(collect_garbage=True)  # the heap the job freed goes back to the OS
+                self._released_at = time.monotonic()
+                self.touch_heartbeat()
             if job is not None and stop.is_set():
                 break  # released back to the queue (or finished just as the stop came)
             if job is not None and self._postponed_last:
