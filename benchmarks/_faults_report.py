@@ -118,11 +118,19 @@ FINDINGS = """\
   folders and prunes old versions locally and in the bucket; published versions hold config, EMA and state only).
   Two 30-minute soaks on the 2-core machine, each beside other work: before retention the data folders grew 6.8 GB,
   with it 1.2 GB (uploads, the buffer and the versions kept are what still grows).
-- **The soak's memory and file figures miss their targets** (open): the API's RSS rose 69 MB/h in the second soak
-  (168 MB/h in the first; a hot swap per promoted round is the likely cause, not yet measured apart), a worker's by
-  9-104 MB/h while another's fell; open files ended at half their level after warm-up (a drop, not a leak; why
-  the level after warm-up was high is not known yet). 30 minutes on a shared box is short for a slope;
-  next: a longer soak on a quiet machine, and RSS per hot swap measured alone.
+- **The soak's memory and file figures miss their targets** (open). Found and fixed on the way: the request
+  batcher held the last pass's model while it waited, so a swapped-out model stayed alive
+  (`tests/service/test_memory_release.py`); freed heap now goes back to the OS after a swap and after a worker's
+  jobs, with malloc capped at 2 arenas (`python -m benchmarks memory`: +0.97 -> +0.23 MB per ONNX swap, +1.22 ->
+  +0.29 MB per worker round); the soak's figures are a robust slope through per-window minima and medians of the
+  first and last 10 % (a least-squares line through a worker's sawtooth had read -72 and +9 MB/h for two identical
+  workers), and its load no longer stops early (a cap of one upload a minute had left its last 6 minutes idle,
+  which is what the earlier 0.47-0.57 open-files ratios compared). The soak above (30 minutes beside the suite)
+  still reads 302 MB/h for the API, 10 MB/h per worker and open files at 0.80: the API's RSS is a sawtooth of ~9
+  minutes (631 -> 762, back to 649, -> 772, back to 648, -> 786 MB), so its cycle minima are flat but 8 windows of
+  3 minutes see mostly its rise, and 30 minutes hold three cycles; the workers' minima rose 563 -> 573 MB, most of
+  it in the first 10 minutes; open files swing between 53 and 66 with what the workers hold open. Next: find what
+  the API accumulates for 9 minutes and frees at once, and a soak of hours with the slope through cycle minima.
 - Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
   benchmark runs with 10 s leases, the product's default is 60 s.
 """
