@@ -62,10 +62,6 @@ class LeaseLostError(ServiceError):
     """The worker no longer holds the job's lease: another worker took it over, so this one must stop."""
 
 
-# A full garbage collection takes ~0.2 s in a worker and seconds in a process holding millions of objects (a test
-# run's): after a job, but at most this often. A round's jobs take minutes, so each still ends with one.
-RELEASE_EVERY_S = 30.0
-
 # Progress key: how many times a job gave way to an upload (``Job.progress``; kept across its attempts).
 YIELDS = "yields"
 
@@ -206,7 +202,7 @@ class Worker:
         # Limit malloc's arenas when the loop starts and release the heap after each job (off only for the memory
         # benchmark's baseline).
         self.release_memory = release_memory
-        self._released_at = float("-inf")  # when the heap was last released (RELEASE_EVERY_S)
+        self._releasing: threading.Thread | None = None  # the heap release after the last job (_release_heap)
         self.queue = queue
         self.name = name or default_worker_name()
         self.kinds = [k for k in (kinds or JOB_KINDS) if k in handlers]
@@ -358,10 +354,22 @@ class Worker:
         try:
             return self._loop(stop, max_jobs, until_idle)
         finally:
+            if self._releasing is not None:
+                self._releasing.join()
             try:
                 clear_heartbeat(self.heartbeat_file)
             except OSError:
                 log.warning("cannot remove the worker heartbeat %s", self.heartbeat_file, exc_info=True)
+
+    def _release_heap(self) -> None:
+        """Hand the heap the job freed back to the OS, on a thread of its own: ``malloc_trim`` runs without the GIL
+        but for as long as the heap is big (most of a second in a process of gigabytes, a test run's), and on this
+        loop it aged the liveness file past its limit. No full garbage collection: it would hold the GIL that long;
+        what only cycles keep alive is left to Python's own collector. One release at a time."""
+        if self._releasing is not None and self._releasing.is_alive():
+            return
+        self._releasing = threading.Thread(target=memory.release_memory, name="pwm-heap-release", daemon=True)
+        self._releasing.start()
 
     def _loop(self, stop: threading.Event, max_jobs: int | None, until_idle: bool) -> int:
         done = 0
@@ -383,13 +391,8 @@ class Worker:
                 log.warning("database unavailable (%s); trying again in %.0f s", _first_line(exc), wait_s)
                 stop.wait(wait_s)
                 continue
-            if job is not None and self.release_memory and time.monotonic() - self._released_at >= RELEASE_EVERY_S:
-                # The job's heartbeat thread has stopped and a full collection holds the GIL: beat first, so the
-                # liveness file never ages by the collection's time on top of the job's end.
-                self.touch_heartbeat()
-                memory.release_memory(collect_garbage=True)  # the heap the job freed goes back to the OS
-                self._released_at = time.monotonic()
-                self.touch_heartbeat()
+            if job is not None and self.release_memory:
+                self._release_heap()
             if job is not None and stop.is_set():
                 break  # released back to the queue (or finished just as the stop came)
             if job is not None and self._postponed_last:
