@@ -15,6 +15,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from service.errors import first_line
+
 # Orchestrators probe every 5-10 s (Kubernetes' default period is 10 s): a 1 s old answer is as good as a fresh one.
 DEFAULT_INTERVAL_S = 1.0
 
@@ -25,11 +27,6 @@ class DatabaseHealth:
 
     reason: str | None
     checked_at: float  # time.monotonic() of the answer (or of the failure)
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 class DatabaseMonitor:
@@ -59,7 +56,7 @@ class DatabaseMonitor:
             self._ping()
             health = DatabaseHealth(reason=None, checked_at=time.monotonic())
         except Exception as exc:  # any failure to answer means "not ready", with the reason
-            health = DatabaseHealth(reason=f"database unreachable: {_first_line(exc)}", checked_at=time.monotonic())
+            health = DatabaseHealth(reason=f"database unreachable: {first_line(exc)}", checked_at=time.monotonic())
         self._last = health
         return health
 

@@ -1,6 +1,13 @@
 """Typed errors raised by the service layer (jobs, registry, uploads)."""
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of ``exc``'s message, or its type's name when it has none: a log line or a problem detail
+    that stays one line (a driver's error can run to a page of context)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class ServiceError(Exception):
     """Base class for service-level failures."""
 

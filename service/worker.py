@@ -31,7 +31,7 @@ from durable import is_disk_full
 from perception.errors import PerceptionError
 from replay.errors import ReplayError
 from service import memory
-from service.errors import ConflictError, JobInterruptedError, ServiceError
+from service.errors import ConflictError, JobInterruptedError, ServiceError, first_line
 from service.heartbeat import clear_heartbeat, write_heartbeat
 from service.jobs import JOB_KINDS, Job, JobKind, JobQueue
 from service.settings import Settings
@@ -41,11 +41,6 @@ log = logging.getLogger(__name__)
 
 # What a lost or restarting database raises through SQLAlchemy (psycopg's connection errors among them).
 DATABASE_DOWN = (OperationalError, InterfaceError)
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 # Job kinds a worker claims before any other, and that make a running job of another kind yield: an uploaded log
@@ -320,7 +315,7 @@ class Worker:
             DISK_FULL_MAX_WAIT_S, max(1.0, self.settings.scheduler.poll_s, 2 * self._disk_full_wait_s)
         )
         count = ctx.job.progress.get(POSTPONED, 0)
-        because = f"disk full: {_first_line(exc)[:300]}"  # a folder copy's error lists every file it could not write
+        because = f"disk full: {first_line(exc)[:300]}"  # a folder copy's error lists every file it could not write
         progress = {
             **ctx.snapshot(),
             POSTPONED: (count if isinstance(count, int) else 0) + 1,
@@ -388,7 +383,7 @@ class Worker:
                 # a job in hand keeps its row as it was, and once its lease expires this or another worker resumes
                 # it. Exiting instead took every worker down with a PostgreSQL restart (benchmarks/bench_faults.py).
                 wait_s = max(1.0, self.settings.scheduler.poll_s)
-                log.warning("database unavailable (%s); trying again in %.0f s", _first_line(exc), wait_s)
+                log.warning("database unavailable (%s); trying again in %.0f s", first_line(exc), wait_s)
                 stop.wait(wait_s)
                 continue
             if job is not None and self.release_memory:

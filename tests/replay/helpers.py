@@ -1,13 +1,17 @@
-"""Real BEV samples for the buffer tests: small grids with a road band, observed masks and a trajectory."""
+"""Real BEV samples for the buffer tests (small grids with a road band, observed masks and a trajectory), and reading
+or damaging what the buffer stored for one."""
 
 from __future__ import annotations
 
 import hashlib
 
 import numpy as np
+from sqlalchemy import select
 
 from perception.grid import N_CHANNELS, Channel
 from perception.sample import BevSample, SampleMeta
+from replay.buffer import ReplayBuffer
+from replay.schema import SampleRow
 
 
 def make_sample(seed: int, size: int = 64, frame: int | None = None, log_name: str = "drive.mcap") -> BevSample:
@@ -34,3 +38,20 @@ def make_sample(seed: int, size: int = 64, frame: int | None = None, log_name: s
 
 def fake_sha(name: str) -> str:
     return hashlib.sha256(name.encode()).hexdigest()
+
+
+def stored_key(buffer: ReplayBuffer, sample_id: int, column: str = "blob_key") -> str | None:
+    """The key a sample's row names in ``column`` (``blob_key``, ``x_star_key``)."""
+    with buffer.engine.connect() as conn:
+        key = conn.execute(select(getattr(SampleRow, column)).where(SampleRow.id == sample_id)).scalar_one()
+    return None if key is None else str(key)
+
+
+def corrupt_blob(buffer: ReplayBuffer, key: str) -> bytes:
+    """Flip one byte of blob ``key`` on disk; its sound bytes, for a repair."""
+    path = buffer.blobs.path(key)
+    sound = path.read_bytes()
+    data = bytearray(sound)
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    return sound

@@ -28,13 +28,6 @@ from storage import local as local_store_module
 from tests.replay.helpers import fake_sha, make_sample
 
 
-@pytest.fixture
-def buffer(db_url: str, data_dir: Path) -> ReplayBuffer:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
-    yield buf
-    buf.close()
-
-
 def _rows(buffer: ReplayBuffer) -> int:
     with buffer.engine.connect() as conn:
         return int(conn.execute(select(func.count()).select_from(SampleRow)).scalar_one())

@@ -4,13 +4,11 @@ goes around them from then on instead of failing the job that meets them again a
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from sqlalchemy import select
 
-from replay.buffer import BufferConfig, ReplayBuffer
+from replay.buffer import ReplayBuffer
 from replay.errors import QuarantinedSampleError
 from replay.sampling import STRATEGIES
 from replay.schema import SampleRow
@@ -26,13 +24,6 @@ class _Echo:
     def sample(self, state: np.ndarray, n: int, temperature: float = 1.0, seed: int | None = None) -> np.ndarray:
         road = np.clip(state[[0]], 0.0, 1.0)
         return np.repeat(np.concatenate([road, road])[None], n, axis=0)
-
-
-@pytest.fixture
-def buffer(db_url: str, data_dir: Path) -> ReplayBuffer:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
-    yield buf
-    buf.close()
 
 
 def _filled(buffer: ReplayBuffer, n: int = 6) -> tuple[list[int], int, str]:

@@ -4,41 +4,17 @@ a sample whose blob still fails stays quarantined, named with what is wrong. SQL
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-from sqlalchemy import select, update
+from sqlalchemy import update
 
 from replay import codec
-from replay.buffer import BufferConfig, ReplayBuffer
+from replay.buffer import ReplayBuffer
 from replay.errors import QuarantinedSampleError
 from replay.schema import SampleRow
-from tests.replay.helpers import fake_sha, make_sample
+from tests.replay.helpers import corrupt_blob, fake_sha, make_sample, stored_key
 
 SIZE = 64
-
-
-@pytest.fixture
-def buffer(db_url: str, data_dir: Path) -> ReplayBuffer:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
-    yield buf
-    buf.close()
-
-
-def _key(buffer: ReplayBuffer, sample_id: int, column: str = "blob_key") -> str:
-    with buffer.engine.connect() as conn:
-        return str(conn.execute(select(getattr(SampleRow, column)).where(SampleRow.id == sample_id)).scalar_one())
-
-
-def _corrupt(buffer: ReplayBuffer, key: str) -> bytes:
-    """Flip one byte of blob ``key`` on disk; its sound bytes, for the repair."""
-    path = buffer.blobs.path(key)
-    sound = path.read_bytes()
-    data = bytearray(sound)
-    data[len(data) // 2] ^= 0xFF
-    path.write_bytes(bytes(data))
-    return sound
 
 
 def _quarantined(buffer: ReplayBuffer, n: int = 6) -> tuple[list[int], int, str, bytes]:
@@ -47,8 +23,8 @@ def _quarantined(buffer: ReplayBuffer, n: int = 6) -> tuple[list[int], int, str,
     log = buffer.register_log(fake_sha("drive"), "drive.mcap", 1, split="train")
     ids = buffer.add(log.id, [make_sample(seed, size=SIZE) for seed in range(n)])
     bad = ids[2]
-    key = _key(buffer, bad)
-    sound = _corrupt(buffer, key)
+    key = stored_key(buffer, bad)
+    sound = corrupt_blob(buffer, key)
     buffer.sample(64, rng=np.random.default_rng(0))  # 6 samples, 64 draws: the corrupt one is met
     assert buffer.stats().quarantined == 1
     return ids, bad, key, sound
@@ -89,8 +65,8 @@ def test_a_blob_still_corrupt_stays_quarantined_and_is_named(buffer: ReplayBuffe
 def test_release_frees_the_repaired_and_keeps_the_rest(buffer: ReplayBuffer) -> None:
     ids, bad, key, sound = _quarantined(buffer)
     other = ids[4]
-    other_key = _key(buffer, other)
-    _corrupt(buffer, other_key)
+    other_key = stored_key(buffer, other)
+    corrupt_blob(buffer, other_key)
     buffer.quarantine_blob(other_key, "found corrupt by a read")
     buffer.blobs.path(key).write_bytes(sound)
     buffer.blobs.path(other_key).unlink()  # the other one is lost for good
@@ -110,8 +86,8 @@ def test_a_sample_quarantined_for_its_pseudo_ground_truth_is_released_without_it
     ids = buffer.add(log.id, [make_sample(seed, size=SIZE) for seed in range(4)])
     sample_id = ids[1]
     buffer.set_pseudo_gt(sample_id, make_sample(9, size=SIZE).x_full, "s1")
-    x_star_key = _key(buffer, sample_id, "x_star_key")
-    _corrupt(buffer, x_star_key)
+    x_star_key = stored_key(buffer, sample_id, "x_star_key")
+    corrupt_blob(buffer, x_star_key)
     with buffer.engine.begin() as conn:  # as the earlier read path left it
         conn.execute(
             update(SampleRow)

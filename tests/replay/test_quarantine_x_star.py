@@ -5,28 +5,17 @@ writing the same bytes under the same key afresh. SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-from sqlalchemy import select
 
-from replay.buffer import BufferConfig, ReplayBuffer
-from replay.schema import SampleRow
+from replay.buffer import ReplayBuffer
 from service.pseudo_gt import regenerate_buffer
-from tests.replay.helpers import fake_sha, make_sample
+from tests.replay.helpers import corrupt_blob, fake_sha, make_sample, stored_key
 from tests.worldmodel.pseudo_gt.test_regeneration import SMALL
 from tests.worldmodel.pseudo_gt.toy_worlds import ToySource, toy_pairs
 from worldmodel.pseudo_gt import PseudoGroundTruth, train_stage1
 
 SIZE = 64
-
-
-@pytest.fixture
-def buffer(db_url: str, data_dir: Path) -> ReplayBuffer:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
-    yield buf
-    buf.close()
 
 
 @pytest.fixture(scope="module")
@@ -35,18 +24,6 @@ def stage1(tmp_path_factory: pytest.TempPathFactory) -> PseudoGroundTruth:
     x_past, x_full, _ = toy_pairs(8, SIZE, seed=1)
     folder = train_stage1(ToySource(x_past, x_full), SMALL, tmp_path_factory.mktemp("stage1"), score_states=4).path
     return PseudoGroundTruth.load(folder)
-
-
-def _x_star_key(buffer: ReplayBuffer, sample_id: int) -> str | None:
-    with buffer.engine.connect() as conn:
-        return conn.execute(select(SampleRow.x_star_key).where(SampleRow.id == sample_id)).scalar_one()
-
-
-def _corrupt(buffer: ReplayBuffer, key: str) -> None:
-    path = buffer.blobs.path(key)
-    data = bytearray(path.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    path.write_bytes(bytes(data))
 
 
 def _filled(buffer: ReplayBuffer, n: int = 6) -> list[int]:
@@ -59,9 +36,9 @@ def test_a_get_that_meets_a_corrupt_x_star_drops_it_and_reads_the_sample(buffer:
     sample_id = ids[1]
     x_star = make_sample(9, size=SIZE).x_full
     buffer.set_pseudo_gt(sample_id, x_star, "s1")
-    key = _x_star_key(buffer, sample_id)
+    key = stored_key(buffer, sample_id, "x_star_key")
     assert key is not None
-    _corrupt(buffer, key)
+    corrupt_blob(buffer, key)
 
     batch = buffer.get(ids)  # no QuarantinedSampleError: the sample itself is sound
     assert batch.ids == ids and not batch.has_x_star.any()
@@ -69,12 +46,12 @@ def test_a_get_that_meets_a_corrupt_x_star_drops_it_and_reads_the_sample(buffer:
     stats = buffer.stats()
     assert stats.quarantined == 0 and stats.counters["x_star_corrupt"] == 1
     assert stats.pseudo_gt.with_x_star == 0 and stats.x_star_bytes == 0
-    assert sample_id in buffer.stale_ids("s1") and _x_star_key(buffer, sample_id) is None
+    assert sample_id in buffer.stale_ids("s1") and stored_key(buffer, sample_id, "x_star_key") is None
     assert not buffer.blobs.exists(key)  # deleted, so the same bytes can be written under the key again
     assert buffer.check().ok  # the byte counter dropped the x_star's bytes
 
     buffer.set_pseudo_gt(sample_id, x_star, "s1")  # the same stage-1 version writes the same bytes
-    assert _x_star_key(buffer, sample_id) == key and buffer.blobs.problem(key) is None
+    assert stored_key(buffer, sample_id, "x_star_key") == key and buffer.blobs.problem(key) is None
     again = buffer.get([sample_id])
     assert again.has_x_star[0] and np.allclose(again.x_target[0], x_star, atol=0.01)  # stored quantised
 
@@ -82,9 +59,9 @@ def test_a_get_that_meets_a_corrupt_x_star_drops_it_and_reads_the_sample(buffer:
 def test_a_draw_that_meets_a_corrupt_x_star_keeps_drawing_its_sample(buffer: ReplayBuffer) -> None:
     ids = _filled(buffer)
     buffer.set_pseudo_gt(ids[3], make_sample(9, size=SIZE).x_full, "s1")
-    key = _x_star_key(buffer, ids[3])
+    key = stored_key(buffer, ids[3], "x_star_key")
     assert key is not None
-    _corrupt(buffer, key)
+    corrupt_blob(buffer, key)
 
     batch = buffer.sample(64, rng=np.random.default_rng(0))  # 6 samples, 64 draws: it is met
     assert ids[3] in batch.ids and not batch.has_x_star.any()
@@ -97,17 +74,17 @@ def test_the_next_stale_regeneration_rebuilds_a_dropped_x_star(buffer: ReplayBuf
     first = regenerate_buffer(buffer, stage1, "stale")
     assert first.processed == len(ids) and buffer.stale_ids(stage1.version) == []
     sample_id = ids[2]
-    key = _x_star_key(buffer, sample_id)
+    key = stored_key(buffer, sample_id, "x_star_key")
     assert key is not None
     written = buffer.get([sample_id]).x_target[0].copy()
-    _corrupt(buffer, key)
+    corrupt_blob(buffer, key)
     buffer.get(ids)  # training's read meets it
     assert buffer.stale_ids(stage1.version) == [sample_id]
 
     second = regenerate_buffer(buffer, stage1, "stale")
     assert (second.candidates, second.processed, second.skipped) == (1, 1, [])
     # The same version fills the same x_star: the same key, written afresh instead of left corrupt under it.
-    assert _x_star_key(buffer, sample_id) == key and buffer.blobs.problem(key) is None
+    assert stored_key(buffer, sample_id, "x_star_key") == key and buffer.blobs.problem(key) is None
     rebuilt = buffer.get([sample_id])
     assert rebuilt.has_x_star[0] and np.array_equal(rebuilt.x_target[0], written)
     assert buffer.stale_ids(stage1.version) == [] and buffer.check().ok

@@ -2,22 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
-import pytest
-
 from replay import queries
-from replay.buffer import BufferConfig, ReplayBuffer
+from replay.buffer import ReplayBuffer
 from replay.db import session_factory
 from tests.replay.helpers import fake_sha, make_sample
-
-
-@pytest.fixture
-def buffer(db_url: str, data_dir: Path) -> Iterator[ReplayBuffer]:
-    buf = ReplayBuffer(db_url, data_dir / "blobs", BufferConfig(val_fraction=0.0))
-    yield buf
-    buf.close()
 
 
 def test_new_samples_by_insertion_seq(buffer: ReplayBuffer) -> None:
