@@ -30,6 +30,18 @@ class BlockKL:
     match: torch.Tensor
 
 
+@dataclass(frozen=True)
+class _SampleInputs:
+    """What every block of one sampling pass reads: the encoder's activations of the partial states, which state
+    each sample is conditioned on, the noise of each block, the temperatures, and the group size bound."""
+
+    acts_partial: dict[int, torch.Tensor]
+    index: torch.Tensor
+    eps: list[torch.Tensor]
+    temperature: torch.Tensor
+    group_bytes: int | None
+
+
 class DecoderBlock(nn.Module):
     """One latent layer at ``layer.resolution``."""
 
@@ -181,22 +193,30 @@ class Decoder(nn.Module):
         run over all samples at once, and the fine ones in groups whose maps stay in the CPU's cache through the
         block's chain of convolutions and element-wise passes.
         """
+        inputs = _SampleInputs(acts_partial, index, eps, temperature, group_bytes)
+        yield from self._decode(inputs, self._start(), 0, int(index.shape[0]), 0)
+
+    def _decode(
+        self, inputs: _SampleInputs, states: dict[int, torch.Tensor], start: int, stop: int, first: int
+    ) -> Iterator[Group]:
+        """Samples ``start:stop`` from block ``first`` on, splitting into groups where ``group_bytes`` says.
+
+        A method, not a closure in ``forward_sample``: a nested function that calls itself holds itself in its own
+        closure cell, a reference cycle that kept every call's activations and the model (through ``self``) alive
+        until the next full garbage collection; on a serving API that was minutes and a model per hot swap."""
         blocks = self._typed_blocks
-
-        def decode(states: dict[int, torch.Tensor], start: int, stop: int, first: int) -> Iterator[Group]:
-            count = stop - start
-            for i in range(first, len(blocks)):
-                block = blocks[i]
-                size = block.group_size(group_bytes, eps[i].element_size())
-                if size is not None and count > size:
-                    for s in range(start, stop, size):
-                        e = min(s + size, stop)
-                        # Per-sample states are sliced; the learned start states (batch 1) broadcast as they are.
-                        sub = {r: t[s - start : e - start] if t.shape[0] == count else t for r, t in states.items()}
-                        yield from decode(sub, s, e, i)
-                    return
-                a = acts_partial[block.resolution]
-                block.forward_sample(states, a, index[start:stop], eps[i][start:stop], temperature[start:stop])
-            yield start, stop, states[self.grid_size]
-
-        yield from decode(self._start(), 0, int(index.shape[0]), 0)
+        count = stop - start
+        for i in range(first, len(blocks)):
+            block = blocks[i]
+            size = block.group_size(inputs.group_bytes, inputs.eps[i].element_size())
+            if size is not None and count > size:
+                for s in range(start, stop, size):
+                    e = min(s + size, stop)
+                    # Per-sample states are sliced; the learned start states (batch 1) broadcast as they are.
+                    sub = {r: t[s - start : e - start] if t.shape[0] == count else t for r, t in states.items()}
+                    yield from self._decode(inputs, sub, s, e, i)
+                return
+            a = inputs.acts_partial[block.resolution]
+            index, eps, temperature = inputs.index, inputs.eps[i], inputs.temperature
+            block.forward_sample(states, a, index[start:stop], eps[start:stop], temperature[start:stop])
+        yield start, stop, states[self.grid_size]

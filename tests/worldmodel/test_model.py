@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +62,25 @@ def test_sample_groups_change_nothing_but_speed(model: WorldModel, state: np.nda
         assert alone.group_bytes == budget
         for got, want in zip(alone.sample_many([state, other], [3, 6], seeds=[11, 12]), grouped, strict=True):
             np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+@pytest.mark.parametrize("group_bytes", [None, 1])
+def test_sampling_leaves_no_reference_cycle_that_keeps_the_model(state: np.ndarray, group_bytes: int | None) -> None:
+    # Issue 31's soak: the decoder's recursive closure held itself in its own cell, so every pass left a cycle that
+    # kept its activations and the network alive until a full collection (minutes on the API: a model per swap).
+    # With the collector off, the network must die with its last reference. 1 byte exercises the group split.
+    torch.manual_seed(0)
+    model = WorldModel(HierarchicalVAE(PRESETS["tiny"]), "tiny", torch.device("cpu"), group_bytes=group_bytes)
+    gc.collect()
+    gc.disable()
+    try:
+        model.sample(state, n=3, seed=1)
+        decoder = weakref.ref(model.network.decoder)  # most of the weights; the cycle held it, not its parent
+        del model
+        assert decoder() is None, "a sampling pass left a cycle holding the decoder"
+        assert gc.collect() == 0, "a sampling pass left cyclic garbage"
+    finally:
+        gc.enable()
 
 
 def test_mixture_head_samples_read_their_own_uniforms_in_every_group(state: np.ndarray) -> None:
