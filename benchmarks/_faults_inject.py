@@ -57,12 +57,16 @@ class Context:
 
     def running(self, kind: str, ready: Callable[[JobRow], bool] = lambda _: True) -> JobRow | None:
         """A running job of ``kind`` whose owner is one of the stack's workers and for which ``ready`` holds."""
+        rows = self.running_jobs()
+        return next((r for r in rows if r.kind == kind and r.worker in self.stack.procs and ready(r)), None)
+
+    def running_jobs(self) -> list[JobRow]:
+        """Every running job (none while the database is down)."""
         try:
             with self.db() as session:
-                rows = session.scalars(select(JobRow).where(JobRow.kind == kind, JobRow.status == "running")).all()
+                return list(session.scalars(select(JobRow).where(JobRow.status == "running")).all())
         except Exception:  # the database is down for a moment (a restart fault of an earlier round)
-            return None
-        return next((r for r in rows if r.worker in self.stack.procs and ready(r)), None)
+            return []
 
     def job(self, job_id: int) -> JobRow:
         with self.db() as session:
@@ -202,10 +206,22 @@ def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
     job = _ingesting(ctx)
     name = str(job.worker)
     proc = ctx.stack.procs[name]
+    others: list[str] = []  # what the other workers were running while the job waited, for a miss's reason
+
+    def taken() -> bool:
+        for row in ctx.running_jobs():
+            if row.worker != name:
+                doing = f"{row.kind} ({(row.progress or {}).get('stage', '')})"
+                if doing not in others:
+                    others.append(doing)
+        return ctx.job(job.id).worker != name
+
     start = time.monotonic()
     proc.send_signal(signal.SIGSTOP)
     try:
-        wait(lambda: ctx.job(job.id).worker != name, 3 * LEASE_S + 30, f"job {job.id} taken from {name}")
+        wait(taken, 3 * LEASE_S + 30, f"job {job.id} taken from {name}")
+    except FaultMissed as exc:
+        raise FaultMissed(f"{exc}; the other worker ran {', '.join(others) or 'nothing'} meanwhile") from exc
     finally:
         proc.send_signal(signal.SIGCONT)
     end = time.monotonic()

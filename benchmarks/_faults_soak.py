@@ -58,6 +58,7 @@ class SoakRecord:
     t_s: list[float] = field(default_factory=list)
     rss_mb: dict[str, list[float]] = field(default_factory=dict)
     open_files: list[int] = field(default_factory=list)  # all the stack's processes together
+    open_files_by_process: dict[str, list[int]] = field(default_factory=dict)  # the same, each process's own
     connections: list[int] = field(default_factory=list)
     folder_mb: list[float] = field(default_factory=list)
 
@@ -90,6 +91,7 @@ class SoakRecord:
             "t_s": self.t_s,
             "rss_mb": self.rss_mb,
             "open_files": self.open_files,
+            "open_files_by_process": self.open_files_by_process,
             "connections": self.connections,
             "folder_mb": self.folder_mb,
         }
@@ -99,7 +101,14 @@ class SoakRecord:
     def read_series(cls, path: Path) -> SoakRecord:
         """What :meth:`write_series` wrote."""
         data = json.loads(path.read_text())
-        return cls(data["t_s"], data["rss_mb"], data["open_files"], data["connections"], data["folder_mb"])
+        return cls(
+            data["t_s"],
+            data["rss_mb"],
+            data["open_files"],
+            data.get("open_files_by_process", {}),  # not in series written before it was recorded
+            data["connections"],
+            data["folder_mb"],
+        )
 
 
 def soak(
@@ -120,7 +129,10 @@ def soak(
             pids = {name: proc.pid for name, proc in stack.procs.items() if proc.poll() is None}
             for name, pid in pids.items():
                 samples.rss_mb.setdefault(name, []).append(_rss_mb(pid))
-            samples.open_files.append(sum(_open_files(pid) for pid in pids.values()))
+            files = {name: _open_files(pid) for name, pid in pids.items()}
+            for name, count in files.items():
+                samples.open_files_by_process.setdefault(name, []).append(count)
+            samples.open_files.append(sum(files.values()))
             with engine.connect() as conn:
                 query = text("SELECT count(*) FROM pg_stat_activity WHERE datname = 'pwm'")
                 samples.connections.append(int(conn.execute(query).scalar_one()) - 1)  # not this one
