@@ -9,6 +9,7 @@ while a burst of sampling requests runs beside them.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -93,10 +94,13 @@ def _p99(values: list[float]) -> float:
     return float(np.percentile(np.asarray(values), 99)) if values else float("nan")
 
 
-def _probe_loop(url: str, stop: Any, out: Any) -> None:
-    """Poll ``/healthz`` and ``/readyz`` back to back until ``stop`` is set; send the latencies (ms) to ``out``."""
+def _probe_loop(url: str, go: Any, stop: Any, out: Any) -> None:
+    """Poll ``/healthz`` and ``/readyz`` back to back from ``go`` until ``stop`` is set; send the latencies (ms)
+    to ``out``."""
     timings: dict[str, list[float]] = {"healthz": [], "readyz": []}
     with httpx.Client(timeout=10) as client:
+        client.get(f"{url}/healthz")  # the connection is open before the burst
+        go.wait()
         while not stop.is_set():
             for path in timings:
                 start = time.perf_counter()
@@ -107,20 +111,12 @@ def _probe_loop(url: str, stop: Any, out: Any) -> None:
     out.close()
 
 
-def health_burst(url: str, grid_size: int, requests: int = 200, clients: int = 4) -> dict[str, float]:
-    """p50/p99 of ``/healthz`` and ``/readyz`` (ms) polled back to back while ``requests`` sampling requests run
-    from ``clients`` threads; also how many of those sampling requests were not answered 200.
-
-    The prober is a process of its own, as an orchestrator's probe is: polled from a thread beside the sampling
-    clients, it also timed its own wait for this interpreter's GIL, which the client threads hold while they
-    encode and read bodies."""
-    body = blank_request(grid_size, seed=1)
-    context = multiprocessing.get_context("spawn")
-    stop = context.Event()
-    receive, send = context.Pipe(duplex=False)
-    prober = context.Process(target=_probe_loop, args=(url, stop, send), daemon=True)
-    prober.start()
-    send.close()
+def _burst(url: str, body: dict[str, object], requests: int, clients: int, niceness: int, go: Any, out: Any) -> None:
+    """Post ``requests`` sampling requests from ``clients`` threads at ``niceness`` (``go`` set as they start);
+    send (statuses, seconds)."""
+    if niceness:
+        os.nice(niceness)
+    go.set()
 
     def one(_: int) -> int:
         try:
@@ -128,10 +124,38 @@ def health_burst(url: str, grid_size: int, requests: int = 200, clients: int = 4
         except httpx.HTTPError:
             return 0
 
+    started = time.monotonic()
+    with ThreadPoolExecutor(clients) as pool:
+        statuses = list(pool.map(one, range(requests)))
+    out.send((statuses, time.monotonic() - started))
+    out.close()
+
+
+def health_burst(
+    url: str, grid_size: int, requests: int = 200, clients: int = 4, client_niceness: int = 0
+) -> dict[str, float]:
+    """p50/p99 of ``/healthz`` and ``/readyz`` (ms) polled back to back while ``requests`` sampling requests run
+    from ``clients`` threads; also how many of those sampling requests were not answered 200, and their rate.
+
+    The prober and the sampling clients are processes of their own, as an orchestrator's probe and a robot are:
+    polled from a thread beside the clients, the prober also timed its own wait for their interpreter's lock.
+    ``client_niceness`` runs the clients below the service's priority: on a 2-core machine, clients that encode and
+    decode their bodies at the service's priority take the CPU a remote client would not (both are reported)."""
+    body = blank_request(grid_size, seed=1)
+    context = multiprocessing.get_context("spawn")
+    go, stop = context.Event(), context.Event()
+    receive, send = context.Pipe(duplex=False)
+    prober = context.Process(target=_probe_loop, args=(url, go, stop, send), daemon=True)
+    prober.start()
+    send.close()
+    answers, sent = context.Pipe(duplex=False)
+    args = (url, body, requests, clients, client_niceness, go, sent)
+    burst = context.Process(target=_burst, args=args, daemon=True)
     try:
-        time.sleep(1.0)  # the prober's interpreter starts before the burst does
-        with ThreadPoolExecutor(clients) as pool:
-            statuses = list(pool.map(one, range(requests)))
+        burst.start()
+        sent.close()
+        statuses, burst_s = answers.recv()
+        burst.join(timeout=10)
     finally:
         stop.set()
     timings: dict[str, list[float]] = receive.recv() if receive.poll(30) else {"healthz": [], "readyz": []}
@@ -140,4 +164,5 @@ def health_burst(url: str, grid_size: int, requests: int = 200, clients: int = 4
     out |= {f"{path}_p50_ms": float(np.median(values)) for path, values in timings.items() if values}
     out["probes"] = float(sum(len(v) for v in timings.values()))
     out["sample_not_200"] = float(sum(1 for s in statuses if s != 200))
+    out["sample_rps"] = requests / burst_s  # what the probes' latency was bought with: a slower burst is easier
     return out

@@ -136,17 +136,25 @@ def _restart_dead(stack: Stack, row: FaultRow) -> list[str]:
     return dead
 
 
+# The second burst's sampling clients run below the service: on the 2-core machine, clients at its priority take
+# the CPU from its event loop that a robot's client, on the robot, would not (benchmarks.bench_faults_health).
+CLIENT_NICENESS = 10
+
+
 def _health(stack: Stack, grid_size: int) -> None:
-    burst = health_burst(stack.url, grid_size)
-    print(
-        f"health during a 200-request sampling burst: /healthz p99 {burst['healthz_p99_ms']:.1f} ms, "
-        f"/readyz p99 {burst['readyz_p99_ms']:.1f} ms ({burst['probes']:.0f} probes; "
-        f"{burst['sample_not_200']:.0f} sampling requests not 200)",
-        flush=True,
-    )
-    for path in ("healthz", "readyz"):
-        record(f"health /{path} p99", burst[f"{path}_p99_ms"], "ms", baseline="target", baseline_value=20.0)
-        record(f"health /{path} p50", burst[f"{path}_p50_ms"], "ms", baseline="target", baseline_value=20.0)
+    for niceness in (0, CLIENT_NICENESS):
+        burst = health_burst(stack.url, grid_size, client_niceness=niceness)
+        clients = f", clients niced by {niceness}" if niceness else ""
+        print(
+            f"health during a 200-request sampling burst{clients}: /healthz p99 {burst['healthz_p99_ms']:.1f} ms, "
+            f"/readyz p99 {burst['readyz_p99_ms']:.1f} ms ({burst['probes']:.0f} probes; "
+            f"{burst['sample_not_200']:.0f} sampling requests not 200; {burst['sample_rps']:.1f} samples/s)",
+            flush=True,
+        )
+        for path in ("healthz", "readyz"):
+            for stat in ("p99", "p50"):
+                name = f"health /{path} {stat}{clients}"
+                record(name, burst[f"{path}_{stat}_ms"], "ms", baseline="target", baseline_value=20.0)
 
 
 @contextmanager

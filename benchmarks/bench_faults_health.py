@@ -1,10 +1,16 @@
-"""``/healthz`` and ``/readyz`` during a 200-request sampling burst, with the API's inference threads at the event
-loop's priority (``threads.api_niceness`` 0, the baseline) and below it (the default), in the same run.
+"""``/healthz`` and ``/readyz`` during a 200-request sampling burst, per inference setting of the API, in the same run:
+the product default (ONNX Runtime, inference threads niced by ``threads.api_niceness``), the same with the sampling
+clients niced below the service (a robot's client runs on the robot, not beside the API on its 2 cores), the PyTorch
+backend (what the fault benchmark's stack serves with) and, in full mode, PyTorch with inference at the event loop's
+priority.
 
-One ``pwm serve`` (SQLite, the shipped base model, the PyTorch backend so that no ONNX export runs first) per
-setting, started in turn; each burst is 4 client threads posting ``POST /v1/sample`` (n = 1, 64² state) while one
-thread polls both probes back to back (``benchmarks._faults_load.health_burst``). The settings alternate (0, 10,
-0, 10 in full mode) so that a drift of the shared machine's load hits both. Target (issue 31): p99 <= 20 ms.
+One ``pwm serve`` (SQLite, the shipped base model) per arm, started in turn; each burst is 4 client threads posting
+``POST /v1/sample`` (n = 1, 64² state) while one thread polls both probes back to back
+(``benchmarks._faults_load.health_burst``). The arms alternate (twice each in full mode) so that a drift of the
+shared machine's load hits all of them. Target (issue 31): p99 <= 20 ms.
+
+Why the backend matters: ONNX Runtime runs a whole pass in C++ without the interpreter lock, while a PyTorch pass
+interleaves hundreds of small operators with Python, each taking the lock back from the event loop.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import statistics
 import subprocess
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -25,14 +32,31 @@ from benchmarks._results import record
 GRID = 64  # the default grid, the shipped base model's
 
 
-def _serve(folder: Path, niceness: int) -> tuple[subprocess.Popen[bytes], str]:
+CLIENT_NICENESS = 10  # the "clients below the service" arm's
+
+
+@dataclass(frozen=True)
+class Arm:
+    env: dict[str, str]  # the API's settings, as environment variables over the defaults
+    client_niceness: int = 0  # the sampling clients' (benchmarks._faults_load.health_burst)
+
+
+DEFAULT = "onnxruntime (the default)"
+DEFAULT_CLIENTS_NICED = f"onnxruntime (the default), clients niced by {CLIENT_NICENESS}"
+PYTORCH = "pytorch"
+PYTORCH_LOOP_PRIORITY = "pytorch, inference at the loop's priority"
+ARMS: dict[str, Arm] = {
+    DEFAULT: Arm({}),
+    DEFAULT_CLIENTS_NICED: Arm({}, CLIENT_NICENESS),
+    PYTORCH: Arm({"PWM_INFERENCE__BACKEND": "pytorch"}),
+    PYTORCH_LOOP_PRIORITY: Arm({"PWM_INFERENCE__BACKEND": "pytorch", "PWM_THREADS__API_NICENESS": "0"}),
+}
+
+
+def _serve(folder: Path, arm: dict[str, str]) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("PWM_")}
-    env.update(
-        PWM_DATA_DIR=str(folder),
-        PWM_INFERENCE__BACKEND="pytorch",
-        PWM_THREADS__API_NICENESS=str(niceness),
-    )
+    env.update(PWM_DATA_DIR=str(folder), **arm)
     log = (folder / "serve.log").open("wb")
     argv = [pwm_script(), "serve", "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(argv, env=env, stdout=log, stderr=log)
@@ -52,32 +76,52 @@ def _serve(folder: Path, niceness: int) -> tuple[subprocess.Popen[bytes], str]:
 
 
 def main(quick: bool) -> None:
-    order = [0, 10] if quick else [0, 10, 0, 10]
-    p99: dict[int, list[float]] = {0: [], 10: []}
+    names = [DEFAULT, DEFAULT_CLIENTS_NICED, PYTORCH] if quick else list(ARMS) * 2
+    p99: dict[str, list[float]] = {name: [] for name in names}
     with tempfile.TemporaryDirectory(prefix="pwm-health-") as tmp:
-        for i, niceness in enumerate(order):
+        for i, name in enumerate(names):
             folder = Path(tmp) / f"run-{i}"
             folder.mkdir()
-            proc, url = _serve(folder, niceness)
+            arm = ARMS[name]
+            proc, url = _serve(folder, arm.env)
             try:
-                burst = health_burst(url, GRID)
+                burst = health_burst(url, GRID, client_niceness=arm.client_niceness)
             finally:
                 stop_pwm(proc)
             worst = max(burst["healthz_p99_ms"], burst["readyz_p99_ms"])
-            p99[niceness].append(worst)
+            p99[name].append(worst)
             print(
-                f"niceness {niceness:>2}: /healthz p99 {burst['healthz_p99_ms']:.1f} ms, /readyz p99 "
+                f"{name}: /healthz p99 {burst['healthz_p99_ms']:.1f} ms, /readyz p99 "
                 f"{burst['readyz_p99_ms']:.1f} ms, p50 {burst['healthz_p50_ms']:.1f} / {burst['readyz_p50_ms']:.1f} ms "
-                f"({burst['probes']:.0f} probes, {burst['sample_not_200']:.0f} sampling requests not 200)",
+                f"({burst['probes']:.0f} probes, {burst['sample_not_200']:.0f} sampling requests not 200, "
+                f"{burst['sample_rps']:.1f} samples/s)",
                 flush=True,
             )
-    before, after = statistics.median(p99[0]), statistics.median(p99[10])
-    print(f"worst probe p99: {after:.1f} ms with inference niced by 10, {before:.1f} ms at the loop's priority")
+    worst = {name: statistics.median(values) for name, values in p99.items()}
+    for name, value in worst.items():
+        print(f"worst probe p99, {name}: {value:.1f} ms")
     record(
-        "probe p99 during a sampling burst, inference niced by 10",
-        after,
+        "probe p99 during a sampling burst, default (ONNX Runtime)",
+        worst[DEFAULT],
         "ms",
-        baseline="inference at the loop's priority (same run)",
-        baseline_value=before,
+        baseline="PyTorch backend (same run)",
+        baseline_value=worst[PYTORCH],
         note="target 20 ms",
     )
+    record(
+        f"probe p99 during a sampling burst, default, clients niced by {CLIENT_NICENESS}",
+        worst[DEFAULT_CLIENTS_NICED],
+        "ms",
+        baseline="clients at the service's priority (same run)",
+        baseline_value=worst[DEFAULT],
+        note="target 20 ms",
+    )
+    if PYTORCH_LOOP_PRIORITY in worst:
+        record(
+            "probe p99 during a sampling burst, PyTorch, inference niced by 10",
+            worst[PYTORCH],
+            "ms",
+            baseline="inference at the loop's priority (same run)",
+            baseline_value=worst[PYTORCH_LOOP_PRIORITY],
+            note="target 20 ms",
+        )
