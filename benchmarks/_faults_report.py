@@ -118,19 +118,23 @@ FINDINGS = """\
   folders and prunes old versions locally and in the bucket; published versions hold config, EMA and state only).
   Two 30-minute soaks on the 2-core machine, each beside other work: before retention the data folders grew 6.8 GB,
   with it 1.2 GB (uploads, the buffer and the versions kept are what still grows).
-- **The soak's memory and file figures miss their targets** (open). Found and fixed on the way: the request
-  batcher held the last pass's model while it waited, so a swapped-out model stayed alive
-  (`tests/service/test_memory_release.py`); freed heap now goes back to the OS after a swap and after a worker's
-  jobs, with malloc capped at 2 arenas (`python -m benchmarks memory`: +0.97 -> +0.23 MB per ONNX swap, +1.22 ->
-  +0.29 MB per worker round); the soak's figures are a robust slope through per-window minima and medians of the
-  first and last 10 % (a least-squares line through a worker's sawtooth had read -72 and +9 MB/h for two identical
-  workers), and its load no longer stops early (a cap of one upload a minute had left its last 6 minutes idle,
-  which is what the earlier 0.47-0.57 open-files ratios compared). The soak above (30 minutes beside the suite)
-  still reads 302 MB/h for the API, 10 MB/h per worker and open files at 0.80: the API's RSS is a sawtooth of ~9
-  minutes (631 -> 762, back to 649, -> 772, back to 648, -> 786 MB), so its cycle minima are flat but 8 windows of
-  3 minutes see mostly its rise, and 30 minutes hold three cycles; the workers' minima rose 563 -> 573 MB, most of
-  it in the first 10 minutes; open files swing between 53 and 66 with what the workers hold open. Next: find what
-  the API accumulates for 9 minutes and frees at once, and a soak of hours with the slope through cycle minima.
+- **Every PyTorch sampling pass left a reference cycle holding the decoder** (fixed): the decoder's recursive
+  closure held itself in its own cell, so each pass's activations and, through them, the decoder's weights stayed
+  alive until the interpreter's next full collection, which in a process of millions of objects comes minutes
+  apart. A census of the soaking API (through gdb) counted 10 live networks before `gc.collect()` and 1 after: the
+  API's RSS was a sawtooth of ~9 minutes, ~10 MB a swap, and the soak above it read 302 MB/h. The recursion is a
+  method now (`tests/worldmodel/test_model.py::test_sampling_leaves_no_reference_cycle_that_keeps_the_model`, which
+  fails without it); ONNX Runtime's path had no such cycle. Earlier on the way: the request batcher held the last
+  pass's model while it waited (`tests/service/test_memory_release.py`); freed heap goes back to the OS after a swap
+  and after a worker's jobs, with malloc capped at 2 arenas (`python -m benchmarks memory`); the soak's figures
+  are a robust slope through per-window minima and medians of the first and last 10 %, and its load runs to its
+  end.
+- **The soak's RSS slopes still miss 5 MB/h** (open). The 30-minute soak above, after the fix, beside other
+  benchmarks: the API's per-window minima 576, 575, 575, 578, 579, 579, 578, 579 MB (11.5 MB/h: 3 MB in 24
+  minutes, flat for its last 15), the workers' 562 -> 568 and 573 -> 571-581 MB (15-16 MB/h: about 6 MB in 24
+  minutes); open files (0.985, each process's count kept in the series: API 16, workers 24-25) and database
+  connections (1.0) now meet theirs. A few MB over 24 minutes cannot tell a cache filling up (SQLAlchemy's
+  statement cache, the math libraries' kernel caches) from a slow leak; a soak of an hour or more can.
 - Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
   benchmark runs with 10 s leases, the product's default is 60 s.
 """
