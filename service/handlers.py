@@ -425,24 +425,39 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
     ).table
 
 
+# Progress key of a road-labeller job: the training's summary once done (kept across a yield or a re-claim).
+LABELLER_DONE = "labeller_done"
+
+
 def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Train, gate and maybe promote a road-labeller version on the labelled logs, then re-label the samples an
-    older labeller or the geometric fallback labelled (payload ``relabel_only``: skip the training)."""
+    older labeller or the geometric fallback labelled (payload ``relabel_only``: skip the training).
+
+    Gives way to an upload waiting for this worker: before the training once (what it collected is not kept, so a
+    second yield could starve it), and between the re-labelled logs every time (a log done stays done); a piece
+    after a yield skips the training it finished."""
     from service.road_labeller import relabel_buffer, train_road_labeller
 
-    result: dict[str, Any] = {}
-    if not RoadLabellerPayload.model_validate(ctx.job.payload).relabel_only:
+    trained = ctx.job.progress.get(LABELLER_DONE)
+    if not isinstance(trained, dict):
+        trained = {}
+        if not RoadLabellerPayload.model_validate(ctx.job.payload).relabel_only:
+            if yields_of(ctx.job) == 0 and ctx.should_yield():
+                raise JobYieldedError("road labeller gave way to queued ingestion before its training")
 
-        def on_progress(stage: str, done: int, total: int) -> None:
-            ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
+            def on_progress(stage: str, done: int, total: int) -> None:
+                ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
 
-        result = train_road_labeller(rt, on_progress=on_progress)
+            trained = train_road_labeller(rt, on_progress=on_progress)
+        ctx.report(**{LABELLER_DONE: trained})  # each piece's progress starts empty: carried on to the next one
 
     def on_relabel(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="road labeller: re-label", logs_done=done, logs_total=total).dump())
 
-    result["relabelled"] = relabel_buffer(rt, on_progress=on_relabel)
-    return result  # plain JSON values all the way down (scores are floats, names strings)
+    relabelled = relabel_buffer(rt, on_progress=on_relabel, should_stop=ctx.should_yield)
+    if relabelled.get("stopped"):
+        raise JobYieldedError(f"re-labelling gave way to queued ingestion after {relabelled['logs']} logs")
+    return {**trained, "relabelled": relabelled}  # plain JSON values all the way down
 
 
 def handle_where_next(ctx: JobContext, rt: Runtime) -> dict[str, Any]:

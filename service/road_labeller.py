@@ -216,10 +216,18 @@ def train_road_labeller(
     }
 
 
-def relabel_buffer(rt: Runtime, *, on_progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+def relabel_buffer(
+    rt: Runtime,
+    *,
+    on_progress: Callable[[int, int], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
     """Re-label every log of the runtime's buffer holding samples of another labeller version or of the geometric
     fallback with the promoted labeller; only those samples change. Resumable: a log done is no longer stale. With
-    the runtime's ``uploads`` (hosts sharing a bucket) a log another host took is fetched from the bucket."""
+    the runtime's ``uploads`` (hosts sharing a bucket) a log another host took is fetched from the bucket.
+
+    ``should_stop``, asked between logs after the first (so every pass re-labels at least one), ends the pass early
+    with ``stopped`` true in the summary; the logs left stay stale for the next pass."""
     from service.ingestion import get_ingest_config
 
     settings, buffer = rt.settings, rt.buffer
@@ -228,7 +236,12 @@ def relabel_buffer(rt: Runtime, *, on_progress: Callable[[int, int], None] | Non
         return {"version": None, "logs": 0, "samples": 0, "reason": "no road labeller promoted"}
     stale = buffer.relabel_stale_logs(labeller.version)
     changed = skipped = 0
+    stopped = False
     for i, log_id in enumerate(stale):
+        if i and should_stop is not None and should_stop():
+            stopped = True
+            stale = stale[:i]
+            break
         if on_progress is not None:
             on_progress(i, len(stale))
         record = buffer.log(log_id)
@@ -246,7 +259,8 @@ def relabel_buffer(rt: Runtime, *, on_progress: Callable[[int, int], None] | Non
                     changed += buffer.relabel(log_id, batch)
                     batch = []
         changed += buffer.relabel(log_id, batch)
-    return {"version": labeller.version, "logs": len(stale) - skipped, "logs_missing": skipped, "samples": changed}
+    summary = {"version": labeller.version, "logs": len(stale) - skipped, "logs_missing": skipped, "samples": changed}
+    return {**summary, "stopped": True} if stopped else summary
 
 
 def labeller_job_due(

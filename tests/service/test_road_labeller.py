@@ -313,3 +313,93 @@ def test_a_host_without_the_uploading_replicas_disk_trains_and_relabels_from_the
         relabelled = relabel_buffer(rt_b)
         assert relabelled == {"version": version, "logs": 1, "logs_missing": 0, "samples": len(unl_ids)}
         assert _sources(buffer)[("learned", version)] == len(unl_ids)
+
+
+def _second_unlabelled(tmp_path: Path) -> Path:
+    from sim.log import SimConfig, simulate_log
+
+    path = tmp_path / "unlabelled-14.mcap"
+    small = {"world": "grid", "duration_s": 6.0, "beams": 16, "columns": 720, "moving_cars": 2, "size_m": 300.0}
+    simulate_log(path, SimConfig(seed=14, labels=False, **small))
+    return path
+
+
+def test_relabelling_stops_between_logs_when_asked_and_the_next_pass_does_the_rest(
+    tmp_path: Path, drives: Drives
+) -> None:
+    # Issue 31: a re-labelling pass re-ingests every stale log and used to run to its end, so an upload (or a
+    # job orphaned by a frozen worker) waited for all of them. Asked between logs, never before the first.
+    settings = _settings(tmp_path)
+    with open_runtime(settings) as rt:
+        ingest_into_buffer(drives.unlabelled, rt.buffer, settings)
+        ingest_into_buffer(_second_unlabelled(tmp_path), rt.buffer, settings)
+        version = _make_labeller(settings, rt.registry, seed=1)
+        asked: list[int] = []
+
+        def stop() -> bool:
+            asked.append(len(rt.buffer.relabel_stale_logs(version)))
+            return True
+
+        first = relabel_buffer(rt, should_stop=stop)
+        assert first["stopped"] is True and first["logs"] == 1, first
+        assert asked == [1]  # asked once, after the first log was done
+        assert len(rt.buffer.relabel_stale_logs(version)) == 1
+        rest = relabel_buffer(rt, should_stop=lambda: False)
+        assert "stopped" not in rest and rest["logs"] == 1 and rest["samples"] > 0
+        assert rt.buffer.relabel_stale_logs(version) == []
+        assert {source for source, _ in _sources(rt.buffer)} == {"learned"}
+        assert rt.buffer.check().ok
+
+
+def test_a_road_labeller_job_gives_way_to_an_upload_while_relabelling_and_does_not_train_again(
+    tmp_path: Path, drives: Drives
+) -> None:
+    """The whole job in a worker: it trains once, starts re-labelling, an upload arrives, the job goes back to the
+    queue between two logs (not failed), the upload is ingested, and the next piece re-labels what is left with
+    the training's summary carried over, registering no second version."""
+    import threading
+
+    from service.assembly import build_worker
+    from service.embedded import queue_local_log
+    from service.job_payloads import RoadLabellerPayload
+    from service.jobs import JobKind
+    from sim.log import SimConfig, simulate_log
+    from tests.service.conftest import wait_for
+
+    upload = tmp_path / "upload-15.mcap"
+    small = {"world": "grid", "duration_s": 4.0, "beams": 16, "columns": 720, "moving_cars": 0, "size_m": 300.0}
+    simulate_log(upload, SimConfig(seed=15, **small))
+    settings = _settings(tmp_path)
+    worker, rt = build_worker(settings, name="only-worker", policy=False)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, kwargs={"stop": stop}, daemon=True)
+    try:
+        for path in (*drives.labelled, drives.unlabelled, _second_unlabelled(tmp_path)):
+            ingest_into_buffer(path, rt.buffer, settings)
+        promoted = _make_labeller(settings, rt.registry, seed=1)  # what re-labels if the trained one is rejected
+        versions_before = len(rt.registry.list(ROAD_LABELLER))
+        job = rt.queue.enqueue(JobKind.ROAD_LABELLER, RoadLabellerPayload(key="train:test").dump())
+        thread.start()
+
+        def training() -> bool:  # past the check before the training: the upload is met between two logs
+            return "road labeller" in str(rt.queue.get(job.id).progress.get("stage"))
+
+        wait_for(training, 120, "the road-labeller job to start")
+        _, ingest_id, _ = queue_local_log(rt, upload)
+        wait_for(lambda: rt.queue.get(ingest_id).status != "queued", 60, "the upload's ingestion to start")
+        gave_way = rt.queue.get(job.id)
+        assert gave_way.status == "queued" and gave_way.error is None, gave_way  # given back, not failed
+        assert "re-label" in str(gave_way.progress.get("stage")) and "labeller_done" in gave_way.progress
+
+        done = wait_for(lambda: (j := rt.queue.get(job.id)).status in ("done", "failed") and j, 120, "the job")
+        assert done.status == "done", done.error
+        assert rt.queue.get(ingest_id).status == "done"
+        assert len(rt.registry.list(ROAD_LABELLER)) == versions_before + 1  # trained once, by the first piece
+        assert done.result["version"] is not None and done.result["relabelled"]["logs"] >= 1
+        current = promoted_labeller(rt.registry, settings)  # the made one, or the trained one if its gate passed
+        assert current is not None and current.version in (promoted, done.result["version"])
+        assert rt.buffer.relabel_stale_logs(current.version) == []  # every log re-labelled, over both pieces
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+        rt.close()
