@@ -54,32 +54,37 @@ FINDINGS = """\
 - **A PostgreSQL restart took both workers down** (fixed): a job that crashed while the database was down could
   not record its failure, and that error left the worker's loop, so the process exited. The loop now logs it,
   waits and goes on; the job resumes once its lease expires (`tests/service/test_worker_database_restart.py`).
-- **Probes during a sampling burst**: `/readyz` meets the 20 ms target, `/healthz` does not yet (open). `/readyz`
+- **Probes during a sampling burst**: met on a quiet machine, not under the fault run's load (open). `/readyz`
   pinged the database on every probe, a hop to a worker thread and back that waited for the interpreter lock the
   sampling requests' parsing and encoding hold; it now answers from a monitor thread that pings every
   `api.readiness_interval_s` (1 s) and is not ready once that answer is older than 3 intervals + 2 s
   (`tests/api/test_readiness.py`: 503 within seconds of the database going away, 200 again after). Worker
   processes nice themselves (`threads.worker_niceness`, 10; `tests/service/test_worker_priority.py`), so a round
   trained beside the API leaves its loop the CPU; the API's sampling and loading threads were niced already. The
-  prober is now a process of its own, as an orchestrator's is (from a thread beside the sampling clients it timed
-  its own interpreter's lock too). In the full run above, on the 2-core machine with other benchmarks beside it
-  (load 3-8): `/readyz` p99 18.8 ms (57 ms in the previous session's quick run), `/healthz` p99 26.7 ms (25 ms),
-  medians 2-3 ms. `python -m benchmarks faults_health` on the same machine swings with its load: p99 9-20 ms for
-  both at a load of 1-2, 30-50 ms at 8-9, with inference niced or not; a shorter interpreter switch interval and a
-  niced default thread pool made no difference we could measure. What is left is the loop waiting for a core or
-  for the lock at the machine's load, not work of its own; next: sampling in a process of its own, so the API's
-  interpreter holds nothing but the loop.
+  prober and the sampling clients are processes of their own, as an orchestrator's probe and a robot are, and the
+  prober times only the burst. `python -m benchmarks faults_health` (full mode, quiet 2-core machine, every arm
+  twice): worst of `/healthz` and `/readyz` p99 14.5 ms on the default (ONNX Runtime; 12.9 and 16.1 ms), 14.5 ms
+  on PyTorch, 13.9 ms with PyTorch inference at the loop's priority, and 7.5 ms with the sampling clients niced
+  below the service (4 client threads that encode and decode bodies at the service's priority take CPU from its
+  loop that a remote client would not); medians 1.4-3.4 ms. The backend made no difference to the probes (ONNX
+  Runtime samples 33-36 requests/s against 19-27). The fault run's burst is measured both ways too: in the quick
+  run of `.ci/run` at `c5df200`, beside a soak of its own stack (two stacks on 2 cores), `/healthz` p99 31.4 ms
+  and `/readyz` 22.8 ms with clients at the service's priority, 21.2 and 14.5 ms with them niced. What is left is
+  the loop waiting for a core on a machine running two services and a load generator; next: sampling in a process
+  of its own, so that the API's interpreter holds nothing but the loop.
 - **SIGSTOP past the lease was missed** in every quick run of the previous session (fixed): the frozen worker's
   ingestion job, still `running` with its lease run out, waited for the other worker's whole round, because a
   training job gave way only to *queued* ingestion. It now gives way to any ingestion another worker could claim
   (queued, or past its lease), so the job is taken over within a lease and a second
   (`tests/service/test_uploads_first.py`). A round's x_star regeneration did not give way at all; it now stops
-  between batches for a queued upload and resumes where it stopped, with the stage 1 it trained. Stage 1's own
-  training, the road labeller, an ingestion and an evaluation that already gave way once still run to their end, so
-  the fault can miss its moment while the other worker is in one of those; the benchmark then tries the fault again
-  (3 tries a round). In the full run 4 of 9 tries missed (the other worker did not take the job over within 3
-  leases + 30 s), and every round landed within its 3 tries; which of those jobs held the other worker each time
-  was not recorded.
+  between batches for a queued upload and resumes where it stopped, with the stage 1 it trained. A road-labeller
+  job now gives way once before its training and between re-labelled logs every time
+  (`tests/service/test_road_labeller.py`). Stage 1's own training, the labeller's training, an ingestion and an
+  evaluation that already gave way once still run to their end, so the fault can miss its moment while the other
+  worker is in one of those; the benchmark then tries the fault again (3 tries a round). In the full run above 4 of
+  9 tries missed (the other worker did not take the job over within 3 leases + 30 s) and every round landed within
+  its 3 tries; a miss now names what the other worker ran meanwhile. In the quick run of `.ci/run` at `c5df200`
+  the first try landed, taken over 9.6 s after the SIGSTOP.
 - **A checkpoint folder half-written by a SIGKILLed worker** stayed in its run folder (a whole checkpoint's bytes);
   a full-disk fault after it counted it as its own failed write's. Retention now removes temporaries unchanged for
   an hour (`tests/service/test_retention.py`), and the full-disk check counts only temporaries of its own window.
@@ -118,23 +123,27 @@ FINDINGS = """\
   folders and prunes old versions locally and in the bucket; published versions hold config, EMA and state only).
   Two 30-minute soaks on the 2-core machine, each beside other work: before retention the data folders grew 6.8 GB,
   with it 1.2 GB (uploads, the buffer and the versions kept are what still grows).
-- **Every PyTorch sampling pass left a reference cycle holding the decoder** (fixed): the decoder's recursive
-  closure held itself in its own cell, so each pass's activations and, through them, the decoder's weights stayed
-  alive until the interpreter's next full collection, which in a process of millions of objects comes minutes
-  apart. A census of the soaking API (through gdb) counted 10 live networks before `gc.collect()` and 1 after: the
-  API's RSS was a sawtooth of ~9 minutes, ~10 MB a swap, and the soak above it read 302 MB/h. The recursion is a
+- **Every PyTorch sampling pass left a reference cycle holding the decoder** (fixed): the decoder's recursive closure
+  held itself in its own cell, so each pass's activations and, through them, the decoder's weights stayed alive until
+  the interpreter's next full collection, which in a process of millions of objects comes minutes apart. A census of
+  the soaking API (through gdb) counted 10 live networks before `gc.collect()` and 1 after: the API's RSS was a
+  sawtooth of ~9 minutes, ~10 MB a swap, and the previous session's soak read 302 MB/h from it. The recursion is a
   method now (`tests/worldmodel/test_model.py::test_sampling_leaves_no_reference_cycle_that_keeps_the_model`, which
   fails without it); ONNX Runtime's path had no such cycle. Earlier on the way: the request batcher held the last
   pass's model while it waited (`tests/service/test_memory_release.py`); freed heap goes back to the OS after a swap
-  and after a worker's jobs, with malloc capped at 2 arenas (`python -m benchmarks memory`); the soak's figures
-  are a robust slope through per-window minima and medians of the first and last 10 %, and its load runs to its
-  end.
-- **The soak's RSS slopes still miss 5 MB/h** (open). The 30-minute soak above, after the fix, beside other
-  benchmarks: the API's per-window minima 576, 575, 575, 578, 579, 579, 578, 579 MB (11.5 MB/h: 3 MB in 24
-  minutes, flat for its last 15), the workers' 562 -> 568 and 573 -> 571-581 MB (15-16 MB/h: about 6 MB in 24
-  minutes); open files (0.985, each process's count kept in the series: API 16, workers 24-25) and database
-  connections (1.0) now meet theirs. A few MB over 24 minutes cannot tell a cache filling up (SQLAlchemy's
-  statement cache, the math libraries' kernel caches) from a slow leak; a soak of an hour or more can.
+  and after a worker's jobs, with malloc capped at 2 arenas (`python -m benchmarks memory`); the soak's figures are a
+  robust slope through per-window minima and medians of the first and last 10 %, and its load runs to its end.
+- **The workers' RSS slopes still miss 5 MB/h** (open). The 60-minute soak above, after the fix (beside a CI run for
+  its first 25 minutes and other tests for a few more): the API's per-window minima 573, 572, 573, 574, 575, 575, 574,
+  576 MB (4.4 MB/h, met; a 30-minute soak just before read 11.5 MB/h from 3 MB in 24 minutes, flat for its last 15);
+  the workers' 558 -> 568 and 560 -> 568 MB (10.3 and 10.0 MB/h, a steady ~10 MB an hour). A census of the Python heap
+  of both soaking workers, 20 minutes apart (through gdb), found their object counts flat (460,848 -> 459,822 and
+  461,851 -> 459,566), so what grows is native memory (the allocator's fragments, the math libraries' caches) and not
+  Python objects; next: malloc's own statistics over a long soak, to tell freed-but-kept heap from memory in use.
+  Database connections 1.0 (met). Open files: each process's level is unchanged (API 16, each worker 25 at both ends:
+  ratios 1.00), but the stack's sum reads 0.879 against 0.9, because in the last 10 % of samples the workers were
+  between jobs (16 open) more often than just after warm-up; the per-process levels were computed from the series
+  after the run (the soak records them from now on).
 - Leases of 3 s were lost to heartbeats starved of CPU on the busy machine (a live worker's job taken over); the
   benchmark runs with 10 s leases, the product's default is 60 s.
 """

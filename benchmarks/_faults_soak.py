@@ -13,7 +13,8 @@ How each is read, so that the phase the run happens to end in does not decide it
   returns to, and their trend is the growth.
 * Open files and connections are levels: the median of the samples in the first ``LEVEL_FRACTION`` of the run after
   warm-up, against the median of its last ``LEVEL_FRACTION``. One last sample against three after warm-up, as
-  before, read what a worker happened to have open at those instants (0.47 in one soak).
+  before, read what a worker happened to have open at those instants (0.47 in one soak). Open files are read for
+  the stack as a whole and for each process.
 
 :func:`soak` also writes the raw series (``SERIES_FILE``), so a figure can be read again another way.
 """
@@ -74,7 +75,11 @@ class SoakRecord:
                 t_min, rss_min = window_minima(hours, values[start:], RSS_WINDOWS)
                 out[f"{name} RSS slope MB/h"] = theil_sen_slope(t_min, rss_min)
         width = max(1, round(len(self.t_s) * LEVEL_FRACTION))
-        for name, series in (("open files", self.open_files), ("database connections", self.connections)):
+        # The sum of open files mixes the processes' phases (a worker holds ~25 in a job, ~16 between jobs), so
+        # each process's own level is kept beside it: a leak raises one process's level, whatever the others do.
+        levels = [("open files", self.open_files), ("database connections", self.connections)]
+        levels += [(f"{name} open files", series) for name, series in self.open_files_by_process.items()]
+        for name, series in levels:
             after = series[start : start + width]
             level = float(np.median(after)) if after else float("nan")
             end = float(np.median(series[-width:])) if after else float("nan")

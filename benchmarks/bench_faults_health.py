@@ -9,8 +9,9 @@ One ``pwm serve`` (SQLite, the shipped base model) per arm, started in turn; eac
 (``benchmarks._faults_load.health_burst``). The arms alternate (twice each in full mode) so that a drift of the
 shared machine's load hits all of them. Target (issue 31): p99 <= 20 ms.
 
-Why the backend matters: ONNX Runtime runs a whole pass in C++ without the interpreter lock, while a PyTorch pass
-interleaves hundreds of small operators with Python, each taking the lock back from the event loop.
+The backend is compared because ONNX Runtime runs a whole pass in C++ without the interpreter lock, while a PyTorch
+pass interleaves hundreds of small operators with Python; measured, the probes came out the same on both
+(docs/reliability.md), and the clients' priority made the difference.
 """
 
 from __future__ import annotations

@@ -57,6 +57,21 @@ def test_open_files_are_read_as_levels_not_as_the_last_instant() -> None:
     assert 1.45 < ratio < 1.55  # about 92 open at the end against 61 just after warm-up
 
 
+def test_each_process_has_its_own_open_files_level_beside_the_sum() -> None:
+    # Two workers, each level at 25 in a job and 16 between jobs, out of phase at the end: the sum's level drops,
+    # each process's stays; a third process that leaks is seen on its own.
+    steady = [25] * SAMPLES
+    between = [25] * (SAMPLES - 20) + [16] * 20
+    leaking = [16 + i // 10 for i in range(SAMPLES)]
+    record = _record(_sawtooth(0.0, 12, True), [a + b for a, b in zip(steady, between, strict=True)])
+    record.open_files_by_process = {"worker-1": steady, "worker-2": between, "api": leaking}
+    figures = record.figures()
+    assert figures["worker-1 open files end / after warm-up"] == 1.0
+    assert figures["worker-2 open files end / after warm-up"] == 16 / 25
+    assert figures["api open files end / after warm-up"] > 1.1
+    assert figures["open files end / after warm-up"] == 41 / 50  # the sum, as before
+
+
 def test_the_raw_series_are_kept_and_give_the_same_figures(tmp_path: Path) -> None:
     record = _record(_sawtooth(2.0, 12, True), [40 if i % 3 else 70 for i in range(SAMPLES)])
     record.write_series(tmp_path / "series" / "soak.json")
