@@ -8,6 +8,7 @@ import json
 import shutil
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -38,20 +39,20 @@ class Drives:
     unlabelled: Path
 
 
-@pytest.fixture(scope="module")
-def drives(tmp_path_factory: pytest.TempPathFactory) -> Drives:
+def _drive(path: Path, seed: int, **config: Any) -> Path:
+    """A short simulated grid drive at ``path`` (``config`` over the small defaults)."""
     from sim.log import SimConfig, simulate_log
 
-    root = tmp_path_factory.mktemp("labeller-drives")
     small = {"world": "grid", "duration_s": 6.0, "beams": 16, "columns": 720, "moving_cars": 2, "size_m": 300.0}
-    labelled = []
-    for seed in (11, 12):
-        path = root / f"labelled-{seed}.mcap"
-        simulate_log(path, SimConfig(seed=seed, **small))
-        labelled.append(path)
-    unlabelled = root / "unlabelled-13.mcap"
-    simulate_log(unlabelled, SimConfig(seed=13, labels=False, **small))
-    return Drives(labelled, unlabelled)
+    simulate_log(path, SimConfig(seed=seed, **{**small, **config}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory: pytest.TempPathFactory) -> Drives:
+    root = tmp_path_factory.mktemp("labeller-drives")
+    labelled = [_drive(root / f"labelled-{seed}.mcap", seed) for seed in (11, 12)]
+    return Drives(labelled, _drive(root / "unlabelled-13.mcap", 13, labels=False))
 
 
 def _settings(tmp_path: Path, **labeller: object) -> Settings:
@@ -316,12 +317,7 @@ def test_a_host_without_the_uploading_replicas_disk_trains_and_relabels_from_the
 
 
 def _second_unlabelled(tmp_path: Path) -> Path:
-    from sim.log import SimConfig, simulate_log
-
-    path = tmp_path / "unlabelled-14.mcap"
-    small = {"world": "grid", "duration_s": 6.0, "beams": 16, "columns": 720, "moving_cars": 2, "size_m": 300.0}
-    simulate_log(path, SimConfig(seed=14, labels=False, **small))
-    return path
+    return _drive(tmp_path / "unlabelled-14.mcap", 14, labels=False)
 
 
 def test_relabelling_stops_between_logs_when_asked_and_the_next_pass_does_the_rest(
@@ -363,12 +359,9 @@ def test_a_road_labeller_job_gives_way_to_an_upload_while_relabelling_and_does_n
     from service.embedded import queue_local_log
     from service.job_payloads import RoadLabellerPayload
     from service.jobs import JobKind
-    from sim.log import SimConfig, simulate_log
     from tests.service.conftest import wait_for
 
-    upload = tmp_path / "upload-15.mcap"
-    small = {"world": "grid", "duration_s": 4.0, "beams": 16, "columns": 720, "moving_cars": 0, "size_m": 300.0}
-    simulate_log(upload, SimConfig(seed=15, **small))
+    upload = _drive(tmp_path / "upload-15.mcap", 15, duration_s=4.0, moving_cars=0)
     settings = _settings(tmp_path)
     worker, rt = build_worker(settings, name="only-worker", policy=False)
     stop = threading.Event()
