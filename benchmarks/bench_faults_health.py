@@ -101,28 +101,24 @@ def main(quick: bool) -> None:
     worst = {name: statistics.median(values) for name, values in p99.items()}
     for name, value in worst.items():
         print(f"worst probe p99, {name}: {value:.1f} ms")
-    record(
-        "probe p99 during a sampling burst, default (ONNX Runtime)",
-        worst[DEFAULT],
-        "ms",
-        baseline="PyTorch backend (same run)",
-        baseline_value=worst[PYTORCH],
-        note="target 20 ms",
-    )
-    record(
-        f"probe p99 during a sampling burst, default, clients niced by {CLIENT_NICENESS}",
-        worst[DEFAULT_CLIENTS_NICED],
-        "ms",
-        baseline="clients at the service's priority (same run)",
-        baseline_value=worst[DEFAULT],
-        note="target 20 ms",
-    )
-    if PYTORCH_LOOP_PRIORITY in worst:
-        record(
-            "probe p99 during a sampling burst, PyTorch, inference niced by 10",
-            worst[PYTORCH],
-            "ms",
-            baseline="inference at the loop's priority (same run)",
-            baseline_value=worst[PYTORCH_LOOP_PRIORITY],
-            note="target 20 ms",
-        )
+    # (figure, its arm, the baseline's name, its arm): each against the arm it differs from by one setting.
+    comparisons = [
+        ("default (ONNX Runtime)", DEFAULT, "PyTorch backend", PYTORCH),
+        (
+            f"default, clients niced by {CLIENT_NICENESS}",
+            DEFAULT_CLIENTS_NICED,
+            "clients at the service's priority",
+            DEFAULT,
+        ),
+        ("PyTorch, inference niced by 10", PYTORCH, "inference at the loop's priority", PYTORCH_LOOP_PRIORITY),
+    ]
+    for figure, arm, baseline, baseline_arm in comparisons:
+        if arm in worst and baseline_arm in worst:  # quick mode runs no PyTorch arm at the loop's priority
+            record(
+                f"probe p99 during a sampling burst, {figure}",
+                worst[arm],
+                "ms",
+                baseline=f"{baseline} (same run)",
+                baseline_value=worst[baseline_arm],
+                note="target 20 ms",
+            )
