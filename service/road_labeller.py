@@ -236,11 +236,10 @@ def relabel_buffer(
         return {"version": None, "logs": 0, "samples": 0, "reason": "no road labeller promoted"}
     stale = buffer.relabel_stale_logs(labeller.version)
     changed = skipped = 0
-    stopped = False
+    attempted = len(stale)  # the logs this pass took up: fewer when it stopped early
     for i, log_id in enumerate(stale):
         if i and should_stop is not None and should_stop():
-            stopped = True
-            stale = stale[:i]
+            attempted = i
             break
         if on_progress is not None:
             on_progress(i, len(stale))
@@ -259,8 +258,8 @@ def relabel_buffer(
                     changed += buffer.relabel(log_id, batch)
                     batch = []
         changed += buffer.relabel(log_id, batch)
-    summary = {"version": labeller.version, "logs": len(stale) - skipped, "logs_missing": skipped, "samples": changed}
-    return {**summary, "stopped": True} if stopped else summary
+    summary = {"version": labeller.version, "logs": attempted - skipped, "logs_missing": skipped, "samples": changed}
+    return {**summary, "stopped": True} if attempted < len(stale) else summary
 
 
 def labeller_job_due(
