@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import create_engine, func, select
+from sqlalchemy import create_engine, func, select, text
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
@@ -221,12 +221,37 @@ def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
     try:
         wait(taken, 3 * LEASE_S + 30, f"job {job.id} taken from {name}")
     except FaultMissed as exc:
-        raise FaultMissed(f"{exc}; the other worker ran {', '.join(others) or 'nothing'} meanwhile") from exc
+        why = f"the other worker ran {', '.join(others) or 'nothing'} meanwhile; {_row_lock(ctx, job.id)}"
+        raise FaultMissed(f"{exc}; {why}") from exc
     finally:
         proc.send_signal(signal.SIGCONT)
     end = time.monotonic()
     _done(ctx, job.id)
     return start, end
+
+
+def _row_lock(ctx: Context, job_id: int) -> str:
+    """Whether ``job_id``'s row is locked (a claim's ``SKIP LOCKED`` passes over it) and which sessions sit in an
+    open transaction: a frozen worker stopped inside one keeps its locks until it runs again."""
+    try:
+        with ctx.db() as session:
+            idle = session.execute(
+                text(
+                    "SELECT pid, state, now() - xact_start AS age, left(query, 100) FROM pg_stat_activity"
+                    " WHERE state LIKE 'idle in transaction%' OR (state = 'active' AND pid <> pg_backend_pid()"
+                    " AND xact_start < now() - interval '5 seconds')"
+                )
+            ).all()
+            try:
+                session.execute(text("SELECT id FROM jobs WHERE id = :id FOR UPDATE NOWAIT"), {"id": job_id})
+                locked = "not locked"
+            except Exception as exc:  # LockNotAvailable: another transaction holds the row
+                locked = f"locked ({type(getattr(exc, 'orig', exc)).__name__})"
+            session.rollback()
+    except Exception as exc:  # the diagnosis must not hide the miss
+        return f"could not read the locks: {exc}"
+    sessions = "; ".join(f"pid {p} {state} for {age} running {query!r}" for p, state, age, query in idle)
+    return f"job {job_id}'s row {locked}; open transactions: {sessions or 'none'}"
 
 
 def restart_postgres_ingesting(ctx: Context) -> tuple[float, float]:
