@@ -146,7 +146,16 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
         current = rt.registry.current(PSEUDO_GT)
         init_from = current.version if current is not None and not resume else None
         request = TrainRequest(steps=sched.stage1_steps_per_round, resume=resume, init_from=init_from)
-        trained = train_stage1(rt, request, on_progress=reporter("training stage 1"))
+        report_training = reporter("training stage 1")
+
+        def training_progress(progress: Any) -> None:
+            report_training(progress)
+            # Its checkpoint cannot be resumed mid-phase (the step counters run on from the last round's), so
+            # the training starts over after a yield: it gives way once, as the evaluation does.
+            if yields_of(ctx.job) == 0 and ctx.should_yield():
+                raise JobYieldedError("stage-1 training gave way to queued ingestion (it starts over next time)")
+
+        trained = train_stage1(rt, request, on_progress=training_progress)
     ctx.report(**{STAGE1_DONE: trained})  # each piece's progress starts empty: carried on to the next one
     # Regeneration rewrites every stale x_star, the whole buffer after a new stage 1: it gives way to a queued
     # upload between batches and resumes where it stopped (stale mode skips what is done).
@@ -433,20 +442,21 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     """Train, gate and maybe promote a road-labeller version on the labelled logs, then re-label the samples an
     older labeller or the geometric fallback labelled (payload ``relabel_only``: skip the training).
 
-    Gives way to an upload waiting for this worker: before the training once (what it collected is not kept, so a
-    second yield could starve it), and between the re-labelled logs every time (a log done stays done); a piece
-    after a yield skips the training it finished."""
+    Gives way to an upload waiting for this worker: once while it collects and trains (what it collected is not
+    kept, so a second yield could starve it; seen in ``make run``: an upload waited 1 min 42 s for the training),
+    and between the re-labelled logs every time (a log done stays done); a piece after a yield skips the training
+    it finished."""
     from service.road_labeller import relabel_buffer, train_road_labeller
 
     trained = ctx.job.progress.get(LABELLER_DONE)
     if not isinstance(trained, dict):
         trained = {}
         if not RoadLabellerPayload.model_validate(ctx.job.payload).relabel_only:
-            if yields_of(ctx.job) == 0 and ctx.should_yield():
-                raise JobYieldedError("road labeller gave way to queued ingestion before its training")
 
             def on_progress(stage: str, done: int, total: int) -> None:
                 ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
+                if yields_of(ctx.job) == 0 and ctx.should_yield():
+                    raise JobYieldedError(f"road labeller gave way to queued ingestion at {stage} {done} of {total}")
 
             trained = train_road_labeller(rt, on_progress=on_progress)
         ctx.report(**{LABELLER_DONE: trained})  # each piece's progress starts empty: carried on to the next one

@@ -345,3 +345,42 @@ def test_relabelling_stops_between_logs_when_asked_and_the_next_pass_does_the_re
         assert rt.buffer.relabel_stale_logs(version) == []
         assert {source for source, _ in _sources(rt.buffer)} == {"learned"}
         assert rt.buffer.check().ok
+
+
+def test_a_labeller_job_gives_way_once_during_its_training_then_trains_and_relabels_to_the_end(
+    tmp_path: Path, drives: Drives
+) -> None:
+    # Issue 31 (seen in `make run`): an upload waited 1 min 42 s behind a labeller job's collection and training,
+    # which asked whether to give way only before it began. Now it asks as it goes, and gives way once.
+    from service.handlers import handle_road_labeller
+    from service.job_payloads import RoadLabellerPayload
+    from service.jobs import JobKind
+    from service.worker import YIELDS, JobContext, JobYieldedError, yields_of
+
+    settings = _settings(tmp_path)
+    with open_runtime(settings) as rt:
+        for path in drives.labelled:
+            ingest_into_buffer(path, rt.buffer, settings)
+        job = rt.queue.enqueue(JobKind.ROAD_LABELLER, RoadLabellerPayload(key="train:test").dump())
+        asked: list[str] = []
+
+        def context(waiting_from: int) -> JobContext:
+            held = rt.queue.get(job.id)
+
+            def upload_waiting() -> bool:
+                asked.append(str(held.progress.get("stage", "")))
+                return len(asked) >= waiting_from
+
+            return JobContext(held, settings, rt.queue, "w", _urgent=upload_waiting)
+
+        assert rt.queue.claim("w", [JobKind.ROAD_LABELLER], lease_s=60) is not None
+        with pytest.raises(JobYieldedError, match="gave way to queued ingestion at train 1 of 4"):
+            handle_road_labeller(context(waiting_from=3), rt)  # the upload arrives once both logs are collected
+        assert rt.registry.current(ROAD_LABELLER) is None  # nothing half-trained was registered
+        rt.queue.release(job.id, "w", progress={YIELDS: 1})
+        again = rt.queue.claim("w", [JobKind.ROAD_LABELLER], lease_s=60)
+        assert again is not None and yields_of(again) == 1
+        asked.clear()
+        result = handle_road_labeller(context(waiting_from=1), rt)  # uploads keep waiting: it trains all the same
+        assert result["promoted"] in (True, False) and result["train_logs"] >= 1 and result["version"]
+        assert asked == []  # gave way once: not asked again during the training

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 
 from service.assembly import build_worker
-from service.handlers import handle_evaluate
-from service.job_payloads import EvaluatePayload
+from service.handlers import handle_evaluate, handle_pseudo_gt
+from service.job_payloads import EvaluatePayload, PseudoGtPayload
 from service.jobs import JobKind
-from service.registry import WORLD_MODEL
+from service.registry import PSEUDO_GT, WORLD_MODEL
 from service.worker import YIELDS, JobContext, JobYieldedError, Worker, yields_of
 from tests.service.conftest import loop_settings
 from tests.service.test_idle_training import _fill, _train
@@ -41,6 +41,38 @@ def test_an_evaluation_gives_way_once_then_scores_to_the_end(data_dir: Path, sql
         assert again is not None and again.id == job.id and yields_of(again) == 1
         result = handle_evaluate(context(upload_waiting=True), rt)  # an upload waits again: scored all the same
         assert result["outcome"] == "promoted" and result["gate"]  # scored on the validation states, then gated
+    finally:
+        rt.close()
+
+
+def test_stage1_training_gives_way_once_and_trains_to_the_end_the_next_time(data_dir: Path, sqlite_url: str) -> None:
+    # Issue 31: a round's stage-1 training did not give way at all (tens of seconds an upload waited).
+    settings = loop_settings(data_dir, sqlite_url, scheduler={"enabled": False})
+    _, rt = build_worker(settings, name="w", policy=False)
+    try:
+        _fill(rt, train=8, val=4)
+        before = len(rt.registry.list(PSEUDO_GT))
+        payload = PseudoGtPayload(round=1, since_seq=0, until_seq=0, reason="test")
+        job = rt.queue.enqueue(JobKind.PSEUDO_GT, payload.dump())
+        assert rt.queue.claim("w", [JobKind.PSEUDO_GT], lease_s=60) is not None
+
+        def context() -> JobContext:  # an upload waits all the time
+            return JobContext(rt.queue.get(job.id), settings, rt.queue, "w", _urgent=lambda: True)
+
+        with pytest.raises(JobYieldedError, match="stage-1 training gave way"):
+            handle_pseudo_gt(context(), rt)
+        assert len(rt.registry.list(PSEUDO_GT)) == before  # nothing half-trained was registered
+        rt.queue.release(job.id, "w", progress={YIELDS: 1})
+        again = rt.queue.claim("w", [JobKind.PSEUDO_GT], lease_s=60)
+        assert again is not None and yields_of(again) == 1
+        # The training goes through this time; the regeneration after it still gives way (it resumes where it
+        # stopped, so it may give way every time).
+        second = context()
+        with pytest.raises(JobYieldedError, match="x_star regeneration gave way"):
+            handle_pseudo_gt(second, rt)
+        assert len(rt.registry.list(PSEUDO_GT)) == before + 1
+        current = rt.registry.current(PSEUDO_GT)
+        assert current is not None and second.snapshot()["stage1_done"]["version"] == current.version
     finally:
         rt.close()
 
