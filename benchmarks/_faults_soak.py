@@ -1,5 +1,6 @@
 """The soak: the fault benchmark's stack under the same load and no fault, sampled every ``every_s`` for its
-resident memory (each process), open files (each process), database connections and the data folders' size.
+resident memory (each process, and its anonymous part), open files (each process), database connections and the
+data folders' size.
 
 Read from ``/proc`` (Linux) and ``pg_stat_activity``. The figures of issue 31: the RSS slope in MB per hour after
 warm-up (target <= 5), and open files and connections at the end within 10 % of their level after warm-up.
@@ -43,11 +44,14 @@ LEVEL_FRACTION = 0.1  # of the run's samples, for a level just after warm-up and
 SERIES_FILE = RESULTS_DIR / "series" / "faults_soak.json"  # a subfolder: benchmarks.measurements reads *.json only
 
 
-def _rss_mb(pid: int) -> float:
+def _status_mb(pid: int, *fields: str) -> list[float]:
+    """``fields`` of ``/proc/PID/status`` (kB there) in MB, NaN where absent."""
+    found = {}
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+        key, _, value = line.partition(":")
+        if key in fields:
+            found[key] = int(value.split()[0]) / 1024
+    return [found.get(f, float("nan")) for f in fields]
 
 
 def _open_files(pid: int) -> int:
@@ -58,6 +62,9 @@ def _open_files(pid: int) -> int:
 class SoakRecord:
     t_s: list[float] = field(default_factory=list)
     rss_mb: dict[str, list[float]] = field(default_factory=dict)
+    # RSS's anonymous part (heap and other private memory; the rest is mapped files: libraries, checkpoints): a
+    # growth there is the allocator's, one outside it mapped files kept.
+    anon_mb: dict[str, list[float]] = field(default_factory=dict)
     open_files: list[int] = field(default_factory=list)  # all the stack's processes together
     open_files_by_process: dict[str, list[int]] = field(default_factory=dict)  # the same, each process's own
     connections: list[int] = field(default_factory=list)
@@ -74,6 +81,10 @@ class SoakRecord:
             if len(hours) >= 2:
                 t_min, rss_min = window_minima(hours, values[start:], RSS_WINDOWS)
                 out[f"{name} RSS slope MB/h"] = theil_sen_slope(t_min, rss_min)
+        for name, values in self.anon_mb.items():
+            if len(hours) >= 2:
+                t_min, anon_min = window_minima(hours, values[start:], RSS_WINDOWS)
+                out[f"{name} anonymous memory slope MB/h"] = theil_sen_slope(t_min, anon_min)
         width = max(1, round(len(self.t_s) * LEVEL_FRACTION))
         # The sum of open files mixes the processes' phases (a worker holds ~25 in a job, ~16 between jobs), so
         # each process's own level is kept beside it: a leak raises one process's level, whatever the others do.
@@ -95,6 +106,7 @@ class SoakRecord:
             "warm_up_fraction": WARM_UP_FRACTION,
             "t_s": self.t_s,
             "rss_mb": self.rss_mb,
+            "anon_mb": self.anon_mb,
             "open_files": self.open_files,
             "open_files_by_process": self.open_files_by_process,
             "connections": self.connections,
@@ -107,12 +119,13 @@ class SoakRecord:
         """What :meth:`write_series` wrote."""
         data = json.loads(path.read_text())
         return cls(
-            data["t_s"],
-            data["rss_mb"],
-            data["open_files"],
-            data.get("open_files_by_process", {}),  # not in series written before it was recorded
-            data["connections"],
-            data["folder_mb"],
+            t_s=data["t_s"],
+            rss_mb=data["rss_mb"],
+            anon_mb=data.get("anon_mb", {}),  # these two are not in series written before they were recorded
+            open_files=data["open_files"],
+            open_files_by_process=data.get("open_files_by_process", {}),
+            connections=data["connections"],
+            folder_mb=data["folder_mb"],
         )
 
 
@@ -133,7 +146,9 @@ def soak(
             samples.t_s.append(time.monotonic() - start)
             pids = {name: proc.pid for name, proc in stack.procs.items() if proc.poll() is None}
             for name, pid in pids.items():
-                samples.rss_mb.setdefault(name, []).append(_rss_mb(pid))
+                rss, anon = _status_mb(pid, "VmRSS", "RssAnon")
+                samples.rss_mb.setdefault(name, []).append(rss)
+                samples.anon_mb.setdefault(name, []).append(anon)
             files = {name: _open_files(pid) for name, pid in pids.items()}
             for name, count in files.items():
                 samples.open_files_by_process.setdefault(name, []).append(count)
@@ -156,7 +171,9 @@ def record_soak(soaked: SoakRecord, minutes: float) -> None:
     """Keep the soak's figures with issue 31's targets as their baselines (the reliability page's soak table)."""
     record("soak minutes", minutes, "min", baseline="asked", baseline_value=minutes)
     for name, value in soaked.figures().items():
-        if name.endswith("RSS slope MB/h"):
+        if name.endswith("anonymous memory slope MB/h"):  # what part of the RSS slope is the heap's: no target
+            record(f"soak {name.removesuffix(' MB/h')}", value, "MB/h", baseline="none", baseline_value=None)
+        elif name.endswith("RSS slope MB/h"):
             record(f"soak {name.removesuffix(' MB/h')}", value, "MB/h", baseline="at most", baseline_value=5.0)
         elif name.endswith("end / after warm-up"):
             record(f"soak {name}", value, "ratio", baseline="within 10 % of", baseline_value=1.0)

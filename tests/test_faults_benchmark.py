@@ -42,12 +42,14 @@ def test_the_soak_reads_the_rss_slope_and_levels_after_warm_up() -> None:
     record = SoakRecord(
         t_s=[3600.0 * i for i in range(10)],
         rss_mb={"api": [100.0, 300.0, *(400.0 + 2 * i for i in range(8))]},
+        anon_mb={"api": [50.0, 200.0, *(250.0 + 0.5 * i for i in range(8))]},  # a quarter of the growth is heap
         open_files=[10, 50, 60, 60, 60, 60, 60, 60, 60, 66],
         connections=[1, 4, 5, 5, 5, 5, 5, 5, 5, 5],
         folder_mb=[0.0, 5.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 9.0],
     )
     figures = record.figures()
     assert abs(figures["api RSS slope MB/h"] - 2.0) < 1e-9
+    assert abs(figures["api anonymous memory slope MB/h"] - 0.5) < 1e-9
     assert abs(figures["open files end / after warm-up"] - 1.1) < 1e-9
     assert figures["database connections end / after warm-up"] == 1.0
     assert figures["data folders MB growth"] == 3.0
