@@ -228,8 +228,6 @@ def relabel_buffer(
 
     ``should_stop``, asked between logs after the first (so every pass re-labels at least one), ends the pass early
     with ``stopped`` true in the summary; the logs left stay stale for the next pass."""
-    from service.ingestion import get_ingest_config
-
     settings, buffer = rt.settings, rt.buffer
     labeller = promoted_labeller(rt.registry, settings)
     if labeller is None:
@@ -237,29 +235,43 @@ def relabel_buffer(
     stale = buffer.relabel_stale_logs(labeller.version)
     changed = skipped = 0
     attempted = len(stale)  # the logs this pass took up: fewer when it stopped early
+    if on_progress is not None:
+        on_progress(0, len(stale))
     for i, log_id in enumerate(stale):
         if i and should_stop is not None and should_stop():
             attempted = i
             break
-        if on_progress is not None:
-            on_progress(i, len(stale))
-        record = buffer.log(log_id)
-        path = log_file_here(record, settings.upload_dir, rt.uploads)
-        if path is None:
-            log.warning("log %d (%s): file gone, its samples keep their labels", log_id, record.original_name)
+        relabelled = _relabel_log(rt, labeller, log_id)
+        if relabelled is None:
             skipped += 1
-            continue
-        config = replace(get_ingest_config(settings), road_labeller=labeller, log_name=record.original_name)
-        batch: list[BevSample] = []
-        with ingest_log(path, config) as run:
-            for sample in run:
-                batch.append(sample)
-                if len(batch) >= settings.replay.insert_batch:
-                    changed += buffer.relabel(log_id, batch)
-                    batch = []
-        changed += buffer.relabel(log_id, batch)
+        else:
+            changed += relabelled
+        if on_progress is not None:  # after the log, so a pass that stops early reports the logs it did
+            on_progress(i + 1, len(stale))
     summary = {"version": labeller.version, "logs": attempted - skipped, "logs_missing": skipped, "samples": changed}
     return {**summary, "stopped": True} if attempted < len(stale) else summary
+
+
+def _relabel_log(rt: Runtime, labeller: Any, log_id: int) -> int | None:
+    """Re-label one log's samples with ``labeller``: how many changed, or None when its file is gone."""
+    from service.ingestion import get_ingest_config
+
+    settings, buffer = rt.settings, rt.buffer
+    record = buffer.log(log_id)
+    path = log_file_here(record, settings.upload_dir, rt.uploads)
+    if path is None:
+        log.warning("log %d (%s): file gone, its samples keep their labels", log_id, record.original_name)
+        return None
+    config = replace(get_ingest_config(settings), road_labeller=labeller, log_name=record.original_name)
+    changed = 0
+    batch: list[BevSample] = []
+    with ingest_log(path, config) as run:
+        for sample in run:
+            batch.append(sample)
+            if len(batch) >= settings.replay.insert_batch:
+                changed += buffer.relabel(log_id, batch)
+                batch = []
+    return changed + buffer.relabel(log_id, batch)
 
 
 def labeller_job_due(

@@ -336,9 +336,11 @@ def test_relabelling_stops_between_logs_when_asked_and_the_next_pass_does_the_re
             asked.append(len(rt.buffer.relabel_stale_logs(version)))
             return True
 
-        first = relabel_buffer(rt, should_stop=stop)
+        reported: list[tuple[int, int]] = []
+        first = relabel_buffer(rt, should_stop=stop, on_progress=lambda done, total: reported.append((done, total)))
         assert first["stopped"] is True and first["logs"] == 1, first
         assert asked == [1]  # asked once, after the first log was done
+        assert reported == [(0, 2), (1, 2)]  # its last report says the one log it did (was 0 done)
         assert len(rt.buffer.relabel_stale_logs(version)) == 1
         rest = relabel_buffer(rt, should_stop=lambda: False)
         assert "stopped" not in rest and rest["logs"] == 1 and rest["samples"] > 0
