@@ -27,9 +27,10 @@ and the PNG ``docs/where-next-curves.png`` (quick mode: ``docs/where-next-curves
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -158,6 +159,10 @@ def _log(line: str) -> None:
 
 def main(quick: bool) -> None:
     plan = QUICK if quick else FULL
+    # Each later round's HVAE steps, for the learnability question of docs/where-next.md (is a chosen drive learnt
+    # within its round?): both arms alike, recorded with the figures.
+    if steps := os.environ.get("PWM_BENCH_WHERE_NEXT_ROUND_STEPS"):
+        plan = replace(plan, round_steps=int(steps))
     cpu0, wall0 = time.process_time(), time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="pwm-where-next-") as tmp:
         root = Path(tmp)
@@ -175,7 +180,10 @@ def main(quick: bool) -> None:
         )
         snapshot = root / "start-snapshot"
         version = build_start(base, start_logs, val_logs, snapshot)
-        _log(f"start model {version} (preset {plan.preset}, {plan.start_steps} steps on {len(start_logs)} grid drives)")
+        _log(
+            f"start model {version} (preset {plan.preset}, {plan.start_steps} steps on {len(start_logs)} grid drives);"
+            f" later rounds {plan.round_steps} steps"
+        )
         ranker = ScanRanker(arm_settings(root / "scans", plan, plan.seeds[0]), pool)
         wn = ranker.settings.where_next
         _log(f"ranking: where_next.measure {wn.measure}, where_next.density_weight {wn.density_weight:g}")
@@ -268,7 +276,7 @@ def report(
     )
     _log(f"cost: {cpu_h:.3f} CPU hours (process CPU time) in {wall_s / 60:.1f} min wall")
     share, mean_gap, gap_spread, target = check.share, check.mean_gap, check.gap_spread, check.target
-    label = f"{ranking['measure']}, density_weight {ranking['density_weight']}"
+    label = f"{ranking['measure']}, density_weight {ranking['density_weight']}, {plan.round_steps}-step rounds"
     if share is not None:  # nothing to record when the ranked arm never reached the target
         record("ranked arm: drives to reach the random arm's final score", 100 * share, "% of drives",
                baseline="acceptance limit", baseline_value=100 * MATCH_SHARE,
