@@ -242,6 +242,12 @@ def _row_lock(ctx: Context, job_id: int) -> str:
                     " AND xact_start < now() - interval '5 seconds')"
                 )
             ).all()
+            row = session.execute(
+                text(
+                    "SELECT status, attempts, EXTRACT(EPOCH FROM lease_until - now()) AS left FROM jobs WHERE id = :id"
+                ),
+                {"id": job_id},
+            ).one()
             try:
                 session.execute(text("SELECT id FROM jobs WHERE id = :id FOR UPDATE NOWAIT"), {"id": job_id})
                 locked = "not locked"
@@ -251,7 +257,8 @@ def _row_lock(ctx: Context, job_id: int) -> str:
     except Exception as exc:  # the diagnosis must not hide the miss
         return f"could not read the locks: {exc}"
     sessions = "; ".join(f"pid {p} {state} for {age} running {query!r}" for p, state, age, query in idle)
-    return f"job {job_id}'s row {locked}; open transactions: {sessions or 'none'}"
+    lease = f"{row.status}, attempt {row.attempts}, lease ends in {float(row.left or 0):.1f} s"
+    return f"job {job_id} ({lease}): its row {locked}; open transactions: {sessions or 'none'}"
 
 
 def restart_postgres_ingesting(ctx: Context) -> tuple[float, float]:
