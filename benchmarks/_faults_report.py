@@ -107,7 +107,9 @@ FINDINGS = """\
   names it while the buffer stays consistent (`tests/replay/test_quarantine.py`, SQLite and PostgreSQL). Once the
   bytes are repaired, `pwm replay release` verifies them and gives the sample back (exit 1 while any stays
   quarantined). A corrupt pseudo ground truth (a blob of its own, derived from x_full) quarantines nothing: it is
-  dropped and deleted, and the next stale regeneration rebuilds it (`tests/replay/test_quarantine_*.py`).
+  dropped and deleted, and the next stale regeneration rebuilds it (`tests/replay/test_quarantine_*.py`). Until
+  a read came across it, every `pwm replay check` named it again (fixed): `pwm replay check --quarantine` handles
+  what the check found at once, the same way (`tests/replay/test_cli.py`).
 - **A full disk** (the API's data folder and each worker's world-model checkpoints on a filesystem of their own,
   filled by a filler file): an upload that met it was a 500 and is now a 507 `insufficient-storage` problem
   with `Retry-After` that keeps no part file and no row (`tests/api/test_disk_full.py`). A fine-tune whose checkpoint

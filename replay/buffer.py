@@ -47,6 +47,7 @@ from replay.records import (
     BufferStats,
     CheckReport,
     LogRecord,
+    QuarantineReport,
     ReleaseReport,
     SampleBatch,
     VacuumReport,
@@ -189,6 +190,16 @@ class ReplayBuffer:
         regeneration rebuilds it (``replay.quarantine``); returns how many samples were quarantined now. Reads do
         this themselves when a blob fails its sha256."""
         return self._quarantine.corrupt(key, reason).quarantined
+
+    def quarantine_found(self, report: CheckReport) -> QuarantineReport:
+        """Handle each bad blob a :meth:`check` found as a read finding it would (:meth:`quarantine_blob`), so that
+        an operator need not wait for a read to come across it; the report says what changed."""
+        quarantined = dropped = 0
+        for key, problem in report.bad_blobs.items():
+            outcome = self._quarantine.corrupt(key, f"found by pwm replay check: {problem}")
+            quarantined += outcome.quarantined
+            dropped += outcome.x_star_dropped
+        return QuarantineReport(blobs=len(report.bad_blobs), samples_quarantined=quarantined, x_star_dropped=dropped)
 
     def release(self, on_progress: ProgressFn | None = None) -> ReleaseReport:
         """Release the quarantined samples whose blob verifies again (repaired by an operator, or a healed object

@@ -75,6 +75,7 @@ def check(engine: Engine, blobs: BlobStore) -> CheckReport:
     wanted = list(dict.fromkeys(k for r in rows if r.quarantined is None for k in (r.blob_key, r.x_star_key) if k))
     checked = dict(zip(wanted, blobs.problems(wanted), strict=True))
     quarantined: list[str] = []
+    bad: dict[str, str] = {}
     for row in rows:
         if row.quarantined is not None:  # read around already; its blobs are kept as they were found
             quarantined.append(f"sample {row.id}: quarantined: {row.quarantined}")
@@ -82,6 +83,7 @@ def check(engine: Engine, blobs: BlobStore) -> CheckReport:
         for kind, key in (("blob", row.blob_key), ("x_star", row.x_star_key)):
             if key is not None and checked[key] is not None:
                 problems.append(f"sample {row.id}: {kind} {key[:12]} {checked[key]}")
+                bad[key] = str(checked[key])
     orphans = sum(1 for key in blobs.keys() if key not in known)
     return CheckReport(
         ok=not problems,
@@ -91,6 +93,7 @@ def check(engine: Engine, blobs: BlobStore) -> CheckReport:
         orphan_blobs=orphans,
         seconds=time.perf_counter() - started,
         quarantined=quarantined,
+        bad_blobs=bad,
     )
 
 

@@ -151,6 +151,17 @@ class CheckReport(BaseModel):
     seconds: float
     # Samples quarantined by a read whose blob failed its sha256, and why: known and read around, so no problem.
     quarantined: list[str] = []
+    # Blobs a sound row names that are missing or fail their sha256 or decoding (key -> what is wrong): what
+    # ``ReplayBuffer.quarantine_found`` acts on.
+    bad_blobs: dict[str, str] = {}
+
+
+class QuarantineReport(BaseModel):
+    """What handling the bad blobs a check found did, as a read finding them would have."""
+
+    blobs: int  # bad blobs handled
+    samples_quarantined: int  # samples whose own blob it was: kept, never drawn, until ``release``
+    x_star_dropped: int  # samples whose pseudo ground truth it was: stale, the next regeneration rebuilds it
 
 
 class ReleaseReport(BaseModel):

@@ -28,7 +28,7 @@ def register(parser: argparse.ArgumentParser) -> None:
         json="the statistics",
     )
     stats.add_argument("--logs", action="store_true", help="also list every log (human output)")
-    add_action(
+    check = add_action(
         actions,
         "check",
         run_check,
@@ -39,6 +39,12 @@ def register(parser: argparse.ArgumentParser) -> None:
         "`pwm replay vacuum` removes them. So are stale upload files (.part files a killed upload left under "
         "uploads/.incoming, older than upload_part_grace_s). Quarantined samples are listed, not errors: "
         "`pwm replay release` gives back those whose blob was repaired.",
+    )
+    check.add_argument(
+        "--quarantine",
+        action="store_true",
+        help="handle each missing or corrupt blob found as a read would: quarantine the samples whose own blob it "
+        "is, drop it where it is a pseudo ground truth (regenerated later); then check again and exit by that",
     )
     add_action(
         actions,
@@ -92,6 +98,9 @@ def run_stats(args: argparse.Namespace, settings: Settings) -> int:
 def run_check(args: argparse.Namespace, settings: Settings) -> int:
     with open_buffer(settings) as buffer:
         report = buffer.check()
+        handled = buffer.quarantine_found(report) if args.quarantine and report.bad_blobs else None
+        if handled is not None:
+            report = buffer.check()  # what the buffer is like now decides the exit code
     parts = stale_parts(settings.upload_dir, settings.upload_part_grace_s)
     summary = (
         f"{'ok' if report.ok else 'PROBLEMS'}: {report.rows_checked} rows, {report.blobs_checked} blobs checked, "
@@ -101,7 +110,15 @@ def run_check(args: argparse.Namespace, settings: Settings) -> int:
     )
     # Stale uploads, like orphan blobs, are reported but are no error: vacuum removes them.
     result = {**report.model_dump(mode="json"), "stale_uploads": [p.model_dump() for p in parts.parts]}
-    emit(result, args.json, "\n".join([summary, *report.problems, *report.quarantined]))
+    lines = [summary, *report.problems, *report.quarantined]
+    if handled is not None:
+        result["quarantine"] = handled.model_dump()
+        lines.insert(
+            0,
+            f"handled {handled.blobs} bad blobs: {handled.samples_quarantined} samples quarantined, "
+            f"{handled.x_star_dropped} pseudo ground truths dropped (regenerated later)",
+        )
+    emit(result, args.json, "\n".join(lines))
     return 0 if report.ok else 1
 
 
