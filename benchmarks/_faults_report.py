@@ -77,11 +77,15 @@ FINDINGS = """\
   training job gave way only to *queued* ingestion. It now gives way to any ingestion another worker could claim
   (queued, or past its lease), so the job is taken over within a lease and a second
   (`tests/service/test_uploads_first.py`). A round's x_star regeneration did not give way at all; it now stops
-  between batches for a queued upload and resumes where it stopped, with the stage 1 it trained. A road-labeller
-  job now gives way once before its training and between re-labelled logs every time
-  (`tests/service/test_road_labeller.py`). Stage 1's own training, the labeller's training, an ingestion and an
-  evaluation that already gave way once still run to their end, so the fault can miss its moment while the other
-  worker is in one of those; the benchmark then tries the fault again (3 tries a round). In the full run above 4 of
+  between batches for a queued upload and resumes where it stopped, with the stage 1 it trained. Stage 1's own
+  training and a road-labeller job's collection and training now give way too, once each (they start over, so a
+  second yield could starve them; `tests/service/test_yield_once.py`), and the labeller's re-labelling between
+  logs every time (`tests/service/test_road_labeller.py`). An ingestion, and a training or evaluation that already
+  gave way once, still run to their end, so the fault can miss its moment while the other worker is in one of
+  those; the benchmark then tries the fault again (3 tries a round). A miss also says whether the job's row was
+  locked, what was left of its lease and which database sessions sat in an open transaction: the final quick run
+  of the last stop missed once while the other worker ran a whole round, and why it did not take the job between
+  that round's jobs is not known yet. In the full run above 4 of
   9 tries missed (the other worker did not take the job over within 3 leases + 30 s) and every round landed within
   its 3 tries; a miss now names what the other worker ran meanwhile. In the quick run of `.ci/run` at `c5df200`
   the first try landed, taken over 9.6 s after the SIGSTOP.
