@@ -17,7 +17,6 @@ from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from perception.ground import GroundRules, classify_geometric
 from perception.labels import PointClass
@@ -142,6 +141,8 @@ def sweep_cells(
         py = np.floor(path_xy[:, 1] / spec.cell_m).astype(np.int64) + half
         inside = (px >= 0) & (px < side) & (py >= 0) & (py < side)
         path[px[inside], py[inside]] = True
+    from scipy import ndimage  # here, not at the top: every `pwm` command imports this module through the settings
+
     path_m = ndimage.distance_transform_edt(~path) * spec.cell_m
 
     grid = np.broadcast_to(centres / spec.range_m, (side, side))

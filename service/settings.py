@@ -27,7 +27,7 @@ from pydantic_settings import (
 from perception.augment import AugmentParams
 from perception.frames import parse_extrinsics
 from perception.geometry import DEFAULT_GEOMETRY
-from perception.ingest import IngestConfig
+from perception.ingest_config import IngestConfig  # not perception.ingest: the ingestion itself stays unloaded
 from service.errors import ServiceError
 from service.settings_api import ApiSettings as ApiSettings  # a section of Settings, imported from here
 from service.settings_names import Section, check_environment, unknown_key_error

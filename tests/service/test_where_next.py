@@ -186,13 +186,14 @@ try:
     main(["--help"])
 except SystemExit as exc:
     codes.append(exc.code)
-print(json.dumps({"codes": codes, "loaded": sorted(m for m in ("torch", "onnxruntime") if m in sys.modules)}))
+print(json.dumps({"codes": codes, "loaded": sorted(m for m in ("torch", "onnxruntime", "scipy") if m in sys.modules)}))
 """
 
 
 def test_read_only_commands_never_import_torch(mapped: Mapped) -> None:
     """``pwm where-next``, ``pwm replay stats`` and ``pwm --help`` answer without torch: importing it was most of
-    such a command's time (docs/where-next.md), so a module-level torch import on their path must not come back."""
+    such a command's time (docs/where-next.md), so a module-level torch import on their path must not come back.
+    Nor scipy: the settings loaded it for the road features' one distance transform (0.2 s of every command)."""
     db = ["--database-url", mapped.settings.resolved_database_url, "--data-dir", str(mapped.settings.data_dir)]
     env = {"PATH": str(PWM.parent), "PYTHONPATH": str(REPO), "PWM_BASE_MODELS__ENABLED": "false"}
     out = subprocess.run([sys.executable, "-c", _READ_ONLY_COMMANDS, *db], capture_output=True, env=env, cwd=REPO)
