@@ -23,9 +23,10 @@ How each is read, so that the phase the run happens to end in does not decide it
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -66,9 +67,21 @@ class SoakRecord:
     # growth there is the allocator's, one outside it mapped files kept.
     anon_mb: dict[str, list[float]] = field(default_factory=dict)
     open_files: list[int] = field(default_factory=list)  # all the stack's processes together
-    open_files_by_process: dict[str, list[int]] = field(default_factory=dict)  # the same, each process's own
+    # The same, each process's own; like the memory series, NaN once a process has exited, so every series keeps
+    # one value per sample.
+    open_files_by_process: dict[str, list[float]] = field(default_factory=dict)
     connections: list[int] = field(default_factory=list)
     folder_mb: list[float] = field(default_factory=list)
+
+    def exited(self) -> dict[str, float]:
+        """Processes that stopped answering before the end, and the minute of their last sample (their series end
+        in NaN there; a process that exits mid-soak is a finding, not a reason to lose the other figures)."""
+        out: dict[str, float] = {}
+        for name, values in self.rss_mb.items():
+            alive = [i for i, v in enumerate(values) if math.isfinite(v)]
+            if alive and alive[-1] < len(self.t_s) - 1:
+                out[name] = self.t_s[alive[-1]] / 60
+        return out
 
     def figures(self) -> dict[str, float]:
         """Per process the RSS slope (MB/h) after warm-up, through the troughs of its windows; the ratio of the
@@ -77,23 +90,21 @@ class SoakRecord:
         start = int(len(self.t_s) * WARM_UP_FRACTION)
         hours = [t / 3600 for t in self.t_s[start:]]
         out: dict[str, float] = {}
-        for name, values in self.rss_mb.items():
-            if len(hours) >= 2:
-                t_min, rss_min = window_minima(hours, values[start:], RSS_WINDOWS)
-                out[f"{name} RSS slope MB/h"] = theil_sen_slope(t_min, rss_min)
-        for name, values in self.anon_mb.items():
-            if len(hours) >= 2:
-                t_min, anon_min = window_minima(hours, values[start:], RSS_WINDOWS)
-                out[f"{name} anonymous memory slope MB/h"] = theil_sen_slope(t_min, anon_min)
+        for series, figure in ((self.rss_mb, "RSS slope MB/h"), (self.anon_mb, "anonymous memory slope MB/h")):
+            for name, values in series.items():
+                t, v = _finite_pairs(hours, values[start:])  # a process that exited has no samples after it
+                if len(t) >= 2:
+                    out[f"{name} {figure}"] = theil_sen_slope(*window_minima(t, v, RSS_WINDOWS))
         width = max(1, round(len(self.t_s) * LEVEL_FRACTION))
         # The sum of open files mixes the processes' phases (a worker holds ~25 in a job, ~16 between jobs), so
         # each process's own level is kept beside it: a leak raises one process's level, whatever the others do.
         levels = [("open files", self.open_files), ("database connections", self.connections)]
         levels += [(f"{name} open files", series) for name, series in self.open_files_by_process.items()]
         for name, series in levels:
-            after = series[start : start + width]
+            after = _finite(series[start : start + width])
+            ending = _finite(series[-width:])
             level = float(np.median(after)) if after else float("nan")
-            end = float(np.median(series[-width:])) if after else float("nan")
+            end = float(np.median(ending)) if ending else float("nan")
             out[f"{name} end / after warm-up"] = end / level if level else float("nan")
         out["data folders MB growth"] = self.folder_mb[-1] - self.folder_mb[start] if self.folder_mb else 0.0
         return out
@@ -144,14 +155,18 @@ def soak(
     try:
         while time.monotonic() - start < minutes * 60:
             samples.t_s.append(time.monotonic() - start)
-            pids = {name: proc.pid for name, proc in stack.procs.items() if proc.poll() is None}
-            for name, pid in pids.items():
-                rss, anon = _status_mb(pid, "VmRSS", "RssAnon")
+            files: dict[str, int] = {}
+            for name, proc in stack.procs.items():
+                rss = anon = float("nan")
+                try:
+                    if proc.poll() is None:
+                        rss, anon = _status_mb(proc.pid, "VmRSS", "RssAnon")
+                        files[name] = _open_files(proc.pid)
+                except OSError:  # it exited between the poll and the read
+                    files.pop(name, None)
                 samples.rss_mb.setdefault(name, []).append(rss)
                 samples.anon_mb.setdefault(name, []).append(anon)
-            files = {name: _open_files(pid) for name, pid in pids.items()}
-            for name, count in files.items():
-                samples.open_files_by_process.setdefault(name, []).append(count)
+                samples.open_files_by_process.setdefault(name, []).append(files.get(name, float("nan")))
             samples.open_files.append(sum(files.values()))
             with engine.connect() as conn:
                 query = text("SELECT count(*) FROM pg_stat_activity WHERE datname = 'pwm'")
@@ -165,6 +180,17 @@ def soak(
         if series_file is not None:
             samples.write_series(series_file)
     return samples
+
+
+def _finite(values: Sequence[float]) -> list[float]:
+    return [v for v in values if math.isfinite(v)]
+
+
+def _finite_pairs(t: Sequence[float], values: Sequence[float]) -> tuple[list[float], list[float]]:
+    """The ``(t, value)`` pairs whose value is finite, as two lists (a series shorter than ``t``, written before
+    exited processes were kept as NaN, pairs with its prefix)."""
+    pairs = [(x, v) for x, v in zip(t, values, strict=False) if math.isfinite(v)]
+    return [x for x, _ in pairs], [v for _, v in pairs]
 
 
 def record_soak(soaked: SoakRecord, minutes: float) -> None:

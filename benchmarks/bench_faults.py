@@ -233,6 +233,8 @@ def soak_main(minutes: float) -> None:
         soaked = soak(ctx.stack, minutes, on_sample=load)
     for name, value in soaked.figures().items():
         print(f"soak {name}: {value:.3g}")
+    for name, minute in soaked.exited().items():  # the figures above cover each such process until it stopped
+        print(f"soak: {name} stopped answering after minute {minute:.1f}")
     record_soak(soaked, minutes)
     print(f"wrote {write_run(RESULTS_DIR, 'faults_soak', False, take_figures())}")
     faults = RESULTS_DIR / "faults.json"

@@ -86,3 +86,25 @@ def test_the_theil_sen_slope_ignores_outliers_and_window_minima_find_the_troughs
     assert np.isnan(theil_sen_slope([1.0, 1.0], [0.0, 5.0]))
     t, lows = window_minima(range(9), [5, 1, 7, 6, 2, 8, 9, 3, 4], 3)
     assert (t, lows) == ([1.0, 4.0, 7.0], [1.0, 2.0, 3.0])
+
+
+def test_a_process_that_exits_mid_soak_keeps_its_figures_until_then_and_the_others_theirs() -> None:
+    # A worker that died at minute 46 of a soak made every figure fail at the end (its series was shorter than the
+    # time axis): now it holds NaN from then on, and each figure reads the samples there are.
+    rss = _sawtooth(2.0, period=12, ends_on_tooth=False)
+    died = SAMPLES * 3 // 4
+    record = SoakRecord(
+        t_s=[EVERY_S * i for i in range(SAMPLES)],
+        rss_mb={"worker-1": rss, "worker-2": rss[:died] + [float("nan")] * (SAMPLES - died)},
+        anon_mb={"worker-2": [300.0] * died + [float("nan")] * (SAMPLES - died)},
+        open_files=[40] * SAMPLES,
+        open_files_by_process={"worker-2": [25.0] * died + [float("nan")] * (SAMPLES - died)},
+        connections=[5] * SAMPLES,
+        folder_mb=[0.0] * SAMPLES,
+    )
+    figures = record.figures()
+    assert abs(figures["worker-1 RSS slope MB/h"] - 2.0) < 1.0
+    assert abs(figures["worker-2 RSS slope MB/h"] - 2.0) < 1.5  # from its own samples, until it stopped
+    assert figures["worker-2 anonymous memory slope MB/h"] == 0.0
+    assert np.isnan(figures["worker-2 open files end / after warm-up"])  # no level at the end: it had stopped
+    assert record.exited() == {"worker-2": EVERY_S * (died - 1) / 60}
