@@ -145,7 +145,19 @@ FINDINGS = """\
   the workers' 558 -> 568 and 560 -> 568 MB (10.3 and 10.0 MB/h, a steady ~10 MB an hour). A census of the Python heap
   of both soaking workers, 20 minutes apart (through gdb), found their object counts flat (460,848 -> 459,822 and
   461,851 -> 459,566), so what grows is native memory (the allocator's fragments, the math libraries' caches) and not
-  Python objects; next: malloc's own statistics over a long soak, to tell freed-but-kept heap from memory in use.
+  Python objects. Since then, measured on two more soaks (so far without a fix): it is anonymous memory (the soak
+  now records each process's anonymous RSS beside its RSS: a 50-minute soak read API 5.4, workers 12.2 and 8.5 MB/h
+  of RSS and the same slopes of anonymous memory, so no mapped file grows); malloc's own statistics (`mallinfo2`,
+  read through gdb 31 minutes apart) were flat: in use 148 -> 149 and 173 -> 165 MB, arenas 460 -> 456 and
+  443 -> 466 MB (most of it free and not resident after the trim); and Python's own allocations are flat too: with
+  `tracemalloc` in both workers from their start (a 22-minute soak), what was allocated outside the running job and
+  still alive grew 0.18 MB in 11 minutes (~1 MB/h: `urllib`'s and botocore's bounded caches), against ~10 MB/h of
+  RSS. So the growth is anonymous memory that neither malloc's arenas nor Python's traced allocations hold: left are
+  pymalloc's own arenas (freed only when empty, which `tracemalloc` does not see), thread stacks and the math
+  libraries' own mappings. Next: `/proc/PID/smaps` read at two troughs, to name the mapping that grows. The second
+  of those gdb reads crashed one soaking worker (a segfault in psycopg's C extension while gdb had it stopped): the
+  diagnosis's, not the service's, but it made that soak's end figures fail, since a process that exited left a
+  series shorter than the others (fixed: such a process holds NaN from then on and the soak names it).
   Database connections 1.0 (met). Open files: each process's level is unchanged (API 16, each worker 25 at both ends:
   ratios 1.00), but the stack's sum reads 0.879 against 0.9, because in the last 10 % of samples the workers were
   between jobs (16 open) more often than just after warm-up; the per-process levels were computed from the series
