@@ -16,6 +16,7 @@ from sim.log import SimConfig, simulate_log
 from tests.service.conftest import loop_settings, wait_for
 from tests.service.test_idle_training import _fill, _train
 
+STALE = 246  # samples the x_star regeneration test's pass rewrites
 STEPS = 40  # many tiny steps: a fine-tune that would run far longer than the ingestion it must let through
 
 
@@ -137,7 +138,9 @@ def test_x_star_regeneration_yields_to_a_queued_upload_and_resumes_without_train
     stop = threading.Event()
     thread = threading.Thread(target=worker.run, kwargs={"stop": stop}, daemon=True)
     try:
-        _fill(rt, train=80, val=6)
+        # Enough samples that the pass outlasts the worker's cached "no upload waiting" (YIELD_CHECK_S) by far: with
+        # 86 a fresh-clone run under load finished the pass before it looked again, and the job never gave way.
+        _fill(rt, train=STALE - 6, val=6)
         stage1_before = len(rt.registry.list(PSEUDO_GT))
         job = rt.queue.enqueue(JobKind.PSEUDO_GT, PseudoGtPayload(round=1, since_seq=0, until_seq=0, reason="t").dump())
         thread.start()
@@ -152,17 +155,17 @@ def test_x_star_regeneration_yields_to_a_queued_upload_and_resumes_without_train
         gave_way = rt.queue.get(job.id)
         assert gave_way.status == "queued" and gave_way.error is None, gave_way  # given back, not failed
         stopped_after = int(gave_way.progress.get("done") or 0)
-        assert 2 <= stopped_after < 86
+        assert 2 <= stopped_after < STALE
 
         done = wait_for(lambda: (j := rt.queue.get(job.id)).status in ("done", "failed") and j, 120, "the job")
         assert done.status == "done", done.error
         assert rt.queue.get(ingest_id).status == "done"
         assert len(rt.registry.list(PSEUDO_GT)) == stage1_before + 1  # stage 1 trained once, by the first piece
         regenerated = done.result["regenerated"]
-        assert regenerated["stopped"] is False and regenerated["processed"] <= 86 - stopped_after + 8
+        assert regenerated["stopped"] is False and regenerated["processed"] <= STALE - stopped_after + 8
         version = done.result["stage1"]["version"]
         assert rt.buffer.stale_ids(version) == [] or all(  # only the upload's new samples may wait for a round
-            i > 86 for i in rt.buffer.stale_ids(version)
+            i > STALE for i in rt.buffer.stale_ids(version)
         )
     finally:
         stop.set()
