@@ -201,6 +201,10 @@ def kill_worker_regenerating(ctx: Context) -> tuple[float, float]:
     return _kill_owner(ctx, job)
 
 
+class _EndedFirst(FaultMissed):
+    """The job a fault waited to freeze ended before the signal landed: a missed moment, known at once."""
+
+
 def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
     """SIGSTOP the ingesting worker until the other took the job over (or 3 leases), then SIGCONT it."""
     job = _ingesting(ctx)
@@ -209,17 +213,24 @@ def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
     others: list[str] = []  # what the other workers were running while the job waited, for a miss's reason
 
     def taken() -> bool:
+        current = ctx.job(job.id)
+        if current.worker == name and current.status in ("done", "failed"):
+            # It ended before the SIGSTOP landed (a short drive's ingestion can finish within the random delay):
+            # nothing was frozen, so no one can take it over (seen in CI: a 60 s wait for a finished job).
+            raise _EndedFirst(f"job {job.id} ended ({current.status}) on {name} before the SIGSTOP landed")
         for row in ctx.running_jobs():
             if row.worker != name:
                 doing = f"{row.kind} ({(row.progress or {}).get('stage', '')})"
                 if doing not in others:
                     others.append(doing)
-        return ctx.job(job.id).worker != name
+        return current.worker != name
 
     start = time.monotonic()
     proc.send_signal(signal.SIGSTOP)
     try:
         wait(taken, 3 * LEASE_S + 30, f"job {job.id} taken from {name}")
+    except _EndedFirst:
+        raise
     except FaultMissed as exc:
         why = f"the other worker ran {', '.join(others) or 'nothing'} meanwhile; {_row_lock(ctx, job.id)}"
         raise FaultMissed(f"{exc}; {why}") from exc

@@ -83,12 +83,14 @@ FINDINGS = """\
   logs every time (`tests/service/test_road_labeller.py`). An ingestion, and a training or evaluation that already
   gave way once, still run to their end, so the fault can miss its moment while the other worker is in one of
   those; the benchmark then tries the fault again (3 tries a round). A miss also says whether the job's row was
-  locked, what was left of its lease and which database sessions sat in an open transaction: the final quick run
-  of the last stop missed once while the other worker ran a whole round, and why it did not take the job between
-  that round's jobs is not known yet. In the full run above 4 of
-  9 tries missed (the other worker did not take the job over within 3 leases + 30 s) and every round landed within
-  its 3 tries; a miss now names what the other worker ran meanwhile. In the quick run of `.ci/run` at `c5df200`
-  the first try landed, taken over 9.6 s after the SIGSTOP.
+  locked, what was left of its lease and which database sessions sat in an open transaction. That explained the
+  misses in which the other worker ran a whole round and never took the job: the job's row read `done, attempt 1`,
+  by the worker that was to be frozen, unlocked, with no open transaction. The drive's ingestion had ended during
+  the fault's random delay, before the SIGSTOP landed, so there was nothing to take over; the fault waited 60 s for
+  it all the same. It now reports such a miss at once and tries again (a benchmark defect, not the service's).
+  In the full run above 4 of 9 tries missed (the other worker did not take the job over within 3 leases + 30 s)
+  and every round landed within its 3 tries. A run of the SIGSTOP fault alone (5 rounds) landed 5 of 5, taken
+  over 9.6-10.1 s after the SIGSTOP.
 - **A checkpoint folder half-written by a SIGKILLed worker** stayed in its run folder (a whole checkpoint's bytes);
   a full-disk fault after it counted it as its own failed write's. Retention now removes temporaries unchanged for
   an hour (`tests/service/test_retention.py`), and the full-disk check counts only temporaries of its own window.
