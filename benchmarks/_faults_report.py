@@ -88,6 +88,13 @@ FINDINGS = """\
   by the worker that was to be frozen, unlocked, with no open transaction. The drive's ingestion had ended during
   the fault's random delay, before the SIGSTOP landed, so there was nothing to take over; the fault waited 60 s for
   it all the same. It now reports such a miss at once and tries again (a benchmark defect, not the service's).
+  The other misses are the service's (open): in the final quick run of this stop two tries read the job `running`,
+  lease over 50 s ago, row unlocked, while the live worker's session had been waiting 60 s in
+  `SELECT pg_advisory_lock(...)` (the replay buffer's writer lock) held by the frozen worker's session, `idle in
+  transaction` since the SIGSTOP. A worker frozen inside a buffer write blocks every other writer (the live one was
+  regenerating x_star, so it reached no point where it could give way or claim). Next: end such a session from the
+  server (`idle_in_transaction_session_timeout` about the lease on the workers' connections, checked against the
+  transactions that legitimately stay open while blobs are written), with a test that a frozen writer's lock goes.
   In the full run above 4 of 9 tries missed (the other worker did not take the job over within 3 leases + 30 s)
   and every round landed within its 3 tries. A run of the SIGSTOP fault alone (5 rounds) landed 5 of 5, taken
   over 9.6-10.1 s after the SIGSTOP.
