@@ -40,7 +40,7 @@ from service.retention import apply_retention, best_promoted
 from service.runtime import Runtime
 from service.scheduler import queue_where_next
 from service.uploads import CorruptUploadError, fetch_upload, quarantine_local_upload
-from service.worker import Handler, JobContext, JobYieldedError, yields_of
+from service.worker import Handler, JobContext, JobYieldedError
 from storage import StorageError
 from worldmodel.metrics import EvalTable, sample_counts_up_to
 
@@ -152,7 +152,7 @@ def handle_pseudo_gt(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
             report_training(progress)
             # Its checkpoint cannot be resumed mid-phase (the step counters run on from the last round's), so
             # the training starts over after a yield: it gives way once, as the evaluation does.
-            if yields_of(ctx.job) == 0 and ctx.should_yield():
+            if ctx.should_yield_once():
                 raise JobYieldedError("stage-1 training gave way to queued ingestion (it starts over next time)")
 
         trained = train_stage1(rt, request, on_progress=training_progress)
@@ -426,7 +426,7 @@ def _evaluate_ids(ctx: JobContext, rt: Runtime, model: Any, ids: list[int], n: i
         ctx.report(**JobProgress(stage="evaluate", which=which, done=done, states=total).dump())
         # Scoring keeps no partial state, so it gives way once: an attempt after a yield runs to the end, or a
         # fleet that uploads more often than an evaluation takes would keep every candidate from its gate.
-        if yields_of(ctx.job) == 0 and ctx.should_yield():
+        if ctx.should_yield_once():
             raise JobYieldedError(f"evaluation gave way to queued ingestion after {done} of {total} states")
 
     return score_buffer_states(
@@ -455,7 +455,7 @@ def handle_road_labeller(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
 
             def on_progress(stage: str, done: int, total: int) -> None:
                 ctx.report(**JobProgress(stage=f"road labeller: {stage}", step=done, steps=total).dump())
-                if yields_of(ctx.job) == 0 and ctx.should_yield():
+                if ctx.should_yield_once():
                     raise JobYieldedError(f"road labeller gave way to queued ingestion at {stage} {done} of {total}")
 
             trained = train_road_labeller(rt, on_progress=on_progress)
@@ -484,7 +484,7 @@ def handle_where_next(ctx: JobContext, rt: Runtime) -> dict[str, Any]:
     def progress(done: int, total: int) -> None:
         ctx.report(**JobProgress(stage="where-next", version=version, states_done=done, states_total=total).dump())
         # Keeps no partial state, so it gives way to an upload once, as the evaluation does.
-        if yields_of(ctx.job) == 0 and ctx.should_yield():
+        if ctx.should_yield_once():
             raise JobYieldedError(f"where-next map gave way to queued ingestion after {done} of {total} states")
 
     model = WorldModel.load(current.path, device=rt.settings.worldmodel.device)

@@ -124,6 +124,11 @@ class JobContext:
         :class:`JobYieldedError`; ingestion itself never yields."""
         return self.job.kind not in URGENT_KINDS and self._urgent()
 
+    def should_yield_once(self) -> bool:
+        """:meth:`should_yield` for a job that cannot resume where it stopped (it starts over, or rescores): true
+        only while it has never given way, so that uploads arriving again and again cannot starve it."""
+        return yields_of(self.job) == 0 and self.should_yield()
+
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
             return dict(self._progress)
