@@ -232,7 +232,7 @@ def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
     except _EndedFirst:
         raise
     except FaultMissed as exc:
-        why = f"the other worker ran {', '.join(others) or 'nothing'} meanwhile; {_row_lock(ctx, job.id)}"
+        why = f"the other worker ran {', '.join(others) or 'nothing'} meanwhile; {_why_not_taken(ctx, job.id)}"
         raise FaultMissed(f"{exc}; {why}") from exc
     finally:
         proc.send_signal(signal.SIGCONT)
@@ -241,7 +241,7 @@ def pause_worker_past_lease(ctx: Context) -> tuple[float, float]:
     return start, end
 
 
-def _row_lock(ctx: Context, job_id: int) -> str:
+def _why_not_taken(ctx: Context, job_id: int) -> str:
     """Whether ``job_id``'s row is locked (a claim's ``SKIP LOCKED`` passes over it) and which sessions sit in an
     open transaction: a frozen worker stopped inside one keeps its locks until it runs again."""
     try:
