@@ -97,7 +97,7 @@ FINDINGS = """\
   transactions that legitimately stay open while blobs are written), with a test that a frozen writer's lock goes.
   In the full run above 4 of 9 tries missed (the other worker did not take the job over within 3 leases + 30 s)
   and every round landed within its 3 tries. A run of the SIGSTOP fault alone (5 rounds) landed 5 of 5, taken
-  over 9.6-10.1 s after the SIGSTOP.
+  over 9.5-11.4 s after the SIGSTOP.
 - **A checkpoint folder half-written by a SIGKILLed worker** stayed in its run folder (a whole checkpoint's bytes);
   a full-disk fault after it counted it as its own failed write's. Retention now removes temporaries unchanged for
   an hour (`tests/service/test_retention.py`), and the full-disk check counts only temporaries of its own window.
